@@ -1,0 +1,21 @@
+//! Hardware abstraction for wiperd.
+//!
+//! This crate is the one place that touches hardware. The daemon sees the
+//! [`Camera`] and [`PanAxis`] traits; drivers ([`v4l2`], [`pelco_d`], [`visca`])
+//! and the simulated hardware ([`sim`]) implement them. Protocol codecs are pure
+//! (bytes in, bytes out) and live beside their drivers.
+
+pub mod camera;
+pub mod error;
+pub mod pan;
+pub mod pelco_d;
+pub mod serial;
+pub mod sim;
+pub mod time;
+pub mod v4l2;
+pub mod visca;
+
+pub use camera::{Camera, Frame, FrameFormat, PixelFormat};
+pub use error::{ErrorKind, HalError};
+pub use pan::{MoveDone, MoveEvidence, PanAxis};
+pub use time::Timestamp;

@@ -1,0 +1,1 @@
+//! TODO: owned by the v4l2 work.

@@ -1,0 +1,1 @@
+//! TODO: owned by the visca work.

@@ -1,0 +1,13 @@
+//! The daemon. TODO: owned by the daemon work.
+use crate::Failure;
+
+#[derive(Debug, clap::Args)]
+pub struct DaemonArgs {
+    /// Run on simulated camera and pan unit.
+    #[arg(long)]
+    pub simulate: bool,
+}
+
+pub fn run(_args: DaemonArgs) -> Result<(), Failure> {
+    Err(Failure::generic("the daemon is not built yet"))
+}

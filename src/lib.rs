@@ -1,0 +1,20 @@
+//! wiperd: adherent-noise removal for pan-tilt surveillance cameras, after the
+//! "Virtual Wiper" method of Yamashita et al.
+//!
+//! - [`pipeline`]: the restoration algorithm, image in, image out, no I/O.
+//! - [`restore`]: the offline `wiperd restore` command around it.
+//! - [`eval`]: `wiperd eval` and `wiperd simulate-pair`, quality against the
+//!   simulator's ground truth.
+//! - [`ptz_cmd`]: `wiperd ptz` and `wiperd simulate-ptz`, for installers.
+//! - [`daemon`]: the long-running service.
+//!
+//! Hardware lives in the `wiperd-hal` crate.
+
+pub mod daemon;
+pub mod eval;
+pub mod failure;
+pub mod pipeline;
+pub mod ptz_cmd;
+pub mod restore;
+
+pub use failure::Failure;

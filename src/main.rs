@@ -1,0 +1,50 @@
+use clap::{Parser, Subcommand};
+use std::process::ExitCode;
+use wiperd::{Failure, daemon, eval, ptz_cmd, restore};
+
+/// Removes rain drops and mud on a pan-tilt camera's glass (Virtual Wiper).
+///
+/// Without a subcommand, runs the daemon: capture, pan, capture, restore,
+/// write. `wiperd --simulate --output ./wiperd-out` runs it on simulated
+/// hardware.
+#[derive(Debug, Parser)]
+#[command(name = "wiperd", version, about, long_about = None, args_conflicts_with_subcommands = true)]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+    #[command(flatten)]
+    daemon: daemon::DaemonArgs,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Restore a recorded pair: reference frame and frame after panning.
+    Restore(restore::RestoreArgs),
+    /// Measure restoration quality on simulated pairs against ground truth.
+    Eval(eval::EvalArgs),
+    /// Write one simulated pair with its ground truth.
+    SimulatePair(eval::SimulatePairArgs),
+    /// Run a simulated Pelco-D or VISCA pan unit on a pseudo-terminal.
+    SimulatePtz(ptz_cmd::SimulatePtzArgs),
+    /// Talk to a pan unit over its serial port, to check the wiring.
+    Ptz(ptz_cmd::PtzArgs),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Some(Command::Restore(args)) => restore::run(args),
+        Some(Command::Eval(args)) => eval::run_eval(args),
+        Some(Command::SimulatePair(args)) => eval::run_simulate_pair(args),
+        Some(Command::SimulatePtz(args)) => ptz_cmd::run_simulate_ptz(args),
+        Some(Command::Ptz(args)) => ptz_cmd::run_ptz(args),
+        None => daemon::run(cli.daemon),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(failure) => {
+            eprintln!("wiperd: {failure}");
+            ExitCode::from(failure.code)
+        }
+    }
+}

@@ -1,0 +1,1 @@
+//! wiperd's integration tests: one binary, a module per area.
