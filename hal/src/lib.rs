@@ -9,6 +9,7 @@ pub mod camera;
 pub mod error;
 pub mod pan;
 pub mod pelco_d;
+pub mod ptz;
 pub mod serial;
 pub mod sim;
 pub mod time;

@@ -1,1 +1,7 @@
 //! wiperd's integration tests: one binary, a module per area.
+
+mod camera;
+mod daemon;
+mod ptz;
+mod restore;
+mod sim;

@@ -1,0 +1,1 @@
+//! Protocol-independent pan-unit settings and driver selection. TODO: owned by the PTZ work.

@@ -1,0 +1,1 @@
+//! Simulated pan units over a pty. TODO: owned by the PTZ work.
