@@ -1,1 +1,0 @@
-//! TODO: owned by the pelco_d work.

@@ -1,1 +1,0 @@
-//! TODO: owned by the v4l2 work.
