@@ -1,1 +1,410 @@
-//! Protocol-independent pan-unit settings and driver selection. TODO: owned by the PTZ work.
+//! Protocol-independent pan-unit settings and driver selection.
+//!
+//! The daemon and `wiperd ptz` configure a pan unit with [`PtzSettings`] and
+//! get a [`PanDriver`] from [`open_pan`]; both drivers report [`PtzError`].
+
+use crate::error::{ErrorKind, HalError};
+use crate::pan::{MoveDone, PanAxis};
+use crate::{pelco_d, visca};
+use std::fmt;
+use std::str::FromStr;
+use std::time::Duration;
+
+/// The serial protocol a pan unit speaks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Protocol {
+    /// Pelco-D: 7-byte frames, usually on RS-485 domes.
+    PelcoD,
+    /// Sony VISCA: `8x ... FF` packets, RS-232 or RS-422.
+    Visca,
+}
+
+impl Protocol {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Protocol::PelcoD => "pelco-d",
+            Protocol::Visca => "visca",
+        }
+    }
+}
+
+impl fmt::Display for Protocol {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl FromStr for Protocol {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s.to_ascii_lowercase().as_str() {
+            "pelco-d" | "pelcod" | "pelco_d" => Ok(Protocol::PelcoD),
+            "visca" => Ok(Protocol::Visca),
+            other => Err(format!("unknown protocol {other:?}: use pelco-d or visca")),
+        }
+    }
+}
+
+/// Baud rates the drivers accept (the rates Pelco domes and Sony VISCA
+/// cameras offer).
+pub const BAUD_RATES: [u32; 6] = [2400, 4800, 9600, 19200, 38400, 115200];
+
+/// How to talk to a pan unit.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PtzSettings {
+    pub protocol: Protocol,
+    /// Serial line speed; one of [`BAUD_RATES`].
+    pub baud: u32,
+    /// Device address: Pelco-D 1..=255, VISCA 1..=7.
+    pub address: u8,
+    /// VISCA position counts per degree; `None` takes it from `model`, or
+    /// the default model's value.
+    pub units_per_degree: Option<f64>,
+    /// VISCA camera model, for the counts-per-degree table
+    /// ([`visca::units_per_degree_for_model`]).
+    pub model: Option<String>,
+    /// +1: the device's positive pan is the paper's positive
+    /// (counter-clockwise seen from above); -1: its mirror.
+    pub direction_sign: i8,
+    /// Pan speed for moves, degrees per second; also the settle-time
+    /// estimate where the device does not report.
+    pub speed_deg_s: f64,
+    /// Pelco-D: the dome answers pan position queries (0x51).
+    pub position_feedback: bool,
+    /// Longest wait for one reply, milliseconds.
+    pub reply_timeout_ms: u64,
+    /// Longest wait for a whole move, milliseconds.
+    pub move_timeout_ms: u64,
+    /// Extra mechanical settle time after a move, milliseconds.
+    pub settle_ms: u64,
+}
+
+impl Default for PtzSettings {
+    fn default() -> Self {
+        PtzSettings {
+            protocol: Protocol::PelcoD,
+            baud: 9600,
+            address: 1,
+            units_per_degree: None,
+            model: None,
+            direction_sign: 1,
+            speed_deg_s: 30.0,
+            position_feedback: false,
+            reply_timeout_ms: 500,
+            move_timeout_ms: 5000,
+            settle_ms: 100,
+        }
+    }
+}
+
+impl PtzSettings {
+    /// Checks every field; the message names the bad one.
+    pub fn validate(&self) -> Result<(), String> {
+        if !BAUD_RATES.contains(&self.baud) {
+            return Err(format!("baud: must be one of {BAUD_RATES:?}, got {}", self.baud));
+        }
+        match self.protocol {
+            Protocol::PelcoD if self.address == 0 => {
+                return Err("address: Pelco-D address must be 1..=255, got 0".to_string());
+            }
+            Protocol::Visca if !(1..=7).contains(&self.address) => {
+                return Err(format!(
+                    "address: VISCA address must be 1..=7, got {}",
+                    self.address
+                ));
+            }
+            _ => {}
+        }
+        if let Some(upd) = self.units_per_degree
+            && !(upd.is_finite() && upd > 0.0 && upd <= 1000.0)
+        {
+            return Err(format!(
+                "units_per_degree: must be a positive number of position counts per degree (at most 1000), got {upd}"
+            ));
+        }
+        if let Some(model) = &self.model
+            && self.units_per_degree.is_none()
+            && visca::units_per_degree_for_model(model).is_none()
+        {
+            return Err(format!(
+                "model: unknown VISCA model {model:?}; known: {}; or set units_per_degree",
+                visca::known_models().join(", ")
+            ));
+        }
+        if self.direction_sign != 1 && self.direction_sign != -1 {
+            return Err(format!(
+                "direction_sign: must be 1 or -1, got {}",
+                self.direction_sign
+            ));
+        }
+        if !(self.speed_deg_s.is_finite() && self.speed_deg_s > 0.0 && self.speed_deg_s <= 1000.0)
+        {
+            return Err(format!(
+                "speed_deg_s: must be a pan speed in degrees per second, above 0 and at most 1000, got {}",
+                self.speed_deg_s
+            ));
+        }
+        if !(1..=60_000).contains(&self.reply_timeout_ms) {
+            return Err(format!(
+                "reply_timeout_ms: must be 1..=60000, got {}",
+                self.reply_timeout_ms
+            ));
+        }
+        if !(1..=600_000).contains(&self.move_timeout_ms) {
+            return Err(format!(
+                "move_timeout_ms: must be 1..=600000, got {}",
+                self.move_timeout_ms
+            ));
+        }
+        if self.settle_ms > 60_000 {
+            return Err(format!("settle_ms: must be at most 60000, got {}", self.settle_ms));
+        }
+        Ok(())
+    }
+
+    /// The VISCA counts per degree these settings mean: the explicit value,
+    /// else the model's, else the default model's.
+    pub fn visca_units_per_degree(&self) -> f64 {
+        self.units_per_degree
+            .or_else(|| self.model.as_deref().and_then(visca::units_per_degree_for_model))
+            .unwrap_or(visca::DEFAULT_UNITS_PER_DEGREE)
+    }
+
+    pub fn reply_timeout(&self) -> Duration {
+        Duration::from_millis(self.reply_timeout_ms)
+    }
+
+    pub fn move_timeout(&self) -> Duration {
+        Duration::from_millis(self.move_timeout_ms)
+    }
+
+    pub fn settle(&self) -> Duration {
+        Duration::from_millis(self.settle_ms)
+    }
+
+    /// `direction_sign` as a multiplier.
+    pub fn sign(&self) -> f64 {
+        if self.direction_sign < 0 { -1.0 } else { 1.0 }
+    }
+}
+
+/// A pan-unit failure: what kind, and a one-line message for the user.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{message}")]
+pub struct PtzError {
+    kind: ErrorKind,
+    message: String,
+}
+
+impl PtzError {
+    pub fn new(kind: ErrorKind, message: impl Into<String>) -> Self {
+        let message: String = message.into();
+        // One line, always: device text or OS messages must not break logs.
+        let message = message.replace(['\n', '\r'], " ");
+        PtzError { kind, message }
+    }
+
+    pub fn message(&self) -> &str {
+        &self.message
+    }
+}
+
+impl HalError for PtzError {
+    fn kind(&self) -> ErrorKind {
+        self.kind
+    }
+}
+
+impl From<crate::serial::SerialError> for PtzError {
+    fn from(e: crate::serial::SerialError) -> Self {
+        PtzError::new(e.kind(), e.to_string())
+    }
+}
+
+/// Either driver, chosen by [`PtzSettings::protocol`].
+#[derive(Debug)]
+pub enum PanDriver {
+    PelcoD(pelco_d::PelcoD),
+    Visca(visca::Visca),
+}
+
+impl PanDriver {
+    pub fn protocol(&self) -> Protocol {
+        match self {
+            PanDriver::PelcoD(_) => Protocol::PelcoD,
+            PanDriver::Visca(_) => Protocol::Visca,
+        }
+    }
+
+    /// Whether [`PanAxis::position`] can return a reading.
+    pub fn reports_position(&self) -> bool {
+        match self {
+            PanDriver::PelcoD(d) => d.has_position_feedback(),
+            PanDriver::Visca(_) => true,
+        }
+    }
+
+    /// The angle the driver last commanded (paper convention), where known.
+    pub fn commanded_deg(&self) -> Option<f64> {
+        match self {
+            PanDriver::PelcoD(d) => d.commanded_deg(),
+            PanDriver::Visca(d) => d.commanded_deg(),
+        }
+    }
+}
+
+/// Opens the serial port at `path` and the driver for `settings.protocol`.
+///
+/// VISCA assigns addresses, clears the interface and reads the position
+/// here, so a silent or miswired camera fails now; Pelco-D with position
+/// feedback queries the position once for the same reason.
+pub fn open_pan(path: &str, settings: &PtzSettings) -> Result<PanDriver, PtzError> {
+    settings.validate().map_err(|m| PtzError::new(ErrorKind::InvalidInput, m))?;
+    match settings.protocol {
+        Protocol::PelcoD => pelco_d::PelcoD::open(path, settings).map(PanDriver::PelcoD),
+        Protocol::Visca => visca::Visca::open(path, settings).map(PanDriver::Visca),
+    }
+}
+
+impl PanAxis for PanDriver {
+    type Error = PtzError;
+
+    fn move_to(&mut self, deg: f64) -> Result<(), PtzError> {
+        match self {
+            PanDriver::PelcoD(d) => d.move_to(deg),
+            PanDriver::Visca(d) => d.move_to(deg),
+        }
+    }
+
+    fn move_by(&mut self, delta_deg: f64) -> Result<(), PtzError> {
+        match self {
+            PanDriver::PelcoD(d) => d.move_by(delta_deg),
+            PanDriver::Visca(d) => d.move_by(delta_deg),
+        }
+    }
+
+    fn stop(&mut self) -> Result<(), PtzError> {
+        match self {
+            PanDriver::PelcoD(d) => d.stop(),
+            PanDriver::Visca(d) => d.stop(),
+        }
+    }
+
+    fn home(&mut self) -> Result<(), PtzError> {
+        match self {
+            PanDriver::PelcoD(d) => d.home(),
+            PanDriver::Visca(d) => d.home(),
+        }
+    }
+
+    fn position(&mut self) -> Result<Option<f64>, PtzError> {
+        match self {
+            PanDriver::PelcoD(d) => d.position(),
+            PanDriver::Visca(d) => d.position(),
+        }
+    }
+
+    fn wait_done(&mut self, timeout: Duration) -> Result<MoveDone, PtzError> {
+        match self {
+            PanDriver::PelcoD(d) => d.wait_done(timeout),
+            PanDriver::Visca(d) => d.wait_done(timeout),
+        }
+    }
+}
+
+/// Wraps an angle into (-180, 180].
+pub fn normalize_deg(deg: f64) -> f64 {
+    let r = deg.rem_euclid(360.0);
+    if r > 180.0 { r - 360.0 } else { r }
+}
+
+/// Rejects NaN and infinities with a message naming the value.
+pub(crate) fn check_finite(what: &str, deg: f64) -> Result<(), PtzError> {
+    if deg.is_finite() {
+        Ok(())
+    } else {
+        Err(PtzError::new(
+            ErrorKind::InvalidInput,
+            format!("{what} must be a finite angle in degrees, got {deg}"),
+        ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn protocol_parses_and_prints() {
+        assert_eq!("pelco-d".parse::<Protocol>().unwrap(), Protocol::PelcoD);
+        assert_eq!("VISCA".parse::<Protocol>().unwrap(), Protocol::Visca);
+        assert!("pelco-p".parse::<Protocol>().is_err());
+        assert_eq!(Protocol::PelcoD.to_string(), "pelco-d");
+        assert_eq!(Protocol::Visca.to_string(), "visca");
+    }
+
+    #[test]
+    fn defaults_are_valid() {
+        PtzSettings::default().validate().unwrap();
+    }
+
+    #[test]
+    fn validate_names_the_bad_field() {
+        let visca = PtzSettings { protocol: Protocol::Visca, address: 9, ..Default::default() };
+        assert_eq!(visca.validate().unwrap_err(), "address: VISCA address must be 1..=7, got 9");
+        let pelco = PtzSettings { address: 0, ..Default::default() };
+        assert!(pelco.validate().unwrap_err().starts_with("address:"));
+        let pelco = PtzSettings { address: 255, ..Default::default() };
+        pelco.validate().unwrap();
+        let baud = PtzSettings { baud: 1234, ..Default::default() };
+        assert!(baud.validate().unwrap_err().starts_with("baud:"));
+        for ok in BAUD_RATES {
+            PtzSettings { baud: ok, ..Default::default() }.validate().unwrap();
+        }
+        let sign = PtzSettings { direction_sign: 0, ..Default::default() };
+        assert!(sign.validate().unwrap_err().starts_with("direction_sign:"));
+        let speed = PtzSettings { speed_deg_s: f64::NAN, ..Default::default() };
+        assert!(speed.validate().unwrap_err().starts_with("speed_deg_s:"));
+        let upd = PtzSettings { units_per_degree: Some(-3.0), ..Default::default() };
+        assert!(upd.validate().unwrap_err().starts_with("units_per_degree:"));
+        let model = PtzSettings { model: Some("evi-x999".into()), ..Default::default() };
+        assert!(model.validate().unwrap_err().starts_with("model:"));
+        let timeout = PtzSettings { reply_timeout_ms: 0, ..Default::default() };
+        assert!(timeout.validate().unwrap_err().starts_with("reply_timeout_ms:"));
+    }
+
+    #[test]
+    fn units_per_degree_precedence() {
+        let explicit = PtzSettings {
+            units_per_degree: Some(10.0),
+            model: Some("evi-d70".into()),
+            ..Default::default()
+        };
+        assert_eq!(explicit.visca_units_per_degree(), 10.0);
+        let by_model = PtzSettings { model: Some("EVI-D30".into()), ..Default::default() };
+        assert_eq!(by_model.visca_units_per_degree(), 8.8);
+        assert_eq!(
+            PtzSettings::default().visca_units_per_degree(),
+            visca::DEFAULT_UNITS_PER_DEGREE
+        );
+    }
+
+    #[test]
+    fn normalize_wraps_into_half_open_range() {
+        assert_eq!(normalize_deg(0.0), 0.0);
+        assert_eq!(normalize_deg(180.0), 180.0);
+        assert_eq!(normalize_deg(-180.0), 180.0);
+        assert_eq!(normalize_deg(190.0), -170.0);
+        assert_eq!(normalize_deg(-190.0), 170.0);
+        assert_eq!(normalize_deg(725.0), 5.0);
+    }
+
+    #[test]
+    fn error_display_is_one_line() {
+        let e = PtzError::new(ErrorKind::Timeout, "line one\nline two");
+        assert_eq!(e.to_string(), "line one line two");
+        assert_eq!(e.kind(), ErrorKind::Timeout);
+    }
+}

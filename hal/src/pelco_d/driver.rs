@@ -1,0 +1,270 @@
+//! The Pelco-D pan driver: the codec over a [`SerialLink`].
+
+use super::codec::{self, Command, Decoder, DecodeError, Message};
+use crate::error::ErrorKind;
+use crate::pan::{MoveDone, MoveEvidence, PanAxis};
+use crate::ptz::{PtzError, PtzSettings, check_finite, normalize_deg};
+use crate::serial::SerialLink;
+use std::time::{Duration, Instant};
+
+/// How close a reported position must be to the target to count as arrived;
+/// domes report in hundredths but settle within a few of them.
+const ARRIVAL_TOLERANCE_DEG: f64 = 0.2;
+/// Pause between position polls while a move runs.
+const POLL_INTERVAL: Duration = Duration::from_millis(20);
+/// Distance assumed for the settle time when the start of a move is unknown.
+const UNKNOWN_DISTANCE_DEG: f64 = 180.0;
+
+/// A Pelco-D dome's pan axis.
+#[derive(Debug)]
+pub struct PelcoD {
+    link: SerialLink,
+    decoder: Decoder,
+    address: u8,
+    sign: f64,
+    speed_deg_s: f64,
+    position_feedback: bool,
+    reply_timeout: Duration,
+    settle: Duration,
+    /// Last commanded absolute angle (paper convention), where known.
+    commanded_deg: Option<f64>,
+    last_move: Option<PendingMove>,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct PendingMove {
+    target_deg: f64,
+    from_deg: Option<f64>,
+    sent_at: Instant,
+}
+
+impl PelcoD {
+    /// Opens the port; with position feedback, queries the position once so
+    /// a silent dome fails here.
+    pub fn open(path: &str, settings: &PtzSettings) -> Result<PelcoD, PtzError> {
+        let link = SerialLink::open(path, settings.baud)?;
+        let mut dome = PelcoD {
+            link,
+            decoder: Decoder::new(),
+            address: settings.address,
+            sign: settings.sign(),
+            speed_deg_s: settings.speed_deg_s,
+            position_feedback: settings.position_feedback,
+            reply_timeout: settings.reply_timeout(),
+            settle: settings.settle(),
+            commanded_deg: None,
+            last_move: None,
+        };
+        if dome.position_feedback {
+            let deg = dome.query_position(Instant::now() + dome.reply_timeout)?;
+            dome.commanded_deg = Some(deg);
+        }
+        Ok(dome)
+    }
+
+    pub fn has_position_feedback(&self) -> bool {
+        self.position_feedback
+    }
+
+    /// The last commanded absolute angle (paper convention), where known.
+    pub fn commanded_deg(&self) -> Option<f64> {
+        self.commanded_deg
+    }
+
+    fn send(&mut self, message: Message) -> Result<(), PtzError> {
+        self.link.write_all(&message.encode(), self.reply_timeout)?;
+        Ok(())
+    }
+
+    /// Drops bytes already waiting, so an old answer is not taken for the
+    /// reply to a new query.
+    fn drain_input(&mut self) -> Result<(), PtzError> {
+        let mut buf = [0u8; 64];
+        for _ in 0..64 {
+            if self.link.read_until(&mut buf, Instant::now() + Duration::from_millis(1))? == 0 {
+                break;
+            }
+        }
+        self.decoder = Decoder::new();
+        Ok(())
+    }
+
+    /// Asks the dome for its pan angle; paper convention, (-180, 180].
+    fn query_position(&mut self, deadline: Instant) -> Result<f64, PtzError> {
+        self.drain_input()?;
+        self.send(codec::query_pan_position(self.address))?;
+        let started = Instant::now();
+        let mut invalid = 0usize;
+        let mut last_invalid: Option<DecodeError> = None;
+        let mut foreign: Option<u8> = None;
+        let mut buf = [0u8; 64];
+        loop {
+            while let Some(event) = self.decoder.next_event() {
+                match event {
+                    Ok(m) if m.address != self.address => foreign = Some(m.address),
+                    Ok(m) => {
+                        if let Command::PanPositionResponse { hundredths } = m.command() {
+                            let device_deg = codec::hundredths_to_deg(hundredths).ok_or_else(|| {
+                                PtzError::new(
+                                    ErrorKind::Protocol,
+                                    format!(
+                                        "Pelco-D dome at address {} reported pan {:.2}°, past a full turn",
+                                        self.address,
+                                        f64::from(hundredths) / 100.0
+                                    ),
+                                )
+                            })?;
+                            return Ok(normalize_deg(self.sign * device_deg));
+                        }
+                    }
+                    Err(e) => {
+                        invalid += 1;
+                        last_invalid = Some(e);
+                    }
+                }
+            }
+            let n = self.link.read_until(&mut buf, deadline)?;
+            if n == 0 {
+                break;
+            }
+            self.decoder.push(&buf[..n]);
+        }
+        let waited = started.elapsed().as_millis();
+        let who = format!("Pelco-D dome at address {} on {}", self.address, self.link.path());
+        Err(match (last_invalid, foreign) {
+            (Some(e), _) => PtzError::new(
+                ErrorKind::Protocol,
+                format!(
+                    "{who} sent {invalid} invalid frame(s) (last: {e}) and no position reply in {waited} ms; check the baud rate and cabling"
+                ),
+            ),
+            (None, Some(other)) => PtzError::new(
+                ErrorKind::Timeout,
+                format!(
+                    "{who}: no position reply in {waited} ms, only replies from address {other}; check the configured address"
+                ),
+            ),
+            (None, None) => PtzError::new(
+                ErrorKind::Timeout,
+                format!(
+                    "{who} did not answer a position query in {waited} ms; check wiring, baud rate and address, or turn position_feedback off if the dome does not report"
+                ),
+            ),
+        })
+    }
+
+    /// Settle time for a move of `distance` degrees.
+    fn settle_time(&self, distance_deg: f64) -> Duration {
+        Duration::from_secs_f64(distance_deg.abs() / self.speed_deg_s) + self.settle
+    }
+
+    fn sleep_until(deadline: Instant) {
+        let left = deadline.saturating_duration_since(Instant::now());
+        if !left.is_zero() {
+            std::thread::sleep(left);
+        }
+    }
+}
+
+impl PanAxis for PelcoD {
+    type Error = PtzError;
+
+    fn move_to(&mut self, deg: f64) -> Result<(), PtzError> {
+        check_finite("pan target", deg)?;
+        let target = normalize_deg(deg);
+        let device_deg = self.sign * target;
+        self.send(codec::set_pan_position(self.address, codec::deg_to_hundredths(device_deg)))?;
+        self.last_move =
+            Some(PendingMove { target_deg: target, from_deg: self.commanded_deg, sent_at: Instant::now() });
+        self.commanded_deg = Some(target);
+        Ok(())
+    }
+
+    fn move_by(&mut self, delta_deg: f64) -> Result<(), PtzError> {
+        check_finite("pan step", delta_deg)?;
+        let base = if self.position_feedback {
+            self.query_position(Instant::now() + self.reply_timeout)?
+        } else {
+            self.commanded_deg.ok_or_else(|| {
+                PtzError::new(
+                    ErrorKind::InvalidInput,
+                    "Pelco-D dome without position feedback: the start of a relative move is unknown; send goto or home first, or enable position_feedback",
+                )
+            })?
+        };
+        self.move_to(base + delta_deg)
+    }
+
+    fn stop(&mut self) -> Result<(), PtzError> {
+        self.send(codec::stop(self.address))?;
+        if let Some(pending) = self.last_move.take() {
+            let distance = pending.from_deg.map_or(UNKNOWN_DISTANCE_DEG, |f| normalize_deg(pending.target_deg - f));
+            let finished = pending.sent_at.elapsed() >= self.settle_time(distance);
+            if !finished {
+                // Stopped part-way: where is unknown until the dome says.
+                self.commanded_deg = None;
+            }
+        }
+        if self.position_feedback {
+            self.commanded_deg = Some(self.query_position(Instant::now() + self.reply_timeout)?);
+        }
+        Ok(())
+    }
+
+    fn position(&mut self) -> Result<Option<f64>, PtzError> {
+        if self.position_feedback {
+            self.query_position(Instant::now() + self.reply_timeout).map(Some)
+        } else {
+            Ok(None)
+        }
+    }
+
+    fn wait_done(&mut self, timeout: Duration) -> Result<MoveDone, PtzError> {
+        let deadline = Instant::now() + timeout;
+        let Some(pending) = self.last_move else {
+            let evidence = if self.position_feedback { MoveEvidence::PositionFeedback } else { MoveEvidence::SettleTime };
+            return Ok(MoveDone { evidence, position_deg: self.position()? });
+        };
+        if self.position_feedback {
+            loop {
+                let query_deadline = deadline.min(Instant::now() + self.reply_timeout);
+                let deg = self.query_position(query_deadline)?;
+                if normalize_deg(deg - pending.target_deg).abs() <= ARRIVAL_TOLERANCE_DEG {
+                    self.last_move = None;
+                    Self::sleep_until(deadline.min(Instant::now() + self.settle));
+                    return Ok(MoveDone { evidence: MoveEvidence::PositionFeedback, position_deg: Some(deg) });
+                }
+                if Instant::now() + POLL_INTERVAL >= deadline {
+                    return Err(PtzError::new(
+                        ErrorKind::Timeout,
+                        format!(
+                            "Pelco-D dome at address {} did not reach pan {:.2}° in {} ms (it reports {deg:.2}°); raise move_timeout_ms or check the dome",
+                            self.address,
+                            pending.target_deg,
+                            timeout.as_millis()
+                        ),
+                    ));
+                }
+                std::thread::sleep(POLL_INTERVAL);
+            }
+        }
+        let distance = pending
+            .from_deg
+            .map_or(UNKNOWN_DISTANCE_DEG, |from| normalize_deg(pending.target_deg - from).abs());
+        let done_at = pending.sent_at + self.settle_time(distance);
+        if done_at > deadline {
+            return Err(PtzError::new(
+                ErrorKind::Timeout,
+                format!(
+                    "a {distance:.1}° move at {} °/s needs {:.2} s to settle, more than the {} ms allowed; raise move_timeout_ms or speed_deg_s",
+                    self.speed_deg_s,
+                    self.settle_time(distance).as_secs_f64(),
+                    timeout.as_millis()
+                ),
+            ));
+        }
+        Self::sleep_until(done_at);
+        self.last_move = None;
+        Ok(MoveDone { evidence: MoveEvidence::SettleTime, position_deg: None })
+    }
+}

@@ -1,0 +1,338 @@
+//! The VISCA pan driver: the codec over a [`SerialLink`].
+
+use super::codec::{self, Decoder, ErrorCode, PacketError, Reply};
+use crate::error::{ErrorKind, HalError};
+use crate::pan::{MoveDone, MoveEvidence, PanAxis};
+use crate::ptz::{PtzError, PtzSettings, check_finite, normalize_deg};
+use crate::serial::SerialLink;
+use std::time::{Duration, Instant};
+
+/// Fastest pan of the EVI-D70 at speed code 0x18, degrees per second (its
+/// manual); speed codes are mapped linearly against it. The speed only
+/// shapes the move: Completion says when it is over.
+const FASTEST_PAN_DEG_S: f64 = 100.0;
+/// Tilt speed code for absolute moves; tilt is held where it is.
+const TILT_SPEED: u8 = 0x10;
+const SOCKETS: usize = 16;
+
+/// A VISCA camera's pan axis.
+#[derive(Debug)]
+pub struct Visca {
+    link: SerialLink,
+    decoder: Decoder,
+    address: u8,
+    sign: f64,
+    units_per_degree: f64,
+    pan_speed: u8,
+    reply_timeout: Duration,
+    settle: Duration,
+    /// Tilt counts to hold during absolute pan moves.
+    tilt: i16,
+    commanded_deg: Option<f64>,
+    /// The socket of the move `wait_done` waits for.
+    pending: Option<u8>,
+    /// Completions and errors that arrived while waiting for something else.
+    completed: [bool; SOCKETS],
+    failed: [Option<ErrorCode>; SOCKETS],
+}
+
+fn reply_sender(reply: &Reply) -> Option<u8> {
+    match *reply {
+        Reply::Ack { from, .. }
+        | Reply::Completion { from, .. }
+        | Reply::Position { from, .. }
+        | Reply::InquiryReply { from, .. }
+        | Reply::Error { from, .. } => Some(from),
+        Reply::AddressSet { .. } | Reply::IfClear => None,
+    }
+}
+
+impl Visca {
+    /// Opens the port, assigns addresses (Address Set), clears the
+    /// interface (IF_Clear) and reads the position, so a silent or miswired
+    /// camera fails here.
+    pub fn open(path: &str, settings: &PtzSettings) -> Result<Visca, PtzError> {
+        let link = SerialLink::open(path, settings.baud)?;
+        let speed_code = (settings.speed_deg_s / FASTEST_PAN_DEG_S * f64::from(codec::MAX_PAN_SPEED)).ceil();
+        let mut cam = Visca {
+            link,
+            decoder: Decoder::new(),
+            address: settings.address,
+            sign: settings.sign(),
+            units_per_degree: settings.visca_units_per_degree(),
+            pan_speed: (speed_code as u8).clamp(1, codec::MAX_PAN_SPEED),
+            reply_timeout: settings.reply_timeout(),
+            settle: settings.settle(),
+            tilt: 0,
+            commanded_deg: None,
+            pending: None,
+            completed: [false; SOCKETS],
+            failed: [None; SOCKETS],
+        };
+        cam.write(&codec::address_set_broadcast())?;
+        let deadline = Instant::now() + cam.reply_timeout;
+        let next = cam.wait_for(deadline, "Address Set", |r| match r {
+            Reply::AddressSet { next } => Some(Ok(next)),
+            _ => None,
+        })?;
+        let cameras = next.saturating_sub(1);
+        if cam.address > cameras {
+            return Err(PtzError::new(
+                ErrorKind::InvalidInput,
+                format!(
+                    "VISCA Address Set on {path} found {cameras} camera(s), so address {} is not on the chain; set address to 1..={cameras}",
+                    cam.address
+                ),
+            ));
+        }
+        cam.write(&codec::if_clear_broadcast())?;
+        let deadline = Instant::now() + cam.reply_timeout;
+        cam.wait_for(deadline, "IF_Clear", |r| matches!(r, Reply::IfClear).then_some(Ok(())))?;
+        let deg = cam.position_deg()?;
+        cam.commanded_deg = Some(deg);
+        Ok(cam)
+    }
+
+    /// The last commanded absolute angle (paper convention), where known.
+    pub fn commanded_deg(&self) -> Option<f64> {
+        self.commanded_deg
+    }
+
+    /// Position counts per degree in use.
+    pub fn units_per_degree(&self) -> f64 {
+        self.units_per_degree
+    }
+
+    fn who(&self) -> String {
+        format!("VISCA camera {} on {}", self.address, self.link.path())
+    }
+
+    fn write(&mut self, bytes: &[u8]) -> Result<(), PtzError> {
+        self.link.write_all(bytes, self.reply_timeout)?;
+        Ok(())
+    }
+
+    fn rejected(&self, what: &str, code: ErrorCode) -> PtzError {
+        PtzError::new(ErrorKind::Rejected, format!("{} refused {what}: {}", self.who(), code.describe()))
+    }
+
+    /// Records a reply nobody is waiting for right now.
+    fn note(&mut self, reply: Reply) {
+        match reply {
+            Reply::Completion { socket, .. } => self.completed[usize::from(socket)] = true,
+            Reply::Error { socket, code, .. } => self.failed[usize::from(socket)] = Some(code),
+            _ => {}
+        }
+    }
+
+    /// Reads replies until `pick` returns a result or `deadline` passes.
+    /// Replies from other cameras and invalid packets are skipped, and
+    /// named in the error if nothing useful came.
+    fn wait_for<T>(
+        &mut self,
+        deadline: Instant,
+        what: &str,
+        mut pick: impl FnMut(Reply) -> Option<Result<T, PtzError>>,
+    ) -> Result<T, PtzError> {
+        let started = Instant::now();
+        let mut invalid = 0usize;
+        let mut last_invalid: Option<PacketError> = None;
+        let mut foreign: Option<u8> = None;
+        let mut buf = [0u8; 64];
+        loop {
+            while let Some(item) = self.decoder.next_reply() {
+                match item {
+                    Err(e) => {
+                        invalid += 1;
+                        last_invalid = Some(e);
+                    }
+                    Ok(reply) => {
+                        if let Some(from) = reply_sender(&reply)
+                            && from != self.address
+                        {
+                            foreign = Some(from);
+                            continue;
+                        }
+                        if let Some(result) = pick(reply) {
+                            return result;
+                        }
+                        self.note(reply);
+                    }
+                }
+            }
+            let n = self.link.read_until(&mut buf, deadline)?;
+            if n == 0 {
+                break;
+            }
+            self.decoder.push(&buf[..n]);
+        }
+        let waited = started.elapsed().as_millis();
+        let who = self.who();
+        Err(match (last_invalid, foreign) {
+            (Some(e), _) => PtzError::new(
+                ErrorKind::Protocol,
+                format!(
+                    "{who} sent {invalid} invalid packet(s) (last: {e}) and no reply to {what} in {waited} ms; check the baud rate and cabling"
+                ),
+            ),
+            (None, Some(other)) => PtzError::new(
+                ErrorKind::Timeout,
+                format!(
+                    "{who}: no reply to {what} in {waited} ms, only replies from camera {other}; check the configured address"
+                ),
+            ),
+            (None, None) => PtzError::new(
+                ErrorKind::Timeout,
+                format!("{who} did not reply to {what} in {waited} ms; check wiring, baud rate and address"),
+            ),
+        })
+    }
+
+    /// Sends a command and waits for its ACK; returns the socket.
+    fn send_command(&mut self, bytes: &[u8], what: &str) -> Result<u8, PtzError> {
+        self.write(bytes)?;
+        let deadline = Instant::now() + self.reply_timeout;
+        let pending = self.pending;
+        let socket = self.wait_for(deadline, what, |r| match r {
+            Reply::Ack { socket, .. } => Some(Ok(Ok(socket))),
+            // An error for the move in progress is not about this command.
+            Reply::Error { socket, .. } if Some(socket) == pending => None,
+            Reply::Error { code, .. } => Some(Ok(Err(code))),
+            _ => None,
+        });
+        match socket {
+            Ok(Ok(socket)) => {
+                self.completed[usize::from(socket)] = false;
+                self.failed[usize::from(socket)] = None;
+                Ok(socket)
+            }
+            Ok(Err(code)) => Err(self.rejected(what, code)),
+            Err(e) => Err(e),
+        }
+    }
+
+    /// Waits for the Completion of the command in `socket`.
+    fn wait_completion(&mut self, socket: u8, deadline: Instant, what: &str) -> Result<(), PtzError> {
+        let slot = usize::from(socket);
+        if std::mem::take(&mut self.completed[slot]) {
+            return Ok(());
+        }
+        if let Some(code) = self.failed[slot].take() {
+            return Err(self.rejected(what, code));
+        }
+        let started = Instant::now();
+        let result = self.wait_for(deadline, what, |r| match r {
+            Reply::Completion { socket: s, .. } if s == socket => Some(Ok(None)),
+            Reply::Error { socket: s, code, .. } if s == socket => Some(Ok(Some(code))),
+            _ => None,
+        });
+        match result {
+            Ok(None) => Ok(()),
+            Ok(Some(code)) => Err(self.rejected(what, code)),
+            Err(e) if e.kind() == ErrorKind::Timeout => Err(PtzError::new(
+                ErrorKind::Timeout,
+                format!(
+                    "{} acknowledged {what} but sent no Completion in {} ms; raise move_timeout_ms or check the camera",
+                    self.who(),
+                    started.elapsed().as_millis()
+                ),
+            )),
+            Err(e) => Err(e),
+        }
+    }
+
+    /// Reads pan and tilt counts.
+    fn position_counts(&mut self, deadline: Instant) -> Result<(i16, i16), PtzError> {
+        self.write(&codec::pan_tilt_position_inquiry(self.address))?;
+        let pending = self.pending;
+        let result = self.wait_for(deadline, "the position inquiry", |r| match r {
+            Reply::Position { pan, tilt, .. } => Some(Ok(Ok((pan, tilt)))),
+            Reply::Error { socket, .. } if Some(socket) == pending => None,
+            Reply::Error { code, .. } => Some(Ok(Err(code))),
+            _ => None,
+        })?;
+        result.map_err(|code| self.rejected("the position inquiry", code))
+    }
+
+    fn position_deg(&mut self) -> Result<f64, PtzError> {
+        let (pan, tilt) = self.position_counts(Instant::now() + self.reply_timeout)?;
+        self.tilt = tilt;
+        Ok(self.sign * f64::from(pan) / self.units_per_degree)
+    }
+
+    fn counts(&self, what: &str, deg: f64) -> Result<i16, PtzError> {
+        let counts = (self.sign * deg * self.units_per_degree).round();
+        if counts < f64::from(i16::MIN) || counts > f64::from(i16::MAX) {
+            return Err(PtzError::new(
+                ErrorKind::InvalidInput,
+                format!(
+                    "{what} {deg:.2}° is {counts} position counts at {:.3} counts per degree, outside VISCA's 16-bit range",
+                    self.units_per_degree
+                ),
+            ));
+        }
+        Ok(counts as i16)
+    }
+}
+
+impl PanAxis for Visca {
+    type Error = PtzError;
+
+    fn move_to(&mut self, deg: f64) -> Result<(), PtzError> {
+        check_finite("pan target", deg)?;
+        let target = normalize_deg(deg);
+        let pan = self.counts("pan target", target)?;
+        let packet = codec::pan_tilt_absolute(self.address, self.pan_speed, TILT_SPEED, pan, self.tilt);
+        let socket = self.send_command(&packet, "the absolute pan move")?;
+        self.pending = Some(socket);
+        self.commanded_deg = Some(target);
+        Ok(())
+    }
+
+    fn move_by(&mut self, delta_deg: f64) -> Result<(), PtzError> {
+        check_finite("pan step", delta_deg)?;
+        let pan = self.counts("pan step", delta_deg)?;
+        let packet = codec::pan_tilt_relative(self.address, self.pan_speed, TILT_SPEED, pan, 0);
+        let socket = self.send_command(&packet, "the relative pan move")?;
+        self.pending = Some(socket);
+        self.commanded_deg = self.commanded_deg.map(|c| normalize_deg(c + delta_deg));
+        Ok(())
+    }
+
+    fn stop(&mut self) -> Result<(), PtzError> {
+        let packet = codec::pan_tilt_stop(self.address, self.pan_speed, TILT_SPEED);
+        let socket = self.send_command(&packet, "stop")?;
+        self.pending = None;
+        self.wait_completion(socket, Instant::now() + self.reply_timeout, "stop")?;
+        self.commanded_deg = Some(self.position_deg()?);
+        Ok(())
+    }
+
+    fn home(&mut self) -> Result<(), PtzError> {
+        let socket = self.send_command(&codec::pan_tilt_home(self.address), "home")?;
+        self.pending = Some(socket);
+        self.commanded_deg = Some(0.0);
+        self.tilt = 0;
+        Ok(())
+    }
+
+    fn position(&mut self) -> Result<Option<f64>, PtzError> {
+        self.position_deg().map(Some)
+    }
+
+    fn wait_done(&mut self, timeout: Duration) -> Result<MoveDone, PtzError> {
+        let deadline = Instant::now() + timeout;
+        if let Some(socket) = self.pending {
+            let done = self.wait_completion(socket, deadline, "the pan move");
+            // A refused move is over; one that timed out may still finish.
+            if !matches!(&done, Err(e) if e.kind() == ErrorKind::Timeout) {
+                self.pending = None;
+            }
+            done?;
+            let settle_until = deadline.min(Instant::now() + self.settle);
+            std::thread::sleep(settle_until.saturating_duration_since(Instant::now()));
+        }
+        let deg = self.position_deg()?;
+        Ok(MoveDone { evidence: MoveEvidence::Completion, position_deg: Some(deg) })
+    }
+}
