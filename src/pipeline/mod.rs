@@ -8,8 +8,21 @@
 //! [`Pipeline`] holds what depends only on the camera (correction tables,
 //! scratch buffers) so that a daemon restoring pair after pair allocates once.
 
+pub mod angle;
+pub mod correction;
+pub mod distortion;
+pub mod extract;
+pub mod geometry;
+pub mod judge;
+pub mod label;
+pub mod morphology;
+pub mod registration;
+pub mod removal;
+pub mod shading;
+
 use image::{GrayImage, RgbImage};
 use serde::Serialize;
+use std::time::Instant;
 
 /// The camera's intrinsic model, as the paper's README defines it.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, serde::Deserialize)]
@@ -142,17 +155,49 @@ pub enum PipelineError {
     BadThreshold(&'static str, f32),
 }
 
+/// Iterations of the 3×3 opening that removes speckle from H. The paper used
+/// two at its resolution; one keeps small drops at 640×480.
+pub const OPENING_ITERATIONS: u32 = 1;
+/// Dilation of the noise regions before filling (pixels), so that a drop's
+/// faint contour goes with it (paper §2.6).
+pub const FILL_DILATION_PX: u32 = 2;
+/// Largest frame accepted, in pixels per side.
+pub const MAX_SIDE: u32 = 8192;
+
 /// A restoration pipeline for one camera.
 #[derive(Debug)]
 pub struct Pipeline {
     model: CameraModel,
     params: Params,
+    correction: correction::Correction,
+    /// Pyramid, finest first; level 0 holds the corrected pair.
+    levels: Vec<angle::Level>,
+    scratch: angle::ScoreScratch,
 }
 
 impl Pipeline {
     /// Builds the pipeline and its camera-dependent tables.
     pub fn new(model: CameraModel, params: Params) -> Result<Self, PipelineError> {
-        Ok(Pipeline { model, params })
+        validate_model(&model)?;
+        validate_params(&params)?;
+        let correction = correction::Correction::new(&model);
+        // Coarsest level about 160 pixels wide: enough texture for the grid
+        // search, cheap enough to cover the whole range.
+        let mut count = 1;
+        while model.width >> count >= 150 && model.height >> count >= 100 {
+            count += 1;
+        }
+        let mut levels = vec![angle::Level::default(); count];
+        levels[0].resize(model.width, model.height, model.focal_px);
+        for l in 1..count {
+            let (w, h, f) = (levels[l - 1].width / 2, levels[l - 1].height / 2, levels[l - 1].focal_px / 2.0);
+            levels[l].resize(w, h, f);
+        }
+        let mut scratch = angle::ScoreScratch::default();
+        for (l, level) in levels.iter().enumerate() {
+            scratch.reserve_for(level, if l == 0 { angle::FINEST_STRIDE } else { 1 });
+        }
+        Ok(Pipeline { model, params, correction, levels, scratch })
     }
 
     pub fn model(&self) -> &CameraModel {
@@ -163,14 +208,310 @@ impl Pipeline {
         &self.params
     }
 
+    /// Changes the thresholds and search range (for a configuration reload).
+    pub fn set_params(&mut self, params: Params) -> Result<(), PipelineError> {
+        validate_params(&params)?;
+        self.params = params;
+        Ok(())
+    }
+
     /// Restores a pair: `reference` taken first, `rotated` after panning by
     /// about `commanded_pan_deg`. Both raw (distorted, shaded) frames.
     pub fn restore(
         &mut self,
-        _reference: &RgbImage,
-        _rotated: &RgbImage,
-        _commanded_pan_deg: f64,
+        reference: &RgbImage,
+        rotated: &RgbImage,
+        commanded_pan_deg: f64,
     ) -> Result<Restoration, PipelineError> {
-        unimplemented!("pipeline under construction")
+        let m = self.model;
+        for img in [reference, rotated] {
+            if img.dimensions() != (m.width, m.height) {
+                return Err(PipelineError::SizeMismatch(img.width(), img.height(), m.width, m.height));
+            }
+        }
+        if !commanded_pan_deg.is_finite() || commanded_pan_deg.abs() >= 45.0 {
+            return Err(PipelineError::BadAngle(commanded_pan_deg));
+        }
+        let (w, h) = (m.width as usize, m.height as usize);
+        let (cx, cy) = geometry::principal_point(m.width, m.height);
+        let started = Instant::now();
+        let mut timings = StageTimings::default();
+        let mut lap = Instant::now();
+        let mut stop = |slot: &mut f64| {
+            *slot = lap.elapsed().as_secs_f64() * 1e3;
+            lap = Instant::now();
+        };
+
+        // 1–2: shading and distortion, one fused resampling per frame.
+        {
+            let l0 = &mut self.levels[0];
+            self.correction.apply(reference, &mut l0.reference);
+            self.correction.apply(rotated, &mut l0.rotated);
+            l0.ref_valid.copy_from_slice(self.correction.valid());
+            l0.rot_valid.copy_from_slice(self.correction.valid());
+        }
+        for l in 1..self.levels.len() {
+            let (finer, coarser) = self.levels.split_at_mut(l);
+            coarser[0].downsample_from(&finer[l - 1]);
+        }
+        stop(&mut timings.correction);
+
+        // 5: the angle, each trial redoing positional and chromatic registration.
+        let commanded = commanded_pan_deg.to_radians();
+        let range = self.params.search_range_deg.to_radians();
+        let theta = angle::estimate(&self.levels, commanded, range, &mut self.scratch)
+            .map(|e| e.theta_rad)
+            .unwrap_or(commanded);
+        stop(&mut timings.angle);
+
+        // 3–4 at the estimated angle, full resolution.
+        let l0 = &self.levels[0];
+        let map = geometry::PanMap::new(theta, m.focal_px, cx, cy);
+        let inverse = geometry::PanMap::inverse(theta, m.focal_px, cx, cy);
+        let mut transformed = vec![0.0f32; 3 * w * h];
+        let mut common = vec![0u8; w * h];
+        registration::warp_into_reference(
+            &l0.rotated,
+            &l0.rot_valid,
+            &l0.ref_valid,
+            m.width,
+            m.height,
+            &map,
+            &mut transformed,
+            &mut common,
+        );
+        let gain = registration::chromatic_gain(&l0.reference, &transformed, &common);
+        registration::apply_gain(&mut transformed, gain);
+        stop(&mut timings.registration);
+
+        // 6: D, thresholds, H.
+        let mut d = vec![0.0f32; w * h];
+        extract::difference(&l0.reference, &transformed, &common, &mut d);
+        let (auto_t1, auto_low) = extract::auto_thresholds(&d, &common);
+        let (t1, t1_low) = match self.params.t1 {
+            Some(t) => (t, (0.5 * t).min(auto_low.max(0.5 * t))),
+            None => (auto_t1, auto_low),
+        };
+        let h_mask = extract::extract(&d, &common, w, h, t1, t1_low, OPENING_ITERATIONS);
+        stop(&mut timings.extraction);
+
+        // 7: labels, existence rates, Table 2.
+        let mut labels = Vec::new();
+        let blobs = label::label(&h_mask, w, h, &mut labels);
+        let rates = judge::existence_rates(&labels, &blobs, &h_mask, &common, w, h, &map, &inverse);
+        let t2 = self.params.t2.unwrap_or_else(|| judge::auto_t2(&rates));
+        let kinds: Vec<RegionKind> = rates.iter().map(|&(a, b)| judge::decide(a, b, t2)).collect();
+        let is = |want: RegionKind| kinds.iter().map(|&k| k == want).collect::<Vec<bool>>();
+        let (is_ref_noise, is_rot_noise, is_moving) =
+            (is(RegionKind::NoiseReference), is(RegionKind::NoiseRotated), is(RegionKind::Moving));
+        let (moving_rot, moving_rot_boxes) =
+            removal::regions_in_rotated(&labels, &blobs, &is_moving, w, h, &map, &inverse);
+        let mut regions = Vec::with_capacity(blobs.len());
+        for (k, b) in blobs.iter().enumerate() {
+            let id = k as u32 + 1;
+            let frame = (kinds[k] == RegionKind::Moving).then(|| {
+                judge::moving_side(&labels, id, b, &l0.reference, &transformed, &common, w, h)
+            });
+            regions.push(Region {
+                kind: kinds[k],
+                bbox: b.bbox(),
+                pixels: b.pixels,
+                e_reference: rates[k].0,
+                e_rotated: rates[k].1,
+                frame,
+                bbox_rotated: if frame == Some(FrameSide::Rotated) { moving_rot_boxes[k] } else { None },
+            });
+        }
+        stop(&mut timings.judgment);
+
+        // 8: one glass mask for both frames, dilated, filled from the other view.
+        let glass = removal::glass_mask(&labels, &blobs, &is_ref_noise, &is_rot_noise, w, h, &map, &inverse);
+        let mut to_fill = glass.clone();
+        morphology::dilate(&mut to_fill, w, h, FILL_DILATION_PX);
+        let moving: Vec<u8> = labels.iter().map(|&l| (l != 0 && is_moving[l as usize - 1]) as u8).collect();
+        let mut restored_ref = l0.reference.clone();
+        removal::fill(
+            removal::FillPlan {
+                target: &mut restored_ref,
+                other: &l0.rotated,
+                other_valid: &l0.rot_valid,
+                to_other: &map,
+                gain,
+                noise: &to_fill,
+                exclude: &moving,
+            },
+            w,
+            h,
+        );
+        let mut restored_rot = l0.rotated.clone();
+        removal::fill(
+            removal::FillPlan {
+                target: &mut restored_rot,
+                other: &l0.reference,
+                other_valid: &l0.ref_valid,
+                to_other: &inverse,
+                gain: 1.0 / gain,
+                noise: &to_fill,
+                exclude: &moving_rot,
+            },
+            w,
+            h,
+        );
+        let out = Restoration {
+            pan_deg: theta.to_degrees(),
+            thresholds: Thresholds { t1, t1_low, t2 },
+            corrected_reference: to_rgb8(&l0.reference, m.width, m.height),
+            corrected_rotated: to_rgb8(&l0.rotated, m.width, m.height),
+            restored_reference: to_rgb8(&restored_ref, m.width, m.height),
+            restored_rotated: to_rgb8(&restored_rot, m.width, m.height),
+            noise_reference: to_mask(&glass, m.width, m.height),
+            noise_rotated: to_mask(&glass, m.width, m.height),
+            moving: to_mask(&moving, m.width, m.height),
+            common_view: to_mask(&common, m.width, m.height),
+            regions,
+            timings,
+        };
+        let mut out = out;
+        stop(&mut out.timings.removal);
+        out.timings.total = started.elapsed().as_secs_f64() * 1e3;
+        Ok(out)
+    }
+}
+
+fn validate_model(m: &CameraModel) -> Result<(), PipelineError> {
+    if !(m.focal_px.is_finite() && m.focal_px > 0.0) {
+        return Err(PipelineError::BadFocal(m.focal_px));
+    }
+    if !m.k1.is_finite() {
+        return Err(PipelineError::BadK1(m.k1));
+    }
+    if m.width < 16 || m.height < 16 || m.width > MAX_SIDE || m.height > MAX_SIDE {
+        return Err(PipelineError::BadSize(m.width, m.height));
+    }
+    Ok(())
+}
+
+fn validate_params(p: &Params) -> Result<(), PipelineError> {
+    if let Some(t) = p.t1
+        && !(t.is_finite() && t > 0.0)
+    {
+        return Err(PipelineError::BadThreshold("t1", t));
+    }
+    if let Some(t) = p.t2
+        && !(t.is_finite() && t > 0.0 && t <= 1.0)
+    {
+        return Err(PipelineError::BadThreshold("t2", t));
+    }
+    if !(p.search_range_deg.is_finite() && p.search_range_deg > 0.0 && p.search_range_deg <= 10.0) {
+        return Err(PipelineError::BadThreshold("search_range_deg", p.search_range_deg as f32));
+    }
+    Ok(())
+}
+
+/// Rounds and clamps an interleaved f32 image to RGB8.
+pub fn to_rgb8(data: &[f32], w: u32, h: u32) -> RgbImage {
+    let bytes = data.iter().map(|&v| v.round().clamp(0.0, 255.0) as u8).collect();
+    RgbImage::from_raw(w, h, bytes).expect("buffer matches its dimensions")
+}
+
+/// A 0/1 mask as an 8-bit image: 255 where set.
+pub fn to_mask(mask: &[u8], w: u32, h: u32) -> GrayImage {
+    let bytes = mask.iter().map(|&v| if v != 0 { 255 } else { 0 }).collect();
+    GrayImage::from_raw(w, h, bytes).expect("buffer matches its dimensions")
+}
+
+#[cfg(test)]
+mod synth;
+
+#[cfg(test)]
+mod tests {
+    use super::synth::{Blob, Object, render};
+    use super::*;
+
+    const W: u32 = 320;
+    const H: u32 = 240;
+    const F: f64 = 280.0;
+
+    fn pipeline() -> Pipeline {
+        let model = CameraModel { width: W, height: H, focal_px: F, k1: 0.0, shading: false };
+        Pipeline::new(model, Params::default()).unwrap()
+    }
+
+    fn region_at(r: &Restoration, x: u32, y: u32) -> Option<&Region> {
+        r.regions.iter().find(|g| {
+            let [bx, by, bw, bh] = g.bbox;
+            x >= bx && x < bx + bw && y >= by && y < by + bh
+        })
+    }
+
+    #[test]
+    fn pure_rotation_is_recovered_to_a_hundredth_of_a_degree() {
+        let mut p = pipeline();
+        for (truth, commanded) in [(5.13, 5.0), (-4.81, -5.0), (6.0, 5.75)] {
+            let a = render(W, H, F, 0.0, &[], &[]);
+            let b = render(W, H, F, f64::to_radians(truth), &[], &[]);
+            let r = p.restore(&a, &b, commanded).unwrap();
+            assert!((r.pan_deg - truth).abs() < 0.01, "truth {truth}, estimated {}", r.pan_deg);
+        }
+    }
+
+    #[test]
+    fn a_drop_at_the_same_pixel_is_noise_on_the_right_image_for_both_signs() {
+        let drop = Blob { x: 150.0, y: 120.0, radius: 9.0, rgb: [230.0, 235.0, 250.0] };
+        let mut p = pipeline();
+        for theta in [5.0f64, -5.0] {
+            let a = render(W, H, F, 0.0, &[drop], &[]);
+            let b = render(W, H, F, theta.to_radians(), &[drop], &[]);
+            let r = p.restore(&a, &b, theta).unwrap();
+            // On the reference: at the drop's pixel.
+            let on_ref = region_at(&r, 150, 120).expect("a region at the drop");
+            assert_eq!(on_ref.kind, RegionKind::NoiseReference, "θ = {theta}: {on_ref:?}");
+            // Its twin: where the transformed image shows rotated pixel (150, 120).
+            let inv = geometry::PanMap::inverse(theta.to_radians(), F, 159.5, 119.5);
+            let (tx, ty) = inv.apply(150.0, 120.0).unwrap();
+            let twin = region_at(&r, tx.round() as u32, ty.round() as u32).expect("a twin region");
+            assert_eq!(twin.kind, RegionKind::NoiseRotated, "θ = {theta}: {twin:?}");
+            assert!(!r.regions.iter().any(|g| g.kind == RegionKind::Moving), "{:?}", r.regions);
+            // Both frames' noise masks cover the drop's raw pixels.
+            assert_eq!(r.noise_reference.get_pixel(150, 120)[0], 255);
+            assert_eq!(r.noise_rotated.get_pixel(150, 120)[0], 255);
+            // The restored reference shows the scene there, not the drop.
+            let clean = render(W, H, F, 0.0, &[], &[]);
+            let (got, want) = (r.restored_reference.get_pixel(150, 120), clean.get_pixel(150, 120));
+            for c in 0..3 {
+                assert!((got[c] as i32 - want[c] as i32).abs() <= 6, "{got:?} vs {want:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn an_object_that_moved_by_itself_is_judged_moving() {
+        let mut p = pipeline();
+        let theta = 5f64.to_radians();
+        // 0.06 rad ≈ 17 px of its own motion, against 24 px of pan shift.
+        let before = Object { azimuth: -0.05, elevation: 0.02, radius: 0.03, rgb: [200.0, 30.0, 40.0] };
+        let after = Object { azimuth: 0.01, ..before };
+        let a = render(W, H, F, 0.0, &[], &[before]);
+        let b = render(W, H, F, theta, &[], &[after]);
+        let r = p.restore(&a, &b, 5.0).unwrap();
+        let moving: Vec<&Region> = r.regions.iter().filter(|g| g.kind == RegionKind::Moving).collect();
+        assert!(!moving.is_empty(), "{:?}", r.regions);
+        assert!(r.regions.iter().all(|g| g.kind == RegionKind::Moving), "{:?}", r.regions);
+        // The object's position in the reference frame is in the moving mask.
+        let x = (F * (-0.05f64).tan() + 159.5).round() as u32;
+        let y = (F * 0.02f64.tan() / (-0.05f64).cos() + 119.5).round() as u32;
+        assert_eq!(r.moving.get_pixel(x, y)[0], 255);
+    }
+
+    #[test]
+    fn bad_inputs_are_refused() {
+        let model = CameraModel { width: W, height: H, focal_px: -1.0, k1: 0.0, shading: false };
+        assert_eq!(Pipeline::new(model, Params::default()).unwrap_err(), PipelineError::BadFocal(-1.0));
+        let mut p = pipeline();
+        let a = RgbImage::new(W, H);
+        let small = RgbImage::new(W - 2, H);
+        assert!(matches!(p.restore(&a, &small, 5.0), Err(PipelineError::SizeMismatch(..))));
+        assert!(matches!(p.restore(&a, &a, 45.0), Err(PipelineError::BadAngle(_))));
+        assert!(matches!(p.restore(&a, &a, f64::NAN), Err(PipelineError::BadAngle(_))));
     }
 }

@@ -1,0 +1,156 @@
+//! Stage 6: noise-region extraction (eq. 11), with automatic thresholds and
+//! hysteresis.
+//!
+//! H = 1 where D > T1, then a morphological opening removes speckle. Beyond
+//! the paper: T1 is chosen from the pair's own difference statistics when not
+//! given, and the opened seeds grow into connected pixels above a lower
+//! threshold, so that a drop's faint rim is taken with its core; enclosed holes
+//! (a drop whose centre happens to match the scene) are filled.
+
+use super::morphology;
+
+/// D(u, v) (eq. 8): the RGB distance between reference and transformed image,
+/// 0 outside the common view.
+pub fn difference(reference: &[f32], transformed: &[f32], common: &[u8], d: &mut [f32]) {
+    for (((o, r), t), &c) in d
+        .iter_mut()
+        .zip(reference.chunks_exact(3))
+        .zip(transformed.chunks_exact(3))
+        .zip(common)
+    {
+        let (a, b, e) = (r[0] - t[0], r[1] - t[1], r[2] - t[2]);
+        *o = if c != 0 { (a * a + b * b + e * e).sqrt() } else { 0.0 };
+    }
+}
+
+/// Robust statistics of D over the common view: median and scaled MAD.
+pub fn robust_stats(d: &[f32], common: &[u8]) -> (f32, f32) {
+    const BIN: f32 = 0.125;
+    const BINS: usize = 2048;
+    let mut hist = [0u32; BINS];
+    let mut n = 0u32;
+    for (&v, &c) in d.iter().zip(common) {
+        if c != 0 {
+            hist[((v / BIN) as usize).min(BINS - 1)] += 1;
+            n += 1;
+        }
+    }
+    if n == 0 {
+        return (0.0, 0.0);
+    }
+    let quantile = |hist: &[u32], q: f64| -> f32 {
+        let target = (q * n as f64).ceil().max(1.0) as u32;
+        let mut acc = 0;
+        for (i, &c) in hist.iter().enumerate() {
+            acc += c;
+            if acc >= target {
+                return (i as f32 + 0.5) * BIN;
+            }
+        }
+        BINS as f32 * BIN
+    };
+    let median = quantile(&hist, 0.5);
+    let mut dev = [0u32; BINS];
+    for (&v, &c) in d.iter().zip(common) {
+        if c != 0 {
+            dev[(((v - median).abs() / BIN) as usize).min(BINS - 1)] += 1;
+        }
+    }
+    (median, 1.4826 * quantile(&dev, 0.5))
+}
+
+/// T1 and the hysteresis threshold chosen from the pair: far enough above the
+/// background's spread that sensor noise and interpolation residue stay out.
+pub fn auto_thresholds(d: &[f32], common: &[u8]) -> (f32, f32) {
+    let (median, sigma) = robust_stats(d, common);
+    let t1 = (median + 9.0 * sigma).clamp(14.0, 80.0);
+    let low = (median + 4.5 * sigma).clamp(8.0, t1);
+    (t1, low)
+}
+
+/// Extracts the noise-region mask H (values 0/1): threshold at `t1`,
+/// `opening` iterations of 3×3 opening, growth into connected pixels with
+/// D > `t_low`, hole filling.
+pub fn extract(d: &[f32], common: &[u8], w: usize, h: usize, t1: f32, t_low: f32, opening: u32) -> Vec<u8> {
+    let mut mask: Vec<u8> = d.iter().zip(common).map(|(&v, &c)| (c != 0 && v > t1) as u8).collect();
+    morphology::open(&mut mask, w, h, opening);
+    grow(&mut mask, d, common, w, h, t_low);
+    morphology::fill_holes(&mut mask, w, h);
+    mask
+}
+
+/// Hysteresis: adds every pixel above `t_low` connected (8-neighbours) to the
+/// current mask.
+pub fn grow(mask: &mut [u8], d: &[f32], common: &[u8], w: usize, h: usize, t_low: f32) {
+    let mut stack: Vec<usize> = (0..mask.len()).filter(|&i| mask[i] != 0).collect();
+    while let Some(i) = stack.pop() {
+        let (x, y) = ((i % w) as isize, (i / w) as isize);
+        for dy in -1..=1isize {
+            for dx in -1..=1isize {
+                let (nx, ny) = (x + dx, y + dy);
+                if nx < 0 || ny < 0 || nx >= w as isize || ny >= h as isize {
+                    continue;
+                }
+                let j = ny as usize * w + nx as usize;
+                if mask[j] == 0 && common[j] != 0 && d[j] > t_low {
+                    mask[j] = 1;
+                    stack.push(j);
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn difference_is_rgb_distance() {
+        let r = [10.0, 20.0, 30.0, 0.0, 0.0, 0.0];
+        let t = [13.0, 24.0, 30.0, 9.0, 9.0, 9.0];
+        let mut d = [0.0; 2];
+        difference(&r, &t, &[255, 0], &mut d);
+        assert_eq!(d, [5.0, 0.0]);
+    }
+
+    #[test]
+    fn robust_stats_of_a_known_distribution() {
+        // Values 0..1000 uniformly spread in [0, 10): median 5, MAD 2.5.
+        let d: Vec<f32> = (0..1000).map(|i| i as f32 / 100.0).collect();
+        let c = vec![1u8; d.len()];
+        let (m, s) = robust_stats(&d, &c);
+        assert!((m - 5.0).abs() < 0.2, "median {m}");
+        assert!((s - 1.4826 * 2.5).abs() < 0.3, "sigma {s}");
+    }
+
+    #[test]
+    fn hysteresis_takes_the_faint_rim_with_the_core() {
+        // A disc with a strong core (D = 50) and a faint rim (D = 12) in a
+        // background of D = 2, and an isolated faint blob that must stay out.
+        let (w, h) = (40usize, 40usize);
+        let mut d = vec![2.0f32; w * h];
+        for y in 0..h {
+            for x in 0..w {
+                let r = (((x as f32 - 15.0).powi(2) + (y as f32 - 15.0).powi(2)) as f32).sqrt();
+                if r < 5.0 {
+                    d[y * w + x] = 50.0;
+                } else if r < 8.0 {
+                    d[y * w + x] = 12.0;
+                }
+                let r2 = (((x as f32 - 32.0).powi(2) + (y as f32 - 32.0).powi(2)) as f32).sqrt();
+                if r2 < 4.0 {
+                    d[y * w + x] = 12.0;
+                }
+            }
+        }
+        let c = vec![1u8; w * h];
+        let m = extract(&d, &c, w, h, 30.0, 8.0, 1);
+        let rim_in = (0..w * h).filter(|&i| d[i] == 12.0 && m[i] != 0 && i % w < 25).count();
+        let rim_all = (0..w * h).filter(|&i| d[i] == 12.0 && i % w < 25).count();
+        assert_eq!(rim_in, rim_all, "the whole rim is kept");
+        assert_eq!(m[32 * w + 32], 0, "the faint blob without a core is not");
+        assert_eq!(m[15 * w + 15], 1);
+        assert_eq!(m[2 * w + 2], 0);
+    }
+}

@@ -1,0 +1,173 @@
+//! Stage 7: labelling and noise judgment (eq. 12–13, Tables 1 and 2).
+//!
+//! A drop on the glass sits at the same raw pixel in both frames, so after
+//! registration it shows twice in H: at p on the reference image and at
+//! M⁻¹(p) on the transformed one, M being the pan map reference → rotated.
+//! For each region the existence rate is measured under both hypotheses by
+//! looking up H where the region's twin would be:
+//! - noise on the reference image at p: twin at M⁻¹(p);
+//! - noise on the transformed image at p: twin at M(p).
+//! Score 1 where H = 1, 0 where H = 0, 0.5 outside the common view (Table 1).
+//! Written with M and M⁻¹ the rule needs no left/right swap for θ < 0.
+
+use super::geometry::PanMap;
+use super::label::Blob;
+use super::{FrameSide, RegionKind};
+
+/// Existence rates `(E_reference, E_rotated)` of every labelled region.
+#[allow(clippy::too_many_arguments)]
+pub fn existence_rates(
+    labels: &[u32],
+    blobs: &[Blob],
+    h_mask: &[u8],
+    common: &[u8],
+    w: usize,
+    h: usize,
+    map: &PanMap,
+    inverse: &PanMap,
+) -> Vec<(f32, f32)> {
+    let score = |pos: Option<(f64, f64)>| -> f32 {
+        let Some((x, y)) = pos else { return 0.5 };
+        let (xi, yi) = (x.round(), y.round());
+        if xi < 0.0 || yi < 0.0 || xi >= w as f64 || yi >= h as f64 {
+            return 0.5;
+        }
+        let j = yi as usize * w + xi as usize;
+        if common[j] == 0 {
+            0.5
+        } else if h_mask[j] != 0 {
+            1.0
+        } else {
+            0.0
+        }
+    };
+    blobs
+        .iter()
+        .enumerate()
+        .map(|(k, b)| {
+            let id = k as u32 + 1;
+            let (mut n_ref, mut n_rot) = (0.0f64, 0.0f64);
+            for y in b.y0..=b.y1 {
+                for x in b.x0..=b.x1 {
+                    if labels[y as usize * w + x as usize] != id {
+                        continue;
+                    }
+                    let (xf, yf) = (x as f64, y as f64);
+                    n_ref += score(inverse.apply(xf, yf)) as f64;
+                    n_rot += score(map.apply(xf, yf)) as f64;
+                }
+            }
+            let n = b.pixels.max(1) as f64;
+            ((n_ref / n) as f32, (n_rot / n) as f32)
+        })
+        .collect()
+}
+
+/// Table 2, for either sign of θ.
+pub fn decide(e_reference: f32, e_rotated: f32, t2: f32) -> RegionKind {
+    if e_reference < t2 && e_rotated < t2 {
+        RegionKind::Moving
+    } else if e_reference >= t2 && e_reference > e_rotated {
+        RegionKind::NoiseReference
+    } else {
+        RegionKind::NoiseRotated
+    }
+}
+
+/// Bounds of the automatic T2. Its upper end is 0.5 so that noise whose twin
+/// lies entirely outside the common view (rate 0.5 by Table 1) is still noise.
+pub const T2_RANGE: (f32, f32) = (0.3, 0.5);
+
+/// T2 chosen from the pair: the middle of the widest gap between the regions'
+/// best existence rates inside [`T2_RANGE`].
+pub fn auto_t2(rates: &[(f32, f32)]) -> f32 {
+    let (lo, hi) = T2_RANGE;
+    let mut v: Vec<f32> = rates.iter().map(|&(a, b)| a.max(b)).filter(|&m| m > lo && m < hi).collect();
+    v.push(lo);
+    v.push(hi);
+    v.sort_by(f32::total_cmp);
+    let (mut best_gap, mut t2) = (-1.0f32, 0.5 * (lo + hi));
+    for pair in v.windows(2) {
+        if pair[1] - pair[0] > best_gap {
+            best_gap = pair[1] - pair[0];
+            t2 = 0.5 * (pair[0] + pair[1]);
+        }
+    }
+    t2
+}
+
+/// Which frame a moving region shows its object in. The frame that holds the
+/// object shows a contour along the region's border; the other frame shows
+/// background continuing across it. Compares the mean colour step across the
+/// border in both frames.
+pub fn moving_side(
+    labels: &[u32],
+    id: u32,
+    blob: &Blob,
+    reference: &[f32],
+    transformed: &[f32],
+    common: &[u8],
+    w: usize,
+    h: usize,
+) -> FrameSide {
+    let dist = |img: &[f32], i: usize, j: usize| {
+        let (a, b) = (&img[3 * i..3 * i + 3], &img[3 * j..3 * j + 3]);
+        ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt() as f64
+    };
+    let (mut c_ref, mut c_rot, mut n) = (0.0f64, 0.0f64, 0u32);
+    let x_end = (blob.x1 as usize + 1).min(w - 1);
+    let y_end = (blob.y1 as usize + 1).min(h - 1);
+    for y in (blob.y0 as usize).saturating_sub(1)..=y_end {
+        for x in (blob.x0 as usize).saturating_sub(1)..=x_end {
+            let i = y * w + x;
+            if labels[i] != id {
+                continue;
+            }
+            // Outer neighbours two pixels out, so the step spans the border's blur.
+            for (dx, dy) in [(2isize, 0isize), (-2, 0), (0, 2), (0, -2)] {
+                let (nx, ny) = (x as isize + dx, y as isize + dy);
+                if nx < 0 || ny < 0 || nx >= w as isize || ny >= h as isize {
+                    continue;
+                }
+                let j = ny as usize * w + nx as usize;
+                let k = (y as isize + dy / 2) as usize * w + (x as isize + dx / 2) as usize;
+                if labels[j] == 0 && labels[k] == 0 && common[j] != 0 {
+                    c_ref += dist(reference, i, j);
+                    c_rot += dist(transformed, i, j);
+                    n += 1;
+                }
+            }
+        }
+    }
+    if n < 8 {
+        return FrameSide::Unknown;
+    }
+    if c_ref > 1.3 * c_rot {
+        FrameSide::Reference
+    } else if c_rot > 1.3 * c_ref {
+        FrameSide::Rotated
+    } else {
+        FrameSide::Unknown
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn table_two() {
+        assert_eq!(decide(0.1, 0.2, 0.5), RegionKind::Moving);
+        assert_eq!(decide(0.9, 0.1, 0.5), RegionKind::NoiseReference);
+        assert_eq!(decide(0.1, 0.9, 0.5), RegionKind::NoiseRotated);
+        assert_eq!(decide(0.7, 0.7, 0.5), RegionKind::NoiseRotated);
+        assert_eq!(decide(0.5, 0.0, 0.5), RegionKind::NoiseReference);
+    }
+
+    #[test]
+    fn auto_t2_splits_the_widest_gap() {
+        let t = auto_t2(&[(0.95, 0.0), (0.05, 0.32), (0.0, 0.9), (0.35, 0.1)]);
+        assert!((t - 0.425).abs() < 1e-6, "{t}");
+        assert_eq!(auto_t2(&[]), 0.4);
+    }
+}

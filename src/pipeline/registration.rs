@@ -1,0 +1,179 @@
+//! Stages 3 and 4: positional registration (eq. 5–6) and chromatic
+//! registration (eq. 7).
+//!
+//! The rotated image is resampled into reference coordinates through the pan
+//! map; the "common field of view" is the set of reference pixels whose
+//! mapped position falls inside the rotated image (and, with lens distortion,
+//! inside the part of it the correction could fill).
+
+use super::geometry::PanMap;
+
+/// Bilinear sample of an interleaved RGB f32 image at `(x, y)`; `None`
+/// outside `[0, w−1] × [0, h−1]`.
+#[inline]
+pub fn sample_bilinear(data: &[f32], w: u32, h: u32, x: f32, y: f32) -> Option<[f32; 3]> {
+    if !(x >= 0.0 && y >= 0.0 && x <= (w - 1) as f32 && y <= (h - 1) as f32) {
+        return None;
+    }
+    let x0 = (x as u32).min(w.saturating_sub(2));
+    let y0 = (y as u32).min(h.saturating_sub(2));
+    let (fx, fy) = (x - x0 as f32, y - y0 as f32);
+    let stride = 3 * w as usize;
+    let i = 3 * (y0 as usize * w as usize + x0 as usize);
+    let mut out = [0.0; 3];
+    for (c, o) in out.iter_mut().enumerate() {
+        let top = data[i + c] + fx * (data[i + 3 + c] - data[i + c]);
+        let bot = data[i + stride + c] + fx * (data[i + stride + 3 + c] - data[i + stride + c]);
+        *o = top + fy * (bot - top);
+    }
+    Some(out)
+}
+
+/// Mean brightness (mean over the three channels) of the pixels where
+/// `mask` is non-zero; 0 when none.
+pub fn mean_brightness(img: &[f32], mask: &[u8]) -> f64 {
+    let (mut sum, mut n) = (0.0f64, 0usize);
+    for (px, &m) in img.chunks_exact(3).zip(mask) {
+        if m != 0 {
+            sum += (px[0] + px[1] + px[2]) as f64;
+            n += 1;
+        }
+    }
+    if n == 0 { 0.0 } else { sum / (3.0 * n as f64) }
+}
+
+/// Positional registration: writes into `out` the rotated image resampled in
+/// reference coordinates through `map` (reference → rotated), and into
+/// `common` 255 for the common field of view. `rot_valid` marks the rotated
+/// pixels that hold data; `ref_valid` the reference pixels that do.
+pub fn warp_into_reference(
+    rotated: &[f32],
+    rot_valid: &[u8],
+    ref_valid: &[u8],
+    w: u32,
+    h: u32,
+    map: &PanMap,
+    out: &mut [f32],
+    common: &mut [u8],
+) {
+    let hm = &map.h;
+    for y in 0..h {
+        let yf = y as f64;
+        // Numerators and denominator are affine in x along a row.
+        let (ax, bx) = (hm[0], hm[1] * yf + hm[2]);
+        let (ay, by) = (hm[3], hm[4] * yf + hm[5]);
+        let (aw, bw) = (hm[6], hm[7] * yf + hm[8]);
+        for x in 0..w {
+            let i = (y * w + x) as usize;
+            let xf = x as f64;
+            let den = aw * xf + bw;
+            let mut hit = None;
+            if ref_valid[i] != 0 && den > 1e-9 {
+                let (sx, sy) = (((ax * xf + bx) / den) as f32, ((ay * xf + by) / den) as f32);
+                if let Some(rgb) = sample_bilinear(rotated, w, h, sx, sy) {
+                    let j = (sy.round() as u32 * w + sx.round() as u32) as usize;
+                    if rot_valid[j] != 0 {
+                        hit = Some(rgb);
+                    }
+                }
+            }
+            let o = &mut out[3 * i..3 * i + 3];
+            match hit {
+                Some(rgb) => {
+                    o.copy_from_slice(&rgb);
+                    common[i] = 255;
+                }
+                None => {
+                    o.fill(0.0);
+                    common[i] = 0;
+                }
+            }
+        }
+    }
+}
+
+/// Chromatic registration (eq. 7): the gain A1/A2 that brings the
+/// transformed image to the reference's brightness over the common view.
+pub fn chromatic_gain(reference: &[f32], transformed: &[f32], common: &[u8]) -> f32 {
+    let a1 = mean_brightness(reference, common);
+    let a2 = mean_brightness(transformed, common);
+    if a2 <= 1e-9 { 1.0 } else { (a1 / a2) as f32 }
+}
+
+/// Multiplies every sample by `gain`.
+pub fn apply_gain(img: &mut [f32], gain: f32) {
+    img.iter_mut().for_each(|p| *p *= gain);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::geometry::principal_point;
+    use super::*;
+
+    fn textured(w: u32, h: u32, shift: f64) -> Vec<f32> {
+        let mut v = Vec::with_capacity((w * h * 3) as usize);
+        for y in 0..h {
+            for x in 0..w {
+                let xf = x as f64 - shift;
+                let s = 120.0 + 60.0 * (xf * 0.21).sin() + 40.0 * (y as f64 * 0.17 + xf * 0.05).cos();
+                v.extend_from_slice(&[s as f32, (s * 0.8) as f32, (255.0 - s) as f32]);
+            }
+        }
+        v
+    }
+
+    #[test]
+    fn bilinear_interpolates_linearly() {
+        // A 2×2 image: sampling the centre averages the four pixels.
+        let d = [0.0, 0.0, 0.0, 10.0, 20.0, 30.0, 20.0, 40.0, 60.0, 30.0, 60.0, 90.0];
+        assert_eq!(sample_bilinear(&d, 2, 2, 0.5, 0.5), Some([15.0, 30.0, 45.0]));
+        assert_eq!(sample_bilinear(&d, 2, 2, 1.0, 0.0), Some([10.0, 20.0, 30.0]));
+        assert_eq!(sample_bilinear(&d, 2, 2, 1.01, 0.0), None);
+    }
+
+    #[test]
+    fn zero_pan_registers_to_itself_with_full_common_view() {
+        let (w, h) = (40, 30);
+        let img = textured(w, h, 0.0);
+        let ones = vec![255u8; (w * h) as usize];
+        let (cx, cy) = principal_point(w, h);
+        let mut out = vec![0.0; img.len()];
+        let mut common = vec![0u8; ones.len()];
+        warp_into_reference(&img, &ones, &ones, w, h, &PanMap::new(0.0, 50.0, cx, cy), &mut out, &mut common);
+        assert!(common.iter().all(|&c| c == 255));
+        assert!(img.iter().zip(&out).all(|(a, b)| (a - b).abs() < 1e-3));
+    }
+
+    #[test]
+    fn common_view_is_where_the_rotated_frame_sees() {
+        // θ > 0: reference pixel x maps to about x + f·tanθ, so the right-hand
+        // strip of the reference has no counterpart.
+        let (w, h, f) = (200u32, 100u32, 150.0);
+        let th = 10f64.to_radians();
+        let img = textured(w, h, 0.0);
+        let ones = vec![255u8; (w * h) as usize];
+        let (cx, cy) = principal_point(w, h);
+        let mut out = vec![0.0; img.len()];
+        let mut common = vec![0u8; ones.len()];
+        warp_into_reference(&img, &ones, &ones, w, h, &PanMap::new(th, f, cx, cy), &mut out, &mut common);
+        let row = (h / 2 * w) as usize;
+        let last_in = (0..w as usize).rev().find(|&x| common[row + x] == 255).unwrap();
+        let expect = {
+            // Solve u2 = W−1−cx for u1 on the centre row: u1 = f(u2 − f t)/(f + u2 t).
+            let t = th.tan();
+            let u2 = (w - 1) as f64 - cx;
+            f * (u2 - f * t) / (f + u2 * t) + cx
+        };
+        assert!((last_in as f64 - expect).abs() <= 1.0, "{last_in} vs {expect}");
+        assert_eq!(common[row], 255);
+    }
+
+    #[test]
+    fn gain_restores_brightness() {
+        let a = vec![100.0f32; 30];
+        let b = vec![88.0f32; 30];
+        let mask = vec![255u8; 10];
+        let g = chromatic_gain(&a, &b, &mask);
+        assert!((g - 100.0 / 88.0).abs() < 1e-6);
+    }
+}

@@ -1,0 +1,334 @@
+//! Stage 8: noise removal.
+//!
+//! Adherent noise sits on the glass, at the same raw pixels in both frames, so
+//! the regions judged noise on either image give one glass mask, valid for
+//! both (noise on the rotated image is mapped back to its raw pixels through
+//! M). Each frame's noise, dilated, is filled from the other registered frame
+//! where that frame sees the spot clean; a per-region offset measured on a
+//! ring just outside makes the fill meet its surroundings without a seam.
+//! Pixels no other view covers (outside the common view, or whose twin is
+//! noise too) are inpainted from their surroundings.
+
+use super::geometry::PanMap;
+use super::label::{Blob, label};
+use super::morphology;
+use super::registration::sample_bilinear;
+
+/// The selected regions (reference coordinates) as they lie in the rotated
+/// frame's own pixels: q is set where M⁻¹(q) falls in a selected region.
+/// Returns the mask (0/1) and, per region, its bounding box there
+/// (`[x, y, w, h]`, `None` for unselected regions or ones that fall outside).
+pub fn regions_in_rotated(
+    labels: &[u32],
+    blobs: &[Blob],
+    selected: &[bool],
+    w: usize,
+    h: usize,
+    map: &PanMap,
+    inverse: &PanMap,
+) -> (Vec<u8>, Vec<Option<[u32; 4]>>) {
+    let mut out = vec![0u8; w * h];
+    let mut boxes = vec![None; blobs.len()];
+    for (k, b) in blobs.iter().enumerate() {
+        if !selected[k] {
+            continue;
+        }
+        // Search the image of the region's bounding box under M, with margin.
+        let corners = [(b.x0, b.y0), (b.x1, b.y0), (b.x0, b.y1), (b.x1, b.y1)];
+        let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
+        for &(x, y) in &corners {
+            let Some((mx, my)) = map.apply(x as f64, y as f64) else { continue };
+            x0 = x0.min(mx);
+            y0 = y0.min(my);
+            x1 = x1.max(mx);
+            y1 = y1.max(my);
+        }
+        let xs = (x0.floor() - 1.0).max(0.0) as usize;
+        let ys = (y0.floor() - 1.0).max(0.0) as usize;
+        let xe = (x1.ceil() + 1.0).min(w as f64 - 1.0);
+        let ye = (y1.ceil() + 1.0).min(h as f64 - 1.0);
+        if xe < xs as f64 || ye < ys as f64 {
+            continue;
+        }
+        let id = k as u32 + 1;
+        let mut bb = (u32::MAX, u32::MAX, 0u32, 0u32);
+        for y in ys..=ye as usize {
+            for x in xs..=xe as usize {
+                let Some((sx, sy)) = inverse.apply(x as f64, y as f64) else { continue };
+                let (sx, sy) = (sx.round(), sy.round());
+                if sx >= 0.0 && sy >= 0.0 && sx < w as f64 && sy < h as f64 && labels[sy as usize * w + sx as usize] == id {
+                    out[y * w + x] = 1;
+                    bb = (bb.0.min(x as u32), bb.1.min(y as u32), bb.2.max(x as u32), bb.3.max(y as u32));
+                }
+            }
+        }
+        if bb.0 != u32::MAX {
+            boxes[k] = Some([bb.0, bb.1, bb.2 - bb.0 + 1, bb.3 - bb.1 + 1]);
+        }
+    }
+    (out, boxes)
+}
+
+/// The glass mask (0/1): reference-noise regions, plus the raw pixels that
+/// rotated-noise regions came from.
+#[allow(clippy::too_many_arguments)]
+pub fn glass_mask(
+    labels: &[u32],
+    blobs: &[Blob],
+    is_reference_noise: &[bool],
+    is_rotated_noise: &[bool],
+    w: usize,
+    h: usize,
+    map: &PanMap,
+    inverse: &PanMap,
+) -> Vec<u8> {
+    let (mut g, _) = regions_in_rotated(labels, blobs, is_rotated_noise, w, h, map, inverse);
+    for (i, &l) in labels.iter().enumerate() {
+        if l != 0 && is_reference_noise[l as usize - 1] {
+            g[i] = 1;
+        }
+    }
+    g
+}
+
+/// How a frame's noise pixels are refilled.
+#[derive(Debug)]
+pub struct FillPlan<'a> {
+    /// The frame to restore, interleaved RGB f32.
+    pub target: &'a mut [f32],
+    /// The other frame, in its own coordinates.
+    pub other: &'a [f32],
+    /// Pixels of `other` holding data.
+    pub other_valid: &'a [u8],
+    /// Maps this frame's pixels to the other frame's.
+    pub to_other: &'a PanMap,
+    /// Brings the other frame's brightness to this one's.
+    pub gain: f32,
+    /// The dilated glass mask (0/1): the pixels to refill, in both frames.
+    pub noise: &'a [u8],
+    /// Pixels to keep out of the offset ring (moving objects).
+    pub exclude: &'a [u8],
+}
+
+/// Refills the noise pixels of `plan.target`. Returns how many pixels were
+/// inpainted because no other view had them clean.
+pub fn fill(plan: FillPlan<'_>, w: usize, h: usize) -> usize {
+    let FillPlan { target, other, other_valid, to_other, gain, noise, exclude } = plan;
+    let n = w * h;
+    // Source value for each noise pixel from the other frame, where clean.
+    let mut source = vec![[0.0f32; 3]; n];
+    let mut has_source = vec![false; n];
+    let lookup = |x: usize, y: usize| -> Option<[f32; 3]> {
+        let (sx, sy) = to_other.apply(x as f64, y as f64)?;
+        let (rx, ry) = (sx.round(), sy.round());
+        if rx < 0.0 || ry < 0.0 || rx >= w as f64 || ry >= h as f64 {
+            return None;
+        }
+        let j = ry as usize * w + rx as usize;
+        if noise[j] != 0 || other_valid[j] == 0 {
+            return None;
+        }
+        let rgb = sample_bilinear(other, w as u32, h as u32, sx as f32, sy as f32)?;
+        Some([rgb[0] * gain, rgb[1] * gain, rgb[2] * gain])
+    };
+    for y in 0..h {
+        for x in 0..w {
+            let i = y * w + x;
+            if noise[i] != 0
+                && let Some(rgb) = lookup(x, y)
+            {
+                source[i] = rgb;
+                has_source[i] = true;
+            }
+        }
+    }
+
+    // One offset per noise component, from a ring of clean pixels around it.
+    let mut labels = Vec::new();
+    let blobs = label(noise, w, h, &mut labels);
+    let mut ring = noise.to_vec();
+    morphology::dilate(&mut ring, w, h, 3);
+    let mut sums = vec![([0.0f64; 3], 0u32); blobs.len()];
+    let mut near = vec![0u32; n];
+    // Attribute ring pixels to the nearest component by growing labels.
+    near.copy_from_slice(&labels);
+    for _ in 0..3 {
+        let prev = near.clone();
+        for y in 0..h {
+            for x in 0..w {
+                let i = y * w + x;
+                if prev[i] != 0 {
+                    continue;
+                }
+                let mut l = 0;
+                if x > 0 && prev[i - 1] != 0 {
+                    l = prev[i - 1];
+                } else if x + 1 < w && prev[i + 1] != 0 {
+                    l = prev[i + 1];
+                } else if y > 0 && prev[i - w] != 0 {
+                    l = prev[i - w];
+                } else if y + 1 < h && prev[i + w] != 0 {
+                    l = prev[i + w];
+                }
+                near[i] = l;
+            }
+        }
+    }
+    for y in 0..h {
+        for x in 0..w {
+            let i = y * w + x;
+            if ring[i] == 0 || noise[i] != 0 || exclude[i] != 0 || near[i] == 0 {
+                continue;
+            }
+            if let Some(rgb) = lookup(x, y) {
+                let s = &mut sums[near[i] as usize - 1];
+                for c in 0..3 {
+                    s.0[c] += (target[3 * i + c] - rgb[c]) as f64;
+                }
+                s.1 += 1;
+            }
+        }
+    }
+    let offsets: Vec<[f32; 3]> = sums
+        .iter()
+        .map(|(s, k)| {
+            if *k < 4 {
+                [0.0; 3]
+            } else {
+                let k = *k as f64;
+                [(s[0] / k) as f32, (s[1] / k) as f32, (s[2] / k) as f32]
+            }
+        })
+        .collect();
+
+    let mut unknown = vec![0u8; n];
+    for i in 0..n {
+        if noise[i] == 0 {
+            continue;
+        }
+        if has_source[i] {
+            let o = offsets[labels[i] as usize - 1];
+            for c in 0..3 {
+                target[3 * i + c] = source[i][c] + o[c];
+            }
+        } else {
+            unknown[i] = 1;
+        }
+    }
+    inpaint(target, &mut unknown, w, h)
+}
+
+/// Fills the pixels marked in `unknown` from their known neighbours, ring by
+/// ring from the outside in (onion peel). Returns how many were filled.
+pub fn inpaint(img: &mut [f32], unknown: &mut [u8], w: usize, h: usize) -> usize {
+    let mut filled = 0;
+    let mut frontier: Vec<(usize, [f32; 3])> = Vec::new();
+    loop {
+        frontier.clear();
+        for y in 0..h {
+            for x in 0..w {
+                let i = y * w + x;
+                if unknown[i] == 0 {
+                    continue;
+                }
+                let (mut acc, mut wsum) = ([0.0f32; 3], 0.0f32);
+                for dy in -1isize..=1 {
+                    for dx in -1isize..=1 {
+                        let (nx, ny) = (x as isize + dx, y as isize + dy);
+                        if (dx == 0 && dy == 0) || nx < 0 || ny < 0 || nx >= w as isize || ny >= h as isize {
+                            continue;
+                        }
+                        let j = ny as usize * w + nx as usize;
+                        if unknown[j] != 0 {
+                            continue;
+                        }
+                        let wt = if dx == 0 || dy == 0 { 1.0 } else { 0.7 };
+                        for c in 0..3 {
+                            acc[c] += wt * img[3 * j + c];
+                        }
+                        wsum += wt;
+                    }
+                }
+                if wsum > 0.0 {
+                    frontier.push((i, [acc[0] / wsum, acc[1] / wsum, acc[2] / wsum]));
+                }
+            }
+        }
+        if frontier.is_empty() {
+            return filled;
+        }
+        for &(i, rgb) in &frontier {
+            img[3 * i..3 * i + 3].copy_from_slice(&rgb);
+            unknown[i] = 0;
+        }
+        filled += frontier.len();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn inpaint_reproduces_a_smooth_ramp() {
+        let (w, h) = (20usize, 10usize);
+        let truth: Vec<f32> = (0..w * h).flat_map(|i| [(i % w) as f32 * 10.0; 3]).collect();
+        let mut img = truth.clone();
+        let mut unknown = vec![0u8; w * h];
+        for y in 3..7 {
+            for x in 8..12 {
+                unknown[y * w + x] = 1;
+                img[3 * (y * w + x)..3 * (y * w + x) + 3].fill(999.0);
+            }
+        }
+        assert_eq!(inpaint(&mut img, &mut unknown, w, h), 16);
+        for (a, b) in img.iter().zip(&truth) {
+            assert!((a - b).abs() < 12.0, "{a} vs {b}");
+        }
+    }
+
+    #[test]
+    fn fill_takes_the_other_view_with_its_offset() {
+        // The other frame sees the same linear scene through a pan map and
+        // 10 levels darker; a noise square must come back at the target's
+        // level, with no pixel left to inpaint.
+        let (w, h) = (40usize, 20usize);
+        let scene = |x: f64, y: f64| (5.0 * x + 3.0 * y) as f32;
+        let map = PanMap::new((8.0f64 / 50.0).atan(), 50.0, 19.5, 9.5);
+        let inverse = PanMap::new(-(8.0f64 / 50.0).atan(), 50.0, 19.5, 9.5);
+        let mut target: Vec<f32> =
+            (0..w * h).flat_map(|i| [scene((i % w) as f64, (i / w) as f64); 3]).collect();
+        let other: Vec<f32> = (0..w * h)
+            .flat_map(|i| {
+                let (x, y) = inverse.apply((i % w) as f64, (i / w) as f64).unwrap();
+                [scene(x, y) - 10.0; 3]
+            })
+            .collect();
+        let mut noise = vec![0u8; w * h];
+        for y in 8..12 {
+            for x in 10..15 {
+                noise[y * w + x] = 1;
+                target[3 * (y * w + x)..3 * (y * w + x) + 3].fill(255.0);
+            }
+        }
+        let valid = vec![255u8; w * h];
+        let none = vec![0u8; w * h];
+        let plan = FillPlan {
+            target: &mut target,
+            other: &other,
+            other_valid: &valid,
+            to_other: &map,
+            gain: 1.0,
+            noise: &noise,
+            exclude: &none,
+        };
+        assert_eq!(fill(plan, w, h), 0);
+        for y in 8..12 {
+            for x in 10..15 {
+                let got = target[3 * (y * w + x)];
+                let want = scene(x as f64, y as f64);
+                assert!((got - want).abs() < 1.0, "({x},{y}): {got} vs {want}");
+            }
+        }
+    }
+}
