@@ -1,4 +1,10 @@
 //! The daemon. TODO: owned by the daemon work.
+pub mod config;
+pub mod cycle;
+pub mod notify;
+pub mod output;
+pub mod retention;
+
 use crate::Failure;
 
 #[derive(Debug, clap::Args)]
