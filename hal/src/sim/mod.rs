@@ -2,7 +2,10 @@
 //! ground truth ([`scene`], [`camera`]), and Pelco-D / VISCA pan units that
 //! speak their protocol over a pseudo-terminal ([`ptz`]).
 
+pub mod camera;
 pub mod ptz;
+pub mod rng;
+pub mod scene;
 
 use crate::time::Timestamp;
 use std::sync::Mutex;
