@@ -1,0 +1,186 @@
+#!/bin/sh
+# Deployment checks, run by .ci/run:
+#  1. deploy/install.sh into a scratch root installs the expected files, and
+#     a second run keeps the (edited) config;
+#  2. `systemd-analyze verify` accepts both units, with no warnings;
+#  3. `systemd-analyze security --offline=true` scores both at an overall
+#     exposure of at most $MAX_EXPOSURE;
+#  4. every hardening line is present in both units (some lines move the
+#     score by less than 0.1, so the score alone would not notice one going),
+#     and the lines that would cut wiperd off its devices are absent;
+#  5. the cargo-deb assets in Cargo.toml exist.
+#
+# Environment:
+#   WIPERD_BIN    binary to install; unset: `cargo build --locked --bin wiperd`
+#                 and target/debug/wiperd
+#   UNIT_DIR      where the units are, default systemd/ (to try variants)
+#   MAX_EXPOSURE  default 1.5
+set -eu
+
+cd "$(dirname "$0")/.."
+UNIT_DIR=${UNIT_DIR:-systemd}
+MAX_EXPOSURE=${MAX_EXPOSURE:-1.5}
+failures=0
+
+fail() { echo "ci-check: FAIL: $*" >&2; failures=$((failures + 1)); }
+ok() { echo "ci-check: ok: $*"; }
+
+# systemd-analyze ships in Debian's `systemd` package.
+if ! command -v systemd-analyze >/dev/null 2>&1; then
+    if [ "$(id -u)" -eq 0 ]; then as_root=""; else as_root="sudo"; fi
+    echo "ci-check: installing systemd (for systemd-analyze)" >&2
+    $as_root env DEBIAN_FRONTEND=noninteractive apt-get update -qq
+    $as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends systemd
+fi
+
+if [ -z "${WIPERD_BIN:-}" ]; then
+    cargo build --locked --bin wiperd
+    WIPERD_BIN=target/debug/wiperd
+fi
+
+stage=$(mktemp -d)
+trap 'rm -rf "$stage"' EXIT INT TERM
+
+# --- 1. install into a scratch root
+root="$stage/root"
+DESTDIR="$root" WIPERD_BIN="$WIPERD_BIN" deploy/install.sh >"$stage/install.log" 2>&1 \
+    || { cat "$stage/install.log" >&2; fail "deploy/install.sh exited non-zero"; }
+expect_file() { # path mode
+    if [ ! -f "$root$1" ]; then
+        fail "install.sh did not install $1"
+    elif [ "$(stat -c %a "$root$1")" != "$2" ]; then
+        fail "$1 has mode $(stat -c %a "$root$1"), expected $2"
+    fi
+}
+expect_file /usr/bin/wiperd 755
+expect_file /lib/systemd/system/wiperd.service 644
+expect_file /lib/systemd/system/wiperd@.service 644
+expect_file /usr/share/doc/wiperd/README.md 644
+expect_file /usr/share/doc/wiperd/examples/99-wiperd.rules 644
+if [ -f deploy/wiperd.toml ]; then
+    expect_file /etc/wiperd/wiperd.toml 644
+    cmp -s deploy/wiperd.toml "$root/etc/wiperd/wiperd.toml" || fail "installed config differs from deploy/wiperd.toml"
+    # An admin's edits survive a reinstall.
+    echo "# edited by the admin" >>"$root/etc/wiperd/wiperd.toml"
+    DESTDIR="$root" WIPERD_BIN="$WIPERD_BIN" deploy/install.sh >"$stage/install2.log" 2>&1 \
+        || { cat "$stage/install2.log" >&2; fail "second deploy/install.sh run exited non-zero"; }
+    grep -q "edited by the admin" "$root/etc/wiperd/wiperd.toml" || fail "reinstall overwrote the admin's config"
+    expect_file /etc/wiperd/wiperd.toml.new 644
+fi
+cmp -s "$WIPERD_BIN" "$root/usr/bin/wiperd" || fail "installed binary differs from $WIPERD_BIN"
+unexpected=$(find "$root" -mindepth 1 \( -path "$root/usr" -o -path "$root/lib" -o -path "$root/etc" \) -prune -o -print)
+[ -z "$unexpected" ] || fail "install.sh wrote outside /usr, /lib, /etc: $unexpected"
+[ "$failures" -eq 0 ] && ok "install.sh staged $(find "$root" -type f | wc -l) files into a scratch root"
+
+# --- 2. and 3. verify and score the units. verify wants ExecStart's binary to
+# exist, so check copies pointing at the staged one; the template is checked
+# as an instance.
+units="$stage/units"
+mkdir -p "$units"
+sed "s#/usr/bin/wiperd#$root/usr/bin/wiperd#g" "$UNIT_DIR/wiperd.service" >"$units/wiperd.service"
+sed "s#/usr/bin/wiperd#$root/usr/bin/wiperd#g" "$UNIT_DIR/wiperd@.service" >"$units/wiperd@ci.service"
+for unit in "$units/wiperd.service" "$units/wiperd@ci.service"; do
+    name=$(basename "$unit")
+    if ! out=$(systemd-analyze verify "$unit" 2>&1); then
+        fail "systemd-analyze verify $name: $out"
+    elif [ -n "$out" ]; then
+        # verify exits 0 on unknown keys and bad values; treat warnings as errors.
+        fail "systemd-analyze verify $name warned: $out"
+    else
+        ok "systemd-analyze verify $name"
+    fi
+
+    report=$(systemd-analyze security --offline=true "$unit" 2>&1) || true
+    exposure=$(printf '%s\n' "$report" | sed -n 's/.*Overall exposure level for [^:]*: \([0-9][0-9.]*\).*/\1/p')
+    if [ -z "$exposure" ]; then
+        fail "systemd-analyze security $name gave no exposure level: $report"
+    elif awk -v e="$exposure" -v max="$MAX_EXPOSURE" 'BEGIN { exit !(e > max) }'; then
+        printf '%s\n' "$report" | grep -v '✓' >&2 || true
+        fail "$name exposure $exposure is above $MAX_EXPOSURE"
+    else
+        ok "$name exposure $exposure (at most $MAX_EXPOSURE)"
+    fi
+done
+
+# --- 4. hardening lines, one by one
+required="NoNewPrivileges=yes
+CapabilityBoundingSet=
+AmbientCapabilities=
+RestrictSUIDSGID=yes
+PrivateNetwork=yes
+IPAddressDeny=any
+RestrictAddressFamilies=AF_UNIX
+ProtectSystem=strict
+ProtectHome=yes
+PrivateTmp=yes
+PrivateMounts=yes
+DevicePolicy=closed
+DeviceAllow=char-video4linux rw
+DeviceAllow=char-ttyUSB rw
+DeviceAllow=char-ttyACM rw
+DeviceAllow=char-ttyS rw
+ProtectKernelTunables=yes
+ProtectKernelModules=yes
+ProtectKernelLogs=yes
+ProtectControlGroups=yes
+ProtectClock=yes
+ProtectHostname=yes
+ProtectProc=invisible
+ProcSubset=pid
+RestrictNamespaces=yes
+RestrictRealtime=yes
+LockPersonality=yes
+MemoryDenyWriteExecute=yes
+RemoveIPC=yes
+KeyringMode=private
+SystemCallArchitectures=native
+SystemCallFilter=@system-service
+SystemCallFilter=~@privileged @resources
+User=wiperd
+Type=notify
+Restart=on-failure
+RestartPreventExitStatus=78"
+# These would raise the score but hide /dev/video* and the ttys from wiperd.
+forbidden="PrivateDevices=yes
+PrivateUsers=yes
+DynamicUser=yes"
+for unit in "$UNIT_DIR/wiperd.service" "$UNIT_DIR/wiperd@.service"; do
+    missing=0
+    while IFS= read -r line; do
+        grep -qxF "$line" "$unit" || { fail "$unit lacks the line '$line'"; missing=1; }
+    done <<EOF
+$required
+EOF
+    while IFS= read -r line; do
+        ! grep -qxF "$line" "$unit" || { fail "$unit has '$line', which cuts wiperd off its devices"; missing=1; }
+    done <<EOF
+$forbidden
+EOF
+    [ "$missing" -eq 0 ] && ok "$(basename "$unit") has all $(printf '%s\n' "$required" | wc -l) hardening lines"
+done
+# Both units share one hardening block (from its marker to the end).
+sed -n '/^# --- Hardening/,$p' "$UNIT_DIR/wiperd.service" >"$stage/single.block"
+sed -n '/^# --- Hardening/,$p' "$UNIT_DIR/wiperd@.service" >"$stage/template.block"
+if [ ! -s "$stage/single.block" ]; then
+    fail "wiperd.service has no '# --- Hardening' block"
+elif ! cmp -s "$stage/single.block" "$stage/template.block"; then
+    fail "the hardening blocks of wiperd.service and wiperd@.service differ; keep them identical"
+fi
+grep -qxF "StateDirectory=wiperd/%i" "$UNIT_DIR/wiperd@.service" || fail "wiperd@.service must use StateDirectory=wiperd/%i"
+grep -q -- "--config /etc/wiperd/%i.toml --output /var/lib/wiperd/%i" "$UNIT_DIR/wiperd@.service" \
+    || fail "wiperd@.service must read /etc/wiperd/%i.toml and write /var/lib/wiperd/%i"
+
+# --- 5. cargo-deb assets: every source but the release binary must exist.
+assets=$(sed -n '/^\[package\.metadata\.deb\]/,/^\[/p' Cargo.toml | sed -n 's/^ *\["\([^"]*\)", *"[^"]*", *"[0-7]*"\],*$/\1/p')
+[ -n "$assets" ] || fail "no [package.metadata.deb] assets found in Cargo.toml"
+for asset in $assets; do
+    case "$asset" in target/*) continue ;; esac
+    [ -e "$asset" ] || fail "cargo-deb asset $asset does not exist"
+done
+grep -q '^#DEBHELPER#$' deploy/debian/postinst || fail "deploy/debian/postinst lacks the #DEBHELPER# token"
+
+if [ "$failures" -ne 0 ]; then
+    echo "ci-check: $failures check(s) failed" >&2
+    exit 1
+fi
+echo "ci-check: all deployment checks passed"
