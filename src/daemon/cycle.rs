@@ -163,6 +163,11 @@ impl Alternation {
         if self.at_home { self.home_deg } else { self.home_deg + self.angle_deg }
     }
 
+    /// The position the next move goes to.
+    pub fn other(&self) -> f64 {
+        if self.at_home { self.home_deg + self.angle_deg } else { self.home_deg }
+    }
+
     /// Switches to the other position and returns it.
     pub fn advance(&mut self) -> f64 {
         self.at_home = !self.at_home;

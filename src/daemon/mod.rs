@@ -1,19 +1,222 @@
-//! The daemon. TODO: owned by the daemon work.
+//! The daemon: `wiperd --device /dev/video0 --ptz /dev/ttyUSB0`, or
+//! `wiperd --simulate --output ./wiperd-out` on simulated hardware.
+//!
+//! - [`config`]: the TOML file and flags;
+//! - [`cycle`]: pairing, calibration tracking, backoff (pure);
+//! - [`service`]: the capture, restoration and writing stages;
+//! - [`hardware`]: the camera and pan unit, real or simulated;
+//! - [`output`] and [`retention`]: what goes to disk and what is deleted;
+//! - [`notify`]: systemd readiness, watchdog and status.
+
 pub mod config;
 pub mod cycle;
+pub mod hardware;
 pub mod notify;
 pub mod output;
 pub mod retention;
+pub mod service;
 
 use crate::Failure;
+use crate::pipeline::Pipeline;
+use config::Config;
+use notify::Notifier;
+use service::{Live, ServiceSettings};
+use std::io::IsTerminal;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+use tracing::{info, warn};
+use wiperd_hal::ptz::Protocol;
 
-#[derive(Debug, clap::Args)]
+/// The daemon's command line (the top level of `wiperd`).
+#[derive(Debug, Clone, Default, clap::Args)]
 pub struct DaemonArgs {
-    /// Run on simulated camera and pan unit.
+    /// V4L2 camera device, e.g. /dev/video0 (config: camera.device).
+    #[arg(long, value_name = "PATH")]
+    pub device: Option<String>,
+    /// Serial port of the pan unit, e.g. /dev/ttyUSB0 (config: pan.device).
+    #[arg(long, value_name = "PATH")]
+    pub ptz: Option<String>,
+    /// Pan unit protocol: pelco-d or visca (config: ptz.protocol).
+    #[arg(long, value_name = "PROTOCOL")]
+    pub protocol: Option<Protocol>,
+    /// Configuration file (TOML; see deploy/wiperd.toml for every option).
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Where restored frames and frames.jsonl go (config: output.dir).
+    #[arg(long, value_name = "DIR")]
+    pub output: Option<PathBuf>,
+    /// Run on a simulated camera and pan unit: no hardware needed.
     #[arg(long)]
     pub simulate: bool,
+    /// Stop after N pairs (cycles) and exit 0.
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..))]
+    pub cycles: Option<u64>,
 }
 
-pub fn run(_args: DaemonArgs) -> Result<(), Failure> {
-    Err(Failure::generic("the daemon is not built yet"))
+/// Reads the config file (if any), applies the flags over it and validates.
+pub fn load_config(args: &DaemonArgs) -> Result<Config, Failure> {
+    let config_failure = |m: String| Failure::new(Failure::CONFIG, m);
+    let mut config = match &args.config {
+        Some(path) => config::load(path).map_err(config_failure)?,
+        None => Config::default(),
+    };
+    if let Some(device) = &args.device {
+        config.camera.device = Some(device.clone());
+    }
+    if let Some(ptz) = &args.ptz {
+        config.pan.device = Some(ptz.clone());
+    }
+    if let Some(protocol) = args.protocol {
+        config.ptz.protocol = protocol;
+    }
+    if let Some(dir) = &args.output {
+        config.output.dir = dir.clone();
+    }
+    config.validate().map_err(|m| match &args.config {
+        Some(path) => config_failure(format!("config {} with the command-line flags: {m}", path.display())),
+        None => config_failure(m),
+    })?;
+    Ok(config)
+}
+
+/// Logs to stderr; plain text when it is not a terminal (journald), and
+/// without timestamps under journald, which adds its own.
+fn init_logging() {
+    use tracing_subscriber::EnvFilter;
+    let filter = EnvFilter::try_from_env("WIPERD_LOG")
+        .or_else(|_| EnvFilter::try_from_default_env())
+        .unwrap_or_else(|_| EnvFilter::new("info"));
+    let ansi = std::io::stderr().is_terminal();
+    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_ansi(ansi);
+    let _ = if std::env::var_os("JOURNAL_STREAM").is_some() {
+        builder.without_time().try_init()
+    } else {
+        builder.try_init()
+    };
+}
+
+/// `wiperd` without a subcommand.
+pub fn run(args: DaemonArgs) -> Result<(), Failure> {
+    init_logging();
+    let config = load_config(&args)?;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .thread_name("wiperd")
+        .enable_all()
+        .build()
+        .map_err(|e| Failure::generic(format!("cannot start the async runtime: {e}")))?;
+    let result = runtime.block_on(run_async(args, config));
+    runtime.shutdown_timeout(Duration::from_secs(1));
+    result
+}
+
+async fn run_async(args: DaemonArgs, config: Config) -> Result<(), Failure> {
+    use tokio::signal::unix::{SignalKind, signal};
+    let signal_failure = |e: std::io::Error| Failure::generic(format!("cannot install signal handlers: {e}"));
+    // Before the hardware opens: a SIGTERM during a slow open still stops us.
+    let mut term = signal(SignalKind::terminate()).map_err(signal_failure)?;
+    let mut interrupt = signal(SignalKind::interrupt()).map_err(signal_failure)?;
+    let mut hangup = signal(SignalKind::hangup()).map_err(signal_failure)?;
+
+    let opened = {
+        let config = config.clone();
+        let simulate = args.simulate;
+        tokio::task::spawn_blocking(move || {
+            if simulate {
+                hardware::open_simulated(&config).map(|(rig, handles)| (rig, Some(handles), config.simulated_camera_model()))
+            } else {
+                hardware::open_real(&config).map(|(rig, (width, height))| {
+                    let mut model = config.camera_model();
+                    // The driver may have picked another size than asked.
+                    model.width = width;
+                    model.height = height;
+                    (rig, None, model)
+                })
+            }
+        })
+    };
+    let (rig, sim_handles, model) = tokio::select! {
+        opened = opened => opened.map_err(|e| Failure::generic(format!("opening the hardware failed: {e}")))??,
+        _ = term.recv() => return Ok(()),
+        _ = interrupt.recv() => return Ok(()),
+    };
+    let pipeline = Pipeline::new(model, config.pipeline.params()).map_err(|e| {
+        Failure::new(Failure::CONFIG, format!("camera model: {e}; check [camera] width, height, focal_px and k1"))
+    })?;
+    let writer = output::Writer::open(&config.output.dir, config.output.settings()).map_err(|e| {
+        Failure::new(Failure::IO, format!("output: {e}; check --output (output.dir) and its permissions"))
+    })?;
+
+    let notifier = Arc::new(Notifier::from_env());
+    notifier.ready();
+    info!(
+        simulate = args.simulate,
+        output = %config.output.dir.display(),
+        width = model.width,
+        height = model.height,
+        angle_deg = config.pan.angle_deg,
+        "wiperd ready"
+    );
+
+    let (live_tx, live_rx) = tokio::sync::watch::channel(Live::from_config(&config));
+    {
+        let notifier = notifier.clone();
+        let args = args.clone();
+        let running = config.clone();
+        tokio::spawn(async move {
+            while hangup.recv().await.is_some() {
+                notifier.reloading();
+                reload(&args, &running, &live_tx);
+                notifier.ready();
+            }
+        });
+    }
+    let shutdown = async move {
+        tokio::select! {
+            _ = term.recv() => info!("SIGTERM: stopping"),
+            _ = interrupt.recv() => info!("SIGINT: stopping"),
+        }
+    };
+    let settings = ServiceSettings {
+        home_deg: config.pan.home_deg,
+        cycles: args.cycles,
+        progress: std::io::stdout().is_terminal(),
+        write_queue: config.output.queue_frames,
+        notifier: notifier.clone(),
+        ..ServiceSettings::default()
+    };
+    let summary = service::serve(rig, Box::new(pipeline), writer, settings, live_rx, shutdown).await;
+    notifier.stopping();
+    drop(sim_handles);
+    info!(
+        pairs = summary.pairs,
+        restored = summary.written_restored,
+        unrestored = summary.written_unrestored,
+        dropped = summary.dropped,
+        write_failures = summary.write_failures,
+        "stopped: wrote {} restored frames to {}",
+        summary.written_restored,
+        config.output.dir.display()
+    );
+    Ok(())
+}
+
+/// SIGHUP: re-reads the config file and applies what can change live.
+fn reload(args: &DaemonArgs, running: &Config, live: &tokio::sync::watch::Sender<Live>) {
+    if args.config.is_none() {
+        info!("SIGHUP: no --config file to reload");
+        return;
+    }
+    match load_config(args) {
+        Ok(new) => {
+            let restart = running.needs_restart(&new);
+            if !restart.is_empty() {
+                warn!(keys = %restart.join(", "), "config reloaded; these changes need a restart");
+            }
+            let _ = live.send(Live::from_config(&new));
+            info!("config reloaded");
+        }
+        Err(failure) => warn!("config reload refused, keeping the running config: {failure}"),
+    }
 }
