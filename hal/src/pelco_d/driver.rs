@@ -1,7 +1,7 @@
 //! The Pelco-D pan driver: the codec over a [`SerialLink`].
 
 use super::codec::{self, Command, Decoder, DecodeError, Message};
-use crate::error::ErrorKind;
+use crate::error::{ErrorKind, HalError};
 use crate::pan::{MoveDone, MoveEvidence, PanAxis};
 use crate::ptz::{PtzError, PtzSettings, check_finite, normalize_deg};
 use crate::serial::SerialLink;
@@ -10,6 +10,8 @@ use std::time::{Duration, Instant};
 /// How close a reported position must be to the target to count as arrived;
 /// domes report in hundredths but settle within a few of them.
 const ARRIVAL_TOLERANCE_DEG: f64 = 0.2;
+/// Two polls this close mean the dome stands still (one reporting step).
+const STILL_DEG: f64 = 0.011;
 /// Pause between position polls while a move runs.
 const POLL_INTERVAL: Duration = Duration::from_millis(20);
 /// Distance assumed for the settle time when the start of a move is unknown.
@@ -119,7 +121,10 @@ impl PelcoD {
                     }
                     Err(e) => {
                         invalid += 1;
-                        last_invalid = Some(e);
+                        // A bad checksum says more than the stray bytes around it.
+                        if !matches!(last_invalid, Some(DecodeError::BadChecksum { .. })) {
+                            last_invalid = Some(e);
+                        }
                     }
                 }
             }
@@ -151,6 +156,18 @@ impl PelcoD {
                 ),
             ),
         })
+    }
+
+    fn not_reached(&self, target_deg: f64, last_deg: Option<f64>, timeout: Duration) -> PtzError {
+        let reports = last_deg.map_or(String::new(), |d| format!(" (it reports {d:.2}°)"));
+        PtzError::new(
+            ErrorKind::Timeout,
+            format!(
+                "Pelco-D dome at address {} did not reach pan {target_deg:.2}° in {} ms{reports}; raise move_timeout_ms or check the dome",
+                self.address,
+                timeout.as_millis()
+            ),
+        )
     }
 
     /// Settle time for a move of `distance` degrees.
@@ -226,24 +243,29 @@ impl PanAxis for PelcoD {
             return Ok(MoveDone { evidence, position_deg: self.position()? });
         };
         if self.position_feedback {
+            let mut previous: Option<f64> = None;
             loop {
                 let query_deadline = deadline.min(Instant::now() + self.reply_timeout);
-                let deg = self.query_position(query_deadline)?;
-                if normalize_deg(deg - pending.target_deg).abs() <= ARRIVAL_TOLERANCE_DEG {
+                let deg = match self.query_position(query_deadline) {
+                    Ok(deg) => deg,
+                    // Out of time mid-query: the move's timeout, not the dome's.
+                    Err(e) if e.kind() == ErrorKind::Timeout && Instant::now() >= deadline => {
+                        return Err(self.not_reached(pending.target_deg, previous, timeout));
+                    }
+                    Err(e) => return Err(e),
+                };
+                let arrived = normalize_deg(deg - pending.target_deg).abs() <= ARRIVAL_TOLERANCE_DEG;
+                // Near the target and no longer moving: a dome passing
+                // through the tolerance band has not arrived.
+                let still = previous.is_some_and(|p| normalize_deg(deg - p).abs() <= STILL_DEG);
+                previous = Some(deg);
+                if arrived && still {
                     self.last_move = None;
                     Self::sleep_until(deadline.min(Instant::now() + self.settle));
                     return Ok(MoveDone { evidence: MoveEvidence::PositionFeedback, position_deg: Some(deg) });
                 }
                 if Instant::now() + POLL_INTERVAL >= deadline {
-                    return Err(PtzError::new(
-                        ErrorKind::Timeout,
-                        format!(
-                            "Pelco-D dome at address {} did not reach pan {:.2}° in {} ms (it reports {deg:.2}°); raise move_timeout_ms or check the dome",
-                            self.address,
-                            pending.target_deg,
-                            timeout.as_millis()
-                        ),
-                    ));
+                    return Err(self.not_reached(pending.target_deg, Some(deg), timeout));
                 }
                 std::thread::sleep(POLL_INTERVAL);
             }
