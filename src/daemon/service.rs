@@ -795,3 +795,285 @@ mod tests {
         assert!((fraction_set(&m) - 0.1).abs() < 1e-12);
     }
 }
+
+/// The cycle against fake hardware: pairing, faults, back-pressure, write
+/// failures. Time is tokio's paused clock where the test waits.
+#[cfg(test)]
+mod cycle_tests {
+    use super::*;
+    use crate::daemon::output::{ImageFormat, LOG_NAME, Writer};
+    use crate::daemon::retention::Limits;
+    use crate::pipeline::{StageTimings, Thresholds};
+    use std::sync::atomic::{AtomicBool, AtomicU32};
+    use std::time::{SystemTime, UNIX_EPOCH};
+    use wiperd_hal::MoveEvidence;
+
+    #[derive(Default)]
+    struct CameraScript {
+        /// next_frame calls still to fail.
+        fail_frames: AtomicU32,
+        /// reopen calls still to fail.
+        fail_reopens: AtomicU32,
+        reopen_times: Mutex<Vec<tokio::time::Instant>>,
+        /// Wall time of frames: seconds since the epoch.
+        wall_secs: AtomicU64,
+        /// Frames after this sequence number are dated a day later (0: never).
+        next_day_after: AtomicU64,
+    }
+
+    struct FakeCamera {
+        script: Arc<CameraScript>,
+        sequence: u64,
+        dead: bool,
+    }
+
+    impl CameraSource for FakeCamera {
+        fn next_frame(&mut self) -> Result<Frame, DeviceError> {
+            if self.dead || self.script.fail_frames.load(Ordering::SeqCst) > 0 {
+                self.script.fail_frames.fetch_sub(1, Ordering::SeqCst);
+                self.dead = true;
+                return Err(DeviceError::new(ErrorKind::Disconnected, "fake camera unplugged"));
+            }
+            // A camera's frame rate: the stages downstream keep up with it.
+            std::thread::sleep(Duration::from_millis(15));
+            self.sequence += 1;
+            let next_day = self.script.next_day_after.load(Ordering::SeqCst);
+            let day = if next_day > 0 && self.sequence > next_day { 86_400 } else { 0 };
+            let wall = UNIX_EPOCH
+                + Duration::from_secs(self.script.wall_secs.load(Ordering::SeqCst) + day)
+                + Duration::from_millis(self.sequence);
+            Ok(Frame {
+                image: RgbImage::from_pixel(32, 24, image::Rgb([self.sequence as u8, 0, 0])),
+                timestamp: Timestamp::now(),
+                wall_time: wall,
+                sequence: self.sequence,
+            })
+        }
+        fn discard_before(&mut self, _instant: Timestamp) {}
+        fn reopen(&mut self) -> Result<(), DeviceError> {
+            self.script.reopen_times.lock().unwrap().push(tokio::time::Instant::now());
+            if self.script.fail_reopens.load(Ordering::SeqCst) > 0 {
+                self.script.fail_reopens.fetch_sub(1, Ordering::SeqCst);
+                return Err(DeviceError::new(ErrorKind::Disconnected, "still unplugged"));
+            }
+            self.dead = false;
+            Ok(())
+        }
+    }
+
+    #[derive(Default)]
+    struct PanScript {
+        /// Every move times out.
+        silent: AtomicBool,
+    }
+
+    struct FakePan {
+        script: Arc<PanScript>,
+        target: f64,
+    }
+
+    impl PanUnit for FakePan {
+        fn move_to(&mut self, deg: f64) -> Result<(), DeviceError> {
+            let s = &self.script;
+            if s.silent.load(Ordering::SeqCst) {
+                return Err(DeviceError::new(ErrorKind::Timeout, "fake pan unit: no reply"));
+            }
+            self.target = deg;
+            Ok(())
+        }
+        fn wait_done(&mut self) -> Result<MoveDone, DeviceError> {
+            Ok(MoveDone { evidence: MoveEvidence::PositionFeedback, position_deg: Some(self.target) })
+        }
+        fn reopen(&mut self) -> Result<(), DeviceError> {
+            Ok(())
+        }
+    }
+
+    /// Restores nothing: hands the frames back, estimates `scale` times
+    /// the seed, optionally slowly.
+    struct FakeRestorer {
+        scale: f64,
+        delay: Duration,
+    }
+
+    impl Restorer for FakeRestorer {
+        fn restore(&mut self, reference: &RgbImage, rotated: &RgbImage, seed_deg: f64) -> Result<Restoration, String> {
+            std::thread::sleep(self.delay);
+            let (w, h) = reference.dimensions();
+            let mut noise = GrayImage::new(w, h);
+            noise.put_pixel(0, 0, image::Luma([255]));
+            Ok(Restoration {
+                pan_deg: seed_deg * self.scale,
+                thresholds: Thresholds { t1: 30.0, t1_low: 15.0, t2: 0.5 },
+                corrected_reference: reference.clone(),
+                corrected_rotated: rotated.clone(),
+                restored_reference: reference.clone(),
+                restored_rotated: rotated.clone(),
+                noise_reference: noise.clone(),
+                noise_rotated: noise,
+                moving: GrayImage::new(w, h),
+                common_view: GrayImage::new(w, h),
+                regions: Vec::new(),
+                timings: StageTimings::default(),
+            })
+        }
+        fn set_params(&mut self, _params: Params) {}
+    }
+
+    struct Run {
+        summary: Summary,
+        records: Vec<FrameRecord>,
+        _dir: tempfile::TempDir,
+    }
+
+    fn live() -> Live {
+        Live {
+            angle_deg: 5.0,
+            interval: Duration::ZERO,
+            params: Params::default(),
+            output: OutputSettings { format: ImageFormat::Png, jpeg_quality: 90, limits: Limits::default() },
+        }
+    }
+
+    async fn run(
+        camera: Arc<CameraScript>,
+        pan: Arc<PanScript>,
+        restorer: FakeRestorer,
+        cycles: u64,
+        prepare: impl FnOnce(&Path),
+    ) -> Run {
+        let dir = tempfile::tempdir().unwrap();
+        prepare(dir.path());
+        let writer = Writer::open(dir.path(), live().output).unwrap();
+        let rig = Rig {
+            camera: Box::new(FakeCamera { script: camera, sequence: 0, dead: false }),
+            pan: Box::new(FakePan { script: pan, target: 0.0 }),
+        };
+        let settings = ServiceSettings { cycles: Some(cycles), ..ServiceSettings::default() };
+        let (_live_tx, live_rx) = watch::channel(live());
+        let summary = serve(rig, Box::new(restorer), writer, settings, live_rx, std::future::pending()).await;
+        let log = std::fs::read_to_string(dir.path().join(LOG_NAME)).unwrap_or_default();
+        let records = log.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+        Run { summary, records, _dir: dir }
+    }
+
+    use std::path::Path;
+
+    fn fast() -> FakeRestorer {
+        FakeRestorer { scale: 1.0, delay: Duration::ZERO }
+    }
+
+    #[tokio::test]
+    async fn every_captured_frame_is_written_once_in_order() {
+        let r = run(Default::default(), Default::default(), fast(), 6, |_| {}).await;
+        assert_eq!(r.summary.captured, 7);
+        assert_eq!(r.summary.pairs, 6);
+        assert_eq!(r.summary.written_restored, 7);
+        let cycles: Vec<u64> = r.records.iter().map(|x| x.cycle).collect();
+        assert_eq!(cycles, (0..7).collect::<Vec<_>>());
+        assert_eq!(r.records[0].role, Role::Reference);
+        assert!(r.records[1..].iter().all(|x| x.role == Role::Rotated && x.restored));
+        let commanded: Vec<f64> = r.records.iter().map(|x| x.commanded_pan_deg.unwrap()).collect();
+        assert_eq!(commanded, vec![5.0, 5.0, -5.0, 5.0, -5.0, 5.0, -5.0]);
+        let positions: Vec<f64> = r.records.iter().map(|x| x.position_deg.unwrap()).collect();
+        assert_eq!(positions, vec![0.0, 5.0, 0.0, 5.0, 0.0, 5.0, 0.0]);
+        assert!(r.records.iter().all(|x| x.noise_fraction == Some(1.0 / (32.0 * 24.0))));
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn lost_camera_is_reopened_with_backoff() {
+        let camera = Arc::new(CameraScript::default());
+        camera.fail_frames.store(1, Ordering::SeqCst);
+        camera.fail_reopens.store(2, Ordering::SeqCst);
+        let start = tokio::time::Instant::now();
+        let r = run(camera.clone(), Default::default(), fast(), 3, |_| {}).await;
+        assert_eq!((r.summary.camera_lost, r.summary.camera_found), (1, 1));
+        let times: Vec<u128> =
+            camera.reopen_times.lock().unwrap().iter().map(|t| t.duration_since(start).as_millis()).collect();
+        // 0.5 s, then 1 s, then 2 s later: 500, 1500, 3500 ms.
+        assert_eq!(times.len(), 3);
+        for (got, want) in times.iter().zip([500u128, 1500, 3500]) {
+            assert!(got.abs_diff(want) < 100, "reopen times {times:?}");
+        }
+        assert_eq!(r.summary.pairs, 3);
+        assert_eq!(r.summary.written_restored, 4);
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn silent_pan_unit_gives_unrestored_frames_then_recovers() {
+        let pan = Arc::new(PanScript::default());
+        // Silent from the start (home move included) for 5 s.
+        pan.silent.store(true, Ordering::SeqCst);
+        let handle = tokio::spawn(run(Default::default(), pan.clone(), fast(), 4, |_| {}));
+        tokio::time::sleep(Duration::from_secs(5)).await;
+        pan.silent.store(false, Ordering::SeqCst);
+        let r = handle.await.unwrap();
+        assert_eq!(r.summary.ptz_lost, 1);
+        assert_eq!(r.summary.ptz_found, 1);
+        assert!(r.summary.written_unrestored >= 2, "{:?}", r.summary);
+        let unrestored: Vec<&FrameRecord> = r.records.iter().filter(|x| !x.restored).collect();
+        assert!(unrestored.iter().all(|x| x.reason.as_deref() == Some("pan unit not answering") && x.role == Role::Raw));
+        assert_eq!(r.records.iter().filter(|x| x.restored).count() as u64, r.summary.written_restored);
+        // Every captured frame written exactly once.
+        let cycles: Vec<u64> = r.records.iter().map(|x| x.cycle).collect();
+        assert_eq!(cycles, (0..r.summary.captured).collect::<Vec<_>>());
+        // Unrestored frames were paced by the retry backoff, not taken at
+        // the camera's rate: 5 s of silence gives a handful, not hundreds.
+        assert!(r.summary.written_unrestored <= 6, "{:?}", r.summary);
+    }
+
+    #[tokio::test]
+    async fn slow_restoration_drops_pairs_instead_of_stalling_capture() {
+        let slow = FakeRestorer { scale: 1.0, delay: Duration::from_millis(150) };
+        let started = Instant::now();
+        let r = run(Default::default(), Default::default(), slow, 30, |_| {}).await;
+        assert_eq!(r.summary.captured, 31);
+        assert!(r.summary.dropped > 0, "{:?}", r.summary);
+        // Capture did not wait for 30 restorations of 150 ms.
+        assert!(started.elapsed() < Duration::from_secs(3));
+        assert_eq!(r.records.len() as u64, r.summary.written_restored + r.summary.written_unrestored);
+    }
+
+    #[tokio::test]
+    async fn write_failures_are_counted_and_writing_resumes() {
+        let camera = Arc::new(CameraScript::default());
+        // 2030-01-01: that day's folder is a file, so writes fail; from the
+        // fifth frame on, frames are dated 2030-01-02 and writes work again.
+        camera.wall_secs.store(1_893_456_000, Ordering::SeqCst);
+        camera.next_day_after.store(4, Ordering::SeqCst);
+        let r = run(camera, Default::default(), fast(), 10, |dir| {
+            std::fs::write(dir.join("2030-01-01"), b"in the way").unwrap();
+        })
+        .await;
+        assert_eq!(r.summary.write_failures, 4, "{:?}", r.summary);
+        assert_eq!(r.summary.written_restored, 7, "{:?}", r.summary);
+        assert!(r.records.iter().all(|x| x.file.starts_with("2030-01-02/")));
+        assert_eq!(r.records.len() as u64, r.summary.written_restored);
+    }
+
+    #[tokio::test]
+    async fn persistent_angle_gap_raises_one_calibration_warning() {
+        let off = FakeRestorer { scale: 1.3, delay: Duration::ZERO };
+        let r = run(Default::default(), Default::default(), off, 12, |_| {}).await;
+        assert_eq!(r.summary.calibration_warnings, 1);
+        let ok = run(Default::default(), Default::default(), fast(), 12, |_| {}).await;
+        assert_eq!(ok.summary.calibration_warnings, 0);
+    }
+
+    #[tokio::test]
+    async fn shutdown_future_stops_the_daemon() {
+        let dir = tempfile::tempdir().unwrap();
+        let writer = Writer::open(dir.path(), live().output).unwrap();
+        let rig = Rig {
+            camera: Box::new(FakeCamera { script: Default::default(), sequence: 0, dead: false }),
+            pan: Box::new(FakePan { script: Default::default(), target: 0.0 }),
+        };
+        let (_tx, rx) = watch::channel(live());
+        let shutdown = tokio::time::sleep(Duration::from_millis(200));
+        let started = Instant::now();
+        let summary = serve(rig, Box::new(fast()), writer, ServiceSettings::default(), rx, shutdown).await;
+        assert!(started.elapsed() < Duration::from_secs(2));
+        assert!(summary.captured > 0);
+        let _ = SystemTime::now();
+    }
+}
