@@ -147,7 +147,9 @@ pub fn format_pan(deg: Option<f64>) -> String {
 
 pub fn run_ptz(args: PtzArgs) -> Result<(), Failure> {
     let settings = args.settings();
-    settings.validate().map_err(|m| Failure::new(Failure::USAGE, m))?;
+    settings
+        .validate()
+        .map_err(|m| Failure::new(Failure::USAGE, m))?;
     let path = args.ptz.as_str();
     let fail = |e| device_failure(path, e);
     let mut pan = open_pan(path, &settings).map_err(fail)?;
@@ -175,13 +177,19 @@ pub fn run_ptz(args: PtzArgs) -> Result<(), Failure> {
         Some(deg) => Some(deg),
         None => {
             let commanded = match args.command {
-                PtzCommand::Goto { .. } | PtzCommand::Move { .. } | PtzCommand::Home => pan.commanded_deg(),
+                PtzCommand::Goto { .. } | PtzCommand::Move { .. } | PtzCommand::Home => {
+                    pan.commanded_deg()
+                }
                 PtzCommand::Position | PtzCommand::Stop => None,
             };
             eprintln!(
                 "wiperd: the {} unit does not report its position (position feedback off){}",
                 settings.protocol,
-                if commanded.is_some() { "; showing the commanded angle" } else { "" }
+                if commanded.is_some() {
+                    "; showing the commanded angle"
+                } else {
+                    ""
+                }
             );
             commanded
         }
@@ -203,7 +211,10 @@ pub fn run_simulate_ptz(args: SimulatePtzArgs) -> Result<(), Failure> {
         ..defaults
     };
     if args.direction_sign != 1 && args.direction_sign != -1 {
-        return Err(Failure::new(Failure::USAGE, "--direction-sign must be 1 or -1"));
+        return Err(Failure::new(
+            Failure::USAGE,
+            "--direction-sign must be 1 or -1",
+        ));
     }
     let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_all()
@@ -213,11 +224,15 @@ pub fn run_simulate_ptz(args: SimulatePtzArgs) -> Result<(), Failure> {
     // the path and then signals is never too early.
     let signals = runtime.block_on(async {
         use tokio::signal::unix::{SignalKind, signal};
-        Ok::<_, std::io::Error>((signal(SignalKind::interrupt())?, signal(SignalKind::terminate())?))
+        Ok::<_, std::io::Error>((
+            signal(SignalKind::interrupt())?,
+            signal(SignalKind::terminate())?,
+        ))
     });
     let (mut interrupt, mut terminate) =
         signals.map_err(|e| Failure::generic(format!("cannot install signal handlers: {e}")))?;
-    let sim = SimPtz::spawn(opts).map_err(|e| Failure::new(Failure::USAGE, format!("simulate-ptz: {e}")))?;
+    let sim = SimPtz::spawn(opts)
+        .map_err(|e| Failure::new(Failure::USAGE, format!("simulate-ptz: {e}")))?;
     sim.set_fault(args.fault);
     let mut stdout = std::io::stdout().lock();
     writeln!(stdout, "{}", sim.tty_path().display())
@@ -255,8 +270,17 @@ mod tests {
     #[test]
     fn parses_negative_angles_and_options() {
         let cli = Cli::try_parse_from([
-            "ptz", "--ptz", "/dev/ttyUSB0", "--protocol", "visca", "--address", "2",
-            "--units-per-degree", "13.3", "goto", "-5",
+            "ptz",
+            "--ptz",
+            "/dev/ttyUSB0",
+            "--protocol",
+            "visca",
+            "--address",
+            "2",
+            "--units-per-degree",
+            "13.3",
+            "goto",
+            "-5",
         ])
         .unwrap();
         assert_eq!(cli.args.command, PtzCommand::Goto { deg: -5.0 });
@@ -280,8 +304,17 @@ mod tests {
 
     #[test]
     fn invalid_settings_fail_as_usage_without_touching_the_port() {
-        let cli = Cli::try_parse_from(["ptz", "--ptz", "/dev/x", "--protocol", "visca", "--address", "9", "position"])
-            .unwrap();
+        let cli = Cli::try_parse_from([
+            "ptz",
+            "--ptz",
+            "/dev/x",
+            "--protocol",
+            "visca",
+            "--address",
+            "9",
+            "position",
+        ])
+        .unwrap();
         let f = run_ptz(cli.args).unwrap_err();
         assert_eq!(f.code, Failure::USAGE);
         assert!(f.message.contains("address"), "{}", f.message);

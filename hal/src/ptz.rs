@@ -103,7 +103,10 @@ impl PtzSettings {
     /// Checks every field; the message names the bad one.
     pub fn validate(&self) -> Result<(), String> {
         if !BAUD_RATES.contains(&self.baud) {
-            return Err(format!("baud: must be one of {BAUD_RATES:?}, got {}", self.baud));
+            return Err(format!(
+                "baud: must be one of {BAUD_RATES:?}, got {}",
+                self.baud
+            ));
         }
         match self.protocol {
             Protocol::PelcoD if self.address == 0 => {
@@ -139,8 +142,7 @@ impl PtzSettings {
                 self.direction_sign
             ));
         }
-        if !(self.speed_deg_s.is_finite() && self.speed_deg_s > 0.0 && self.speed_deg_s <= 1000.0)
-        {
+        if !(self.speed_deg_s.is_finite() && self.speed_deg_s > 0.0 && self.speed_deg_s <= 1000.0) {
             return Err(format!(
                 "speed_deg_s: must be a pan speed in degrees per second, above 0 and at most 1000, got {}",
                 self.speed_deg_s
@@ -159,7 +161,10 @@ impl PtzSettings {
             ));
         }
         if self.settle_ms > 60_000 {
-            return Err(format!("settle_ms: must be at most 60000, got {}", self.settle_ms));
+            return Err(format!(
+                "settle_ms: must be at most 60000, got {}",
+                self.settle_ms
+            ));
         }
         Ok(())
     }
@@ -168,7 +173,11 @@ impl PtzSettings {
     /// else the model's, else the default model's.
     pub fn visca_units_per_degree(&self) -> f64 {
         self.units_per_degree
-            .or_else(|| self.model.as_deref().and_then(visca::units_per_degree_for_model))
+            .or_else(|| {
+                self.model
+                    .as_deref()
+                    .and_then(visca::units_per_degree_for_model)
+            })
             .unwrap_or(visca::DEFAULT_UNITS_PER_DEGREE)
     }
 
@@ -261,7 +270,9 @@ impl PanDriver {
 /// here, so a silent or miswired camera fails now; Pelco-D with position
 /// feedback queries the position once for the same reason.
 pub fn open_pan(path: &str, settings: &PtzSettings) -> Result<PanDriver, PtzError> {
-    settings.validate().map_err(|m| PtzError::new(ErrorKind::InvalidInput, m))?;
+    settings
+        .validate()
+        .map_err(|m| PtzError::new(ErrorKind::InvalidInput, m))?;
     match settings.protocol {
         Protocol::PelcoD => pelco_d::PelcoD::open(path, settings).map(PanDriver::PelcoD),
         Protocol::Visca => visca::Visca::open(path, settings).map(PanDriver::Visca),
@@ -352,27 +363,68 @@ mod tests {
 
     #[test]
     fn validate_names_the_bad_field() {
-        let visca = PtzSettings { protocol: Protocol::Visca, address: 9, ..Default::default() };
-        assert_eq!(visca.validate().unwrap_err(), "address: VISCA address must be 1..=7, got 9");
-        let pelco = PtzSettings { address: 0, ..Default::default() };
+        let visca = PtzSettings {
+            protocol: Protocol::Visca,
+            address: 9,
+            ..Default::default()
+        };
+        assert_eq!(
+            visca.validate().unwrap_err(),
+            "address: VISCA address must be 1..=7, got 9"
+        );
+        let pelco = PtzSettings {
+            address: 0,
+            ..Default::default()
+        };
         assert!(pelco.validate().unwrap_err().starts_with("address:"));
-        let pelco = PtzSettings { address: 255, ..Default::default() };
+        let pelco = PtzSettings {
+            address: 255,
+            ..Default::default()
+        };
         pelco.validate().unwrap();
-        let baud = PtzSettings { baud: 1234, ..Default::default() };
+        let baud = PtzSettings {
+            baud: 1234,
+            ..Default::default()
+        };
         assert!(baud.validate().unwrap_err().starts_with("baud:"));
         for ok in BAUD_RATES {
-            PtzSettings { baud: ok, ..Default::default() }.validate().unwrap();
+            PtzSettings {
+                baud: ok,
+                ..Default::default()
+            }
+            .validate()
+            .unwrap();
         }
-        let sign = PtzSettings { direction_sign: 0, ..Default::default() };
+        let sign = PtzSettings {
+            direction_sign: 0,
+            ..Default::default()
+        };
         assert!(sign.validate().unwrap_err().starts_with("direction_sign:"));
-        let speed = PtzSettings { speed_deg_s: f64::NAN, ..Default::default() };
+        let speed = PtzSettings {
+            speed_deg_s: f64::NAN,
+            ..Default::default()
+        };
         assert!(speed.validate().unwrap_err().starts_with("speed_deg_s:"));
-        let upd = PtzSettings { units_per_degree: Some(-3.0), ..Default::default() };
+        let upd = PtzSettings {
+            units_per_degree: Some(-3.0),
+            ..Default::default()
+        };
         assert!(upd.validate().unwrap_err().starts_with("units_per_degree:"));
-        let model = PtzSettings { model: Some("evi-x999".into()), ..Default::default() };
+        let model = PtzSettings {
+            model: Some("evi-x999".into()),
+            ..Default::default()
+        };
         assert!(model.validate().unwrap_err().starts_with("model:"));
-        let timeout = PtzSettings { reply_timeout_ms: 0, ..Default::default() };
-        assert!(timeout.validate().unwrap_err().starts_with("reply_timeout_ms:"));
+        let timeout = PtzSettings {
+            reply_timeout_ms: 0,
+            ..Default::default()
+        };
+        assert!(
+            timeout
+                .validate()
+                .unwrap_err()
+                .starts_with("reply_timeout_ms:")
+        );
     }
 
     #[test]
@@ -383,7 +435,10 @@ mod tests {
             ..Default::default()
         };
         assert_eq!(explicit.visca_units_per_degree(), 10.0);
-        let by_model = PtzSettings { model: Some("EVI-D30".into()), ..Default::default() };
+        let by_model = PtzSettings {
+            model: Some("EVI-D30".into()),
+            ..Default::default()
+        };
         assert_eq!(by_model.visca_units_per_degree(), 8.8);
         assert_eq!(
             PtzSettings::default().visca_units_per_degree(),

@@ -16,7 +16,10 @@ pub struct SerialError {
 
 impl SerialError {
     pub fn new(kind: ErrorKind, message: impl Into<String>) -> Self {
-        SerialError { kind, message: message.into() }
+        SerialError {
+            kind,
+            message: message.into(),
+        }
     }
 }
 
@@ -67,7 +70,10 @@ impl SerialLink {
                     format!("cannot open serial port {path}: {e}; check the path and that no other program holds it"),
                 )
             })?;
-        let link = SerialLink { port, path: path.to_string() };
+        let link = SerialLink {
+            port,
+            path: path.to_string(),
+        };
         let _ = link.port.clear(serialport::ClearBuffer::Input);
         Ok(link)
     }
@@ -85,7 +91,11 @@ impl SerialLink {
             if left.is_zero() {
                 return Err(SerialError::new(
                     ErrorKind::Timeout,
-                    format!("writing to {} timed out after {} ms", self.path, timeout.as_millis()),
+                    format!(
+                        "writing to {} timed out after {} ms",
+                        self.path,
+                        timeout.as_millis()
+                    ),
                 ));
             }
             self.set_timeout(left)?;
@@ -162,7 +172,6 @@ impl Drop for SerialLink {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use std::io::Write as _;
 
     #[test]
     fn open_missing_port_is_a_clear_error() {
@@ -178,13 +187,17 @@ mod tests {
         let mut link = SerialLink::open(&path, 9600).unwrap();
         let mut buf = [0u8; 16];
         let start = Instant::now();
-        let n = link.read_until(&mut buf, start + Duration::from_millis(30)).unwrap();
+        let n = link
+            .read_until(&mut buf, start + Duration::from_millis(30))
+            .unwrap();
         assert_eq!(n, 0);
         assert!(start.elapsed() >= Duration::from_millis(30));
         assert!(start.elapsed() < Duration::from_millis(500));
 
         master.write_all(&[1, 2, 3]).unwrap();
-        let n = link.read_until(&mut buf, Instant::now() + Duration::from_millis(500)).unwrap();
+        let n = link
+            .read_until(&mut buf, Instant::now() + Duration::from_millis(500))
+            .unwrap();
         assert_eq!(&buf[..n], &[1, 2, 3]);
 
         link.write_all(&[9, 8], Duration::from_millis(200)).unwrap();
@@ -203,7 +216,9 @@ mod tests {
         drop(master);
         drop(slave);
         let mut buf = [0u8; 4];
-        let e = link.read_until(&mut buf, Instant::now() + Duration::from_millis(200)).unwrap_err();
+        let e = link
+            .read_until(&mut buf, Instant::now() + Duration::from_millis(200))
+            .unwrap_err();
         assert_eq!(e.kind(), ErrorKind::Disconnected, "{e}");
     }
 }

@@ -14,7 +14,12 @@ const SIM_SPEED: f64 = 400.0;
 const REPLY_TIMEOUT_MS: u64 = 150;
 
 fn sim(protocol: Protocol) -> SimPtzOptions {
-    SimPtzOptions { protocol, speed_deg_s: SIM_SPEED, slow_completion_ms: 600, ..Default::default() }
+    SimPtzOptions {
+        protocol,
+        speed_deg_s: SIM_SPEED,
+        slow_completion_ms: 600,
+        ..Default::default()
+    }
 }
 
 fn settings(protocol: Protocol) -> PtzSettings {
@@ -34,7 +39,10 @@ fn open(sim: &SimPtz, settings: &PtzSettings) -> Result<PanDriver, PtzError> {
 }
 
 fn assert_near(got: f64, want: f64, tolerance: f64) {
-    assert!((got - want).abs() <= tolerance, "got {got}, want {want} ± {tolerance}");
+    assert!(
+        (got - want).abs() <= tolerance,
+        "got {got}, want {want} ± {tolerance}"
+    );
 }
 
 /// One VISCA count at the default counts per degree.
@@ -59,7 +67,11 @@ fn expect_err<T: std::fmt::Debug>(result: Result<T, PtzError>, kind: ErrorKind) 
 /// goto, move, stop, home and position, with the evidence each protocol
 /// gives, checked against the simulated unit's physical angle.
 fn exercise_basic_moves(protocol: Protocol, evidence: MoveEvidence) {
-    let unit = SimPtz::spawn(SimPtzOptions { start_deg: 3.0, ..sim(protocol) }).unwrap();
+    let unit = SimPtz::spawn(SimPtzOptions {
+        start_deg: 3.0,
+        ..sim(protocol)
+    })
+    .unwrap();
     let mut pan = open(&unit, &settings(protocol)).unwrap();
     let tol = tolerance(protocol);
     assert_near(pan.position().unwrap().unwrap(), 3.0, tol);
@@ -80,7 +92,10 @@ fn exercise_basic_moves(protocol: Protocol, evidence: MoveEvidence) {
     std::thread::sleep(Duration::from_millis(100));
     pan.stop().unwrap();
     let stopped_at = pan.position().unwrap().unwrap();
-    assert!(stopped_at > -15.0 && stopped_at < 135.0, "stopped at {stopped_at}");
+    assert!(
+        stopped_at > -15.0 && stopped_at < 135.0,
+        "stopped at {stopped_at}"
+    );
     std::thread::sleep(Duration::from_millis(100));
     assert_near(unit.pan_deg(), stopped_at, tol);
     let done = pan.wait_done(Duration::from_secs(1)).unwrap();
@@ -105,23 +120,42 @@ fn visca_moves_and_reports_with_completion() {
 
 #[test]
 fn pelco_d_crosses_the_back_the_short_way() {
-    let unit = SimPtz::spawn(SimPtzOptions { start_deg: 170.0, ..sim(Protocol::PelcoD) }).unwrap();
+    let unit = SimPtz::spawn(SimPtzOptions {
+        start_deg: 170.0,
+        ..sim(Protocol::PelcoD)
+    })
+    .unwrap();
     let mut pan = open(&unit, &settings(Protocol::PelcoD)).unwrap();
     pan.move_to(-170.0).unwrap();
     let start = Instant::now();
     let done = pan.wait_done(Duration::from_secs(2)).unwrap();
     assert_near(done.position_deg.unwrap(), -170.0, 0.011);
     // 20° the short way is 50 ms at 400°/s; 340° would be 850 ms.
-    assert!(start.elapsed() < Duration::from_millis(400), "{:?}", start.elapsed());
+    assert!(
+        start.elapsed() < Duration::from_millis(400),
+        "{:?}",
+        start.elapsed()
+    );
     let log = unit.command_log();
     // -170° is 190.00° on the dome's 0..360 scale.
-    assert!(log.contains(&"SetPanPosition { hundredths: 19000 }".to_string()), "{log:?}");
+    assert!(
+        log.contains(&"SetPanPosition { hundredths: 19000 }".to_string()),
+        "{log:?}"
+    );
 }
 
 #[test]
 fn pelco_d_without_feedback_waits_a_settle_time() {
-    let unit = SimPtz::spawn(SimPtzOptions { position_feedback: false, ..sim(Protocol::PelcoD) }).unwrap();
-    let s = PtzSettings { position_feedback: false, settle_ms: 20, ..settings(Protocol::PelcoD) };
+    let unit = SimPtz::spawn(SimPtzOptions {
+        position_feedback: false,
+        ..sim(Protocol::PelcoD)
+    })
+    .unwrap();
+    let s = PtzSettings {
+        position_feedback: false,
+        settle_ms: 20,
+        ..settings(Protocol::PelcoD)
+    };
     let mut pan = open(&unit, &s).unwrap();
     assert_eq!(pan.position().unwrap(), None);
     // Where a relative move starts is unknown until a goto.
@@ -132,7 +166,11 @@ fn pelco_d_without_feedback_waits_a_settle_time() {
     let start = Instant::now();
     let done = pan.wait_done(Duration::from_secs(2)).unwrap();
     // Unknown start: settle for the worst case, 180° at 400°/s + 20 ms.
-    assert!(start.elapsed() >= Duration::from_millis(450), "{:?}", start.elapsed());
+    assert!(
+        start.elapsed() >= Duration::from_millis(450),
+        "{:?}",
+        start.elapsed()
+    );
     assert_eq!(done.evidence, MoveEvidence::SettleTime);
     assert_eq!(done.position_deg, None);
     assert_near(unit.pan_deg(), 20.0, 0.011);
@@ -143,13 +181,19 @@ fn pelco_d_without_feedback_waits_a_settle_time() {
     let start = Instant::now();
     pan.wait_done(Duration::from_secs(2)).unwrap();
     let waited = start.elapsed();
-    assert!(waited >= Duration::from_millis(115) && waited < Duration::from_millis(400), "{waited:?}");
+    assert!(
+        waited >= Duration::from_millis(115) && waited < Duration::from_millis(400),
+        "{waited:?}"
+    );
     assert_near(unit.pan_deg(), -20.0, 0.011);
 
     // A settle time longer than allowed is reported, not slept through.
     pan.move_to(160.0).unwrap();
     let start = Instant::now();
-    let e = expect_err(pan.wait_done(Duration::from_millis(100)), ErrorKind::Timeout);
+    let e = expect_err(
+        pan.wait_done(Duration::from_millis(100)),
+        ErrorKind::Timeout,
+    );
     assert!(start.elapsed() < Duration::from_millis(50));
     assert!(e.to_string().contains("move_timeout_ms"), "{e}");
 }
@@ -161,7 +205,11 @@ fn silent_units_time_out_within_the_reply_timeout() {
         unit.set_fault(Fault::Silent);
         let start = Instant::now();
         let e = expect_err(open(&unit, &settings(protocol)), ErrorKind::Timeout);
-        assert!(start.elapsed() < Duration::from_millis(REPLY_TIMEOUT_MS * 2), "{:?}", start.elapsed());
+        assert!(
+            start.elapsed() < Duration::from_millis(REPLY_TIMEOUT_MS * 2),
+            "{:?}",
+            start.elapsed()
+        );
         assert!(e.to_string().contains("check wiring"), "{e}");
 
         unit.set_fault(Fault::None);
@@ -236,7 +284,14 @@ fn visca_error_replies_are_decoded_by_code() {
     assert!(e.to_string().contains("position inquiry"), "{e}");
     unit.set_fault(Fault::None);
     pan.move_to(12.0).unwrap();
-    assert_near(pan.wait_done(Duration::from_secs(1)).unwrap().position_deg.unwrap(), 12.0, visca_step());
+    assert_near(
+        pan.wait_done(Duration::from_secs(1))
+            .unwrap()
+            .position_deg
+            .unwrap(),
+        12.0,
+        visca_step(),
+    );
 }
 
 #[test]
@@ -246,7 +301,10 @@ fn pelco_d_dome_that_ignores_commands_times_out() {
     let mut pan = open(&unit, &settings(Protocol::PelcoD)).unwrap();
     unit.set_fault(Fault::ErrorReply);
     pan.move_to(45.0).unwrap();
-    expect_err(pan.wait_done(Duration::from_millis(400)), ErrorKind::Timeout);
+    expect_err(
+        pan.wait_done(Duration::from_millis(400)),
+        ErrorKind::Timeout,
+    );
     assert_near(unit.pan_deg(), 0.0, 1e-9);
 }
 
@@ -258,12 +316,19 @@ fn slow_completion_needs_a_longer_wait() {
     unit.set_fault(Fault::SlowCompletion);
     pan.move_to(20.0).unwrap();
     let start = Instant::now();
-    let e = expect_err(pan.wait_done(Duration::from_millis(250)), ErrorKind::Timeout);
+    let e = expect_err(
+        pan.wait_done(Duration::from_millis(250)),
+        ErrorKind::Timeout,
+    );
     assert!(e.to_string().contains("Completion"), "{e}");
     assert!(start.elapsed() < Duration::from_millis(400));
     assert_near(unit.pan_deg(), 20.0, visca_step());
     let done = pan.wait_done(Duration::from_secs(2)).unwrap();
-    assert!(start.elapsed() >= Duration::from_millis(600), "{:?}", start.elapsed());
+    assert!(
+        start.elapsed() >= Duration::from_millis(600),
+        "{:?}",
+        start.elapsed()
+    );
     assert_eq!(done.evidence, MoveEvidence::Completion);
 
     // Pelco-D with feedback: the dome moves at a quarter speed; the
@@ -273,28 +338,60 @@ fn slow_completion_needs_a_longer_wait() {
     unit.set_fault(Fault::SlowCompletion);
     pan.move_to(40.0).unwrap(); // 400 ms at 100°/s
     let start = Instant::now();
-    let e = expect_err(pan.wait_done(Duration::from_millis(150)), ErrorKind::Timeout);
+    let e = expect_err(
+        pan.wait_done(Duration::from_millis(150)),
+        ErrorKind::Timeout,
+    );
     assert!(e.to_string().contains("did not reach"), "{e}");
     let done = pan.wait_done(Duration::from_secs(2)).unwrap();
-    assert!(start.elapsed() >= Duration::from_millis(350), "{:?}", start.elapsed());
+    assert!(
+        start.elapsed() >= Duration::from_millis(350),
+        "{:?}",
+        start.elapsed()
+    );
     assert_near(done.position_deg.unwrap(), 40.0, 0.2);
 }
 
 #[test]
 fn direction_sign_flips_the_device_axis() {
     for protocol in [Protocol::PelcoD, Protocol::Visca] {
-        let mirrored = SimPtz::spawn(SimPtzOptions { direction_sign: -1, ..sim(protocol) }).unwrap();
+        let mirrored = SimPtz::spawn(SimPtzOptions {
+            direction_sign: -1,
+            ..sim(protocol)
+        })
+        .unwrap();
         // Configured right: the paper's angle is the physical one.
-        let mut pan = open(&mirrored, &PtzSettings { direction_sign: -1, ..settings(protocol) }).unwrap();
+        let mut pan = open(
+            &mirrored,
+            &PtzSettings {
+                direction_sign: -1,
+                ..settings(protocol)
+            },
+        )
+        .unwrap();
         pan.move_to(15.0).unwrap();
-        assert_near(pan.wait_done(Duration::from_secs(1)).unwrap().position_deg.unwrap(), 15.0, tolerance(protocol));
+        assert_near(
+            pan.wait_done(Duration::from_secs(1))
+                .unwrap()
+                .position_deg
+                .unwrap(),
+            15.0,
+            tolerance(protocol),
+        );
         assert_near(mirrored.pan_deg(), 15.0, tolerance(protocol));
         drop(pan);
         // Configured wrong: the unit turns the other way, and reports the
         // commanded angle, so only the physical angle shows it.
         let mut pan = open(&mirrored, &settings(protocol)).unwrap();
         pan.move_to(10.0).unwrap();
-        assert_near(pan.wait_done(Duration::from_secs(1)).unwrap().position_deg.unwrap(), 10.0, tolerance(protocol));
+        assert_near(
+            pan.wait_done(Duration::from_secs(1))
+                .unwrap()
+                .position_deg
+                .unwrap(),
+            10.0,
+            tolerance(protocol),
+        );
         assert_near(mirrored.pan_deg(), -10.0, tolerance(protocol));
     }
 }
@@ -303,8 +400,19 @@ fn direction_sign_flips_the_device_axis() {
 fn visca_units_per_degree_scale_the_move() {
     // The driver thinks there are twice the counts per degree the camera
     // has: the camera turns twice as far.
-    let unit = SimPtz::spawn(SimPtzOptions { units_per_degree: 10.0, ..sim(Protocol::Visca) }).unwrap();
-    let mut pan = open(&unit, &PtzSettings { units_per_degree: Some(20.0), ..settings(Protocol::Visca) }).unwrap();
+    let unit = SimPtz::spawn(SimPtzOptions {
+        units_per_degree: 10.0,
+        ..sim(Protocol::Visca)
+    })
+    .unwrap();
+    let mut pan = open(
+        &unit,
+        &PtzSettings {
+            units_per_degree: Some(20.0),
+            ..settings(Protocol::Visca)
+        },
+    )
+    .unwrap();
     pan.move_to(5.0).unwrap();
     pan.wait_done(Duration::from_secs(1)).unwrap();
     assert_near(unit.pan_deg(), 10.0, 1e-9);
@@ -313,14 +421,34 @@ fn visca_units_per_degree_scale_the_move() {
 #[test]
 fn visca_address_must_be_on_the_chain() {
     // A camera third on a chain of three answers at address 3.
-    let unit = SimPtz::spawn(SimPtzOptions { address: 3, ..sim(Protocol::Visca) }).unwrap();
-    let mut pan = open(&unit, &PtzSettings { address: 3, ..settings(Protocol::Visca) }).unwrap();
+    let unit = SimPtz::spawn(SimPtzOptions {
+        address: 3,
+        ..sim(Protocol::Visca)
+    })
+    .unwrap();
+    let mut pan = open(
+        &unit,
+        &PtzSettings {
+            address: 3,
+            ..settings(Protocol::Visca)
+        },
+    )
+    .unwrap();
     pan.move_to(-5.0).unwrap();
     pan.wait_done(Duration::from_secs(1)).unwrap();
     drop(pan);
     // A lone camera has no address 3.
     let lone = SimPtz::spawn(sim(Protocol::Visca)).unwrap();
-    let e = expect_err(open(&lone, &PtzSettings { address: 3, ..settings(Protocol::Visca) }), ErrorKind::InvalidInput);
+    let e = expect_err(
+        open(
+            &lone,
+            &PtzSettings {
+                address: 3,
+                ..settings(Protocol::Visca)
+            },
+        ),
+        ErrorKind::InvalidInput,
+    );
     assert!(e.to_string().contains("found 1 camera"), "{e}");
 }
 
@@ -358,7 +486,9 @@ impl SimProcess {
             .spawn()
             .unwrap();
         let mut line = String::new();
-        BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
+        BufReader::new(child.stdout.take().unwrap())
+            .read_line(&mut line)
+            .unwrap();
         let path = line.trim().to_string();
         assert!(path.starts_with("/dev/"), "simulate-ptz printed {line:?}");
         SimProcess { child, path }
@@ -390,12 +520,24 @@ impl Drop for SimProcess {
 fn wiperd_ptz(sim: &SimProcess, args: &[&str]) -> (i32, String, String) {
     let start = Instant::now();
     let out = Command::new(env!("CARGO_BIN_EXE_wiperd"))
-        .args(["ptz", "--ptz", &sim.path, "--reply-timeout-ms", "300", "--speed", "400"])
+        .args([
+            "ptz",
+            "--ptz",
+            &sim.path,
+            "--reply-timeout-ms",
+            "300",
+            "--speed",
+            "400",
+        ])
         .args(args)
         .stdin(Stdio::null())
         .output()
         .unwrap();
-    assert!(start.elapsed() < Duration::from_secs(5), "wiperd ptz took {:?}", start.elapsed());
+    assert!(
+        start.elapsed() < Duration::from_secs(5),
+        "wiperd ptz took {:?}",
+        start.elapsed()
+    );
     (
         out.status.code().unwrap_or(-1),
         String::from_utf8_lossy(&out.stdout).into_owned(),
@@ -406,9 +548,19 @@ fn wiperd_ptz(sim: &SimProcess, args: &[&str]) -> (i32, String, String) {
 #[test]
 fn wiperd_ptz_drives_simulated_units_end_to_end() {
     let cases: [(&[&str], &[&str]); 2] = [
-        (&["--protocol", "pelco-d", "--speed", "400"], &["--protocol", "pelco-d", "--position-feedback"]),
         (
-            &["--protocol", "visca", "--speed", "400", "--units-per-degree", "100"],
+            &["--protocol", "pelco-d", "--speed", "400"],
+            &["--protocol", "pelco-d", "--position-feedback"],
+        ),
+        (
+            &[
+                "--protocol",
+                "visca",
+                "--speed",
+                "400",
+                "--units-per-degree",
+                "100",
+            ],
             &["--protocol", "visca", "--units-per-degree", "100"],
         ),
     ];
@@ -432,7 +584,13 @@ fn wiperd_ptz_drives_simulated_units_end_to_end() {
 
 #[test]
 fn wiperd_ptz_without_feedback_says_what_it_shows() {
-    let sim = SimProcess::start(&["--protocol", "pelco-d", "--speed", "400", "--no-position-feedback"]);
+    let sim = SimProcess::start(&[
+        "--protocol",
+        "pelco-d",
+        "--speed",
+        "400",
+        "--no-position-feedback",
+    ]);
     let (code, stdout, stderr) = wiperd_ptz(&sim, &["goto", "5"]);
     assert_eq!(code, 0, "{stderr}");
     assert_eq!(stdout, "pan 5.00\n");

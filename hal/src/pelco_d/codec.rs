@@ -40,14 +40,32 @@ pub struct Message {
 
 /// The sum of address, commands and data modulo 256.
 pub fn checksum(address: u8, command1: u8, command2: u8, data1: u8, data2: u8) -> u8 {
-    address.wrapping_add(command1).wrapping_add(command2).wrapping_add(data1).wrapping_add(data2)
+    address
+        .wrapping_add(command1)
+        .wrapping_add(command2)
+        .wrapping_add(data1)
+        .wrapping_add(data2)
 }
 
 impl Message {
     /// The 7 bytes on the wire.
     pub fn encode(&self) -> [u8; FRAME_LEN] {
-        let Message { address, command1, command2, data1, data2 } = *self;
-        [SYNC, address, command1, command2, data1, data2, checksum(address, command1, command2, data1, data2)]
+        let Message {
+            address,
+            command1,
+            command2,
+            data1,
+            data2,
+        } = *self;
+        [
+            SYNC,
+            address,
+            command1,
+            command2,
+            data1,
+            data2,
+            checksum(address, command1, command2, data1, data2),
+        ]
     }
 
     /// Parses exactly one frame; checks the sync byte and checksum.
@@ -64,7 +82,11 @@ impl Message {
         };
         let expected = checksum(m.address, m.command1, m.command2, m.data1, m.data2);
         if expected != frame[6] {
-            return Err(DecodeError::BadChecksum { address: m.address, expected, got: frame[6] });
+            return Err(DecodeError::BadChecksum {
+                address: m.address,
+                expected,
+                got: frame[6],
+            });
         }
         Ok(m)
     }
@@ -88,8 +110,12 @@ impl Message {
             // together make no sense and are not a pan.
             (c1, c2) if c1 & 0x60 == 0 && c2 & 0x01 == 0 => {
                 match (c2 & op::PAN_RIGHT != 0, c2 & op::PAN_LEFT != 0) {
-                    (true, false) => Command::PanRight { speed: self.data1.min(MAX_PAN_SPEED) },
-                    (false, true) => Command::PanLeft { speed: self.data1.min(MAX_PAN_SPEED) },
+                    (true, false) => Command::PanRight {
+                        speed: self.data1.min(MAX_PAN_SPEED),
+                    },
+                    (false, true) => Command::PanLeft {
+                        speed: self.data1.min(MAX_PAN_SPEED),
+                    },
                     _ => Command::Other,
                 }
             }
@@ -102,46 +128,90 @@ impl Message {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Command {
     Stop,
-    PanRight { speed: u8 },
-    PanLeft { speed: u8 },
-    SetPanPosition { hundredths: u16 },
+    PanRight {
+        speed: u8,
+    },
+    PanLeft {
+        speed: u8,
+    },
+    SetPanPosition {
+        hundredths: u16,
+    },
     QueryPanPosition,
-    PanPositionResponse { hundredths: u16 },
+    PanPositionResponse {
+        hundredths: u16,
+    },
     /// Anything else (tilt, zoom, presets, auxiliaries, ...).
     Other,
 }
 
 /// Stop all motion.
 pub fn stop(address: u8) -> Message {
-    Message { address, command1: 0, command2: 0, data1: 0, data2: 0 }
+    Message {
+        address,
+        command1: 0,
+        command2: 0,
+        data1: 0,
+        data2: 0,
+    }
 }
 
 /// Pan right (clockwise seen from above on a dome) at `speed`, clamped to
 /// [`MAX_PAN_SPEED`].
 pub fn pan_right(address: u8, speed: u8) -> Message {
-    Message { address, command1: 0, command2: op::PAN_RIGHT, data1: speed.min(MAX_PAN_SPEED), data2: 0 }
+    Message {
+        address,
+        command1: 0,
+        command2: op::PAN_RIGHT,
+        data1: speed.min(MAX_PAN_SPEED),
+        data2: 0,
+    }
 }
 
 /// Pan left at `speed`, clamped to [`MAX_PAN_SPEED`].
 pub fn pan_left(address: u8, speed: u8) -> Message {
-    Message { address, command1: 0, command2: op::PAN_LEFT, data1: speed.min(MAX_PAN_SPEED), data2: 0 }
+    Message {
+        address,
+        command1: 0,
+        command2: op::PAN_LEFT,
+        data1: speed.min(MAX_PAN_SPEED),
+        data2: 0,
+    }
 }
 
 /// Set Pan Position (extended 0x4B); `hundredths` is taken modulo one turn.
 pub fn set_pan_position(address: u8, hundredths: u16) -> Message {
     let [data1, data2] = (hundredths % HUNDREDTHS_PER_TURN).to_be_bytes();
-    Message { address, command1: 0, command2: op::SET_PAN_POSITION, data1, data2 }
+    Message {
+        address,
+        command1: 0,
+        command2: op::SET_PAN_POSITION,
+        data1,
+        data2,
+    }
 }
 
 /// Query Pan Position (extended 0x51).
 pub fn query_pan_position(address: u8) -> Message {
-    Message { address, command1: 0, command2: op::QUERY_PAN_POSITION, data1: 0, data2: 0 }
+    Message {
+        address,
+        command1: 0,
+        command2: op::QUERY_PAN_POSITION,
+        data1: 0,
+        data2: 0,
+    }
 }
 
 /// The dome's answer to [`query_pan_position`] (0x59).
 pub fn pan_position_response(address: u8, hundredths: u16) -> Message {
     let [data1, data2] = hundredths.to_be_bytes();
-    Message { address, command1: 0, command2: op::PAN_POSITION_RESPONSE, data1, data2 }
+    Message {
+        address,
+        command1: 0,
+        command2: op::PAN_POSITION_RESPONSE,
+        data1,
+        data2,
+    }
 }
 
 /// Degrees (any sign, any number of turns) to the protocol's 0..=35999.
@@ -154,7 +224,8 @@ pub fn deg_to_hundredths(deg: f64) -> u16 {
 /// The protocol's hundredths of a degree to degrees in (-180, 180]; `None`
 /// for values past a full turn, which no dome should send.
 pub fn hundredths_to_deg(hundredths: u16) -> Option<f64> {
-    (hundredths < HUNDREDTHS_PER_TURN).then(|| crate::ptz::normalize_deg(f64::from(hundredths) / 100.0))
+    (hundredths < HUNDREDTHS_PER_TURN)
+        .then(|| crate::ptz::normalize_deg(f64::from(hundredths) / 100.0))
 }
 
 /// Why bytes did not make a message.
@@ -170,8 +241,14 @@ pub enum DecodeError {
 impl std::fmt::Display for DecodeError {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
-            DecodeError::Garbage { skipped } => write!(f, "{skipped} stray byte(s) before a sync byte"),
-            DecodeError::BadChecksum { address, expected, got } => write!(
+            DecodeError::Garbage { skipped } => {
+                write!(f, "{skipped} stray byte(s) before a sync byte")
+            }
+            DecodeError::BadChecksum {
+                address,
+                expected,
+                got,
+            } => write!(
                 f,
                 "frame from address {address} with checksum {got:#04x}, expected {expected:#04x}"
             ),
@@ -264,16 +341,28 @@ mod tests {
     #[test]
     fn pan_right_and_left_match_documented_frames() {
         // Right: FF addr 00 02 speed 00 SUM; Left: FF addr 00 04 speed 00 SUM.
-        assert_eq!(pan_right(1, 0x20).encode(), [0xFF, 0x01, 0x00, 0x02, 0x20, 0x00, 0x23]);
-        assert_eq!(pan_left(1, 0x3F).encode(), [0xFF, 0x01, 0x00, 0x04, 0x3F, 0x00, 0x44]);
+        assert_eq!(
+            pan_right(1, 0x20).encode(),
+            [0xFF, 0x01, 0x00, 0x02, 0x20, 0x00, 0x23]
+        );
+        assert_eq!(
+            pan_left(1, 0x3F).encode(),
+            [0xFF, 0x01, 0x00, 0x04, 0x3F, 0x00, 0x44]
+        );
         // Speed is clamped to 0x3F (0x40 would be turbo).
-        assert_eq!(pan_left(2, 0x7F).encode(), [0xFF, 0x02, 0x00, 0x04, 0x3F, 0x00, 0x45]);
+        assert_eq!(
+            pan_left(2, 0x7F).encode(),
+            [0xFF, 0x02, 0x00, 0x04, 0x3F, 0x00, 0x45]
+        );
     }
 
     #[test]
     fn query_and_response_match_documented_frames() {
         // Query Pan Position: FF addr 00 51 00 00 SUM.
-        assert_eq!(query_pan_position(1).encode(), [0xFF, 0x01, 0x00, 0x51, 0x00, 0x00, 0x52]);
+        assert_eq!(
+            query_pan_position(1).encode(),
+            [0xFF, 0x01, 0x00, 0x51, 0x00, 0x00, 0x52]
+        );
         // Response: FF addr 00 59 MSB LSB SUM; 90.00 degrees = 9000 = 0x2328.
         assert_eq!(
             pan_position_response(1, 9000).encode(),
@@ -300,19 +389,40 @@ mod tests {
         assert_eq!(stop(3).command(), Command::Stop);
         assert_eq!(pan_right(3, 9).command(), Command::PanRight { speed: 9 });
         assert_eq!(pan_left(3, 9).command(), Command::PanLeft { speed: 9 });
-        assert_eq!(set_pan_position(3, 123).command(), Command::SetPanPosition { hundredths: 123 });
+        assert_eq!(
+            set_pan_position(3, 123).command(),
+            Command::SetPanPosition { hundredths: 123 }
+        );
         assert_eq!(query_pan_position(3).command(), Command::QueryPanPosition);
         assert_eq!(
             pan_position_response(3, 35999).command(),
             Command::PanPositionResponse { hundredths: 35999 }
         );
         // Go To Preset 0x07 and tilt up are not pan commands.
-        let preset = Message { address: 1, command1: 0, command2: 0x07, data1: 0, data2: 1 };
+        let preset = Message {
+            address: 1,
+            command1: 0,
+            command2: 0x07,
+            data1: 0,
+            data2: 1,
+        };
         assert_eq!(preset.command(), Command::Other);
-        let up = Message { address: 1, command1: 0, command2: 0x08, data1: 0, data2: 0x20 };
+        let up = Message {
+            address: 1,
+            command1: 0,
+            command2: 0x08,
+            data1: 0,
+            data2: 0x20,
+        };
         assert_eq!(up.command(), Command::Other);
         // An out-of-range set position is not a valid set position.
-        let bad = Message { address: 1, command1: 0, command2: 0x4B, data1: 0xFF, data2: 0xFF };
+        let bad = Message {
+            address: 1,
+            command1: 0,
+            command2: 0x4B,
+            data1: 0xFF,
+            data2: 0xFF,
+        };
         assert_eq!(bad.command(), Command::Other);
     }
 
@@ -341,13 +451,23 @@ mod tests {
         d.push(&[0x00, 0x13]);
         d.push(&bad);
         d.push(&good[..3]);
-        assert_eq!(d.next_event(), Some(Err(DecodeError::Garbage { skipped: 2 })));
         assert_eq!(
             d.next_event(),
-            Some(Err(DecodeError::BadChecksum { address: 1, expected: 0x52, got: 0x42 }))
+            Some(Err(DecodeError::Garbage { skipped: 2 }))
+        );
+        assert_eq!(
+            d.next_event(),
+            Some(Err(DecodeError::BadChecksum {
+                address: 1,
+                expected: 0x52,
+                got: 0x42
+            }))
         );
         // The bad frame's remaining 6 bytes hold no sync byte: dropped.
-        assert_eq!(d.next_event(), Some(Err(DecodeError::Garbage { skipped: 6 })));
+        assert_eq!(
+            d.next_event(),
+            Some(Err(DecodeError::Garbage { skipped: 6 }))
+        );
         // Half a frame: wait.
         assert_eq!(d.next_event(), None);
         d.push(&good[3..]);

@@ -1,6 +1,6 @@
 //! The Pelco-D pan driver: the codec over a [`SerialLink`].
 
-use super::codec::{self, Command, Decoder, DecodeError, Message};
+use super::codec::{self, Command, DecodeError, Decoder, Message};
 use crate::error::{ErrorKind, HalError};
 use crate::pan::{MoveDone, MoveEvidence, PanAxis};
 use crate::ptz::{PtzError, PtzSettings, check_finite, normalize_deg};
@@ -83,7 +83,11 @@ impl PelcoD {
     fn drain_input(&mut self) -> Result<(), PtzError> {
         let mut buf = [0u8; 64];
         for _ in 0..64 {
-            if self.link.read_until(&mut buf, Instant::now() + Duration::from_millis(1))? == 0 {
+            if self
+                .link
+                .read_until(&mut buf, Instant::now() + Duration::from_millis(1))?
+                == 0
+            {
                 break;
             }
         }
@@ -135,7 +139,11 @@ impl PelcoD {
             self.decoder.push(&buf[..n]);
         }
         let waited = started.elapsed().as_millis();
-        let who = format!("Pelco-D dome at address {} on {}", self.address, self.link.path());
+        let who = format!(
+            "Pelco-D dome at address {} on {}",
+            self.address,
+            self.link.path()
+        );
         Err(match (last_invalid, foreign) {
             (Some(e), _) => PtzError::new(
                 ErrorKind::Protocol,
@@ -190,9 +198,15 @@ impl PanAxis for PelcoD {
         check_finite("pan target", deg)?;
         let target = normalize_deg(deg);
         let device_deg = self.sign * target;
-        self.send(codec::set_pan_position(self.address, codec::deg_to_hundredths(device_deg)))?;
-        self.last_move =
-            Some(PendingMove { target_deg: target, from_deg: self.commanded_deg, sent_at: Instant::now() });
+        self.send(codec::set_pan_position(
+            self.address,
+            codec::deg_to_hundredths(device_deg),
+        ))?;
+        self.last_move = Some(PendingMove {
+            target_deg: target,
+            from_deg: self.commanded_deg,
+            sent_at: Instant::now(),
+        });
         self.commanded_deg = Some(target);
         Ok(())
     }
@@ -215,7 +229,9 @@ impl PanAxis for PelcoD {
     fn stop(&mut self) -> Result<(), PtzError> {
         self.send(codec::stop(self.address))?;
         if let Some(pending) = self.last_move.take() {
-            let distance = pending.from_deg.map_or(UNKNOWN_DISTANCE_DEG, |f| normalize_deg(pending.target_deg - f));
+            let distance = pending.from_deg.map_or(UNKNOWN_DISTANCE_DEG, |f| {
+                normalize_deg(pending.target_deg - f)
+            });
             let finished = pending.sent_at.elapsed() >= self.settle_time(distance);
             if !finished {
                 // Stopped part-way: where is unknown until the dome says.
@@ -230,7 +246,8 @@ impl PanAxis for PelcoD {
 
     fn position(&mut self) -> Result<Option<f64>, PtzError> {
         if self.position_feedback {
-            self.query_position(Instant::now() + self.reply_timeout).map(Some)
+            self.query_position(Instant::now() + self.reply_timeout)
+                .map(Some)
         } else {
             Ok(None)
         }
@@ -239,8 +256,15 @@ impl PanAxis for PelcoD {
     fn wait_done(&mut self, timeout: Duration) -> Result<MoveDone, PtzError> {
         let deadline = Instant::now() + timeout;
         let Some(pending) = self.last_move else {
-            let evidence = if self.position_feedback { MoveEvidence::PositionFeedback } else { MoveEvidence::SettleTime };
-            return Ok(MoveDone { evidence, position_deg: self.position()? });
+            let evidence = if self.position_feedback {
+                MoveEvidence::PositionFeedback
+            } else {
+                MoveEvidence::SettleTime
+            };
+            return Ok(MoveDone {
+                evidence,
+                position_deg: self.position()?,
+            });
         };
         if self.position_feedback {
             let mut previous: Option<f64> = None;
@@ -254,7 +278,8 @@ impl PanAxis for PelcoD {
                     }
                     Err(e) => return Err(e),
                 };
-                let arrived = normalize_deg(deg - pending.target_deg).abs() <= ARRIVAL_TOLERANCE_DEG;
+                let arrived =
+                    normalize_deg(deg - pending.target_deg).abs() <= ARRIVAL_TOLERANCE_DEG;
                 // Near the target and no longer moving: a dome passing
                 // through the tolerance band has not arrived.
                 let still = previous.is_some_and(|p| normalize_deg(deg - p).abs() <= STILL_DEG);
@@ -262,7 +287,10 @@ impl PanAxis for PelcoD {
                 if arrived && still {
                     self.last_move = None;
                     Self::sleep_until(deadline.min(Instant::now() + self.settle));
-                    return Ok(MoveDone { evidence: MoveEvidence::PositionFeedback, position_deg: Some(deg) });
+                    return Ok(MoveDone {
+                        evidence: MoveEvidence::PositionFeedback,
+                        position_deg: Some(deg),
+                    });
                 }
                 if Instant::now() + POLL_INTERVAL >= deadline {
                     return Err(self.not_reached(pending.target_deg, Some(deg), timeout));
@@ -270,9 +298,9 @@ impl PanAxis for PelcoD {
                 std::thread::sleep(POLL_INTERVAL);
             }
         }
-        let distance = pending
-            .from_deg
-            .map_or(UNKNOWN_DISTANCE_DEG, |from| normalize_deg(pending.target_deg - from).abs());
+        let distance = pending.from_deg.map_or(UNKNOWN_DISTANCE_DEG, |from| {
+            normalize_deg(pending.target_deg - from).abs()
+        });
         let done_at = pending.sent_at + self.settle_time(distance);
         if done_at > deadline {
             return Err(PtzError::new(
@@ -287,6 +315,9 @@ impl PanAxis for PelcoD {
         }
         Self::sleep_until(done_at);
         self.last_move = None;
-        Ok(MoveDone { evidence: MoveEvidence::SettleTime, position_deg: None })
+        Ok(MoveDone {
+            evidence: MoveEvidence::SettleTime,
+            position_deg: None,
+        })
     }
 }

@@ -111,7 +111,10 @@ impl Fault {
     }
 
     fn from_u8(v: u8) -> Fault {
-        Fault::ALL.get(usize::from(v)).copied().unwrap_or(Fault::None)
+        Fault::ALL
+            .get(usize::from(v))
+            .copied()
+            .unwrap_or(Fault::None)
     }
 }
 
@@ -124,10 +127,14 @@ impl fmt::Display for Fault {
 impl FromStr for Fault {
     type Err = String;
     fn from_str(s: &str) -> Result<Fault, String> {
-        Fault::ALL.iter().copied().find(|f| f.as_str() == s).ok_or_else(|| {
-            let names: Vec<_> = Fault::ALL.iter().map(|f| f.as_str()).collect();
-            format!("unknown fault {s:?}: use one of {}", names.join(", "))
-        })
+        Fault::ALL
+            .iter()
+            .copied()
+            .find(|f| f.as_str() == s)
+            .ok_or_else(|| {
+                let names: Vec<_> = Fault::ALL.iter().map(|f| f.as_str()).collect();
+                format!("unknown fault {s:?}: use one of {}", names.join(", "))
+            })
     }
 }
 
@@ -144,7 +151,11 @@ impl Motion {
     fn at(&self, t: Timestamp) -> f64 {
         let distance = self.to - self.from;
         let travelled = self.speed_deg_s * t.since(self.start).as_secs_f64();
-        if travelled >= distance.abs() { self.to } else { self.from + distance.signum() * travelled }
+        if travelled >= distance.abs() {
+            self.to
+        } else {
+            self.from + distance.signum() * travelled
+        }
     }
 
     fn ends_at(&self) -> Timestamp {
@@ -216,7 +227,10 @@ pub struct SimPtz {
 
 impl fmt::Debug for SimPtz {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.debug_struct("SimPtz").field("path", &self.path).field("fault", &self.shared.fault()).finish()
+        f.debug_struct("SimPtz")
+            .field("path", &self.path)
+            .field("fault", &self.shared.fault())
+            .finish()
     }
 }
 
@@ -231,26 +245,44 @@ impl SimPtz {
     pub fn spawn(opts: SimPtzOptions) -> std::io::Result<SimPtz> {
         let invalid = |m: String| std::io::Error::new(std::io::ErrorKind::InvalidInput, m);
         if !(opts.speed_deg_s.is_finite() && opts.speed_deg_s > 0.0) {
-            return Err(invalid(format!("simulated pan speed must be above 0, got {}", opts.speed_deg_s)));
+            return Err(invalid(format!(
+                "simulated pan speed must be above 0, got {}",
+                opts.speed_deg_s
+            )));
         }
         if opts.protocol == Protocol::Visca && !(1..=7).contains(&opts.address) {
-            return Err(invalid(format!("VISCA address must be 1..=7, got {}", opts.address)));
+            return Err(invalid(format!(
+                "VISCA address must be 1..=7, got {}",
+                opts.address
+            )));
         }
         if opts.address == 0 {
             return Err(invalid("address must be at least 1".to_string()));
         }
         if !(opts.units_per_degree.is_finite() && opts.units_per_degree > 0.0) {
-            return Err(invalid(format!("units per degree must be above 0, got {}", opts.units_per_degree)));
+            return Err(invalid(format!(
+                "units per degree must be above 0, got {}",
+                opts.units_per_degree
+            )));
         }
         let (mut master, slave) = TTYPort::pair().map_err(std::io::Error::from)?;
         let path = PathBuf::from(
-            slave.name().ok_or_else(|| std::io::Error::other("the pty has no slave path"))?,
+            slave
+                .name()
+                .ok_or_else(|| std::io::Error::other("the pty has no slave path"))?,
         );
-        master.set_timeout(Duration::from_millis(5)).map_err(std::io::Error::from)?;
+        master
+            .set_timeout(Duration::from_millis(5))
+            .map_err(std::io::Error::from)?;
         let now = Timestamp::now();
         let start = normalize_deg(opts.start_deg);
         let shared = Arc::new(Shared {
-            motion: Mutex::new(Motion { from: start, to: start, start: now, speed_deg_s: opts.speed_deg_s }),
+            motion: Mutex::new(Motion {
+                from: start,
+                to: start,
+                start: now,
+                speed_deg_s: opts.speed_deg_s,
+            }),
             fault: AtomicU8::new(Fault::None.to_u8()),
             error_code: AtomicU8::new(opts.error_code),
             commands: AtomicUsize::new(0),
@@ -264,7 +296,13 @@ impl SimPtz {
                 .name(format!("sim-{}", opts.protocol))
                 .spawn(move || Server::new(opts, master, shared).run(&stop))?
         };
-        Ok(SimPtz { path, shared, stop, thread: Some(thread), _slave: slave })
+        Ok(SimPtz {
+            path,
+            shared,
+            stop,
+            thread: Some(thread),
+            _slave: slave,
+        })
     }
 
     /// The slave side of the pty: what a driver opens.
@@ -416,8 +454,13 @@ impl Server {
                     motion.retarget(now, to, speed);
                 }
                 PelcoCommand::PanLeft { speed } | PelcoCommand::PanRight { speed } => {
-                    let device_dir = if matches!(command, PelcoCommand::PanRight { .. }) { 1.0 } else { -1.0 };
-                    let deg_s = self.move_speed() * f64::from(speed) / f64::from(pelco::MAX_PAN_SPEED);
+                    let device_dir = if matches!(command, PelcoCommand::PanRight { .. }) {
+                        1.0
+                    } else {
+                        -1.0
+                    };
+                    let deg_s =
+                        self.move_speed() * f64::from(speed) / f64::from(pelco::MAX_PAN_SPEED);
                     let mut motion = self.shared.motion.lock().unwrap();
                     if deg_s > 0.0 {
                         // Endless rotation until Stop.
@@ -434,7 +477,8 @@ impl Server {
                         address = address.wrapping_add(1).max(1);
                     }
                     let mut frame =
-                        pelco::pan_position_response(address, pelco::deg_to_hundredths(device_deg)).encode();
+                        pelco::pan_position_response(address, pelco::deg_to_hundredths(device_deg))
+                            .encode();
                     if self.shared.fault() == Fault::BadChecksum {
                         frame[pelco::FRAME_LEN - 1] = frame[pelco::FRAME_LEN - 1].wrapping_add(1);
                     }
@@ -448,7 +492,11 @@ impl Server {
     // ---- VISCA ----
 
     fn reply_address(&self) -> u8 {
-        if self.shared.fault() == Fault::WrongAddress { self.visca_address % 7 + 1 } else { self.visca_address }
+        if self.shared.fault() == Fault::WrongAddress {
+            self.visca_address % 7 + 1
+        } else {
+            self.visca_address
+        }
     }
 
     fn send_reply(&mut self, mut packet: Vec<u8>) {
@@ -500,7 +548,8 @@ impl Server {
             return;
         }
         let now = Timestamp::now();
-        let (due, waiting): (Vec<_>, Vec<_>) = self.in_flight.iter().partition(|(_, at)| *at <= now);
+        let (due, waiting): (Vec<_>, Vec<_>) =
+            self.in_flight.iter().partition(|(_, at)| *at <= now);
         self.in_flight = waiting;
         for (socket, _) in due {
             if self.shared.fault() == Fault::Silent {
@@ -515,7 +564,9 @@ impl Server {
         self.visca.push(bytes);
         while let Some(item) = self.visca.next_packet() {
             let Ok(packet) = item else { continue };
-            let Ok(request) = Request::parse(packet.as_bytes()) else { continue };
+            let Ok(request) = Request::parse(packet.as_bytes()) else {
+                continue;
+            };
             let to = match request {
                 Request::AddressSet { .. } => visca::BROADCAST,
                 Request::IfClear { to }
@@ -596,12 +647,22 @@ mod tests {
     #[test]
     fn motion_ramps_at_speed_and_stops_at_target() {
         let t0 = Timestamp(Duration::from_secs(100));
-        let m = Motion { from: 0.0, to: 10.0, start: t0, speed_deg_s: 20.0 };
+        let m = Motion {
+            from: 0.0,
+            to: 10.0,
+            start: t0,
+            speed_deg_s: 20.0,
+        };
         assert_eq!(m.at(t0), 0.0);
         assert!((m.at(t0 + Duration::from_millis(250)) - 5.0).abs() < 1e-9);
         assert_eq!(m.at(t0 + Duration::from_secs(2)), 10.0);
         assert_eq!(m.ends_at(), t0 + Duration::from_millis(500));
-        let back = Motion { from: 10.0, to: -10.0, start: t0, speed_deg_s: 40.0 };
+        let back = Motion {
+            from: 10.0,
+            to: -10.0,
+            start: t0,
+            speed_deg_s: 40.0,
+        };
         assert!((back.at(t0 + Duration::from_millis(100)) - 6.0).abs() < 1e-9);
         // Before the start (a frame stamped earlier) it is at the start.
         assert_eq!(back.at(Timestamp(Duration::from_secs(99))), 10.0);
@@ -610,7 +671,12 @@ mod tests {
     #[test]
     fn halt_freezes_mid_move() {
         let t0 = Timestamp(Duration::from_secs(1));
-        let mut m = Motion { from: 0.0, to: 90.0, start: t0, speed_deg_s: 10.0 };
+        let mut m = Motion {
+            from: 0.0,
+            to: 90.0,
+            start: t0,
+            speed_deg_s: 10.0,
+        };
         m.halt(t0 + Duration::from_secs(2));
         assert!((m.at(t0 + Duration::from_secs(5)) - 20.0).abs() < 1e-9);
     }
@@ -626,19 +692,34 @@ mod tests {
 
     #[test]
     fn spawn_rejects_bad_options() {
-        assert!(SimPtz::spawn(SimPtzOptions { speed_deg_s: 0.0, ..Default::default() }).is_err());
-        let visca = SimPtzOptions { protocol: Protocol::Visca, address: 8, ..Default::default() };
+        assert!(
+            SimPtz::spawn(SimPtzOptions {
+                speed_deg_s: 0.0,
+                ..Default::default()
+            })
+            .is_err()
+        );
+        let visca = SimPtzOptions {
+            protocol: Protocol::Visca,
+            address: 8,
+            ..Default::default()
+        };
         assert!(SimPtz::spawn(visca).is_err());
     }
 
     #[test]
     fn pelco_sim_answers_a_query_over_the_pty() {
-        let sim = SimPtz::spawn(SimPtzOptions { start_deg: -5.0, ..Default::default() }).unwrap();
+        let sim = SimPtz::spawn(SimPtzOptions {
+            start_deg: -5.0,
+            ..Default::default()
+        })
+        .unwrap();
         let mut port = serialport::new(sim.tty_path().to_string_lossy(), 9600)
             .timeout(Duration::from_millis(500))
             .open_native()
             .unwrap();
-        port.write_all(&pelco::query_pan_position(1).encode()).unwrap();
+        port.write_all(&pelco::query_pan_position(1).encode())
+            .unwrap();
         let mut reply = [0u8; 7];
         port.read_exact(&mut reply).unwrap();
         assert_eq!(reply, pelco::pan_position_response(1, 35500).encode());

@@ -45,7 +45,12 @@ fn command_header(address: u8) -> u8 {
 /// A signed 16-bit position as four nibble bytes, most significant first.
 pub fn position_nibbles(value: i16) -> [u8; 4] {
     let v = value as u16;
-    [(v >> 12) as u8 & 0x0F, (v >> 8) as u8 & 0x0F, (v >> 4) as u8 & 0x0F, v as u8 & 0x0F]
+    [
+        (v >> 12) as u8 & 0x0F,
+        (v >> 8) as u8 & 0x0F,
+        (v >> 4) as u8 & 0x0F,
+        v as u8 & 0x0F,
+    ]
 }
 
 /// The inverse of [`position_nibbles`]; `None` if a byte has its high nibble
@@ -58,7 +63,14 @@ pub fn nibbles_position(bytes: &[u8]) -> Option<i16> {
     Some(v as i16)
 }
 
-fn pan_tilt_position(address: u8, opcode: u8, pan_speed: u8, tilt_speed: u8, pan: i16, tilt: i16) -> [u8; 15] {
+fn pan_tilt_position(
+    address: u8,
+    opcode: u8,
+    pan_speed: u8,
+    tilt_speed: u8,
+    pan: i16,
+    tilt: i16,
+) -> [u8; 15] {
     let mut p = [0u8; 15];
     p[..6].copy_from_slice(&[
         command_header(address),
@@ -75,12 +87,24 @@ fn pan_tilt_position(address: u8, opcode: u8, pan_speed: u8, tilt_speed: u8, pan
 }
 
 /// Pan-tilt drive, absolute position; speeds are clamped to their ranges.
-pub fn pan_tilt_absolute(address: u8, pan_speed: u8, tilt_speed: u8, pan: i16, tilt: i16) -> [u8; 15] {
+pub fn pan_tilt_absolute(
+    address: u8,
+    pan_speed: u8,
+    tilt_speed: u8,
+    pan: i16,
+    tilt: i16,
+) -> [u8; 15] {
     pan_tilt_position(address, 0x02, pan_speed, tilt_speed, pan, tilt)
 }
 
 /// Pan-tilt drive, relative position.
-pub fn pan_tilt_relative(address: u8, pan_speed: u8, tilt_speed: u8, pan: i16, tilt: i16) -> [u8; 15] {
+pub fn pan_tilt_relative(
+    address: u8,
+    pan_speed: u8,
+    tilt_speed: u8,
+    pan: i16,
+    tilt: i16,
+) -> [u8; 15] {
     pan_tilt_position(address, 0x03, pan_speed, tilt_speed, pan, tilt)
 }
 
@@ -125,7 +149,12 @@ pub fn completion(address: u8, socket: u8) -> [u8; 3] {
 
 /// A camera's error reply.
 pub fn error_reply(address: u8, socket: u8, code: u8) -> [u8; 4] {
-    [reply_header(address), 0x60 | (socket & 0x0F), code, TERMINATOR]
+    [
+        reply_header(address),
+        0x60 | (socket & 0x0F),
+        code,
+        TERMINATOR,
+    ]
 }
 
 /// A camera's answer to [`pan_tilt_position_inquiry`].
@@ -202,16 +231,35 @@ impl ErrorCode {
 /// A decoded reply from a camera to the controller.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Reply {
-    Ack { from: u8, socket: u8 },
+    Ack {
+        from: u8,
+        socket: u8,
+    },
     /// Completion of a command; `socket` 0 for inquiry answers.
-    Completion { from: u8, socket: u8 },
+    Completion {
+        from: u8,
+        socket: u8,
+    },
     /// The answer to a pan-tilt position inquiry.
-    Position { from: u8, pan: i16, tilt: i16 },
+    Position {
+        from: u8,
+        pan: i16,
+        tilt: i16,
+    },
     /// Some other inquiry answer (payload ignored).
-    InquiryReply { from: u8, len: usize },
-    Error { from: u8, socket: u8, code: ErrorCode },
+    InquiryReply {
+        from: u8,
+        len: usize,
+    },
+    Error {
+        from: u8,
+        socket: u8,
+        code: ErrorCode,
+    },
     /// `88 30 0n FF`: Address Set came back; `next` = cameras + 1.
-    AddressSet { next: u8 },
+    AddressSet {
+        next: u8,
+    },
     /// `88 01 00 01 FF`: IF_Clear came back.
     IfClear,
 }
@@ -230,10 +278,17 @@ pub enum PacketError {
 impl std::fmt::Display for PacketError {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
-            PacketError::Garbage { skipped } => write!(f, "{skipped} stray byte(s) outside a packet"),
-            PacketError::BadLength { len } => write!(f, "a {len}-byte fragment that is not a whole packet"),
+            PacketError::Garbage { skipped } => {
+                write!(f, "{skipped} stray byte(s) outside a packet")
+            }
+            PacketError::BadLength { len } => {
+                write!(f, "a {len}-byte fragment that is not a whole packet")
+            }
             PacketError::Unrecognised { header, kind, len } => {
-                write!(f, "an unrecognised {len}-byte packet {header:02X} {kind:02X} ...")
+                write!(
+                    f,
+                    "an unrecognised {len}-byte packet {header:02X} {kind:02X} ..."
+                )
             }
         }
     }
@@ -270,13 +325,20 @@ impl Reply {
             (0x40, 3) => Ok(Reply::Ack { from, socket }),
             (0x50, 3) => Ok(Reply::Completion { from, socket }),
             (0x50, 11) if socket == 0 => {
-                match (nibbles_position(&packet[2..6]), nibbles_position(&packet[6..10])) {
+                match (
+                    nibbles_position(&packet[2..6]),
+                    nibbles_position(&packet[6..10]),
+                ) {
                     (Some(pan), Some(tilt)) => Ok(Reply::Position { from, pan, tilt }),
                     _ => Err(unrecognised()),
                 }
             }
             (0x50, _) if socket == 0 => Ok(Reply::InquiryReply { from, len }),
-            (0x60, 4) => Ok(Reply::Error { from, socket, code: ErrorCode::from_byte(packet[2]) }),
+            (0x60, 4) => Ok(Reply::Error {
+                from,
+                socket,
+                code: ErrorCode::from_byte(packet[2]),
+            }),
             _ => Err(unrecognised()),
         }
     }
@@ -286,15 +348,39 @@ impl Reply {
 /// camera needs to understand).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Request {
-    IfClear { to: u8 },
-    AddressSet { first: u8 },
-    Absolute { to: u8, pan_speed: u8, tilt_speed: u8, pan: i16, tilt: i16 },
-    Relative { to: u8, pan_speed: u8, tilt_speed: u8, pan: i16, tilt: i16 },
-    Stop { to: u8 },
-    Home { to: u8 },
-    PositionInquiry { to: u8 },
+    IfClear {
+        to: u8,
+    },
+    AddressSet {
+        first: u8,
+    },
+    Absolute {
+        to: u8,
+        pan_speed: u8,
+        tilt_speed: u8,
+        pan: i16,
+        tilt: i16,
+    },
+    Relative {
+        to: u8,
+        pan_speed: u8,
+        tilt_speed: u8,
+        pan: i16,
+        tilt: i16,
+    },
+    Stop {
+        to: u8,
+    },
+    Home {
+        to: u8,
+    },
+    PositionInquiry {
+        to: u8,
+    },
     /// Well framed but unknown here: a camera answers a syntax error.
-    Other { to: u8 },
+    Other {
+        to: u8,
+    },
 }
 
 impl Request {
@@ -306,7 +392,11 @@ impl Request {
         }
         let header = packet[0];
         if header & 0xF0 != 0x80 || header & 0x0F == 0 || header & 0x0F > BROADCAST {
-            return Err(PacketError::Unrecognised { header, kind: packet[1], len });
+            return Err(PacketError::Unrecognised {
+                header,
+                kind: packet[1],
+                len,
+            });
         }
         let to = header & 0x0F;
         let position = |p: &[u8]| nibbles_position(&p[6..10]).zip(nibbles_position(&p[10..14]));
@@ -317,10 +407,20 @@ impl Request {
             [0x01, 0x06, 0x04, TERMINATOR] => Request::Home { to },
             [0x09, 0x06, 0x12, TERMINATOR] => Request::PositionInquiry { to },
             [0x01, 0x06, op @ (0x02 | 0x03), vv, ww, ..] if len == 15 => match position(packet) {
-                Some((pan, tilt)) if *op == 0x02 => {
-                    Request::Absolute { to, pan_speed: *vv, tilt_speed: *ww, pan, tilt }
-                }
-                Some((pan, tilt)) => Request::Relative { to, pan_speed: *vv, tilt_speed: *ww, pan, tilt },
+                Some((pan, tilt)) if *op == 0x02 => Request::Absolute {
+                    to,
+                    pan_speed: *vv,
+                    tilt_speed: *ww,
+                    pan,
+                    tilt,
+                },
+                Some((pan, tilt)) => Request::Relative {
+                    to,
+                    pan_speed: *vv,
+                    tilt_speed: *ww,
+                    pan,
+                    tilt,
+                },
                 None => Request::Other { to },
             },
             _ => Request::Other { to },
@@ -387,7 +487,10 @@ impl Decoder {
             (None, b) if b & 0x80 == 0 => self.garbage += 1,
             (None, b) => {
                 self.flush_garbage();
-                let mut p = Packet { bytes: [0; MAX_PACKET_LEN], len: 1 };
+                let mut p = Packet {
+                    bytes: [0; MAX_PACKET_LEN],
+                    len: 1,
+                };
                 p.bytes[0] = b;
                 self.current = Some(p);
             }
@@ -400,14 +503,19 @@ impl Decoder {
                     self.emit(Ok(packet));
                 } else {
                     self.current = None;
-                    self.emit(Err(PacketError::BadLength { len: MAX_PACKET_LEN + 1 }));
+                    self.emit(Err(PacketError::BadLength {
+                        len: MAX_PACKET_LEN + 1,
+                    }));
                 }
             }
             (Some(p), b) if b & 0x80 != 0 => {
                 // A new header: the packet so far was cut short.
                 let len = p.len;
                 self.emit(Err(PacketError::BadLength { len }));
-                let mut p = Packet { bytes: [0; MAX_PACKET_LEN], len: 1 };
+                let mut p = Packet {
+                    bytes: [0; MAX_PACKET_LEN],
+                    len: 1,
+                };
                 p.bytes[0] = b;
                 self.current = Some(p);
             }
@@ -418,7 +526,9 @@ impl Decoder {
                 } else {
                     // No room left for the terminator: too long.
                     self.current = None;
-                    self.emit(Err(PacketError::BadLength { len: MAX_PACKET_LEN + 1 }));
+                    self.emit(Err(PacketError::BadLength {
+                        len: MAX_PACKET_LEN + 1,
+                    }));
                     self.garbage = 0;
                 }
             }
@@ -435,7 +545,8 @@ impl Decoder {
 
     /// The next reply, parsed.
     pub fn next_reply(&mut self) -> Option<Result<Reply, PacketError>> {
-        self.next_packet().map(|r| r.and_then(|p| Reply::parse(p.as_bytes())))
+        self.next_packet()
+            .map(|r| r.and_then(|p| Reply::parse(p.as_bytes())))
     }
 }
 
@@ -449,24 +560,39 @@ mod tests {
     fn broadcasts_match_documented_bytes() {
         assert_eq!(if_clear_broadcast(), [0x88, 0x01, 0x00, 0x01, 0xFF]);
         assert_eq!(address_set_broadcast(), [0x88, 0x30, 0x01, 0xFF]);
-        assert_eq!(Reply::parse(&[0x88, 0x30, 0x02, 0xFF]), Ok(Reply::AddressSet { next: 2 }));
-        assert_eq!(Reply::parse(&[0x88, 0x01, 0x00, 0x01, 0xFF]), Ok(Reply::IfClear));
+        assert_eq!(
+            Reply::parse(&[0x88, 0x30, 0x02, 0xFF]),
+            Ok(Reply::AddressSet { next: 2 })
+        );
+        assert_eq!(
+            Reply::parse(&[0x88, 0x01, 0x00, 0x01, 0xFF]),
+            Ok(Reply::IfClear)
+        );
     }
 
     #[test]
     fn pan_tilt_commands_match_documented_bytes() {
         assert_eq!(pan_tilt_home(1), [0x81, 0x01, 0x06, 0x04, 0xFF]);
         assert_eq!(pan_tilt_position_inquiry(1), [0x81, 0x09, 0x06, 0x12, 0xFF]);
-        assert_eq!(pan_tilt_stop(1, 0x18, 0x14), [0x81, 0x01, 0x06, 0x01, 0x18, 0x14, 0x03, 0x03, 0xFF]);
+        assert_eq!(
+            pan_tilt_stop(1, 0x18, 0x14),
+            [0x81, 0x01, 0x06, 0x01, 0x18, 0x14, 0x03, 0x03, 0xFF]
+        );
         // EVI-D70: pan F725h is the left end (-170 deg), tilt 0.
         assert_eq!(
             pan_tilt_absolute(1, 0x18, 0x14, 0xF725u16 as i16, 0),
-            [0x81, 0x01, 0x06, 0x02, 0x18, 0x14, 0x0F, 0x07, 0x02, 0x05, 0x00, 0x00, 0x00, 0x00, 0xFF]
+            [
+                0x81, 0x01, 0x06, 0x02, 0x18, 0x14, 0x0F, 0x07, 0x02, 0x05, 0x00, 0x00, 0x00, 0x00,
+                0xFF
+            ]
         );
         // Right end 08DBh, tilt up 04B0h, camera 2, speeds clamped.
         assert_eq!(
             pan_tilt_relative(2, 0x30, 0x00, 0x08DB, 0x04B0),
-            [0x82, 0x01, 0x06, 0x03, 0x18, 0x01, 0x00, 0x08, 0x0D, 0x0B, 0x00, 0x04, 0x0B, 0x00, 0xFF]
+            [
+                0x82, 0x01, 0x06, 0x03, 0x18, 0x01, 0x00, 0x08, 0x0D, 0x0B, 0x00, 0x04, 0x0B, 0x00,
+                0xFF
+            ]
         );
     }
 
@@ -476,15 +602,29 @@ mod tests {
         assert_eq!(completion(1, 2), [0x90, 0x52, 0xFF]);
         assert_eq!(error_reply(1, 0, 0x02), [0x90, 0x60, 0x02, 0xFF]);
         assert_eq!(ack(7, 1), [0xF0, 0x41, 0xFF]);
-        assert_eq!(Reply::parse(&[0x90, 0x41, 0xFF]), Ok(Reply::Ack { from: 1, socket: 1 }));
-        assert_eq!(Reply::parse(&[0xA0, 0x52, 0xFF]), Ok(Reply::Completion { from: 2, socket: 2 }));
         assert_eq!(
-            Reply::parse(&[0x90, 0x50, 0x0F, 0x07, 0x02, 0x05, 0x00, 0x04, 0x0B, 0x00, 0xFF]),
-            Ok(Reply::Position { from: 1, pan: -2267, tilt: 0x04B0 })
+            Reply::parse(&[0x90, 0x41, 0xFF]),
+            Ok(Reply::Ack { from: 1, socket: 1 })
+        );
+        assert_eq!(
+            Reply::parse(&[0xA0, 0x52, 0xFF]),
+            Ok(Reply::Completion { from: 2, socket: 2 })
+        );
+        assert_eq!(
+            Reply::parse(&[
+                0x90, 0x50, 0x0F, 0x07, 0x02, 0x05, 0x00, 0x04, 0x0B, 0x00, 0xFF
+            ]),
+            Ok(Reply::Position {
+                from: 1,
+                pan: -2267,
+                tilt: 0x04B0
+            })
         );
         assert_eq!(
             position_reply(1, -2267, 0x04B0),
-            [0x90, 0x50, 0x0F, 0x07, 0x02, 0x05, 0x00, 0x04, 0x0B, 0x00, 0xFF]
+            [
+                0x90, 0x50, 0x0F, 0x07, 0x02, 0x05, 0x00, 0x04, 0x0B, 0x00, 0xFF
+            ]
         );
     }
 
@@ -501,7 +641,11 @@ mod tests {
         for (byte, code, words) in cases {
             assert_eq!(
                 Reply::parse(&[0x90, 0x61, byte, 0xFF]),
-                Ok(Reply::Error { from: 1, socket: 1, code })
+                Ok(Reply::Error {
+                    from: 1,
+                    socket: 1,
+                    code
+                })
             );
             assert_eq!(code.byte(), byte);
             assert!(code.describe().contains(words), "{}", code.describe());
@@ -511,21 +655,51 @@ mod tests {
 
     #[test]
     fn requests_parse() {
-        assert_eq!(Request::parse(&if_clear_broadcast()), Ok(Request::IfClear { to: 8 }));
-        assert_eq!(Request::parse(&address_set_broadcast()), Ok(Request::AddressSet { first: 1 }));
-        assert_eq!(Request::parse(&pan_tilt_home(3)), Ok(Request::Home { to: 3 }));
-        assert_eq!(Request::parse(&pan_tilt_stop(3, 5, 5)), Ok(Request::Stop { to: 3 }));
-        assert_eq!(Request::parse(&pan_tilt_position_inquiry(2)), Ok(Request::PositionInquiry { to: 2 }));
+        assert_eq!(
+            Request::parse(&if_clear_broadcast()),
+            Ok(Request::IfClear { to: 8 })
+        );
+        assert_eq!(
+            Request::parse(&address_set_broadcast()),
+            Ok(Request::AddressSet { first: 1 })
+        );
+        assert_eq!(
+            Request::parse(&pan_tilt_home(3)),
+            Ok(Request::Home { to: 3 })
+        );
+        assert_eq!(
+            Request::parse(&pan_tilt_stop(3, 5, 5)),
+            Ok(Request::Stop { to: 3 })
+        );
+        assert_eq!(
+            Request::parse(&pan_tilt_position_inquiry(2)),
+            Ok(Request::PositionInquiry { to: 2 })
+        );
         assert_eq!(
             Request::parse(&pan_tilt_absolute(1, 0x10, 0x10, -100, 25)),
-            Ok(Request::Absolute { to: 1, pan_speed: 0x10, tilt_speed: 0x10, pan: -100, tilt: 25 })
+            Ok(Request::Absolute {
+                to: 1,
+                pan_speed: 0x10,
+                tilt_speed: 0x10,
+                pan: -100,
+                tilt: 25
+            })
         );
         assert_eq!(
             Request::parse(&pan_tilt_relative(1, 0x10, 0x10, 300, -2)),
-            Ok(Request::Relative { to: 1, pan_speed: 0x10, tilt_speed: 0x10, pan: 300, tilt: -2 })
+            Ok(Request::Relative {
+                to: 1,
+                pan_speed: 0x10,
+                tilt_speed: 0x10,
+                pan: 300,
+                tilt: -2
+            })
         );
         // Zoom tele (81 01 04 07 02 FF) is not ours: Other.
-        assert_eq!(Request::parse(&[0x81, 0x01, 0x04, 0x07, 0x02, 0xFF]), Ok(Request::Other { to: 1 }));
+        assert_eq!(
+            Request::parse(&[0x81, 0x01, 0x04, 0x07, 0x02, 0xFF]),
+            Ok(Request::Other { to: 1 })
+        );
         assert!(Request::parse(&[0x90, 0x41, 0xFF]).is_err());
     }
 
@@ -546,7 +720,11 @@ mod tests {
                 Err(PacketError::Garbage { skipped: 3 }),
                 Err(PacketError::BadLength { len: 3 }),
                 Ok(Reply::Ack { from: 1, socket: 1 }),
-                Err(PacketError::Unrecognised { header: 0x90, kind: 0x71, len: 3 }),
+                Err(PacketError::Unrecognised {
+                    header: 0x90,
+                    kind: 0x71,
+                    len: 3
+                }),
                 Err(PacketError::BadLength { len: 17 }),
                 Err(PacketError::Garbage { skipped: 5 }),
                 Ok(Reply::Completion { from: 1, socket: 1 }),
@@ -561,7 +739,14 @@ mod tests {
         d.push(&p[..5]);
         assert_eq!(d.next_reply(), None);
         d.push(&p[5..]);
-        assert_eq!(d.next_reply(), Some(Ok(Reply::Position { from: 1, pan: 5, tilt: 6 })));
+        assert_eq!(
+            d.next_reply(),
+            Some(Ok(Reply::Position {
+                from: 1,
+                pan: 5,
+                tilt: 6
+            }))
+        );
         assert_eq!(d.next_reply(), None);
     }
 

@@ -53,7 +53,8 @@ impl Visca {
     /// camera fails here.
     pub fn open(path: &str, settings: &PtzSettings) -> Result<Visca, PtzError> {
         let link = SerialLink::open(path, settings.baud)?;
-        let speed_code = (settings.speed_deg_s / FASTEST_PAN_DEG_S * f64::from(codec::MAX_PAN_SPEED)).ceil();
+        let speed_code =
+            (settings.speed_deg_s / FASTEST_PAN_DEG_S * f64::from(codec::MAX_PAN_SPEED)).ceil();
         let mut cam = Visca {
             link,
             decoder: Decoder::new(),
@@ -87,7 +88,9 @@ impl Visca {
         }
         cam.write(&codec::if_clear_broadcast())?;
         let deadline = Instant::now() + cam.reply_timeout;
-        cam.wait_for(deadline, "IF_Clear", |r| matches!(r, Reply::IfClear).then_some(Ok(())))?;
+        cam.wait_for(deadline, "IF_Clear", |r| {
+            matches!(r, Reply::IfClear).then_some(Ok(()))
+        })?;
         let deg = cam.position_deg()?;
         cam.commanded_deg = Some(deg);
         Ok(cam)
@@ -113,7 +116,10 @@ impl Visca {
     }
 
     fn rejected(&self, what: &str, code: ErrorCode) -> PtzError {
-        PtzError::new(ErrorKind::Rejected, format!("{} refused {what}: {}", self.who(), code.describe()))
+        PtzError::new(
+            ErrorKind::Rejected,
+            format!("{} refused {what}: {}", self.who(), code.describe()),
+        )
     }
 
     /// Records a reply nobody is waiting for right now.
@@ -183,7 +189,9 @@ impl Visca {
             ),
             (None, None) => PtzError::new(
                 ErrorKind::Timeout,
-                format!("{who} did not reply to {what} in {waited} ms; check wiring, baud rate and address"),
+                format!(
+                    "{who} did not reply to {what} in {waited} ms; check wiring, baud rate and address"
+                ),
             ),
         })
     }
@@ -212,7 +220,12 @@ impl Visca {
     }
 
     /// Waits for the Completion of the command in `socket`.
-    fn wait_completion(&mut self, socket: u8, deadline: Instant, what: &str) -> Result<(), PtzError> {
+    fn wait_completion(
+        &mut self,
+        socket: u8,
+        deadline: Instant,
+        what: &str,
+    ) -> Result<(), PtzError> {
         let slot = usize::from(socket);
         if std::mem::take(&mut self.completed[slot]) {
             return Ok(());
@@ -223,7 +236,9 @@ impl Visca {
         let started = Instant::now();
         let result = self.wait_for(deadline, what, |r| match r {
             Reply::Completion { socket: s, .. } if s == socket => Some(Ok(None)),
-            Reply::Error { socket: s, code, .. } if s == socket => Some(Ok(Some(code))),
+            Reply::Error {
+                socket: s, code, ..
+            } if s == socket => Some(Ok(Some(code))),
             _ => None,
         });
         match result {
@@ -282,7 +297,8 @@ impl PanAxis for Visca {
         check_finite("pan target", deg)?;
         let target = normalize_deg(deg);
         let pan = self.counts("pan target", target)?;
-        let packet = codec::pan_tilt_absolute(self.address, self.pan_speed, TILT_SPEED, pan, self.tilt);
+        let packet =
+            codec::pan_tilt_absolute(self.address, self.pan_speed, TILT_SPEED, pan, self.tilt);
         let socket = self.send_command(&packet, "the absolute pan move")?;
         self.pending = Some(socket);
         self.commanded_deg = Some(target);
@@ -333,6 +349,9 @@ impl PanAxis for Visca {
             std::thread::sleep(settle_until.saturating_duration_since(Instant::now()));
         }
         let deg = self.position_deg()?;
-        Ok(MoveDone { evidence: MoveEvidence::Completion, position_deg: Some(deg) })
+        Ok(MoveDone {
+            evidence: MoveEvidence::Completion,
+            position_deg: Some(deg),
+        })
     }
 }

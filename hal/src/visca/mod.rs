@@ -37,8 +37,12 @@ pub fn known_models() -> Vec<&'static str> {
 /// Pan counts per degree of a model, by name: case and a trailing `p` (the
 /// PAL variant) do not matter, and `EVID70` equals `evi-d70`.
 pub fn units_per_degree_for_model(model: &str) -> Option<f64> {
-    let mut key: String =
-        model.trim().to_ascii_lowercase().chars().filter(|c| c.is_ascii_alphanumeric()).collect();
+    let mut key: String = model
+        .trim()
+        .to_ascii_lowercase()
+        .chars()
+        .filter(|c| c.is_ascii_alphanumeric())
+        .collect();
     if key.ends_with('p') && key.len() > 1 {
         key.pop();
     }
