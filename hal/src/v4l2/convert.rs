@@ -97,16 +97,26 @@ fn clamp_u8(v: i32) -> u8 {
     v.clamp(0, 255) as u8
 }
 
+/// The chroma parts of R, G and B for one pixel pair (see [`ycc_pixel`]).
+#[inline]
+fn chroma_terms(u: u8, v: u8) -> (i32, i32, i32) {
+    let u = i32::from(u) - 128;
+    let v = i32::from(v) - 128;
+    (409 * v, -100 * u - 208 * v, 516 * u)
+}
+
 /// One BT.601 limited-range pixel (Y 16–235, Cb/Cr 16–240) to RGB, given the
 /// chroma terms already scaled. Fixed point with 8 fractional bits:
 /// 298/256 = 255/219, 409/256 = 1.596, 100/256 = 0.392, 208/256 = 0.813,
 /// 516/256 = 2.017.
 #[inline]
-fn ycc_pixel(y: u8, r_uv: i32, g_uv: i32, b_uv: i32, px: &mut [u8]) {
+fn ycc_pixel(y: u8, (r_uv, g_uv, b_uv): (i32, i32, i32)) -> [u8; 3] {
     let luma = 298 * (i32::from(y) - 16) + 128;
-    px[0] = clamp_u8((luma + r_uv) >> 8);
-    px[1] = clamp_u8((luma + g_uv) >> 8);
-    px[2] = clamp_u8((luma + b_uv) >> 8);
+    [
+        clamp_u8((luma + r_uv) >> 8),
+        clamp_u8((luma + g_uv) >> 8),
+        clamp_u8((luma + b_uv) >> 8),
+    ]
 }
 
 /// Packed YUYV (Y0 U Y1 V per pixel pair), rows of [`yuyv_row_bytes`], to
@@ -134,17 +144,17 @@ pub fn yuyv_to_rgb_strided(
     let out_row_bytes = width as usize * 3;
     for (y, out_row) in out.chunks_exact_mut(out_row_bytes).enumerate() {
         let row = &src[y * stride..y * stride + row_bytes];
-        // The last chunk of `out_row` holds one pixel when the width is odd.
-        for (pair, px) in row.chunks_exact(4).zip(out_row.chunks_mut(6)) {
-            let u = i32::from(pair[1]) - 128;
-            let v = i32::from(pair[3]) - 128;
-            let r_uv = 409 * v;
-            let g_uv = -100 * u - 208 * v;
-            let b_uv = 516 * u;
-            ycc_pixel(pair[0], r_uv, g_uv, b_uv, &mut px[..3]);
-            if px.len() == 6 {
-                ycc_pixel(pair[2], r_uv, g_uv, b_uv, &mut px[3..]);
-            }
+        let mut pairs = out_row.chunks_exact_mut(6);
+        for (pair, px) in row.chunks_exact(4).zip(&mut pairs) {
+            let chroma = chroma_terms(pair[1], pair[3]);
+            px[..3].copy_from_slice(&ycc_pixel(pair[0], chroma));
+            px[3..].copy_from_slice(&ycc_pixel(pair[2], chroma));
+        }
+        // An odd width leaves one pixel: the first half of the last pair.
+        let last = pairs.into_remainder();
+        if !last.is_empty() {
+            let pair = &row[row_bytes - 4..];
+            last.copy_from_slice(&ycc_pixel(pair[0], chroma_terms(pair[1], pair[3])));
         }
     }
     Ok(())

@@ -285,9 +285,16 @@ impl V4l2Camera {
 
         let mut negotiated = None;
         for &(pixel_format, code) in &choices {
-            let got = device
-                .set_format(settings.width, settings.height, code)
-                .map_err(|e| V4l2Error::io(path, "VIDIOC_S_FMT", &e))?;
+            let got = match device.set_format(settings.width, settings.height, code) {
+                Ok(got) => got,
+                // Some drivers refuse a format they offered at this size
+                // instead of adjusting it: try the next one.
+                Err(e) if e.raw_os_error() == Some(libc::EINVAL) => {
+                    tracing::debug!(path, format = %fourcc_name(code), "driver refused the format");
+                    continue;
+                }
+                Err(e) => return Err(V4l2Error::io(path, "VIDIOC_S_FMT", &e)),
+            };
             if got.fourcc == code {
                 negotiated = Some((pixel_format, got));
                 break;
