@@ -71,8 +71,8 @@ impl ScoreScratch {
     /// Makes room for evaluating `level` at `stride` without allocating.
     pub fn reserve_for(&mut self, level: &Level, stride: u32) {
         let n = (level.width.div_ceil(stride) * level.height.div_ceil(stride)) as usize;
-        if self.pairs.capacity() < n {
-            self.pairs.reserve(n - self.pairs.len());
+        if self.pairs.len() < n {
+            self.pairs.resize(n, [0.0; 6]);
         }
     }
 }
@@ -82,65 +82,66 @@ impl ScoreScratch {
 /// (eq. 7) over the common view, then the mean RGB distance (eq. 8).
 /// `None` when the views do not overlap.
 pub fn score(level: &Level, theta_rad: f64, stride: u32, scratch: &mut ScoreScratch) -> Option<f64> {
-    let (w, h) = (level.width, level.height);
+    let (w, h) = (level.width as usize, level.height as usize);
     let cx = (w as f64 - 1.0) / 2.0;
     let cy = (h as f64 - 1.0) / 2.0;
     let hm = PanMap::new(theta_rad, level.focal_px, cx, cy).h;
-    let stride_px = 3 * w as usize;
+    let step = stride as usize;
+    let row_px = 3 * w;
     let (xmax, ymax) = ((w - 1) as f32, (h - 1) as f32);
-    let rot = &level.rotated;
-    let refi = &level.reference;
-    scratch.pairs.clear();
+    let (rot, refi) = (&level.rotated[..], &level.reference[..]);
+    scratch.reserve_for(level, stride);
+    let pairs = &mut scratch.pairs[..];
+    let mut n = 0usize;
     let (mut sum_ref, mut sum_rot) = (0.0f64, 0.0f64);
 
-    for y in (0..h).step_by(stride as usize) {
+    for y in (0..h).step_by(step) {
         let yf = y as f64;
-        let (ax, bx) = (hm[0], hm[1] * yf + hm[2]);
-        let (ay, by) = (hm[3], hm[4] * yf + hm[5]);
-        let (aw, bw) = (hm[6], hm[7] * yf + hm[8]);
-        let mut row_ref = 0.0f32;
-        let mut row_rot = 0.0f32;
-        for x in (0..w).step_by(stride as usize) {
-            let i = (y * w + x) as usize;
-            if level.ref_valid[i] == 0 {
-                continue;
-            }
-            let xf = x as f64;
-            let inv = 1.0 / (aw * xf + bw);
-            let sx = ((ax * xf + bx) * inv) as f32;
-            let sy = ((ay * xf + by) * inv) as f32;
-            if !(sx >= 0.0 && sy >= 0.0 && sx < xmax && sy < ymax) {
+        // Along a row the homography's numerators and denominator are affine
+        // in x: step them instead of recomputing (f64, so no drift).
+        let (dx_num, dy_num, dw) = (hm[0] * step as f64, hm[3] * step as f64, hm[6] * step as f64);
+        let (mut x_num, mut y_num, mut wd) = (hm[1] * yf + hm[2], hm[4] * yf + hm[5], hm[7] * yf + hm[8]);
+        let (mut row_ref, mut row_rot) = (0.0f32, 0.0f32);
+        let ref_row = &level.ref_valid[y * w..(y + 1) * w];
+        for x in (0..w).step_by(step) {
+            let inv = 1.0 / wd;
+            let (sx, sy) = ((x_num * inv) as f32, (y_num * inv) as f32);
+            x_num += dx_num;
+            y_num += dy_num;
+            wd += dw;
+            if ref_row[x] == 0 || !(sx >= 0.0 && sy >= 0.0 && sx < xmax && sy < ymax) {
                 continue;
             }
             let (x0, y0) = (sx as usize, sy as usize);
-            let j = y0 * w as usize + x0;
+            let j = y0 * w + x0;
             if level.rot_valid[j] == 0 {
                 continue;
             }
             let (fx, fy) = (sx - x0 as f32, sy - y0 as f32);
-            let k = 3 * j;
+            let top = &rot[3 * j..3 * j + 6];
+            let bot = &rot[3 * j + row_px..3 * j + row_px + 6];
             let mut t = [0.0f32; 3];
-            for (c, tc) in t.iter_mut().enumerate() {
-                let top = rot[k + c] + fx * (rot[k + 3 + c] - rot[k + c]);
-                let bot = rot[k + stride_px + c] + fx * (rot[k + stride_px + 3 + c] - rot[k + stride_px + c]);
-                *tc = top + fy * (bot - top);
+            for c in 0..3 {
+                let a = top[c] + fx * (top[3 + c] - top[c]);
+                let b = bot[c] + fx * (bot[3 + c] - bot[c]);
+                t[c] = a + fy * (b - a);
             }
-            let r = [refi[3 * i], refi[3 * i + 1], refi[3 * i + 2]];
+            let i = 3 * (y * w + x);
+            let r = &refi[i..i + 3];
             row_ref += r[0] + r[1] + r[2];
             row_rot += t[0] + t[1] + t[2];
-            // Within capacity (reserve_for): no allocation here.
-            scratch.pairs.push([r[0], r[1], r[2], t[0], t[1], t[2]]);
+            pairs[n] = [r[0], r[1], r[2], t[0], t[1], t[2]];
+            n += 1;
         }
         sum_ref += row_ref as f64;
         sum_rot += row_rot as f64;
     }
-    let n = scratch.pairs.len();
     if n < 16 || sum_rot <= 0.0 {
         return None;
     }
     let gain = (sum_ref / sum_rot) as f32;
     let mut total = 0.0f64;
-    for chunk in scratch.pairs.chunks(1024) {
+    for chunk in pairs[..n].chunks(1024) {
         let mut part = 0.0f32;
         for p in chunk {
             let d0 = p[0] - gain * p[3];
@@ -163,8 +164,20 @@ pub struct AngleEstimate {
     pub evaluations: u32,
 }
 
-/// Sampling stride used at the finest level; coarser levels use every pixel.
-pub const FINEST_STRIDE: u32 = 2;
+/// About how many pixels one S(θ) evaluation samples on a refinement level:
+/// enough that S is smooth at a hundredth of a pixel, few enough to be cheap.
+pub const REFINE_SAMPLES: u32 = 20_000;
+
+/// The sampling stride of `level` (index `l`, 0 finest, `top` coarsest):
+/// every pixel on the coarsest level, where the grid search needs every bit
+/// of texture; about [`REFINE_SAMPLES`] pixels on the others.
+pub fn stride_for(level: &Level, l: usize, top: usize) -> u32 {
+    if l == top {
+        return 1;
+    }
+    let pixels = (level.width * level.height) as f64;
+    ((pixels / REFINE_SAMPLES as f64).sqrt().round() as u32).max(1)
+}
 
 /// Searches θ_opt in `[commanded − range, commanded + range]` (radians).
 /// `levels[0]` is the finest, the last the coarsest.
@@ -176,37 +189,46 @@ pub fn estimate(
 ) -> Option<AngleEstimate> {
     let coarsest = levels.last()?;
     let mut evaluations = 0u32;
-    let stride_of = |l: usize| if l == 0 { FINEST_STRIDE } else { 1 };
     let top = levels.len() - 1;
+    let stride_of = |l: usize| stride_for(&levels[l], l, top);
     let mut eval = |l: usize, th: f64, scratch: &mut ScoreScratch| {
         evaluations += 1;
         score(&levels[l], th, stride_of(l), scratch).unwrap_or(f64::INFINITY)
     };
 
-    // Exhaustive grid at half-pixel steps at the coarsest level: the only
-    // stage that sees the whole range, so repetitive texture cannot trap it
-    // in a neighbouring minimum of a local search.
-    let step = 0.5 / coarsest.focal_px;
-    let n = (range_rad / step).ceil() as i64;
-    let (mut best_th, mut best_s) = (commanded_rad, f64::INFINITY);
-    for k in -n..=n {
-        let th = commanded_rad + k as f64 * step;
-        let s = eval(top, th, scratch);
-        if s < best_s {
-            best_s = s;
-            best_th = th;
+    // Exhaustive grid at one-pixel steps at the coarsest level (where a
+    // pixel is several at full size and the box-filtered S(θ) is smooth):
+    // the only stage that sees the whole range, so repetitive texture cannot
+    // trap it in a neighbouring minimum of a local search.
+    const GRID_MAX: usize = 41;
+    let mut step = 1.0 / coarsest.focal_px;
+    let half = ((range_rad / step).ceil() as usize).max(1);
+    let half = if 2 * half + 1 > GRID_MAX {
+        step = range_rad / ((GRID_MAX - 1) / 2) as f64;
+        (GRID_MAX - 1) / 2
+    } else {
+        half
+    };
+    let mut grid = [f64::INFINITY; GRID_MAX];
+    let mut best = 0;
+    for k in 0..=2 * half {
+        grid[k] = eval(top, commanded_rad + (k as f64 - half as f64) * step, scratch);
+        if grid[k] < grid[best] {
+            best = k;
         }
     }
-    if !best_s.is_finite() {
+    if !grid[best].is_finite() {
         return None;
     }
-    let left = eval(top, best_th - step, scratch);
-    let right = eval(top, best_th + step, scratch);
-    let mut theta = best_th + parabola_offset(left, best_s, right, step);
+    let at = |k: usize| grid.get(k).copied().unwrap_or(f64::INFINITY);
+    let left = if best == 0 { f64::INFINITY } else { at(best - 1) };
+    let mut theta = commanded_rad
+        + (best as f64 - half as f64) * step
+        + parabola_offset(left, grid[best], at(best + 1), step);
 
     // Refine on every level, finest last, with steps of a fraction of a pixel.
     for l in (0..levels.len()).rev() {
-        let fractions: &[f64] = if l == 0 { &[0.35, 0.12] } else { &[0.5] };
+        let fractions: &[f64] = if l == 0 { &[0.25] } else { &[0.5] };
         for &frac in fractions {
             let step = frac / levels[l].focal_px;
             let mut centre = eval(l, theta, scratch);

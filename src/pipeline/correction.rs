@@ -79,12 +79,13 @@ impl Correction {
             let i = 3 * s as usize;
             // Invalid pixels have index 0 and zero weights: the taps stay in
             // bounds for any frame of at least 2×2 and produce 0.
+            let top = &data[i..i + 6];
+            let bot = &data[i + stride..i + stride + 6];
             for c in 0..3 {
-                let p00 = data[i + c] as f32;
-                let p01 = data[i + 3 + c] as f32;
-                let p10 = data[i + stride + c] as f32;
-                let p11 = data[i + stride + 3 + c] as f32;
-                o[c] = w[0] * p00 + w[1] * p01 + w[2] * p10 + w[3] * p11;
+                o[c] = w[0] * top[c] as f32
+                    + w[1] * top[3 + c] as f32
+                    + w[2] * bot[c] as f32
+                    + w[3] * bot[3 + c] as f32;
             }
         }
     }

@@ -7,6 +7,7 @@
 //! threshold, so that a drop's faint rim is taken with its core; enclosed holes
 //! (a drop whose centre happens to match the scene) are filled.
 
+use super::label::{Blob, label};
 use super::morphology;
 
 /// D(u, v) (eq. 8): the RGB distance between reference and transformed image,
@@ -50,13 +51,22 @@ pub fn robust_stats(d: &[f32], common: &[u8]) -> (f32, f32) {
         BINS as f32 * BIN
     };
     let median = quantile(&hist, 0.5);
-    let mut dev = [0u32; BINS];
-    for (&v, &c) in d.iter().zip(common) {
-        if c != 0 {
-            dev[(((v - median).abs() / BIN) as usize).min(BINS - 1)] += 1;
+    // MAD from the same histogram: widen a window around the median's bin
+    // until it holds half the samples.
+    let m = ((median / BIN) as usize).min(BINS - 1);
+    let half = n.div_ceil(2);
+    let mut inside = hist[m];
+    let mut r = 0usize;
+    while inside < half && (r < m || m + r + 1 < BINS) {
+        r += 1;
+        if r <= m {
+            inside += hist[m - r];
+        }
+        if m + r < BINS {
+            inside += hist[m + r];
         }
     }
-    (median, 1.4826 * quantile(&dev, 0.5))
+    (median, 1.4826 * r as f32 * BIN)
 }
 
 /// T1 and the hysteresis threshold chosen from the pair: far enough above the
@@ -68,15 +78,26 @@ pub fn auto_thresholds(d: &[f32], common: &[u8]) -> (f32, f32) {
     (t1, low)
 }
 
-/// Extracts the noise-region mask H (values 0/1): threshold at `t1`,
-/// `opening` iterations of 3×3 opening, growth into connected pixels with
-/// D > `t_low`, hole filling.
-pub fn extract(d: &[f32], common: &[u8], w: usize, h: usize, t1: f32, t_low: f32, opening: u32) -> Vec<u8> {
+/// The noise-region mask H and its labelled regions.
+#[derive(Debug, Clone)]
+pub struct Extraction {
+    /// H: 1 in a region, 0 elsewhere.
+    pub mask: Vec<u8>,
+    /// Region label per pixel (0 = none; region k has label k + 1).
+    pub labels: Vec<u32>,
+    pub blobs: Vec<Blob>,
+}
+
+/// Extracts H: threshold at `t1`, `opening` iterations of 3×3 opening, growth
+/// into connected pixels with D > `t_low`, labelling, hole filling.
+pub fn extract(d: &[f32], common: &[u8], w: usize, h: usize, t1: f32, t_low: f32, opening: u32) -> Extraction {
     let mut mask: Vec<u8> = d.iter().zip(common).map(|(&v, &c)| (c != 0 && v > t1) as u8).collect();
     morphology::open(&mut mask, w, h, opening);
     grow(&mut mask, d, common, w, h, t_low);
-    morphology::fill_holes(&mut mask, w, h);
-    mask
+    let mut labels = Vec::new();
+    let mut blobs = label(&mask, w, h, &mut labels);
+    morphology::fill_holes(&mut mask, &mut labels, &mut blobs, w);
+    Extraction { mask, labels, blobs }
 }
 
 /// Hysteresis: adds every pixel above `t_low` connected (8-neighbours) to the
@@ -145,7 +166,7 @@ mod tests {
             }
         }
         let c = vec![1u8; w * h];
-        let m = extract(&d, &c, w, h, 30.0, 8.0, 1);
+        let m = extract(&d, &c, w, h, 30.0, 8.0, 1).mask;
         let rim_in = (0..w * h).filter(|&i| d[i] == 12.0 && m[i] != 0 && i % w < 25).count();
         let rim_all = (0..w * h).filter(|&i| d[i] == 12.0 && i % w < 25).count();
         assert_eq!(rim_in, rim_all, "the whole rim is kept");

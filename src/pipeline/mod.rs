@@ -181,10 +181,10 @@ impl Pipeline {
         validate_model(&model)?;
         validate_params(&params)?;
         let correction = correction::Correction::new(&model);
-        // Coarsest level about 160 pixels wide: enough texture for the grid
+        // Coarsest level 120–240 pixels wide: enough texture for the grid
         // search, cheap enough to cover the whole range.
         let mut count = 1;
-        while model.width >> count >= 150 && model.height >> count >= 100 {
+        while model.width >> count >= 120 && model.height >> count >= 60 {
             count += 1;
         }
         let mut levels = vec![angle::Level::default(); count];
@@ -195,7 +195,7 @@ impl Pipeline {
         }
         let mut scratch = angle::ScoreScratch::default();
         for (l, level) in levels.iter().enumerate() {
-            scratch.reserve_for(level, if l == 0 { angle::FINEST_STRIDE } else { 1 });
+            scratch.reserve_for(level, angle::stride_for(level, l, count - 1));
         }
         Ok(Pipeline { model, params, correction, levels, scratch })
     }
@@ -292,12 +292,11 @@ impl Pipeline {
             Some(t) => (t, (0.5 * t).min(auto_low.max(0.5 * t))),
             None => (auto_t1, auto_low),
         };
-        let h_mask = extract::extract(&d, &common, w, h, t1, t1_low, OPENING_ITERATIONS);
+        let extract::Extraction { mask: h_mask, labels, blobs } =
+            extract::extract(&d, &common, w, h, t1, t1_low, OPENING_ITERATIONS);
         stop(&mut timings.extraction);
 
-        // 7: labels, existence rates, Table 2.
-        let mut labels = Vec::new();
-        let blobs = label::label(&h_mask, w, h, &mut labels);
+        // 7: existence rates, Table 2.
         let rates = judge::existence_rates(&labels, &blobs, &h_mask, &common, w, h, &map, &inverse);
         let t2 = self.params.t2.unwrap_or_else(|| judge::auto_t2(&rates));
         let kinds: Vec<RegionKind> = rates.iter().map(|&(a, b)| judge::decide(a, b, t2)).collect();
@@ -410,7 +409,8 @@ fn validate_params(p: &Params) -> Result<(), PipelineError> {
 
 /// Rounds and clamps an interleaved f32 image to RGB8.
 pub fn to_rgb8(data: &[f32], w: u32, h: u32) -> RgbImage {
-    let bytes = data.iter().map(|&v| v.round().clamp(0.0, 255.0) as u8).collect();
+    // `as u8` saturates (and maps NaN to 0): adding 0.5 rounds to nearest.
+    let bytes = data.iter().map(|&v| (v + 0.5) as u8).collect();
     RgbImage::from_raw(w, h, bytes).expect("buffer matches its dimensions")
 }
 

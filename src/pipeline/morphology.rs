@@ -1,28 +1,28 @@
 //! Binary morphology on flat masks (0 = background, non-zero = set), 3×3
 //! structuring element, separable so the inner loops stay flat.
 
+use super::label::Blob;
+
 /// One 3×3 erosion (`min`) or dilation (`max`). Pixels beyond the border are
 /// ignored, so a region touching the border is not eaten from outside.
+/// Written as whole-row slice operations so the compiler vectorises them.
 fn pass3(src: &[u8], dst: &mut [u8], tmp: &mut [u8], w: usize, h: usize, erode: bool) {
     let op = |a: u8, b: u8| if erode { a.min(b) } else { a.max(b) };
-    for y in 0..h {
-        let r = &src[y * w..(y + 1) * w];
-        let t = &mut tmp[y * w..(y + 1) * w];
-        for x in 0..w {
-            let mut v = r[x];
-            if x > 0 {
-                v = op(v, r[x - 1]);
+    for (r, t) in src.chunks_exact(w).zip(tmp.chunks_exact_mut(w)) {
+        t.copy_from_slice(r);
+        if w > 1 {
+            for (o, (&a, &b)) in t[1..w - 1].iter_mut().zip(r[..w - 2].iter().zip(&r[2..])) {
+                *o = op(op(*o, a), b);
             }
-            if x + 1 < w {
-                v = op(v, r[x + 1]);
-            }
-            t[x] = v;
+            t[0] = op(r[0], r[1]);
+            t[w - 1] = op(r[w - 1], r[w - 2]);
         }
     }
     for y in 0..h {
         let (up, down) = (y.saturating_sub(1), (y + 1).min(h - 1));
-        for x in 0..w {
-            dst[y * w + x] = op(op(tmp[up * w + x], tmp[y * w + x]), tmp[down * w + x]);
+        let (a, b, c) = (&tmp[up * w..(up + 1) * w], &tmp[y * w..(y + 1) * w], &tmp[down * w..(down + 1) * w]);
+        for (o, ((&p, &q), &r)) in dst[y * w..(y + 1) * w].iter_mut().zip(a.iter().zip(b).zip(c)) {
+            *o = op(op(p, q), r);
         }
     }
 }
@@ -56,43 +56,69 @@ pub fn open(mask: &mut [u8], w: usize, h: usize, n: u32) {
     dilate(mask, w, h, n);
 }
 
-/// Fills holes: background components that do not touch the border.
-pub fn fill_holes(mask: &mut [u8], w: usize, h: usize) {
-    // Flood the background from the border; what stays unreached is a hole.
-    let mut reached = vec![false; mask.len()];
-    let mut stack: Vec<usize> = Vec::new();
-    let push = |i: usize, reached: &mut Vec<bool>, stack: &mut Vec<usize>| {
-        if mask[i] == 0 && !reached[i] {
-            reached[i] = true;
-            stack.push(i);
+/// Fills the holes of labelled regions: background pixels inside a region's
+/// bounding box that the background outside cannot reach (4-connected).
+/// Updates `mask`, `labels` and the regions' pixel counts; work is confined
+/// to the bounding boxes.
+pub fn fill_holes(mask: &mut [u8], labels: &mut [u32], blobs: &mut [Blob], w: usize) {
+    let mut reached = Vec::new();
+    let mut stack = Vec::new();
+    for (k, b) in blobs.iter_mut().enumerate() {
+        let id = k as u32 + 1;
+        let (x0, y0) = (b.x0 as usize, b.y0 as usize);
+        let (bw, bh) = ((b.x1 - b.x0 + 1) as usize, (b.y1 - b.y0 + 1) as usize);
+        if bw < 3 || bh < 3 {
+            continue;
         }
-    };
-    for x in 0..w {
-        push(x, &mut reached, &mut stack);
-        push((h - 1) * w + x, &mut reached, &mut stack);
-    }
-    for y in 0..h {
-        push(y * w, &mut reached, &mut stack);
-        push(y * w + w - 1, &mut reached, &mut stack);
-    }
-    while let Some(i) = stack.pop() {
-        let (x, y) = (i % w, i / w);
-        if x > 0 {
-            push(i - 1, &mut reached, &mut stack);
+        reached.clear();
+        reached.resize(bw * bh, false);
+        let open = |lx: usize, ly: usize| labels[(y0 + ly) * w + x0 + lx] != id;
+        for lx in 0..bw {
+            for ly in [0, bh - 1] {
+                if open(lx, ly) && !reached[ly * bw + lx] {
+                    reached[ly * bw + lx] = true;
+                    stack.push((lx, ly));
+                }
+            }
         }
-        if x + 1 < w {
-            push(i + 1, &mut reached, &mut stack);
+        for ly in 1..bh - 1 {
+            for lx in [0, bw - 1] {
+                if open(lx, ly) && !reached[ly * bw + lx] {
+                    reached[ly * bw + lx] = true;
+                    stack.push((lx, ly));
+                }
+            }
         }
-        if y > 0 {
-            push(i - w, &mut reached, &mut stack);
+        while let Some((lx, ly)) = stack.pop() {
+            let mut visit = |nx: usize, ny: usize| {
+                if open(nx, ny) && !reached[ny * bw + nx] {
+                    reached[ny * bw + nx] = true;
+                    stack.push((nx, ny));
+                }
+            };
+            if lx > 0 {
+                visit(lx - 1, ly);
+            }
+            if lx + 1 < bw {
+                visit(lx + 1, ly);
+            }
+            if ly > 0 {
+                visit(lx, ly - 1);
+            }
+            if ly + 1 < bh {
+                visit(lx, ly + 1);
+            }
         }
-        if y + 1 < h {
-            push(i + w, &mut reached, &mut stack);
-        }
-    }
-    for (m, r) in mask.iter_mut().zip(reached) {
-        if *m == 0 && !r {
-            *m = 1;
+        for ly in 0..bh {
+            for lx in 0..bw {
+                let i = (y0 + ly) * w + x0 + lx;
+                // Other regions enclosed by this one keep their own label.
+                if !reached[ly * bw + lx] && labels[i] == 0 {
+                    labels[i] = id;
+                    mask[i] = 1;
+                    b.pixels += 1;
+                }
+            }
         }
     }
 }
@@ -138,8 +164,14 @@ mod tests {
         let (w, h) = (10, 10);
         let mut m = square(w, h, 2, 2, 5);
         m[4 * w + 4] = 0; // enclosed hole
-        m[2 * w + 9] = 0;
-        fill_holes(&mut m, w, h);
-        assert_eq!(m, square(w, h, 2, 2, 5));
+        m[2 * w + 4] = 0; // a bay open to the outside
+        let mut labels = Vec::new();
+        let mut blobs = super::super::label::label(&m, w, h, &mut labels);
+        fill_holes(&mut m, &mut labels, &mut blobs, w);
+        let mut want = square(w, h, 2, 2, 5);
+        want[2 * w + 4] = 0;
+        assert_eq!(m, want);
+        assert_eq!(blobs[0].pixels, 24);
+        assert_eq!(labels[4 * w + 4], 1);
     }
 }

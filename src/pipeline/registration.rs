@@ -46,6 +46,7 @@ pub fn mean_brightness(img: &[f32], mask: &[u8]) -> f64 {
 /// reference coordinates through `map` (reference → rotated), and into
 /// `common` 255 for the common field of view. `rot_valid` marks the rotated
 /// pixels that hold data; `ref_valid` the reference pixels that do.
+#[allow(clippy::too_many_arguments)]
 pub fn warp_into_reference(
     rotated: &[f32],
     rot_valid: &[u8],
@@ -57,37 +58,40 @@ pub fn warp_into_reference(
     common: &mut [u8],
 ) {
     let hm = &map.h;
+    let (w, h) = (w as usize, h as usize);
+    let row_px = 3 * w;
+    let (xmax, ymax) = ((w - 1) as f32, (h - 1) as f32);
     for y in 0..h {
         let yf = y as f64;
         // Numerators and denominator are affine in x along a row.
-        let (ax, bx) = (hm[0], hm[1] * yf + hm[2]);
-        let (ay, by) = (hm[3], hm[4] * yf + hm[5]);
-        let (aw, bw) = (hm[6], hm[7] * yf + hm[8]);
+        let (mut x_num, mut y_num, mut wd) = (hm[1] * yf + hm[2], hm[4] * yf + hm[5], hm[7] * yf + hm[8]);
+        let out_row = &mut out[y * row_px..(y + 1) * row_px];
+        let common_row = &mut common[y * w..(y + 1) * w];
         for x in 0..w {
-            let i = (y * w + x) as usize;
-            let xf = x as f64;
-            let den = aw * xf + bw;
-            let mut hit = None;
-            if ref_valid[i] != 0 && den > 1e-9 {
-                let (sx, sy) = (((ax * xf + bx) / den) as f32, ((ay * xf + by) / den) as f32);
-                if let Some(rgb) = sample_bilinear(rotated, w, h, sx, sy) {
-                    let j = (sy.round() as u32 * w + sx.round() as u32) as usize;
-                    if rot_valid[j] != 0 {
-                        hit = Some(rgb);
-                    }
-                }
+            let (sx, sy) = if wd > 1e-9 { ((x_num / wd) as f32, (y_num / wd) as f32) } else { (-1.0, -1.0) };
+            x_num += hm[0];
+            y_num += hm[3];
+            wd += hm[6];
+            let o = &mut out_row[3 * x..3 * x + 3];
+            let inside = sx >= 0.0 && sy >= 0.0 && sx <= xmax && sy <= ymax;
+            // On the last row or column the taps step back one pixel (weight 1
+            // on the far tap), so all four exist.
+            let (x0, y0) = ((sx as usize).min(w - 2), (sy as usize).min(h - 2));
+            if !inside || ref_valid[y * w + x] == 0 || rot_valid[y0 * w + x0] == 0 {
+                o.fill(0.0);
+                common_row[x] = 0;
+                continue;
             }
-            let o = &mut out[3 * i..3 * i + 3];
-            match hit {
-                Some(rgb) => {
-                    o.copy_from_slice(&rgb);
-                    common[i] = 255;
-                }
-                None => {
-                    o.fill(0.0);
-                    common[i] = 0;
-                }
+            let (fx, fy) = (sx - x0 as f32, sy - y0 as f32);
+            let j = 3 * (y0 * w + x0);
+            let top = &rotated[j..j + 6];
+            let bot = &rotated[j + row_px..j + row_px + 6];
+            for c in 0..3 {
+                let a = top[c] + fx * (top[3 + c] - top[c]);
+                let b = bot[c] + fx * (bot[3 + c] - bot[c]);
+                o[c] = a + fy * (b - a);
             }
+            common_row[x] = 255;
         }
     }
 }

@@ -11,7 +11,6 @@
 
 use super::geometry::PanMap;
 use super::label::{Blob, label};
-use super::morphology;
 use super::registration::sample_bilinear;
 
 /// The selected regions (reference coordinates) as they lie in the rotated
@@ -110,14 +109,16 @@ pub struct FillPlan<'a> {
     pub exclude: &'a [u8],
 }
 
+/// Width of the ring of clean pixels around a noise region on which the
+/// fill's offset is measured.
+const RING_PX: usize = 3;
+
 /// Refills the noise pixels of `plan.target`. Returns how many pixels were
-/// inpainted because no other view had them clean.
+/// inpainted because no other view had them clean. Work is confined to each
+/// noise component's bounding box and its ring.
 pub fn fill(plan: FillPlan<'_>, w: usize, h: usize) -> usize {
     let FillPlan { target, other, other_valid, to_other, gain, noise, exclude } = plan;
-    let n = w * h;
-    // Source value for each noise pixel from the other frame, where clean.
-    let mut source = vec![[0.0f32; 3]; n];
-    let mut has_source = vec![false; n];
+    // The other frame's clean value for this frame's pixel (x, y).
     let lookup = |x: usize, y: usize| -> Option<[f32; 3]> {
         let (sx, sy) = to_other.apply(x as f64, y as f64)?;
         let (rx, ry) = (sx.round(), sy.round());
@@ -131,117 +132,95 @@ pub fn fill(plan: FillPlan<'_>, w: usize, h: usize) -> usize {
         let rgb = sample_bilinear(other, w as u32, h as u32, sx as f32, sy as f32)?;
         Some([rgb[0] * gain, rgb[1] * gain, rgb[2] * gain])
     };
-    for y in 0..h {
-        for x in 0..w {
-            let i = y * w + x;
-            if noise[i] != 0
-                && let Some(rgb) = lookup(x, y)
-            {
-                source[i] = rgb;
-                has_source[i] = true;
-            }
-        }
-    }
-
-    // One offset per noise component, from a ring of clean pixels around it.
     let mut labels = Vec::new();
     let blobs = label(noise, w, h, &mut labels);
-    let mut ring = noise.to_vec();
-    morphology::dilate(&mut ring, w, h, 3);
-    let mut sums = vec![([0.0f64; 3], 0u32); blobs.len()];
-    let mut near = vec![0u32; n];
-    // Attribute ring pixels to the nearest component by growing labels.
-    near.copy_from_slice(&labels);
-    for _ in 0..3 {
-        let prev = near.clone();
-        for y in 0..h {
-            for x in 0..w {
+    let mut unknown = Vec::new();
+    let mut inpainted = 0;
+    for (k, b) in blobs.iter().enumerate() {
+        let id = k as u32 + 1;
+        let x0 = (b.x0 as usize).saturating_sub(RING_PX);
+        let y0 = (b.y0 as usize).saturating_sub(RING_PX);
+        let x1 = (b.x1 as usize + RING_PX).min(w - 1);
+        let y1 = (b.y1 as usize + RING_PX).min(h - 1);
+        // Offset between the frames just outside the region: the fill then
+        // meets its surroundings at their level, without a seam.
+        let (mut sum, mut n) = ([0.0f64; 3], 0u32);
+        for y in y0..=y1 {
+            for x in x0..=x1 {
                 let i = y * w + x;
-                if prev[i] != 0 {
+                if noise[i] != 0 || exclude[i] != 0 {
                     continue;
                 }
-                let mut l = 0;
-                if x > 0 && prev[i - 1] != 0 {
-                    l = prev[i - 1];
-                } else if x + 1 < w && prev[i + 1] != 0 {
-                    l = prev[i + 1];
-                } else if y > 0 && prev[i - w] != 0 {
-                    l = prev[i - w];
-                } else if y + 1 < h && prev[i + w] != 0 {
-                    l = prev[i + w];
+                if let Some(rgb) = lookup(x, y) {
+                    for c in 0..3 {
+                        sum[c] += (target[3 * i + c] - rgb[c]) as f64;
+                    }
+                    n += 1;
                 }
-                near[i] = l;
             }
         }
-    }
-    for y in 0..h {
-        for x in 0..w {
-            let i = y * w + x;
-            if ring[i] == 0 || noise[i] != 0 || exclude[i] != 0 || near[i] == 0 {
-                continue;
-            }
-            if let Some(rgb) = lookup(x, y) {
-                let s = &mut sums[near[i] as usize - 1];
-                for c in 0..3 {
-                    s.0[c] += (target[3 * i + c] - rgb[c]) as f64;
+        let offset = if n < 4 { [0.0f32; 3] } else { sum.map(|s| (s / n as f64) as f32) };
+        // Fill from the other view where it is clean; inpaint the rest.
+        let (bw, bh) = (x1 - x0 + 1, y1 - y0 + 1);
+        unknown.clear();
+        unknown.resize(bw * bh, 0u8);
+        let mut any_unknown = false;
+        for y in b.y0 as usize..=b.y1 as usize {
+            for x in b.x0 as usize..=b.x1 as usize {
+                let i = y * w + x;
+                if labels[i] != id {
+                    continue;
                 }
-                s.1 += 1;
+                match lookup(x, y) {
+                    Some(rgb) => {
+                        for c in 0..3 {
+                            target[3 * i + c] = rgb[c] + offset[c];
+                        }
+                    }
+                    None => {
+                        unknown[(y - y0) * bw + (x - x0)] = 1;
+                        any_unknown = true;
+                    }
+                }
             }
+        }
+        if any_unknown {
+            inpainted += inpaint_window(target, w, &mut unknown, (x0, y0, bw, bh));
         }
     }
-    let offsets: Vec<[f32; 3]> = sums
-        .iter()
-        .map(|(s, k)| {
-            if *k < 4 {
-                [0.0; 3]
-            } else {
-                let k = *k as f64;
-                [(s[0] / k) as f32, (s[1] / k) as f32, (s[2] / k) as f32]
-            }
-        })
-        .collect();
-
-    let mut unknown = vec![0u8; n];
-    for i in 0..n {
-        if noise[i] == 0 {
-            continue;
-        }
-        if has_source[i] {
-            let o = offsets[labels[i] as usize - 1];
-            for c in 0..3 {
-                target[3 * i + c] = source[i][c] + o[c];
-            }
-        } else {
-            unknown[i] = 1;
-        }
-    }
-    inpaint(target, &mut unknown, w, h)
+    inpainted
 }
 
 /// Fills the pixels marked in `unknown` from their known neighbours, ring by
 /// ring from the outside in (onion peel). Returns how many were filled.
 pub fn inpaint(img: &mut [f32], unknown: &mut [u8], w: usize, h: usize) -> usize {
+    inpaint_window(img, w, unknown, (0, 0, w, h))
+}
+
+/// [`inpaint`] inside the window `(x0, y0, ww, wh)` of an image `w` wide;
+/// `unknown` covers the window only.
+fn inpaint_window(img: &mut [f32], w: usize, unknown: &mut [u8], win: (usize, usize, usize, usize)) -> usize {
+    let (x0, y0, ww, wh) = win;
     let mut filled = 0;
-    let mut frontier: Vec<(usize, [f32; 3])> = Vec::new();
+    let mut frontier: Vec<(usize, usize, [f32; 3])> = Vec::new();
     loop {
         frontier.clear();
-        for y in 0..h {
-            for x in 0..w {
-                let i = y * w + x;
-                if unknown[i] == 0 {
+        for wy in 0..wh {
+            for wx in 0..ww {
+                if unknown[wy * ww + wx] == 0 {
                     continue;
                 }
                 let (mut acc, mut wsum) = ([0.0f32; 3], 0.0f32);
                 for dy in -1isize..=1 {
                     for dx in -1isize..=1 {
-                        let (nx, ny) = (x as isize + dx, y as isize + dy);
-                        if (dx == 0 && dy == 0) || nx < 0 || ny < 0 || nx >= w as isize || ny >= h as isize {
+                        let (nx, ny) = (wx as isize + dx, wy as isize + dy);
+                        if (dx == 0 && dy == 0) || nx < 0 || ny < 0 || nx >= ww as isize || ny >= wh as isize {
                             continue;
                         }
-                        let j = ny as usize * w + nx as usize;
-                        if unknown[j] != 0 {
+                        if unknown[ny as usize * ww + nx as usize] != 0 {
                             continue;
                         }
+                        let j = (y0 + ny as usize) * w + x0 + nx as usize;
                         let wt = if dx == 0 || dy == 0 { 1.0 } else { 0.7 };
                         for c in 0..3 {
                             acc[c] += wt * img[3 * j + c];
@@ -250,16 +229,17 @@ pub fn inpaint(img: &mut [f32], unknown: &mut [u8], w: usize, h: usize) -> usize
                     }
                 }
                 if wsum > 0.0 {
-                    frontier.push((i, [acc[0] / wsum, acc[1] / wsum, acc[2] / wsum]));
+                    frontier.push((wx, wy, acc.map(|a| a / wsum)));
                 }
             }
         }
         if frontier.is_empty() {
             return filled;
         }
-        for &(i, rgb) in &frontier {
+        for &(wx, wy, rgb) in &frontier {
+            let i = (y0 + wy) * w + x0 + wx;
             img[3 * i..3 * i + 3].copy_from_slice(&rgb);
-            unknown[i] = 0;
+            unknown[wy * ww + wx] = 0;
         }
         filled += frontier.len();
     }
