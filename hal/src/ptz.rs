@@ -331,6 +331,11 @@ pub fn normalize_deg(deg: f64) -> f64 {
     if r > 180.0 { r - 360.0 } else { r }
 }
 
+/// `timeout` from now, capped at a day so a huge timeout cannot overflow.
+pub(crate) fn deadline_after(timeout: Duration) -> std::time::Instant {
+    std::time::Instant::now() + timeout.min(Duration::from_secs(86_400))
+}
+
 /// Rejects NaN and infinities with a message naming the value.
 pub(crate) fn check_finite(what: &str, deg: f64) -> Result<(), PtzError> {
     if deg.is_finite() {

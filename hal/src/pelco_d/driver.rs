@@ -3,7 +3,7 @@
 use super::codec::{self, Command, DecodeError, Decoder, Message};
 use crate::error::{ErrorKind, HalError};
 use crate::pan::{MoveDone, MoveEvidence, PanAxis};
-use crate::ptz::{PtzError, PtzSettings, check_finite, normalize_deg};
+use crate::ptz::{PtzError, PtzSettings, check_finite, deadline_after, normalize_deg};
 use crate::serial::SerialLink;
 use std::time::{Duration, Instant};
 
@@ -44,6 +44,9 @@ impl PelcoD {
     /// Opens the port; with position feedback, queries the position once so
     /// a silent dome fails here.
     pub fn open(path: &str, settings: &PtzSettings) -> Result<PelcoD, PtzError> {
+        settings
+            .validate()
+            .map_err(|m| PtzError::new(ErrorKind::InvalidInput, m))?;
         let link = SerialLink::open(path, settings.baud)?;
         let mut dome = PelcoD {
             link,
@@ -254,7 +257,7 @@ impl PanAxis for PelcoD {
     }
 
     fn wait_done(&mut self, timeout: Duration) -> Result<MoveDone, PtzError> {
-        let deadline = Instant::now() + timeout;
+        let deadline = deadline_after(timeout);
         let Some(pending) = self.last_move else {
             let evidence = if self.position_feedback {
                 MoveEvidence::PositionFeedback

@@ -256,6 +256,12 @@ impl SimPtz {
                 opts.address
             )));
         }
+        if !opts.start_deg.is_finite() {
+            return Err(invalid(format!(
+                "start angle must be finite, got {}",
+                opts.start_deg
+            )));
+        }
         if opts.address == 0 {
             return Err(invalid("address must be at least 1".to_string()));
         }

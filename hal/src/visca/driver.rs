@@ -3,7 +3,7 @@
 use super::codec::{self, Decoder, ErrorCode, PacketError, Reply};
 use crate::error::{ErrorKind, HalError};
 use crate::pan::{MoveDone, MoveEvidence, PanAxis};
-use crate::ptz::{PtzError, PtzSettings, check_finite, normalize_deg};
+use crate::ptz::{PtzError, PtzSettings, check_finite, deadline_after, normalize_deg};
 use crate::serial::SerialLink;
 use std::time::{Duration, Instant};
 
@@ -52,6 +52,9 @@ impl Visca {
     /// interface (IF_Clear) and reads the position, so a silent or miswired
     /// camera fails here.
     pub fn open(path: &str, settings: &PtzSettings) -> Result<Visca, PtzError> {
+        settings
+            .validate()
+            .map_err(|m| PtzError::new(ErrorKind::InvalidInput, m))?;
         let link = SerialLink::open(path, settings.baud)?;
         let speed_code =
             (settings.speed_deg_s / FASTEST_PAN_DEG_S * f64::from(codec::MAX_PAN_SPEED)).ceil();
@@ -337,7 +340,7 @@ impl PanAxis for Visca {
     }
 
     fn wait_done(&mut self, timeout: Duration) -> Result<MoveDone, PtzError> {
-        let deadline = Instant::now() + timeout;
+        let deadline = deadline_after(timeout);
         if let Some(socket) = self.pending {
             let done = self.wait_completion(socket, deadline, "the pan move");
             // A refused move is over; one that timed out may still finish.
