@@ -468,6 +468,19 @@ fn sim_pan_source_ramps_over_time() {
     assert!(mid > 0.0 && mid < 40.0, "{mid}");
 }
 
+#[test]
+fn a_vanished_unit_reads_as_disconnected() {
+    for protocol in [Protocol::PelcoD, Protocol::Visca] {
+        let unit = SimPtz::spawn(sim(protocol)).unwrap();
+        let mut pan = open(&unit, &settings(protocol)).unwrap();
+        drop(unit);
+        let start = Instant::now();
+        let e = pan.position().expect_err("the pty is gone");
+        assert_eq!(e.kind(), ErrorKind::Disconnected, "{protocol}: {e}");
+        assert!(start.elapsed() < Duration::from_millis(REPLY_TIMEOUT_MS * 2));
+    }
+}
+
 // ---- wiperd ptz against wiperd simulate-ptz ----
 
 struct SimProcess {
