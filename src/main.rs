@@ -1,6 +1,6 @@
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
-use wiperd::{Failure, daemon, eval, ptz_cmd, restore};
+use wiperd::{daemon, eval, ptz_cmd, restore};
 
 /// Removes rain drops and mud on a pan-tilt camera's glass (Virtual Wiper).
 ///
