@@ -218,16 +218,11 @@ impl SequenceCounter {
 /// with [`Camera::start`] (or the first [`Camera::next_frame`]).
 #[derive(Debug)]
 pub struct V4l2Camera {
-    path: String,
     settings: V4l2Settings,
     device: Device,
-    format: FrameFormat,
-    /// Bytes per row on the wire (uncompressed formats).
-    stride: usize,
+    /// The mmap buffers, while streaming.
     ring: Option<BufferRing>,
-    discard_before: Option<Timestamp>,
-    corrupt_frames: u64,
-    sequence: SequenceCounter,
+    capture: Capture,
 }
 
 impl V4l2Camera {
@@ -352,30 +347,87 @@ impl V4l2Camera {
         };
         tracing::info!(path, card = %caps.card, ?format, "camera opened");
         Ok(V4l2Camera {
-            path: path.to_owned(),
             settings: settings.clone(),
             device,
-            format,
-            stride,
             ring: None,
-            discard_before: None,
-            corrupt_frames: 0,
-            sequence: SequenceCounter::default(),
+            capture: Capture::new(path, format, stride, settings.timeout()),
         })
     }
 
     /// Frames skipped because their data was corrupt (bad JPEG, short
     /// buffer, driver error flag) since the camera was opened.
     pub fn corrupt_frames(&self) -> u64 {
-        self.corrupt_frames
+        self.capture.corrupt_frames
     }
 
     /// The device path this camera was opened with.
     pub fn path(&self) -> &str {
-        &self.path
+        &self.capture.path
+    }
+}
+
+/// What the capture loop needs from the driver: the ioctl layer on a real
+/// camera, a script in the tests.
+trait BufferSource {
+    /// Waits at most `timeout` for a filled buffer; false if none came.
+    fn wait_readable(&self, timeout: Duration) -> io::Result<bool>;
+    /// A filled buffer, `None` if none is ready after all.
+    fn dequeue(&self) -> io::Result<Option<Dequeued>>;
+    /// The bytes of a dequeued buffer.
+    fn data(&self, buf: &Dequeued) -> &[u8];
+    /// Gives a buffer back to the driver.
+    fn queue(&self, index: usize) -> io::Result<()>;
+}
+
+/// The real device and its buffer ring.
+struct Live<'a> {
+    device: &'a Device,
+    ring: &'a BufferRing,
+}
+
+impl BufferSource for Live<'_> {
+    fn wait_readable(&self, timeout: Duration) -> io::Result<bool> {
+        self.device.wait_readable(timeout)
+    }
+    fn dequeue(&self) -> io::Result<Option<Dequeued>> {
+        self.ring.dequeue(self.device)
+    }
+    fn data(&self, buf: &Dequeued) -> &[u8] {
+        self.ring.data(buf)
+    }
+    fn queue(&self, index: usize) -> io::Result<()> {
+        self.ring.queue(self.device, index)
+    }
+}
+
+/// The capture state machine: turns dequeued buffers into frames, skipping
+/// stale and corrupt ones, within the timeout. Independent of the ioctls.
+#[derive(Debug)]
+struct Capture {
+    path: String,
+    format: FrameFormat,
+    /// Bytes per row on the wire (uncompressed formats).
+    stride: usize,
+    timeout: Duration,
+    discard_before: Option<Timestamp>,
+    corrupt_frames: u64,
+    sequence: SequenceCounter,
+}
+
+impl Capture {
+    fn new(path: &str, format: FrameFormat, stride: usize, timeout: Duration) -> Capture {
+        Capture {
+            path: path.to_owned(),
+            format,
+            stride,
+            timeout,
+            discard_before: None,
+            corrupt_frames: 0,
+            sequence: SequenceCounter::default(),
+        }
     }
 
-    /// Converts a dequeued buffer; `None` if its data is corrupt.
+    /// Converts a dequeued buffer; an error if its data is corrupt.
     fn convert(&self, data: &[u8]) -> Result<image::RgbImage, convert::ConvertError> {
         let FrameFormat {
             width,
@@ -399,7 +451,7 @@ impl V4l2Camera {
     }
 
     /// Turns a dequeued buffer into a frame, or says why it is skipped.
-    fn take(&mut self, ring: &BufferRing, buf: &Dequeued) -> Taken {
+    fn take(&mut self, data: &[u8], buf: &Dequeued) -> Taken {
         let timestamp = buf.monotonic.map(Timestamp).unwrap_or_else(Timestamp::now);
         if self.discard_before.is_some_and(|limit| timestamp < limit) {
             return Taken::Stale;
@@ -407,7 +459,7 @@ impl V4l2Camera {
         if buf.flags & v4l::v4l_sys::V4L2_BUF_FLAG_ERROR != 0 || buf.bytes_used == 0 {
             return Taken::Corrupt("driver flagged the buffer as damaged".into());
         }
-        match self.convert(ring.data(buf)) {
+        match self.convert(data) {
             Ok(image) => {
                 let age = Timestamp::now().since(timestamp);
                 let wall_time = SystemTime::now()
@@ -424,6 +476,58 @@ impl V4l2Camera {
             Err(e) => Taken::Corrupt(e.to_string()),
         }
     }
+
+    /// The next usable frame from `source`, waiting at most the timeout.
+    fn next_frame(&mut self, source: &impl BufferSource) -> Result<Frame, V4l2Error> {
+        let deadline = Instant::now() + self.timeout;
+        let (mut stale, mut corrupt) = (0u32, 0u32);
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            let ready = source
+                .wait_readable(left)
+                .map_err(|e| V4l2Error::io(&self.path, "poll", &e))?;
+            let buf = if ready {
+                source
+                    .dequeue()
+                    .map_err(|e| V4l2Error::io(&self.path, "VIDIOC_DQBUF", &e))?
+            } else {
+                None
+            };
+            let Some(buf) = buf else {
+                if Instant::now() >= deadline {
+                    return Err(V4l2Error::new(
+                        &self.path,
+                        ErrorKind::Timeout,
+                        format!(
+                            "no usable frame within {} ms ({stale} stale and {corrupt} corrupt skipped); \
+                             check the camera and its cable, or raise timeout_ms",
+                            self.timeout.as_millis()
+                        ),
+                    ));
+                }
+                // Readable but nothing to dequeue: poll woke us for an event
+                // without a frame. Avoid a busy loop.
+                if ready {
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+                continue;
+            };
+            let taken = self.take(source.data(&buf), &buf);
+            // The buffer goes back to the driver whatever we made of it.
+            source
+                .queue(buf.index)
+                .map_err(|e| V4l2Error::io(&self.path, "VIDIOC_QBUF", &e))?;
+            match taken {
+                Taken::Frame(frame) => return Ok(frame),
+                Taken::Stale => stale += 1,
+                Taken::Corrupt(why) => {
+                    corrupt += 1;
+                    self.corrupt_frames += 1;
+                    tracing::debug!(path = %self.path, %why, total = self.corrupt_frames, "corrupt frame skipped");
+                }
+            }
+        }
+    }
 }
 
 enum Taken {
@@ -437,9 +541,10 @@ impl Camera for V4l2Camera {
 
     fn start(&mut self) -> Result<(), V4l2Error> {
         if self.ring.is_none() {
+            let path = &self.capture.path;
             let ring = BufferRing::start(&self.device, self.settings.buffers)
-                .map_err(|e| V4l2Error::io(&self.path, "cannot start streaming", &e))?;
-            tracing::debug!(path = %self.path, buffers = ring.len(), "streaming");
+                .map_err(|e| V4l2Error::io(path, "cannot start streaming", &e))?;
+            tracing::debug!(%path, buffers = ring.len(), "streaming");
             self.ring = Some(ring);
         }
         Ok(())
@@ -449,82 +554,32 @@ impl Camera for V4l2Camera {
         match self.ring.take() {
             Some(ring) => ring
                 .release(&self.device)
-                .map_err(|e| V4l2Error::io(&self.path, "cannot stop streaming", &e)),
+                .map_err(|e| V4l2Error::io(&self.capture.path, "cannot stop streaming", &e)),
             None => Ok(()),
         }
     }
 
     fn next_frame(&mut self) -> Result<Frame, V4l2Error> {
         self.start()?;
-        let timeout = self.settings.timeout();
-        let deadline = Instant::now() + timeout;
-        let (mut stale, mut corrupt) = (0u32, 0u32);
-        // Take the ring out so its buffers can be read while `self` counts.
-        let Some(ring) = self.ring.take() else {
+        let Some(ring) = &self.ring else {
             return Err(V4l2Error::new(
-                &self.path,
+                &self.capture.path,
                 ErrorKind::Other,
                 "streaming did not start",
             ));
         };
-        let result = loop {
-            let left = deadline.saturating_duration_since(Instant::now());
-            let ready = match self.device.wait_readable(left) {
-                Ok(ready) => ready,
-                Err(e) => break Err(V4l2Error::io(&self.path, "poll", &e)),
-            };
-            let buf = if ready {
-                match ring.dequeue(&self.device) {
-                    Ok(buf) => buf,
-                    Err(e) => break Err(V4l2Error::io(&self.path, "VIDIOC_DQBUF", &e)),
-                }
-            } else {
-                None
-            };
-            let Some(buf) = buf else {
-                if Instant::now() >= deadline {
-                    break Err(V4l2Error::new(
-                        &self.path,
-                        ErrorKind::Timeout,
-                        format!(
-                            "no usable frame within {} ms ({stale} stale and {corrupt} corrupt skipped); \
-                             check the camera and its cable, or raise timeout_ms",
-                            timeout.as_millis()
-                        ),
-                    ));
-                }
-                // Readable but nothing to dequeue: poll woke us for an event
-                // without a frame. Avoid a busy loop.
-                if ready {
-                    std::thread::sleep(Duration::from_millis(1));
-                }
-                continue;
-            };
-            let taken = self.take(&ring, &buf);
-            // The buffer goes back to the driver whatever we made of it.
-            if let Err(e) = ring.queue(&self.device, buf.index) {
-                break Err(V4l2Error::io(&self.path, "VIDIOC_QBUF", &e));
-            }
-            match taken {
-                Taken::Frame(frame) => break Ok(frame),
-                Taken::Stale => stale += 1,
-                Taken::Corrupt(why) => {
-                    corrupt += 1;
-                    self.corrupt_frames += 1;
-                    tracing::debug!(path = %self.path, %why, total = self.corrupt_frames, "corrupt frame skipped");
-                }
-            }
-        };
-        self.ring = Some(ring);
-        result
+        self.capture.next_frame(&Live {
+            device: &self.device,
+            ring,
+        })
     }
 
     fn discard_before(&mut self, instant: Timestamp) {
-        self.discard_before = Some(instant);
+        self.capture.discard_before = Some(instant);
     }
 
     fn format(&self) -> FrameFormat {
-        self.format
+        self.capture.format
     }
 }
 
@@ -541,6 +596,244 @@ mod tests {
 
     fn fourcc(code: &[u8; 4]) -> u32 {
         u32::from_le_bytes(*code)
+    }
+
+    /// A scripted driver: each step is what the next poll/dequeue sees.
+    enum Step {
+        /// poll wakes without a frame (a signal, say).
+        Nothing,
+        /// A filled buffer: index into `Script::buffers`, timestamp, flags.
+        Buffer(usize, Option<Duration>, u32),
+        /// DQBUF fails with this errno.
+        Fail(i32),
+    }
+
+    struct Script {
+        buffers: Vec<Vec<u8>>,
+        steps: std::cell::RefCell<std::collections::VecDeque<Step>>,
+        requeued: std::cell::RefCell<Vec<usize>>,
+        sequence: std::cell::Cell<u32>,
+    }
+
+    impl Script {
+        fn new(buffers: Vec<Vec<u8>>, steps: Vec<Step>) -> Script {
+            Script {
+                buffers,
+                steps: std::cell::RefCell::new(steps.into()),
+                requeued: Default::default(),
+                sequence: Default::default(),
+            }
+        }
+    }
+
+    impl BufferSource for Script {
+        fn wait_readable(&self, timeout: Duration) -> io::Result<bool> {
+            let mut steps = self.steps.borrow_mut();
+            match steps.front() {
+                // Script over: a silent camera.
+                None => {
+                    std::thread::sleep(timeout);
+                    Ok(false)
+                }
+                Some(Step::Nothing) => {
+                    steps.pop_front();
+                    Ok(false)
+                }
+                Some(_) => Ok(true),
+            }
+        }
+
+        fn dequeue(&self) -> io::Result<Option<Dequeued>> {
+            match self.steps.borrow_mut().pop_front() {
+                Some(Step::Buffer(index, monotonic, flags)) => {
+                    let sequence = self.sequence.get();
+                    self.sequence.set(sequence + 1);
+                    Ok(Some(Dequeued {
+                        index,
+                        bytes_used: self.buffers[index].len(),
+                        flags,
+                        monotonic,
+                        sequence,
+                    }))
+                }
+                Some(Step::Fail(errno)) => Err(io::Error::from_raw_os_error(errno)),
+                Some(Step::Nothing) | None => Ok(None),
+            }
+        }
+
+        fn data(&self, buf: &Dequeued) -> &[u8] {
+            &self.buffers[buf.index][..buf.bytes_used]
+        }
+
+        fn queue(&self, index: usize) -> io::Result<()> {
+            self.requeued.borrow_mut().push(index);
+            Ok(())
+        }
+    }
+
+    fn capture(pixel_format: PixelFormat, width: u32, height: u32, timeout_ms: u64) -> Capture {
+        let format = FrameFormat {
+            width,
+            height,
+            pixel_format,
+            fps: 30.0,
+        };
+        let stride = match pixel_format {
+            PixelFormat::Yuyv => convert::yuyv_row_bytes(width),
+            _ => width as usize * 3,
+        };
+        Capture::new(
+            "/dev/video-test",
+            format,
+            stride,
+            Duration::from_millis(timeout_ms),
+        )
+    }
+
+    fn secs(s: u64) -> Option<Duration> {
+        Some(Duration::from_secs(s))
+    }
+
+    fn jpeg(width: u32, height: u32, rgb: [u8; 3]) -> Vec<u8> {
+        let image = image::RgbImage::from_pixel(width, height, image::Rgb(rgb));
+        let mut bytes = Vec::new();
+        image
+            .write_with_encoder(image::codecs::jpeg::JpegEncoder::new_with_quality(
+                &mut bytes, 95,
+            ))
+            .unwrap();
+        bytes
+    }
+
+    #[test]
+    fn yuyv_buffer_becomes_a_stamped_frame() {
+        // 2x1: black then white.
+        let script = Script::new(
+            vec![vec![16, 128, 235, 128]],
+            vec![Step::Nothing, Step::Buffer(0, secs(7), 0)],
+        );
+        let mut cap = capture(PixelFormat::Yuyv, 2, 1, 1000);
+        let frame = cap.next_frame(&script).unwrap();
+        assert_eq!(frame.image.as_raw(), &vec![0, 0, 0, 255, 255, 255]);
+        assert_eq!(frame.timestamp, Timestamp(Duration::from_secs(7)));
+        assert_eq!(frame.sequence, 0);
+        assert_eq!(*script.requeued.borrow(), vec![0]);
+    }
+
+    #[test]
+    fn corrupt_jpeg_is_skipped_and_counted() {
+        let good = jpeg(16, 8, [200, 40, 40]);
+        let mut truncated = good.clone();
+        truncated.truncate(30);
+        let script = Script::new(
+            vec![b"garbage".to_vec(), truncated, good],
+            vec![
+                Step::Buffer(0, secs(1), 0),
+                Step::Buffer(1, secs(2), 0),
+                Step::Buffer(2, secs(3), 0),
+            ],
+        );
+        let mut cap = capture(PixelFormat::Mjpg, 16, 8, 1000);
+        let frame = cap.next_frame(&script).unwrap();
+        assert_eq!(frame.timestamp, Timestamp(Duration::from_secs(3)));
+        let px = frame.image.get_pixel(5, 5).0;
+        assert!(
+            px[0].abs_diff(200) <= 4 && px[1].abs_diff(40) <= 4,
+            "{px:?}"
+        );
+        assert_eq!(cap.corrupt_frames, 2);
+        // Every dequeued buffer went back to the driver, corrupt ones too.
+        assert_eq!(*script.requeued.borrow(), vec![0, 1, 2]);
+    }
+
+    #[test]
+    fn damaged_and_short_buffers_are_corrupt() {
+        let script = Script::new(
+            vec![vec![16, 128, 16, 128], vec![16, 128], vec![]],
+            vec![
+                Step::Buffer(0, secs(1), v4l::v4l_sys::V4L2_BUF_FLAG_ERROR),
+                Step::Buffer(1, secs(2), 0),
+                Step::Buffer(2, secs(3), 0),
+                Step::Buffer(0, secs(4), 0),
+            ],
+        );
+        let mut cap = capture(PixelFormat::Yuyv, 2, 1, 1000);
+        assert_eq!(
+            cap.next_frame(&script).unwrap().timestamp,
+            Timestamp(Duration::from_secs(4))
+        );
+        assert_eq!(cap.corrupt_frames, 3);
+    }
+
+    #[test]
+    fn frames_before_discard_instant_are_skipped() {
+        let script = Script::new(
+            vec![vec![16, 128, 16, 128]],
+            vec![
+                Step::Buffer(0, secs(9), 0),
+                Step::Buffer(0, secs(10), 0),
+                Step::Buffer(0, secs(11), 0),
+            ],
+        );
+        let mut cap = capture(PixelFormat::Yuyv, 2, 1, 1000);
+        cap.discard_before = Some(Timestamp(Duration::from_secs(10)));
+        // A frame exactly at the instant counts as fresh.
+        assert_eq!(
+            cap.next_frame(&script).unwrap().timestamp,
+            Timestamp(Duration::from_secs(10))
+        );
+        assert_eq!(cap.corrupt_frames, 0, "stale frames are not corrupt");
+        assert_eq!(*script.requeued.borrow(), vec![0, 0]);
+    }
+
+    #[test]
+    fn silent_camera_times_out() {
+        let script = Script::new(vec![], vec![]);
+        let mut cap = capture(PixelFormat::Yuyv, 2, 1, 40);
+        let started = Instant::now();
+        let e = cap.next_frame(&script).unwrap_err();
+        let waited = started.elapsed();
+        assert_eq!(e.kind(), ErrorKind::Timeout);
+        assert!(
+            waited >= Duration::from_millis(40) && waited < Duration::from_secs(2),
+            "{waited:?}"
+        );
+        assert!(e.to_string().contains("within 40 ms"), "{e}");
+    }
+
+    #[test]
+    fn only_corrupt_frames_also_time_out() {
+        let steps = (0..20).map(|i| Step::Buffer(0, secs(i), 0)).collect();
+        let script = Script::new(vec![b"junk".to_vec()], steps);
+        let mut cap = capture(PixelFormat::Mjpg, 8, 8, 40);
+        let e = cap.next_frame(&script).unwrap_err();
+        assert_eq!(e.kind(), ErrorKind::Timeout);
+        assert!(e.to_string().contains("20 corrupt"), "{e}");
+        assert_eq!(cap.corrupt_frames, 20);
+    }
+
+    #[test]
+    fn unplugged_camera_reads_as_disconnected() {
+        for errno in [libc::ENODEV, libc::EIO] {
+            let script = Script::new(vec![], vec![Step::Fail(errno)]);
+            let mut cap = capture(PixelFormat::Yuyv, 2, 1, 1000);
+            let e = cap.next_frame(&script).unwrap_err();
+            assert_eq!(e.kind(), ErrorKind::Disconnected, "errno {errno}: {e}");
+            assert!(e.to_string().contains("/dev/video-test"), "{e}");
+        }
+    }
+
+    #[test]
+    fn sequence_numbers_follow_the_driver() {
+        let script = Script::new(
+            vec![vec![16, 128, 16, 128]],
+            vec![Step::Buffer(0, secs(1), 0), Step::Buffer(0, secs(2), 0)],
+        );
+        let mut cap = capture(PixelFormat::Yuyv, 2, 1, 1000);
+        let a = cap.next_frame(&script).unwrap();
+        let b = cap.next_frame(&script).unwrap();
+        assert_eq!((a.sequence, b.sequence), (0, 1));
+        assert!(b.wall_time >= a.wall_time);
     }
 
     #[test]
