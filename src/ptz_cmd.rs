@@ -153,7 +153,13 @@ pub fn run_ptz(args: PtzArgs) -> Result<(), Failure> {
     let path = args.ptz.as_str();
     let fail = |e| device_failure(path, e);
     let mut pan = open_pan(path, &settings).map_err(fail)?;
-    let move_timeout = Duration::from_millis(settings.move_timeout_ms);
+    let mut move_timeout = settings.move_timeout();
+    if !pan.reports_position() {
+        // A fresh process does not know where a silent dome stands: its
+        // settle estimate assumes a half turn, so allow for that.
+        let half_turn = Duration::from_secs_f64(180.0 / settings.speed_deg_s);
+        move_timeout = move_timeout.max(half_turn + settings.settle() + Duration::from_millis(500));
+    }
     let reported = match args.command {
         PtzCommand::Position => pan.position().map_err(fail)?,
         PtzCommand::Stop => {
