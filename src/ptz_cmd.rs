@@ -5,7 +5,8 @@
 //! command. Where the device cannot report its position (a Pelco-D dome
 //! without position feedback) it prints the commanded angle and says so on
 //! stderr, or `pan unknown` where not even that is known (`position`,
-//! `stop`).
+//! `stop`). A VISCA reading is whole position counts, so `goto 5` on a camera
+//! with 13.3 counts per degree reads back `pan 5.02`.
 
 use crate::Failure;
 use std::io::Write;

@@ -66,7 +66,9 @@ pub struct PtzSettings {
     /// ([`visca::units_per_degree_for_model`]).
     pub model: Option<String>,
     /// +1: the device's positive pan is the paper's positive
-    /// (counter-clockwise seen from above); -1: its mirror.
+    /// (counter-clockwise seen from above); -1: its mirror. Domes that count
+    /// pan like a compass bearing (growing to the right) need -1; check with
+    /// `wiperd ptz move 5`: the camera should turn left.
     pub direction_sign: i8,
     /// Pan speed for moves, degrees per second; also the settle-time
     /// estimate where the device does not report.
