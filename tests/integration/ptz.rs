@@ -641,3 +641,17 @@ fn wiperd_ptz_fails_in_one_line_on_device_errors() {
     assert_eq!(out.status.code(), Some(69));
     assert!(String::from_utf8_lossy(&out.stderr).contains("cannot open serial port"));
 }
+
+#[test]
+fn settings_read_from_toml_with_defaults_and_named_errors() {
+    let s: PtzSettings = toml::from_str("protocol = \"visca\"\naddress = 2\nmodel = \"EVI-D30\"").unwrap();
+    assert_eq!(s.protocol, Protocol::Visca);
+    assert_eq!(s.address, 2);
+    assert_eq!(s.baud, 9600);
+    assert_eq!(s.visca_units_per_degree(), 8.8);
+    s.validate().unwrap();
+    let e = toml::from_str::<PtzSettings>("protocol = \"pelco-p\"").unwrap_err();
+    assert!(e.to_string().contains("pelco-p"), "{e}");
+    let e = toml::from_str::<PtzSettings>("adress = 3").unwrap_err();
+    assert!(e.to_string().contains("adress"), "{e}");
+}
