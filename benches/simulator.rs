@@ -9,7 +9,13 @@ fn render(c: &mut Criterion) {
     let mut group = c.benchmark_group("simulator");
     group.sample_size(30);
     for photo in [Photo::China, Photo::FallenLeaf] {
-        let scene = Scene::new(SceneConfig { photo, drops: 8, mud: 4, ..SceneConfig::default() }).unwrap();
+        let scene = Scene::new(SceneConfig {
+            photo,
+            drops: 8,
+            mud: 4,
+            ..SceneConfig::default()
+        })
+        .unwrap();
         let mut n = 0u64;
         group.bench_function(format!("render_640x480_{photo}"), |b| {
             b.iter(|| {
@@ -19,7 +25,16 @@ fn render(c: &mut Criterion) {
         });
     }
     group.bench_function("scene_new_640x480", |b| {
-        b.iter(|| black_box(Scene::new(SceneConfig { drops: 8, mud: 4, ..SceneConfig::default() }).unwrap()))
+        b.iter(|| {
+            black_box(
+                Scene::new(SceneConfig {
+                    drops: 8,
+                    mud: 4,
+                    ..SceneConfig::default()
+                })
+                .unwrap(),
+            )
+        })
     });
     group.finish();
 }

@@ -17,9 +17,16 @@ pub struct MaskCounts {
 impl MaskCounts {
     /// Counts over the pixels where `within` is set (all pixels when `None`).
     /// Masks of different sizes compare over their common top-left part.
-    pub fn compare(predicted: &GrayImage, truth: &GrayImage, within: Option<&GrayImage>) -> MaskCounts {
+    pub fn compare(
+        predicted: &GrayImage,
+        truth: &GrayImage,
+        within: Option<&GrayImage>,
+    ) -> MaskCounts {
         let mut c = MaskCounts::default();
-        let (w, h) = (predicted.width().min(truth.width()), predicted.height().min(truth.height()));
+        let (w, h) = (
+            predicted.width().min(truth.width()),
+            predicted.height().min(truth.height()),
+        );
         for y in 0..h {
             for x in 0..w {
                 if within.is_some_and(|m| m.get_pixel_checked(x, y).is_none_or(|p| p[0] != 255)) {
@@ -48,7 +55,10 @@ impl MaskCounts {
 
     /// Intersection over union; `None` when both masks are empty.
     pub fn iou(&self) -> Option<f64> {
-        ratio(self.true_positive, self.true_positive + self.false_positive + self.false_negative)
+        ratio(
+            self.true_positive,
+            self.true_positive + self.false_positive + self.false_negative,
+        )
     }
 
     /// Of the predicted pixels, the fraction that are true; `None` when
@@ -102,7 +112,10 @@ impl SquaredError {
     }
 
     pub fn add(self, o: SquaredError) -> SquaredError {
-        SquaredError { sum: self.sum + o.sum, samples: self.samples + o.samples }
+        SquaredError {
+            sum: self.sum + o.sum,
+            samples: self.samples + o.samples,
+        }
     }
 
     /// PSNR for 8-bit samples, dB; `None` without samples, capped at
@@ -147,7 +160,13 @@ pub fn and_not(a: &GrayImage, b: &GrayImage) -> GrayImage {
 fn zip(a: &GrayImage, b: &GrayImage, op: impl Fn(bool, bool) -> bool) -> GrayImage {
     let (w, h) = (a.width().min(b.width()), a.height().min(b.height()));
     GrayImage::from_fn(w, h, |x, y| {
-        image::Luma([if op(a.get_pixel(x, y)[0] == 255, b.get_pixel(x, y)[0] == 255) { 255 } else { 0 }])
+        image::Luma([
+            if op(a.get_pixel(x, y)[0] == 255, b.get_pixel(x, y)[0] == 255) {
+                255
+            } else {
+                0
+            },
+        ])
     })
 }
 
@@ -159,7 +178,11 @@ pub fn median(values: impl IntoIterator<Item = f64>) -> Option<f64> {
     }
     v.sort_by(f64::total_cmp);
     let n = v.len();
-    Some(if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) })
+    Some(if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    })
 }
 
 /// Where reference pixel (u1, v1) (from the principal point) is seen in
@@ -171,7 +194,10 @@ pub fn rotated_position(u1: f64, v1: f64, theta_rad: f64, focal_px: f64) -> Opti
     if den <= 1e-9 {
         return None;
     }
-    Some((focal_px * (u1 + focal_px * t) / den, focal_px * v1 * (1.0 + t * t).sqrt() / den))
+    Some((
+        focal_px * (u1 + focal_px * t) / den,
+        focal_px * v1 * (1.0 + t * t).sqrt() / den,
+    ))
 }
 
 /// The rotated frame's mask seen in reference pixels: each reference pixel
@@ -193,10 +219,11 @@ pub fn rotated_mask_in_reference(mask: &GrayImage, theta_rad: f64, focal_px: f64
 pub fn common_view(w: u32, h: u32, theta_rad: f64, focal_px: f64) -> GrayImage {
     let (cx, cy) = ((w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0);
     GrayImage::from_fn(w, h, |x, y| {
-        let inside = rotated_position(x as f64 - cx, y as f64 - cy, theta_rad, focal_px).is_some_and(|(u2, v2)| {
-            let (x2, y2) = (u2 + cx, v2 + cy);
-            x2 >= 0.0 && y2 >= 0.0 && x2 <= w as f64 - 1.0 && y2 <= h as f64 - 1.0
-        });
+        let inside = rotated_position(x as f64 - cx, y as f64 - cy, theta_rad, focal_px)
+            .is_some_and(|(u2, v2)| {
+                let (x2, y2) = (u2 + cx, v2 + cy);
+                x2 >= 0.0 && y2 >= 0.0 && x2 <= w as f64 - 1.0 && y2 <= h as f64 - 1.0
+            });
         image::Luma([if inside { 255 } else { 0 }])
     })
 }
@@ -216,14 +243,28 @@ mod tests {
         let a = mask(30, 30, |x, y| x < 10 && y < 10);
         let b = mask(30, 30, |x, y| (5..15).contains(&x) && y < 10);
         let c = MaskCounts::compare(&a, &b, None);
-        assert_eq!(c, MaskCounts { true_positive: 50, false_positive: 50, false_negative: 50 });
+        assert_eq!(
+            c,
+            MaskCounts {
+                true_positive: 50,
+                false_positive: 50,
+                false_negative: 50
+            }
+        );
         assert!((c.iou().unwrap() - 1.0 / 3.0).abs() < 1e-12);
         assert_eq!(c.precision(), Some(0.5));
         assert_eq!(c.recall(), Some(0.5));
         // Restricted to the right half (x >= 10): only b's part is there.
         let within = mask(30, 30, |x, _| x >= 10);
         let c = MaskCounts::compare(&a, &b, Some(&within));
-        assert_eq!(c, MaskCounts { true_positive: 0, false_positive: 0, false_negative: 50 });
+        assert_eq!(
+            c,
+            MaskCounts {
+                true_positive: 0,
+                false_positive: 0,
+                false_negative: 50
+            }
+        );
         assert_eq!(c.precision(), None);
         assert_eq!(c.recall(), Some(0.0));
     }
@@ -250,7 +291,10 @@ mod tests {
         assert!((psnr_masked(&img, &truth, &left).unwrap() - expected).abs() < 1e-9);
         // Over the whole image the MSE halves: +3.01 dB.
         let all = mask(8, 8, |_, _| true);
-        assert!((psnr_masked(&img, &truth, &all).unwrap() - expected - 10.0 * 2f64.log10()).abs() < 1e-9);
+        assert!(
+            (psnr_masked(&img, &truth, &all).unwrap() - expected - 10.0 * 2f64.log10()).abs()
+                < 1e-9
+        );
         let right = mask(8, 8, |x, _| x >= 4);
         assert_eq!(psnr_masked(&img, &truth, &right), Some(PSNR_IDENTICAL_DB));
         assert_eq!(psnr_masked(&img, &truth, &mask(8, 8, |_, _| false)), None);
@@ -288,7 +332,10 @@ mod tests {
         let (c, t) = (319.5, th.tan());
         let u_edge = f * (c - f * t) / (f + c * t);
         let kept_in_row = (0..640).filter(|&x| cv.get_pixel(x, 240)[0] == 255).count() as f64;
-        assert!((kept_in_row - (u_edge + c + 1.0).floor()).abs() <= 1.0, "{kept_in_row} vs {u_edge}");
+        assert!(
+            (kept_in_row - (u_edge + c + 1.0).floor()).abs() <= 1.0,
+            "{kept_in_row} vs {u_edge}"
+        );
     }
 
     #[test]

@@ -95,7 +95,10 @@ pub fn run_eval(args: EvalArgs) -> Result<(), Failure> {
     {
         return Err(Failure::new(
             Failure::USAGE,
-            format!("--sheet {i} is not a pair: the suite has pairs 0 to {}", specs.len() - 1),
+            format!(
+                "--sheet {i} is not a pair: the suite has pairs 0 to {}",
+                specs.len() - 1
+            ),
         ));
     }
     let started = Instant::now();
@@ -124,15 +127,25 @@ pub fn run_eval(args: EvalArgs) -> Result<(), Failure> {
     let seconds = started.elapsed().as_secs_f64();
     let summary = Summary::new(&results);
     if args.json {
-        let report = EvalReport { pairs: &results, failures: &failures, summary: &summary, seconds };
-        let text = serde_json::to_string_pretty(&report).map_err(|e| Failure::generic(e.to_string()))?;
+        let report = EvalReport {
+            pairs: &results,
+            failures: &failures,
+            summary: &summary,
+            seconds,
+        };
+        let text =
+            serde_json::to_string_pretty(&report).map_err(|e| Failure::generic(e.to_string()))?;
         println!("{text}");
     } else {
         print!("{}", table(&results, &failures, &summary, seconds));
     }
     if let (Some(img), Some(path)) = (sheet, &args.sheet_out) {
         write_png_atomically(&img, path)?;
-        eprintln!("wiperd: contact sheet written to {} (panels: {})", path.display(), sheet::PANELS.join(", "));
+        eprintln!(
+            "wiperd: contact sheet written to {} (panels: {})",
+            path.display(),
+            sheet::PANELS.join(", ")
+        );
     }
     if !failures.is_empty() {
         return Err(Failure::generic(format!(
@@ -148,7 +161,12 @@ fn draw_progress(done: usize, total: usize, name: &str) {
     const WIDTH: usize = 30;
     let filled = WIDTH * done / total.max(1);
     let mut err = std::io::stderr().lock();
-    let _ = write!(err, "\r[{}{}] {done}/{total} {name:<24}", "#".repeat(filled), " ".repeat(WIDTH - filled));
+    let _ = write!(
+        err,
+        "\r[{}{}] {done}/{total} {name:<24}",
+        "#".repeat(filled),
+        " ".repeat(WIDTH - filled)
+    );
     let _ = err.flush();
 }
 
@@ -157,11 +175,27 @@ fn opt(v: Option<f64>, decimals: usize) -> String {
 }
 
 /// The human-readable table: one row per pair, then medians and targets.
-pub fn table(results: &[PairResult], failures: &[(String, String)], summary: &Summary, seconds: f64) -> String {
+pub fn table(
+    results: &[PairResult],
+    failures: &[(String, String)],
+    summary: &Summary,
+    seconds: f64,
+) -> String {
     let mut s = String::new();
     s += &format!(
         "{:<24} {:>6} {:>7} {:>5} {:>5} {:>5} {:>6} {:>6} {:>6} {:>13} {:>13} {:>6}\n",
-        "pair", "cmd°", "err°", "IoU", "prec", "rec", "mvRec", "mvPrec", "n→mv", "noisePSNR dB", "viewPSNR dB", "ms"
+        "pair",
+        "cmd°",
+        "err°",
+        "IoU",
+        "prec",
+        "rec",
+        "mvRec",
+        "mvPrec",
+        "n→mv",
+        "noisePSNR dB",
+        "viewPSNR dB",
+        "ms"
     );
     for r in results {
         let psnr = |a: Option<f64>, b: Option<f64>| format!("{}→{}", opt(a, 1), opt(b, 1));
@@ -214,16 +248,20 @@ pub fn table(results: &[PairResult], failures: &[(String, String)], summary: &Su
 }
 
 fn io_failure(what: &str, path: &Path, e: impl std::fmt::Display) -> Failure {
-    Failure::new(Failure::IO, format!("cannot {what} {}: {e}", path.display()))
+    Failure::new(
+        Failure::IO,
+        format!("cannot {what} {}: {e}", path.display()),
+    )
 }
 
 /// Writes a PNG to a temporary name beside `path`, then renames it.
 fn write_png_atomically(img: &image::RgbImage, path: &Path) -> Result<(), Failure> {
     let tmp = temp_sibling(path);
-    img.save_with_format(&tmp, image::ImageFormat::Png).map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
-        io_failure("write", path, e)
-    })?;
+    img.save_with_format(&tmp, image::ImageFormat::Png)
+        .map_err(|e| {
+            let _ = std::fs::remove_file(&tmp);
+            io_failure("write", path, e)
+        })?;
     std::fs::rename(&tmp, path).map_err(|e| {
         let _ = std::fs::remove_file(&tmp);
         io_failure("write", path, e)
@@ -231,7 +269,10 @@ fn write_png_atomically(img: &image::RgbImage, path: &Path) -> Result<(), Failur
 }
 
 fn temp_sibling(path: &Path) -> PathBuf {
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "out".into());
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "out".into());
     path.with_file_name(format!(".{name}.tmp-{}", std::process::id()))
 }
 
@@ -272,7 +313,9 @@ pub const PAIR_FILES: [&str; 8] = [
 
 fn shell_quote(p: &Path) -> String {
     let s = p.display().to_string();
-    if s.chars().all(|c| c.is_ascii_alphanumeric() || "/._-+=:,".contains(c)) {
+    if s.chars()
+        .all(|c| c.is_ascii_alphanumeric() || "/._-+=:,".contains(c))
+    {
         s
     } else {
         format!("'{}'", s.replace('\'', r"'\''"))
@@ -282,10 +325,16 @@ fn shell_quote(p: &Path) -> String {
 pub fn run_simulate_pair(args: SimulatePairArgs) -> Result<(), Failure> {
     let usage = |m: String| Failure::new(Failure::USAGE, m);
     if !(args.pan_deg.is_finite() && args.pan_deg.abs() <= 20.0) {
-        return Err(usage(format!("--pan-deg must be a finite angle within ±20 degrees, got {}", args.pan_deg)));
+        return Err(usage(format!(
+            "--pan-deg must be a finite angle within ±20 degrees, got {}",
+            args.pan_deg
+        )));
     }
     if !(args.gain.is_finite() && (0.5..=2.0).contains(&args.gain)) {
-        return Err(usage(format!("--gain must be between 0.5 and 2, got {}", args.gain)));
+        return Err(usage(format!(
+            "--gain must be between 0.5 and 2, got {}",
+            args.gain
+        )));
     }
     let scene = SceneConfig {
         photo: args.photo,
@@ -303,10 +352,18 @@ pub fn run_simulate_pair(args: SimulatePairArgs) -> Result<(), Failure> {
         ..SceneConfig::default()
     };
     scene.validate().map_err(|e| usage(e.to_string()))?;
-    let spec = PairSpec::new(format!("seed-{}", args.seed), scene, args.pan_deg, args.gain);
+    let spec = PairSpec::new(
+        format!("seed-{}", args.seed),
+        scene,
+        args.pan_deg,
+        args.gain,
+    );
     let out = &args.out;
     if out.exists() {
-        let empty = std::fs::read_dir(out).map_err(|e| io_failure("read", out, e))?.next().is_none();
+        let empty = std::fs::read_dir(out)
+            .map_err(|e| io_failure("read", out, e))?
+            .next()
+            .is_none();
         if !empty {
             return Err(usage(format!(
                 "{} exists and is not empty: choose a new --out or remove it",

@@ -41,8 +41,11 @@ pub fn contact_sheet(e: &Evaluated) -> RgbImage {
     ];
     let (w, h) = (panels[0].width(), panels[0].height());
     let rows = (panels.len() as u32).div_ceil(COLUMNS);
-    let mut sheet =
-        RgbImage::from_pixel(COLUMNS * w + (COLUMNS + 1) * GAP, rows * h + (rows + 1) * GAP, Rgb([40, 40, 40]));
+    let mut sheet = RgbImage::from_pixel(
+        COLUMNS * w + (COLUMNS + 1) * GAP,
+        rows * h + (rows + 1) * GAP,
+        Rgb([40, 40, 40]),
+    );
     for (i, p) in panels.iter().enumerate() {
         let (col, row) = (i as u32 % COLUMNS, i as u32 / COLUMNS);
         let (x0, y0) = (GAP + col * (w + GAP), GAP + row * (h + GAP));

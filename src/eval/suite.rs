@@ -31,7 +31,12 @@ pub struct PairSpec {
 impl PairSpec {
     /// A pair at `commanded_deg`, its true angle off by a seeded error within
     /// ±[`MAX_PAN_ERROR_DEG`].
-    pub fn new(name: impl Into<String>, scene: SceneConfig, commanded_deg: f64, rotated_gain: f32) -> PairSpec {
+    pub fn new(
+        name: impl Into<String>,
+        scene: SceneConfig,
+        commanded_deg: f64,
+        rotated_gain: f32,
+    ) -> PairSpec {
         let mut rng = Rng::new(derive_seed(scene.seed, 100));
         let error = rng.range(-MAX_PAN_ERROR_DEG, MAX_PAN_ERROR_DEG);
         PairSpec {
@@ -62,7 +67,12 @@ impl PairSpec {
         let scene = Scene::new(scene)?;
         let seed = self.scene.seed;
         let reference = scene.render(0.0, 0.0, 1.0, derive_seed(seed, 200));
-        let rotated = scene.render(self.true_deg, self.rotated_time_s, self.rotated_gain, derive_seed(seed, 201));
+        let rotated = scene.render(
+            self.true_deg,
+            self.rotated_time_s,
+            self.rotated_gain,
+            derive_seed(seed, 201),
+        );
         Ok((reference, rotated))
     }
 }
@@ -156,7 +166,14 @@ pub fn evaluate(spec: &PairSpec) -> Result<(PairResult, Evaluated), EvalError> {
     let restoration = pipeline.restore(&reference.image, &rotated.image, spec.commanded_deg)?;
     let ms = started.elapsed().as_secs_f64() * 1e3;
     let result = score(spec, &reference, &rotated, &restoration, ms);
-    Ok((result, Evaluated { reference, rotated, restoration }))
+    Ok((
+        result,
+        Evaluated {
+            reference,
+            rotated,
+            restoration,
+        },
+    ))
 }
 
 /// The inputs, truth and outputs of an evaluated pair.
@@ -204,27 +221,36 @@ pub fn score(
     let cv_rot = metrics::common_view(w, h, -theta, f);
     let truth_noise = &reference.truth.noise;
 
-    let noise = MaskCounts::compare(&r.noise_reference, truth_noise, Some(&cv_ref))
-        .add(MaskCounts::compare(&r.noise_rotated, truth_noise, Some(&cv_rot)));
+    let noise = MaskCounts::compare(&r.noise_reference, truth_noise, Some(&cv_ref)).add(
+        MaskCounts::compare(&r.noise_rotated, truth_noise, Some(&cv_rot)),
+    );
 
-    let moving_truth =
-        metrics::or(&reference.truth.moving, &metrics::rotated_mask_in_reference(&rotated.truth.moving, theta, f));
+    let moving_truth = metrics::or(
+        &reference.truth.moving,
+        &metrics::rotated_mask_in_reference(&rotated.truth.moving, theta, f),
+    );
     let moving = MaskCounts::compare(&r.moving, &moving_truth, Some(&cv_ref));
 
-    let noise_twins = metrics::or(truth_noise, &metrics::rotated_mask_in_reference(truth_noise, theta, f));
+    let noise_twins = metrics::or(
+        truth_noise,
+        &metrics::rotated_mask_in_reference(truth_noise, theta, f),
+    );
     let noise_not_moving = metrics::and(&metrics::and_not(&noise_twins, &moving_truth), &cv_ref);
     let noise_called_moving = {
         let n = metrics::count(&noise_not_moving);
-        (n > 0).then(|| metrics::count(&metrics::and(&noise_not_moving, &r.moving)) as f64 / n as f64)
+        (n > 0)
+            .then(|| metrics::count(&metrics::and(&noise_not_moving, &r.moving)) as f64 / n as f64)
     };
 
     let noise_ref = metrics::and(truth_noise, &cv_ref);
     let noise_rot = metrics::and(truth_noise, &cv_rot);
     let (clean_ref, clean_rot) = (&reference.truth.clean, &rotated.truth.clean);
-    let noise_input = SquaredError::over_mask(&r.corrected_reference, clean_ref, &noise_ref)
-        .add(SquaredError::over_mask(&r.corrected_rotated, clean_rot, &noise_rot));
-    let noise_restored = SquaredError::over_mask(&r.restored_reference, clean_ref, &noise_ref)
-        .add(SquaredError::over_mask(&r.restored_rotated, clean_rot, &noise_rot));
+    let noise_input = SquaredError::over_mask(&r.corrected_reference, clean_ref, &noise_ref).add(
+        SquaredError::over_mask(&r.corrected_rotated, clean_rot, &noise_rot),
+    );
+    let noise_restored = SquaredError::over_mask(&r.restored_reference, clean_ref, &noise_ref).add(
+        SquaredError::over_mask(&r.restored_rotated, clean_rot, &noise_rot),
+    );
     let common: &GrayImage = &r.common_view;
 
     PairResult {
@@ -357,7 +383,10 @@ mod tests {
             assert!((p.true_deg - p.commanded_deg).abs() <= MAX_PAN_ERROR_DEG);
             assert!((0.88..=1.12).contains(&p.rotated_gain));
         }
-        assert!(full.iter().any(|p| p.commanded_deg < 0.0) && full.iter().any(|p| p.commanded_deg > 0.0));
+        assert!(
+            full.iter().any(|p| p.commanded_deg < 0.0)
+                && full.iter().any(|p| p.commanded_deg > 0.0)
+        );
         assert!(full.iter().any(|p| p.scene.mud == 0) && full.iter().any(|p| p.scene.drops == 0));
         assert!(full.iter().any(|p| !p.scene.shading && p.scene.k1 == 0.0));
         // Seeds differ, so true angles differ.

@@ -38,7 +38,13 @@ pub struct SimCameraOptions {
 
 impl Default for SimCameraOptions {
     fn default() -> Self {
-        SimCameraOptions { fps: 30.0, pan_error_deg: 0.0, brightness_jitter: 0.0, timeout_ms: 2000, seed: 1 }
+        SimCameraOptions {
+            fps: 30.0,
+            pan_error_deg: 0.0,
+            brightness_jitter: 0.0,
+            timeout_ms: 2000,
+            seed: 1,
+        }
     }
 }
 
@@ -138,9 +144,16 @@ impl SimCamera {
     /// 0..1) are clamped into range.
     pub fn new(scene: Arc<Scene>, pan: Arc<dyn PanSource>, opts: SimCameraOptions) -> SimCamera {
         let mut opts = opts;
-        opts.fps = if opts.fps.is_finite() { opts.fps.clamp(0.1, 1000.0) } else { 30.0 };
-        opts.brightness_jitter =
-            if opts.brightness_jitter.is_finite() { opts.brightness_jitter.clamp(0.0, 0.9) } else { 0.0 };
+        opts.fps = if opts.fps.is_finite() {
+            opts.fps.clamp(0.1, 1000.0)
+        } else {
+            30.0
+        };
+        opts.brightness_jitter = if opts.brightness_jitter.is_finite() {
+            opts.brightness_jitter.clamp(0.0, 0.9)
+        } else {
+            0.0
+        };
         if !opts.pan_error_deg.is_finite() {
             opts.pan_error_deg = 0.0;
         }
@@ -209,14 +222,20 @@ impl SimCamera {
 
     /// The first grid slot at or after `t`.
     fn slot_at(&self, t: Timestamp) -> u64 {
-        (t.since(self.epoch).as_secs_f64() * self.opts.fps - 1e-9).ceil().max(0.0) as u64
+        (t.since(self.epoch).as_secs_f64() * self.opts.fps - 1e-9)
+            .ceil()
+            .max(0.0) as u64
     }
 
     fn check_plugged(&mut self) -> Result<(), SimCameraError> {
         if self.faults.is_unplugged() {
             self.dead = true;
         }
-        if self.dead { Err(SimCameraError::Disconnected) } else { Ok(()) }
+        if self.dead {
+            Err(SimCameraError::Disconnected)
+        } else {
+            Ok(())
+        }
     }
 
     /// Renders the frame exposed at grid slot `slot`.
@@ -232,7 +251,9 @@ impl SimCamera {
         Frame {
             image: frame.image,
             timestamp,
-            wall_time: SystemTime::now().checked_sub(age).unwrap_or_else(SystemTime::now),
+            wall_time: SystemTime::now()
+                .checked_sub(age)
+                .unwrap_or_else(SystemTime::now),
             sequence: slot,
         }
     }
@@ -272,8 +293,12 @@ impl Camera for SimCamera {
         }
         let now = Timestamp::now();
         // A slow reader finds only the last few exposed frames queued.
-        let newest_exposed = self.slot_at(now + Duration::from_nanos(1)).saturating_sub(1);
-        let mut slot = self.next_slot.max((newest_exposed + 1).saturating_sub(QUEUED_FRAMES));
+        let newest_exposed = self
+            .slot_at(now + Duration::from_nanos(1))
+            .saturating_sub(1);
+        let mut slot = self
+            .next_slot
+            .max((newest_exposed + 1).saturating_sub(QUEUED_FRAMES));
         if let Some(t) = self.discard_before {
             slot = slot.max(self.slot_at(t));
         }
@@ -297,7 +322,12 @@ impl Camera for SimCamera {
 
     fn format(&self) -> FrameFormat {
         let cfg = self.scene.config();
-        FrameFormat { width: cfg.width, height: cfg.height, pixel_format: PixelFormat::Rgb3, fps: self.opts.fps }
+        FrameFormat {
+            width: cfg.width,
+            height: cfg.height,
+            pixel_format: PixelFormat::Rgb3,
+            fps: self.opts.fps,
+        }
     }
 }
 
@@ -327,7 +357,10 @@ mod tests {
         let mut cam = SimCamera::new(
             small_scene(),
             Arc::new(FixedPan::new(1.0)),
-            SimCameraOptions { fps: 100.0, ..SimCameraOptions::default() },
+            SimCameraOptions {
+                fps: 100.0,
+                ..SimCameraOptions::default()
+            },
         );
         cam.start().unwrap();
         let a = cam.next_frame().unwrap();
@@ -341,7 +374,11 @@ mod tests {
 
     #[test]
     fn not_started_is_an_error() {
-        let mut cam = SimCamera::new(small_scene(), Arc::new(FixedPan::new(0.0)), SimCameraOptions::default());
+        let mut cam = SimCamera::new(
+            small_scene(),
+            Arc::new(FixedPan::new(0.0)),
+            SimCameraOptions::default(),
+        );
         assert_eq!(cam.next_frame().unwrap_err(), SimCameraError::NotStreaming);
     }
 
@@ -350,7 +387,10 @@ mod tests {
         let mut cam = SimCamera::new(
             small_scene(),
             Arc::new(FixedPan::new(0.0)),
-            SimCameraOptions { timeout_ms: 30, ..SimCameraOptions::default() },
+            SimCameraOptions {
+                timeout_ms: 30,
+                ..SimCameraOptions::default()
+            },
         );
         cam.start().unwrap();
         cam.faults().stall(true);

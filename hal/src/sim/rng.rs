@@ -48,7 +48,11 @@ impl Rng {
 
     /// Uniform in [lo, hi) (or `lo` when the range is empty).
     pub fn range(&mut self, lo: f64, hi: f64) -> f64 {
-        if hi <= lo { lo } else { lo + (hi - lo) * self.next_f64() }
+        if hi <= lo {
+            lo
+        } else {
+            lo + (hi - lo) * self.next_f64()
+        }
     }
 
     /// Approximately standard normal: the sum of four uniforms from one
@@ -66,8 +70,8 @@ impl Rng {
 
 #[cfg(test)]
 mod tests {
-    use super::*;
     use super::Rng;
+    use super::*;
     use proptest::prelude::*;
 
     #[test]

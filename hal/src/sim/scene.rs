@@ -159,7 +159,12 @@ pub enum SceneError {
     #[error(
         "photo {photo} cannot cover a pan of ±{asked_deg}° at focal {focal_px} px: it covers at most ±{limit_deg:.1}°; ask for a smaller max pan or a longer focal length"
     )]
-    PanBeyondPhoto { photo: Photo, asked_deg: f64, limit_deg: f64, focal_px: f64 },
+    PanBeyondPhoto {
+        photo: Photo,
+        asked_deg: f64,
+        limit_deg: f64,
+        focal_px: f64,
+    },
     #[error("radius range must be positive and ordered, from 1 to 200 px, got {0}..{1}")]
     BadRadius(f32, f32),
     #[error("too many blobs or walkers: at most 200 drops, 200 mud blobs and 16 walkers")]
@@ -212,10 +217,11 @@ pub struct Blob {
 
 /// A pan-tilt camera and the world it looks at. Immutable once built, so one
 /// scene may be shared (`Arc<Scene>`) by several cameras and threads.
-#[derive(Debug)]
 pub struct Scene {
     cfg: SceneConfig,
-    photo: Vec<[f32; 3]>,
+    /// RGB plus a pad byte: a quarter of the memory of floats, which keeps
+    /// the photo in cache.
+    photo: Vec<[u8; 4]>,
     photo_w: usize,
     photo_h: usize,
     photo_cx: f64,
@@ -234,6 +240,19 @@ pub struct Scene {
     walkers: Vec<Walker>,
 }
 
+impl fmt::Debug for Scene {
+    // The tables are megabytes: show what identifies the scene.
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("Scene")
+            .field("cfg", &self.cfg)
+            .field("photo_size", &(self.photo_w, self.photo_h))
+            .field("photo_focal", &self.photo_focal)
+            .field("blobs", &self.blobs)
+            .field("walkers", &self.walkers.len())
+            .finish_non_exhaustive()
+    }
+}
+
 #[derive(Debug, Clone, Copy)]
 struct Layer {
     pixel: u32,
@@ -246,7 +265,13 @@ enum LayerKind {
     Mud([f32; 3]),
     /// A drop shows the scene around ideal point (u, v), blurred by `spread`,
     /// attenuated toward its rim, plus a specular highlight.
-    Drop { u: f32, v: f32, spread: f32, attenuation: f32, highlight: f32 },
+    Drop {
+        u: f32,
+        v: f32,
+        spread: f32,
+        attenuation: f32,
+        highlight: f32,
+    },
 }
 
 /// Blob geometry in ideal pixel coordinates (from the principal point).
@@ -336,7 +361,10 @@ impl Shape {
                 let ang = dv.atan2(du);
                 let edge = m.r
                     * (1.0
-                        + m.harmonics.iter().map(|&(n, amp, ph)| amp * (n * ang + ph).cos()).sum::<f64>());
+                        + m.harmonics
+                            .iter()
+                            .map(|&(n, amp, ph)| amp * (n * ang + ph).cos())
+                            .sum::<f64>());
                 let alpha = ((edge - dist) / MUD_EDGE_PX + 0.5).clamp(0.0, 1.0);
                 if alpha <= 0.0 {
                     return None;
@@ -358,8 +386,18 @@ impl Shape {
 
     fn blob(&self, cx: f64, cy: f64) -> Blob {
         match self {
-            Shape::Drop(d) => Blob { kind: BlobKind::Drop, x: d.cu + cx, y: d.cv + cy, radius: d.a.max(d.b) },
-            Shape::Mud(m) => Blob { kind: BlobKind::Mud, x: m.cu + cx, y: m.cv + cy, radius: m.r },
+            Shape::Drop(d) => Blob {
+                kind: BlobKind::Drop,
+                x: d.cu + cx,
+                y: d.cv + cy,
+                radius: d.a.max(d.b),
+            },
+            Shape::Mud(m) => Blob {
+                kind: BlobKind::Mud,
+                x: m.cu + cx,
+                y: m.cv + cy,
+                radius: m.r,
+            },
         }
     }
 }
@@ -371,7 +409,9 @@ fn smoothstep(e0: f64, e1: f64, x: f64) -> f64 {
 
 /// A deterministic value in [0, 1) for an integer lattice point.
 fn hash_unit(seed: u64, x: i64, y: i64) -> f64 {
-    let h = super::rng::mix64(seed ^ (x as u64).wrapping_mul(0x9e37_79b9) ^ (y as u64).wrapping_mul(0x85eb_ca6b) << 20);
+    let h = super::rng::mix64(
+        seed ^ (x as u64).wrapping_mul(0x9e37_79b9) ^ (y as u64).wrapping_mul(0x85eb_ca6b) << 20,
+    );
     (h >> 11) as f64 / (1u64 << 53) as f64
 }
 
@@ -425,7 +465,15 @@ impl Walker {
         let swing = (2.0 * PI * (self.speed * t).abs() / stride + self.phase).sin();
         let (top, h) = (self.feet_y - self.height, self.height);
         let bbox = [x - 0.31 * h, x + 0.31 * h, top - 0.03 * h, top + 1.03 * h];
-        Pose { x, top, height: h, facing, swing, w: index, bbox }
+        Pose {
+            x,
+            top,
+            height: h,
+            facing,
+            swing,
+            w: index,
+            bbox,
+        }
     }
 }
 
@@ -434,7 +482,11 @@ fn segment_distance(p: (f64, f64), a: (f64, f64), b: (f64, f64)) -> f64 {
     let (abx, aby) = (b.0 - a.0, b.1 - a.1);
     let (apx, apy) = (p.0 - a.0, p.1 - a.1);
     let len2 = abx * abx + aby * aby;
-    let t = if len2 > 0.0 { ((apx * abx + apy * aby) / len2).clamp(0.0, 1.0) } else { 0.0 };
+    let t = if len2 > 0.0 {
+        ((apx * abx + apy * aby) / len2).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
     let (dx, dy) = (apx - t * abx, apy - t * aby);
     (dx * dx + dy * dy).sqrt()
 }
@@ -493,7 +545,10 @@ impl Walker {
         if total <= 0.0 {
             return None;
         }
-        Some(([colour[0] / total, colour[1] / total, colour[2] / total], total))
+        Some((
+            [colour[0] / total, colour[1] / total, colour[2] / total],
+            total,
+        ))
     }
 
     fn part_colour(&self, part: u8, x: f64, y: f64, pose: &Pose) -> [f32; 3] {
@@ -504,7 +559,11 @@ impl Walker {
         };
         match part {
             0 | 5 => {
-                let c = if y > 0.46 { self.skin } else { scale3(self.shirt, 0.85) };
+                let c = if y > 0.46 {
+                    self.skin
+                } else {
+                    scale3(self.shirt, 0.85)
+                };
                 let depth = if part == 5 { 0.7 } else { 1.0 };
                 scale3(c, depth * across(0.02 * pose.facing.signum(), 0.05))
             }
@@ -516,14 +575,25 @@ impl Walker {
                 }
             }
             2 => {
-                let stripe = if ((y / self.stripe_period).floor() as i64) % 2 == 0 { 1.0 } else { 0.72 };
+                let stripe = if ((y / self.stripe_period).floor() as i64) % 2 == 0 {
+                    1.0
+                } else {
+                    0.72
+                };
                 let belt = if (0.49..0.52).contains(&y) { 0.35 } else { 1.0 };
-                scale3(self.shirt, stripe * belt * across(0.0, 0.11) * (1.05 - 0.25 * y))
+                scale3(
+                    self.shirt,
+                    stripe * belt * across(0.0, 0.11) * (1.05 - 0.25 * y),
+                )
             }
             _ => {
                 let depth = if part == 4 { 0.75 } else { 1.0 };
                 let shoe = y > 0.93;
-                let c = if shoe { [35.0, 30.0, 28.0] } else { self.trousers };
+                let c = if shoe {
+                    [35.0, 30.0, 28.0]
+                } else {
+                    self.trousers
+                };
                 // A seam and a knee crease give the legs texture.
                 let crease = if (0.72..0.74).contains(&y) { 0.8 } else { 1.0 };
                 scale3(c, depth * crease * (0.85 + 0.15 * (1.0 - y)))
@@ -541,9 +611,23 @@ const SHIRTS: [[f32; 3]; 6] = [
     [30.0, 190.0, 200.0],
     [250.0, 120.0, 20.0],
 ];
-const TROUSERS: [[f32; 3]; 4] = [[30.0, 35.0, 80.0], [25.0, 25.0, 28.0], [150.0, 125.0, 80.0], [90.0, 20.0, 30.0]];
-const SKINS: [[f32; 3]; 4] = [[225.0, 180.0, 150.0], [190.0, 140.0, 100.0], [140.0, 95.0, 65.0], [95.0, 65.0, 45.0]];
-const HAIRS: [[f32; 3]; 3] = [[30.0, 22.0, 15.0], [110.0, 70.0, 35.0], [200.0, 170.0, 110.0]];
+const TROUSERS: [[f32; 3]; 4] = [
+    [30.0, 35.0, 80.0],
+    [25.0, 25.0, 28.0],
+    [150.0, 125.0, 80.0],
+    [90.0, 20.0, 30.0],
+];
+const SKINS: [[f32; 3]; 4] = [
+    [225.0, 180.0, 150.0],
+    [190.0, 140.0, 100.0],
+    [140.0, 95.0, 65.0],
+    [95.0, 65.0, 45.0],
+];
+const HAIRS: [[f32; 3]; 3] = [
+    [30.0, 22.0, 15.0],
+    [110.0, 70.0, 35.0],
+    [200.0, 170.0, 110.0],
+];
 
 fn pick<T: Copy>(rng: &mut Rng, items: &[T]) -> T {
     items[(rng.next_u64() % items.len() as u64) as usize]
@@ -609,7 +693,11 @@ impl SceneConfig {
             return Err(SceneError::BadValue("noise_sigma", 64.0, c.noise_sigma));
         }
         if !(c.walker_speed_px_s.is_finite() && (0.0..=10_000.0).contains(&c.walker_speed_px_s)) {
-            return Err(SceneError::BadValue("walker_speed_px_s", 10_000.0, c.walker_speed_px_s));
+            return Err(SceneError::BadValue(
+                "walker_speed_px_s",
+                10_000.0,
+                c.walker_speed_px_s,
+            ));
         }
         Ok(())
     }
@@ -619,6 +707,22 @@ impl Scene {
     /// Builds the scene: decodes the photo, fits it to the pan range, and
     /// precomputes the lens table and the drop and mud layers.
     pub fn new(cfg: SceneConfig) -> Result<Scene, SceneError> {
+        Scene::build(cfg, None)
+    }
+
+    /// Like [`Scene::new`] but looking at `photo` instead of an embedded one
+    /// (`cfg.photo` is then only a label). For tests with synthetic targets.
+    pub fn with_photo(cfg: SceneConfig, photo: RgbImage) -> Result<Scene, SceneError> {
+        if photo.width() < 16 || photo.height() < 16 {
+            return Err(SceneError::Photo(
+                cfg.photo,
+                format!("{}x{} is too small", photo.width(), photo.height()),
+            ));
+        }
+        Scene::build(cfg, Some(photo))
+    }
+
+    fn build(cfg: SceneConfig, custom: Option<RgbImage>) -> Result<Scene, SceneError> {
         cfg.validate()?;
         let (w, h) = (cfg.width as usize, cfg.height as usize);
         let f = cfg.focal_px;
@@ -645,12 +749,16 @@ impl Scene {
                 lut_u.push(u as f32);
                 lut_v.push(v as f32);
                 let cos2 = 1.0 / (1.0 + rd * rd);
-                lut_shade.push(if cfg.shading { (cos2 * cos2) as f32 } else { 1.0 });
+                lut_shade.push(if cfg.shading {
+                    (cos2 * cos2) as f32
+                } else {
+                    1.0
+                });
             }
         }
 
         // Fit the photo: the largest virtual focal that still covers every ray.
-        let (pw0, ph0) = cfg.photo.size();
+        let (pw0, ph0) = custom.as_ref().map_or(cfg.photo.size(), |p| p.dimensions());
         let pan = cfg.max_pan_deg.to_radians();
         let fit = |pw: f64, ph: f64| -> Option<f64> {
             let (ex, ey) = ray_extent(u_max, v_max, f, pan)?;
@@ -663,7 +771,8 @@ impl Scene {
             for _ in 0..50 {
                 let mid = 0.5 * (lo + hi);
                 let ok = ray_extent(u_max, v_max, f, mid.to_radians()).is_some_and(|(ex, ey)| {
-                    let fp = (((pw0 as f64 - 1.0) / 2.0 - 1.0) / ex).min(((ph0 as f64 - 1.0) / 2.0 - 1.0) / ey);
+                    let fp = (((pw0 as f64 - 1.0) / 2.0 - 1.0) / ex)
+                        .min(((ph0 as f64 - 1.0) / 2.0 - 1.0) / ey);
                     fp >= f / MAX_UPSAMPLE
                 });
                 if ok { lo = mid } else { hi = mid }
@@ -680,9 +789,12 @@ impl Scene {
         if fp0 < f / MAX_UPSAMPLE {
             return Err(beyond());
         }
-        let decoded = image::load_from_memory_with_format(cfg.photo.jpeg(), image::ImageFormat::Jpeg)
-            .map_err(|e| SceneError::Photo(cfg.photo, e.to_string()))?
-            .to_rgb8();
+        let decoded = match custom {
+            Some(p) => p,
+            None => image::load_from_memory_with_format(cfg.photo.jpeg(), image::ImageFormat::Jpeg)
+                .map_err(|e| SceneError::Photo(cfg.photo, e.to_string()))?
+                .to_rgb8(),
+        };
         // A photo much larger than needed would alias when minified by
         // bilinear sampling: shrink it so one photo pixel is about one camera pixel.
         let decoded = if fp0 > f * 1.05 {
@@ -695,7 +807,7 @@ impl Scene {
         };
         let (pw, ph) = (decoded.width() as usize, decoded.height() as usize);
         let photo_focal = fit(pw as f64, ph as f64).ok_or_else(beyond)?;
-        let photo: Vec<[f32; 3]> = decoded.pixels().map(|p| [p[0] as f32, p[1] as f32, p[2] as f32]).collect();
+        let photo: Vec<[u8; 4]> = decoded.pixels().map(|p| [p[0], p[1], p[2], 0]).collect();
 
         // Adherent noise, in ideal coordinates from the principal point.
         let mut rng = Rng::new(derive_seed(cfg.seed, 1));
@@ -727,7 +839,11 @@ impl Scene {
             let (cu, cv) = place(&mut rng, r);
             let mut harmonics = [(0.0, 0.0, 0.0); 4];
             for (n, hmc) in harmonics.iter_mut().enumerate() {
-                *hmc = ((n + 2) as f64, rng.range(0.03, 0.12) / (1.0 + 0.3 * n as f64), rng.range(0.0, 2.0 * PI));
+                *hmc = (
+                    (n + 2) as f64,
+                    rng.range(0.03, 0.12) / (1.0 + 0.3 * n as f64),
+                    rng.range(0.0, 2.0 * PI),
+                );
             }
             let brown = rng.next_f64();
             let level = rng.range(55.0, 115.0) as f32;
@@ -741,7 +857,15 @@ impl Scene {
             for t in texture.iter_mut() {
                 *t = rng.range(0.0, 2.0 * PI);
             }
-            shapes.push(Shape::Mud(MudShape { cu, cv, r, harmonics, colour, texture, texture_seed: rng.next_u64() }));
+            shapes.push(Shape::Mud(MudShape {
+                cu,
+                cv,
+                r,
+                harmonics,
+                colour,
+                texture,
+                texture_seed: rng.next_u64(),
+            }));
         }
 
         // Layers on observed pixels (through the lens table) and the truth mask
@@ -756,7 +880,11 @@ impl Scene {
                     let (u, v) = (lut_u[idx] as f64, lut_v[idx] as f64);
                     if (u - bu).abs() <= br && (v - bv).abs() <= br {
                         if let Some((alpha, kind)) = shape.layer_at(u, v) {
-                            layers.push(Layer { pixel: idx as u32, alpha, kind });
+                            layers.push(Layer {
+                                pixel: idx as u32,
+                                alpha,
+                                kind,
+                            });
                         }
                     }
                     let (iu, iv) = (i as f64 - cx, j as f64 - cy);
@@ -840,8 +968,12 @@ impl Scene {
     #[inline]
     fn sample_photo(&self, x: f32, y: f32) -> [f32; 3] {
         // max/min (not clamp) so that NaN lands on the border instead of panicking.
-        let x = (x + self.photo_cx as f32).max(0.0).min(self.photo_w as f32 - 1.001);
-        let y = (y + self.photo_cy as f32).max(0.0).min(self.photo_h as f32 - 1.001);
+        let x = (x + self.photo_cx as f32)
+            .max(0.0)
+            .min(self.photo_w as f32 - 1.001);
+        let y = (y + self.photo_cy as f32)
+            .max(0.0)
+            .min(self.photo_h as f32 - 1.001);
         let (x0, y0) = (x as usize, y as usize);
         let (fx, fy) = (x - x0 as f32, y - y0 as f32);
         let i = y0 * self.photo_w + x0;
@@ -850,8 +982,9 @@ impl Scene {
         let (c, d) = (rows[self.photo_w], rows[self.photo_w + 1]);
         let mut out = [0.0; 3];
         for k in 0..3 {
-            let top = a[k] + (b[k] - a[k]) * fx;
-            let bottom = c[k] + (d[k] - c[k]) * fx;
+            let (a, b, c, d) = (a[k] as f32, b[k] as f32, c[k] as f32, d[k] as f32);
+            let top = a + (b - a) * fx;
+            let bottom = c + (d - c) * fx;
             out[k] = top + (bottom - top) * fy;
         }
         out
@@ -872,7 +1005,7 @@ impl Scene {
 
     /// Scene colour (photo and walkers, before gain) at photo point (px, py)
     /// from the photo centre, and the walker coverage there.
-    #[inline]
+    #[inline(always)]
     fn scene_at(&self, px: f32, py: f32, poses: &[Pose]) -> ([f32; 3], f32) {
         let mut c = self.sample_photo(px, py);
         let mut moving = 0.0f32;
@@ -898,11 +1031,20 @@ impl Scene {
     /// configured range render the photo's border colours instead of failing.
     pub fn render(&self, pan_deg: f64, time_s: f64, gain: f32, noise_seed: u64) -> SimFrame {
         let (w, h) = (self.cfg.width as usize, self.cfg.height as usize);
-        let pan = if pan_deg.is_finite() { pan_deg.to_radians() } else { 0.0 };
+        let pan = if pan_deg.is_finite() {
+            pan_deg.to_radians()
+        } else {
+            0.0
+        };
         let time_s = if time_s.is_finite() { time_s } else { 0.0 };
         let gain = if gain.is_finite() { gain.max(0.0) } else { 1.0 };
         let (sin, cos) = pan.sin_cos();
-        let poses: Vec<Pose> = self.walkers.iter().enumerate().map(|(n, wk)| wk.pose(n, time_s)).collect();
+        let poses: Vec<Pose> = self
+            .walkers
+            .iter()
+            .enumerate()
+            .map(|(n, wk)| wk.pose(n, time_s))
+            .collect();
 
         // Scene radiance at every observed pixel.
         let mut radiance = vec![[0.0f32; 3]; w * h];
@@ -914,7 +1056,13 @@ impl Scene {
         for layer in &self.layers {
             let top = match layer.kind {
                 LayerKind::Mud(c) => c,
-                LayerKind::Drop { u, v, spread, attenuation, highlight } => {
+                LayerKind::Drop {
+                    u,
+                    v,
+                    spread,
+                    attenuation,
+                    highlight,
+                } => {
                     let (u, v, s) = (u as f64, v as f64, spread as f64);
                     let (x, y) = self.project(u, v, cos, sin);
                     let mut acc = self.scene_at(x, y, &poses).0;
@@ -954,11 +1102,18 @@ impl Scene {
                 return n;
             }
             let r = rng.next_u64();
-            let sum = |x: u64| ((x & 0xff) + ((x >> 8) & 0xff) + ((x >> 16) & 0xff) + ((x >> 24) & 0xff)) as f32;
+            let sum = |x: u64| {
+                ((x & 0xff) + ((x >> 8) & 0xff) + ((x >> 16) & 0xff) + ((x >> 24) & 0xff)) as f32
+            };
             pending = Some((sum(r >> 32) - 510.0) * noise_scale);
             (sum(r) - 510.0) * noise_scale
         };
-        for ((out, px), &shade) in image.as_mut().chunks_exact_mut(3).zip(&radiance).zip(&self.lut_shade) {
+        for ((out, px), &shade) in image
+            .as_mut()
+            .chunks_exact_mut(3)
+            .zip(&radiance)
+            .zip(&self.lut_shade)
+        {
             let g = gain * shade;
             for k in 0..3 {
                 let n = if sigma > 0.0 { noise() } else { 0.0 };
@@ -980,7 +1135,12 @@ impl Scene {
             .collect();
         let mut clean = RgbImage::new(self.cfg.width, self.cfg.height);
         let mut moving = GrayImage::new(self.cfg.width, self.cfg.height);
-        for ((j, row), mrow) in clean.as_mut().chunks_exact_mut(3 * w).enumerate().zip(moving.as_mut().chunks_exact_mut(w)) {
+        for ((j, row), mrow) in clean
+            .as_mut()
+            .chunks_exact_mut(3 * w)
+            .enumerate()
+            .zip(moving.as_mut().chunks_exact_mut(w))
+        {
             let v = (j as f64 - cy) as f32;
             for ((out, m), &(x, k)) in row.chunks_exact_mut(3).zip(mrow.iter_mut()).zip(&columns) {
                 let (c, cover) = self.scene_at(x, v * k, &poses);
@@ -992,7 +1152,15 @@ impl Scene {
                 }
             }
         }
-        SimFrame { image, truth: Truth { clean, noise: self.noise_mask.clone(), moving, pan_deg } }
+        SimFrame {
+            image,
+            truth: Truth {
+                clean,
+                noise: self.noise_mask.clone(),
+                moving,
+                pan_deg,
+            },
+        }
     }
 }
 
@@ -1055,7 +1223,14 @@ mod tests {
     fn ray_extent_grows_with_pan() {
         let (x0, y0) = ray_extent(320.0, 240.0, 560.0, 0.0).unwrap();
         assert!((x0 - 320.0 / 560.0).abs() < 1e-12);
-        assert!((y0 - 240.0 / 560.0 / (1.0 + (320.0f64 / 560.0).powi(2)).sqrt() / (320.0f64 / 560.0).atan().cos()).abs() < 1e-12);
+        assert!(
+            (y0 - 240.0
+                / 560.0
+                / (1.0 + (320.0f64 / 560.0).powi(2)).sqrt()
+                / (320.0f64 / 560.0).atan().cos())
+            .abs()
+                < 1e-12
+        );
         let (x1, y1) = ray_extent(320.0, 240.0, 560.0, 0.1).unwrap();
         assert!(x1 > x0 && y1 > y0);
         assert!(ray_extent(320.0, 240.0, 560.0, 1.2).is_none());
@@ -1063,9 +1238,14 @@ mod tests {
 
     #[test]
     fn pan_beyond_photo_is_an_error() {
-        let cfg = SceneConfig { max_pan_deg: 45.0, ..SceneConfig::default() };
+        let cfg = SceneConfig {
+            max_pan_deg: 45.0,
+            ..SceneConfig::default()
+        };
         match Scene::new(cfg) {
-            Err(SceneError::PanBeyondPhoto { limit_deg, .. }) => assert!(limit_deg > 5.0 && limit_deg < 45.0),
+            Err(SceneError::PanBeyondPhoto { limit_deg, .. }) => {
+                assert!(limit_deg > 5.0 && limit_deg < 45.0)
+            }
             other => panic!("expected PanBeyondPhoto, got {other:?}"),
         }
     }
