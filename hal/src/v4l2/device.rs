@@ -203,7 +203,8 @@ impl Device {
             events: libc::POLLIN,
             revents: 0,
         };
-        let ms = c_int::try_from(timeout.as_millis()).unwrap_or(c_int::MAX);
+        // Round up: a sub-millisecond rest must not become a busy poll(0).
+        let ms = c_int::try_from(timeout.as_micros().div_ceil(1000)).unwrap_or(c_int::MAX);
         // SAFETY: one valid pollfd, count 1.
         let n = unsafe { libc::poll(&mut pfd, 1, ms) };
         if n >= 0 {
