@@ -25,9 +25,16 @@ failures=0
 fail() { echo "ci-check: FAIL: $*" >&2; failures=$((failures + 1)); }
 ok() { echo "ci-check: ok: $*"; }
 
-# systemd-analyze ships in Debian's `systemd` package.
+# systemd-analyze ships in Debian's `systemd` package (--offline needs 250+).
 if ! command -v systemd-analyze >/dev/null 2>&1; then
-    if [ "$(id -u)" -eq 0 ]; then as_root=""; else as_root="sudo"; fi
+    if [ "$(id -u)" -eq 0 ]; then
+        as_root=""
+    elif command -v sudo >/dev/null 2>&1; then
+        as_root="sudo"
+    else
+        echo "ci-check: systemd-analyze is missing; install the 'systemd' package (needs root)" >&2
+        exit 1
+    fi
     echo "ci-check: installing systemd (for systemd-analyze)" >&2
     $as_root env DEBIAN_FRONTEND=noninteractive apt-get update -qq
     $as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends systemd
