@@ -45,14 +45,6 @@ impl MaskCounts {
         c
     }
 
-    pub fn add(self, o: MaskCounts) -> MaskCounts {
-        MaskCounts {
-            true_positive: self.true_positive + o.true_positive,
-            false_positive: self.false_positive + o.false_positive,
-            false_negative: self.false_negative + o.false_negative,
-        }
-    }
-
     /// Intersection over union; `None` when both masks are empty.
     pub fn iou(&self) -> Option<f64> {
         ratio(
@@ -70,6 +62,17 @@ impl MaskCounts {
     /// Of the true pixels, the fraction predicted; `None` when there are none.
     pub fn recall(&self) -> Option<f64> {
         ratio(self.true_positive, self.true_positive + self.false_negative)
+    }
+}
+
+impl std::ops::Add for MaskCounts {
+    type Output = MaskCounts;
+    fn add(self, o: MaskCounts) -> MaskCounts {
+        MaskCounts {
+            true_positive: self.true_positive + o.true_positive,
+            false_positive: self.false_positive + o.false_positive,
+            false_negative: self.false_negative + o.false_negative,
+        }
     }
 }
 
@@ -111,13 +114,6 @@ impl SquaredError {
         e
     }
 
-    pub fn add(self, o: SquaredError) -> SquaredError {
-        SquaredError {
-            sum: self.sum + o.sum,
-            samples: self.samples + o.samples,
-        }
-    }
-
     /// PSNR for 8-bit samples, dB; `None` without samples, capped at
     /// [`PSNR_IDENTICAL_DB`].
     pub fn psnr(&self) -> Option<f64> {
@@ -129,6 +125,16 @@ impl SquaredError {
             return Some(PSNR_IDENTICAL_DB);
         }
         Some((10.0 * (255.0f64 * 255.0 / mse).log10()).min(PSNR_IDENTICAL_DB))
+    }
+}
+
+impl std::ops::Add for SquaredError {
+    type Output = SquaredError;
+    fn add(self, o: SquaredError) -> SquaredError {
+        SquaredError {
+            sum: self.sum + o.sum,
+            samples: self.samples + o.samples,
+        }
     }
 }
 
@@ -383,7 +389,7 @@ mod tests {
             let all = mask(6, 6, |_, _| true);
             let p = psnr_masked(&a, &b, &all).unwrap();
             prop_assert_eq!(p, psnr_masked(&b, &a, &all).unwrap());
-            prop_assert!(p >= 0.0 && p <= PSNR_IDENTICAL_DB);
+            prop_assert!((0.0..=PSNR_IDENTICAL_DB).contains(&p));
         }
     }
 }

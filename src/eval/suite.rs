@@ -221,9 +221,8 @@ pub fn score(
     let cv_rot = metrics::common_view(w, h, -theta, f);
     let truth_noise = &reference.truth.noise;
 
-    let noise = MaskCounts::compare(&r.noise_reference, truth_noise, Some(&cv_ref)).add(
-        MaskCounts::compare(&r.noise_rotated, truth_noise, Some(&cv_rot)),
-    );
+    let noise = MaskCounts::compare(&r.noise_reference, truth_noise, Some(&cv_ref))
+        + MaskCounts::compare(&r.noise_rotated, truth_noise, Some(&cv_rot));
 
     let moving_truth = metrics::or(
         &reference.truth.moving,
@@ -245,12 +244,10 @@ pub fn score(
     let noise_ref = metrics::and(truth_noise, &cv_ref);
     let noise_rot = metrics::and(truth_noise, &cv_rot);
     let (clean_ref, clean_rot) = (&reference.truth.clean, &rotated.truth.clean);
-    let noise_input = SquaredError::over_mask(&r.corrected_reference, clean_ref, &noise_ref).add(
-        SquaredError::over_mask(&r.corrected_rotated, clean_rot, &noise_rot),
-    );
-    let noise_restored = SquaredError::over_mask(&r.restored_reference, clean_ref, &noise_ref).add(
-        SquaredError::over_mask(&r.restored_rotated, clean_rot, &noise_rot),
-    );
+    let noise_input = SquaredError::over_mask(&r.corrected_reference, clean_ref, &noise_ref)
+        + SquaredError::over_mask(&r.corrected_rotated, clean_rot, &noise_rot);
+    let noise_restored = SquaredError::over_mask(&r.restored_reference, clean_ref, &noise_ref)
+        + SquaredError::over_mask(&r.restored_rotated, clean_rot, &noise_rot);
     let common: &GrayImage = &r.common_view;
 
     PairResult {
