@@ -109,6 +109,17 @@ for unit in "$units/wiperd.service" "$units/wiperd@ci.service"; do
     fi
 done
 
+# The gate itself must be able to fail: the unit without its capability and
+# system-call lines scores well above the limit.
+grep -v -e '^CapabilityBoundingSet=' -e '^SystemCallFilter=' "$units/wiperd.service" >"$units/weakened.service"
+weak=$(systemd-analyze security --offline=true "$units/weakened.service" 2>&1 \
+    | sed -n 's/.*Overall exposure level for [^:]*: \([0-9][0-9.]*\).*/\1/p')
+if [ -n "$weak" ] && awk -v e="$weak" -v max="$MAX_EXPOSURE" 'BEGIN { exit !(e > max) }'; then
+    ok "the exposure gate trips on a weakened unit ($weak)"
+else
+    fail "a unit without CapabilityBoundingSet= and SystemCallFilter= scored '$weak'; is the exposure parsed right?"
+fi
+
 # --- 4. hardening lines, one by one
 required="NoNewPrivileges=yes
 CapabilityBoundingSet=

@@ -836,6 +836,49 @@ mod tests {
         assert!(b.wall_time >= a.wall_time);
     }
 
+    proptest::proptest! {
+        /// Whatever the driver does, next_frame returns (no panic, no hang),
+        /// hands back every buffer it dequeued, and counts every corrupt one.
+        #[test]
+        fn capture_loop_survives_any_driver(
+            steps in proptest::collection::vec((0u8..6, 0usize..3, 0u64..20), 0..12),
+            discard in proptest::option::of(0u64..20),
+        ) {
+            let buffers = vec![vec![16, 128, 235, 128], vec![1, 2], b"abc".to_vec()];
+            let script_steps: Vec<Step> = steps
+                .iter()
+                .map(|&(kind, index, t)| match kind {
+                    0 => Step::Nothing,
+                    1 => Step::Fail(libc::ENODEV),
+                    2 => Step::Buffer(index, None, 0),
+                    3 => Step::Buffer(index, secs(t), v4l::v4l_sys::V4L2_BUF_FLAG_ERROR),
+                    _ => Step::Buffer(index, secs(t), 0),
+                })
+                .collect();
+            let dequeues = script_steps.iter().filter(|s| matches!(s, Step::Buffer(..))).count();
+            let script = Script::new(buffers, script_steps);
+            let mut cap = capture(PixelFormat::Yuyv, 2, 1, 5);
+            cap.discard_before = discard.map(|d| Timestamp(Duration::from_secs(d)));
+            let mut frames = 0;
+            loop {
+                match cap.next_frame(&script) {
+                    Ok(frame) => {
+                        frames += 1;
+                        proptest::prop_assert_eq!(frame.image.as_raw(), &vec![0, 0, 0, 255, 255, 255]);
+                        if let Some(limit) = cap.discard_before {
+                            proptest::prop_assert!(frame.timestamp >= limit);
+                        }
+                    }
+                    Err(e) if e.kind() == ErrorKind::Timeout => break,
+                    Err(e) => proptest::prop_assert_eq!(e.kind(), ErrorKind::Disconnected),
+                }
+            }
+            let requeued = script.requeued.borrow().len();
+            proptest::prop_assert_eq!(requeued, dequeues);
+            proptest::prop_assert!(frames as u64 + cap.corrupt_frames <= dequeues as u64);
+        }
+    }
+
     #[test]
     fn default_settings_are_valid() {
         let s = V4l2Settings::default();
