@@ -53,13 +53,12 @@ install -D -m 0644 deploy/README.md "$DESTDIR$DOCDIR/README.md"
 # default beside it so changes can be merged by hand.
 if [ -f deploy/wiperd.toml ]; then
     conf="$DESTDIR$SYSCONFDIR/wiperd.toml"
-    if [ -e "$conf" ]; then
+    if [ ! -e "$conf" ]; then
+        install -D -m 0644 deploy/wiperd.toml "$conf"
+    elif ! cmp -s deploy/wiperd.toml "$conf"; then
         install -D -m 0644 deploy/wiperd.toml "$conf.new"
         say "kept your $SYSCONFDIR/wiperd.toml; the new defaults are in $SYSCONFDIR/wiperd.toml.new"
-    else
-        install -D -m 0644 deploy/wiperd.toml "$conf"
     fi
-    install -D -m 0644 deploy/wiperd.toml "$DESTDIR$DOCDIR/examples/wiperd.toml"
 else
     say "deploy/wiperd.toml not found: no config installed (write $SYSCONFDIR/wiperd.toml yourself)"
     install -d -m 0755 "$DESTDIR$SYSCONFDIR"
