@@ -67,10 +67,14 @@ expect_file /usr/share/doc/wiperd/examples/99-wiperd.rules 644
 if [ -f deploy/wiperd.toml ]; then
     expect_file /etc/wiperd/wiperd.toml 644
     cmp -s deploy/wiperd.toml "$root/etc/wiperd/wiperd.toml" || fail "installed config differs from deploy/wiperd.toml"
-    # An admin's edits survive a reinstall.
-    echo "# edited by the admin" >>"$root/etc/wiperd/wiperd.toml"
+    # A reinstall over the shipped config leaves it alone...
     DESTDIR="$root" WIPERD_BIN="$WIPERD_BIN" deploy/install.sh >"$stage/install2.log" 2>&1 \
         || { cat "$stage/install2.log" >&2; fail "second deploy/install.sh run exited non-zero"; }
+    [ ! -e "$root/etc/wiperd/wiperd.toml.new" ] || fail "reinstall over an unchanged config wrote wiperd.toml.new"
+    # ...and an admin's edits survive one.
+    echo "# edited by the admin" >>"$root/etc/wiperd/wiperd.toml"
+    DESTDIR="$root" WIPERD_BIN="$WIPERD_BIN" deploy/install.sh >"$stage/install3.log" 2>&1 \
+        || { cat "$stage/install3.log" >&2; fail "third deploy/install.sh run exited non-zero"; }
     grep -q "edited by the admin" "$root/etc/wiperd/wiperd.toml" || fail "reinstall overwrote the admin's config"
     expect_file /etc/wiperd/wiperd.toml.new 644
 fi
