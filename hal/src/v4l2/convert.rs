@@ -182,11 +182,109 @@ pub fn rgb3_copy_strided(
     Ok(())
 }
 
+/// The standard Huffman tables of JPEG (ITU-T T.81 Annex K.3): per table,
+/// its class/id byte, the count of codes of each length 1..=16, the values.
+const STD_HUFFMAN_TABLES: [(u8, [u8; 16], &[u8]); 4] = [
+    // K.3: luminance DC.
+    (
+        0x00,
+        [0, 1, 5, 1, 1, 1, 1, 1, 1, 0, 0, 0, 0, 0, 0, 0],
+        &[0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11],
+    ),
+    // K.5: luminance AC.
+    (
+        0x10,
+        [0, 2, 1, 3, 3, 2, 4, 3, 5, 5, 4, 4, 0, 0, 1, 0x7d],
+        &[
+            0x01, 0x02, 0x03, 0x00, 0x04, 0x11, 0x05, 0x12, 0x21, 0x31, 0x41, 0x06, 0x13, 0x51,
+            0x61, 0x07, 0x22, 0x71, 0x14, 0x32, 0x81, 0x91, 0xa1, 0x08, 0x23, 0x42, 0xb1, 0xc1,
+            0x15, 0x52, 0xd1, 0xf0, 0x24, 0x33, 0x62, 0x72, 0x82, 0x09, 0x0a, 0x16, 0x17, 0x18,
+            0x19, 0x1a, 0x25, 0x26, 0x27, 0x28, 0x29, 0x2a, 0x34, 0x35, 0x36, 0x37, 0x38, 0x39,
+            0x3a, 0x43, 0x44, 0x45, 0x46, 0x47, 0x48, 0x49, 0x4a, 0x53, 0x54, 0x55, 0x56, 0x57,
+            0x58, 0x59, 0x5a, 0x63, 0x64, 0x65, 0x66, 0x67, 0x68, 0x69, 0x6a, 0x73, 0x74, 0x75,
+            0x76, 0x77, 0x78, 0x79, 0x7a, 0x83, 0x84, 0x85, 0x86, 0x87, 0x88, 0x89, 0x8a, 0x92,
+            0x93, 0x94, 0x95, 0x96, 0x97, 0x98, 0x99, 0x9a, 0xa2, 0xa3, 0xa4, 0xa5, 0xa6, 0xa7,
+            0xa8, 0xa9, 0xaa, 0xb2, 0xb3, 0xb4, 0xb5, 0xb6, 0xb7, 0xb8, 0xb9, 0xba, 0xc2, 0xc3,
+            0xc4, 0xc5, 0xc6, 0xc7, 0xc8, 0xc9, 0xca, 0xd2, 0xd3, 0xd4, 0xd5, 0xd6, 0xd7, 0xd8,
+            0xd9, 0xda, 0xe1, 0xe2, 0xe3, 0xe4, 0xe5, 0xe6, 0xe7, 0xe8, 0xe9, 0xea, 0xf1, 0xf2,
+            0xf3, 0xf4, 0xf5, 0xf6, 0xf7, 0xf8, 0xf9, 0xfa,
+        ],
+    ),
+    // K.4: chrominance DC.
+    (
+        0x01,
+        [0, 3, 1, 1, 1, 1, 1, 1, 1, 1, 1, 0, 0, 0, 0, 0],
+        &[0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11],
+    ),
+    // K.6: chrominance AC.
+    (
+        0x11,
+        [0, 2, 1, 2, 4, 4, 3, 4, 7, 5, 4, 4, 0, 1, 2, 0x77],
+        &[
+            0x00, 0x01, 0x02, 0x03, 0x11, 0x04, 0x05, 0x21, 0x31, 0x06, 0x12, 0x41, 0x51, 0x07,
+            0x61, 0x71, 0x13, 0x22, 0x32, 0x81, 0x08, 0x14, 0x42, 0x91, 0xa1, 0xb1, 0xc1, 0x09,
+            0x23, 0x33, 0x52, 0xf0, 0x15, 0x62, 0x72, 0xd1, 0x0a, 0x16, 0x24, 0x34, 0xe1, 0x25,
+            0xf1, 0x17, 0x18, 0x19, 0x1a, 0x26, 0x27, 0x28, 0x29, 0x2a, 0x35, 0x36, 0x37, 0x38,
+            0x39, 0x3a, 0x43, 0x44, 0x45, 0x46, 0x47, 0x48, 0x49, 0x4a, 0x53, 0x54, 0x55, 0x56,
+            0x57, 0x58, 0x59, 0x5a, 0x63, 0x64, 0x65, 0x66, 0x67, 0x68, 0x69, 0x6a, 0x73, 0x74,
+            0x75, 0x76, 0x77, 0x78, 0x79, 0x7a, 0x82, 0x83, 0x84, 0x85, 0x86, 0x87, 0x88, 0x89,
+            0x8a, 0x92, 0x93, 0x94, 0x95, 0x96, 0x97, 0x98, 0x99, 0x9a, 0xa2, 0xa3, 0xa4, 0xa5,
+            0xa6, 0xa7, 0xa8, 0xa9, 0xaa, 0xb2, 0xb3, 0xb4, 0xb5, 0xb6, 0xb7, 0xb8, 0xb9, 0xba,
+            0xc2, 0xc3, 0xc4, 0xc5, 0xc6, 0xc7, 0xc8, 0xc9, 0xca, 0xd2, 0xd3, 0xd4, 0xd5, 0xd6,
+            0xd7, 0xd8, 0xd9, 0xda, 0xe2, 0xe3, 0xe4, 0xe5, 0xe6, 0xe7, 0xe8, 0xe9, 0xea, 0xf2,
+            0xf3, 0xf4, 0xf5, 0xf6, 0xf7, 0xf8, 0xf9, 0xfa,
+        ],
+    ),
+];
+
+/// Whether a JPEG defines Huffman tables (a DHT segment) before its first
+/// scan. A frame too malformed to tell counts as having them: the decoder
+/// then reports what is wrong with it.
+fn has_huffman_tables(jpeg: &[u8]) -> bool {
+    if !jpeg.starts_with(&[0xFF, 0xD8]) {
+        return true;
+    }
+    let mut i = 2;
+    while i + 4 <= jpeg.len() {
+        if jpeg[i] != 0xFF {
+            return true;
+        }
+        match jpeg[i + 1] {
+            0xC4 => return true,
+            0xDA => return false,
+            // A fill byte before a marker.
+            0xFF => i += 1,
+            _ => i += 2 + usize::from(u16::from_be_bytes([jpeg[i + 2], jpeg[i + 3]])),
+        }
+    }
+    true
+}
+
+/// `jpeg` with the standard Huffman tables inserted after its SOI marker.
+fn with_standard_huffman_tables(jpeg: &[u8]) -> Vec<u8> {
+    let body: usize = STD_HUFFMAN_TABLES
+        .iter()
+        .map(|(_, _, values)| 17 + values.len())
+        .sum();
+    let mut out = Vec::with_capacity(jpeg.len() + 4 + body);
+    out.extend_from_slice(&jpeg[..2]);
+    out.extend_from_slice(&[0xFF, 0xC4]);
+    // The segment length counts its own two bytes: 418 for these tables.
+    out.extend_from_slice(&((body + 2) as u16).to_be_bytes());
+    for (class_id, counts, values) in STD_HUFFMAN_TABLES {
+        out.push(class_id);
+        out.extend_from_slice(&counts);
+        out.extend_from_slice(values);
+    }
+    out.extend_from_slice(&jpeg[2..]);
+    out
+}
+
 /// One Motion-JPEG frame to RGB8. The frame must have the negotiated size
 /// (checked from the header before anything is decoded, so a corrupt header
 /// cannot make us allocate a huge image). Grey JPEGs are expanded to RGB.
-/// Webcam MJPEG often omits the Huffman tables; the decoder then uses the
-/// standard ones.
+/// Webcam MJPEG often omits the Huffman tables (it relies on the standard
+/// ones, as Motion-JPEG in AVI did); they are inserted when missing.
 pub fn mjpeg_to_rgb(
     src: &[u8],
     width: u32,
@@ -195,6 +293,13 @@ pub fn mjpeg_to_rgb(
 ) -> Result<(), ConvertError> {
     check_out(out, width, height)?;
     let jpeg_err = |e: image::ImageError| ConvertError::Jpeg(e.to_string());
+    let patched;
+    let src = if has_huffman_tables(src) {
+        src
+    } else {
+        patched = with_standard_huffman_tables(src);
+        &patched
+    };
     let decoder = JpegDecoder::new(Cursor::new(src)).map_err(jpeg_err)?;
     let (got_width, got_height) = decoder.dimensions();
     if (got_width, got_height) != (width, height) {
@@ -385,6 +490,48 @@ mod tests {
             .max()
             .unwrap();
         assert!(worst <= 12, "worst channel error {worst}");
+    }
+
+    /// Drops every DHT (define Huffman table) segment, as UVC webcams do:
+    /// their MJPEG frames rely on the standard tables of JPEG Annex K.
+    fn strip_huffman_tables(jpeg: &[u8]) -> Vec<u8> {
+        let mut out = jpeg[..2].to_vec();
+        let mut i = 2;
+        while i + 4 <= jpeg.len() && jpeg[i] == 0xFF {
+            let marker = jpeg[i + 1];
+            if marker == 0xDA {
+                break; // start of scan: the rest is entropy-coded data
+            }
+            let len = usize::from(u16::from_be_bytes([jpeg[i + 2], jpeg[i + 3]]));
+            if marker != 0xC4 {
+                out.extend_from_slice(&jpeg[i..i + 2 + len]);
+            }
+            i += 2 + len;
+        }
+        out.extend_from_slice(&jpeg[i..]);
+        out
+    }
+
+    #[test]
+    fn mjpeg_without_huffman_tables_uses_the_standard_ones() {
+        let img = test_image(64, 48);
+        let full = encode_jpeg(&img);
+        let stripped = strip_huffman_tables(&full);
+        assert!(
+            stripped.len() < full.len(),
+            "the encoder wrote DHT segments"
+        );
+        assert!(
+            !stripped
+                .windows(2)
+                .take_while(|w| w != &[0xFF, 0xDA])
+                .any(|w| w == [0xFF, 0xC4])
+        );
+        let mut with_tables = vec![0u8; 64 * 48 * 3];
+        let mut without = vec![0u8; 64 * 48 * 3];
+        mjpeg_to_rgb(&full, 64, 48, &mut with_tables).unwrap();
+        mjpeg_to_rgb(&stripped, 64, 48, &mut without).unwrap();
+        assert_eq!(with_tables, without);
     }
 
     #[test]
