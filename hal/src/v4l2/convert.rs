@@ -521,6 +521,10 @@ mod tests {
             stripped.len() < full.len(),
             "the encoder wrote DHT segments"
         );
+        assert!(has_huffman_tables(&full) && !has_huffman_tables(&stripped));
+        let patched = with_standard_huffman_tables(&stripped);
+        assert_eq!(patched.len(), stripped.len() + 2 + 418);
+        assert!(has_huffman_tables(&patched));
         assert!(
             !stripped
                 .windows(2)
