@@ -25,19 +25,24 @@ failures=0
 fail() { echo "ci-check: FAIL: $*" >&2; failures=$((failures + 1)); }
 ok() { echo "ci-check: ok: $*"; }
 
-# systemd-analyze ships in Debian's `systemd` package (--offline needs 250+).
-if ! command -v systemd-analyze >/dev/null 2>&1; then
+# systemd-analyze ships in Debian's `systemd` package (--offline needs 250+);
+# the units' ExecReload= runs /bin/kill, from `procps`, and verify checks it.
+missing=""
+command -v systemd-analyze >/dev/null 2>&1 || missing="$missing systemd"
+[ -x /bin/kill ] || missing="$missing procps"
+if [ -n "$missing" ]; then
     if [ "$(id -u)" -eq 0 ]; then
         as_root=""
     elif command -v sudo >/dev/null 2>&1; then
         as_root="sudo"
     else
-        echo "ci-check: systemd-analyze is missing; install the 'systemd' package (needs root)" >&2
+        echo "ci-check: missing packages:$missing; install them (needs root)" >&2
         exit 1
     fi
-    echo "ci-check: installing systemd (for systemd-analyze)" >&2
+    echo "ci-check: installing$missing" >&2
     $as_root env DEBIAN_FRONTEND=noninteractive apt-get update -qq
-    $as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends systemd
+    # shellcheck disable=SC2086 # word splitting of the package list is intended
+    $as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $missing
 fi
 
 if [ -z "${WIPERD_BIN:-}" ]; then
