@@ -124,7 +124,9 @@ pub struct SimCamera {
     /// Set when an unplug was seen: this instance never works again.
     dead: bool,
     discard_before: Option<Timestamp>,
-    last_truth: Option<Truth>,
+    /// Pan, scene time and gain of the frame last returned; its truth is
+    /// rendered only when asked for, which halves the cost of a frame.
+    last_render: Option<(f64, f64, f32)>,
 }
 
 impl std::fmt::Debug for SimCamera {
@@ -167,7 +169,7 @@ impl SimCamera {
             streaming: false,
             dead: false,
             discard_before: None,
-            last_truth: None,
+            last_render: None,
         }
     }
 
@@ -183,9 +185,11 @@ impl SimCamera {
         self.faults.clone()
     }
 
-    /// The truth of the frame last returned by `next_frame`.
+    /// The truth of the frame last returned by `next_frame` (rendered on
+    /// request: about as costly as a frame).
     pub fn last_truth(&self) -> Option<Truth> {
-        self.last_truth.clone()
+        self.last_render
+            .map(|(pan, time_s, gain)| self.scene.truth(pan, time_s, gain))
     }
 
     pub fn scene(&self) -> &Arc<Scene> {
@@ -212,7 +216,7 @@ impl SimCamera {
             streaming: false,
             dead: false,
             discard_before: None,
-            last_truth: None,
+            last_render: None,
         })
     }
 
@@ -245,11 +249,11 @@ impl SimCamera {
         let mut rng = Rng::new(derive_seed(self.opts.seed, slot));
         let gain = 1.0 + self.opts.brightness_jitter * (2.0 * rng.next_f64() as f32 - 1.0);
         let time_s = timestamp.since(self.epoch).as_secs_f64();
-        let frame = self.scene.render(pan, time_s, gain, rng.next_u64());
-        self.last_truth = Some(frame.truth);
+        let image = self.scene.render_image(pan, time_s, gain, rng.next_u64());
+        self.last_render = Some((pan, time_s, gain));
         let age = Timestamp::now().since(timestamp);
         Frame {
-            image: frame.image,
+            image,
             timestamp,
             wall_time: SystemTime::now()
                 .checked_sub(age)

@@ -1030,7 +1030,14 @@ impl Scene {
     /// `noise_seed` varies the sensor noise per frame. Pans beyond the
     /// configured range render the photo's border colours instead of failing.
     pub fn render(&self, pan_deg: f64, time_s: f64, gain: f32, noise_seed: u64) -> SimFrame {
-        let (w, h) = (self.cfg.width as usize, self.cfg.height as usize);
+        SimFrame {
+            image: self.render_image(pan_deg, time_s, gain, noise_seed),
+            truth: self.truth(pan_deg, time_s, gain),
+        }
+    }
+
+    /// Sanitised render inputs: angle (radians), time, gain, walker poses.
+    fn setup(&self, pan_deg: f64, time_s: f64, gain: f32) -> (f64, f64, f32, Vec<Pose>) {
         let pan = if pan_deg.is_finite() {
             pan_deg.to_radians()
         } else {
@@ -1038,13 +1045,20 @@ impl Scene {
         };
         let time_s = if time_s.is_finite() { time_s } else { 0.0 };
         let gain = if gain.is_finite() { gain.max(0.0) } else { 1.0 };
-        let (sin, cos) = pan.sin_cos();
-        let poses: Vec<Pose> = self
+        let poses = self
             .walkers
             .iter()
             .enumerate()
             .map(|(n, wk)| wk.pose(n, time_s))
             .collect();
+        (pan, time_s, gain, poses)
+    }
+
+    /// Only the camera's frame of [`Scene::render`] (half the work: no truth).
+    pub fn render_image(&self, pan_deg: f64, time_s: f64, gain: f32, noise_seed: u64) -> RgbImage {
+        let (w, h) = (self.cfg.width as usize, self.cfg.height as usize);
+        let (pan, _, gain, poses) = self.setup(pan_deg, time_s, gain);
+        let (sin, cos) = pan.sin_cos();
 
         // Scene radiance at every observed pixel.
         let mut radiance = vec![[0.0f32; 3]; w * h];
@@ -1121,6 +1135,14 @@ impl Scene {
             }
         }
 
+        image
+    }
+
+    /// Only the truth of [`Scene::render`].
+    pub fn truth(&self, pan_deg: f64, time_s: f64, gain: f32) -> Truth {
+        let (w, h) = (self.cfg.width as usize, self.cfg.height as usize);
+        let (pan, _, gain, poses) = self.setup(pan_deg, time_s, gain);
+        let (sin, cos) = pan.sin_cos();
         // Truth on the ideal grid. Along a column the projection's x and
         // scale do not depend on v: compute them once per column.
         let (cx, cy) = ((w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0);
@@ -1152,14 +1174,11 @@ impl Scene {
                 }
             }
         }
-        SimFrame {
-            image,
-            truth: Truth {
-                clean,
-                noise: self.noise_mask.clone(),
-                moving,
-                pan_deg,
-            },
+        Truth {
+            clean,
+            noise: self.noise_mask.clone(),
+            moving,
+            pan_deg,
         }
     }
 }
