@@ -68,6 +68,16 @@ impl Correction {
         &self.valid
     }
 
+    /// Marks in `out` (one byte per corrected pixel) the pixels whose source
+    /// is clipped in `raw`: a channel at or above `level`. Where the sensor
+    /// clipped, brightness comparisons between frames mean nothing.
+    pub fn clipped(&self, raw: &RgbImage, level: u8, out: &mut [u8]) {
+        let raw_clipped: Vec<bool> = raw.as_raw().chunks_exact(3).map(|p| p.iter().any(|&c| c >= level)).collect();
+        for ((o, &s), &v) in out.iter_mut().zip(&self.src).zip(&self.valid) {
+            *o = (v != 0 && raw_clipped[s as usize]) as u8;
+        }
+    }
+
     /// Corrects `raw` (RGB8, the camera's size) into `out` (interleaved RGB
     /// f32, 0–255 scale, `3·W·H` long).
     pub fn apply(&self, raw: &RgbImage, out: &mut [f32]) {

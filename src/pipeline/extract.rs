@@ -88,12 +88,34 @@ pub struct Extraction {
     pub blobs: Vec<Blob>,
 }
 
-/// Extracts H: threshold at `t1`, `opening` iterations of 3×3 opening, growth
-/// into connected pixels with D > `t_low`, labelling, hole filling.
-pub fn extract(d: &[f32], common: &[u8], w: usize, h: usize, t1: f32, t_low: f32, opening: u32) -> Extraction {
-    let mut mask: Vec<u8> = d.iter().zip(common).map(|(&v, &c)| (c != 0 && v > t1) as u8).collect();
+/// How far (pixels) hysteresis may grow a region beyond its seed: enough for
+/// a drop's faint rim, too little to flood an area that differs for another
+/// reason (clipped highlights, a shadow).
+pub const GROW_PX: u32 = 16;
+
+/// Extracts H: threshold at `t1` outside the `unreliable` pixels (clipped in
+/// either frame), `opening` iterations of 3×3 opening, growth into connected
+/// pixels with D > `t_low` within [`GROW_PX`] of the seeds, a second opening
+/// against threads the growth leaves along edges, labelling, hole filling.
+#[allow(clippy::too_many_arguments)]
+pub fn extract(
+    d: &[f32],
+    common: &[u8],
+    unreliable: &[u8],
+    w: usize,
+    h: usize,
+    t1: f32,
+    t_low: f32,
+    opening: u32,
+) -> Extraction {
+    let mut mask: Vec<u8> =
+        d.iter().zip(common).zip(unreliable).map(|((&v, &c), &u)| (c != 0 && u == 0 && v > t1) as u8).collect();
     morphology::open(&mut mask, w, h, opening);
-    grow(&mut mask, d, common, w, h, t_low);
+    let mut reach = mask.clone();
+    morphology::dilate(&mut reach, w, h, GROW_PX);
+    let allowed: Vec<u8> = reach.iter().zip(common).map(|(&r, &c)| (r != 0 && c != 0) as u8).collect();
+    grow(&mut mask, d, &allowed, w, h, t_low);
+    morphology::open(&mut mask, w, h, opening);
     let mut labels = Vec::new();
     let mut blobs = label(&mask, w, h, &mut labels);
     morphology::fill_holes(&mut mask, &mut labels, &mut blobs, w);
@@ -101,8 +123,8 @@ pub fn extract(d: &[f32], common: &[u8], w: usize, h: usize, t1: f32, t_low: f32
 }
 
 /// Hysteresis: adds every pixel above `t_low` connected (8-neighbours) to the
-/// current mask.
-pub fn grow(mask: &mut [u8], d: &[f32], common: &[u8], w: usize, h: usize, t_low: f32) {
+/// current mask, within the `allowed` pixels.
+pub fn grow(mask: &mut [u8], d: &[f32], allowed: &[u8], w: usize, h: usize, t_low: f32) {
     let mut stack: Vec<usize> = (0..mask.len()).filter(|&i| mask[i] != 0).collect();
     while let Some(i) = stack.pop() {
         let (x, y) = ((i % w) as isize, (i / w) as isize);
@@ -113,7 +135,7 @@ pub fn grow(mask: &mut [u8], d: &[f32], common: &[u8], w: usize, h: usize, t_low
                     continue;
                 }
                 let j = ny as usize * w + nx as usize;
-                if mask[j] == 0 && common[j] != 0 && d[j] > t_low {
+                if mask[j] == 0 && allowed[j] != 0 && d[j] > t_low {
                     mask[j] = 1;
                     stack.push(j);
                 }
@@ -166,7 +188,8 @@ mod tests {
             }
         }
         let c = vec![1u8; w * h];
-        let m = extract(&d, &c, w, h, 30.0, 8.0, 1).mask;
+        let none = vec![0u8; w * h];
+        let m = extract(&d, &c, &none, w, h, 30.0, 8.0, 1).mask;
         let rim_in = (0..w * h).filter(|&i| d[i] == 12.0 && m[i] != 0 && i % w < 25).count();
         let rim_all = (0..w * h).filter(|&i| d[i] == 12.0 && i % w < 25).count();
         assert_eq!(rim_in, rim_all, "the whole rim is kept");

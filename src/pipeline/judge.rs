@@ -26,7 +26,11 @@ pub fn existence_rates(
     map: &PanMap,
     inverse: &PanMap,
 ) -> Vec<(f32, f32)> {
-    let score = |pos: Option<(f64, f64)>| -> f32 {
+    // The twin of a noise region is another region: a pan wider than the
+    // drop separates the two. A twin position inside the region itself is
+    // the region overlapping its own shifted copy, as a slow object whose two
+    // positions merged does, and scores 0.
+    let score = |pos: Option<(f64, f64)>, id: u32| -> f32 {
         let Some((x, y)) = pos else { return 0.5 };
         let (xi, yi) = (x.round(), y.round());
         if xi < 0.0 || yi < 0.0 || xi >= w as f64 || yi >= h as f64 {
@@ -35,7 +39,7 @@ pub fn existence_rates(
         let j = yi as usize * w + xi as usize;
         if common[j] == 0 {
             0.5
-        } else if h_mask[j] != 0 {
+        } else if h_mask[j] != 0 && labels[j] != id {
             1.0
         } else {
             0.0
@@ -53,8 +57,8 @@ pub fn existence_rates(
                         continue;
                     }
                     let (xf, yf) = (x as f64, y as f64);
-                    n_ref += score(inverse.apply(xf, yf)) as f64;
-                    n_rot += score(map.apply(xf, yf)) as f64;
+                    n_ref += score(inverse.apply(xf, yf), id) as f64;
+                    n_rot += score(map.apply(xf, yf), id) as f64;
                 }
             }
             let n = b.pixels.max(1) as f64;
@@ -94,6 +98,104 @@ pub fn auto_t2(rates: &[(f32, f32)]) -> f32 {
         }
     }
     t2
+}
+
+/// Smallest part (pixels) of a moving region that [`split_mixed`] takes out
+/// as noise.
+pub const MIN_SPLIT_PX: u32 = 25;
+
+/// Splits noise out of regions judged moving. A drop touching a moving
+/// object merges with it in H, and the merged region fails the shape test as
+/// a whole; its drop pixels still find their twin in another region. Each
+/// connected set of at least [`MIN_SPLIT_PX`] pixels of a moving region whose
+/// twins (under one hypothesis) all lie in H becomes a region of its own,
+/// judged noise on that image. Updates `labels`, `blobs`, `kinds` and `rates`
+/// in place; a moving region left with no pixels keeps its entry with
+/// `pixels == 0`.
+#[allow(clippy::too_many_arguments)]
+pub fn split_mixed(
+    labels: &mut [u32],
+    blobs: &mut Vec<Blob>,
+    kinds: &mut Vec<RegionKind>,
+    rates: &mut Vec<(f32, f32)>,
+    h_mask: &[u8],
+    common: &[u8],
+    w: usize,
+    h: usize,
+    map: &PanMap,
+    inverse: &PanMap,
+) {
+    let hit = |labels: &[u32], pos: Option<(f64, f64)>, id: u32| -> bool {
+        let Some((x, y)) = pos else { return false };
+        let (xi, yi) = (x.round(), y.round());
+        if xi < 0.0 || yi < 0.0 || xi >= w as f64 || yi >= h as f64 {
+            return false;
+        }
+        let j = yi as usize * w + xi as usize;
+        common[j] != 0 && h_mask[j] != 0 && labels[j] != id
+    };
+    let original = blobs.len();
+    let mut local = Vec::new();
+    let mut local_labels = Vec::new();
+    for k in 0..original {
+        if kinds[k] != RegionKind::Moving {
+            continue;
+        }
+        let id = k as u32 + 1;
+        let b = blobs[k];
+        let (bw, bh) = ((b.x1 - b.x0 + 1) as usize, (b.y1 - b.y0 + 1) as usize);
+        for (kind, use_inverse) in [(RegionKind::NoiseReference, true), (RegionKind::NoiseRotated, false)] {
+            local.clear();
+            local.resize(bw * bh, 0u8);
+            for ly in 0..bh {
+                for lx in 0..bw {
+                    let (x, y) = (b.x0 as usize + lx, b.y0 as usize + ly);
+                    if labels[y * w + x] != id {
+                        continue;
+                    }
+                    let m = if use_inverse { inverse } else { map };
+                    local[ly * bw + lx] = hit(labels, m.apply(x as f64, y as f64), id) as u8;
+                }
+            }
+            let parts = super::label::label(&local, bw, bh, &mut local_labels);
+            for (pk, part) in parts.iter().enumerate() {
+                if part.pixels < MIN_SPLIT_PX {
+                    continue;
+                }
+                let new_id = blobs.len() as u32 + 1;
+                for ly in part.y0 as usize..=part.y1 as usize {
+                    for lx in part.x0 as usize..=part.x1 as usize {
+                        if local_labels[ly * bw + lx] == pk as u32 + 1 {
+                            labels[(b.y0 as usize + ly) * w + b.x0 as usize + lx] = new_id;
+                        }
+                    }
+                }
+                blobs.push(Blob {
+                    pixels: part.pixels,
+                    x0: b.x0 + part.x0,
+                    y0: b.y0 + part.y0,
+                    x1: b.x0 + part.x1,
+                    y1: b.y0 + part.y1,
+                });
+                kinds.push(kind);
+                rates.push(if use_inverse { (1.0, 0.0) } else { (0.0, 1.0) });
+            }
+        }
+        // What is left of the moving region.
+        let mut rest = Blob { pixels: 0, x0: u32::MAX, y0: u32::MAX, x1: 0, y1: 0 };
+        for y in b.y0..=b.y1 {
+            for x in b.x0..=b.x1 {
+                if labels[y as usize * w + x as usize] == id {
+                    rest.pixels += 1;
+                    rest.x0 = rest.x0.min(x);
+                    rest.y0 = rest.y0.min(y);
+                    rest.x1 = rest.x1.max(x);
+                    rest.y1 = rest.y1.max(y);
+                }
+            }
+        }
+        blobs[k] = if rest.pixels == 0 { Blob { x0: b.x0, y0: b.y0, x1: b.x0, y1: b.y0, ..rest } } else { rest };
+    }
 }
 
 /// Which frame a moving region shows its object in. The frame that holds the

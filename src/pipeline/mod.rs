@@ -160,7 +160,9 @@ pub enum PipelineError {
 pub const OPENING_ITERATIONS: u32 = 1;
 /// Dilation of the noise regions before filling (pixels), so that a drop's
 /// faint contour goes with it (paper §2.6).
-pub const FILL_DILATION_PX: u32 = 2;
+pub const FILL_DILATION_PX: u32 = 4;
+/// A raw channel at or above this is taken as clipped by the sensor.
+pub const CLIP_LEVEL: u8 = 250;
 /// Largest frame accepted, in pixels per side.
 pub const MAX_SIDE: u32 = 8192;
 
@@ -243,6 +245,10 @@ impl Pipeline {
         };
 
         // 1–2: shading and distortion, one fused resampling per frame.
+        let mut ref_clipped = vec![0u8; w * h];
+        let mut rot_clipped = vec![0u8; w * h];
+        self.correction.clipped(reference, CLIP_LEVEL, &mut ref_clipped);
+        self.correction.clipped(rotated, CLIP_LEVEL, &mut rot_clipped);
         {
             let l0 = &mut self.levels[0];
             self.correction.apply(reference, &mut l0.reference);
@@ -270,6 +276,7 @@ impl Pipeline {
         let inverse = geometry::PanMap::inverse(theta, m.focal_px, cx, cy);
         let mut transformed = vec![0.0f32; 3 * w * h];
         let mut common = vec![0u8; w * h];
+        let mut unreliable = vec![0u8; w * h];
         registration::warp_into_reference(
             &l0.rotated,
             &l0.rot_valid,
@@ -279,9 +286,18 @@ impl Pipeline {
             &map,
             &mut transformed,
             &mut common,
+            &rot_clipped,
+            &mut unreliable,
         );
         let gain = registration::chromatic_gain(&l0.reference, &transformed, &common);
         registration::apply_gain(&mut transformed, gain);
+        // Clipping only ever lowers a value: a difference is unreliable where
+        // it points the way clipping would explain (the clipped frame darker).
+        for (i, u) in unreliable.iter_mut().enumerate() {
+            let r: f32 = l0.reference[3 * i..3 * i + 3].iter().sum();
+            let t: f32 = transformed[3 * i..3 * i + 3].iter().sum();
+            *u = ((*u != 0 && r > t) || (ref_clipped[i] != 0 && t > r)) as u8;
+        }
         stop(&mut timings.registration);
 
         // 6: D, thresholds, H.
@@ -292,14 +308,15 @@ impl Pipeline {
             Some(t) => (t, (0.5 * t).min(auto_low.max(0.5 * t))),
             None => (auto_t1, auto_low),
         };
-        let extract::Extraction { mask: h_mask, labels, blobs } =
-            extract::extract(&d, &common, w, h, t1, t1_low, OPENING_ITERATIONS);
+        let extract::Extraction { mask: h_mask, mut labels, mut blobs } =
+            extract::extract(&d, &common, &unreliable, w, h, t1, t1_low, OPENING_ITERATIONS);
         stop(&mut timings.extraction);
 
         // 7: existence rates, Table 2.
-        let rates = judge::existence_rates(&labels, &blobs, &h_mask, &common, w, h, &map, &inverse);
+        let mut rates = judge::existence_rates(&labels, &blobs, &h_mask, &common, w, h, &map, &inverse);
         let t2 = self.params.t2.unwrap_or_else(|| judge::auto_t2(&rates));
-        let kinds: Vec<RegionKind> = rates.iter().map(|&(a, b)| judge::decide(a, b, t2)).collect();
+        let mut kinds: Vec<RegionKind> = rates.iter().map(|&(a, b)| judge::decide(a, b, t2)).collect();
+        judge::split_mixed(&mut labels, &mut blobs, &mut kinds, &mut rates, &h_mask, &common, w, h, &map, &inverse);
         let is = |want: RegionKind| kinds.iter().map(|&k| k == want).collect::<Vec<bool>>();
         let (is_ref_noise, is_rot_noise, is_moving) =
             (is(RegionKind::NoiseReference), is(RegionKind::NoiseRotated), is(RegionKind::Moving));
@@ -308,6 +325,9 @@ impl Pipeline {
         let mut regions = Vec::with_capacity(blobs.len());
         for (k, b) in blobs.iter().enumerate() {
             let id = k as u32 + 1;
+            if b.pixels == 0 {
+                continue;
+            }
             let frame = (kinds[k] == RegionKind::Moving).then(|| {
                 judge::moving_side(&labels, id, b, &l0.reference, &transformed, &common, w, h)
             });
@@ -464,7 +484,7 @@ mod tests {
             let b = render(W, H, F, theta.to_radians(), &[drop], &[]);
             let r = p.restore(&a, &b, theta).unwrap();
             // On the reference: at the drop's pixel.
-            let on_ref = region_at(&r, 150, 120).expect("a region at the drop");
+            let on_ref = region_at(&r, 150, 120).unwrap_or_else(|| panic!("no region at the drop: {:?} {:?}", r.regions, r.thresholds));
             assert_eq!(on_ref.kind, RegionKind::NoiseReference, "θ = {theta}: {on_ref:?}");
             // Its twin: where the transformed image shows rotated pixel (150, 120).
             let inv = geometry::PanMap::inverse(theta.to_radians(), F, 159.5, 119.5);

@@ -46,6 +46,8 @@ pub fn mean_brightness(img: &[f32], mask: &[u8]) -> f64 {
 /// reference coordinates through `map` (reference → rotated), and into
 /// `common` 255 for the common field of view. `rot_valid` marks the rotated
 /// pixels that hold data; `ref_valid` the reference pixels that do.
+/// `rot_flags` (one byte per rotated pixel) is carried along to `flags_out`
+/// by nearest neighbour.
 #[allow(clippy::too_many_arguments)]
 pub fn warp_into_reference(
     rotated: &[f32],
@@ -56,6 +58,8 @@ pub fn warp_into_reference(
     map: &PanMap,
     out: &mut [f32],
     common: &mut [u8],
+    rot_flags: &[u8],
+    flags_out: &mut [u8],
 ) {
     let hm = &map.h;
     let (w, h) = (w as usize, h as usize);
@@ -80,8 +84,10 @@ pub fn warp_into_reference(
             if !inside || ref_valid[y * w + x] == 0 || rot_valid[y0 * w + x0] == 0 {
                 o.fill(0.0);
                 common_row[x] = 0;
+                flags_out[y * w + x] = 0;
                 continue;
             }
+            flags_out[y * w + x] = rot_flags[(sy + 0.5) as usize * w + (sx + 0.5) as usize];
             let (fx, fy) = (sx - x0 as f32, sy - y0 as f32);
             let j = 3 * (y0 * w + x0);
             let top = &rotated[j..j + 6];
@@ -143,7 +149,9 @@ mod tests {
         let (cx, cy) = principal_point(w, h);
         let mut out = vec![0.0; img.len()];
         let mut common = vec![0u8; ones.len()];
-        warp_into_reference(&img, &ones, &ones, w, h, &PanMap::new(0.0, 50.0, cx, cy), &mut out, &mut common);
+        let mut flags = vec![0u8; ones.len()];
+        warp_into_reference(&img, &ones, &ones, w, h, &PanMap::new(0.0, 50.0, cx, cy), &mut out, &mut common, &ones, &mut flags);
+        assert!(flags.iter().all(|&f| f == 255));
         assert!(common.iter().all(|&c| c == 255));
         assert!(img.iter().zip(&out).all(|(a, b)| (a - b).abs() < 1e-3));
     }
@@ -159,7 +167,8 @@ mod tests {
         let (cx, cy) = principal_point(w, h);
         let mut out = vec![0.0; img.len()];
         let mut common = vec![0u8; ones.len()];
-        warp_into_reference(&img, &ones, &ones, w, h, &PanMap::new(th, f, cx, cy), &mut out, &mut common);
+        let mut flags = vec![0u8; ones.len()];
+        warp_into_reference(&img, &ones, &ones, w, h, &PanMap::new(th, f, cx, cy), &mut out, &mut common, &ones, &mut flags);
         let row = (h / 2 * w) as usize;
         let last_in = (0..w as usize).rev().find(|&x| common[row + x] == 255).unwrap();
         let expect = {
