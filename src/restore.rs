@@ -57,13 +57,22 @@ pub const OUTPUT_FILES: [&str; 6] = [
 pub fn run(args: RestoreArgs) -> Result<(), Failure> {
     let usage = |m: String| Failure::new(Failure::USAGE, m);
     if !(args.focal_px.is_finite() && args.focal_px > 0.0) {
-        return Err(usage(format!("--focal-px must be a positive number of pixels, got {}", args.focal_px)));
+        return Err(usage(format!(
+            "--focal-px must be a positive number of pixels, got {}",
+            args.focal_px
+        )));
     }
     if !(args.pan_deg.is_finite() && args.pan_deg.abs() < 45.0) {
-        return Err(usage(format!("--pan-deg must be a finite angle below 45 degrees, got {}", args.pan_deg)));
+        return Err(usage(format!(
+            "--pan-deg must be a finite angle below 45 degrees, got {}",
+            args.pan_deg
+        )));
     }
     if !args.k1.is_finite() {
-        return Err(usage(format!("--k1 must be a finite number, got {}", args.k1)));
+        return Err(usage(format!(
+            "--k1 must be a finite number, got {}",
+            args.k1
+        )));
     }
     if let Some(t) = args.t1
         && !(t.is_finite() && t > 0.0)
@@ -75,8 +84,14 @@ pub fn run(args: RestoreArgs) -> Result<(), Failure> {
     {
         return Err(usage(format!("--t2 must be a number in (0, 1], got {t}")));
     }
-    if !(args.search_range_deg.is_finite() && args.search_range_deg > 0.0 && args.search_range_deg <= 10.0) {
-        return Err(usage(format!("--search-range-deg must be in (0, 10], got {}", args.search_range_deg)));
+    if !(args.search_range_deg.is_finite()
+        && args.search_range_deg > 0.0
+        && args.search_range_deg <= 10.0)
+    {
+        return Err(usage(format!(
+            "--search-range-deg must be in (0, 10], got {}",
+            args.search_range_deg
+        )));
     }
 
     let reference = read_frame(&args.reference)?;
@@ -103,8 +118,13 @@ pub fn run(args: RestoreArgs) -> Result<(), Failure> {
         k1: args.k1,
         shading: args.shading,
     };
-    let params = Params { t1: args.t1, t2: args.t2, search_range_deg: args.search_range_deg };
-    let mut pipeline = Pipeline::new(model, params).map_err(|e| Failure::new(Failure::USAGE, e.to_string()))?;
+    let params = Params {
+        t1: args.t1,
+        t2: args.t2,
+        search_range_deg: args.search_range_deg,
+    };
+    let mut pipeline =
+        Pipeline::new(model, params).map_err(|e| Failure::new(Failure::USAGE, e.to_string()))?;
     let restoration = pipeline
         .restore(&reference, &rotated, args.pan_deg)
         .map_err(|e| Failure::new(Failure::DATA, e.to_string()))?;
@@ -124,14 +144,22 @@ pub fn read_frame(path: &Path) -> Result<RgbImage, Failure> {
     if reader.format().is_none() {
         return Err(data("not an image (expected PNG or JPEG)".into()));
     }
-    let (w, h) = reader.into_dimensions().map_err(|e| data(format!("not a readable image: {e}")))?;
+    let (w, h) = reader
+        .into_dimensions()
+        .map_err(|e| data(format!("not a readable image: {e}")))?;
     if w > MAX_SIDE || h > MAX_SIDE {
-        return Err(data(format!("image is {w}x{h}, too large to be a camera frame (at most {MAX_SIDE}x{MAX_SIDE})")));
+        return Err(data(format!(
+            "image is {w}x{h}, too large to be a camera frame (at most {MAX_SIDE}x{MAX_SIDE})"
+        )));
     }
     if w < 16 || h < 16 {
-        return Err(data(format!("image is {w}x{h}, too small to be a camera frame (at least 16x16)")));
+        return Err(data(format!(
+            "image is {w}x{h}, too small to be a camera frame (at least 16x16)"
+        )));
     }
-    let img = open()?.decode().map_err(|e| data(format!("not a readable image: {e}")))?;
+    let img = open()?
+        .decode()
+        .map_err(|e| data(format!("not a readable image: {e}")))?;
     Ok(img.to_rgb8())
 }
 
@@ -151,7 +179,12 @@ pub struct Report<'a> {
 
 impl<'a> Report<'a> {
     fn new(args: &RestoreArgs, r: &'a Restoration) -> Self {
-        let noisy = r.noise_reference.as_raw().iter().filter(|&&v| v != 0).count();
+        let noisy = r
+            .noise_reference
+            .as_raw()
+            .iter()
+            .filter(|&&v| v != 0)
+            .count();
         Report {
             pan_deg: r.pan_deg,
             commanded_pan_deg: args.pan_deg,
@@ -178,7 +211,10 @@ fn write_outputs(out: &Path, r: &Restoration, report: &Report<'_>) -> Result<(),
         return Err(io(out, &"exists and is not a directory"));
     }
     fs::create_dir_all(&parent).map_err(|e| io(&parent, &e))?;
-    let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "out".into());
+    let name = out
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "out".into());
     let staging = parent.join(format!(".{name}.wiperd-tmp-{}", std::process::id()));
     let result = (|| {
         fs::create_dir_all(&staging).map_err(|e| io(&staging, &e))?;

@@ -42,8 +42,18 @@ impl Level {
         self.resize(w, h, finer.focal_px / 2.0);
         let fw = finer.width as usize;
         for (src, dst, valid_src, valid_dst) in [
-            (&finer.reference, &mut self.reference, &finer.ref_valid, &mut self.ref_valid),
-            (&finer.rotated, &mut self.rotated, &finer.rot_valid, &mut self.rot_valid),
+            (
+                &finer.reference,
+                &mut self.reference,
+                &finer.ref_valid,
+                &mut self.ref_valid,
+            ),
+            (
+                &finer.rotated,
+                &mut self.rotated,
+                &finer.rot_valid,
+                &mut self.rot_valid,
+            ),
         ] {
             for y in 0..h as usize {
                 let (r0, r1) = (2 * y * fw, (2 * y + 1) * fw);
@@ -54,7 +64,11 @@ impl Level {
                         let s: f32 = taps.iter().map(|&t| src[3 * t + c]).sum();
                         dst[3 * o + c] = 0.25 * s;
                     }
-                    valid_dst[o] = if taps.iter().all(|&t| valid_src[t] != 0) { 255 } else { 0 };
+                    valid_dst[o] = if taps.iter().all(|&t| valid_src[t] != 0) {
+                        255
+                    } else {
+                        0
+                    };
                 }
             }
         }
@@ -81,7 +95,12 @@ impl ScoreScratch {
 /// direction: positional registration at `theta_rad`, chromatic registration
 /// (eq. 7) over the common view, then the mean RGB distance (eq. 8).
 /// `None` when the views do not overlap.
-pub fn score(level: &Level, theta_rad: f64, stride: u32, scratch: &mut ScoreScratch) -> Option<f64> {
+pub fn score(
+    level: &Level,
+    theta_rad: f64,
+    stride: u32,
+    scratch: &mut ScoreScratch,
+) -> Option<f64> {
     let (w, h) = (level.width as usize, level.height as usize);
     let cx = (w as f64 - 1.0) / 2.0;
     let cy = (h as f64 - 1.0) / 2.0;
@@ -99,8 +118,13 @@ pub fn score(level: &Level, theta_rad: f64, stride: u32, scratch: &mut ScoreScra
         let yf = y as f64;
         // Along a row the homography's numerators and denominator are affine
         // in x: step them instead of recomputing (f64, so no drift).
-        let (dx_num, dy_num, dw) = (hm[0] * step as f64, hm[3] * step as f64, hm[6] * step as f64);
-        let (mut x_num, mut y_num, mut wd) = (hm[1] * yf + hm[2], hm[4] * yf + hm[5], hm[7] * yf + hm[8]);
+        let (dx_num, dy_num, dw) = (
+            hm[0] * step as f64,
+            hm[3] * step as f64,
+            hm[6] * step as f64,
+        );
+        let (mut x_num, mut y_num, mut wd) =
+            (hm[1] * yf + hm[2], hm[4] * yf + hm[5], hm[7] * yf + hm[8]);
         let (mut row_ref, mut row_rot) = (0.0f32, 0.0f32);
         let ref_row = &level.ref_valid[y * w..(y + 1) * w];
         for x in (0..w).step_by(step) {
@@ -212,7 +236,11 @@ pub fn estimate(
     let mut grid = [f64::INFINITY; GRID_MAX];
     let mut best = 0;
     for k in 0..=2 * half {
-        grid[k] = eval(top, commanded_rad + (k as f64 - half as f64) * step, scratch);
+        grid[k] = eval(
+            top,
+            commanded_rad + (k as f64 - half as f64) * step,
+            scratch,
+        );
         if grid[k] < grid[best] {
             best = k;
         }
@@ -221,7 +249,11 @@ pub fn estimate(
         return None;
     }
     let at = |k: usize| grid.get(k).copied().unwrap_or(f64::INFINITY);
-    let left = if best == 0 { f64::INFINITY } else { at(best - 1) };
+    let left = if best == 0 {
+        f64::INFINITY
+    } else {
+        at(best - 1)
+    };
     let mut theta = commanded_rad
         + (best as f64 - half as f64) * step
         + parabola_offset(left, grid[best], at(best + 1), step);
@@ -250,7 +282,11 @@ pub fn estimate(
         }
     }
     let score = eval(0, theta, scratch);
-    Some(AngleEstimate { theta_rad: theta, score, evaluations })
+    Some(AngleEstimate {
+        theta_rad: theta,
+        score,
+        evaluations,
+    })
 }
 
 /// Offset of the vertex of the parabola through (−h, a), (0, b), (h, c),

@@ -46,7 +46,11 @@ impl Correction {
                     continue;
                 }
                 // Shading is a property of the observed pixel: eq. 2 at (ud, vd).
-                let gain = if model.shading { 1.0 / cos4(ud, vd, f) } else { 1.0 };
+                let gain = if model.shading {
+                    1.0 / cos4(ud, vd, f)
+                } else {
+                    1.0
+                };
                 let x0 = (sx.floor() as u32).min(w.saturating_sub(2));
                 let y0 = (sy.floor() as u32).min(h.saturating_sub(2));
                 let (fx, fy) = (sx - x0 as f64, sy - y0 as f64);
@@ -60,7 +64,13 @@ impl Correction {
                 valid.push(255);
             }
         }
-        Correction { width: w, height: h, src, weights, valid }
+        Correction {
+            width: w,
+            height: h,
+            src,
+            weights,
+            valid,
+        }
     }
 
     /// 255 where the corrected pixel has a source in the raw frame.
@@ -72,7 +82,11 @@ impl Correction {
     /// is clipped in `raw`: a channel at or above `level`. Where the sensor
     /// clipped, brightness comparisons between frames mean nothing.
     pub fn clipped(&self, raw: &RgbImage, level: u8, out: &mut [u8]) {
-        let raw_clipped: Vec<bool> = raw.as_raw().chunks_exact(3).map(|p| p.iter().any(|&c| c >= level)).collect();
+        let raw_clipped: Vec<bool> = raw
+            .as_raw()
+            .chunks_exact(3)
+            .map(|p| p.iter().any(|&c| c >= level))
+            .collect();
         for ((o, &s), &v) in out.iter_mut().zip(&self.src).zip(&self.valid) {
             *o = (v != 0 && raw_clipped[s as usize]) as u8;
         }
@@ -109,7 +123,13 @@ mod tests {
 
     #[test]
     fn fused_table_equals_shading_then_undistortion() {
-        let model = CameraModel { width: 96, height: 72, focal_px: 84.0, k1: -0.08, shading: true };
+        let model = CameraModel {
+            width: 96,
+            height: 72,
+            focal_px: 84.0,
+            k1: -0.08,
+            shading: true,
+        };
         let raw = RgbImage::from_fn(96, 72, |x, y| {
             image::Rgb([(x * 2) as u8, (y * 3) as u8, (40 + x + y) as u8])
         });
@@ -128,7 +148,10 @@ mod tests {
                 // The fused table applies the gain at the interpolated source
                 // point rather than per tap: equal to within a small fraction
                 // of a grey level.
-                assert!((a - b).abs() < 0.25, "sample {i}: fused {a} vs stepwise {b}");
+                assert!(
+                    (a - b).abs() < 0.25,
+                    "sample {i}: fused {a} vs stepwise {b}"
+                );
             }
         }
         assert_eq!(corr.valid(), valid.as_raw().as_slice());
@@ -136,7 +159,13 @@ mod tests {
 
     #[test]
     fn identity_model_copies_the_frame() {
-        let model = CameraModel { width: 8, height: 6, focal_px: 10.0, k1: 0.0, shading: false };
+        let model = CameraModel {
+            width: 8,
+            height: 6,
+            focal_px: 10.0,
+            k1: 0.0,
+            shading: false,
+        };
         let raw = RgbImage::from_fn(8, 6, |x, y| image::Rgb([x as u8 * 10, y as u8 * 20, 7]));
         let mut out = vec![0.0; 8 * 6 * 3];
         Correction::new(&model).apply(&raw, &mut out);

@@ -102,7 +102,10 @@ mod tests {
         for y in 10..h - 10 {
             let row: Vec<f32> = (0..w).map(|x| corrected.get_pixel(x, y)[0]).collect();
             let crossing = row.iter().position(|&v| v > 127.0).unwrap() as f64;
-            assert!((crossing - edge).abs() <= 1.0, "row {y}: edge at {crossing}");
+            assert!(
+                (crossing - edge).abs() <= 1.0,
+                "row {y}: edge at {crossing}"
+            );
             assert_eq!(valid.get_pixel(80, y)[0], 255);
         }
     }

@@ -20,7 +20,11 @@ pub fn difference(reference: &[f32], transformed: &[f32], common: &[u8], d: &mut
         .zip(common)
     {
         let (a, b, e) = (r[0] - t[0], r[1] - t[1], r[2] - t[2]);
-        *o = if c != 0 { (a * a + b * b + e * e).sqrt() } else { 0.0 };
+        *o = if c != 0 {
+            (a * a + b * b + e * e).sqrt()
+        } else {
+            0.0
+        };
     }
 }
 
@@ -108,18 +112,30 @@ pub fn extract(
     t_low: f32,
     opening: u32,
 ) -> Extraction {
-    let mut mask: Vec<u8> =
-        d.iter().zip(common).zip(unreliable).map(|((&v, &c), &u)| (c != 0 && u == 0 && v > t1) as u8).collect();
+    let mut mask: Vec<u8> = d
+        .iter()
+        .zip(common)
+        .zip(unreliable)
+        .map(|((&v, &c), &u)| (c != 0 && u == 0 && v > t1) as u8)
+        .collect();
     morphology::open(&mut mask, w, h, opening);
     let mut reach = mask.clone();
     morphology::dilate(&mut reach, w, h, GROW_PX);
-    let allowed: Vec<u8> = reach.iter().zip(common).map(|(&r, &c)| (r != 0 && c != 0) as u8).collect();
+    let allowed: Vec<u8> = reach
+        .iter()
+        .zip(common)
+        .map(|(&r, &c)| (r != 0 && c != 0) as u8)
+        .collect();
     grow(&mut mask, d, &allowed, w, h, t_low);
     morphology::open(&mut mask, w, h, opening);
     let mut labels = Vec::new();
     let mut blobs = label(&mask, w, h, &mut labels);
     morphology::fill_holes(&mut mask, &mut labels, &mut blobs, w);
-    Extraction { mask, labels, blobs }
+    Extraction {
+        mask,
+        labels,
+        blobs,
+    }
 }
 
 /// Hysteresis: adds every pixel above `t_low` connected (8-neighbours) to the
@@ -175,13 +191,13 @@ mod tests {
         let mut d = vec![2.0f32; w * h];
         for y in 0..h {
             for x in 0..w {
-                let r = (((x as f32 - 15.0).powi(2) + (y as f32 - 15.0).powi(2)) as f32).sqrt();
+                let r = ((x as f32 - 15.0).powi(2) + (y as f32 - 15.0).powi(2)).sqrt();
                 if r < 5.0 {
                     d[y * w + x] = 50.0;
                 } else if r < 8.0 {
                     d[y * w + x] = 12.0;
                 }
-                let r2 = (((x as f32 - 32.0).powi(2) + (y as f32 - 32.0).powi(2)) as f32).sqrt();
+                let r2 = ((x as f32 - 32.0).powi(2) + (y as f32 - 32.0).powi(2)).sqrt();
                 if r2 < 4.0 {
                     d[y * w + x] = 12.0;
                 }
@@ -190,7 +206,9 @@ mod tests {
         let c = vec![1u8; w * h];
         let none = vec![0u8; w * h];
         let m = extract(&d, &c, &none, w, h, 30.0, 8.0, 1).mask;
-        let rim_in = (0..w * h).filter(|&i| d[i] == 12.0 && m[i] != 0 && i % w < 25).count();
+        let rim_in = (0..w * h)
+            .filter(|&i| d[i] == 12.0 && m[i] != 0 && i % w < 25)
+            .count();
         let rim_all = (0..w * h).filter(|&i| d[i] == 12.0 && i % w < 25).count();
         assert_eq!(rim_in, rim_all, "the whole rim is kept");
         assert_eq!(m[32 * w + 32], 0, "the faint blob without a core is not");

@@ -51,7 +51,10 @@ impl PanMap {
         if w <= 1e-9 {
             return None;
         }
-        Some(((h[0] * x + h[1] * y + h[2]) / w, (h[3] * x + h[4] * y + h[5]) / w))
+        Some((
+            (h[0] * x + h[1] * y + h[2]) / w,
+            (h[3] * x + h[4] * y + h[5]) / w,
+        ))
     }
 }
 

@@ -7,6 +7,7 @@
 //! looking up H where the region's twin would be:
 //! - noise on the reference image at p: twin at M⁻¹(p);
 //! - noise on the transformed image at p: twin at M(p).
+//!
 //! Score 1 where H = 1, 0 where H = 0, 0.5 outside the common view (Table 1).
 //! Written with M and M⁻¹ the rule needs no left/right swap for θ < 0.
 
@@ -86,7 +87,11 @@ pub const T2_RANGE: (f32, f32) = (0.3, 0.5);
 /// best existence rates inside [`T2_RANGE`].
 pub fn auto_t2(rates: &[(f32, f32)]) -> f32 {
     let (lo, hi) = T2_RANGE;
-    let mut v: Vec<f32> = rates.iter().map(|&(a, b)| a.max(b)).filter(|&m| m > lo && m < hi).collect();
+    let mut v: Vec<f32> = rates
+        .iter()
+        .map(|&(a, b)| a.max(b))
+        .filter(|&m| m > lo && m < hi)
+        .collect();
     v.push(lo);
     v.push(hi);
     v.sort_by(f32::total_cmp);
@@ -144,7 +149,10 @@ pub fn split_mixed(
         let id = k as u32 + 1;
         let b = blobs[k];
         let (bw, bh) = ((b.x1 - b.x0 + 1) as usize, (b.y1 - b.y0 + 1) as usize);
-        for (kind, use_inverse) in [(RegionKind::NoiseReference, true), (RegionKind::NoiseRotated, false)] {
+        for (kind, use_inverse) in [
+            (RegionKind::NoiseReference, true),
+            (RegionKind::NoiseRotated, false),
+        ] {
             local.clear();
             local.resize(bw * bh, 0u8);
             for ly in 0..bh {
@@ -182,7 +190,13 @@ pub fn split_mixed(
             }
         }
         // What is left of the moving region.
-        let mut rest = Blob { pixels: 0, x0: u32::MAX, y0: u32::MAX, x1: 0, y1: 0 };
+        let mut rest = Blob {
+            pixels: 0,
+            x0: u32::MAX,
+            y0: u32::MAX,
+            x1: 0,
+            y1: 0,
+        };
         for y in b.y0..=b.y1 {
             for x in b.x0..=b.x1 {
                 if labels[y as usize * w + x as usize] == id {
@@ -194,7 +208,17 @@ pub fn split_mixed(
                 }
             }
         }
-        blobs[k] = if rest.pixels == 0 { Blob { x0: b.x0, y0: b.y0, x1: b.x0, y1: b.y0, ..rest } } else { rest };
+        blobs[k] = if rest.pixels == 0 {
+            Blob {
+                x0: b.x0,
+                y0: b.y0,
+                x1: b.x0,
+                y1: b.y0,
+                ..rest
+            }
+        } else {
+            rest
+        };
     }
 }
 
@@ -202,6 +226,7 @@ pub fn split_mixed(
 /// object shows a contour along the region's border; the other frame shows
 /// background continuing across it. Compares the mean colour step across the
 /// border in both frames.
+#[allow(clippy::too_many_arguments)]
 pub fn moving_side(
     labels: &[u32],
     id: u32,

@@ -13,7 +13,12 @@ pub struct Blob {
 impl Blob {
     /// `[x, y, w, h]`.
     pub fn bbox(&self) -> [u32; 4] {
-        [self.x0, self.y0, self.x1 - self.x0 + 1, self.y1 - self.y0 + 1]
+        [
+            self.x0,
+            self.y0,
+            self.x1 - self.x0 + 1,
+            self.y1 - self.y0 + 1,
+        ]
     }
 }
 
@@ -89,7 +94,13 @@ pub fn label(mask: &[u8], w: usize, h: usize, labels: &mut Vec<u32>) -> Vec<Blob
             }
             let r = find(&mut parent, labels[i]) as usize;
             if compact[r] == 0 {
-                blobs.push(Blob { pixels: 0, x0: x as u32, y0: y as u32, x1: x as u32, y1: y as u32 });
+                blobs.push(Blob {
+                    pixels: 0,
+                    x0: x as u32,
+                    y0: y as u32,
+                    x1: x as u32,
+                    y1: y as u32,
+                });
                 compact[r] = blobs.len() as u32;
             }
             let l = compact[r];
@@ -121,7 +132,16 @@ mod tests {
         let mut labels = Vec::new();
         let blobs = label(&m, 5, 4, &mut labels);
         assert_eq!(blobs.len(), 4);
-        assert_eq!(blobs[0], Blob { pixels: 2, x0: 0, y0: 0, x1: 1, y1: 1 });
+        assert_eq!(
+            blobs[0],
+            Blob {
+                pixels: 2,
+                x0: 0,
+                y0: 0,
+                x1: 1,
+                y1: 1
+            }
+        );
         assert_eq!(blobs[1].bbox(), [4, 0, 1, 2]);
         assert_eq!(labels[6], 1);
         assert_eq!(labels[15], 3);

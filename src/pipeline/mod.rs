@@ -50,7 +50,11 @@ pub struct Params {
 
 impl Default for Params {
     fn default() -> Self {
-        Params { t1: None, t2: None, search_range_deg: 1.0 }
+        Params {
+            t1: None,
+            t2: None,
+            search_range_deg: 1.0,
+        }
     }
 }
 
@@ -192,14 +196,24 @@ impl Pipeline {
         let mut levels = vec![angle::Level::default(); count];
         levels[0].resize(model.width, model.height, model.focal_px);
         for l in 1..count {
-            let (w, h, f) = (levels[l - 1].width / 2, levels[l - 1].height / 2, levels[l - 1].focal_px / 2.0);
+            let (w, h, f) = (
+                levels[l - 1].width / 2,
+                levels[l - 1].height / 2,
+                levels[l - 1].focal_px / 2.0,
+            );
             levels[l].resize(w, h, f);
         }
         let mut scratch = angle::ScoreScratch::default();
         for (l, level) in levels.iter().enumerate() {
             scratch.reserve_for(level, angle::stride_for(level, l, count - 1));
         }
-        Ok(Pipeline { model, params, correction, levels, scratch })
+        Ok(Pipeline {
+            model,
+            params,
+            correction,
+            levels,
+            scratch,
+        })
     }
 
     pub fn model(&self) -> &CameraModel {
@@ -228,7 +242,12 @@ impl Pipeline {
         let m = self.model;
         for img in [reference, rotated] {
             if img.dimensions() != (m.width, m.height) {
-                return Err(PipelineError::SizeMismatch(img.width(), img.height(), m.width, m.height));
+                return Err(PipelineError::SizeMismatch(
+                    img.width(),
+                    img.height(),
+                    m.width,
+                    m.height,
+                ));
             }
         }
         if !commanded_pan_deg.is_finite() || commanded_pan_deg.abs() >= 45.0 {
@@ -247,8 +266,10 @@ impl Pipeline {
         // 1–2: shading and distortion, one fused resampling per frame.
         let mut ref_clipped = vec![0u8; w * h];
         let mut rot_clipped = vec![0u8; w * h];
-        self.correction.clipped(reference, CLIP_LEVEL, &mut ref_clipped);
-        self.correction.clipped(rotated, CLIP_LEVEL, &mut rot_clipped);
+        self.correction
+            .clipped(reference, CLIP_LEVEL, &mut ref_clipped);
+        self.correction
+            .clipped(rotated, CLIP_LEVEL, &mut rot_clipped);
         {
             let l0 = &mut self.levels[0];
             self.correction.apply(reference, &mut l0.reference);
@@ -308,18 +329,48 @@ impl Pipeline {
             Some(t) => (t, (0.5 * t).min(auto_low.max(0.5 * t))),
             None => (auto_t1, auto_low),
         };
-        let extract::Extraction { mask: h_mask, mut labels, mut blobs } =
-            extract::extract(&d, &common, &unreliable, w, h, t1, t1_low, OPENING_ITERATIONS);
+        let extract::Extraction {
+            mask: h_mask,
+            mut labels,
+            mut blobs,
+        } = extract::extract(
+            &d,
+            &common,
+            &unreliable,
+            w,
+            h,
+            t1,
+            t1_low,
+            OPENING_ITERATIONS,
+        );
         stop(&mut timings.extraction);
 
         // 7: existence rates, Table 2.
-        let mut rates = judge::existence_rates(&labels, &blobs, &h_mask, &common, w, h, &map, &inverse);
+        let mut rates =
+            judge::existence_rates(&labels, &blobs, &h_mask, &common, w, h, &map, &inverse);
         let t2 = self.params.t2.unwrap_or_else(|| judge::auto_t2(&rates));
-        let mut kinds: Vec<RegionKind> = rates.iter().map(|&(a, b)| judge::decide(a, b, t2)).collect();
-        judge::split_mixed(&mut labels, &mut blobs, &mut kinds, &mut rates, &h_mask, &common, w, h, &map, &inverse);
+        let mut kinds: Vec<RegionKind> = rates
+            .iter()
+            .map(|&(a, b)| judge::decide(a, b, t2))
+            .collect();
+        judge::split_mixed(
+            &mut labels,
+            &mut blobs,
+            &mut kinds,
+            &mut rates,
+            &h_mask,
+            &common,
+            w,
+            h,
+            &map,
+            &inverse,
+        );
         let is = |want: RegionKind| kinds.iter().map(|&k| k == want).collect::<Vec<bool>>();
-        let (is_ref_noise, is_rot_noise, is_moving) =
-            (is(RegionKind::NoiseReference), is(RegionKind::NoiseRotated), is(RegionKind::Moving));
+        let (is_ref_noise, is_rot_noise, is_moving) = (
+            is(RegionKind::NoiseReference),
+            is(RegionKind::NoiseRotated),
+            is(RegionKind::Moving),
+        );
         let (moving_rot, moving_rot_boxes) =
             removal::regions_in_rotated(&labels, &blobs, &is_moving, w, h, &map, &inverse);
         let mut regions = Vec::with_capacity(blobs.len());
@@ -338,16 +389,32 @@ impl Pipeline {
                 e_reference: rates[k].0,
                 e_rotated: rates[k].1,
                 frame,
-                bbox_rotated: if frame == Some(FrameSide::Rotated) { moving_rot_boxes[k] } else { None },
+                bbox_rotated: if frame == Some(FrameSide::Rotated) {
+                    moving_rot_boxes[k]
+                } else {
+                    None
+                },
             });
         }
         stop(&mut timings.judgment);
 
         // 8: one glass mask for both frames, dilated, filled from the other view.
-        let glass = removal::glass_mask(&labels, &blobs, &is_ref_noise, &is_rot_noise, w, h, &map, &inverse);
+        let glass = removal::glass_mask(
+            &labels,
+            &blobs,
+            &is_ref_noise,
+            &is_rot_noise,
+            w,
+            h,
+            &map,
+            &inverse,
+        );
         let mut to_fill = glass.clone();
         morphology::dilate(&mut to_fill, w, h, FILL_DILATION_PX);
-        let moving: Vec<u8> = labels.iter().map(|&l| (l != 0 && is_moving[l as usize - 1]) as u8).collect();
+        let moving: Vec<u8> = labels
+            .iter()
+            .map(|&l| (l != 0 && is_moving[l as usize - 1]) as u8)
+            .collect();
         let mut restored_ref = l0.reference.clone();
         removal::fill(
             removal::FillPlan {
@@ -422,7 +489,10 @@ fn validate_params(p: &Params) -> Result<(), PipelineError> {
         return Err(PipelineError::BadThreshold("t2", t));
     }
     if !(p.search_range_deg.is_finite() && p.search_range_deg > 0.0 && p.search_range_deg <= 10.0) {
-        return Err(PipelineError::BadThreshold("search_range_deg", p.search_range_deg as f32));
+        return Err(PipelineError::BadThreshold(
+            "search_range_deg",
+            p.search_range_deg as f32,
+        ));
     }
     Ok(())
 }
@@ -453,7 +523,13 @@ mod tests {
     const F: f64 = 280.0;
 
     fn pipeline() -> Pipeline {
-        let model = CameraModel { width: W, height: H, focal_px: F, k1: 0.0, shading: false };
+        let model = CameraModel {
+            width: W,
+            height: H,
+            focal_px: F,
+            k1: 0.0,
+            shading: false,
+        };
         Pipeline::new(model, Params::default()).unwrap()
     }
 
@@ -471,35 +547,60 @@ mod tests {
             let a = render(W, H, F, 0.0, &[], &[]);
             let b = render(W, H, F, f64::to_radians(truth), &[], &[]);
             let r = p.restore(&a, &b, commanded).unwrap();
-            assert!((r.pan_deg - truth).abs() < 0.01, "truth {truth}, estimated {}", r.pan_deg);
+            assert!(
+                (r.pan_deg - truth).abs() < 0.01,
+                "truth {truth}, estimated {}",
+                r.pan_deg
+            );
         }
     }
 
     #[test]
     fn a_drop_at_the_same_pixel_is_noise_on_the_right_image_for_both_signs() {
-        let drop = Blob { x: 150.0, y: 120.0, radius: 9.0, rgb: [230.0, 235.0, 250.0] };
+        let drop = Blob {
+            x: 150.0,
+            y: 120.0,
+            radius: 9.0,
+            rgb: [230.0, 235.0, 250.0],
+        };
         let mut p = pipeline();
         for theta in [5.0f64, -5.0] {
             let a = render(W, H, F, 0.0, &[drop], &[]);
             let b = render(W, H, F, theta.to_radians(), &[drop], &[]);
             let r = p.restore(&a, &b, theta).unwrap();
             // On the reference: at the drop's pixel.
-            let on_ref = region_at(&r, 150, 120).unwrap_or_else(|| panic!("no region at the drop: {:?} {:?}", r.regions, r.thresholds));
-            assert_eq!(on_ref.kind, RegionKind::NoiseReference, "θ = {theta}: {on_ref:?}");
+            let on_ref = region_at(&r, 150, 120).unwrap_or_else(|| {
+                panic!("no region at the drop: {:?} {:?}", r.regions, r.thresholds)
+            });
+            assert_eq!(
+                on_ref.kind,
+                RegionKind::NoiseReference,
+                "θ = {theta}: {on_ref:?}"
+            );
             // Its twin: where the transformed image shows rotated pixel (150, 120).
             let inv = geometry::PanMap::inverse(theta.to_radians(), F, 159.5, 119.5);
             let (tx, ty) = inv.apply(150.0, 120.0).unwrap();
             let twin = region_at(&r, tx.round() as u32, ty.round() as u32).expect("a twin region");
             assert_eq!(twin.kind, RegionKind::NoiseRotated, "θ = {theta}: {twin:?}");
-            assert!(!r.regions.iter().any(|g| g.kind == RegionKind::Moving), "{:?}", r.regions);
+            assert!(
+                !r.regions.iter().any(|g| g.kind == RegionKind::Moving),
+                "{:?}",
+                r.regions
+            );
             // Both frames' noise masks cover the drop's raw pixels.
             assert_eq!(r.noise_reference.get_pixel(150, 120)[0], 255);
             assert_eq!(r.noise_rotated.get_pixel(150, 120)[0], 255);
             // The restored reference shows the scene there, not the drop.
             let clean = render(W, H, F, 0.0, &[], &[]);
-            let (got, want) = (r.restored_reference.get_pixel(150, 120), clean.get_pixel(150, 120));
+            let (got, want) = (
+                r.restored_reference.get_pixel(150, 120),
+                clean.get_pixel(150, 120),
+            );
             for c in 0..3 {
-                assert!((got[c] as i32 - want[c] as i32).abs() <= 6, "{got:?} vs {want:?}");
+                assert!(
+                    (got[c] as i32 - want[c] as i32).abs() <= 6,
+                    "{got:?} vs {want:?}"
+                );
             }
         }
     }
@@ -509,14 +610,30 @@ mod tests {
         let mut p = pipeline();
         let theta = 5f64.to_radians();
         // 0.06 rad ≈ 17 px of its own motion, against 24 px of pan shift.
-        let before = Object { azimuth: -0.05, elevation: 0.02, radius: 0.03, rgb: [200.0, 30.0, 40.0] };
-        let after = Object { azimuth: 0.01, ..before };
+        let before = Object {
+            azimuth: -0.05,
+            elevation: 0.02,
+            radius: 0.03,
+            rgb: [200.0, 30.0, 40.0],
+        };
+        let after = Object {
+            azimuth: 0.01,
+            ..before
+        };
         let a = render(W, H, F, 0.0, &[], &[before]);
         let b = render(W, H, F, theta, &[], &[after]);
         let r = p.restore(&a, &b, 5.0).unwrap();
-        let moving: Vec<&Region> = r.regions.iter().filter(|g| g.kind == RegionKind::Moving).collect();
+        let moving: Vec<&Region> = r
+            .regions
+            .iter()
+            .filter(|g| g.kind == RegionKind::Moving)
+            .collect();
         assert!(!moving.is_empty(), "{:?}", r.regions);
-        assert!(r.regions.iter().all(|g| g.kind == RegionKind::Moving), "{:?}", r.regions);
+        assert!(
+            r.regions.iter().all(|g| g.kind == RegionKind::Moving),
+            "{:?}",
+            r.regions
+        );
         // The object's position in the reference frame is in the moving mask.
         let x = (F * (-0.05f64).tan() + 159.5).round() as u32;
         let y = (F * 0.02f64.tan() / (-0.05f64).cos() + 119.5).round() as u32;
@@ -525,13 +642,31 @@ mod tests {
 
     #[test]
     fn bad_inputs_are_refused() {
-        let model = CameraModel { width: W, height: H, focal_px: -1.0, k1: 0.0, shading: false };
-        assert_eq!(Pipeline::new(model, Params::default()).unwrap_err(), PipelineError::BadFocal(-1.0));
+        let model = CameraModel {
+            width: W,
+            height: H,
+            focal_px: -1.0,
+            k1: 0.0,
+            shading: false,
+        };
+        assert_eq!(
+            Pipeline::new(model, Params::default()).unwrap_err(),
+            PipelineError::BadFocal(-1.0)
+        );
         let mut p = pipeline();
         let a = RgbImage::new(W, H);
         let small = RgbImage::new(W - 2, H);
-        assert!(matches!(p.restore(&a, &small, 5.0), Err(PipelineError::SizeMismatch(..))));
-        assert!(matches!(p.restore(&a, &a, 45.0), Err(PipelineError::BadAngle(_))));
-        assert!(matches!(p.restore(&a, &a, f64::NAN), Err(PipelineError::BadAngle(_))));
+        assert!(matches!(
+            p.restore(&a, &small, 5.0),
+            Err(PipelineError::SizeMismatch(..))
+        ));
+        assert!(matches!(
+            p.restore(&a, &a, 45.0),
+            Err(PipelineError::BadAngle(_))
+        ));
+        assert!(matches!(
+            p.restore(&a, &a, f64::NAN),
+            Err(PipelineError::BadAngle(_))
+        ));
     }
 }

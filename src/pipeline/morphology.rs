@@ -20,8 +20,15 @@ fn pass3(src: &[u8], dst: &mut [u8], tmp: &mut [u8], w: usize, h: usize, erode: 
     }
     for y in 0..h {
         let (up, down) = (y.saturating_sub(1), (y + 1).min(h - 1));
-        let (a, b, c) = (&tmp[up * w..(up + 1) * w], &tmp[y * w..(y + 1) * w], &tmp[down * w..(down + 1) * w]);
-        for (o, ((&p, &q), &r)) in dst[y * w..(y + 1) * w].iter_mut().zip(a.iter().zip(b).zip(c)) {
+        let (a, b, c) = (
+            &tmp[up * w..(up + 1) * w],
+            &tmp[y * w..(y + 1) * w],
+            &tmp[down * w..(down + 1) * w],
+        );
+        for (o, ((&p, &q), &r)) in dst[y * w..(y + 1) * w]
+            .iter_mut()
+            .zip(a.iter().zip(b).zip(c))
+        {
             *o = op(op(p, q), r);
         }
     }

@@ -68,11 +68,16 @@ pub fn warp_into_reference(
     for y in 0..h {
         let yf = y as f64;
         // Numerators and denominator are affine in x along a row.
-        let (mut x_num, mut y_num, mut wd) = (hm[1] * yf + hm[2], hm[4] * yf + hm[5], hm[7] * yf + hm[8]);
+        let (mut x_num, mut y_num, mut wd) =
+            (hm[1] * yf + hm[2], hm[4] * yf + hm[5], hm[7] * yf + hm[8]);
         let out_row = &mut out[y * row_px..(y + 1) * row_px];
         let common_row = &mut common[y * w..(y + 1) * w];
         for x in 0..w {
-            let (sx, sy) = if wd > 1e-9 { ((x_num / wd) as f32, (y_num / wd) as f32) } else { (-1.0, -1.0) };
+            let (sx, sy) = if wd > 1e-9 {
+                ((x_num / wd) as f32, (y_num / wd) as f32)
+            } else {
+                (-1.0, -1.0)
+            };
             x_num += hm[0];
             y_num += hm[3];
             wd += hm[6];
@@ -125,7 +130,8 @@ mod tests {
         for y in 0..h {
             for x in 0..w {
                 let xf = x as f64 - shift;
-                let s = 120.0 + 60.0 * (xf * 0.21).sin() + 40.0 * (y as f64 * 0.17 + xf * 0.05).cos();
+                let s =
+                    120.0 + 60.0 * (xf * 0.21).sin() + 40.0 * (y as f64 * 0.17 + xf * 0.05).cos();
                 v.extend_from_slice(&[s as f32, (s * 0.8) as f32, (255.0 - s) as f32]);
             }
         }
@@ -135,9 +141,17 @@ mod tests {
     #[test]
     fn bilinear_interpolates_linearly() {
         // A 2×2 image: sampling the centre averages the four pixels.
-        let d = [0.0, 0.0, 0.0, 10.0, 20.0, 30.0, 20.0, 40.0, 60.0, 30.0, 60.0, 90.0];
-        assert_eq!(sample_bilinear(&d, 2, 2, 0.5, 0.5), Some([15.0, 30.0, 45.0]));
-        assert_eq!(sample_bilinear(&d, 2, 2, 1.0, 0.0), Some([10.0, 20.0, 30.0]));
+        let d = [
+            0.0, 0.0, 0.0, 10.0, 20.0, 30.0, 20.0, 40.0, 60.0, 30.0, 60.0, 90.0,
+        ];
+        assert_eq!(
+            sample_bilinear(&d, 2, 2, 0.5, 0.5),
+            Some([15.0, 30.0, 45.0])
+        );
+        assert_eq!(
+            sample_bilinear(&d, 2, 2, 1.0, 0.0),
+            Some([10.0, 20.0, 30.0])
+        );
         assert_eq!(sample_bilinear(&d, 2, 2, 1.01, 0.0), None);
     }
 
@@ -150,7 +164,18 @@ mod tests {
         let mut out = vec![0.0; img.len()];
         let mut common = vec![0u8; ones.len()];
         let mut flags = vec![0u8; ones.len()];
-        warp_into_reference(&img, &ones, &ones, w, h, &PanMap::new(0.0, 50.0, cx, cy), &mut out, &mut common, &ones, &mut flags);
+        warp_into_reference(
+            &img,
+            &ones,
+            &ones,
+            w,
+            h,
+            &PanMap::new(0.0, 50.0, cx, cy),
+            &mut out,
+            &mut common,
+            &ones,
+            &mut flags,
+        );
         assert!(flags.iter().all(|&f| f == 255));
         assert!(common.iter().all(|&c| c == 255));
         assert!(img.iter().zip(&out).all(|(a, b)| (a - b).abs() < 1e-3));
@@ -168,16 +193,33 @@ mod tests {
         let mut out = vec![0.0; img.len()];
         let mut common = vec![0u8; ones.len()];
         let mut flags = vec![0u8; ones.len()];
-        warp_into_reference(&img, &ones, &ones, w, h, &PanMap::new(th, f, cx, cy), &mut out, &mut common, &ones, &mut flags);
+        warp_into_reference(
+            &img,
+            &ones,
+            &ones,
+            w,
+            h,
+            &PanMap::new(th, f, cx, cy),
+            &mut out,
+            &mut common,
+            &ones,
+            &mut flags,
+        );
         let row = (h / 2 * w) as usize;
-        let last_in = (0..w as usize).rev().find(|&x| common[row + x] == 255).unwrap();
+        let last_in = (0..w as usize)
+            .rev()
+            .find(|&x| common[row + x] == 255)
+            .unwrap();
         let expect = {
             // Solve u2 = W−1−cx for u1 on the centre row: u1 = f(u2 − f t)/(f + u2 t).
             let t = th.tan();
             let u2 = (w - 1) as f64 - cx;
             f * (u2 - f * t) / (f + u2 * t) + cx
         };
-        assert!((last_in as f64 - expect).abs() <= 1.0, "{last_in} vs {expect}");
+        assert!(
+            (last_in as f64 - expect).abs() <= 1.0,
+            "{last_in} vs {expect}"
+        );
         assert_eq!(common[row], 255);
     }
 

@@ -36,7 +36,9 @@ pub fn regions_in_rotated(
         let corners = [(b.x0, b.y0), (b.x1, b.y0), (b.x0, b.y1), (b.x1, b.y1)];
         let (mut x0, mut y0, mut x1, mut y1) = (f64::MAX, f64::MAX, f64::MIN, f64::MIN);
         for &(x, y) in &corners {
-            let Some((mx, my)) = map.apply(x as f64, y as f64) else { continue };
+            let Some((mx, my)) = map.apply(x as f64, y as f64) else {
+                continue;
+            };
             x0 = x0.min(mx);
             y0 = y0.min(my);
             x1 = x1.max(mx);
@@ -53,11 +55,23 @@ pub fn regions_in_rotated(
         let mut bb = (u32::MAX, u32::MAX, 0u32, 0u32);
         for y in ys..=ye as usize {
             for x in xs..=xe as usize {
-                let Some((sx, sy)) = inverse.apply(x as f64, y as f64) else { continue };
+                let Some((sx, sy)) = inverse.apply(x as f64, y as f64) else {
+                    continue;
+                };
                 let (sx, sy) = (sx.round(), sy.round());
-                if sx >= 0.0 && sy >= 0.0 && sx < w as f64 && sy < h as f64 && labels[sy as usize * w + sx as usize] == id {
+                if sx >= 0.0
+                    && sy >= 0.0
+                    && sx < w as f64
+                    && sy < h as f64
+                    && labels[sy as usize * w + sx as usize] == id
+                {
                     out[y * w + x] = 1;
-                    bb = (bb.0.min(x as u32), bb.1.min(y as u32), bb.2.max(x as u32), bb.3.max(y as u32));
+                    bb = (
+                        bb.0.min(x as u32),
+                        bb.1.min(y as u32),
+                        bb.2.max(x as u32),
+                        bb.3.max(y as u32),
+                    );
                 }
             }
         }
@@ -117,7 +131,15 @@ const RING_PX: usize = 3;
 /// inpainted because no other view had them clean. Work is confined to each
 /// noise component's bounding box and its ring.
 pub fn fill(plan: FillPlan<'_>, w: usize, h: usize) -> usize {
-    let FillPlan { target, other, other_valid, to_other, gain, noise, exclude } = plan;
+    let FillPlan {
+        target,
+        other,
+        other_valid,
+        to_other,
+        gain,
+        noise,
+        exclude,
+    } = plan;
     // The other frame's clean value for this frame's pixel (x, y).
     let lookup = |x: usize, y: usize| -> Option<[f32; 3]> {
         let (sx, sy) = to_other.apply(x as f64, y as f64)?;
@@ -159,7 +181,11 @@ pub fn fill(plan: FillPlan<'_>, w: usize, h: usize) -> usize {
                 }
             }
         }
-        let offset = if n < 4 { [0.0f32; 3] } else { sum.map(|s| (s / n as f64) as f32) };
+        let offset = if n < 4 {
+            [0.0f32; 3]
+        } else {
+            sum.map(|s| (s / n as f64) as f32)
+        };
         // Fill from the other view where it is clean; inpaint the rest.
         let (bw, bh) = (x1 - x0 + 1, y1 - y0 + 1);
         unknown.clear();
@@ -199,7 +225,12 @@ pub fn inpaint(img: &mut [f32], unknown: &mut [u8], w: usize, h: usize) -> usize
 
 /// [`inpaint`] inside the window `(x0, y0, ww, wh)` of an image `w` wide;
 /// `unknown` covers the window only.
-fn inpaint_window(img: &mut [f32], w: usize, unknown: &mut [u8], win: (usize, usize, usize, usize)) -> usize {
+fn inpaint_window(
+    img: &mut [f32],
+    w: usize,
+    unknown: &mut [u8],
+    win: (usize, usize, usize, usize),
+) -> usize {
     let (x0, y0, ww, wh) = win;
     let mut filled = 0;
     let mut frontier: Vec<(usize, usize, [f32; 3])> = Vec::new();
@@ -214,7 +245,12 @@ fn inpaint_window(img: &mut [f32], w: usize, unknown: &mut [u8], win: (usize, us
                 for dy in -1isize..=1 {
                     for dx in -1isize..=1 {
                         let (nx, ny) = (wx as isize + dx, wy as isize + dy);
-                        if (dx == 0 && dy == 0) || nx < 0 || ny < 0 || nx >= ww as isize || ny >= wh as isize {
+                        if (dx == 0 && dy == 0)
+                            || nx < 0
+                            || ny < 0
+                            || nx >= ww as isize
+                            || ny >= wh as isize
+                        {
                             continue;
                         }
                         if unknown[ny as usize * ww + nx as usize] != 0 {
@@ -252,7 +288,9 @@ mod tests {
     #[test]
     fn inpaint_reproduces_a_smooth_ramp() {
         let (w, h) = (20usize, 10usize);
-        let truth: Vec<f32> = (0..w * h).flat_map(|i| [(i % w) as f32 * 10.0; 3]).collect();
+        let truth: Vec<f32> = (0..w * h)
+            .flat_map(|i| [(i % w) as f32 * 10.0; 3])
+            .collect();
         let mut img = truth.clone();
         let mut unknown = vec![0u8; w * h];
         for y in 3..7 {
@@ -276,8 +314,9 @@ mod tests {
         let scene = |x: f64, y: f64| (5.0 * x + 3.0 * y) as f32;
         let map = PanMap::new((8.0f64 / 50.0).atan(), 50.0, 19.5, 9.5);
         let inverse = PanMap::new(-(8.0f64 / 50.0).atan(), 50.0, 19.5, 9.5);
-        let mut target: Vec<f32> =
-            (0..w * h).flat_map(|i| [scene((i % w) as f64, (i / w) as f64); 3]).collect();
+        let mut target: Vec<f32> = (0..w * h)
+            .flat_map(|i| [scene((i % w) as f64, (i / w) as f64); 3])
+            .collect();
         let other: Vec<f32> = (0..w * h)
             .flat_map(|i| {
                 let (x, y) = inverse.apply((i % w) as f64, (i / w) as f64).unwrap();

@@ -45,8 +45,13 @@ mod tests {
     #[test]
     fn cos4_matches_the_angle_definition() {
         let f = 560.0;
-        for &(u, v) in &[(0.0, 0.0), (300.0, 0.0), (-200.0, 150.0), (320.0, 240.0)] {
-            let alpha = ((u * u + v * v) as f64).sqrt().atan2(f);
+        for &(u, v) in &[
+            (0.0f64, 0.0f64),
+            (300.0, 0.0),
+            (-200.0, 150.0),
+            (320.0, 240.0),
+        ] {
+            let alpha = (u * u + v * v).sqrt().atan2(f);
             assert!((cos4(u, v, f) - alpha.cos().powi(4)).abs() < 1e-12);
         }
     }

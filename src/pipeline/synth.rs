@@ -47,7 +47,14 @@ fn scene(x: f64, y: f64, z: f64) -> [f64; 3] {
 }
 
 /// Renders the `w`×`h` frame seen at pan `theta_rad` with image distance `f`.
-pub fn render(w: u32, h: u32, f: f64, theta_rad: f64, blobs: &[Blob], objects: &[Object]) -> RgbImage {
+pub fn render(
+    w: u32,
+    h: u32,
+    f: f64,
+    theta_rad: f64,
+    blobs: &[Blob],
+    objects: &[Object],
+) -> RgbImage {
     let (cx, cy) = ((w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0);
     let (s, c) = theta_rad.sin_cos();
     RgbImage::from_fn(w, h, |px, py| {
