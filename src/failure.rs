@@ -25,7 +25,10 @@ impl Failure {
     pub const CONFIG: u8 = 78;
 
     pub fn new(code: u8, message: impl Into<String>) -> Self {
-        Failure { code, message: message.into() }
+        Failure {
+            code,
+            message: message.into(),
+        }
     }
 
     pub fn generic(message: impl Into<String>) -> Self {

@@ -12,7 +12,10 @@ pub struct Timestamp(pub Duration);
 impl Timestamp {
     /// Now, on `CLOCK_MONOTONIC`.
     pub fn now() -> Self {
-        let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+        let mut ts = libc::timespec {
+            tv_sec: 0,
+            tv_nsec: 0,
+        };
         // SAFETY: `ts` is a valid, writable timespec; CLOCK_MONOTONIC always exists on Linux.
         unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
         Timestamp(Duration::new(ts.tv_sec as u64, ts.tv_nsec as u32))
