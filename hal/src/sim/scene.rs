@@ -302,8 +302,6 @@ struct MudShape {
     /// (harmonic, amplitude, phase) of the edge's radius modulation.
     harmonics: [(f64, f64, f64); 4],
     colour: [f32; 3],
-    /// Random phases of the texture waves.
-    texture: [f64; 6],
     texture_seed: u64,
 }
 
@@ -369,15 +367,14 @@ impl Shape {
                 if alpha <= 0.0 {
                     return None;
                 }
-                // Texture: a few waves plus fine grain, and darker clumps
-                // toward the middle.
-                let t = &m.texture;
-                let wave = 0.08 * ((0.45 * du + t[0]).sin() * (0.38 * dv + t[1]).cos())
-                    + 0.06 * ((0.9 * (du + dv) + t[2]).sin())
-                    + 0.05 * ((1.7 * du - 1.3 * dv + t[3]).cos() * (t[4] + 0.2 * dv).sin());
-                let grain = hash_unit(m.texture_seed, u.round() as i64, v.round() as i64) - 0.5;
+                // Texture: blotches at two scales plus fine grain, a little
+                // darker toward the middle where the mud is thicker.
+                let seed = m.texture_seed;
+                let blotch = value_noise(seed, du, dv, 5.0) - 0.5;
+                let detail = value_noise(seed ^ 0x5555, du, dv, 1.8) - 0.5;
+                let grain = hash_unit(seed ^ 0xaaaa, u.round() as i64, v.round() as i64) - 0.5;
                 let core = 1.0 - 0.15 * (1.0 - (dist / edge.max(1e-6)).min(1.0));
-                let f = ((1.0 + wave + 0.12 * grain + 0.02 * t[5]) * core) as f32;
+                let f = ((1.0 + 0.35 * blotch + 0.2 * detail + 0.1 * grain) * core) as f32;
                 let c = [m.colour[0] * f, m.colour[1] * f, m.colour[2] * f];
                 Some(((alpha * 0.97) as f32, LayerKind::Mud(c)))
             }
@@ -405,6 +402,19 @@ impl Shape {
 fn smoothstep(e0: f64, e1: f64, x: f64) -> f64 {
     let t = ((x - e0) / (e1 - e0)).clamp(0.0, 1.0);
     t * t * (3.0 - 2.0 * t)
+}
+
+/// Smooth noise in [0, 1): [`hash_unit`] on a lattice of `cell` pixels,
+/// interpolated with a smoothstep.
+fn value_noise(seed: u64, x: f64, y: f64, cell: f64) -> f64 {
+    let (gx, gy) = (x / cell, y / cell);
+    let (x0, y0) = (gx.floor(), gy.floor());
+    let (fx, fy) = (smoothstep(0.0, 1.0, gx - x0), smoothstep(0.0, 1.0, gy - y0));
+    let (x0, y0) = (x0 as i64, y0 as i64);
+    let h = |dx, dy| hash_unit(seed, x0 + dx, y0 + dy);
+    let top = h(0, 0) + (h(1, 0) - h(0, 0)) * fx;
+    let bottom = h(0, 1) + (h(1, 1) - h(0, 1)) * fx;
+    top + (bottom - top) * fy
 }
 
 /// A deterministic value in [0, 1) for an integer lattice point.
@@ -837,11 +847,12 @@ impl Scene {
         for _ in 0..cfg.mud {
             let r = rng.range(r0, r1);
             let (cu, cv) = place(&mut rng, r);
+            // Lobes: low harmonics make the outline lumpy, higher ones ragged.
             let mut harmonics = [(0.0, 0.0, 0.0); 4];
-            for (n, hmc) in harmonics.iter_mut().enumerate() {
+            for (hmc, n) in harmonics.iter_mut().zip([2.0f64, 3.0, 5.0, 8.0]) {
                 *hmc = (
-                    (n + 2) as f64,
-                    rng.range(0.03, 0.12) / (1.0 + 0.3 * n as f64),
+                    n,
+                    rng.range(0.06, 0.18) * 2.0 / n,
                     rng.range(0.0, 2.0 * PI),
                 );
             }
@@ -853,17 +864,12 @@ impl Scene {
                 level * (1.0 + 0.02 * brown as f32),
                 level * (1.0 - 0.3 * brown as f32),
             ];
-            let mut texture = [0.0; 6];
-            for t in texture.iter_mut() {
-                *t = rng.range(0.0, 2.0 * PI);
-            }
             shapes.push(Shape::Mud(MudShape {
                 cu,
                 cv,
                 r,
                 harmonics,
                 colour,
-                texture,
                 texture_seed: rng.next_u64(),
             }));
         }
