@@ -639,6 +639,29 @@ const HAIRS: [[f32; 3]; 3] = [
     [200.0, 170.0, 110.0],
 ];
 
+/// Mean colour of the photo rows from `top` (photo pixels from the top) over
+/// `height` rows.
+fn band_mean(photo: &[[u8; 4]], w: usize, h: usize, top: f64, height: f64) -> [f32; 3] {
+    let y0 = (top.max(0.0) as usize).min(h - 1);
+    let y1 = ((top + height).max(0.0) as usize).clamp(y0 + 1, h);
+    let mut sum = [0.0f64; 3];
+    for p in &photo[y0 * w..y1 * w] {
+        for k in 0..3 {
+            sum[k] += p[k] as f64;
+        }
+    }
+    let n = ((y1 - y0) * w) as f64;
+    [
+        (sum[0] / n) as f32,
+        (sum[1] / n) as f32,
+        (sum[2] / n) as f32,
+    ]
+}
+
+fn colour_distance(a: &[f32; 3], b: &[f32; 3]) -> f32 {
+    (0..3).map(|k| (a[k] - b[k]) * (a[k] - b[k])).sum()
+}
+
 fn pick<T: Copy>(rng: &mut Rng, items: &[T]) -> T {
     items[(rng.next_u64() % items.len() as u64) as usize]
 }
@@ -850,11 +873,7 @@ impl Scene {
             // Lobes: low harmonics make the outline lumpy, higher ones ragged.
             let mut harmonics = [(0.0, 0.0, 0.0); 4];
             for (hmc, n) in harmonics.iter_mut().zip([2.0f64, 3.0, 5.0, 8.0]) {
-                *hmc = (
-                    n,
-                    rng.range(0.06, 0.18) * 2.0 / n,
-                    rng.range(0.0, 2.0 * PI),
-                );
+                *hmc = (n, rng.range(0.06, 0.18) * 2.0 / n, rng.range(0.0, 2.0 * PI));
             }
             let brown = rng.next_f64();
             let level = rng.range(55.0, 115.0) as f32;
@@ -914,6 +933,20 @@ impl Scene {
                 let height = rng.range(75.0, 105.0) * (h as f64 / 480.0) * to_photo;
                 let feet = rng.range(0.28, 0.45) * h as f64 * to_photo;
                 let range = 0.8 * half_view;
+                // Shirts that stand out from the band of photo they walk
+                // across: the farthest colours from its mean, in turn.
+                let band_mean = band_mean(
+                    &photo,
+                    pw,
+                    ph,
+                    (ph as f64 - 1.0) / 2.0 + feet - height,
+                    height,
+                );
+                let mut shirts = SHIRTS;
+                shirts.sort_by(|a, b| {
+                    colour_distance(b, &band_mean).total_cmp(&colour_distance(a, &band_mean))
+                });
+                let _ = rng.next_u64(); // keeps the stream of the other draws
                 Walker {
                     x0: rng.range(-0.6, 0.6) * range,
                     feet_y: feet,
@@ -921,7 +954,7 @@ impl Scene {
                     dir: if rng.next_f64() < 0.5 { -1.0 } else { 1.0 },
                     speed: cfg.walker_speed_px_s as f64 * rng.range(0.85, 1.15),
                     range,
-                    shirt: SHIRTS[(n as usize + rng.next_u64() as usize % 3) % SHIRTS.len()],
+                    shirt: shirts[n as usize % 3],
                     trousers: pick(&mut rng, &TROUSERS),
                     skin: pick(&mut rng, &SKINS),
                     hair: pick(&mut rng, &HAIRS),
