@@ -365,6 +365,25 @@ fn mask_centroid(m: &GrayImage) -> Option<(f64, f64, usize)> {
     (n > 0).then(|| (sx / n as f64, sy / n as f64, n))
 }
 
+/// Mean column of the top 8 rows of a mask, and its top row.
+fn head(m: &GrayImage) -> (f64, u32) {
+    let top = m
+        .enumerate_pixels()
+        .filter(|p| p.2[0] == 255)
+        .map(|p| p.1)
+        .min()
+        .expect("walker in view");
+    let xs: Vec<u32> = m
+        .enumerate_pixels()
+        .filter(|p| p.2[0] == 255 && p.1 < top + 8)
+        .map(|p| p.0)
+        .collect();
+    (
+        xs.iter().map(|&x| x as f64).sum::<f64>() / xs.len() as f64,
+        top,
+    )
+}
+
 #[test]
 fn the_walker_moves_in_the_world_with_time_and_with_the_pan() {
     let cfg = SceneConfig {
@@ -378,7 +397,9 @@ fn the_walker_moves_in_the_world_with_time_and_with_the_pan() {
     let a = scene.render(0.0, 0.0, 1.0, 1);
     let b = scene.render(0.0, 0.5, 1.0, 1);
     let (ax, ay, an) = mask_centroid(&a.truth.moving).expect("walker in view");
-    let (bx, by, _) = mask_centroid(&b.truth.moving).expect("walker in view");
+    // The head does not swing with the gait: track it.
+    let (head_a, top_a) = head(&a.truth.moving);
+    let (head_b, top_b) = head(&b.truth.moving);
     // Person-sized: 70–110 px tall, 25–40 px wide at 640x480, f 560.
     let rows: Vec<u32> = a
         .truth
@@ -391,13 +412,13 @@ fn the_walker_moves_in_the_world_with_time_and_with_the_pan() {
     assert!((70..=115).contains(&height), "height {height}");
     assert!((600..4000).contains(&an), "area {an}");
     // 0.5 s at 50 photo px/s (±15 % per walker), horizontally.
-    let moved = (bx - ax).abs();
+    let moved = (head_b - head_a).abs();
     let expected = 25.0 * cam_per_photo;
     assert!(
         moved > 0.8 * expected && moved < 1.2 * expected,
         "moved {moved}, expected about {expected}"
     );
-    assert!((by - ay).abs() < 2.0);
+    assert_eq!(top_a, top_b, "walking on level ground");
     // Same instant, camera turned left by 3°: the walker shows further right by about f·tan 3°.
     let c = scene.render(3.0, 0.0, 1.0, 1);
     let (cxm, _, _) = mask_centroid(&c.truth.moving).unwrap();
@@ -513,12 +534,22 @@ fn sim_camera_streams_at_the_pan_of_its_source() {
     let second = cam.next_frame().unwrap();
     assert!(second.sequence > first.sequence && second.timestamp > first.timestamp);
     assert!((cam.last_truth().unwrap().pan_deg + 2.8).abs() < 1e-12);
-    // Paced in real time: 5 frames at 100 fps take about 40 ms or more.
-    let t0 = Timestamp::now();
+    // Paced in real time: consecutive frames 10 ms apart, none delivered
+    // before its exposure time.
+    let mut previous = second;
     for _ in 0..5 {
-        cam.next_frame().unwrap();
+        let frame = cam.next_frame().unwrap();
+        assert!(Timestamp::now() >= frame.timestamp);
+        if frame.sequence == previous.sequence + 1 {
+            let dt = frame.timestamp.since(previous.timestamp);
+            assert!(
+                dt.abs_diff(Duration::from_millis(10)) < Duration::from_micros(10),
+                "{dt:?}"
+            );
+        }
+        assert!(frame.sequence > previous.sequence);
+        previous = frame;
     }
-    assert!(Timestamp::now().since(t0) >= Duration::from_millis(35));
     let fmt = cam.format();
     assert_eq!((fmt.width, fmt.height, fmt.fps), (160, 120, 100.0));
 }
