@@ -143,6 +143,9 @@ pub struct PairResult {
     pub noise_called_moving: Option<f64>,
     pub noise_psnr_input_db: Option<f64>,
     pub noise_psnr_restored_db: Option<f64>,
+    /// The same for the rotated frame (its own pixels and clean truth).
+    pub noise_psnr_rotated_input_db: Option<f64>,
+    pub noise_psnr_rotated_restored_db: Option<f64>,
     pub common_psnr_input_db: Option<f64>,
     pub common_psnr_restored_db: Option<f64>,
     pub ms: f64,
@@ -205,8 +208,9 @@ pub enum EvalError {
 ///   eq. 5–6 at the true angle, scored on the common view.
 /// - "Noise called moving" takes the true noise at its own pixels and at its
 ///   twins, minus true walker pixels, on the common view.
-/// - PSNR compares with the truth's clean frames (noise PSNR pooled over both
-///   frames; common-view PSNR on the reference).
+/// - PSNR compares with the truth's clean frames: inside the true noise on
+///   the reference (and, reported apart, on the rotated frame), and over the
+///   pipeline's common view on the reference.
 pub fn score(
     spec: &PairSpec,
     reference: &SimFrame,
@@ -244,10 +248,10 @@ pub fn score(
     let noise_ref = metrics::and(truth_noise, &cv_ref);
     let noise_rot = metrics::and(truth_noise, &cv_rot);
     let (clean_ref, clean_rot) = (&reference.truth.clean, &rotated.truth.clean);
-    let noise_input = SquaredError::over_mask(&r.corrected_reference, clean_ref, &noise_ref)
-        + SquaredError::over_mask(&r.corrected_rotated, clean_rot, &noise_rot);
-    let noise_restored = SquaredError::over_mask(&r.restored_reference, clean_ref, &noise_ref)
-        + SquaredError::over_mask(&r.restored_rotated, clean_rot, &noise_rot);
+    let noise_input = SquaredError::over_mask(&r.corrected_reference, clean_ref, &noise_ref);
+    let noise_restored = SquaredError::over_mask(&r.restored_reference, clean_ref, &noise_ref);
+    let rotated_input = SquaredError::over_mask(&r.corrected_rotated, clean_rot, &noise_rot);
+    let rotated_restored = SquaredError::over_mask(&r.restored_rotated, clean_rot, &noise_rot);
     let common: &GrayImage = &r.common_view;
 
     PairResult {
@@ -264,6 +268,8 @@ pub fn score(
         noise_called_moving,
         noise_psnr_input_db: noise_input.psnr(),
         noise_psnr_restored_db: noise_restored.psnr(),
+        noise_psnr_rotated_input_db: rotated_input.psnr(),
+        noise_psnr_rotated_restored_db: rotated_restored.psnr(),
         common_psnr_input_db: metrics::psnr_masked(&r.corrected_reference, clean_ref, common),
         common_psnr_restored_db: metrics::psnr_masked(&r.restored_reference, clean_ref, common),
         ms,
@@ -408,6 +414,8 @@ mod tests {
             noise_called_moving: Some(0.0),
             noise_psnr_input_db: Some(20.0),
             noise_psnr_restored_db: Some(35.0),
+            noise_psnr_rotated_input_db: None,
+            noise_psnr_rotated_restored_db: None,
             common_psnr_input_db: Some(30.0),
             common_psnr_restored_db: Some(29.0),
             ms: 10.0,
