@@ -12,12 +12,15 @@
 use criterion::Criterion;
 use std::hint::black_box;
 use std::time::Duration;
-use wiperd::pipeline::{Params, Pipeline, StageTimings};
 use wiperd::eval::suite::PairSpec;
+use wiperd::pipeline::{Params, Pipeline, StageTimings};
 use wiperd_hal::sim::scene::{Photo, SceneConfig};
 
 fn thread_cpu_time() -> Duration {
-    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
     // SAFETY: `ts` is a valid, writable timespec; the clock exists on Linux.
     unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
     Duration::new(ts.tv_sec as u64, ts.tv_nsec as u32)
@@ -64,7 +67,11 @@ fn main() {
             b.iter_custom(|iters| {
                 let start = thread_cpu_time();
                 for _ in 0..iters {
-                    black_box(pipeline.restore(&reference, &rotated, spec.commanded_deg).unwrap());
+                    black_box(
+                        pipeline
+                            .restore(&reference, &rotated, spec.commanded_deg)
+                            .unwrap(),
+                    );
                 }
                 thread_cpu_time() - start
             })
@@ -72,7 +79,13 @@ fn main() {
         let mut acc = StageTimings::default();
         let runs = 10;
         for _ in 0..runs {
-            add(&mut acc, &pipeline.restore(&reference, &rotated, spec.commanded_deg).unwrap().timings);
+            add(
+                &mut acc,
+                &pipeline
+                    .restore(&reference, &rotated, spec.commanded_deg)
+                    .unwrap()
+                    .timings,
+            );
         }
         shares.push((w, h, acc, runs));
     }

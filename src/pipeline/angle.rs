@@ -8,6 +8,7 @@
 //! registrations, as the paper asks, and allocates nothing.
 
 use super::geometry::PanMap;
+use super::registration::map_row;
 
 /// One pyramid level of a corrected pair.
 #[derive(Debug, Clone, Default)]
@@ -55,20 +56,26 @@ impl Level {
                 &mut self.rot_valid,
             ),
         ] {
+            let (w, fw) = (w as usize, fw);
             for y in 0..h as usize {
-                let (r0, r1) = (2 * y * fw, (2 * y + 1) * fw);
-                for x in 0..w as usize {
-                    let taps = [r0 + 2 * x, r0 + 2 * x + 1, r1 + 2 * x, r1 + 2 * x + 1];
-                    let o = y * w as usize + x;
+                let r0 = &src[6 * y * fw..6 * y * fw + 3 * fw];
+                let r1 = &src[(6 * y + 3) * fw..(6 * y + 3) * fw + 3 * fw];
+                let out = &mut dst[3 * y * w..3 * (y + 1) * w];
+                for (x, o) in out.chunks_exact_mut(3).enumerate() {
+                    let (a, b) = (&r0[6 * x..6 * x + 6], &r1[6 * x..6 * x + 6]);
                     for c in 0..3 {
-                        let s: f32 = taps.iter().map(|&t| src[3 * t + c]).sum();
-                        dst[3 * o + c] = 0.25 * s;
+                        o[c] = 0.25 * (a[c] + a[3 + c] + b[c] + b[3 + c]);
                     }
-                    valid_dst[o] = if taps.iter().all(|&t| valid_src[t] != 0) {
-                        255
-                    } else {
-                        0
-                    };
+                }
+                let (v0, v1) = (
+                    &valid_src[2 * y * fw..(2 * y + 1) * fw],
+                    &valid_src[(2 * y + 1) * fw..(2 * y + 2) * fw],
+                );
+                for (x, v) in valid_dst[y * w..(y + 1) * w].iter_mut().enumerate() {
+                    *v = v0[2 * x]
+                        .min(v0[2 * x + 1])
+                        .min(v1[2 * x])
+                        .min(v1[2 * x + 1]);
                 }
             }
         }
@@ -79,6 +86,8 @@ impl Level {
 #[derive(Debug, Clone, Default)]
 pub struct ScoreScratch {
     pairs: Vec<[f32; 6]>,
+    xs: Vec<f32>,
+    ys: Vec<f32>,
 }
 
 impl ScoreScratch {
@@ -87,6 +96,11 @@ impl ScoreScratch {
         let n = (level.width.div_ceil(stride) * level.height.div_ceil(stride)) as usize;
         if self.pairs.len() < n {
             self.pairs.resize(n, [0.0; 6]);
+        }
+        let nx = level.width.div_ceil(stride) as usize;
+        if self.xs.len() < nx {
+            self.xs.resize(nx, 0.0);
+            self.ys.resize(nx, 0.0);
         }
     }
 }
@@ -104,35 +118,22 @@ pub fn score(
     let (w, h) = (level.width as usize, level.height as usize);
     let cx = (w as f64 - 1.0) / 2.0;
     let cy = (h as f64 - 1.0) / 2.0;
-    let hm = PanMap::new(theta_rad, level.focal_px, cx, cy).h;
+    let map = PanMap::new(theta_rad, level.focal_px, cx, cy);
     let step = stride as usize;
     let row_px = 3 * w;
     let (xmax, ymax) = ((w - 1) as f32, (h - 1) as f32);
     let (rot, refi) = (&level.rotated[..], &level.reference[..]);
     scratch.reserve_for(level, stride);
-    let pairs = &mut scratch.pairs[..];
     let mut n = 0usize;
     let (mut sum_ref, mut sum_rot) = (0.0f64, 0.0f64);
 
+    let nx = w.div_ceil(step);
     for y in (0..h).step_by(step) {
-        let yf = y as f64;
-        // Along a row the homography's numerators and denominator are affine
-        // in x: step them instead of recomputing (f64, so no drift).
-        let (dx_num, dy_num, dw) = (
-            hm[0] * step as f64,
-            hm[3] * step as f64,
-            hm[6] * step as f64,
-        );
-        let (mut x_num, mut y_num, mut wd) =
-            (hm[1] * yf + hm[2], hm[4] * yf + hm[5], hm[7] * yf + hm[8]);
+        map_row(&map, y, step, &mut scratch.xs[..nx], &mut scratch.ys[..nx]);
         let (mut row_ref, mut row_rot) = (0.0f32, 0.0f32);
         let ref_row = &level.ref_valid[y * w..(y + 1) * w];
-        for x in (0..w).step_by(step) {
-            let inv = 1.0 / wd;
-            let (sx, sy) = ((x_num * inv) as f32, (y_num * inv) as f32);
-            x_num += dx_num;
-            y_num += dy_num;
-            wd += dw;
+        for (k, (&sx, &sy)) in scratch.xs[..nx].iter().zip(&scratch.ys[..nx]).enumerate() {
+            let x = k * step;
             if ref_row[x] == 0 || !(sx >= 0.0 && sy >= 0.0 && sx < xmax && sy < ymax) {
                 continue;
             }
@@ -154,7 +155,7 @@ pub fn score(
             let r = &refi[i..i + 3];
             row_ref += r[0] + r[1] + r[2];
             row_rot += t[0] + t[1] + t[2];
-            pairs[n] = [r[0], r[1], r[2], t[0], t[1], t[2]];
+            scratch.pairs[n] = [r[0], r[1], r[2], t[0], t[1], t[2]];
             n += 1;
         }
         sum_ref += row_ref as f64;
@@ -165,7 +166,7 @@ pub fn score(
     }
     let gain = (sum_ref / sum_rot) as f32;
     let mut total = 0.0f64;
-    for chunk in pairs[..n].chunks(1024) {
+    for chunk in scratch.pairs[..n].chunks(1024) {
         let mut part = 0.0f32;
         for p in chunk {
             let d0 = p[0] - gain * p[3];
@@ -182,7 +183,7 @@ pub fn score(
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct AngleEstimate {
     pub theta_rad: f64,
-    /// S(θ_opt) at the finest level.
+    /// S at the finest level's last centre, next to θ_opt.
     pub score: f64,
     /// How many times S(θ) was evaluated.
     pub evaluations: u32,
@@ -259,29 +260,30 @@ pub fn estimate(
         + parabola_offset(left, grid[best], at(best + 1), step);
 
     // Refine on every level, finest last, with steps of a fraction of a pixel.
-    for l in (0..levels.len()).rev() {
-        let fractions: &[f64] = if l == 0 { &[0.25] } else { &[0.5] };
-        for &frac in fractions {
-            let step = frac / levels[l].focal_px;
-            let mut centre = eval(l, theta, scratch);
-            // Walk downhill until the centre is the lowest of three.
-            for _ in 0..6 {
-                let left = eval(l, theta - step, scratch);
-                let right = eval(l, theta + step, scratch);
-                if left < centre && left <= right {
-                    theta -= step;
-                    centre = left;
-                } else if right < centre {
-                    theta += step;
-                    centre = right;
-                } else {
-                    theta += parabola_offset(left, centre, right, step);
-                    break;
-                }
+    // Refine on the finer levels, finest last, in steps of a fraction of
+    // their pixel (the grid's parabola already placed θ within the coarsest
+    // level's pixel).
+    let mut score = grid[best];
+    for l in (0..top).rev() {
+        let step = if l == 0 { 0.25 } else { 0.5 } / levels[l].focal_px;
+        let mut centre = eval(l, theta, scratch);
+        // Walk downhill until the centre is the lowest of three.
+        for _ in 0..6 {
+            let left = eval(l, theta - step, scratch);
+            let right = eval(l, theta + step, scratch);
+            if left < centre && left <= right {
+                theta -= step;
+                centre = left;
+            } else if right < centre {
+                theta += step;
+                centre = right;
+            } else {
+                theta += parabola_offset(left, centre, right, step);
+                break;
             }
         }
+        score = centre;
     }
-    let score = eval(0, theta, scratch);
     Some(AngleEstimate {
         theta_rad: theta,
         score,

@@ -82,13 +82,10 @@ impl Correction {
     /// is clipped in `raw`: a channel at or above `level`. Where the sensor
     /// clipped, brightness comparisons between frames mean nothing.
     pub fn clipped(&self, raw: &RgbImage, level: u8, out: &mut [u8]) {
-        let raw_clipped: Vec<bool> = raw
-            .as_raw()
-            .chunks_exact(3)
-            .map(|p| p.iter().any(|&c| c >= level))
-            .collect();
+        let data = raw.as_raw();
         for ((o, &s), &v) in out.iter_mut().zip(&self.src).zip(&self.valid) {
-            *o = (v != 0 && raw_clipped[s as usize]) as u8;
+            let p = &data[3 * s as usize..3 * s as usize + 3];
+            *o = (v != 0 && p[0].max(p[1]).max(p[2]) >= level) as u8;
         }
     }
 
