@@ -375,6 +375,7 @@ impl Summary {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use image::RgbImage;
 
     #[test]
     fn suite_covers_the_conditions() {
@@ -396,6 +397,133 @@ mod tests {
         let mut errors: Vec<f64> = full.iter().map(|p| p.true_deg - p.commanded_deg).collect();
         errors.dedup();
         assert!(errors.len() > 20);
+    }
+
+    fn small_pair() -> (PairSpec, SimFrame, SimFrame) {
+        let scene = SceneConfig {
+            width: 320,
+            height: 240,
+            focal_px: 280.0,
+            k1: 0.0,
+            shading: false,
+            drops: 4,
+            mud: 3,
+            walkers: 1,
+            noise_sigma: 0.0,
+            seed: 21,
+            ..SceneConfig::default()
+        };
+        let spec = PairSpec::new("test", scene, 5.0, 1.0);
+        let (reference, rotated) = spec.render().unwrap();
+        (spec, reference, rotated)
+    }
+
+    /// A restoration that outputs `restored`/masks as given, in the
+    /// pipeline's output shape.
+    fn oracle(
+        spec: &PairSpec,
+        reference: &SimFrame,
+        rotated: &SimFrame,
+        restored: (RgbImage, RgbImage),
+        noise: GrayImage,
+        moving: GrayImage,
+    ) -> Restoration {
+        let (w, h) = (spec.scene.width, spec.scene.height);
+        Restoration {
+            pan_deg: spec.true_deg,
+            thresholds: crate::pipeline::Thresholds {
+                t1: 1.0,
+                t1_low: 1.0,
+                t2: 0.5,
+            },
+            // k1 = 0 and no shading: the raw frames are already corrected.
+            corrected_reference: reference.image.clone(),
+            corrected_rotated: rotated.image.clone(),
+            restored_reference: restored.0,
+            restored_rotated: restored.1,
+            noise_reference: noise.clone(),
+            noise_rotated: noise,
+            moving,
+            common_view: metrics::common_view(
+                w,
+                h,
+                spec.true_deg.to_radians(),
+                spec.scene.focal_px,
+            ),
+            regions: Vec::new(),
+            timings: Default::default(),
+        }
+    }
+
+    #[test]
+    fn a_perfect_restoration_scores_perfectly() {
+        let (spec, reference, rotated) = small_pair();
+        let theta = spec.true_deg.to_radians();
+        let moving = metrics::or(
+            &reference.truth.moving,
+            &metrics::rotated_mask_in_reference(&rotated.truth.moving, theta, spec.scene.focal_px),
+        );
+        assert!(metrics::count(&moving) > 100, "the walker is in view");
+        let clean = (reference.truth.clean.clone(), rotated.truth.clean.clone());
+        let r = oracle(
+            &spec,
+            &reference,
+            &rotated,
+            clean,
+            reference.truth.noise.clone(),
+            moving,
+        );
+        let s = score(&spec, &reference, &rotated, &r, 1.0);
+        assert_eq!(s.angle_error_deg, 0.0);
+        assert_eq!(
+            (s.noise_iou, s.noise_precision, s.noise_recall),
+            (Some(1.0), Some(1.0), Some(1.0))
+        );
+        assert_eq!(
+            (s.moving_recall, s.moving_precision),
+            (Some(1.0), Some(1.0))
+        );
+        assert_eq!(s.noise_called_moving, Some(0.0));
+        assert_eq!(s.noise_psnr_restored_db, Some(metrics::PSNR_IDENTICAL_DB));
+        assert!(
+            s.noise_psnr_input_db.unwrap() < 35.0,
+            "drops and mud hurt: {:?}",
+            s.noise_psnr_input_db
+        );
+        assert_eq!(s.common_psnr_restored_db, Some(metrics::PSNR_IDENTICAL_DB));
+        assert!(s.noise_psnr_gain_db().unwrap() > 10.0);
+    }
+
+    #[test]
+    fn doing_nothing_scores_nothing() {
+        let (spec, reference, rotated) = small_pair();
+        let empty = GrayImage::new(320, 240);
+        let inputs = (reference.image.clone(), rotated.image.clone());
+        let r = oracle(&spec, &reference, &rotated, inputs, empty.clone(), empty);
+        let s = score(&spec, &reference, &rotated, &r, 1.0);
+        assert_eq!(
+            (s.noise_iou, s.noise_precision, s.noise_recall),
+            (Some(0.0), None, Some(0.0))
+        );
+        assert_eq!(s.moving_recall, Some(0.0));
+        assert_eq!(s.noise_called_moving, Some(0.0));
+        assert_eq!(s.noise_psnr_gain_db(), Some(0.0));
+        assert_eq!(s.common_psnr_gain_db(), Some(0.0));
+        // Calling everything moving: all the noise is called moving.
+        let all = GrayImage::from_pixel(320, 240, image::Luma([255]));
+        let inputs = (reference.image.clone(), rotated.image.clone());
+        let r = oracle(
+            &spec,
+            &reference,
+            &rotated,
+            inputs,
+            GrayImage::new(320, 240),
+            all,
+        );
+        let s = score(&spec, &reference, &rotated, &r, 1.0);
+        assert_eq!(s.noise_called_moving, Some(1.0));
+        assert_eq!(s.moving_recall, Some(1.0));
+        assert!(s.moving_precision.unwrap() < 0.2);
     }
 
     #[test]

@@ -702,3 +702,44 @@ fn simulate_pair_writes_its_files() {
         "no temporary left behind"
     );
 }
+
+#[test]
+fn eval_quick_prints_json_and_writes_a_sheet() {
+    let dir = tempfile::tempdir().unwrap();
+    let sheet = dir.path().join("sheet.png");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_wiperd"))
+        .args(["eval", "--quick", "--json", "--sheet", "2", "--sheet-out"])
+        .arg(&sheet)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let pairs = report["pairs"].as_array().unwrap();
+    assert_eq!(pairs.len(), 8);
+    for p in pairs {
+        let err = p["angle_error_deg"].as_f64().unwrap();
+        assert!(err.is_finite() && err >= 0.0);
+        assert!(
+            (p["true_deg"].as_f64().unwrap() - p["commanded_deg"].as_f64().unwrap()).abs() <= 0.25
+        );
+    }
+    assert_eq!(report["summary"]["targets"].as_array().unwrap().len(), 7);
+    // Eight 640x480 panels, four to a row, 4 px apart.
+    let img = image::open(&sheet).unwrap();
+    assert_eq!(
+        (img.width(), img.height()),
+        (4 * 640 + 5 * 4, 2 * 480 + 3 * 4)
+    );
+    // A pair index outside the suite is a usage error.
+    let bad = std::process::Command::new(env!("CARGO_BIN_EXE_wiperd"))
+        .args(["eval", "--quick", "--sheet", "99", "--sheet-out"])
+        .arg(dir.path().join("x.png"))
+        .output()
+        .unwrap();
+    assert_eq!(bad.status.code(), Some(64));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("not a pair"));
+}

@@ -377,6 +377,15 @@ mod tests {
     }
 
     #[test]
+    fn shareable_across_threads() {
+        fn send_sync<T: Send + Sync>() {}
+        fn send<T: Send>() {}
+        send_sync::<Scene>();
+        send_sync::<CameraFaults>();
+        send::<SimCamera>();
+    }
+
+    #[test]
     fn not_started_is_an_error() {
         let mut cam = SimCamera::new(
             small_scene(),
