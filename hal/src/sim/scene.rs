@@ -1246,6 +1246,21 @@ mod tests {
     use super::*;
     use proptest::prelude::*;
 
+    fn tiny_scene() -> &'static Scene {
+        static SCENE: std::sync::OnceLock<Scene> = std::sync::OnceLock::new();
+        SCENE.get_or_init(|| {
+            Scene::new(SceneConfig {
+                width: 96,
+                height: 72,
+                focal_px: 90.0,
+                radius_px: (2.0, 5.0),
+                walkers: 2,
+                ..SceneConfig::default()
+            })
+            .unwrap()
+        })
+    }
+
     #[test]
     fn photo_names_round_trip() {
         for p in Photo::ALL {
@@ -1347,6 +1362,18 @@ mod tests {
             let p = (ax + t * (bx - ax), ay + t * (by - ay));
             prop_assert!(segment_distance(p, (ax, ay), (bx, by)) < 1e-9);
             prop_assert!(segment_distance((ax + 1.0, ay), (ax, ay), (bx, by)) >= 0.0);
+        }
+
+        #[test]
+        fn any_render_inputs_give_a_frame(pan in prop_oneof![-90f64..90.0, Just(f64::NAN), Just(f64::INFINITY)],
+                                          t in prop_oneof![-1e6f64..1e6, Just(f64::NAN)],
+                                          gain in prop_oneof![-2f32..4.0, Just(f32::NAN)],
+                                          seed in any::<u64>()) {
+            let scene = tiny_scene();
+            let frame = scene.render(pan, t, gain, seed);
+            prop_assert_eq!(frame.image.dimensions(), (96, 72));
+            prop_assert_eq!(frame.truth.clean.dimensions(), (96, 72));
+            prop_assert_eq!(&frame.truth.noise, scene.noise_mask());
         }
 
         #[test]
