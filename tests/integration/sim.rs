@@ -481,6 +481,23 @@ fn shading_darkens_the_corners_by_cos4() {
 }
 
 #[test]
+fn frame_sizes_from_320x240_to_1280x720() {
+    for photo in Photo::ALL {
+        for (w, h, f) in [(320u32, 240u32, 280.0), (1280, 720, 1120.0)] {
+            let cfg = SceneConfig {
+                photo,
+                width: w,
+                height: h,
+                focal_px: f,
+                ..SceneConfig::default()
+            };
+            let frame = Scene::new(cfg).unwrap().render(8.0, 0.0, 1.0, 1);
+            assert_eq!(frame.image.dimensions(), (w, h), "{photo}");
+        }
+    }
+}
+
+#[test]
 fn every_photo_builds_and_a_pan_beyond_it_is_an_error() {
     for photo in Photo::ALL {
         let cfg = SceneConfig {

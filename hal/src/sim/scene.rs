@@ -1223,7 +1223,8 @@ impl Scene {
 }
 
 /// The photo may be upsampled by at most this factor to cover a pan range.
-const MAX_UPSAMPLE: f64 = 2.0;
+/// 640-pixel photos need about 2.7 at 1280x720.
+const MAX_UPSAMPLE: f64 = 4.0;
 
 /// Blur taps of a drop's refracted view, in units of its spread: two rings.
 const BLUR_TAPS: [(f64, f64); 12] = [
