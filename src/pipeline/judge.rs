@@ -109,20 +109,28 @@ pub fn auto_t2(rates: &[(f32, f32)]) -> f32 {
 /// as noise.
 pub const MIN_SPLIT_PX: u32 = 25;
 
+/// A pixel of a moving region is taken for glass noise without a twin in
+/// another region when its raw pixel changed by less than this fraction of D.
+pub const RAW_CHANGE_MAX: f32 = 0.5;
+
 /// Splits noise out of regions judged moving. A drop touching a moving
 /// object merges with it in H, and the merged region fails the shape test as
-/// a whole; its drop pixels still find their twin in another region. Each
-/// connected set of at least [`MIN_SPLIT_PX`] pixels of a moving region whose
-/// twins (under one hypothesis) all lie in H becomes a region of its own,
-/// judged noise on that image. Updates `labels`, `blobs`, `kinds` and `rates`
-/// in place; a moving region left with no pixels keeps its entry with
-/// `pixels == 0`.
+/// a whole; so does a chain of drops close enough to merge with each other's
+/// twins. Each pixel of a moving region is tested on its own, under both
+/// hypotheses: it is noise when its twin lies in H in another region, or
+/// anywhere in H while its raw pixel (the glass spot the hypothesis names)
+/// barely changed between the frames, as glass does and a moving object does
+/// not. Each connected set of at least [`MIN_SPLIT_PX`] such pixels becomes a
+/// region of its own. Updates `labels`, `blobs`, `kinds` and `rates` in place;
+/// a moving region left with no pixels keeps its entry with `pixels == 0`.
 #[allow(clippy::too_many_arguments)]
 pub fn split_mixed(
     labels: &mut [u32],
     blobs: &mut Vec<Blob>,
     kinds: &mut Vec<RegionKind>,
     rates: &mut Vec<(f32, f32)>,
+    frames: (&[f32], &[f32], f32),
+    d: &[f32],
     h_mask: &[u8],
     common: &[u8],
     w: usize,
@@ -130,14 +138,21 @@ pub fn split_mixed(
     map: &PanMap,
     inverse: &PanMap,
 ) {
-    let hit = |labels: &[u32], pos: Option<(f64, f64)>, id: u32| -> bool {
-        let Some((x, y)) = pos else { return false };
+    let (reference, rotated, gain) = frames;
+    // The twin's pixel index, where it lies in H inside the common view.
+    let twin = |pos: Option<(f64, f64)>| -> Option<usize> {
+        let (x, y) = pos?;
         let (xi, yi) = (x.round(), y.round());
         if xi < 0.0 || yi < 0.0 || xi >= w as f64 || yi >= h as f64 {
-            return false;
+            return None;
         }
         let j = yi as usize * w + xi as usize;
-        common[j] != 0 && h_mask[j] != 0 && labels[j] != id
+        (common[j] != 0 && h_mask[j] != 0).then_some(j)
+    };
+    let raw_change = |r: usize| {
+        let (a, b) = (&reference[3 * r..3 * r + 3], &rotated[3 * r..3 * r + 3]);
+        ((a[0] - gain * b[0]).powi(2) + (a[1] - gain * b[1]).powi(2) + (a[2] - gain * b[2]).powi(2))
+            .sqrt()
     };
     let original = blobs.len();
     let mut local = Vec::new();
@@ -149,23 +164,43 @@ pub fn split_mixed(
         let id = k as u32 + 1;
         let b = blobs[k];
         let (bw, bh) = ((b.x1 - b.x0 + 1) as usize, (b.y1 - b.y0 + 1) as usize);
-        for (kind, use_inverse) in [
-            (RegionKind::NoiseReference, true),
-            (RegionKind::NoiseRotated, false),
-        ] {
-            local.clear();
-            local.resize(bw * bh, 0u8);
-            for ly in 0..bh {
-                for lx in 0..bw {
-                    let (x, y) = (b.x0 as usize + lx, b.y0 as usize + ly);
-                    if labels[y * w + x] != id {
-                        continue;
+        // 1: noise on the reference, 2: noise on the rotated image.
+        local.clear();
+        local.resize(bw * bh, 0u8);
+        for ly in 0..bh {
+            for lx in 0..bw {
+                let (x, y) = (b.x0 as usize + lx, b.y0 as usize + ly);
+                let i = y * w + x;
+                if labels[i] != id {
+                    continue;
+                }
+                let (xf, yf) = (x as f64, y as f64);
+                let mut best: Option<(u8, f32)> = None;
+                for (class, pos) in [(1u8, inverse.apply(xf, yf)), (2u8, map.apply(xf, yf))] {
+                    let Some(j) = twin(pos) else { continue };
+                    // The raw pixel that would be on the glass.
+                    let glass = if class == 1 {
+                        Some(i)
+                    } else {
+                        twin_raw(pos, w, h)
+                    };
+                    let change = glass.map(raw_change).unwrap_or(f32::INFINITY);
+                    let ok = labels[j] != id || change < RAW_CHANGE_MAX * d[i];
+                    if ok && best.is_none_or(|(_, c)| change < c) {
+                        best = Some((class, change));
                     }
-                    let m = if use_inverse { inverse } else { map };
-                    local[ly * bw + lx] = hit(labels, m.apply(x as f64, y as f64), id) as u8;
+                }
+                if let Some((class, _)) = best {
+                    local[ly * bw + lx] = class;
                 }
             }
-            let parts = super::label::label(&local, bw, bh, &mut local_labels);
+        }
+        for (class, kind) in [
+            (1u8, RegionKind::NoiseReference),
+            (2u8, RegionKind::NoiseRotated),
+        ] {
+            let mask: Vec<u8> = local.iter().map(|&c| (c == class) as u8).collect();
+            let parts = super::label::label(&mask, bw, bh, &mut local_labels);
             for (pk, part) in parts.iter().enumerate() {
                 if part.pixels < MIN_SPLIT_PX {
                     continue;
@@ -186,7 +221,7 @@ pub fn split_mixed(
                     y1: b.y0 + part.y1,
                 });
                 kinds.push(kind);
-                rates.push(if use_inverse { (1.0, 0.0) } else { (0.0, 1.0) });
+                rates.push(if class == 1 { (1.0, 0.0) } else { (0.0, 1.0) });
             }
         }
         // What is left of the moving region.
@@ -220,6 +255,14 @@ pub fn split_mixed(
             rest
         };
     }
+}
+
+/// The pixel index nearest to `pos`, inside the image.
+fn twin_raw(pos: Option<(f64, f64)>, w: usize, h: usize) -> Option<usize> {
+    let (x, y) = pos?;
+    let (xi, yi) = (x.round(), y.round());
+    (xi >= 0.0 && yi >= 0.0 && xi < w as f64 && yi < h as f64)
+        .then(|| yi as usize * w + xi as usize)
 }
 
 /// Which frame a moving region shows its object in. The frame that holds the

@@ -121,6 +121,9 @@ pub struct FillPlan<'a> {
     pub noise: &'a [u8],
     /// Pixels to keep out of the offset ring (moving objects).
     pub exclude: &'a [u8],
+    /// Moving objects in the other frame's pixels: never a fill source, or
+    /// the fill would paste the object where it was not.
+    pub other_moving: &'a [u8],
 }
 
 /// Width of the ring of clean pixels around a noise region on which the
@@ -139,6 +142,7 @@ pub fn fill(plan: FillPlan<'_>, w: usize, h: usize) -> usize {
         gain,
         noise,
         exclude,
+        other_moving,
     } = plan;
     // The other frame's clean value for this frame's pixel (x, y).
     let lookup = |x: usize, y: usize| -> Option<[f32; 3]> {
@@ -148,7 +152,7 @@ pub fn fill(plan: FillPlan<'_>, w: usize, h: usize) -> usize {
             return None;
         }
         let j = ry as usize * w + rx as usize;
-        if noise[j] != 0 || other_valid[j] == 0 {
+        if noise[j] != 0 || other_valid[j] == 0 || other_moving[j] != 0 {
             return None;
         }
         let rgb = sample_bilinear(other, w as u32, h as u32, sx as f32, sy as f32)?;
@@ -340,6 +344,7 @@ mod tests {
             gain: 1.0,
             noise: &noise,
             exclude: &none,
+            other_moving: &none,
         };
         assert_eq!(fill(plan, w, h), 0);
         for y in 8..12 {
