@@ -109,6 +109,81 @@ pub fn auto_t2(rates: &[(f32, f32)]) -> f32 {
 /// as noise.
 pub const MIN_SPLIT_PX: u32 = 25;
 
+/// Below this existence rate the shape test alone is weak evidence of noise:
+/// an object that moved about as far as the pan shifted the glass matches its
+/// own shifted copy partly, and the raw pixels decide ([`weak_noise_is_moving`]).
+pub const E_CONFIDENT: f32 = 0.7;
+
+/// How much the raw pixel that a noise hypothesis puts on the glass changed
+/// between the frames, against D: the median over the region of
+/// |reference(r) − gain·rotated(r)| / D, with r = p for noise on the
+/// reference and r = M(p) for noise on the rotated image. Glass stays put:
+/// well below 1 for mud, mostly below [`RAW_CHANGE_MAX`] for drops (their
+/// refracted view shifts a little with the pan); about 1 for an object or
+/// the scene.
+#[allow(clippy::too_many_arguments)]
+pub fn raw_change_ratio(
+    labels: &[u32],
+    id: u32,
+    blob: &Blob,
+    kind: RegionKind,
+    frames: (&[f32], &[f32], f32),
+    d: &[f32],
+    map: &PanMap,
+    w: usize,
+    h: usize,
+) -> Option<f32> {
+    let (reference, rotated, gain) = frames;
+    let mut ratios = Vec::with_capacity(blob.pixels as usize);
+    for y in blob.y0 as usize..=blob.y1 as usize {
+        for x in blob.x0 as usize..=blob.x1 as usize {
+            let i = y * w + x;
+            if labels[i] != id || d[i] <= 0.0 {
+                continue;
+            }
+            let r = match kind {
+                RegionKind::NoiseReference => i,
+                RegionKind::NoiseRotated => match twin_raw(map.apply(x as f64, y as f64), w, h) {
+                    Some(r) => r,
+                    None => continue,
+                },
+                RegionKind::Moving => return None,
+            };
+            let (a, b) = (&reference[3 * r..3 * r + 3], &rotated[3 * r..3 * r + 3]);
+            let change = ((a[0] - gain * b[0]).powi(2)
+                + (a[1] - gain * b[1]).powi(2)
+                + (a[2] - gain * b[2]).powi(2))
+            .sqrt();
+            ratios.push(change / d[i]);
+        }
+    }
+    if ratios.is_empty() {
+        return None;
+    }
+    let mid = ratios.len() / 2;
+    Some(*ratios.select_nth_unstable_by(mid, f32::total_cmp).1)
+}
+
+/// Whether a region judged noise on weak shape evidence (its best existence
+/// rate below [`E_CONFIDENT`]) is a moving object after all: its raw pixels
+/// changed like the scene's rather than like glass, or the frame that shows
+/// a contour along the region's border ([`moving_side`]) is not the frame
+/// the noise was put on.
+pub fn weak_noise_is_moving(
+    kind: RegionKind,
+    rates: (f32, f32),
+    raw_ratio: Option<f32>,
+    side: FrameSide,
+) -> bool {
+    let contradicts = matches!(
+        (kind, side),
+        (RegionKind::NoiseReference, FrameSide::Rotated)
+            | (RegionKind::NoiseRotated, FrameSide::Reference)
+    );
+    rates.0.max(rates.1) < E_CONFIDENT
+        && (contradicts || raw_ratio.is_some_and(|r| r > RAW_CHANGE_MAX))
+}
+
 /// A pixel of a moving region is taken for glass noise without a twin in
 /// another region when its raw pixel changed by less than this fraction of D.
 pub const RAW_CHANGE_MAX: f32 = 0.5;
@@ -130,6 +205,7 @@ pub fn split_mixed(
     kinds: &mut Vec<RegionKind>,
     rates: &mut Vec<(f32, f32)>,
     frames: (&[f32], &[f32], f32),
+    transformed: &[f32],
     d: &[f32],
     h_mask: &[u8],
     common: &[u8],
@@ -185,9 +261,14 @@ pub fn split_mixed(
                         twin_raw(pos, w, h)
                     };
                     let change = glass.map(raw_change).unwrap_or(f32::INFINITY);
-                    let ok = labels[j] != id || change < RAW_CHANGE_MAX * d[i];
-                    if ok && best.is_none_or(|(_, c)| change < c) {
-                        best = Some((class, change));
+                    // A twin in another region counts unless that region is a
+                    // moving object (whose parts match each other's shifts).
+                    let other = labels[j] != id
+                        && (labels[j] == 0 || kinds[labels[j] as usize - 1] != RegionKind::Moving);
+                    let still = change < RAW_CHANGE_MAX * d[i];
+                    if (other || still) && best.is_none_or(|(_, c)| change < c) {
+                        // Bit 4: taken on raw stillness alone.
+                        best = Some((if other { class } else { class | 4 }, change));
                     }
                 }
                 if let Some((class, _)) = best {
@@ -199,27 +280,51 @@ pub fn split_mixed(
             (1u8, RegionKind::NoiseReference),
             (2u8, RegionKind::NoiseRotated),
         ] {
-            let mask: Vec<u8> = local.iter().map(|&c| (c == class) as u8).collect();
+            let mask: Vec<u8> = local.iter().map(|&c| (c & 3 == class) as u8).collect();
             let parts = super::label::label(&mask, bw, bh, &mut local_labels);
             for (pk, part) in parts.iter().enumerate() {
                 if part.pixels < MIN_SPLIT_PX {
                     continue;
                 }
                 let new_id = blobs.len() as u32 + 1;
-                for ly in part.y0 as usize..=part.y1 as usize {
-                    for lx in part.x0 as usize..=part.x1 as usize {
-                        if local_labels[ly * bw + lx] == pk as u32 + 1 {
-                            labels[(b.y0 as usize + ly) * w + b.x0 as usize + lx] = new_id;
+                let relabel = |labels: &mut [u32], to: u32| {
+                    for ly in part.y0 as usize..=part.y1 as usize {
+                        for lx in part.x0 as usize..=part.x1 as usize {
+                            if local_labels[ly * bw + lx] == pk as u32 + 1 {
+                                labels[(b.y0 as usize + ly) * w + b.x0 as usize + lx] = to;
+                            }
                         }
                     }
-                }
-                blobs.push(Blob {
+                };
+                relabel(labels, new_id);
+                let blob = Blob {
                     pixels: part.pixels,
                     x0: b.x0 + part.x0,
                     y0: b.y0 + part.y0,
                     x1: b.x0 + part.x1,
                     y1: b.y0 + part.y1,
-                });
+                };
+                // The part must show its contour on the frame it is noise on:
+                // an object that moved by about the pan matches its own shift
+                // in flat surroundings, but its contour is on the other frame.
+                let side = moving_side(labels, new_id, &blob, reference, transformed, common, w, h);
+                let expected = if class == 1 {
+                    FrameSide::Reference
+                } else {
+                    FrameSide::Rotated
+                };
+                let on_stillness = (0..bw * bh)
+                    .filter(|&li| local_labels[li] == pk as u32 + 1 && local[li] & 4 != 0)
+                    .count() as u32;
+                // Stillness alone is weak in flat surroundings: then the
+                // contour must confirm the frame.
+                let wrong = (side != expected && side != FrameSide::Unknown)
+                    || (2 * on_stillness > part.pixels && side != expected);
+                if wrong {
+                    relabel(labels, id);
+                    continue;
+                }
+                blobs.push(blob);
                 kinds.push(kind);
                 rates.push(if class == 1 { (1.0, 0.0) } else { (0.0, 1.0) });
             }

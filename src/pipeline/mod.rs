@@ -349,16 +349,42 @@ impl Pipeline {
         let mut rates =
             judge::existence_rates(&labels, &blobs, &h_mask, &common, w, h, &map, &inverse);
         let t2 = self.params.t2.unwrap_or_else(|| judge::auto_t2(&rates));
+        let frames = (&l0.reference[..], &l0.rotated[..], gain);
         let mut kinds: Vec<RegionKind> = rates
             .iter()
-            .map(|&(a, b)| judge::decide(a, b, t2))
+            .enumerate()
+            .map(|(k, &(a, b))| {
+                let kind = judge::decide(a, b, t2);
+                if kind == RegionKind::Moving || a.max(b) >= judge::E_CONFIDENT {
+                    return kind;
+                }
+                let id = k as u32 + 1;
+                let ratio =
+                    judge::raw_change_ratio(&labels, id, &blobs[k], kind, frames, &d, &map, w, h);
+                let side = judge::moving_side(
+                    &labels,
+                    id,
+                    &blobs[k],
+                    &l0.reference,
+                    &transformed,
+                    &common,
+                    w,
+                    h,
+                );
+                if judge::weak_noise_is_moving(kind, (a, b), ratio, side) {
+                    RegionKind::Moving
+                } else {
+                    kind
+                }
+            })
             .collect();
         judge::split_mixed(
             &mut labels,
             &mut blobs,
             &mut kinds,
             &mut rates,
-            (&l0.reference, &l0.rotated, gain),
+            frames,
+            &transformed,
             &d,
             &h_mask,
             &common,
