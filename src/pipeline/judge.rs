@@ -318,8 +318,8 @@ pub fn split_mixed(
                     .count() as u32;
                 // Stillness alone is weak in flat surroundings: then the
                 // contour must confirm the frame.
-                let wrong = (side != expected && side != FrameSide::Unknown)
-                    || (2 * on_stillness > part.pixels && side != expected);
+                let unconfirmed = side == FrameSide::Unknown && 2 * on_stillness <= part.pixels;
+                let wrong = side != expected && !unconfirmed;
                 if wrong {
                     relabel(labels, id);
                     continue;
