@@ -22,7 +22,7 @@ pub struct RestoreArgs {
     #[arg(long, allow_negative_numbers = true)]
     pub pan_deg: f64,
     /// Image distance f in pixels (from the camera calibration).
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub focal_px: f64,
     /// Radial distortion k1, OpenCV's normalised convention.
     #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
@@ -31,10 +31,10 @@ pub struct RestoreArgs {
     #[arg(long)]
     pub shading: bool,
     /// Difference threshold T1 (RGB distance); automatic when not given.
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub t1: Option<f32>,
     /// Existence-rate threshold T2 (0–1); automatic when not given.
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub t2: Option<f32>,
     /// Half-width of the angle search around --pan-deg, degrees.
     #[arg(long, default_value_t = 1.0)]
