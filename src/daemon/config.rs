@@ -42,7 +42,13 @@ pub struct CameraConfig {
 
 impl Default for CameraConfig {
     fn default() -> Self {
-        CameraConfig { device: None, focal_px: 560.0, k1: 0.0, shading: true, capture: V4l2Settings::default() }
+        CameraConfig {
+            device: None,
+            focal_px: 560.0,
+            k1: 0.0,
+            shading: true,
+            capture: V4l2Settings::default(),
+        }
     }
 }
 
@@ -59,7 +65,12 @@ struct CameraLens {
 impl Default for CameraLens {
     fn default() -> Self {
         let d = CameraConfig::default();
-        CameraLens { device: d.device, focal_px: d.focal_px, k1: d.k1, shading: d.shading }
+        CameraLens {
+            device: d.device,
+            focal_px: d.focal_px,
+            k1: d.k1,
+            shading: d.shading,
+        }
     }
 }
 
@@ -82,7 +93,12 @@ pub struct PanConfig {
 
 impl Default for PanConfig {
     fn default() -> Self {
-        PanConfig { device: None, angle_deg: 5.0, home_deg: 0.0, interval_ms: 0 }
+        PanConfig {
+            device: None,
+            angle_deg: 5.0,
+            home_deg: 0.0,
+            interval_ms: 0,
+        }
     }
 }
 
@@ -101,13 +117,21 @@ pub struct PipelineConfig {
 impl Default for PipelineConfig {
     fn default() -> Self {
         let p = Params::default();
-        PipelineConfig { t1: p.t1, t2: p.t2, search_range_deg: p.search_range_deg }
+        PipelineConfig {
+            t1: p.t1,
+            t2: p.t2,
+            search_range_deg: p.search_range_deg,
+        }
     }
 }
 
 impl PipelineConfig {
     pub fn params(&self) -> Params {
-        Params { t1: self.t1, t2: self.t2, search_range_deg: self.search_range_deg }
+        Params {
+            t1: self.t1,
+            t2: self.t2,
+            search_range_deg: self.search_range_deg,
+        }
     }
 }
 
@@ -139,7 +163,11 @@ impl Default for OutputConfig {
 
 impl OutputConfig {
     pub fn settings(&self) -> OutputSettings {
-        OutputSettings { format: self.format, jpeg_quality: self.jpeg_quality, limits: self.retention.limits() }
+        OutputSettings {
+            format: self.format,
+            jpeg_quality: self.jpeg_quality,
+            limits: self.retention.limits(),
+        }
     }
 }
 
@@ -157,7 +185,11 @@ pub struct RetentionConfig {
 
 impl Default for RetentionConfig {
     fn default() -> Self {
-        RetentionConfig { max_bytes: 0, min_free_bytes: 256 * 1024 * 1024, max_age_days: 30.0 }
+        RetentionConfig {
+            max_bytes: 0,
+            min_free_bytes: 256 * 1024 * 1024,
+            max_age_days: 30.0,
+        }
     }
 }
 
@@ -167,7 +199,8 @@ impl RetentionConfig {
         Limits {
             max_bytes: nonzero(self.max_bytes),
             min_free_bytes: nonzero(self.min_free_bytes),
-            max_age: (self.max_age_days > 0.0).then(|| Duration::from_secs_f64(self.max_age_days * 86_400.0)),
+            max_age: (self.max_age_days > 0.0)
+                .then(|| Duration::from_secs_f64(self.max_age_days * 86_400.0)),
         }
     }
 }
@@ -187,7 +220,11 @@ pub struct SimulateConfig {
 
 impl Default for SimulateConfig {
     fn default() -> Self {
-        SimulateConfig { fps: 30.0, pan_error_deg: 0.0, scene: SceneConfig::default() }
+        SimulateConfig {
+            fps: 30.0,
+            pan_error_deg: 0.0,
+            scene: SceneConfig::default(),
+        }
     }
 }
 
@@ -220,7 +257,9 @@ impl Default for FileRest {
 /// Parses a config file's text. The error is `key: problem`.
 pub fn parse(text: &str) -> Result<Config, String> {
     let table: toml::Table = toml::from_str(text).map_err(|e| syntax_error(text, &e))?;
-    let rest: FileRest = toml::Value::Table(table).try_into().map_err(|e| describe(&e, ""))?;
+    let rest: FileRest = toml::Value::Table(table)
+        .try_into()
+        .map_err(|e| describe(&e, ""))?;
     // `[camera]` mixes the lens keys with the V4L2 driver's own settings
     // struct; serde cannot flatten a struct that denies unknown keys, so split.
     let mut capture_table = rest.camera;
@@ -230,18 +269,29 @@ pub fn parse(text: &str) -> Result<Config, String> {
             lens_table.insert(key.to_string(), value);
         }
     }
-    let lens: CameraLens = toml::Value::Table(lens_table).try_into().map_err(|e| describe(&e, "camera"))?;
+    let lens: CameraLens = toml::Value::Table(lens_table)
+        .try_into()
+        .map_err(|e| describe(&e, "camera"))?;
     let capture: V4l2Settings = toml::Value::Table(capture_table).try_into().map_err(|e| {
         let message = describe(&e, "camera");
         // The driver's struct does not know the lens keys; list them too.
         if message.contains("unknown field") {
-            format!("{message} (or one of the lens keys {})", LENS_KEYS.join(", "))
+            format!(
+                "{message} (or one of the lens keys {})",
+                LENS_KEYS.join(", ")
+            )
         } else {
             message
         }
     })?;
     Ok(Config {
-        camera: CameraConfig { device: lens.device, focal_px: lens.focal_px, k1: lens.k1, shading: lens.shading, capture },
+        camera: CameraConfig {
+            device: lens.device,
+            focal_px: lens.focal_px,
+            k1: lens.k1,
+            shading: lens.shading,
+            capture,
+        },
         pan: rest.pan,
         ptz: rest.ptz,
         pipeline: rest.pipeline,
@@ -253,16 +303,24 @@ pub fn parse(text: &str) -> Result<Config, String> {
 /// Reads, parses and validates a config file. The error is the whole
 /// one-line message, e.g. `config /etc/wiperd/wiperd.toml: pan.angle_deg: ...`.
 pub fn load(path: &Path) -> Result<Config, String> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| format!("config {}: cannot read it: {e}; check --config", path.display()))?;
+    let text = std::fs::read_to_string(path).map_err(|e| {
+        format!(
+            "config {}: cannot read it: {e}; check --config",
+            path.display()
+        )
+    })?;
     let config = parse(&text).map_err(|m| format!("config {}: {m}", path.display()))?;
-    config.validate().map_err(|m| format!("config {}: {m}", path.display()))?;
+    config
+        .validate()
+        .map_err(|m| format!("config {}: {m}", path.display()))?;
     Ok(config)
 }
 
 /// `line N: problem` for a TOML syntax error.
 fn syntax_error(text: &str, e: &toml::de::Error) -> String {
-    let line = e.span().map(|s| text[..s.start.min(text.len())].matches('\n').count() + 1);
+    let line = e
+        .span()
+        .map(|s| text[..s.start.min(text.len())].matches('\n').count() + 1);
     let message = e.message().replace('\n', " ");
     match line {
         Some(line) => format!("line {line}: {message}"),
@@ -283,10 +341,19 @@ fn describe(e: &toml::de::Error, section: &str) -> String {
         }
     }
     let message = message.join(" ");
-    let mut key: Vec<&str> = [section, path.as_str()].into_iter().filter(|s| !s.is_empty()).collect();
-    let unknown = message.strip_prefix("unknown field `").and_then(|m| m.split('`').next());
+    let mut key: Vec<&str> = [section, path.as_str()]
+        .into_iter()
+        .filter(|s| !s.is_empty())
+        .collect();
+    let unknown = message
+        .strip_prefix("unknown field `")
+        .and_then(|m| m.split('`').next());
     key.extend(unknown);
-    if key.is_empty() { message } else { format!("{}: {message}", key.join(".")) }
+    if key.is_empty() {
+        message
+    } else {
+        format!("{}: {message}", key.join("."))
+    }
 }
 
 impl Config {
@@ -295,7 +362,10 @@ impl Config {
         let c = &self.camera;
         c.capture.validate().map_err(|m| format!("camera.{m}"))?;
         if !(c.focal_px.is_finite() && c.focal_px > 0.0 && c.focal_px <= 100_000.0) {
-            return Err(format!("camera.focal_px: must be a focal length in pixels above 0, got {}", c.focal_px));
+            return Err(format!(
+                "camera.focal_px: must be a focal length in pixels above 0, got {}",
+                c.focal_px
+            ));
         }
         if !(c.k1.is_finite() && c.k1.abs() <= 1.0) {
             return Err(format!("camera.k1: must be between -1 and 1, got {}", c.k1));
@@ -308,10 +378,16 @@ impl Config {
             ));
         }
         if !(p.home_deg.is_finite() && p.home_deg.abs() <= 360.0) {
-            return Err(format!("pan.home_deg: must be between -360 and 360 degrees, got {}", p.home_deg));
+            return Err(format!(
+                "pan.home_deg: must be between -360 and 360 degrees, got {}",
+                p.home_deg
+            ));
         }
         if p.interval_ms > 3_600_000 {
-            return Err(format!("pan.interval_ms: must be at most 3600000 (an hour), got {}", p.interval_ms));
+            return Err(format!(
+                "pan.interval_ms: must be at most 3600000 (an hour), got {}",
+                p.interval_ms
+            ));
         }
         self.ptz.validate().map_err(|m| format!("ptz.{m}"))?;
         let q = &self.pipeline;
@@ -319,15 +395,22 @@ impl Config {
             if let Some(t) = t
                 && !(t.is_finite() && t > 0.0)
             {
-                return Err(format!("pipeline.{key}: must be a positive number (or left out for automatic), got {t}"));
+                return Err(format!(
+                    "pipeline.{key}: must be a positive number (or left out for automatic), got {t}"
+                ));
             }
         }
         if let Some(t2) = q.t2
             && t2 > 1.0
         {
-            return Err(format!("pipeline.t2: is an existence rate, at most 1, got {t2}"));
+            return Err(format!(
+                "pipeline.t2: is an existence rate, at most 1, got {t2}"
+            ));
         }
-        if !(q.search_range_deg.is_finite() && q.search_range_deg > 0.0 && q.search_range_deg <= 10.0) {
+        if !(q.search_range_deg.is_finite()
+            && q.search_range_deg > 0.0
+            && q.search_range_deg <= 10.0)
+        {
             return Err(format!(
                 "pipeline.search_range_deg: must be above 0 and at most 10 degrees, got {}",
                 q.search_range_deg
@@ -338,10 +421,16 @@ impl Config {
             return Err("output.dir: must not be empty".to_string());
         }
         if !(1..=100).contains(&o.jpeg_quality) {
-            return Err(format!("output.jpeg_quality: must be 1..=100, got {}", o.jpeg_quality));
+            return Err(format!(
+                "output.jpeg_quality: must be 1..=100, got {}",
+                o.jpeg_quality
+            ));
         }
         if !(1..=1024).contains(&o.queue_frames) {
-            return Err(format!("output.queue_frames: must be 1..=1024, got {}", o.queue_frames));
+            return Err(format!(
+                "output.queue_frames: must be 1..=1024, got {}",
+                o.queue_frames
+            ));
         }
         let r = &o.retention;
         if !(r.max_age_days.is_finite() && (0.0..=36_500.0).contains(&r.max_age_days)) {
@@ -355,9 +444,14 @@ impl Config {
             return Err(format!("simulate.fps: must be 1 to 240, got {}", s.fps));
         }
         if !(s.pan_error_deg.is_finite() && s.pan_error_deg.abs() <= 5.0) {
-            return Err(format!("simulate.pan_error_deg: must be between -5 and 5 degrees, got {}", s.pan_error_deg));
+            return Err(format!(
+                "simulate.pan_error_deg: must be between -5 and 5 degrees, got {}",
+                s.pan_error_deg
+            ));
         }
-        s.scene.validate().map_err(|e| format!("simulate.scene: {e}"))?;
+        s.scene
+            .validate()
+            .map_err(|e| format!("simulate.scene: {e}"))?;
         if s.scene.max_pan_deg < (p.home_deg.abs() + p.angle_deg.abs()) {
             return Err(format!(
                 "simulate.scene.max_pan_deg: must cover pan.home_deg + pan.angle_deg ({}), got {}",
@@ -382,7 +476,13 @@ impl Config {
     /// The camera model of the simulated camera.
     pub fn simulated_camera_model(&self) -> CameraModel {
         let s = &self.simulate.scene;
-        CameraModel { width: s.width, height: s.height, focal_px: s.focal_px, k1: s.k1, shading: s.shading }
+        CameraModel {
+            width: s.width,
+            height: s.height,
+            focal_px: s.focal_px,
+            k1: s.k1,
+            shading: s.shading,
+        }
     }
 
     /// The keys that differ between `self` and `new` and only take effect
@@ -398,7 +498,8 @@ impl Config {
         if self.ptz != new.ptz {
             keys.push("ptz");
         }
-        if self.output.dir != new.output.dir || self.output.queue_frames != new.output.queue_frames {
+        if self.output.dir != new.output.dir || self.output.queue_frames != new.output.queue_frames
+        {
             keys.push("output.dir/output.queue_frames");
         }
         if self.simulate != new.simulate {
@@ -446,7 +547,10 @@ mod tests {
         )
         .unwrap();
         assert_eq!(c.camera.device.as_deref(), Some("/dev/video2"));
-        assert_eq!((c.camera.capture.width, c.camera.capture.height), (320, 240));
+        assert_eq!(
+            (c.camera.capture.width, c.camera.capture.height),
+            (320, 240)
+        );
         assert_eq!(c.camera.focal_px, 300.5);
         assert_eq!(c.pan.angle_deg, -4.0);
         assert_eq!(c.ptz.baud, 38400);
@@ -467,7 +571,10 @@ mod tests {
 
     #[test]
     fn errors_name_the_key() {
-        assert!(error("[pan]\nangle_deg = 90\n").starts_with("pan.angle_deg: must be between 0.5 and 20"));
+        assert!(
+            error("[pan]\nangle_deg = 90\n")
+                .starts_with("pan.angle_deg: must be between 0.5 and 20")
+        );
         assert!(error("[pan]\nangel_deg = 5\n").starts_with("pan.angel_deg: unknown field"));
         assert!(error("[pan]\nangle_deg = \"five\"\n").starts_with("pan.angle_deg: invalid type"));
         assert!(error("[camera]\nwidht = 640\n").starts_with("camera.widht: unknown field"));
@@ -475,7 +582,10 @@ mod tests {
         assert!(error("[camera]\nwidth = 0\n").starts_with("camera.width"));
         assert!(error("[ptz]\nbaud = 1234\n").starts_with("ptz.baud:"));
         assert!(error("[output]\njpeg_quality = 300\n").starts_with("output.jpeg_quality:"));
-        assert!(error("[output.retention]\nmax_age_days = -1\n").starts_with("output.retention.max_age_days:"));
+        assert!(
+            error("[output.retention]\nmax_age_days = -1\n")
+                .starts_with("output.retention.max_age_days:")
+        );
         assert!(error("[pipeline]\nt2 = 3\n").starts_with("pipeline.t2:"));
         assert!(error("[simulat]\n").starts_with("simulat: unknown field"));
         assert!(error("[simulate.scene]\nwidth = 10\n").starts_with("simulate.scene:"));
@@ -504,7 +614,12 @@ mod tests {
             Err(e) => e.message().to_string(),
         };
         let expected = message.split("expected").nth(1).expect("an expected list");
-        expected.split('`').skip(1).step_by(2).map(str::to_string).collect()
+        expected
+            .split('`')
+            .skip(1)
+            .step_by(2)
+            .map(str::to_string)
+            .collect()
     }
 
     /// The keys of the shipped file, commented-out ones included, as
@@ -523,7 +638,11 @@ mod tests {
             }
             if let Some((key, _)) = body.split_once('=') {
                 let key = key.trim();
-                if !key.is_empty() && key.chars().all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '_') {
+                if !key.is_empty()
+                    && key
+                        .chars()
+                        .all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '_')
+                {
                     keys.push(format!("{section}.{key}"));
                 }
             }
@@ -543,23 +662,48 @@ mod tests {
         let documented = documented_keys(SHIPPED);
         let mut expected = Vec::new();
         let sections: Vec<(&str, Vec<String>)> = vec![
-            ("camera", LENS_KEYS.iter().map(|s| s.to_string()).chain(fields_of::<V4l2Settings>()).collect()),
+            (
+                "camera",
+                LENS_KEYS
+                    .iter()
+                    .map(|s| s.to_string())
+                    .chain(fields_of::<V4l2Settings>())
+                    .collect(),
+            ),
             ("pan", fields_of::<PanConfig>()),
             ("ptz", fields_of::<PtzSettings>()),
             ("pipeline", fields_of::<PipelineConfig>()),
-            ("output", fields_of::<OutputConfig>().into_iter().filter(|k| k != "retention").collect()),
+            (
+                "output",
+                fields_of::<OutputConfig>()
+                    .into_iter()
+                    .filter(|k| k != "retention")
+                    .collect(),
+            ),
             ("output.retention", fields_of::<RetentionConfig>()),
-            ("simulate", fields_of::<SimulateConfig>().into_iter().filter(|k| k != "scene").collect()),
+            (
+                "simulate",
+                fields_of::<SimulateConfig>()
+                    .into_iter()
+                    .filter(|k| k != "scene")
+                    .collect(),
+            ),
             ("simulate.scene", fields_of::<SceneConfig>()),
         ];
         for (section, fields) in sections {
             expected.extend(fields.into_iter().map(|f| format!("{section}.{f}")));
         }
         for key in &expected {
-            assert!(documented.contains(key), "deploy/wiperd.toml does not document {key}");
+            assert!(
+                documented.contains(key),
+                "deploy/wiperd.toml does not document {key}"
+            );
         }
         for key in &documented {
-            assert!(expected.contains(key), "deploy/wiperd.toml documents {key}, which is not an option");
+            assert!(
+                expected.contains(key),
+                "deploy/wiperd.toml documents {key}, which is not an option"
+            );
         }
     }
 }

@@ -95,11 +95,15 @@ impl<F: Clone> Pairing<F> {
     /// unrestored write of the previous frame, then a pair.
     pub fn push(&mut self, captured: Captured<F>) -> Vec<Job<F>> {
         let mut jobs = Vec::new();
-        match self.held.take() {
-            Some((previous, previous_written)) => match pan_between(&previous, &captured) {
+        if let Some((previous, previous_written)) = self.held.take() {
+            match pan_between(&previous, &captured) {
                 Some(commanded_deg) => {
                     let seed_deg = match (previous.reported_deg, captured.reported_deg) {
-                        (Some(a), Some(b)) if ((b - a) - commanded_deg).abs() < commanded_deg.abs() => b - a,
+                        (Some(a), Some(b))
+                            if ((b - a) - commanded_deg).abs() < commanded_deg.abs() =>
+                        {
+                            b - a
+                        }
                         _ => commanded_deg,
                     };
                     jobs.push(Job::Pair {
@@ -112,13 +116,12 @@ impl<F: Clone> Pairing<F> {
                     self.held = Some((captured, true));
                     return jobs;
                 }
-                None => {
-                    if !previous_written {
-                        jobs.push(Job::Unrestored { frame: previous, why: Unpaired::PanSilent });
-                    }
-                }
-            },
-            None => {}
+                None if !previous_written => jobs.push(Job::Unrestored {
+                    frame: previous,
+                    why: Unpaired::PanSilent,
+                }),
+                None => {}
+            }
         }
         self.held = Some((captured, false));
         jobs
@@ -155,17 +158,29 @@ pub struct Alternation {
 
 impl Alternation {
     pub fn new(home_deg: f64, angle_deg: f64) -> Self {
-        Alternation { home_deg, angle_deg, at_home: true }
+        Alternation {
+            home_deg,
+            angle_deg,
+            at_home: true,
+        }
     }
 
     /// The position the camera is (or should be) at now.
     pub fn current(&self) -> f64 {
-        if self.at_home { self.home_deg } else { self.home_deg + self.angle_deg }
+        if self.at_home {
+            self.home_deg
+        } else {
+            self.home_deg + self.angle_deg
+        }
     }
 
     /// The position the next move goes to.
     pub fn other(&self) -> f64 {
-        if self.at_home { self.home_deg + self.angle_deg } else { self.home_deg }
+        if self.at_home {
+            self.home_deg + self.angle_deg
+        } else {
+            self.home_deg
+        }
     }
 
     /// Switches to the other position and returns it.
@@ -229,7 +244,12 @@ const SCALE_TOLERANCE: f64 = 0.1;
 impl Calibration {
     /// Judges over the last `window` pairs.
     pub fn new(window: usize, search_range_deg: f64) -> Self {
-        Calibration { window: VecDeque::new(), size: window.max(1), search_range_deg, reported: None }
+        Calibration {
+            window: VecDeque::new(),
+            size: window.max(1),
+            search_range_deg,
+            reported: None,
+        }
     }
 
     pub fn set_search_range(&mut self, search_range_deg: f64) {
@@ -238,11 +258,17 @@ impl Calibration {
 
     /// One pair's seed and commanded angle and its estimate. Returns an issue
     /// when it has persisted over the whole window and was not reported yet.
-    pub fn observe(&mut self, commanded_deg: f64, seed_deg: f64, estimated_deg: f64) -> Option<CalibrationIssue> {
+    pub fn observe(
+        &mut self,
+        commanded_deg: f64,
+        seed_deg: f64,
+        estimated_deg: f64,
+    ) -> Option<CalibrationIssue> {
         if self.window.len() == self.size {
             self.window.pop_front();
         }
-        self.window.push_back((commanded_deg, seed_deg, estimated_deg));
+        self.window
+            .push_back((commanded_deg, seed_deg, estimated_deg));
         let issue = self.judge();
         match (issue, self.reported) {
             (None, _) => {
@@ -266,15 +292,26 @@ impl Calibration {
             return None;
         }
         let edge = 0.95 * self.search_range_deg;
-        if self.search_range_deg > 0.0 && self.window.iter().all(|&(_, seed, est)| (est - seed).abs() >= edge) {
+        if self.search_range_deg > 0.0
+            && self
+                .window
+                .iter()
+                .all(|&(_, seed, est)| (est - seed).abs() >= edge)
+        {
             return Some(CalibrationIssue::SearchEdge);
         }
-        if self.window.iter().all(|&(cmd, _, est)| cmd * est < 0.0 && est.abs() > MIN_PAN_DEG) {
+        if self
+            .window
+            .iter()
+            .all(|&(cmd, _, est)| cmd * est < 0.0 && est.abs() > MIN_PAN_DEG)
+        {
             return Some(CalibrationIssue::OppositeSign);
         }
         let ratios: Vec<f64> = self.window.iter().map(|&(cmd, _, est)| est / cmd).collect();
         let all_high = ratios.iter().all(|r| *r > 1.0 + SCALE_TOLERANCE);
-        let all_low = ratios.iter().all(|r| *r < 1.0 - SCALE_TOLERANCE && *r > 0.0);
+        let all_low = ratios
+            .iter()
+            .all(|r| *r < 1.0 - SCALE_TOLERANCE && *r > 0.0);
         if all_high || all_low {
             let mean = ratios.iter().sum::<f64>() / ratios.len() as f64;
             return Some(CalibrationIssue::Scale { ratio: mean });
@@ -293,7 +330,11 @@ pub struct Backoff {
 
 impl Backoff {
     pub fn new(initial: Duration, max: Duration) -> Self {
-        Backoff { initial, max, next: initial }
+        Backoff {
+            initial,
+            max,
+            next: initial,
+        }
     }
 
     /// The wait before the next attempt; doubles each call up to the maximum.
@@ -314,7 +355,12 @@ mod tests {
     use proptest::prelude::*;
 
     fn cap(id: u32, pos: Option<f64>) -> Captured<u32> {
-        Captured { frame: id, position_deg: pos, reported_deg: None, cycle: id as u64 }
+        Captured {
+            frame: id,
+            position_deg: pos,
+            reported_deg: None,
+            cycle: id as u64,
+        }
     }
 
     /// Frames each job writes: (frame id, restored?).
@@ -322,7 +368,12 @@ mod tests {
         let mut out = Vec::new();
         for job in jobs {
             match job {
-                Job::Pair { reference, rotated, write_reference, .. } => {
+                Job::Pair {
+                    reference,
+                    rotated,
+                    write_reference,
+                    ..
+                } => {
                     if *write_reference {
                         out.push((reference.frame, true));
                     }
@@ -340,7 +391,15 @@ mod tests {
         assert!(p.push(cap(0, Some(0.0))).is_empty());
         let jobs = p.push(cap(1, Some(5.0)));
         match &jobs[..] {
-            [Job::Pair { reference, rotated, commanded_deg, seed_deg, write_reference }] => {
+            [
+                Job::Pair {
+                    reference,
+                    rotated,
+                    commanded_deg,
+                    seed_deg,
+                    write_reference,
+                },
+            ] => {
                 assert_eq!((reference.frame, rotated.frame), (0, 1));
                 assert_eq!(*commanded_deg, 5.0);
                 assert_eq!(*seed_deg, 5.0);
@@ -350,7 +409,15 @@ mod tests {
         }
         let jobs = p.push(cap(2, Some(0.0)));
         match &jobs[..] {
-            [Job::Pair { reference, rotated, commanded_deg, write_reference, .. }] => {
+            [
+                Job::Pair {
+                    reference,
+                    rotated,
+                    commanded_deg,
+                    write_reference,
+                    ..
+                },
+            ] => {
                 assert_eq!((reference.frame, rotated.frame), (1, 2));
                 assert_eq!(*commanded_deg, -5.0);
                 assert!(!*write_reference);
@@ -362,10 +429,26 @@ mod tests {
     #[test]
     fn reported_positions_seed_the_search() {
         let mut p = Pairing::new();
-        p.push(Captured { frame: 0u32, position_deg: Some(0.0), reported_deg: Some(0.02), cycle: 0 });
-        let jobs = p.push(Captured { frame: 1, position_deg: Some(5.0), reported_deg: Some(5.12), cycle: 1 });
+        p.push(Captured {
+            frame: 0u32,
+            position_deg: Some(0.0),
+            reported_deg: Some(0.02),
+            cycle: 0,
+        });
+        let jobs = p.push(Captured {
+            frame: 1,
+            position_deg: Some(5.0),
+            reported_deg: Some(5.12),
+            cycle: 1,
+        });
         match &jobs[..] {
-            [Job::Pair { seed_deg, commanded_deg, .. }] => {
+            [
+                Job::Pair {
+                    seed_deg,
+                    commanded_deg,
+                    ..
+                },
+            ] => {
                 assert!((seed_deg - 5.10).abs() < 1e-9);
                 assert_eq!(*commanded_deg, 5.0);
             }
@@ -381,8 +464,20 @@ mod tests {
         jobs.extend(p.push(cap(2, None)));
         jobs.extend(p.break_chain(Unpaired::Shutdown));
         assert_eq!(written(&jobs), vec![(0, false), (1, false), (2, false)]);
-        assert!(matches!(jobs[0], Job::Unrestored { why: Unpaired::PanSilent, .. }));
-        assert!(matches!(jobs[2], Job::Unrestored { why: Unpaired::Shutdown, .. }));
+        assert!(matches!(
+            jobs[0],
+            Job::Unrestored {
+                why: Unpaired::PanSilent,
+                ..
+            }
+        ));
+        assert!(matches!(
+            jobs[2],
+            Job::Unrestored {
+                why: Unpaired::Shutdown,
+                ..
+            }
+        ));
     }
 
     #[test]

@@ -24,11 +24,17 @@ pub struct DeviceError {
 
 impl DeviceError {
     pub fn new(kind: ErrorKind, message: impl Into<String>) -> Self {
-        DeviceError { kind, message: message.into() }
+        DeviceError {
+            kind,
+            message: message.into(),
+        }
     }
 
     fn from_hal<E: HalError>(e: E) -> Self {
-        DeviceError { kind: e.kind(), message: e.to_string() }
+        DeviceError {
+            kind: e.kind(),
+            message: e.to_string(),
+        }
     }
 }
 
@@ -72,7 +78,11 @@ pub struct V4l2Source {
 
 impl V4l2Source {
     pub fn open(path: &str, settings: &V4l2Settings) -> Result<Self, DeviceError> {
-        let mut source = V4l2Source { path: path.to_string(), settings: settings.clone(), camera: None };
+        let mut source = V4l2Source {
+            path: path.to_string(),
+            settings: settings.clone(),
+            camera: None,
+        };
         source.reopen()?;
         Ok(source)
     }
@@ -81,17 +91,22 @@ impl V4l2Source {
 impl V4l2Source {
     /// The negotiated frame size.
     pub fn size(&self) -> (u32, u32) {
-        self.camera.as_ref().map_or((self.settings.width, self.settings.height), |c| {
-            let f = c.format();
-            (f.width, f.height)
-        })
+        self.camera
+            .as_ref()
+            .map_or((self.settings.width, self.settings.height), |c| {
+                let f = c.format();
+                (f.width, f.height)
+            })
     }
 }
 
 impl CameraSource for V4l2Source {
     fn next_frame(&mut self) -> Result<Frame, DeviceError> {
         let camera = self.camera.as_mut().ok_or_else(|| {
-            DeviceError::new(ErrorKind::Disconnected, format!("camera {}: not open", self.path))
+            DeviceError::new(
+                ErrorKind::Disconnected,
+                format!("camera {}: not open", self.path),
+            )
         })?;
         camera.next_frame().map_err(|e| {
             let e = DeviceError::from_hal(e);
@@ -111,7 +126,8 @@ impl CameraSource for V4l2Source {
     fn reopen(&mut self) -> Result<(), DeviceError> {
         // Close the old descriptor first: some drivers refuse a second open.
         self.camera = None;
-        let mut camera = V4l2Camera::open(&self.path, &self.settings).map_err(DeviceError::from_hal)?;
+        let mut camera =
+            V4l2Camera::open(&self.path, &self.settings).map_err(DeviceError::from_hal)?;
         camera.start().map_err(DeviceError::from_hal)?;
         self.camera = Some(camera);
         Ok(())
@@ -167,14 +183,22 @@ pub struct SerialPan {
 impl SerialPan {
     pub fn open(path: &str, settings: &PtzSettings) -> Result<Self, DeviceError> {
         let driver = open_pan(path, settings).map_err(DeviceError::from_hal)?;
-        Ok(SerialPan { path: path.to_string(), settings: settings.clone(), driver: Some(driver), position_known: false })
+        Ok(SerialPan {
+            path: path.to_string(),
+            settings: settings.clone(),
+            driver: Some(driver),
+            position_known: false,
+        })
     }
 
     fn driver(&mut self) -> Result<&mut PanDriver, DeviceError> {
         let path = &self.path;
-        self.driver
-            .as_mut()
-            .ok_or_else(|| DeviceError::new(ErrorKind::Disconnected, format!("pan unit {path}: not open")))
+        self.driver.as_mut().ok_or_else(|| {
+            DeviceError::new(
+                ErrorKind::Disconnected,
+                format!("pan unit {path}: not open"),
+            )
+        })
     }
 
     fn forget_if_gone(&mut self, e: DeviceError) -> DeviceError {
@@ -198,7 +222,10 @@ impl PanUnit for SerialPan {
             let half_turn = Duration::from_secs_f64(180.0 / self.settings.speed_deg_s);
             timeout = timeout.max(half_turn + self.settings.settle() + Duration::from_secs(1));
         }
-        let result = self.driver()?.wait_done(timeout).map_err(DeviceError::from_hal);
+        let result = self
+            .driver()?
+            .wait_done(timeout)
+            .map_err(DeviceError::from_hal);
         self.position_known = result.is_ok();
         result.map_err(|e| self.forget_if_gone(e))
     }
@@ -220,7 +247,9 @@ pub struct SimHandles {
 
 impl std::fmt::Debug for SimHandles {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("SimHandles").field("ptz", &self.ptz).finish_non_exhaustive()
+        f.debug_struct("SimHandles")
+            .field("ptz", &self.ptz)
+            .finish_non_exhaustive()
     }
 }
 
@@ -236,10 +265,18 @@ pub fn open_real(config: &Config) -> Result<(Rig, (u32, u32)), Failure> {
     };
     let device = config.camera.device.as_deref().ok_or_else(usage)?;
     let ptz = config.pan.device.as_deref().ok_or_else(usage)?;
-    let camera = V4l2Source::open(device, &config.camera.capture).map_err(|e| unavailable(&e, "check --device"))?;
-    let pan = SerialPan::open(ptz, &config.ptz).map_err(|e| unavailable(&e, "check --ptz, --protocol and [ptz]"))?;
+    let camera = V4l2Source::open(device, &config.camera.capture)
+        .map_err(|e| unavailable(&e, "check --device"))?;
+    let pan = SerialPan::open(ptz, &config.ptz)
+        .map_err(|e| unavailable(&e, "check --ptz, --protocol and [ptz]"))?;
     let size = camera.size();
-    Ok((Rig { camera: Box::new(camera), pan: Box::new(pan) }, size))
+    Ok((
+        Rig {
+            camera: Box::new(camera),
+            pan: Box::new(pan),
+        },
+        size,
+    ))
 }
 
 fn unavailable(e: &DeviceError, hint: &str) -> Failure {
@@ -251,7 +288,8 @@ fn unavailable(e: &DeviceError, hint: &str) -> Failure {
 pub fn open_simulated(config: &Config) -> Result<(Rig, SimHandles), Failure> {
     let sim = &config.simulate;
     let scene = Arc::new(
-        Scene::new(sim.scene.clone()).map_err(|e| Failure::new(Failure::CONFIG, format!("simulate.scene: {e}")))?,
+        Scene::new(sim.scene.clone())
+            .map_err(|e| Failure::new(Failure::CONFIG, format!("simulate.scene: {e}")))?,
     );
     // The simulated dome reports its position (as many do), so the driver
     // knows where it is from the start instead of waiting out a half turn.
@@ -268,10 +306,12 @@ pub fn open_simulated(config: &Config) -> Result<(Rig, SimHandles), Failure> {
         start_deg: config.pan.home_deg,
         ..SimPtzOptions::default()
     };
-    let sim_ptz = Arc::new(
-        SimPtz::spawn(options)
-            .map_err(|e| Failure::new(Failure::UNAVAILABLE, format!("cannot start the simulated pan unit: {e}")))?,
-    );
+    let sim_ptz = Arc::new(SimPtz::spawn(options).map_err(|e| {
+        Failure::new(
+            Failure::UNAVAILABLE,
+            format!("cannot start the simulated pan unit: {e}"),
+        )
+    })?);
     let tty = sim_ptz.tty_path().to_string_lossy().into_owned();
     let pan = SerialPan::open(&tty, ptz).map_err(|e| unavailable(&e, "simulated pan unit"))?;
     let camera_options = SimCameraOptions {
@@ -284,6 +324,16 @@ pub fn open_simulated(config: &Config) -> Result<(Rig, SimHandles), Failure> {
     let camera = SimCamera::new(scene.clone(), sim_ptz.pan_source(), camera_options);
     let camera_faults = camera.faults();
     let camera = SimSource::new(camera).map_err(|e| unavailable(&e, "simulated camera"))?;
-    let handles = SimHandles { camera_faults, ptz: sim_ptz, scene };
-    Ok((Rig { camera: Box::new(camera), pan: Box::new(pan) }, handles))
+    let handles = SimHandles {
+        camera_faults,
+        ptz: sim_ptz,
+        scene,
+    };
+    Ok((
+        Rig {
+            camera: Box::new(camera),
+            pan: Box::new(pan),
+        },
+        handles,
+    ))
 }

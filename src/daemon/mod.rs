@@ -74,7 +74,10 @@ pub fn load_config(args: &DaemonArgs) -> Result<Config, Failure> {
         config.output.dir = dir.clone();
     }
     config.validate().map_err(|m| match &args.config {
-        Some(path) => config_failure(format!("config {} with the command-line flags: {m}", path.display())),
+        Some(path) => config_failure(format!(
+            "config {} with the command-line flags: {m}",
+            path.display()
+        )),
         None => config_failure(m),
     })?;
     Ok(config)
@@ -88,7 +91,10 @@ fn init_logging() {
         .or_else(|_| EnvFilter::try_from_default_env())
         .unwrap_or_else(|_| EnvFilter::new("info"));
     let ansi = std::io::stderr().is_terminal();
-    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_ansi(ansi);
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_ansi(ansi);
     let _ = if std::env::var_os("JOURNAL_STREAM").is_some() {
         builder.without_time().try_init()
     } else {
@@ -113,7 +119,8 @@ pub fn run(args: DaemonArgs) -> Result<(), Failure> {
 
 async fn run_async(args: DaemonArgs, config: Config) -> Result<(), Failure> {
     use tokio::signal::unix::{SignalKind, signal};
-    let signal_failure = |e: std::io::Error| Failure::generic(format!("cannot install signal handlers: {e}"));
+    let signal_failure =
+        |e: std::io::Error| Failure::generic(format!("cannot install signal handlers: {e}"));
     // Before the hardware opens: a SIGTERM during a slow open still stops us.
     let mut term = signal(SignalKind::terminate()).map_err(signal_failure)?;
     let mut interrupt = signal(SignalKind::interrupt()).map_err(signal_failure)?;
@@ -124,7 +131,8 @@ async fn run_async(args: DaemonArgs, config: Config) -> Result<(), Failure> {
         let simulate = args.simulate;
         tokio::task::spawn_blocking(move || {
             if simulate {
-                hardware::open_simulated(&config).map(|(rig, handles)| (rig, Some(handles), config.simulated_camera_model()))
+                hardware::open_simulated(&config)
+                    .map(|(rig, handles)| (rig, Some(handles), config.simulated_camera_model()))
             } else {
                 hardware::open_real(&config).map(|(rig, (width, height))| {
                     let mut model = config.camera_model();
@@ -142,11 +150,18 @@ async fn run_async(args: DaemonArgs, config: Config) -> Result<(), Failure> {
         _ = interrupt.recv() => return Ok(()),
     };
     let pipeline = Pipeline::new(model, config.pipeline.params()).map_err(|e| {
-        Failure::new(Failure::CONFIG, format!("camera model: {e}; check [camera] width, height, focal_px and k1"))
+        Failure::new(
+            Failure::CONFIG,
+            format!("camera model: {e}; check [camera] width, height, focal_px and k1"),
+        )
     })?;
-    let writer = output::Writer::open(&config.output.dir, config.output.settings()).map_err(|e| {
-        Failure::new(Failure::IO, format!("output: {e}; check --output (output.dir) and its permissions"))
-    })?;
+    let writer =
+        output::Writer::open(&config.output.dir, config.output.settings()).map_err(|e| {
+            Failure::new(
+                Failure::IO,
+                format!("output: {e}; check --output (output.dir) and its permissions"),
+            )
+        })?;
 
     let notifier = Arc::new(Notifier::from_env());
     notifier.ready();
@@ -186,7 +201,8 @@ async fn run_async(args: DaemonArgs, config: Config) -> Result<(), Failure> {
         notifier: notifier.clone(),
         ..ServiceSettings::default()
     };
-    let summary = service::serve(rig, Box::new(pipeline), writer, settings, live_rx, shutdown).await;
+    let summary =
+        service::serve(rig, Box::new(pipeline), writer, settings, live_rx, shutdown).await;
     notifier.stopping();
     drop(sim_handles);
     info!(

@@ -14,21 +14,32 @@ pub struct Notifier {
 impl Notifier {
     /// From `$NOTIFY_SOCKET` and `$WATCHDOG_USEC`.
     pub fn from_env() -> Self {
-        let socket = std::env::var("NOTIFY_SOCKET").ok().filter(|s| !s.is_empty());
-        let watchdog = std::env::var("WATCHDOG_USEC").ok().and_then(|v| watchdog_interval(&v));
+        let socket = std::env::var("NOTIFY_SOCKET")
+            .ok()
+            .filter(|s| !s.is_empty());
+        let watchdog = std::env::var("WATCHDOG_USEC")
+            .ok()
+            .and_then(|v| watchdog_interval(&v));
         Self::new(socket.as_deref(), watchdog)
     }
 
     /// `socket`: a path, or an abstract name starting with '@'. `watchdog`:
     /// how often to ping.
     pub fn new(socket: Option<&str>, watchdog: Option<Duration>) -> Self {
-        let target = socket.and_then(|name| UnixDatagram::unbound().ok().map(|s| (s, name.to_string())));
-        Notifier { target, watchdog: watchdog.filter(|_| socket.is_some()) }
+        let target =
+            socket.and_then(|name| UnixDatagram::unbound().ok().map(|s| (s, name.to_string())));
+        Notifier {
+            target,
+            watchdog: watchdog.filter(|_| socket.is_some()),
+        }
     }
 
     /// A notifier that sends nothing.
     pub fn disabled() -> Self {
-        Notifier { target: None, watchdog: None }
+        Notifier {
+            target: None,
+            watchdog: None,
+        }
     }
 
     /// How often the capture loop must ping, if systemd asked for it.
@@ -58,7 +69,9 @@ impl Notifier {
     }
 
     fn send(&self, message: &str) {
-        let Some((socket, name)) = &self.target else { return };
+        let Some((socket, name)) = &self.target else {
+            return;
+        };
         let result = if let Some(abstract_name) = name.strip_prefix('@') {
             send_abstract(socket, abstract_name.as_bytes(), message.as_bytes())
         } else {
@@ -92,7 +105,9 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("notify");
         let listener = UnixDatagram::bind(&path).unwrap();
-        listener.set_read_timeout(Some(Duration::from_secs(2))).unwrap();
+        listener
+            .set_read_timeout(Some(Duration::from_secs(2)))
+            .unwrap();
         let n = Notifier::new(Some(path.to_str().unwrap()), Some(Duration::from_secs(5)));
         n.ready();
         n.status("cycle 3\nwrote 2");
@@ -110,7 +125,9 @@ mod tests {
         let name = format!("wiperd-test-{}", std::process::id());
         let addr = std::os::unix::net::SocketAddr::from_abstract_name(name.as_bytes()).unwrap();
         let listener = UnixDatagram::bind_addr(&addr).unwrap();
-        listener.set_read_timeout(Some(Duration::from_secs(2))).unwrap();
+        listener
+            .set_read_timeout(Some(Duration::from_secs(2)))
+            .unwrap();
         Notifier::new(Some(&format!("@{name}")), None).watchdog();
         let mut buf = [0u8; 64];
         let len = listener.recv(&mut buf).unwrap();
@@ -121,7 +138,10 @@ mod tests {
     fn disabled_and_missing_sockets_are_quiet() {
         Notifier::disabled().ready();
         Notifier::new(Some("/nonexistent/notify"), None).ready();
-        assert_eq!(Notifier::new(None, Some(Duration::from_secs(1))).watchdog_interval(), None);
+        assert_eq!(
+            Notifier::new(None, Some(Duration::from_secs(1))).watchdog_interval(),
+            None
+        );
     }
 
     #[test]

@@ -157,8 +157,14 @@ impl Writer {
     /// existing frames for retention.
     pub fn open(dir: &Path, settings: OutputSettings) -> Result<Self, WriteError> {
         fs::create_dir_all(dir).map_err(|e| WriteError::Io(dir.to_path_buf(), e))?;
-        let mut writer = Writer { dir: dir.to_path_buf(), settings, stored: VecDeque::new() };
-        writer.scan().map_err(|e| WriteError::Io(dir.to_path_buf(), e))?;
+        let mut writer = Writer {
+            dir: dir.to_path_buf(),
+            settings,
+            stored: VecDeque::new(),
+        };
+        writer
+            .scan()
+            .map_err(|e| WriteError::Io(dir.to_path_buf(), e))?;
         let log = dir.join(LOG_NAME);
         repair_log(&log).map_err(|e| WriteError::Io(log, e))?;
         Ok(writer)
@@ -192,7 +198,14 @@ impl Writer {
                 let name = entry.file_name().to_string_lossy().into_owned();
                 if let Some(captured) = parse_stamp(&name) {
                     let bytes = entry.metadata()?.len();
-                    found.push((name, StoredFile { path: entry.path(), bytes, captured }));
+                    found.push((
+                        name,
+                        StoredFile {
+                            path: entry.path(),
+                            bytes,
+                            captured,
+                        },
+                    ));
                 }
             }
         }
@@ -204,7 +217,11 @@ impl Writer {
     /// Encodes and writes one frame, then its log line, then applies
     /// retention. On error nothing of this frame is left behind.
     pub fn write(&mut self, frame: OutFrame) -> Result<FrameRecord, WriteError> {
-        let OutFrame { image, wall_time, mut record } = frame;
+        let OutFrame {
+            image,
+            wall_time,
+            mut record,
+        } = frame;
         let day = day_name(wall_time);
         let name = format!(
             "{}-c{:06}-{}.{}",
@@ -231,7 +248,11 @@ impl Writer {
             let _ = fs::remove_file(&path);
             return Err(WriteError::Io(log, e));
         }
-        self.stored.push_back(StoredFile { path, bytes: bytes.len() as u64, captured: wall_time });
+        self.stored.push_back(StoredFile {
+            path,
+            bytes: bytes.len() as u64,
+            captured: wall_time,
+        });
         self.apply_retention(SystemTime::now());
         Ok(record)
     }
@@ -240,19 +261,26 @@ impl Writer {
     /// files were deleted.
     pub fn apply_retention(&mut self, now: SystemTime) -> usize {
         let limits = self.settings.limits;
-        if limits.max_bytes.is_none() && limits.min_free_bytes.is_none() && limits.max_age.is_none() {
+        if limits.max_bytes.is_none() && limits.min_free_bytes.is_none() && limits.max_age.is_none()
+        {
             return 0;
         }
-        let free = limits.min_free_bytes.and_then(|_| retention::free_bytes(&self.dir).ok());
+        let free = limits
+            .min_free_bytes
+            .and_then(|_| retention::free_bytes(&self.dir).ok());
         let files: Vec<StoredFile> = self.stored.iter().cloned().collect();
         let doomed = retention::plan(&files, &limits, free, now);
         let count = doomed.len();
         for _ in 0..count {
-            let Some(file) = self.stored.pop_front() else { break };
+            let Some(file) = self.stored.pop_front() else {
+                break;
+            };
             match fs::remove_file(&file.path) {
                 Ok(()) => {}
                 Err(e) if e.kind() == io::ErrorKind::NotFound => {}
-                Err(e) => tracing::warn!(error = %e, "retention: cannot delete {}", file.path.display()),
+                Err(e) => {
+                    tracing::warn!(error = %e, "retention: cannot delete {}", file.path.display())
+                }
             }
             if let Some(parent) = file.path.parent() {
                 // Fails while the day still holds frames, as intended.
@@ -267,7 +295,11 @@ impl Writer {
 }
 
 /// Encodes an image in memory.
-pub fn encode(image: &RgbImage, format: ImageFormat, jpeg_quality: u8) -> Result<Vec<u8>, image::ImageError> {
+pub fn encode(
+    image: &RgbImage,
+    format: ImageFormat,
+    jpeg_quality: u8,
+) -> Result<Vec<u8>, image::ImageError> {
     use image::ImageEncoder;
     let mut bytes = Vec::with_capacity(image.as_raw().len() / 2);
     match format {
@@ -276,9 +308,21 @@ pub fn encode(image: &RgbImage, format: ImageFormat, jpeg_quality: u8) -> Result
             image::codecs::png::CompressionType::Fast,
             image::codecs::png::FilterType::Adaptive,
         )
-        .write_image(image.as_raw(), image.width(), image.height(), image::ExtendedColorType::Rgb8)?,
-        ImageFormat::Jpeg => image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, jpeg_quality)
-            .write_image(image.as_raw(), image.width(), image.height(), image::ExtendedColorType::Rgb8)?,
+        .write_image(
+            image.as_raw(),
+            image.width(),
+            image.height(),
+            image::ExtendedColorType::Rgb8,
+        )?,
+        ImageFormat::Jpeg => {
+            image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, jpeg_quality)
+                .write_image(
+                    image.as_raw(),
+                    image.width(),
+                    image.height(),
+                    image::ExtendedColorType::Rgb8,
+                )?
+        }
     }
     Ok(bytes)
 }
@@ -299,7 +343,10 @@ impl Drop for TempGuard<'_> {
 
 /// The temporary name for `path`: hidden, same directory, `.tmp` suffix.
 pub fn temp_path(path: &Path) -> PathBuf {
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     path.with_file_name(format!(".{name}.tmp"))
 }
 
@@ -307,9 +354,16 @@ pub fn temp_path(path: &Path) -> PathBuf {
 /// write, fsync, rename, fsync the directory.
 pub fn write_atomically(path: &Path, bytes: &[u8]) -> io::Result<()> {
     let temp = temp_path(path);
-    let mut guard = TempGuard { path: &temp, armed: true };
+    let mut guard = TempGuard {
+        path: &temp,
+        armed: true,
+    };
     {
-        let mut file = OpenOptions::new().write(true).create(true).truncate(true).open(&temp)?;
+        let mut file = OpenOptions::new()
+            .write(true)
+            .create(true)
+            .truncate(true)
+            .open(&temp)?;
         Write::write_all(&mut file, bytes)?;
         file.sync_all()?;
     }
@@ -326,6 +380,7 @@ pub fn write_atomically(path: &Path, bytes: &[u8]) -> io::Result<()> {
 
 /// What the log append needs of a file; [`File`] in the daemon, a fake that
 /// fails midway in tests.
+#[allow(clippy::len_without_is_empty)]
 pub trait LogTarget {
     fn len(&mut self) -> io::Result<u64>;
     fn write_all(&mut self, bytes: &[u8]) -> io::Result<()>;
@@ -371,8 +426,15 @@ pub fn repair_log(log: &Path) -> io::Result<()> {
         return Ok(());
     }
     let keep = bytes.iter().rposition(|&b| b == b'\n').map_or(0, |i| i + 1);
-    tracing::warn!("{}: removing a torn last line ({} bytes)", log.display(), bytes.len() - keep);
-    OpenOptions::new().write(true).open(log)?.set_len(keep as u64)
+    tracing::warn!(
+        "{}: removing a torn last line ({} bytes)",
+        log.display(),
+        bytes.len() - keep
+    );
+    OpenOptions::new()
+        .write(true)
+        .open(log)?
+        .set_len(keep as u64)
 }
 
 /// Removes our temporaries (`.*.tmp`) from one directory.
@@ -470,7 +532,9 @@ fn is_day_name(name: &str) -> bool {
     b.len() == 10
         && b[4] == b'-'
         && b[7] == b'-'
-        && b.iter().enumerate().all(|(i, c)| i == 4 || i == 7 || c.is_ascii_digit())
+        && b.iter()
+            .enumerate()
+            .all(|(i, c)| i == 4 || i == 7 || c.is_ascii_digit())
 }
 
 /// The capture time at the start of a frame file name, if it is one of ours.
@@ -482,11 +546,18 @@ pub fn parse_stamp(name: &str) -> Option<SystemTime> {
     }
     let num = |r: std::ops::Range<usize>| -> Option<u32> {
         let part = s.get(r)?;
-        part.bytes().all(|c| c.is_ascii_digit()).then(|| part.parse().ok())?
+        part.bytes()
+            .all(|c| c.is_ascii_digit())
+            .then(|| part.parse().ok())?
     };
     let (year, month, day) = (num(0..4)?, num(4..6)?, num(6..8)?);
     let (hour, minute, second, millis) = (num(9..11)?, num(11..13)?, num(13..15)?, num(16..19)?);
-    if !(1..=12).contains(&month) || !(1..=31).contains(&day) || hour > 23 || minute > 59 || second > 60 {
+    if !(1..=12).contains(&month)
+        || !(1..=31).contains(&day)
+        || hour > 23
+        || minute > 59
+        || second > 60
+    {
         return None;
     }
     let days = days_from_civil(i64::from(year), month, day);
@@ -587,12 +658,18 @@ mod tests {
     }
 
     fn settings(limits: Limits) -> OutputSettings {
-        OutputSettings { format: ImageFormat::Png, jpeg_quality: 90, limits }
+        OutputSettings {
+            format: ImageFormat::Png,
+            jpeg_quality: 90,
+            limits,
+        }
     }
 
     fn frame(cycle: u64, wall_time: SystemTime) -> OutFrame {
         OutFrame {
-            image: RgbImage::from_fn(32, 24, |x, y| image::Rgb([x as u8 * 8, y as u8 * 10, cycle as u8])),
+            image: RgbImage::from_fn(32, 24, |x, y| {
+                image::Rgb([x as u8 * 8, y as u8 * 10, cycle as u8])
+            }),
             wall_time,
             record: FrameRecord {
                 time: String::new(),
@@ -606,7 +683,11 @@ mod tests {
                 commanded_pan_deg: Some(5.0),
                 estimated_pan_deg: Some(5.02),
                 noise_fraction: Some(0.01),
-                movers: vec![Mover { bbox: [1, 2, 3, 4], pixels: 9, frame: MoverFrame::Rotated }],
+                movers: vec![Mover {
+                    bbox: [1, 2, 3, 4],
+                    pixels: 9,
+                    frame: MoverFrame::Rotated,
+                }],
             },
         }
     }
@@ -653,7 +734,13 @@ mod tests {
         assert_eq!(fs::read(dir.path().join(&first.file)).unwrap(), before);
         fs::remove_file(&day).unwrap();
         w.write(frame(2, t + Duration::from_secs(86_400))).unwrap();
-        assert_eq!(fs::read_to_string(dir.path().join(LOG_NAME)).unwrap().lines().count(), 2);
+        assert_eq!(
+            fs::read_to_string(dir.path().join(LOG_NAME))
+                .unwrap()
+                .lines()
+                .count(),
+            2
+        );
     }
 
     #[test]
@@ -665,7 +752,9 @@ mod tests {
             w.write(frame(1, t)).unwrap();
             w.write(frame(2, t + Duration::from_secs(1))).unwrap();
         }
-        let stale = dir.path().join("2026-12-13/.20261213T001531.000Z-c000003-rot.png.tmp");
+        let stale = dir
+            .path()
+            .join("2026-12-13/.20261213T001531.000Z-c000003-rot.png.tmp");
         fs::write(&stale, b"half").unwrap();
         let w = Writer::open(dir.path(), settings(Limits::default())).unwrap();
         assert!(!stale.exists());
@@ -677,25 +766,37 @@ mod tests {
     fn retention_keeps_the_byte_budget_oldest_first() {
         let dir = tempfile::tempdir().unwrap();
         let t = at(1_797_120_930, 0);
-        let mut probe = Writer::open(&dir.path().join("probe"), settings(Limits::default())).unwrap();
+        let mut probe =
+            Writer::open(&dir.path().join("probe"), settings(Limits::default())).unwrap();
         let size = {
             let rec = probe.write(frame(0, t)).unwrap();
-            fs::metadata(dir.path().join("probe").join(rec.file)).unwrap().len()
+            fs::metadata(dir.path().join("probe").join(rec.file))
+                .unwrap()
+                .len()
         };
-        let limits = Limits { max_bytes: Some(size * 3), ..Limits::default() };
+        let limits = Limits {
+            max_bytes: Some(size * 3),
+            ..Limits::default()
+        };
         let mut w = Writer::open(&dir.path().join("out"), settings(limits)).unwrap();
         let mut files = Vec::new();
         for i in 0..6 {
             files.push(w.write(frame(0, t + Duration::from_secs(i))).unwrap().file);
         }
-        let exists: Vec<bool> = files.iter().map(|f| dir.path().join("out").join(f).exists()).collect();
+        let exists: Vec<bool> = files
+            .iter()
+            .map(|f| dir.path().join("out").join(f).exists())
+            .collect();
         assert_eq!(exists, vec![false, false, false, true, true, true]);
     }
 
     #[test]
     fn retention_by_age_removes_empty_day_folders() {
         let dir = tempfile::tempdir().unwrap();
-        let limits = Limits { max_age: Some(Duration::from_secs(86_400)), ..Limits::default() };
+        let limits = Limits {
+            max_age: Some(Duration::from_secs(86_400)),
+            ..Limits::default()
+        };
         let mut w = Writer::open(dir.path(), settings(limits)).unwrap();
         let old = at(1_797_120_930, 0);
         // Written "now" is far later than `old`: the write itself triggers retention.

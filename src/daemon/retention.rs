@@ -31,7 +31,12 @@ pub struct Limits {
 /// The indices into `files` (which must be sorted oldest first) to delete,
 /// oldest first. `free_bytes` is the file system's current free space, `None`
 /// when unknown (then the free-space limit is not applied).
-pub fn plan(files: &[StoredFile], limits: &Limits, free_bytes: Option<u64>, now: SystemTime) -> Vec<usize> {
+pub fn plan(
+    files: &[StoredFile],
+    limits: &Limits,
+    free_bytes: Option<u64>,
+    now: SystemTime,
+) -> Vec<usize> {
     let mut total: u64 = files.iter().map(|f| f.bytes).sum();
     let mut free = free_bytes;
     let mut doomed = Vec::new();
@@ -40,7 +45,10 @@ pub fn plan(files: &[StoredFile], limits: &Limits, free_bytes: Option<u64>, now:
             .max_age
             .filter(|a| !a.is_zero())
             .is_some_and(|age| now.duration_since(file.captured).is_ok_and(|d| d > age));
-        let over_budget = limits.max_bytes.filter(|&b| b > 0).is_some_and(|budget| total > budget);
+        let over_budget = limits
+            .max_bytes
+            .filter(|&b| b > 0)
+            .is_some_and(|budget| total > budget);
         let short_of_space = match (limits.min_free_bytes.filter(|&b| b > 0), free) {
             (Some(min), Some(free)) => free < min,
             _ => false,
@@ -61,8 +69,9 @@ pub fn plan(files: &[StoredFile], limits: &Limits, free_bytes: Option<u64>, now:
 /// `path`.
 pub fn free_bytes(path: &Path) -> std::io::Result<u64> {
     use std::os::unix::ffi::OsStrExt;
-    let c_path = CString::new(path.as_os_str().as_bytes())
-        .map_err(|_| std::io::Error::new(std::io::ErrorKind::InvalidInput, "path contains a NUL byte"))?;
+    let c_path = CString::new(path.as_os_str().as_bytes()).map_err(|_| {
+        std::io::Error::new(std::io::ErrorKind::InvalidInput, "path contains a NUL byte")
+    })?;
     // SAFETY: statvfs is a plain C struct for which all-zero bytes are valid.
     let mut st: libc::statvfs = unsafe { std::mem::zeroed() };
     // SAFETY: `c_path` is a valid NUL-terminated string and `st` is writable.
@@ -103,9 +112,15 @@ mod tests {
     fn byte_budget_deletes_oldest_until_within() {
         let now = SystemTime::UNIX_EPOCH + DAY;
         let f = files(&[100, 100, 100, 100], SystemTime::UNIX_EPOCH);
-        let limits = Limits { max_bytes: Some(250), ..Limits::default() };
+        let limits = Limits {
+            max_bytes: Some(250),
+            ..Limits::default()
+        };
         assert_eq!(plan(&f, &limits, None, now), vec![0, 1]);
-        let limits = Limits { max_bytes: Some(400), ..Limits::default() };
+        let limits = Limits {
+            max_bytes: Some(400),
+            ..Limits::default()
+        };
         assert!(plan(&f, &limits, None, now).is_empty());
     }
 
@@ -113,7 +128,10 @@ mod tests {
     fn free_space_minimum_counts_freed_bytes() {
         let now = SystemTime::UNIX_EPOCH + DAY;
         let f = files(&[100, 100, 100], SystemTime::UNIX_EPOCH);
-        let limits = Limits { min_free_bytes: Some(1_000), ..Limits::default() };
+        let limits = Limits {
+            min_free_bytes: Some(1_000),
+            ..Limits::default()
+        };
         // 850 free: deleting the oldest frees 100 → 950 still short, a second → 1050.
         assert_eq!(plan(&f, &limits, Some(850), now), vec![0, 1]);
         // Unknown free space: the limit is not applied.
@@ -128,7 +146,10 @@ mod tests {
         let f = files(&[1, 1, 1, 1], start);
         // now = start + 1 day + 90 s: f0 (age 1d+90s) and f1 (1d+30s) too old.
         let now = start + DAY + Duration::from_secs(90);
-        let limits = Limits { max_age: Some(DAY), ..Limits::default() };
+        let limits = Limits {
+            max_age: Some(DAY),
+            ..Limits::default()
+        };
         assert_eq!(plan(&f, &limits, None, now), vec![0, 1]);
     }
 

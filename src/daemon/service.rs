@@ -26,13 +26,23 @@ use wiperd_hal::{ErrorKind, Frame, MoveDone, Timestamp};
 /// Restores a pair; the real one is [`Pipeline`], tests use fakes.
 pub trait Restorer: Send + 'static {
     /// `seed_deg`: where the angle search starts (rotated minus reference).
-    fn restore(&mut self, reference: &RgbImage, rotated: &RgbImage, seed_deg: f64) -> Result<Restoration, String>;
+    fn restore(
+        &mut self,
+        reference: &RgbImage,
+        rotated: &RgbImage,
+        seed_deg: f64,
+    ) -> Result<Restoration, String>;
     /// New thresholds from a config reload.
     fn set_params(&mut self, params: Params);
 }
 
 impl Restorer for Pipeline {
-    fn restore(&mut self, reference: &RgbImage, rotated: &RgbImage, seed_deg: f64) -> Result<Restoration, String> {
+    fn restore(
+        &mut self,
+        reference: &RgbImage,
+        rotated: &RgbImage,
+        seed_deg: f64,
+    ) -> Result<Restoration, String> {
         Pipeline::restore(self, reference, rotated, seed_deg).map_err(|e| e.to_string())
     }
 
@@ -167,12 +177,19 @@ struct RateLimit {
 
 impl RateLimit {
     fn new(period: Duration) -> Self {
-        RateLimit { period, last: None, suppressed: 0 }
+        RateLimit {
+            period,
+            last: None,
+            suppressed: 0,
+        }
     }
 
     /// `Some(suppressed since the last one)` when this one may be logged.
     fn allow(&mut self, now: Instant) -> Option<u64> {
-        if self.last.is_some_and(|t| now.duration_since(t) < self.period) {
+        if self
+            .last
+            .is_some_and(|t| now.duration_since(t) < self.period)
+        {
             self.suppressed += 1;
             return None;
         }
@@ -238,7 +255,16 @@ pub async fn serve(
         std::thread::Builder::new()
             .name("wiperd-restore".into())
             .spawn(move || {
-                restore_stage(restorer, job_rx, batch_tx, live, counters, busy, epoch, search_range);
+                restore_stage(
+                    restorer,
+                    job_rx,
+                    batch_tx,
+                    live,
+                    counters,
+                    busy,
+                    epoch,
+                    search_range,
+                );
             })
             .expect("spawning a thread")
     };
@@ -250,7 +276,17 @@ pub async fn serve(
         let stop_requested = stop_requested.clone();
         std::thread::Builder::new()
             .name("wiperd-write".into())
-            .spawn(move || write_stage(writer, batch_rx, live, counters, notifier, progress, stop_requested))
+            .spawn(move || {
+                write_stage(
+                    writer,
+                    batch_rx,
+                    live,
+                    counters,
+                    notifier,
+                    progress,
+                    stop_requested,
+                )
+            })
             .expect("spawning a thread")
     };
     drop(batch_tx);
@@ -278,7 +314,10 @@ pub async fn serve(
         let _ = restore_thread.join();
         let _ = write_thread.join();
     });
-    if tokio::time::timeout(drain_timeout + Duration::from_secs(1), joined).await.is_err() {
+    if tokio::time::timeout(drain_timeout + Duration::from_secs(1), joined)
+        .await
+        .is_err()
+    {
         warn!("stages did not finish in time; exiting anyway");
     }
     counters.summary()
@@ -306,11 +345,18 @@ async fn on_device<D: ?Sized + Send + 'static, T: Send + 'static>(
 ) -> Result<T, DeviceError> {
     let device = device.clone();
     tokio::task::spawn_blocking(move || {
-        let mut guard = device.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+        let mut guard = device
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner());
         f(guard.as_mut())
     })
     .await
-    .unwrap_or_else(|e| Err(DeviceError::new(ErrorKind::Other, format!("device thread failed: {e}"))))
+    .unwrap_or_else(|e| {
+        Err(DeviceError::new(
+            ErrorKind::Other,
+            format!("device thread failed: {e}"),
+        ))
+    })
 }
 
 impl Capture {
@@ -337,7 +383,12 @@ impl Capture {
             if now >= until {
                 return !self.stopping();
             }
-            let slice = self.settings.notifier.watchdog_interval().unwrap_or(d).min(until - now);
+            let slice = self
+                .settings
+                .notifier
+                .watchdog_interval()
+                .unwrap_or(d)
+                .min(until - now);
             if self.or_stop(tokio::time::sleep(slice)).await.is_none() {
                 return false;
             }
@@ -346,9 +397,14 @@ impl Capture {
 
     /// `WATCHDOG=1` while capture runs and restoration is not stuck.
     fn ping(&mut self) {
-        let Some(interval) = self.settings.notifier.watchdog_interval() else { return };
+        let Some(interval) = self.settings.notifier.watchdog_interval() else {
+            return;
+        };
         let now = Instant::now();
-        if self.last_ping.is_some_and(|t| now.duration_since(t) < interval / 2) {
+        if self
+            .last_ping
+            .is_some_and(|t| now.duration_since(t) < interval / 2)
+        {
             return;
         }
         let busy_since = self.restorer_busy.load(Ordering::Relaxed);
@@ -372,7 +428,13 @@ impl Capture {
                     Job::Unrestored { frame, .. } => format!("frame of cycle {}", frame.cycle),
                 };
                 if let Some(more) = self.dropped_log.allow(Instant::now()) {
-                    warn!(event = "dropped", stage = "restore", total = n, since_last = more, "restoration is behind: dropped the {what}");
+                    warn!(
+                        event = "dropped",
+                        stage = "restore",
+                        total = n,
+                        since_last = more,
+                        "restoration is behind: dropped the {what}"
+                    );
                 }
             }
             Err(mpsc::error::TrySendError::Closed(_)) => {
@@ -403,26 +465,6 @@ impl Capture {
         .await;
     }
 
-    /// Reopens the camera with backoff until it works; false on shutdown.
-    async fn recover_camera(&mut self) -> bool {
-        let (first, max) = self.settings.backoff;
-        let mut backoff = Backoff::new(first, max);
-        loop {
-            if !self.pause(backoff.next_delay()).await {
-                return false;
-            }
-            match self.or_stop(on_device(&self.camera, |camera: &mut dyn CameraSource| camera.reopen())).await {
-                None => return false,
-                Some(Ok(())) => {
-                    bump(&self.counters.camera_found);
-                    info!(event = "camera_found", "camera is back");
-                    return true;
-                }
-                Some(Err(e)) => debug!(error = %e, "camera still gone"),
-            }
-        }
-    }
-
     async fn run(&mut self) {
         let mut live = *self.live.borrow_and_update();
         let mut alternation = Alternation::new(self.settings.home_deg, live.angle_deg);
@@ -431,6 +473,8 @@ impl Capture {
         let mut pan_backoff = Backoff::new(first, max);
         let mut pan_retry_at = tokio::time::Instant::now();
         let mut pan_gone = false;
+        let mut camera_backoff = Backoff::new(first, max);
+        let mut camera_down = false;
         let mut cycle: u64 = 0;
         let mut pairs: u64 = 0;
         let mut last_capture: Option<tokio::time::Instant> = None;
@@ -468,21 +512,47 @@ impl Capture {
 
             // Capture at the current position.
             last_capture = Some(tokio::time::Instant::now());
-            let frame = match self.or_stop(on_device(&self.camera, |c: &mut dyn CameraSource| c.next_frame())).await {
+            let frame = match self
+                .or_stop(on_device(&self.camera, |c: &mut dyn CameraSource| {
+                    c.next_frame()
+                }))
+                .await
+            {
                 None => break,
                 Some(Ok(frame)) => frame,
                 Some(Err(e)) => {
-                    bump(&self.counters.camera_lost);
-                    warn!(event = "camera_lost", kind = %e.kind, error = %e, "camera lost: reopening with backoff");
-                    if let Some(job) = pairing.break_chain(Unpaired::CameraLost) {
-                        self.dispatch(job);
+                    if !camera_down {
+                        camera_down = true;
+                        bump(&self.counters.camera_lost);
+                        warn!(event = "camera_lost", kind = %e.kind, error = %e, "camera lost: reopening with backoff");
+                        if let Some(job) = pairing.break_chain(Unpaired::CameraLost) {
+                            self.dispatch(job);
+                        }
                     }
-                    if !self.recover_camera().await {
+                    if !self.pause(camera_backoff.next_delay()).await {
                         break;
+                    }
+                    let reopened = self
+                        .or_stop(on_device(&self.camera, |c: &mut dyn CameraSource| {
+                            c.reopen()
+                        }))
+                        .await;
+                    match reopened {
+                        None => break,
+                        Some(Ok(())) => debug!("camera reopened"),
+                        Some(Err(e)) => debug!(error = %e, "camera still gone"),
                     }
                     continue;
                 }
             };
+            if camera_down {
+                // Back only once it delivers a frame again: a camera that
+                // reopens but still times out stays lost, without a log flood.
+                camera_down = false;
+                camera_backoff.reset();
+                bump(&self.counters.camera_found);
+                info!(event = "camera_found", "camera is back");
+            }
             bump(&self.counters.captured);
             let captured = Captured {
                 frame: Arc::new(frame),
@@ -566,7 +636,11 @@ fn movers_in(restoration: &Restoration, side: FrameSide) -> Vec<Mover> {
                 (FrameSide::Rotated, FrameSide::Unknown) => r.bbox_rotated,
                 _ => None,
             }?;
-            Some(Mover { bbox, pixels: r.pixels, frame: MoverFrame::from(frame) })
+            Some(Mover {
+                bbox,
+                pixels: r.pixels,
+                frame: MoverFrame::from(frame),
+            })
         })
         .collect()
 }
@@ -591,7 +665,11 @@ fn record(captured: &Captured<Arc<Frame>>, role: Role) -> FrameRecord {
 fn unrestored(captured: &Captured<Arc<Frame>>, why: Unpaired) -> OutFrame {
     let mut rec = record(captured, Role::Raw);
     rec.reason = Some(why.reason().to_string());
-    OutFrame { image: captured.frame.image.clone(), wall_time: captured.frame.wall_time, record: rec }
+    OutFrame {
+        image: captured.frame.image.clone(),
+        wall_time: captured.frame.wall_time,
+        record: rec,
+    }
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -614,13 +692,35 @@ fn restore_stage(
             calibration.set_search_range(params.search_range_deg);
         }
         let batch = match job {
-            Job::Unrestored { frame, why } => Batch { frames: vec![unrestored(&frame, why)], report: None },
-            Job::Pair { reference, rotated, commanded_deg, seed_deg, write_reference } => {
-                busy.store((Instant::now().duration_since(epoch).as_millis() as u64).max(1), Ordering::Relaxed);
-                let result = restorer.restore(&reference.frame.image, &rotated.frame.image, seed_deg);
+            Job::Unrestored { frame, why } => Batch {
+                frames: vec![unrestored(&frame, why)],
+                report: None,
+            },
+            Job::Pair {
+                reference,
+                rotated,
+                commanded_deg,
+                seed_deg,
+                write_reference,
+            } => {
+                busy.store(
+                    (Instant::now().duration_since(epoch).as_millis() as u64).max(1),
+                    Ordering::Relaxed,
+                );
+                let result =
+                    restorer.restore(&reference.frame.image, &rotated.frame.image, seed_deg);
                 busy.store(0, Ordering::Relaxed);
                 match result {
-                    Ok(r) => pair_batch(&r, &reference, &rotated, commanded_deg, seed_deg, write_reference, &mut calibration, &counters),
+                    Ok(r) => pair_batch(
+                        &r,
+                        &reference,
+                        &rotated,
+                        commanded_deg,
+                        seed_deg,
+                        write_reference,
+                        &mut calibration,
+                        &counters,
+                    ),
                     Err(e) => {
                         bump(&counters.restore_failures);
                         warn!(cycle = rotated.cycle, error = %e, "restoration failed: writing the frames unrestored");
@@ -629,7 +729,10 @@ fn restore_stage(
                             frames.push(unrestored(&reference, Unpaired::RestoreFailed));
                         }
                         frames.push(unrestored(&rotated, Unpaired::RestoreFailed));
-                        Batch { frames, report: None }
+                        Batch {
+                            frames,
+                            report: None,
+                        }
                     }
                 }
             }
@@ -637,9 +740,18 @@ fn restore_stage(
         match batches.try_send(batch) {
             Ok(()) => {}
             Err(mpsc::error::TrySendError::Full(batch)) => {
-                let n = counters.dropped.fetch_add(batch.frames.len() as u64, Ordering::Relaxed);
+                let n = counters
+                    .dropped
+                    .fetch_add(batch.frames.len() as u64, Ordering::Relaxed);
                 if let Some(more) = dropped_log.allow(Instant::now()) {
-                    warn!(event = "dropped", stage = "write", total = n + batch.frames.len() as u64, since_last = more, "the disk is behind: dropped {} frame(s)", batch.frames.len());
+                    warn!(
+                        event = "dropped",
+                        stage = "write",
+                        total = n + batch.frames.len() as u64,
+                        since_last = more,
+                        "the disk is behind: dropped {} frame(s)",
+                        batch.frames.len()
+                    );
                 }
             }
             Err(mpsc::error::TrySendError::Closed(_)) => break,
@@ -662,7 +774,11 @@ fn pair_batch(
     let movers_rot = movers_in(r, FrameSide::Rotated);
     let noise_ref = fraction_set(&r.noise_reference);
     let noise_rot = fraction_set(&r.noise_rotated);
-    let moving_regions = r.regions.iter().filter(|x| x.kind == RegionKind::Moving).count();
+    let moving_regions = r
+        .regions
+        .iter()
+        .filter(|x| x.kind == RegionKind::Moving)
+        .count();
     info!(
         cycle = rotated.cycle,
         commanded_deg,
@@ -683,13 +799,29 @@ fn pair_batch(
         rec.estimated_pan_deg = Some(r.pan_deg);
         rec.noise_fraction = Some(noise);
         rec.movers = movers;
-        OutFrame { image: image.clone(), wall_time: captured.frame.wall_time, record: rec }
+        OutFrame {
+            image: image.clone(),
+            wall_time: captured.frame.wall_time,
+            record: rec,
+        }
     };
     let mut frames = Vec::new();
     if write_reference {
-        frames.push(full(reference, Role::Reference, &r.restored_reference, noise_ref, movers_ref));
+        frames.push(full(
+            reference,
+            Role::Reference,
+            &r.restored_reference,
+            noise_ref,
+            movers_ref,
+        ));
     }
-    frames.push(full(rotated, Role::Rotated, &r.restored_rotated, noise_rot, movers_rot));
+    frames.push(full(
+        rotated,
+        Role::Rotated,
+        &r.restored_rotated,
+        noise_rot,
+        movers_rot,
+    ));
     Batch {
         frames,
         report: Some(PairReport {
@@ -720,7 +852,11 @@ fn write_stage(
         }
         // After a stop request, finish within the drain time; what is left
         // is abandoned (never half-written).
-        if stop_requested.lock().unwrap().is_some_and(|deadline| Instant::now() >= deadline) {
+        if stop_requested
+            .lock()
+            .unwrap()
+            .is_some_and(|deadline| Instant::now() >= deadline)
+        {
             abandoned += batch.frames.len() as u64;
             continue;
         }
@@ -730,7 +866,11 @@ fn write_stage(
             match writer.write(frame) {
                 Ok(rec) => {
                     wrote += 1;
-                    bump(if restored { &counters.written_restored } else { &counters.written_unrestored });
+                    bump(if restored {
+                        &counters.written_restored
+                    } else {
+                        &counters.written_unrestored
+                    });
                     if failing {
                         failing = false;
                         failure_log.reset();
@@ -765,7 +905,12 @@ fn write_stage(
         }
     }
     if abandoned > 0 {
-        warn!(event = "dropped", stage = "write", frames = abandoned, "stopping: abandoned frames not yet written");
+        warn!(
+            event = "dropped",
+            stage = "write",
+            frames = abandoned,
+            "stopping: abandoned frames not yet written"
+        );
         counters.dropped.fetch_add(abandoned, Ordering::Relaxed);
     }
 }
@@ -830,15 +975,25 @@ mod cycle_tests {
     impl CameraSource for FakeCamera {
         fn next_frame(&mut self) -> Result<Frame, DeviceError> {
             if self.dead || self.script.fail_frames.load(Ordering::SeqCst) > 0 {
-                self.script.fail_frames.fetch_sub(1, Ordering::SeqCst);
+                let _ =
+                    self.script
+                        .fail_frames
+                        .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |n| n.checked_sub(1));
                 self.dead = true;
-                return Err(DeviceError::new(ErrorKind::Disconnected, "fake camera unplugged"));
+                return Err(DeviceError::new(
+                    ErrorKind::Disconnected,
+                    "fake camera unplugged",
+                ));
             }
             // A camera's frame rate: the stages downstream keep up with it.
             std::thread::sleep(Duration::from_millis(15));
             self.sequence += 1;
             let next_day = self.script.next_day_after.load(Ordering::SeqCst);
-            let day = if next_day > 0 && self.sequence > next_day { 86_400 } else { 0 };
+            let day = if next_day > 0 && self.sequence > next_day {
+                86_400
+            } else {
+                0
+            };
             let wall = UNIX_EPOCH
                 + Duration::from_secs(self.script.wall_secs.load(Ordering::SeqCst) + day)
                 + Duration::from_millis(self.sequence);
@@ -851,7 +1006,11 @@ mod cycle_tests {
         }
         fn discard_before(&mut self, _instant: Timestamp) {}
         fn reopen(&mut self) -> Result<(), DeviceError> {
-            self.script.reopen_times.lock().unwrap().push(tokio::time::Instant::now());
+            self.script
+                .reopen_times
+                .lock()
+                .unwrap()
+                .push(tokio::time::Instant::now());
             if self.script.fail_reopens.load(Ordering::SeqCst) > 0 {
                 self.script.fail_reopens.fetch_sub(1, Ordering::SeqCst);
                 return Err(DeviceError::new(ErrorKind::Disconnected, "still unplugged"));
@@ -876,13 +1035,19 @@ mod cycle_tests {
         fn move_to(&mut self, deg: f64) -> Result<(), DeviceError> {
             let s = &self.script;
             if s.silent.load(Ordering::SeqCst) {
-                return Err(DeviceError::new(ErrorKind::Timeout, "fake pan unit: no reply"));
+                return Err(DeviceError::new(
+                    ErrorKind::Timeout,
+                    "fake pan unit: no reply",
+                ));
             }
             self.target = deg;
             Ok(())
         }
         fn wait_done(&mut self) -> Result<MoveDone, DeviceError> {
-            Ok(MoveDone { evidence: MoveEvidence::PositionFeedback, position_deg: Some(self.target) })
+            Ok(MoveDone {
+                evidence: MoveEvidence::PositionFeedback,
+                position_deg: Some(self.target),
+            })
         }
         fn reopen(&mut self) -> Result<(), DeviceError> {
             Ok(())
@@ -897,14 +1062,23 @@ mod cycle_tests {
     }
 
     impl Restorer for FakeRestorer {
-        fn restore(&mut self, reference: &RgbImage, rotated: &RgbImage, seed_deg: f64) -> Result<Restoration, String> {
+        fn restore(
+            &mut self,
+            reference: &RgbImage,
+            rotated: &RgbImage,
+            seed_deg: f64,
+        ) -> Result<Restoration, String> {
             std::thread::sleep(self.delay);
             let (w, h) = reference.dimensions();
             let mut noise = GrayImage::new(w, h);
             noise.put_pixel(0, 0, image::Luma([255]));
             Ok(Restoration {
                 pan_deg: seed_deg * self.scale,
-                thresholds: Thresholds { t1: 30.0, t1_low: 15.0, t2: 0.5 },
+                thresholds: Thresholds {
+                    t1: 30.0,
+                    t1_low: 15.0,
+                    t2: 0.5,
+                },
                 corrected_reference: reference.clone(),
                 corrected_rotated: rotated.clone(),
                 restored_reference: reference.clone(),
@@ -931,7 +1105,11 @@ mod cycle_tests {
             angle_deg: 5.0,
             interval: Duration::ZERO,
             params: Params::default(),
-            output: OutputSettings { format: ImageFormat::Png, jpeg_quality: 90, limits: Limits::default() },
+            output: OutputSettings {
+                format: ImageFormat::Png,
+                jpeg_quality: 90,
+                limits: Limits::default(),
+            },
         }
     }
 
@@ -946,21 +1124,49 @@ mod cycle_tests {
         prepare(dir.path());
         let writer = Writer::open(dir.path(), live().output).unwrap();
         let rig = Rig {
-            camera: Box::new(FakeCamera { script: camera, sequence: 0, dead: false }),
-            pan: Box::new(FakePan { script: pan, target: 0.0 }),
+            camera: Box::new(FakeCamera {
+                script: camera,
+                sequence: 0,
+                dead: false,
+            }),
+            pan: Box::new(FakePan {
+                script: pan,
+                target: 0.0,
+            }),
         };
-        let settings = ServiceSettings { cycles: Some(cycles), ..ServiceSettings::default() };
+        let settings = ServiceSettings {
+            cycles: Some(cycles),
+            ..ServiceSettings::default()
+        };
         let (_live_tx, live_rx) = watch::channel(live());
-        let summary = serve(rig, Box::new(restorer), writer, settings, live_rx, std::future::pending()).await;
+        let summary = serve(
+            rig,
+            Box::new(restorer),
+            writer,
+            settings,
+            live_rx,
+            std::future::pending(),
+        )
+        .await;
         let log = std::fs::read_to_string(dir.path().join(LOG_NAME)).unwrap_or_default();
-        let records = log.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
-        Run { summary, records, _dir: dir }
+        let records = log
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        Run {
+            summary,
+            records,
+            _dir: dir,
+        }
     }
 
     use std::path::Path;
 
     fn fast() -> FakeRestorer {
-        FakeRestorer { scale: 1.0, delay: Duration::ZERO }
+        FakeRestorer {
+            scale: 1.0,
+            delay: Duration::ZERO,
+        }
     }
 
     #[tokio::test]
@@ -972,12 +1178,24 @@ mod cycle_tests {
         let cycles: Vec<u64> = r.records.iter().map(|x| x.cycle).collect();
         assert_eq!(cycles, (0..7).collect::<Vec<_>>());
         assert_eq!(r.records[0].role, Role::Reference);
-        assert!(r.records[1..].iter().all(|x| x.role == Role::Rotated && x.restored));
-        let commanded: Vec<f64> = r.records.iter().map(|x| x.commanded_pan_deg.unwrap()).collect();
+        assert!(
+            r.records[1..]
+                .iter()
+                .all(|x| x.role == Role::Rotated && x.restored)
+        );
+        let commanded: Vec<f64> = r
+            .records
+            .iter()
+            .map(|x| x.commanded_pan_deg.unwrap())
+            .collect();
         assert_eq!(commanded, vec![5.0, 5.0, -5.0, 5.0, -5.0, 5.0, -5.0]);
         let positions: Vec<f64> = r.records.iter().map(|x| x.position_deg.unwrap()).collect();
         assert_eq!(positions, vec![0.0, 5.0, 0.0, 5.0, 0.0, 5.0, 0.0]);
-        assert!(r.records.iter().all(|x| x.noise_fraction == Some(1.0 / (32.0 * 24.0))));
+        assert!(
+            r.records
+                .iter()
+                .all(|x| x.noise_fraction == Some(1.0 / (32.0 * 24.0)))
+        );
     }
 
     #[tokio::test(start_paused = true)]
@@ -988,8 +1206,13 @@ mod cycle_tests {
         let start = tokio::time::Instant::now();
         let r = run(camera.clone(), Default::default(), fast(), 3, |_| {}).await;
         assert_eq!((r.summary.camera_lost, r.summary.camera_found), (1, 1));
-        let times: Vec<u128> =
-            camera.reopen_times.lock().unwrap().iter().map(|t| t.duration_since(start).as_millis()).collect();
+        let times: Vec<u128> = camera
+            .reopen_times
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|t| t.duration_since(start).as_millis())
+            .collect();
         // 0.5 s, then 1 s, then 2 s later: 500, 1500, 3500 ms.
         assert_eq!(times.len(), 3);
         for (got, want) in times.iter().zip([500u128, 1500, 3500]) {
@@ -1012,8 +1235,16 @@ mod cycle_tests {
         assert_eq!(r.summary.ptz_found, 1);
         assert!(r.summary.written_unrestored >= 2, "{:?}", r.summary);
         let unrestored: Vec<&FrameRecord> = r.records.iter().filter(|x| !x.restored).collect();
-        assert!(unrestored.iter().all(|x| x.reason.as_deref() == Some("pan unit not answering") && x.role == Role::Raw));
-        assert_eq!(r.records.iter().filter(|x| x.restored).count() as u64, r.summary.written_restored);
+        assert!(
+            unrestored
+                .iter()
+                .all(|x| x.reason.as_deref() == Some("pan unit not answering")
+                    && x.role == Role::Raw)
+        );
+        assert_eq!(
+            r.records.iter().filter(|x| x.restored).count() as u64,
+            r.summary.written_restored
+        );
         // Every captured frame written exactly once.
         let cycles: Vec<u64> = r.records.iter().map(|x| x.cycle).collect();
         assert_eq!(cycles, (0..r.summary.captured).collect::<Vec<_>>());
@@ -1024,14 +1255,20 @@ mod cycle_tests {
 
     #[tokio::test]
     async fn slow_restoration_drops_pairs_instead_of_stalling_capture() {
-        let slow = FakeRestorer { scale: 1.0, delay: Duration::from_millis(150) };
+        let slow = FakeRestorer {
+            scale: 1.0,
+            delay: Duration::from_millis(150),
+        };
         let started = Instant::now();
         let r = run(Default::default(), Default::default(), slow, 30, |_| {}).await;
         assert_eq!(r.summary.captured, 31);
         assert!(r.summary.dropped > 0, "{:?}", r.summary);
         // Capture did not wait for 30 restorations of 150 ms.
         assert!(started.elapsed() < Duration::from_secs(3));
-        assert_eq!(r.records.len() as u64, r.summary.written_restored + r.summary.written_unrestored);
+        assert_eq!(
+            r.records.len() as u64,
+            r.summary.written_restored + r.summary.written_unrestored
+        );
     }
 
     #[tokio::test]
@@ -1053,7 +1290,10 @@ mod cycle_tests {
 
     #[tokio::test]
     async fn persistent_angle_gap_raises_one_calibration_warning() {
-        let off = FakeRestorer { scale: 1.3, delay: Duration::ZERO };
+        let off = FakeRestorer {
+            scale: 1.3,
+            delay: Duration::ZERO,
+        };
         let r = run(Default::default(), Default::default(), off, 12, |_| {}).await;
         assert_eq!(r.summary.calibration_warnings, 1);
         let ok = run(Default::default(), Default::default(), fast(), 12, |_| {}).await;
@@ -1065,13 +1305,28 @@ mod cycle_tests {
         let dir = tempfile::tempdir().unwrap();
         let writer = Writer::open(dir.path(), live().output).unwrap();
         let rig = Rig {
-            camera: Box::new(FakeCamera { script: Default::default(), sequence: 0, dead: false }),
-            pan: Box::new(FakePan { script: Default::default(), target: 0.0 }),
+            camera: Box::new(FakeCamera {
+                script: Default::default(),
+                sequence: 0,
+                dead: false,
+            }),
+            pan: Box::new(FakePan {
+                script: Default::default(),
+                target: 0.0,
+            }),
         };
         let (_tx, rx) = watch::channel(live());
         let shutdown = tokio::time::sleep(Duration::from_millis(200));
         let started = Instant::now();
-        let summary = serve(rig, Box::new(fast()), writer, ServiceSettings::default(), rx, shutdown).await;
+        let summary = serve(
+            rig,
+            Box::new(fast()),
+            writer,
+            ServiceSettings::default(),
+            rx,
+            shutdown,
+        )
+        .await;
         assert!(started.elapsed() < Duration::from_secs(2));
         assert!(summary.captured > 0);
         let _ = SystemTime::now();

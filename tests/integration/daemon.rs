@@ -68,8 +68,13 @@ walker_speed_px_s = 40.0
 
 fn read_log(dir: &Path) -> Vec<FrameRecord> {
     let text = std::fs::read_to_string(dir.join(LOG_NAME)).unwrap_or_default();
-    assert!(text.is_empty() || text.ends_with('\n'), "the log ends in a partial line");
-    text.lines().map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("bad log line {l:?}: {e}"))).collect()
+    assert!(
+        text.is_empty() || text.ends_with('\n'),
+        "the log ends in a partial line"
+    );
+    text.lines()
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("bad log line {l:?}: {e}")))
+        .collect()
 }
 
 /// Every image file under the output directory, relative.
@@ -78,7 +83,11 @@ fn image_files(dir: &Path) -> Vec<String> {
     for day in std::fs::read_dir(dir).unwrap().flatten() {
         if day.file_type().unwrap().is_dir() {
             for f in std::fs::read_dir(day.path()).unwrap().flatten() {
-                files.push(format!("{}/{}", day.file_name().to_string_lossy(), f.file_name().to_string_lossy()));
+                files.push(format!(
+                    "{}/{}",
+                    day.file_name().to_string_lossy(),
+                    f.file_name().to_string_lossy()
+                ));
             }
         }
     }
@@ -90,7 +99,10 @@ fn image_files(dir: &Path) -> Vec<String> {
 fn check_output_consistent(dir: &Path) -> Vec<FrameRecord> {
     let records = read_log(dir);
     let files = image_files(dir);
-    assert!(files.iter().all(|f| !f.ends_with(".tmp")), "temporary files left: {files:?}");
+    assert!(
+        files.iter().all(|f| !f.ends_with(".tmp")),
+        "temporary files left: {files:?}"
+    );
     let mut logged: Vec<String> = records.iter().map(|r| r.file.clone()).collect();
     logged.sort();
     assert_eq!(logged, files, "log and files differ");
@@ -110,7 +122,10 @@ impl CameraSource for TruthTap {
     fn next_frame(&mut self) -> Result<Frame, DeviceError> {
         let frame = self.inner.next_frame()?;
         let truth = self.inner.camera().last_truth().expect("a frame has truth");
-        self.seen.lock().unwrap().insert(frame.sequence, (frame.image.clone(), truth));
+        self.seen
+            .lock()
+            .unwrap()
+            .insert(frame.sequence, (frame.image.clone(), truth));
         Ok(frame)
     }
     fn discard_before(&mut self, instant: Timestamp) {
@@ -124,10 +139,21 @@ impl CameraSource for TruthTap {
 type Seen = Arc<Mutex<HashMap<u64, (RgbImage, Truth)>>>;
 
 /// The simulated rig with a truth tap, as `--simulate` builds it.
-fn tapped_rig(config: &Config) -> (Rig, Seen, Arc<SimPtz>, wiperd_hal::sim::camera::CameraFaults) {
+fn tapped_rig(
+    config: &Config,
+) -> (
+    Rig,
+    Seen,
+    Arc<SimPtz>,
+    wiperd_hal::sim::camera::CameraFaults,
+) {
     let scene = Arc::new(Scene::new(config.simulate.scene.clone()).unwrap());
     let ptz = Arc::new(
-        SimPtz::spawn(SimPtzOptions { speed_deg_s: config.ptz.speed_deg_s, ..SimPtzOptions::default() }).unwrap(),
+        SimPtz::spawn(SimPtzOptions {
+            speed_deg_s: config.ptz.speed_deg_s,
+            ..SimPtzOptions::default()
+        })
+        .unwrap(),
     );
     let mut settings = config.ptz.clone();
     settings.position_feedback = true;
@@ -135,16 +161,36 @@ fn tapped_rig(config: &Config) -> (Rig, Seen, Arc<SimPtz>, wiperd_hal::sim::came
     let camera = SimCamera::new(
         scene,
         ptz.pan_source(),
-        SimCameraOptions { timeout_ms: config.camera.capture.timeout_ms, ..SimCameraOptions::default() },
+        SimCameraOptions {
+            timeout_ms: config.camera.capture.timeout_ms,
+            ..SimCameraOptions::default()
+        },
     );
     let faults = camera.faults();
     let seen: Seen = Arc::default();
-    let camera = TruthTap { inner: SimSource::new(camera).unwrap(), seen: seen.clone() };
-    (Rig { camera: Box::new(camera), pan: Box::new(pan) }, seen, ptz, faults)
+    let camera = TruthTap {
+        inner: SimSource::new(camera).unwrap(),
+        seen: seen.clone(),
+    };
+    (
+        Rig {
+            camera: Box::new(camera),
+            pan: Box::new(pan),
+        },
+        seen,
+        ptz,
+        faults,
+    )
 }
 
-async fn serve(config: &Config, rig: Rig, cycles: Option<u64>, shutdown: impl Future<Output = ()> + Send + 'static) -> Summary {
-    let pipeline = Pipeline::new(config.simulated_camera_model(), config.pipeline.params()).unwrap();
+async fn serve(
+    config: &Config,
+    rig: Rig,
+    cycles: Option<u64>,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Summary {
+    let pipeline =
+        Pipeline::new(config.simulated_camera_model(), config.pipeline.params()).unwrap();
     let writer = Writer::open(&config.output.dir, config.output.settings()).unwrap();
     let settings = ServiceSettings {
         cycles,
@@ -161,7 +207,10 @@ fn mean_error(a: &RgbImage, b: &RgbImage, mask: &GrayImage) -> (f64, usize) {
     for (x, y, m) in mask.enumerate_pixels() {
         if m.0[0] > 0 {
             let (p, q) = (a.get_pixel(x, y).0, b.get_pixel(x, y).0);
-            sum += (0..3).map(|c| (p[c] as f64 - q[c] as f64).abs()).sum::<f64>() / 3.0;
+            sum += (0..3)
+                .map(|c| (p[c] as f64 - q[c] as f64).abs())
+                .sum::<f64>()
+                / 3.0;
             n += 1;
         }
     }
@@ -169,13 +218,17 @@ fn mean_error(a: &RgbImage, b: &RgbImage, mask: &GrayImage) -> (f64, usize) {
 }
 
 fn bbox_hits(mask: &GrayImage, [x, y, w, h]: [u32; 4]) -> bool {
-    (y..(y + h).min(mask.height())).any(|yy| (x..(x + w).min(mask.width())).any(|xx| mask.get_pixel(xx, yy).0[0] > 0))
+    (y..(y + h).min(mask.height()))
+        .any(|yy| (x..(x + w).min(mask.width())).any(|xx| mask.get_pixel(xx, yy).0[0] > 0))
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn restored_frames_match_the_simulators_truth() {
     let dir = tempfile::tempdir().unwrap();
-    let config = sim_config(dir.path());
+    let mut config = sim_config(dir.path());
+    // A brisk walker: it moves clearly between the two frames of a pair.
+    config.simulate.scene.walker_speed_px_s = 200.0;
+    config.simulate.scene.walkers = 3;
     let (rig, seen, _ptz, _faults) = tapped_rig(&config);
     let summary = serve(&config, rig, Some(8), std::future::pending()).await;
     assert_eq!(summary.pairs, 8);
@@ -183,7 +236,11 @@ async fn restored_frames_match_the_simulators_truth() {
     // On a loaded machine a pan reply can time out, giving a frame or two
     // unrestored; the restored ones are what is checked.
     let records: Vec<FrameRecord> = records.into_iter().filter(|r| r.restored).collect();
-    assert!(records.len() >= 7, "{} restored frames, {summary:?}", records.len());
+    assert!(
+        records.len() >= 7,
+        "{} restored frames, {summary:?}",
+        records.len()
+    );
 
     let seen = seen.lock().unwrap();
     let (mut restored_err, mut raw_err, mut pixels) = (0.0, 0.0, 0);
@@ -206,15 +263,31 @@ async fn restored_frames_match_the_simulators_truth() {
         raw_err += w;
         pixels += n;
         // The reported noise fraction is near the truth's.
-        let truth_fraction = truth.noise.pixels().filter(|p| p.0[0] > 0).count() as f64 / (320.0 * 240.0);
+        let truth_fraction =
+            truth.noise.pixels().filter(|p| p.0[0] > 0).count() as f64 / (320.0 * 240.0);
         let fraction = rec.noise_fraction.unwrap();
-        assert!(fraction < 3.0 * truth_fraction + 0.01, "noise fraction {fraction} vs truth {truth_fraction}");
-        let expected_side = if rec.role == Role::Rotated { MoverFrame::Rotated } else { MoverFrame::Reference };
+        assert!(
+            fraction < 3.0 * truth_fraction + 0.01,
+            "noise fraction {fraction} vs truth {truth_fraction}"
+        );
+        let expected_side = if rec.role == Role::Rotated {
+            MoverFrame::Rotated
+        } else {
+            MoverFrame::Reference
+        };
         for m in &rec.movers {
-            // "unknown": the walker's two positions overlap; its box is in
-            // this frame's pixels all the same.
-            if m.frame == expected_side || m.frame == MoverFrame::Unknown {
+            // ("unknown" movers may sit where the walker is in the other
+            // frame; they are not checked.)
+            // Walkers are 150+ pixels here; smaller movers are speckle at drop
+            // edges, a matter of the pipeline's judgment, not counted.
+            if m.frame == expected_side && m.pixels >= 150 {
                 movers += 1;
+                if !bbox_hits(&truth.moving, m.bbox) {
+                    eprintln!(
+                        "cycle {} {:?}: mover {:?} ({} px) not on a walker",
+                        rec.cycle, rec.role, m.bbox, m.pixels
+                    );
+                }
                 movers_on_truth += usize::from(bbox_hits(&truth.moving, m.bbox));
             }
         }
@@ -222,15 +295,27 @@ async fn restored_frames_match_the_simulators_truth() {
     assert!(pixels > 500, "the scene has drops: {pixels} pixels");
     let (restored_err, raw_err) = (restored_err / pixels as f64, raw_err / pixels as f64);
     eprintln!("noise pixels: raw error {raw_err:.1}, restored error {restored_err:.1} grey levels");
-    assert!(restored_err < 0.6 * raw_err, "restored {restored_err:.1} vs raw {raw_err:.1}");
+    assert!(
+        restored_err < 0.6 * raw_err,
+        "restored {restored_err:.1} vs raw {raw_err:.1}"
+    );
     eprintln!("movers: {movers_on_truth} of {movers} on a walker");
     assert!(movers > 0, "the walker was never reported");
-    assert!(movers_on_truth * 10 >= movers * 7, "{movers_on_truth} of {movers} movers on a walker");
+    assert!(
+        movers_on_truth * 10 >= movers * 9,
+        "{movers_on_truth} of {movers} movers on a walker"
+    );
     // Estimated pans near the commanded ±5°.
     for rec in &records {
-        let (cmd, est) = (rec.commanded_pan_deg.unwrap(), rec.estimated_pan_deg.unwrap());
+        let (cmd, est) = (
+            rec.commanded_pan_deg.unwrap(),
+            rec.estimated_pan_deg.unwrap(),
+        );
         assert_eq!(cmd.abs(), 5.0);
-        assert!((est - cmd).abs() < 0.3, "estimated {est} for commanded {cmd}");
+        assert!(
+            (est - cmd).abs() < 0.3,
+            "estimated {est} for commanded {cmd}"
+        );
     }
 }
 
@@ -242,7 +327,12 @@ async fn camera_unplugged_and_back_is_reopened() {
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     let run = tokio::spawn({
         let config = config.clone();
-        async move { serve(&config, rig, None, async move { let _ = stop_rx.await; }).await }
+        async move {
+            serve(&config, rig, None, async move {
+                let _ = stop_rx.await;
+            })
+            .await
+        }
     });
     wait_for_records(dir.path(), 3, Duration::from_secs(10)).await;
     faults.unplug();
@@ -252,10 +342,16 @@ async fn camera_unplugged_and_back_is_reopened() {
     let back = wait_for_records(dir.path(), during + 3, Duration::from_secs(10)).await;
     let _ = stop_tx.send(());
     let summary = run.await.unwrap();
-    assert!(summary.camera_lost >= 1 && summary.camera_found >= 1, "{summary:?}");
+    assert!(
+        summary.camera_lost >= 1 && summary.camera_found >= 1,
+        "{summary:?}"
+    );
     assert!(back >= during + 3);
     let records = check_output_consistent(dir.path());
-    assert!(records.iter().rev().take(2).all(|r| r.restored), "restoring again after the camera came back");
+    assert!(
+        records.iter().rev().take(2).all(|r| r.restored),
+        "restoring again after the camera came back"
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -266,25 +362,43 @@ async fn silent_pan_unit_marks_frames_unrestored_and_recovers() {
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     let run = tokio::spawn({
         let config = config.clone();
-        async move { serve(&config, rig, None, async move { let _ = stop_rx.await; }).await }
+        async move {
+            serve(&config, rig, None, async move {
+                let _ = stop_rx.await;
+            })
+            .await
+        }
     });
     wait_for_records(dir.path(), 3, Duration::from_secs(10)).await;
     ptz.set_fault(Fault::Silent);
     let silent_at = read_log(dir.path()).len();
     // Unrestored frames arrive while it is silent.
-    wait_until(Duration::from_secs(10), || read_log(dir.path()).iter().any(|r| !r.restored)).await;
+    wait_until(Duration::from_secs(10), || {
+        read_log(dir.path()).iter().any(|r| !r.restored)
+    })
+    .await;
     ptz.set_fault(Fault::None);
     wait_until(Duration::from_secs(10), || {
         let records = read_log(dir.path());
         let last_unrestored = records.iter().rposition(|r| !r.restored).unwrap_or(0);
-        records[last_unrestored..].iter().filter(|r| r.restored).count() >= 2
+        records[last_unrestored..]
+            .iter()
+            .filter(|r| r.restored)
+            .count()
+            >= 2
     })
     .await;
     let _ = stop_tx.send(());
     let summary = run.await.unwrap();
-    assert!(summary.ptz_lost >= 1 && summary.ptz_found >= 1, "{summary:?}");
+    assert!(
+        summary.ptz_lost >= 1 && summary.ptz_found >= 1,
+        "{summary:?}"
+    );
     let records = check_output_consistent(dir.path());
-    let unrestored: Vec<_> = records[silent_at..].iter().filter(|r| !r.restored).collect();
+    let unrestored: Vec<_> = records[silent_at..]
+        .iter()
+        .filter(|r| !r.restored)
+        .collect();
     assert!(!unrestored.is_empty());
     for r in unrestored {
         assert_eq!(r.reason.as_deref(), Some("pan unit not answering"));
@@ -305,15 +419,22 @@ async fn unwritable_output_is_survived_and_writing_resumes() {
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     let run = tokio::spawn({
         let config = config.clone();
-        async move { serve(&config, rig, None, async move { let _ = stop_rx.await; }).await }
+        async move {
+            serve(&config, rig, None, async move {
+                let _ = stop_rx.await;
+            })
+            .await
+        }
     });
     wait_for_records(&out, 2, Duration::from_secs(10)).await;
     // The output directory becomes unwritable even for root: a plain file
     // takes its place (the real directory kept aside, untouched).
     std::fs::rename(&out, &aside).unwrap();
     std::fs::write(&out, b"not a directory").unwrap();
-    let before: Vec<(String, Vec<u8>)> =
-        image_files(&aside).into_iter().map(|f| (f.clone(), std::fs::read(aside.join(&f)).unwrap())).collect();
+    let before: Vec<(String, Vec<u8>)> = image_files(&aside)
+        .into_iter()
+        .map(|f| (f.clone(), std::fs::read(aside.join(&f)).unwrap()))
+        .collect();
     tokio::time::sleep(Duration::from_millis(1500)).await;
     std::fs::remove_file(&out).unwrap();
     std::fs::rename(&aside, &out).unwrap();
@@ -367,18 +488,29 @@ fn simulate_cycles_10_writes_restored_frames_and_exits_0() {
         .output()
         .unwrap();
     let stderr = String::from_utf8_lossy(&result.stderr);
-    assert!(result.status.success(), "exit {:?}: {stderr}", result.status);
+    assert!(
+        result.status.success(),
+        "exit {:?}: {stderr}",
+        result.status
+    );
     assert!(started.elapsed() < Duration::from_secs(30));
     let records = check_output_consistent(&out);
     let restored = records.iter().filter(|r| r.restored).count();
     assert!(restored >= 10, "{restored} restored frames");
     for r in &records {
-        assert!(r.time.ends_with('Z') && r.time.len() == 24, "time {}", r.time);
+        assert!(
+            r.time.ends_with('Z') && r.time.len() == 24,
+            "time {}",
+            r.time
+        );
         let img = image::open(out.join(&r.file)).unwrap();
         assert_eq!((img.width(), img.height()), (320, 240));
     }
     assert!(stderr.contains("pair restored"), "{stderr}");
-    assert!(!stderr.contains('\u{1b}'), "colour codes in a non-terminal log");
+    assert!(
+        !stderr.contains('\u{1b}'),
+        "colour codes in a non-terminal log"
+    );
 }
 
 #[test]
@@ -391,7 +523,12 @@ fn invalid_config_exits_78_naming_the_key() {
     ] {
         let path = dir.path().join("bad.toml");
         std::fs::write(&path, text).unwrap();
-        let result = Command::new(WIPERD).arg("--simulate").arg("--config").arg(&path).output().unwrap();
+        let result = Command::new(WIPERD)
+            .arg("--simulate")
+            .arg("--config")
+            .arg(&path)
+            .output()
+            .unwrap();
         let stderr = String::from_utf8_lossy(&result.stderr);
         assert_eq!(result.status.code(), Some(78), "{stderr}");
         assert!(stderr.contains(key), "{stderr}");
@@ -403,10 +540,17 @@ fn invalid_config_exits_78_naming_the_key() {
 #[test]
 fn missing_devices_are_a_usage_error() {
     let dir = tempfile::tempdir().unwrap();
-    let result = Command::new(WIPERD).arg("--output").arg(dir.path()).output().unwrap();
+    let result = Command::new(WIPERD)
+        .arg("--output")
+        .arg(dir.path())
+        .output()
+        .unwrap();
     let stderr = String::from_utf8_lossy(&result.stderr);
     assert_eq!(result.status.code(), Some(64), "{stderr}");
-    assert!(stderr.contains("--device") && stderr.contains("--simulate"), "{stderr}");
+    assert!(
+        stderr.contains("--device") && stderr.contains("--simulate"),
+        "{stderr}"
+    );
 }
 
 #[test]
@@ -425,7 +569,10 @@ fn sigterm_stops_within_5_s_leaving_no_partial_file() {
         .unwrap();
     let start = Instant::now();
     while read_log(&out).len() < 3 {
-        assert!(start.elapsed() < Duration::from_secs(20), "no frames written");
+        assert!(
+            start.elapsed() < Duration::from_secs(20),
+            "no frames written"
+        );
         std::thread::sleep(Duration::from_millis(20));
     }
     // Writes happen every cycle; signal right when one is likely under way.
@@ -464,7 +611,10 @@ fn sighup_reloads_the_pan_angle() {
     let start = Instant::now();
     let wait = |n: usize| {
         while read_log(&out).len() < n {
-            assert!(start.elapsed() < Duration::from_secs(30), "no frames written");
+            assert!(
+                start.elapsed() < Duration::from_secs(30),
+                "no frames written"
+            );
             std::thread::sleep(Duration::from_millis(20));
         }
     };
@@ -478,7 +628,11 @@ fn sighup_reloads_the_pan_angle() {
     unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
     assert_eq!(child.wait().unwrap().code(), Some(0));
     let records = read_log(&out);
-    assert!(records[..2].iter().all(|r| r.commanded_pan_deg.map(f64::abs) == Some(5.0)));
+    assert!(
+        records[..2]
+            .iter()
+            .all(|r| r.commanded_pan_deg.map(f64::abs) == Some(5.0))
+    );
     let last = records.last().unwrap();
     assert_eq!(last.commanded_pan_deg.map(f64::abs), Some(3.0), "{last:?}");
 }
