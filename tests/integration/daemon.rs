@@ -649,3 +649,82 @@ fn hardware_builder_opens_the_simulated_rig() {
     assert!((handles.ptz.pan_deg() - 2.0).abs() < 0.1);
     assert!(done.position_deg.is_some_and(|p| (p - 2.0).abs() < 0.1));
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn camera_timing_out_is_lost_then_found() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = sim_config(dir.path());
+    let (rig, _seen, _ptz, faults) = tapped_rig(&config);
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let run = tokio::spawn({
+        let config = config.clone();
+        async move {
+            serve(&config, rig, None, async move {
+                let _ = stop_rx.await;
+            })
+            .await
+        }
+    });
+    wait_for_records(dir.path(), 2, Duration::from_secs(10)).await;
+    faults.stall(true);
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    faults.stall(false);
+    let n = read_log(dir.path()).len();
+    wait_for_records(dir.path(), n + 3, Duration::from_secs(10)).await;
+    let _ = stop_tx.send(());
+    let summary = run.await.unwrap();
+    // One loss and one return, however many timeouts and reopens between.
+    assert_eq!(
+        (summary.camera_lost, summary.camera_found),
+        (1, 1),
+        "{summary:?}"
+    );
+    check_output_consistent(dir.path());
+}
+
+#[test]
+fn systemd_hears_ready_watchdog_status_and_stopping() {
+    use std::os::unix::net::UnixDatagram;
+    let dir = tempfile::tempdir().unwrap();
+    let socket_path = dir.path().join("notify");
+    let socket = UnixDatagram::bind(&socket_path).unwrap();
+    socket
+        .set_read_timeout(Some(Duration::from_secs(20)))
+        .unwrap();
+    let config = write_config(dir.path(), "");
+    let mut child = Command::new(WIPERD)
+        .args(["--simulate", "--cycles", "6", "--output"])
+        .arg(dir.path().join("out"))
+        .arg("--config")
+        .arg(&config)
+        .env("NOTIFY_SOCKET", &socket_path)
+        .env("WATCHDOG_USEC", "200000")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut messages = Vec::new();
+    let mut buf = [0u8; 512];
+    while let Ok(n) = socket.recv(&mut buf) {
+        let m = String::from_utf8_lossy(&buf[..n]).into_owned();
+        let done = m == "STOPPING=1";
+        messages.push(m);
+        if done {
+            break;
+        }
+    }
+    assert!(child.wait().unwrap().success());
+    assert_eq!(
+        messages.first().map(String::as_str),
+        Some("READY=1"),
+        "{messages:?}"
+    );
+    assert!(messages.iter().any(|m| m == "WATCHDOG=1"), "{messages:?}");
+    assert!(
+        messages
+            .iter()
+            .any(|m| m.starts_with("STATUS=cycle ") && m.contains("wrote")),
+        "{messages:?}"
+    );
+    assert_eq!(messages.last().map(String::as_str), Some("STOPPING=1"));
+}
