@@ -238,7 +238,16 @@ impl Writer {
         let day_dir = self.dir.join(&day);
         fs::create_dir_all(&day_dir).map_err(|e| WriteError::Io(day_dir.clone(), e))?;
         let path = day_dir.join(&name);
-        write_atomically(&path, &bytes).map_err(|e| WriteError::Io(path.clone(), e))?;
+        let mut written = write_atomically(&path, &bytes);
+        if written
+            .as_ref()
+            .is_err_and(|e| e.raw_os_error() == Some(libc::ENOSPC))
+            && self.apply_retention(SystemTime::now()) > 0
+        {
+            // Disk full, and retention made room: try once more.
+            written = write_atomically(&path, &bytes);
+        }
+        written.map_err(|e| WriteError::Io(path.clone(), e))?;
 
         let mut line = serde_json::to_string(&record).expect("records serialise");
         line.push('\n');
