@@ -103,7 +103,7 @@ impl Default for ServiceSettings {
             write_queue: 16,
             notifier: Arc::new(Notifier::disabled()),
             backoff: (Duration::from_millis(500), Duration::from_secs(10)),
-            drain_timeout: Duration::from_secs(3),
+            drain_timeout: Duration::from_secs(2),
         }
     }
 }
