@@ -7,6 +7,22 @@
 //! - [`hardware`]: the camera and pan unit, real or simulated;
 //! - [`output`] and [`retention`]: what goes to disk and what is deleted;
 //! - [`notify`]: systemd readiness, watchdog and status.
+//!
+//! # Behaviour
+//! The camera alternates between `pan.home_deg` and `pan.home_deg +
+//! pan.angle_deg`; each new frame pairs with the one before (one cycle = one
+//! pan + one capture = one pair). The first pair writes both its frames, every
+//! later pair its newer one, so each captured frame is written once:
+//! `DIR/YYYY-MM-DD/<UTC time>-c<cycle>-{ref,rot,raw}.{png,jpg}` plus a line in
+//! `DIR/frames.jsonl`. `raw` frames are written unrestored, with a `reason`
+//! (pan unit silent, camera lost before the partner frame, restoration
+//! failed). With the pan unit silent, frames keep coming at the retry pace
+//! (0.5 s doubling to 10 s). A lost or timing-out camera is reopened with the
+//! same backoff. Log events: `camera_lost`, `camera_found`, `ptz_lost`,
+//! `ptz_found`, `calibration_warning`, `write_failed`, `write_resumed`,
+//! `dropped`. SIGTERM/SIGINT stop (exit 0) after at most a 2 s drain; SIGHUP
+//! re-reads `--config`. systemd's `WatchdogSec` must exceed the longest
+//! blocking hardware call (`ptz.move_timeout_ms`, `camera.timeout_ms`).
 
 pub mod config;
 pub mod cycle;
