@@ -644,7 +644,8 @@ fn wiperd_ptz_fails_in_one_line_on_device_errors() {
 
 #[test]
 fn settings_read_from_toml_with_defaults_and_named_errors() {
-    let s: PtzSettings = toml::from_str("protocol = \"visca\"\naddress = 2\nmodel = \"EVI-D30\"").unwrap();
+    let s: PtzSettings =
+        toml::from_str("protocol = \"visca\"\naddress = 2\nmodel = \"EVI-D30\"").unwrap();
     assert_eq!(s.protocol, Protocol::Visca);
     assert_eq!(s.address, 2);
     assert_eq!(s.baud, 9600);
