@@ -529,9 +529,17 @@ fn validate_params(p: &Params) -> Result<(), PipelineError> {
 
 /// Rounds and clamps an interleaved f32 image to RGB8.
 pub fn to_rgb8(data: &[f32], w: u32, h: u32) -> RgbImage {
-    // `as u8` saturates (and maps NaN to 0): adding 0.5 rounds to nearest.
-    let bytes = data.iter().map(|&v| (v + 0.5) as u8).collect();
+    let bytes = data.iter().map(|&v| to_u8(v)).collect();
     RgbImage::from_raw(w, h, bytes).expect("buffer matches its dimensions")
+}
+
+/// Rounds a 0–255 sample to the nearest byte, clamping. Adding 1.5·2²³
+/// leaves the rounded integer in the low mantissa bits: plain float adds and
+/// bit operations, which vectorise, where a saturating `as u8` does not.
+#[inline]
+fn to_u8(v: f32) -> u8 {
+    // NaN compares false both ways, so `max` turns it into 0.
+    (v.max(0.0).min(255.0) + 12_582_912.0).to_bits() as u8
 }
 
 /// A 0/1 mask as an 8-bit image: 255 where set.
@@ -668,6 +676,23 @@ mod tests {
         let x = (F * (-0.05f64).tan() + 159.5).round() as u32;
         let y = (F * 0.02f64.tan() / (-0.05f64).cos() + 119.5).round() as u32;
         assert_eq!(r.moving.get_pixel(x, y)[0], 255);
+    }
+
+    #[test]
+    fn to_u8_rounds_and_clamps() {
+        for (v, want) in [
+            (0.0, 0),
+            (0.49, 0),
+            (0.51, 1),
+            (127.6, 128),
+            (254.5, 254),
+            (255.4, 255),
+            (300.0, 255),
+            (-7.0, 0),
+            (f32::NAN, 0),
+        ] {
+            assert_eq!(to_u8(v), want, "{v}");
+        }
     }
 
     #[test]

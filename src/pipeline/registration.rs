@@ -85,8 +85,8 @@ pub fn warp_into_reference(
                 flags_row[x] = 0;
                 continue;
             }
-            flags_row[x] = rot_flags[(sy + 0.5) as usize * w + (sx + 0.5) as usize];
             let (fx, fy) = (sx - x0 as f32, sy - y0 as f32);
+            flags_row[x] = rot_flags[(y0 + (fy >= 0.5) as usize) * w + x0 + (fx >= 0.5) as usize];
             let j = 3 * (y0 * w + x0);
             let top = &rotated[j..j + 6];
             let bot = &rotated[j + row_px..j + row_px + 6];
