@@ -537,8 +537,8 @@ pub fn to_rgb8(data: &[f32], w: u32, h: u32) -> RgbImage {
 /// leaves the rounded integer in the low mantissa bits: plain float adds and
 /// bit operations, which vectorise, where a saturating `as u8` does not.
 #[inline]
+#[allow(clippy::manual_clamp)] // `clamp` would keep NaN; `max` turns it into 0.
 fn to_u8(v: f32) -> u8 {
-    // NaN compares false both ways, so `max` turns it into 0.
     (v.max(0.0).min(255.0) + 12_582_912.0).to_bits() as u8
 }
 
