@@ -165,6 +165,9 @@ pub const OPENING_ITERATIONS: u32 = 1;
 /// Dilation of the noise regions before filling (pixels), so that a drop's
 /// faint contour goes with it (paper §2.6).
 pub const FILL_DILATION_PX: u32 = 4;
+/// Moving regions smaller than this fraction of the frame are specks, not
+/// objects (about 60 pixels at 640×480).
+pub const MIN_MOVER_FRACTION: f64 = 2e-4;
 /// A raw channel at or above this is taken as clipped by the sensor.
 pub const CLIP_LEVEL: u8 = 250;
 /// Largest frame accepted, in pixels per side.
@@ -393,7 +396,16 @@ impl Pipeline {
             &map,
             &inverse,
         );
-        let is = |want: RegionKind| kinds.iter().map(|&k| k == want).collect::<Vec<bool>>();
+        // Moving specks (unmatched slivers at drop rims, sensor outliers) are
+        // neither reported nor filled: too small to be an object worth
+        // reporting, and no evidence of noise either.
+        let min_mover = ((w * h) as f64 * MIN_MOVER_FRACTION).ceil() as u32;
+        let speck = |k: usize| kinds[k] == RegionKind::Moving && blobs[k].pixels < min_mover;
+        let is = |want: RegionKind| {
+            (0..kinds.len())
+                .map(|k| kinds[k] == want && !speck(k))
+                .collect::<Vec<bool>>()
+        };
         let (is_ref_noise, is_rot_noise, is_moving) = (
             is(RegionKind::NoiseReference),
             is(RegionKind::NoiseRotated),
@@ -404,7 +416,7 @@ impl Pipeline {
         let mut regions = Vec::with_capacity(blobs.len());
         for (k, b) in blobs.iter().enumerate() {
             let id = k as u32 + 1;
-            if b.pixels == 0 {
+            if b.pixels == 0 || speck(k) {
                 continue;
             }
             let frame = (kinds[k] == RegionKind::Moving).then(|| {
