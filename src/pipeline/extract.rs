@@ -99,7 +99,7 @@ pub const GROW_PX: u32 = 16;
 
 /// Extracts H: threshold at `t1` outside the `unreliable` pixels (clipped in
 /// either frame), `opening` iterations of 3×3 opening, growth into connected
-/// pixels with D > `t_low` within [`GROW_PX`] of the seeds, a second opening
+/// pixels with D > `t_low` at most [`GROW_PX`] steps from the seeds, a second opening
 /// against threads the growth leaves along edges, labelling, hole filling.
 #[allow(clippy::too_many_arguments)]
 pub fn extract(
@@ -119,14 +119,7 @@ pub fn extract(
         .map(|((&v, &c), &u)| (c != 0 && u == 0 && v > t1) as u8)
         .collect();
     morphology::open(&mut mask, w, h, opening);
-    let mut reach = mask.clone();
-    morphology::dilate(&mut reach, w, h, GROW_PX);
-    let allowed: Vec<u8> = reach
-        .iter()
-        .zip(common)
-        .map(|(&r, &c)| (r != 0 && c != 0) as u8)
-        .collect();
-    grow(&mut mask, d, &allowed, w, h, t_low);
+    grow(&mut mask, d, common, w, h, t_low, GROW_PX);
     morphology::open(&mut mask, w, h, opening);
     let mut labels = Vec::new();
     let mut blobs = label(&mask, w, h, &mut labels);
@@ -138,25 +131,43 @@ pub fn extract(
     }
 }
 
-/// Hysteresis: adds every pixel above `t_low` connected (8-neighbours) to the
-/// current mask, within the `allowed` pixels.
-pub fn grow(mask: &mut [u8], d: &[f32], allowed: &[u8], w: usize, h: usize, t_low: f32) {
-    let mut stack: Vec<usize> = (0..mask.len()).filter(|&i| mask[i] != 0).collect();
-    while let Some(i) = stack.pop() {
-        let (x, y) = ((i % w) as isize, (i / w) as isize);
-        for dy in -1..=1isize {
-            for dx in -1..=1isize {
-                let (nx, ny) = (x + dx, y + dy);
-                if nx < 0 || ny < 0 || nx >= w as isize || ny >= h as isize {
-                    continue;
-                }
-                let j = ny as usize * w + nx as usize;
-                if mask[j] == 0 && allowed[j] != 0 && d[j] > t_low {
-                    mask[j] = 1;
-                    stack.push(j);
+/// Hysteresis: adds every pixel above `t_low` inside the common view that
+/// is connected (8-neighbours) to the current mask by a path of at most
+/// `max_steps` such pixels. Grown breadth first, one ring per step, so the
+/// work is proportional to what is added.
+pub fn grow(
+    mask: &mut [u8],
+    d: &[f32],
+    common: &[u8],
+    w: usize,
+    h: usize,
+    t_low: f32,
+    max_steps: u32,
+) {
+    let mut ring: Vec<usize> = (0..mask.len()).filter(|&i| mask[i] != 0).collect();
+    let mut next = Vec::new();
+    for _ in 0..max_steps {
+        if ring.is_empty() {
+            break;
+        }
+        next.clear();
+        for &i in &ring {
+            let (x, y) = ((i % w) as isize, (i / w) as isize);
+            for dy in -1..=1isize {
+                for dx in -1..=1isize {
+                    let (nx, ny) = (x + dx, y + dy);
+                    if nx < 0 || ny < 0 || nx >= w as isize || ny >= h as isize {
+                        continue;
+                    }
+                    let j = ny as usize * w + nx as usize;
+                    if mask[j] == 0 && common[j] != 0 && d[j] > t_low {
+                        mask[j] = 1;
+                        next.push(j);
+                    }
                 }
             }
         }
+        std::mem::swap(&mut ring, &mut next);
     }
 }
 
