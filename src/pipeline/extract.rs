@@ -19,13 +19,16 @@ pub fn difference(reference: &[f32], transformed: &[f32], common: &[u8], d: &mut
         .zip(transformed.chunks_exact(3))
         .zip(common)
     {
-        let (a, b, e) = (r[0] - t[0], r[1] - t[1], r[2] - t[2]);
-        *o = if c != 0 {
-            (a * a + b * b + e * e).sqrt()
-        } else {
-            0.0
-        };
+        *o = if c != 0 { rgb_distance(r, t, 1.0) } else { 0.0 };
     }
+}
+
+/// The RGB distance of eq. 8 between pixel `a` and pixel `b` scaled by
+/// `gain` (chromatic registration).
+#[inline]
+pub fn rgb_distance(a: &[f32], b: &[f32], gain: f32) -> f32 {
+    let (x, y, z) = (a[0] - gain * b[0], a[1] - gain * b[1], a[2] - gain * b[2]);
+    (x * x + y * y + z * z).sqrt()
 }
 
 /// Robust statistics of D over the common view: median and scaled MAD.

@@ -11,6 +11,7 @@
 //! Score 1 where H = 1, 0 where H = 0, 0.5 outside the common view (Table 1).
 //! Written with M and M⁻¹ the rule needs no left/right swap for θ < 0.
 
+use super::extract::rgb_distance;
 use super::geometry::PanMap;
 use super::label::Blob;
 use super::{FrameSide, RegionKind};
@@ -149,11 +150,11 @@ pub fn raw_change_ratio(
                 },
                 RegionKind::Moving => return None,
             };
-            let (a, b) = (&reference[3 * r..3 * r + 3], &rotated[3 * r..3 * r + 3]);
-            let change = ((a[0] - gain * b[0]).powi(2)
-                + (a[1] - gain * b[1]).powi(2)
-                + (a[2] - gain * b[2]).powi(2))
-            .sqrt();
+            let change = rgb_distance(
+                &reference[3 * r..3 * r + 3],
+                &rotated[3 * r..3 * r + 3],
+                gain,
+            );
             ratios.push(change / d[i]);
         }
     }
@@ -226,9 +227,11 @@ pub fn split_mixed(
         (common[j] != 0 && h_mask[j] != 0).then_some(j)
     };
     let raw_change = |r: usize| {
-        let (a, b) = (&reference[3 * r..3 * r + 3], &rotated[3 * r..3 * r + 3]);
-        ((a[0] - gain * b[0]).powi(2) + (a[1] - gain * b[1]).powi(2) + (a[2] - gain * b[2]).powi(2))
-            .sqrt()
+        rgb_distance(
+            &reference[3 * r..3 * r + 3],
+            &rotated[3 * r..3 * r + 3],
+            gain,
+        )
     };
     let original = blobs.len();
     let mut local = Vec::new();
@@ -386,8 +389,7 @@ pub fn moving_side(
     h: usize,
 ) -> FrameSide {
     let dist = |img: &[f32], i: usize, j: usize| {
-        let (a, b) = (&img[3 * i..3 * i + 3], &img[3 * j..3 * j + 3]);
-        ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt() as f64
+        rgb_distance(&img[3 * i..3 * i + 3], &img[3 * j..3 * j + 3], 1.0) as f64
     };
     let (mut c_ref, mut c_rot, mut n) = (0.0f64, 0.0f64, 0u32);
     let x_end = (blob.x1 as usize + 1).min(w - 1);
