@@ -168,27 +168,34 @@ mod tests {
         assert_eq!(sample_bilinear(&d, 2, 2, 1.01, 0.0), None);
     }
 
-    #[test]
-    fn zero_pan_registers_to_itself_with_full_common_view() {
-        let (w, h) = (40, 30);
-        let img = textured(w, h, 0.0);
+    /// Warps `img` with every pixel valid and flagged 255; returns the
+    /// transformed image, the common view and the carried flags.
+    fn warp_all_valid(img: &[f32], w: u32, h: u32, map: &PanMap) -> (Vec<f32>, Vec<u8>, Vec<u8>) {
         let ones = vec![255u8; (w * h) as usize];
-        let (cx, cy) = principal_point(w, h);
         let mut out = vec![0.0; img.len()];
         let mut common = vec![0u8; ones.len()];
         let mut flags = vec![0u8; ones.len()];
         warp_into_reference(
-            &img,
+            img,
             &ones,
             &ones,
             w,
             h,
-            &PanMap::new(0.0, 50.0, cx, cy),
+            map,
             &mut out,
             &mut common,
             &ones,
             &mut flags,
         );
+        (out, common, flags)
+    }
+
+    #[test]
+    fn zero_pan_registers_to_itself_with_full_common_view() {
+        let (w, h) = (40, 30);
+        let img = textured(w, h, 0.0);
+        let (cx, cy) = principal_point(w, h);
+        let (out, common, flags) = warp_all_valid(&img, w, h, &PanMap::new(0.0, 50.0, cx, cy));
         assert!(flags.iter().all(|&f| f == 255));
         assert!(common.iter().all(|&c| c == 255));
         assert!(img.iter().zip(&out).all(|(a, b)| (a - b).abs() < 1e-3));
@@ -201,23 +208,8 @@ mod tests {
         let (w, h, f) = (200u32, 100u32, 150.0);
         let th = 10f64.to_radians();
         let img = textured(w, h, 0.0);
-        let ones = vec![255u8; (w * h) as usize];
         let (cx, cy) = principal_point(w, h);
-        let mut out = vec![0.0; img.len()];
-        let mut common = vec![0u8; ones.len()];
-        let mut flags = vec![0u8; ones.len()];
-        warp_into_reference(
-            &img,
-            &ones,
-            &ones,
-            w,
-            h,
-            &PanMap::new(th, f, cx, cy),
-            &mut out,
-            &mut common,
-            &ones,
-            &mut flags,
-        );
+        let (_, common, _) = warp_all_valid(&img, w, h, &PanMap::new(th, f, cx, cy));
         let row = (h / 2 * w) as usize;
         let last_in = (0..w as usize)
             .rev()

@@ -201,6 +201,25 @@ async fn serve(
     service::serve(rig, Box::new(pipeline), writer, settings, rx, shutdown).await
 }
 
+/// Runs the service in the background until the returned sender fires.
+fn serve_until_stopped(
+    config: &Config,
+    rig: Rig,
+) -> (
+    tokio::sync::oneshot::Sender<()>,
+    tokio::task::JoinHandle<Summary>,
+) {
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let config = config.clone();
+    let run = tokio::spawn(async move {
+        serve(&config, rig, None, async move {
+            let _ = stop_rx.await;
+        })
+        .await
+    });
+    (stop_tx, run)
+}
+
 fn mean_error(a: &RgbImage, b: &RgbImage, mask: &GrayImage) -> (f64, usize) {
     let mut sum = 0.0;
     let mut n = 0;
@@ -324,16 +343,7 @@ async fn camera_unplugged_and_back_is_reopened() {
     let dir = tempfile::tempdir().unwrap();
     let config = sim_config(dir.path());
     let (rig, _seen, _ptz, faults) = tapped_rig(&config);
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let run = tokio::spawn({
-        let config = config.clone();
-        async move {
-            serve(&config, rig, None, async move {
-                let _ = stop_rx.await;
-            })
-            .await
-        }
-    });
+    let (stop_tx, run) = serve_until_stopped(&config, rig);
     wait_for_records(dir.path(), 3, Duration::from_secs(10)).await;
     faults.unplug();
     tokio::time::sleep(Duration::from_millis(1200)).await;
@@ -359,16 +369,7 @@ async fn silent_pan_unit_marks_frames_unrestored_and_recovers() {
     let dir = tempfile::tempdir().unwrap();
     let config = sim_config(dir.path());
     let (rig, _seen, ptz, _faults) = tapped_rig(&config);
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let run = tokio::spawn({
-        let config = config.clone();
-        async move {
-            serve(&config, rig, None, async move {
-                let _ = stop_rx.await;
-            })
-            .await
-        }
-    });
+    let (stop_tx, run) = serve_until_stopped(&config, rig);
     wait_for_records(dir.path(), 3, Duration::from_secs(10)).await;
     ptz.set_fault(Fault::Silent);
     let silent_at = read_log(dir.path()).len();
@@ -416,16 +417,7 @@ async fn unwritable_output_is_survived_and_writing_resumes() {
     let aside = root.path().join("aside");
     let config = sim_config(&out);
     let (rig, _seen, _ptz, _faults) = tapped_rig(&config);
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let run = tokio::spawn({
-        let config = config.clone();
-        async move {
-            serve(&config, rig, None, async move {
-                let _ = stop_rx.await;
-            })
-            .await
-        }
-    });
+    let (stop_tx, run) = serve_until_stopped(&config, rig);
     wait_for_records(&out, 2, Duration::from_secs(10)).await;
     // The output directory becomes unwritable even for root: a plain file
     // takes its place (the real directory kept aside, untouched).
@@ -655,16 +647,7 @@ async fn camera_timing_out_is_lost_then_found() {
     let dir = tempfile::tempdir().unwrap();
     let config = sim_config(dir.path());
     let (rig, _seen, _ptz, faults) = tapped_rig(&config);
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let run = tokio::spawn({
-        let config = config.clone();
-        async move {
-            serve(&config, rig, None, async move {
-                let _ = stop_rx.await;
-            })
-            .await
-        }
-    });
+    let (stop_tx, run) = serve_until_stopped(&config, rig);
     wait_for_records(dir.path(), 2, Duration::from_secs(10)).await;
     faults.stall(true);
     tokio::time::sleep(Duration::from_millis(1500)).await;
