@@ -9,17 +9,27 @@ use super::CameraModel;
 use super::distortion::distort;
 use super::geometry::principal_point;
 use super::shading::cos4;
+use super::simd::F4;
 use image::RgbImage;
 
-/// Per corrected pixel: the top-left source tap and four bilinear weights with
-/// the shading gain folded in. Pixels whose source falls outside the raw
-/// frame have zero weights and are not `valid`.
+/// Where one corrected pixel comes from: the index of its top-left source
+/// pixel and four bilinear weights with the shading gain folded in. Kept
+/// together so that applying the table streams through one array.
+#[derive(Debug, Clone, Copy)]
+struct Tap {
+    src: u32,
+    weights: [f32; 4],
+}
+
+/// Per corrected pixel, its [`Tap`] and its nearest source pixel (where
+/// clipping is judged). Pixels whose source falls outside the raw frame have
+/// zero weights and are not `valid`.
 #[derive(Debug, Clone)]
 pub struct Correction {
     width: u32,
     height: u32,
-    src: Vec<u32>,
-    weights: Vec<[f32; 4]>,
+    taps: Vec<Tap>,
+    nearest: Vec<u32>,
     valid: Vec<u8>,
 }
 
@@ -29,8 +39,8 @@ impl Correction {
         let (cx, cy) = principal_point(w, h);
         let f = model.focal_px;
         let n = (w * h) as usize;
-        let mut src = Vec::with_capacity(n);
-        let mut weights = Vec::with_capacity(n);
+        let mut taps = Vec::with_capacity(n);
+        let mut nearest = Vec::with_capacity(n);
         let mut valid = Vec::with_capacity(n);
         for y in 0..h {
             for x in 0..w {
@@ -40,8 +50,11 @@ impl Correction {
                 let (sx, sy) = (ud + cx, vd + cy);
                 let inside = sx >= 0.0 && sy >= 0.0 && sx <= (w - 1) as f64 && sy <= (h - 1) as f64;
                 if !inside {
-                    src.push(0);
-                    weights.push([0.0; 4]);
+                    taps.push(Tap {
+                        src: 0,
+                        weights: [0.0; 4],
+                    });
+                    nearest.push(0);
                     valid.push(0);
                     continue;
                 }
@@ -54,21 +67,24 @@ impl Correction {
                 let x0 = (sx.floor() as u32).min(w.saturating_sub(2));
                 let y0 = (sy.floor() as u32).min(h.saturating_sub(2));
                 let (fx, fy) = (sx - x0 as f64, sy - y0 as f64);
-                src.push(y0 * w + x0);
-                weights.push([
-                    (gain * (1.0 - fx) * (1.0 - fy)) as f32,
-                    (gain * fx * (1.0 - fy)) as f32,
-                    (gain * (1.0 - fx) * fy) as f32,
-                    (gain * fx * fy) as f32,
-                ]);
+                taps.push(Tap {
+                    src: y0 * w + x0,
+                    weights: [
+                        (gain * (1.0 - fx) * (1.0 - fy)) as f32,
+                        (gain * fx * (1.0 - fy)) as f32,
+                        (gain * (1.0 - fx) * fy) as f32,
+                        (gain * fx * fy) as f32,
+                    ],
+                });
+                nearest.push((y0 + (fy >= 0.5) as u32) * w + x0 + (fx >= 0.5) as u32);
                 valid.push(255);
             }
         }
         Correction {
             width: w,
             height: h,
-            src,
-            weights,
+            taps,
+            nearest,
             valid,
         }
     }
@@ -78,38 +94,55 @@ impl Correction {
         &self.valid
     }
 
-    /// Marks in `out` (one byte per corrected pixel) the pixels whose source
-    /// is clipped in `raw`: a channel at or above `level`. Where the sensor
-    /// clipped, brightness comparisons between frames mean nothing.
-    pub fn clipped(&self, raw: &RgbImage, level: u8, out: &mut [u8]) {
-        let data = raw.as_raw();
-        for ((o, &s), &v) in out.iter_mut().zip(&self.src).zip(&self.valid) {
-            let p = &data[3 * s as usize..3 * s as usize + 3];
-            *o = (v != 0 && p[0].max(p[1]).max(p[2]) >= level) as u8;
-        }
-    }
-
     /// Corrects `raw` (RGB8, the camera's size) into `out` (interleaved RGB
-    /// f32, 0–255 scale, `3·W·H` long).
-    pub fn apply(&self, raw: &RgbImage, out: &mut [f32]) {
+    /// f32, 0–255 scale, `3·W·H` long), and marks in `clipped` (one byte per
+    /// corrected pixel) the pixels whose nearest source pixel is clipped: a
+    /// channel at or above `clip_level`. Where the sensor clipped, brightness
+    /// comparisons between frames mean nothing. Pixels without a source come
+    /// out 0.
+    pub fn apply(&self, raw: &RgbImage, out: &mut [f32], clip_level: u8, clipped: &mut [u8]) {
         assert_eq!(raw.dimensions(), (self.width, self.height));
-        assert_eq!(out.len(), 3 * self.src.len());
+        let n = self.taps.len();
+        assert_eq!(out.len(), 3 * n);
+        assert_eq!(clipped.len(), n);
         let data = raw.as_raw();
         let stride = 3 * self.width as usize;
-        for ((o, &s), w) in out.chunks_exact_mut(3).zip(&self.src).zip(&self.weights) {
-            let i = 3 * s as usize;
-            // Invalid pixels have index 0 and zero weights: the taps stay in
-            // bounds for any frame of at least 2×2 and produce 0.
-            let top = &data[i..i + 6];
-            let bot = &data[i + stride..i + stride + 6];
-            for c in 0..3 {
-                o[c] = w[0] * top[c] as f32
-                    + w[1] * top[3 + c] as f32
-                    + w[2] * bot[c] as f32
-                    + w[3] * bot[3 + c] as f32;
-            }
+        // Four lanes written per pixel: the fourth lands on the next pixel's
+        // red, which that pixel then overwrites; the last pixel writes three.
+        let (last, taps) = self.taps.split_last().expect("a frame has pixels");
+        for (k, tap) in taps.iter().enumerate() {
+            let rgbx = sample(data, stride, tap);
+            out[3 * k..3 * k + 4].copy_from_slice(&rgbx);
+        }
+        out[3 * n - 3..].copy_from_slice(&sample(data, stride, last)[..3]);
+        for ((c, &j), &v) in clipped.iter_mut().zip(&self.nearest).zip(&self.valid) {
+            let p: &[u8; 3] = data[3 * j as usize..3 * j as usize + 3].try_into().unwrap();
+            *c = (v != 0 && p[0].max(p[1]).max(p[2]) >= clip_level) as u8;
         }
     }
+}
+
+/// One corrected pixel: the weighted sum of its four source pixels, on four
+/// lanes (R, G, B and a spare: the next pixel's red). Invalid taps (index 0,
+/// zero weights) read in bounds and give 0.
+#[inline(always)]
+fn sample(data: &[u8], stride: usize, tap: &Tap) -> [f32; 4] {
+    let i = 3 * tap.src as usize;
+    let w = &tap.weights;
+    // Four bytes per tap, from one bounds-checked block, where the frame has
+    // them: all but its bottom-right pixel, which has three.
+    let Some(block) = data.get(i..i + stride + 7) else {
+        let at = |k: usize| data[i + k] as f32;
+        let c =
+            |c| w[0] * at(c) + w[1] * at(3 + c) + w[2] * at(stride + c) + w[3] * at(stride + 3 + c);
+        return [c(0), c(1), c(2), 0.0];
+    };
+    let px = |j: usize| F4::from_bytes(block[j..j + 4].try_into().unwrap());
+    let sum = px(0) * F4::splat(w[0])
+        + px(3) * F4::splat(w[1])
+        + px(stride) * F4::splat(w[2])
+        + px(stride + 3) * F4::splat(w[3]);
+    sum.to_array()
 }
 
 #[cfg(test)]
@@ -132,7 +165,8 @@ mod tests {
         });
         let corr = Correction::new(&model);
         let mut fused = vec![0.0; 96 * 72 * 3];
-        corr.apply(&raw, &mut fused);
+        let mut clipped = vec![0; 96 * 72];
+        corr.apply(&raw, &mut fused, 250, &mut clipped);
 
         let mut stepwise = Rgb32FImage::from_fn(96, 72, |x, y| {
             let p = raw.get_pixel(x, y);
@@ -165,9 +199,14 @@ mod tests {
         };
         let raw = RgbImage::from_fn(8, 6, |x, y| image::Rgb([x as u8 * 10, y as u8 * 20, 7]));
         let mut out = vec![0.0; 8 * 6 * 3];
-        Correction::new(&model).apply(&raw, &mut out);
+        let mut clipped = vec![0; 8 * 6];
+        Correction::new(&model).apply(&raw, &mut out, 70, &mut clipped);
         for (a, &b) in out.iter().zip(raw.as_raw()) {
             assert!((a - b as f32).abs() < 1e-4);
+        }
+        // A channel at or above 70: x ≥ 7 or y ≥ 4.
+        for (i, &c) in clipped.iter().enumerate() {
+            assert_eq!(c != 0, i % 8 >= 7 || i / 8 >= 4, "pixel {i}");
         }
     }
 }

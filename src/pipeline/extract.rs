@@ -10,16 +10,40 @@
 use super::label::{Blob, label};
 use super::morphology;
 
-/// D(u, v) (eq. 8): the RGB distance between reference and transformed image,
-/// 0 outside the common view.
-pub fn difference(reference: &[f32], transformed: &[f32], common: &[u8], d: &mut [f32]) {
-    for (((o, r), t), &c) in d
+/// D(u, v) (eq. 8) after chromatic registration (eq. 7), 0 outside the
+/// common view, in one pass over the pair (the stage is memory-bound):
+/// - `transformed` is scaled by `gain` in place, so later stages see the
+///   registered image;
+/// - `unreliable` comes in holding the rotated frame's clipped pixels carried
+///   into reference coordinates, and leaves marking the differences that
+///   clipping would explain. Clipping only ever lowers a value, so that is
+///   where the clipped frame is the darker (`ref_clipped` marks the
+///   reference's clipped pixels).
+#[allow(clippy::too_many_arguments)]
+pub fn difference(
+    reference: &[f32],
+    transformed: &mut [f32],
+    gain: f32,
+    common: &[u8],
+    ref_clipped: &[u8],
+    unreliable: &mut [u8],
+    d: &mut [f32],
+) {
+    let pixels = d
         .iter_mut()
         .zip(reference.chunks_exact(3))
-        .zip(transformed.chunks_exact(3))
-        .zip(common)
-    {
-        *o = if c != 0 { rgb_distance(r, t, 1.0) } else { 0.0 };
+        .zip(transformed.chunks_exact_mut(3))
+        .zip(common.iter().zip(ref_clipped))
+        .zip(unreliable.iter_mut());
+    for ((((o, r), t), (&c, &rc)), u) in pixels {
+        for v in t.iter_mut() {
+            *v *= gain;
+        }
+        let (x, y, z) = (r[0] - t[0], r[1] - t[1], r[2] - t[2]);
+        let dist = (x * x + y * y + z * z).sqrt();
+        *o = if c != 0 { dist } else { 0.0 };
+        let darker = r[0] + r[1] + r[2] - (t[0] + t[1] + t[2]);
+        *u = ((*u != 0 && darker > 0.0) || (rc != 0 && darker < 0.0)) as u8 & (c != 0) as u8;
     }
 }
 
@@ -179,12 +203,35 @@ mod tests {
     use super::*;
 
     #[test]
-    fn difference_is_rgb_distance() {
-        let r = [10.0, 20.0, 30.0, 0.0, 0.0, 0.0];
-        let t = [13.0, 24.0, 30.0, 9.0, 9.0, 9.0];
-        let mut d = [0.0; 2];
-        difference(&r, &t, &[255, 0], &mut d);
-        assert_eq!(d, [5.0, 0.0]);
+    fn difference_is_the_rgb_distance_after_the_gain() {
+        let r = [
+            10.0, 20.0, 30.0, 0.0, 0.0, 0.0, 50.0, 50.0, 50.0, 50.0, 50.0, 50.0,
+        ];
+        let mut t = [
+            6.5, 12.0, 15.0, 4.5, 4.5, 4.5, 30.0, 30.0, 30.0, 30.0, 30.0, 30.0,
+        ];
+        let mut d = [0.0; 4];
+        // Pixel 2: the rotated frame clipped yet is the brighter after the
+        // gain, not a difference clipping explains; pixel 3: the reference
+        // clipped and is the darker, one it explains.
+        let mut unreliable = [0, 0, 1, 0];
+        difference(
+            &r,
+            &mut t,
+            2.0,
+            &[255, 0, 255, 255],
+            &[0, 0, 0, 1],
+            &mut unreliable,
+            &mut d,
+        );
+        assert_eq!(d[..2], [5.0, 0.0]);
+        assert_eq!(t[..6], [13.0, 24.0, 30.0, 9.0, 9.0, 9.0]);
+        assert_eq!(unreliable, [0, 0, 0, 1]);
+        // Clipped and darker: explained by clipping.
+        let mut t2 = [30.0; 3];
+        let mut u2 = [1];
+        difference(&r[6..9], &mut t2, 1.0, &[255], &[0], &mut u2, &mut d[..1]);
+        assert_eq!(u2, [1]);
     }
 
     #[test]

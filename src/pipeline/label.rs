@@ -31,86 +31,112 @@ fn find(parent: &mut [u32], mut a: u32) -> u32 {
     a
 }
 
+/// A horizontal run of set pixels, `x0..x1` (exclusive) on row `y`, with its
+/// provisional label.
+#[derive(Debug, Clone, Copy)]
+struct Run {
+    y: u32,
+    x0: u32,
+    x1: u32,
+    label: u32,
+}
+
+/// Appends the runs of set pixels of `row` (row number `y`) to `runs`. Masks
+/// are mostly empty, so zeros are skipped eight bytes at a time.
+fn find_runs(row: &[u8], y: u32, runs: &mut Vec<Run>) {
+    let w = row.len();
+    let mut x = 0;
+    while x < w {
+        while x + 8 <= w && u64::from_ne_bytes(row[x..x + 8].try_into().unwrap()) == 0 {
+            x += 8;
+        }
+        while x < w && row[x] == 0 {
+            x += 1;
+        }
+        if x == w {
+            break;
+        }
+        let start = x;
+        while x < w && row[x] != 0 {
+            x += 1;
+        }
+        runs.push(Run {
+            y,
+            x0: start as u32,
+            x1: x as u32,
+            label: 0,
+        });
+    }
+}
+
 /// Labels the non-zero pixels of `mask` into `labels` (0 = background,
 /// regions 1..=n in raster order of their first pixel) and returns the
 /// regions, index `k` describing label `k + 1`.
+///
+/// Works on runs: each row's runs are merged (union-find) with the runs of
+/// the row above that touch them, including diagonally, so the cost is one
+/// fast scan of the mask plus work proportional to the runs.
 pub fn label(mask: &[u8], w: usize, h: usize, labels: &mut Vec<u32>) -> Vec<Blob> {
     labels.clear();
     labels.resize(w * h, 0);
+    let mut runs: Vec<Run> = Vec::new();
     let mut parent: Vec<u32> = vec![0];
+    let mut above = 0..0;
     for y in 0..h {
-        for x in 0..w {
-            let i = y * w + x;
-            if mask[i] == 0 {
-                continue;
+        let first = runs.len();
+        find_runs(&mask[y * w..(y + 1) * w], y as u32, &mut runs);
+        let mut a = above.start;
+        for r in first..runs.len() {
+            let Run { x0, x1, .. } = runs[r];
+            // Runs above that end left of this one can touch no later run.
+            while a < above.end && runs[a].x1 < x0 {
+                a += 1;
             }
-            // Already-visited neighbours: W, NW, N, NE.
-            let mut best = 0u32;
-            let mut neigh = [0u32; 4];
-            if x > 0 {
-                neigh[0] = labels[i - 1];
-            }
-            if y > 0 {
-                neigh[2] = labels[i - w];
-                if x > 0 {
-                    neigh[1] = labels[i - w - 1];
+            let mut k = a;
+            let mut id = 0;
+            while k < above.end && runs[k].x0 <= x1 {
+                let root = find(&mut parent, runs[k].label);
+                if id == 0 {
+                    id = root;
+                } else if root != id {
+                    let (lo, hi) = (root.min(id), root.max(id));
+                    parent[hi as usize] = lo;
+                    id = lo;
                 }
-                if x + 1 < w {
-                    neigh[3] = labels[i - w + 1];
-                }
+                k += 1;
             }
-            for &n in &neigh {
-                if n != 0 {
-                    let r = find(&mut parent, n);
-                    if best == 0 || r < best {
-                        best = r;
-                    }
-                }
+            if id == 0 {
+                id = parent.len() as u32;
+                parent.push(id);
             }
-            if best == 0 {
-                best = parent.len() as u32;
-                parent.push(best);
-            } else {
-                for &n in &neigh {
-                    if n != 0 {
-                        let r = find(&mut parent, n);
-                        if r != best {
-                            parent[r as usize] = best;
-                        }
-                    }
-                }
-            }
-            labels[i] = best;
+            runs[r].label = id;
         }
+        above = first..runs.len();
     }
-    // Compact: roots to 1..=n in order of first appearance.
+    // Compact: roots to 1..=n in order of first appearance (runs are in
+    // raster order, so a region's first run comes first).
     let mut compact = vec![0u32; parent.len()];
     let mut blobs: Vec<Blob> = Vec::new();
-    for y in 0..h {
-        for x in 0..w {
-            let i = y * w + x;
-            if labels[i] == 0 {
-                continue;
-            }
-            let r = find(&mut parent, labels[i]) as usize;
-            if compact[r] == 0 {
-                blobs.push(Blob {
-                    pixels: 0,
-                    x0: x as u32,
-                    y0: y as u32,
-                    x1: x as u32,
-                    y1: y as u32,
-                });
-                compact[r] = blobs.len() as u32;
-            }
-            let l = compact[r];
-            labels[i] = l;
-            let b = &mut blobs[l as usize - 1];
-            b.pixels += 1;
-            b.x0 = b.x0.min(x as u32);
-            b.x1 = b.x1.max(x as u32);
-            b.y1 = y as u32;
+    for run in &runs {
+        let root = find(&mut parent, run.label) as usize;
+        if compact[root] == 0 {
+            blobs.push(Blob {
+                pixels: 0,
+                x0: run.x0,
+                y0: run.y,
+                x1: run.x1 - 1,
+                y1: run.y,
+            });
+            compact[root] = blobs.len() as u32;
         }
+        let l = compact[root];
+        let row = run.y as usize * w;
+        labels[row + run.x0 as usize..row + run.x1 as usize].fill(l);
+        let b = &mut blobs[l as usize - 1];
+        b.pixels += run.x1 - run.x0;
+        b.x0 = b.x0.min(run.x0);
+        b.x1 = b.x1.max(run.x1 - 1);
+        b.y1 = run.y;
     }
     blobs
 }
@@ -163,7 +189,61 @@ mod tests {
         assert!(labels.iter().zip(&m).all(|(&l, &v)| (l == 1) == (v == 1)));
     }
 
+    /// Components by flood fill, the obvious way: the reference the run-based
+    /// labeller is checked against.
+    fn flood_labels(bits: &[u8], w: usize, h: usize) -> Vec<u32> {
+        let mut out = vec![0u32; w * h];
+        let mut next = 0;
+        for start in 0..w * h {
+            if bits[start] == 0 || out[start] != 0 {
+                continue;
+            }
+            next += 1;
+            out[start] = next;
+            let mut stack = vec![start];
+            while let Some(i) = stack.pop() {
+                let (x, y) = ((i % w) as isize, (i / w) as isize);
+                for dy in -1..=1 {
+                    for dx in -1..=1 {
+                        let (nx, ny) = (x + dx, y + dy);
+                        if nx < 0 || ny < 0 || nx >= w as isize || ny >= h as isize {
+                            continue;
+                        }
+                        let j = ny as usize * w + nx as usize;
+                        if bits[j] != 0 && out[j] == 0 {
+                            out[j] = next;
+                            stack.push(j);
+                        }
+                    }
+                }
+            }
+        }
+        out
+    }
+
     proptest! {
+        /// The same regions as a flood fill, numbered alike (raster order of
+        /// the first pixel), with their boxes and pixel counts.
+        #[test]
+        fn labels_match_a_flood_fill(
+            bits in proptest::collection::vec(prop_oneof![3 => Just(0u8), 2 => Just(1u8)], 21 * 13)
+        ) {
+            let (w, h) = (21, 13);
+            let mut labels = Vec::new();
+            let blobs = label(&bits, w, h, &mut labels);
+            let want = flood_labels(&bits, w, h);
+            prop_assert_eq!(&labels, &want);
+            for (k, b) in blobs.iter().enumerate() {
+                let id = k as u32 + 1;
+                let pix: Vec<usize> = (0..w * h).filter(|&i| want[i] == id).collect();
+                prop_assert_eq!(b.pixels as usize, pix.len());
+                prop_assert_eq!(b.x0 as usize, pix.iter().map(|i| i % w).min().unwrap());
+                prop_assert_eq!(b.x1 as usize, pix.iter().map(|i| i % w).max().unwrap());
+                prop_assert_eq!(b.y0 as usize, pix[0] / w);
+                prop_assert_eq!(b.y1 as usize, pix[pix.len() - 1] / w);
+            }
+        }
+
         /// Every set pixel gets a label, neighbours share it, pixel counts add up.
         #[test]
         fn labels_are_consistent(bits in proptest::collection::vec(0u8..2, 12 * 9)) {

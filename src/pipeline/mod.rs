@@ -19,6 +19,7 @@ pub mod morphology;
 pub mod registration;
 pub mod removal;
 pub mod shading;
+mod simd;
 
 use image::{GrayImage, RgbImage};
 use serde::Serialize;
@@ -182,6 +183,32 @@ pub struct Pipeline {
     /// Pyramid, finest first; level 0 holds the corrected pair.
     levels: Vec<angle::Level>,
     scratch: angle::ScoreScratch,
+    work: Workspace,
+}
+
+/// Full-frame buffers of one restoration, kept between calls: a daemon
+/// restoring pair after pair neither allocates nor zeroes them again.
+#[derive(Debug, Default)]
+struct Workspace {
+    ref_clipped: Vec<u8>,
+    rot_clipped: Vec<u8>,
+    transformed: Vec<f32>,
+    common: Vec<u8>,
+    unreliable: Vec<u8>,
+    d: Vec<f32>,
+}
+
+impl Workspace {
+    fn new(pixels: usize) -> Workspace {
+        Workspace {
+            ref_clipped: vec![0; pixels],
+            rot_clipped: vec![0; pixels],
+            transformed: vec![0.0; 3 * pixels],
+            common: vec![0; pixels],
+            unreliable: vec![0; pixels],
+            d: vec![0.0; pixels],
+        }
+    }
 }
 
 impl Pipeline {
@@ -216,6 +243,7 @@ impl Pipeline {
             correction,
             levels,
             scratch,
+            work: Workspace::new((model.width * model.height) as usize),
         })
     }
 
@@ -267,16 +295,17 @@ impl Pipeline {
         };
 
         // 1–2: shading and distortion, one fused resampling per frame.
-        let mut ref_clipped = vec![0u8; w * h];
-        let mut rot_clipped = vec![0u8; w * h];
-        self.correction
-            .clipped(reference, CLIP_LEVEL, &mut ref_clipped);
-        self.correction
-            .clipped(rotated, CLIP_LEVEL, &mut rot_clipped);
+        let work = &mut self.work;
         {
             let l0 = &mut self.levels[0];
-            self.correction.apply(reference, &mut l0.reference);
-            self.correction.apply(rotated, &mut l0.rotated);
+            self.correction.apply(
+                reference,
+                &mut l0.reference,
+                CLIP_LEVEL,
+                &mut work.ref_clipped,
+            );
+            self.correction
+                .apply(rotated, &mut l0.rotated, CLIP_LEVEL, &mut work.rot_clipped);
             l0.ref_valid.copy_from_slice(self.correction.valid());
             l0.rot_valid.copy_from_slice(self.correction.valid());
         }
@@ -298,9 +327,6 @@ impl Pipeline {
         let l0 = &self.levels[0];
         let map = geometry::PanMap::new(theta, m.focal_px, cx, cy);
         let inverse = geometry::PanMap::inverse(theta, m.focal_px, cx, cy);
-        let mut transformed = vec![0.0f32; 3 * w * h];
-        let mut common = vec![0u8; w * h];
-        let mut unreliable = vec![0u8; w * h];
         registration::warp_into_reference(
             &l0.rotated,
             &l0.rot_valid,
@@ -308,26 +334,31 @@ impl Pipeline {
             m.width,
             m.height,
             &map,
-            &mut transformed,
-            &mut common,
-            &rot_clipped,
-            &mut unreliable,
+            &mut work.transformed,
+            &mut work.common,
+            &work.rot_clipped,
+            &mut work.unreliable,
         );
-        let gain = registration::chromatic_gain(&l0.reference, &transformed, &common);
-        registration::apply_gain(&mut transformed, gain);
-        // Clipping only ever lowers a value: a difference is unreliable where
-        // it points the way clipping would explain (the clipped frame darker).
-        for (i, u) in unreliable.iter_mut().enumerate() {
-            let r: f32 = l0.reference[3 * i..3 * i + 3].iter().sum();
-            let t: f32 = transformed[3 * i..3 * i + 3].iter().sum();
-            *u = ((*u != 0 && r > t) || (ref_clipped[i] != 0 && t > r)) as u8;
-        }
+        let gain = registration::chromatic_gain(&l0.reference, &work.transformed, &work.common);
         stop(&mut timings.registration);
 
-        // 6: D, thresholds, H.
-        let mut d = vec![0.0f32; w * h];
-        extract::difference(&l0.reference, &transformed, &common, &mut d);
-        let (auto_t1, auto_low) = extract::auto_thresholds(&d, &common);
+        // 6: D (applying the gain), thresholds, H.
+        extract::difference(
+            &l0.reference,
+            &mut work.transformed,
+            gain,
+            &work.common,
+            &work.ref_clipped,
+            &mut work.unreliable,
+            &mut work.d,
+        );
+        let (transformed, common, unreliable, d) = (
+            &work.transformed[..],
+            &work.common[..],
+            &work.unreliable[..],
+            &work.d[..],
+        );
+        let (auto_t1, auto_low) = extract::auto_thresholds(d, common);
         let (t1, t1_low) = match self.params.t1 {
             Some(t) => (t, (0.5 * t).min(auto_low.max(0.5 * t))),
             None => (auto_t1, auto_low),
@@ -336,21 +367,12 @@ impl Pipeline {
             mask: h_mask,
             mut labels,
             mut blobs,
-        } = extract::extract(
-            &d,
-            &common,
-            &unreliable,
-            w,
-            h,
-            t1,
-            t1_low,
-            OPENING_ITERATIONS,
-        );
+        } = extract::extract(d, common, unreliable, w, h, t1, t1_low, OPENING_ITERATIONS);
         stop(&mut timings.extraction);
 
         // 7: existence rates, Table 2.
         let mut rates =
-            judge::existence_rates(&labels, &blobs, &h_mask, &common, w, h, &map, &inverse);
+            judge::existence_rates(&labels, &blobs, &h_mask, common, w, h, &map, &inverse);
         let t2 = self.params.t2.unwrap_or_else(|| judge::auto_t2(&rates));
         let frames = (&l0.reference[..], &l0.rotated[..], gain);
         let mut kinds: Vec<RegionKind> = rates
@@ -363,14 +385,14 @@ impl Pipeline {
                 }
                 let id = k as u32 + 1;
                 let ratio =
-                    judge::raw_change_ratio(&labels, id, &blobs[k], kind, frames, &d, &map, w, h);
+                    judge::raw_change_ratio(&labels, id, &blobs[k], kind, frames, d, &map, w, h);
                 let side = judge::moving_side(
                     &labels,
                     id,
                     &blobs[k],
                     &l0.reference,
-                    &transformed,
-                    &common,
+                    transformed,
+                    common,
                     w,
                     h,
                 );
@@ -387,10 +409,10 @@ impl Pipeline {
             &mut kinds,
             &mut rates,
             frames,
-            &transformed,
-            &d,
+            transformed,
+            d,
             &h_mask,
-            &common,
+            common,
             w,
             h,
             &map,
@@ -420,7 +442,7 @@ impl Pipeline {
                 continue;
             }
             let frame = (kinds[k] == RegionKind::Moving).then(|| {
-                judge::moving_side(&labels, id, b, &l0.reference, &transformed, &common, w, h)
+                judge::moving_side(&labels, id, b, &l0.reference, transformed, common, w, h)
             });
             regions.push(Region {
                 kind: kinds[k],
@@ -455,7 +477,9 @@ impl Pipeline {
             .iter()
             .map(|&l| (l != 0 && is_moving[l as usize - 1]) as u8)
             .collect();
-        let mut restored_ref = l0.reference.clone();
+        let corrected_reference = to_rgb8(&l0.reference, m.width, m.height);
+        let corrected_rotated = to_rgb8(&l0.rotated, m.width, m.height);
+        let mut restored_ref = corrected_reference.clone();
         removal::fill(
             removal::FillPlan {
                 target: &mut restored_ref,
@@ -470,7 +494,7 @@ impl Pipeline {
             w,
             h,
         );
-        let mut restored_rot = l0.rotated.clone();
+        let mut restored_rot = corrected_rotated.clone();
         removal::fill(
             removal::FillPlan {
                 target: &mut restored_rot,
@@ -488,14 +512,14 @@ impl Pipeline {
         let out = Restoration {
             pan_deg: theta.to_degrees(),
             thresholds: Thresholds { t1, t1_low, t2 },
-            corrected_reference: to_rgb8(&l0.reference, m.width, m.height),
-            corrected_rotated: to_rgb8(&l0.rotated, m.width, m.height),
-            restored_reference: to_rgb8(&restored_ref, m.width, m.height),
-            restored_rotated: to_rgb8(&restored_rot, m.width, m.height),
+            corrected_reference,
+            corrected_rotated,
+            restored_reference: restored_ref,
+            restored_rotated: restored_rot,
             noise_reference: to_mask(&glass, m.width, m.height),
             noise_rotated: to_mask(&glass, m.width, m.height),
             moving: to_mask(&moving, m.width, m.height),
-            common_view: to_mask(&common, m.width, m.height),
+            common_view: to_mask(common, m.width, m.height),
             regions,
             timings,
         };
@@ -550,7 +574,7 @@ pub fn to_rgb8(data: &[f32], w: u32, h: u32) -> RgbImage {
 /// bit operations, which vectorise, where a saturating `as u8` does not.
 #[inline]
 #[allow(clippy::manual_clamp)] // `clamp` would keep NaN; `max` turns it into 0.
-fn to_u8(v: f32) -> u8 {
+pub(crate) fn to_u8(v: f32) -> u8 {
     (v.max(0.0).min(255.0) + 12_582_912.0).to_bits() as u8
 }
 

@@ -7,6 +7,7 @@
 //! inside the part of it the correction could fill).
 
 use super::geometry::PanMap;
+use super::simd::{F4, fill_rgb_row};
 
 /// Bilinear sample of an interleaved RGB f32 image at `(x, y)`; `None`
 /// outside `[0, w−1] × [0, h−1]`.
@@ -27,19 +28,6 @@ pub fn sample_bilinear(data: &[f32], w: u32, h: u32, x: f32, y: f32) -> Option<[
         *o = top + fy * (bot - top);
     }
     Some(out)
-}
-
-/// Mean brightness (mean over the three channels) of the pixels where
-/// `mask` is non-zero; 0 when none.
-pub fn mean_brightness(img: &[f32], mask: &[u8]) -> f64 {
-    let (mut sum, mut n) = (0.0f64, 0usize);
-    for (px, &m) in img.chunks_exact(3).zip(mask) {
-        if m != 0 {
-            sum += (px[0] + px[1] + px[2]) as f64;
-            n += 1;
-        }
-    }
-    if n == 0 { 0.0 } else { sum / (3.0 * n as f64) }
 }
 
 /// Positional registration: writes into `out` the rotated image resampled in
@@ -72,32 +60,48 @@ pub fn warp_into_reference(
         let common_row = &mut common[y * w..(y + 1) * w];
         let flags_row = &mut flags_out[y * w..(y + 1) * w];
         let valid_row = &ref_valid[y * w..(y + 1) * w];
-        for x in 0..w {
+        fill_rgb_row(out_row, |x| {
             let (sx, sy) = (xs[x], ys[x]);
-            let o = &mut out_row[3 * x..3 * x + 3];
             let inside = sx >= 0.0 && sy >= 0.0 && sx <= xmax && sy <= ymax;
             // On the last row or column the taps step back one pixel (weight 1
-            // on the far tap), so all four exist.
-            let (x0, y0) = ((sx as usize).min(w - 2), (sy as usize).min(h - 2));
+            // on the far tap), so all four exist. In range, so `as i32` is a
+            // plain truncation.
+            let x0 = (sx as i32).min(w as i32 - 2) as usize;
+            let y0 = (sy as i32).min(h as i32 - 2) as usize;
             if !inside || valid_row[x] == 0 || rot_valid[y0 * w + x0] == 0 {
-                o.fill(0.0);
                 common_row[x] = 0;
                 flags_row[x] = 0;
-                continue;
+                return [0.0; 4];
             }
             let (fx, fy) = (sx - x0 as f32, sy - y0 as f32);
             flags_row[x] = rot_flags[(y0 + (fy >= 0.5) as usize) * w + x0 + (fx >= 0.5) as usize];
-            let j = 3 * (y0 * w + x0);
-            let top = &rotated[j..j + 6];
-            let bot = &rotated[j + row_px..j + row_px + 6];
-            for c in 0..3 {
-                let a = top[c] + fx * (top[3 + c] - top[c]);
-                let b = bot[c] + fx * (bot[3 + c] - bot[c]);
-                o[c] = a + fy * (b - a);
-            }
             common_row[x] = 255;
-        }
+            bilinear4(rotated, 3 * (y0 * w + x0), row_px, fx, fy)
+        });
     }
+}
+
+/// Bilinear interpolation of an interleaved RGB f32 image between the four
+/// pixels whose top-left one starts at sample `j` (rows `stride` samples
+/// apart), at fractions `fx`, `fy`: R, G, B in the first three lanes.
+#[inline(always)]
+pub fn bilinear4(data: &[f32], j: usize, stride: usize, fx: f32, fy: f32) -> [f32; 4] {
+    // Four samples per pixel, read from one bounds-checked block, where the
+    // image has them: all but its bottom-right pixel, which has three.
+    let Some(block) = data.get(j..j + stride + 7) else {
+        let at = |k: usize| data[j + k];
+        let lerp = |a: f32, b: f32, t: f32| a + t * (b - a);
+        let c = |c: usize| {
+            let top = lerp(at(c), at(3 + c), fx);
+            lerp(top, lerp(at(stride + c), at(stride + 3 + c), fx), fy)
+        };
+        return [c(0), c(1), c(2), 0.0];
+    };
+    let px = |k: usize| F4::load(&block[k..k + 4]);
+    let (fx, fy) = (F4::splat(fx), F4::splat(fy));
+    let top = px(0).lerp(px(3), fx);
+    let bot = px(stride).lerp(px(stride + 3), fx);
+    top.lerp(bot, fy).to_array()
 }
 
 /// The mapped positions of pixels `(k·stride, y)` of row `y`, for
@@ -121,16 +125,27 @@ pub fn map_row(map: &PanMap, y: usize, stride: usize, xs: &mut [f32], ys: &mut [
 }
 
 /// Chromatic registration (eq. 7): the gain A1/A2 that brings the
-/// transformed image to the reference's brightness over the common view.
+/// transformed image to the reference's brightness over the common view,
+/// A being the mean brightness (mean over the three channels). Both means
+/// come from one pass; rows are summed in f32 and added up in f64.
 pub fn chromatic_gain(reference: &[f32], transformed: &[f32], common: &[u8]) -> f32 {
-    let a1 = mean_brightness(reference, common);
-    let a2 = mean_brightness(transformed, common);
+    let (mut a1, mut a2) = (0.0f64, 0.0f64);
+    let chunk = 1024;
+    for ((r, t), c) in reference
+        .chunks(3 * chunk)
+        .zip(transformed.chunks(3 * chunk))
+        .zip(common.chunks(chunk))
+    {
+        let (mut s1, mut s2) = (0.0f32, 0.0f32);
+        for ((r, t), &c) in r.chunks_exact(3).zip(t.chunks_exact(3)).zip(c) {
+            let m = (c != 0) as u8 as f32;
+            s1 += m * (r[0] + r[1] + r[2]);
+            s2 += m * (t[0] + t[1] + t[2]);
+        }
+        a1 += s1 as f64;
+        a2 += s2 as f64;
+    }
     if a2 <= 1e-9 { 1.0 } else { (a1 / a2) as f32 }
-}
-
-/// Multiplies every sample by `gain`.
-pub fn apply_gain(img: &mut [f32], gain: f32) {
-    img.iter_mut().for_each(|p| *p *= gain);
 }
 
 #[cfg(test)]

@@ -12,6 +12,7 @@
 use super::geometry::PanMap;
 use super::label::{Blob, label};
 use super::registration::sample_bilinear;
+use super::to_u8;
 
 /// The selected regions (reference coordinates) as they lie in the rotated
 /// frame's own pixels: q is set where M⁻¹(q) falls in a selected region.
@@ -107,8 +108,8 @@ pub fn glass_mask(
 /// How a frame's noise pixels are refilled.
 #[derive(Debug)]
 pub struct FillPlan<'a> {
-    /// The frame to restore, interleaved RGB f32.
-    pub target: &'a mut [f32],
+    /// The frame to restore, interleaved RGB8 (a copy of the corrected frame).
+    pub target: &'a mut [u8],
     /// The other frame, in its own coordinates.
     pub other: &'a [f32],
     /// Pixels of `other` holding data.
@@ -179,7 +180,7 @@ pub fn fill(plan: FillPlan<'_>, w: usize, h: usize) -> usize {
                 }
                 if let Some(rgb) = lookup(x, y) {
                     for c in 0..3 {
-                        sum[c] += (target[3 * i + c] - rgb[c]) as f64;
+                        sum[c] += (target[3 * i + c] as f32 - rgb[c]) as f64;
                     }
                     n += 1;
                 }
@@ -204,7 +205,7 @@ pub fn fill(plan: FillPlan<'_>, w: usize, h: usize) -> usize {
                 match lookup(x, y) {
                     Some(rgb) => {
                         for c in 0..3 {
-                            target[3 * i + c] = rgb[c] + offset[c];
+                            target[3 * i + c] = to_u8(rgb[c] + offset[c]);
                         }
                     }
                     None => {
@@ -223,14 +224,14 @@ pub fn fill(plan: FillPlan<'_>, w: usize, h: usize) -> usize {
 
 /// Fills the pixels marked in `unknown` from their known neighbours, ring by
 /// ring from the outside in (onion peel). Returns how many were filled.
-pub fn inpaint(img: &mut [f32], unknown: &mut [u8], w: usize, h: usize) -> usize {
+pub fn inpaint(img: &mut [u8], unknown: &mut [u8], w: usize, h: usize) -> usize {
     inpaint_window(img, w, unknown, (0, 0, w, h))
 }
 
 /// [`inpaint`] inside the window `(x0, y0, ww, wh)` of an image `w` wide;
 /// `unknown` covers the window only.
 fn inpaint_window(
-    img: &mut [f32],
+    img: &mut [u8],
     w: usize,
     unknown: &mut [u8],
     win: (usize, usize, usize, usize),
@@ -263,7 +264,7 @@ fn inpaint_window(
                         let j = (y0 + ny as usize) * w + x0 + nx as usize;
                         let wt = if dx == 0 || dy == 0 { 1.0 } else { 0.7 };
                         for c in 0..3 {
-                            acc[c] += wt * img[3 * j + c];
+                            acc[c] += wt * img[3 * j + c] as f32;
                         }
                         wsum += wt;
                     }
@@ -278,7 +279,7 @@ fn inpaint_window(
         }
         for &(wx, wy, rgb) in &frontier {
             let i = (y0 + wy) * w + x0 + wx;
-            img[3 * i..3 * i + 3].copy_from_slice(&rgb);
+            img[3 * i..3 * i + 3].copy_from_slice(&rgb.map(to_u8));
             unknown[wy * ww + wx] = 0;
         }
         filled += frontier.len();
@@ -292,20 +293,18 @@ mod tests {
     #[test]
     fn inpaint_reproduces_a_smooth_ramp() {
         let (w, h) = (20usize, 10usize);
-        let truth: Vec<f32> = (0..w * h)
-            .flat_map(|i| [(i % w) as f32 * 10.0; 3])
-            .collect();
+        let truth: Vec<u8> = (0..w * h).flat_map(|i| [(i % w) as u8 * 10; 3]).collect();
         let mut img = truth.clone();
         let mut unknown = vec![0u8; w * h];
         for y in 3..7 {
             for x in 8..12 {
                 unknown[y * w + x] = 1;
-                img[3 * (y * w + x)..3 * (y * w + x) + 3].fill(999.0);
+                img[3 * (y * w + x)..3 * (y * w + x) + 3].fill(255);
             }
         }
         assert_eq!(inpaint(&mut img, &mut unknown, w, h), 16);
         for (a, b) in img.iter().zip(&truth) {
-            assert!((a - b).abs() < 12.0, "{a} vs {b}");
+            assert!(a.abs_diff(*b) < 12, "{a} vs {b}");
         }
     }
 
@@ -318,8 +317,8 @@ mod tests {
         let scene = |x: f64, y: f64| (5.0 * x + 3.0 * y) as f32;
         let map = PanMap::new((8.0f64 / 50.0).atan(), 50.0, 19.5, 9.5);
         let inverse = PanMap::new(-(8.0f64 / 50.0).atan(), 50.0, 19.5, 9.5);
-        let mut target: Vec<f32> = (0..w * h)
-            .flat_map(|i| [scene((i % w) as f64, (i / w) as f64); 3])
+        let mut target: Vec<u8> = (0..w * h)
+            .flat_map(|i| [scene((i % w) as f64, (i / w) as f64) as u8; 3])
             .collect();
         let other: Vec<f32> = (0..w * h)
             .flat_map(|i| {
@@ -331,7 +330,7 @@ mod tests {
         for y in 8..12 {
             for x in 10..15 {
                 noise[y * w + x] = 1;
-                target[3 * (y * w + x)..3 * (y * w + x) + 3].fill(255.0);
+                target[3 * (y * w + x)..3 * (y * w + x) + 3].fill(255);
             }
         }
         let valid = vec![255u8; w * h];
@@ -349,7 +348,7 @@ mod tests {
         assert_eq!(fill(plan, w, h), 0);
         for y in 8..12 {
             for x in 10..15 {
-                let got = target[3 * (y * w + x)];
+                let got = target[3 * (y * w + x)] as f32;
                 let want = scene(x as f64, y as f64);
                 assert!((got - want).abs() < 1.0, "({x},{y}): {got} vs {want}");
             }
