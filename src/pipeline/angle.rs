@@ -8,7 +8,8 @@
 //! registrations, as the paper asks, and allocates nothing.
 
 use super::geometry::PanMap;
-use super::registration::map_row;
+use super::registration::{bilinear4, map_row};
+use super::simd::F4;
 
 /// One pyramid level of a corrected pair.
 #[derive(Debug, Clone, Default)]
@@ -82,10 +83,11 @@ impl Level {
     }
 }
 
-/// Preallocated storage for S(θ) evaluations.
+/// Preallocated storage for S(θ) evaluations: the sampled pairs, reference
+/// and registered rotated pixel as four lanes each (R, G, B, 0).
 #[derive(Debug, Clone, Default)]
 pub struct ScoreScratch {
-    pairs: Vec<[f32; 6]>,
+    pairs: Vec<[[f32; 4]; 2]>,
     xs: Vec<f32>,
     ys: Vec<f32>,
 }
@@ -95,7 +97,7 @@ impl ScoreScratch {
     pub fn reserve_for(&mut self, level: &Level, stride: u32) {
         let n = (level.width.div_ceil(stride) * level.height.div_ceil(stride)) as usize;
         if self.pairs.len() < n {
-            self.pairs.resize(n, [0.0; 6]);
+            self.pairs.resize(n, [[0.0; 4]; 2]);
         }
         let nx = level.width.div_ceil(stride) as usize;
         if self.xs.len() < nx {
@@ -108,13 +110,14 @@ impl ScoreScratch {
 /// S(θ) (eq. 9) on `level`, sampling every `stride`-th pixel in each
 /// direction: positional registration at `theta_rad`, chromatic registration
 /// (eq. 7) over the common view, then the mean RGB distance (eq. 8).
-/// `None` when the views do not overlap.
+/// Returns S and the chromatic gain (eq. 7) it used; `None` when the views do
+/// not overlap.
 pub fn score(
     level: &Level,
     theta_rad: f64,
     stride: u32,
     scratch: &mut ScoreScratch,
-) -> Option<f64> {
+) -> Option<(f64, f32)> {
     let (w, h) = (level.width as usize, level.height as usize);
     let cx = (w as f64 - 1.0) / 2.0;
     let cy = (h as f64 - 1.0) / 2.0;
@@ -124,59 +127,71 @@ pub fn score(
     let (xmax, ymax) = ((w - 1) as f32, (h - 1) as f32);
     let (rot, refi) = (&level.rotated[..], &level.reference[..]);
     scratch.reserve_for(level, stride);
+    let ScoreScratch { pairs, xs, ys } = scratch;
     let mut n = 0usize;
     let (mut sum_ref, mut sum_rot) = (0.0f64, 0.0f64);
 
+    // Pass 1: register positionally and gather the pairs over the common
+    // view, with both brightness sums for eq. 7.
     let nx = w.div_ceil(step);
     for y in (0..h).step_by(step) {
-        map_row(&map, y, step, &mut scratch.xs[..nx], &mut scratch.ys[..nx]);
-        let (mut row_ref, mut row_rot) = (0.0f32, 0.0f32);
+        map_row(&map, y, step, &mut xs[..nx], &mut ys[..nx]);
+        let (mut row_ref, mut row_rot) = (F4::splat(0.0), F4::splat(0.0));
         let ref_row = &level.ref_valid[y * w..(y + 1) * w];
-        for (k, (&sx, &sy)) in scratch.xs[..nx].iter().zip(&scratch.ys[..nx]).enumerate() {
+        let ref_px = &refi[3 * y * w..3 * (y + 1) * w];
+        for (k, (&sx, &sy)) in xs[..nx].iter().zip(&ys[..nx]).enumerate() {
             let x = k * step;
             if ref_row[x] == 0 || !(sx >= 0.0 && sy >= 0.0 && sx < xmax && sy < ymax) {
                 continue;
             }
-            let (x0, y0) = (sx as usize, sy as usize);
+            // In range, so `as i32` is a plain truncation.
+            let (x0, y0) = (sx as i32 as usize, sy as i32 as usize);
             let j = y0 * w + x0;
             if level.rot_valid[j] == 0 {
                 continue;
             }
             let (fx, fy) = (sx - x0 as f32, sy - y0 as f32);
-            let top = &rot[3 * j..3 * j + 6];
-            let bot = &rot[3 * j + row_px..3 * j + row_px + 6];
-            let mut t = [0.0f32; 3];
-            for c in 0..3 {
-                let a = top[c] + fx * (top[3 + c] - top[c]);
-                let b = bot[c] + fx * (bot[3 + c] - bot[c]);
-                t[c] = a + fy * (b - a);
-            }
-            let i = 3 * (y * w + x);
-            let r = &refi[i..i + 3];
-            row_ref += r[0] + r[1] + r[2];
-            row_rot += t[0] + t[1] + t[2];
-            scratch.pairs[n] = [r[0], r[1], r[2], t[0], t[1], t[2]];
+            let t = bilinear4(rot, 3 * j, row_px, fx, fy).rgb();
+            let r = F4::load_rgb(&ref_px[3 * x..]);
+            row_ref = row_ref + r;
+            row_rot = row_rot + t;
+            pairs[n] = [r.to_array(), t.to_array()];
             n += 1;
         }
-        sum_ref += row_ref as f64;
-        sum_rot += row_rot as f64;
+        let (a, b) = (row_ref.to_array(), row_rot.to_array());
+        sum_ref += (a[0] + a[1] + a[2]) as f64;
+        sum_rot += (b[0] + b[1] + b[2]) as f64;
     }
     if n < 16 || sum_rot <= 0.0 {
         return None;
     }
-    let gain = (sum_ref / sum_rot) as f32;
+
+    // Pass 2: chromatic registration and the mean distance. Squared
+    // distances eight at a time, so that the square roots go to a vector;
+    // chunk totals added up in f64.
+    let gain_factor = (sum_ref / sum_rot) as f32;
+    let gain = F4::splat(gain_factor);
+    let squared = |p: &[[f32; 4]; 2]| {
+        let d = F4::load(&p[0]) - gain * F4::load(&p[1]);
+        (d * d).sum3()
+    };
     let mut total = 0.0f64;
-    for chunk in scratch.pairs[..n].chunks(1024) {
-        let mut part = 0.0f32;
-        for p in chunk {
-            let d0 = p[0] - gain * p[3];
-            let d1 = p[1] - gain * p[4];
-            let d2 = p[2] - gain * p[5];
-            part += (d0 * d0 + d1 * d1 + d2 * d2).sqrt();
+    for chunk in pairs[..n].chunks(1024) {
+        let mut part = [0.0f32; 8];
+        let mut eights = chunk.chunks_exact(8);
+        for e in &mut eights {
+            let mut q = [0.0f32; 8];
+            for (q, p) in q.iter_mut().zip(e) {
+                *q = squared(p);
+            }
+            for (p, q) in part.iter_mut().zip(q) {
+                *p += q.sqrt();
+            }
         }
-        total += part as f64;
+        let rest: f32 = eights.remainder().iter().map(|p| squared(p).sqrt()).sum();
+        total += (part.iter().sum::<f32>() + rest) as f64;
     }
-    Some(total / n as f64)
+    Some((total / n as f64, gain_factor))
 }
 
 /// The result of an angle search.
@@ -185,6 +200,9 @@ pub struct AngleEstimate {
     pub theta_rad: f64,
     /// S at the finest level's last centre, next to θ_opt.
     pub score: f64,
+    /// The chromatic gain (eq. 7) of that evaluation: the reference's mean
+    /// brightness over the transformed image's, on the common view.
+    pub gain: f32,
     /// How many times S(θ) was evaluated.
     pub evaluations: u32,
 }
@@ -218,7 +236,7 @@ pub fn estimate(
     let stride_of = |l: usize| stride_for(&levels[l], l, top);
     let mut eval = |l: usize, th: f64, scratch: &mut ScoreScratch| {
         evaluations += 1;
-        score(&levels[l], th, stride_of(l), scratch).unwrap_or(f64::INFINITY)
+        score(&levels[l], th, stride_of(l), scratch).unwrap_or((f64::INFINITY, 1.0))
     };
 
     // Exhaustive grid at one-pixel steps at the coarsest level (where a
@@ -235,9 +253,10 @@ pub fn estimate(
         half
     };
     let mut grid = [f64::INFINITY; GRID_MAX];
+    let mut gains = [1.0f32; GRID_MAX];
     let mut best = 0;
     for k in 0..=2 * half {
-        grid[k] = eval(
+        (grid[k], gains[k]) = eval(
             top,
             commanded_rad + (k as f64 - half as f64) * step,
             scratch,
@@ -263,7 +282,7 @@ pub fn estimate(
     // Refine on the finer levels, finest last, in steps of a fraction of
     // their pixel (the grid's parabola already placed θ within the coarsest
     // level's pixel).
-    let mut score = grid[best];
+    let (mut score, mut gain) = (grid[best], gains[best]);
     for l in (0..top).rev() {
         let step = if l == 0 { 0.25 } else { 0.5 } / levels[l].focal_px;
         let mut centre = eval(l, theta, scratch);
@@ -271,22 +290,23 @@ pub fn estimate(
         for _ in 0..6 {
             let left = eval(l, theta - step, scratch);
             let right = eval(l, theta + step, scratch);
-            if left < centre && left <= right {
+            if left.0 < centre.0 && left.0 <= right.0 {
                 theta -= step;
                 centre = left;
-            } else if right < centre {
+            } else if right.0 < centre.0 {
                 theta += step;
                 centre = right;
             } else {
-                theta += parabola_offset(left, centre, right, step);
+                theta += parabola_offset(left.0, centre.0, right.0, step);
                 break;
             }
         }
-        score = centre;
+        (score, gain) = centre;
     }
     Some(AngleEstimate {
         theta_rad: theta,
         score,
+        gain,
         evaluations,
     })
 }

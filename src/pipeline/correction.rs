@@ -94,39 +94,64 @@ impl Correction {
         &self.valid
     }
 
-    /// Corrects `raw` (RGB8, the camera's size) into `out` (interleaved RGB
-    /// f32, 0–255 scale, `3·W·H` long), and marks in `clipped` (one byte per
-    /// corrected pixel) the pixels whose nearest source pixel is clipped: a
-    /// channel at or above `clip_level`. Where the sensor clipped, brightness
-    /// comparisons between frames mean nothing. Pixels without a source come
-    /// out 0.
-    pub fn apply(&self, raw: &RgbImage, out: &mut [f32], clip_level: u8, clipped: &mut [u8]) {
-        assert_eq!(raw.dimensions(), (self.width, self.height));
+    /// Corrects each raw frame (RGB8, the camera's size) into its
+    /// [`Corrected`] buffers, all frames in one pass over the table.
+    /// Pixels without a source come out 0.
+    pub fn apply<const N: usize>(
+        &self,
+        raws: [&RgbImage; N],
+        mut outs: [Corrected<'_>; N],
+        clip_level: u8,
+    ) {
         let n = self.taps.len();
-        assert_eq!(out.len(), 3 * n);
-        assert_eq!(clipped.len(), n);
-        let data = raw.as_raw();
+        for (raw, out) in raws.iter().zip(&outs) {
+            assert_eq!(raw.dimensions(), (self.width, self.height));
+            assert_eq!(out.rgb.len(), 3 * n);
+            assert_eq!(out.rgb8.len(), 3 * n);
+            assert_eq!(out.clipped.len(), n);
+        }
         let stride = 3 * self.width as usize;
         // Four lanes written per pixel: the fourth lands on the next pixel's
         // red, which that pixel then overwrites; the last pixel writes three.
         let (last, taps) = self.taps.split_last().expect("a frame has pixels");
         for (k, tap) in taps.iter().enumerate() {
-            let rgbx = sample(data, stride, tap);
-            out[3 * k..3 * k + 4].copy_from_slice(&rgbx);
+            for (raw, out) in raws.iter().zip(outs.iter_mut()) {
+                let v = sample(raw.as_raw(), stride, tap);
+                out.rgb[3 * k..3 * k + 4].copy_from_slice(&v.to_array());
+                out.rgb8[3 * k..3 * k + 4].copy_from_slice(&v.to_bytes());
+            }
         }
-        out[3 * n - 3..].copy_from_slice(&sample(data, stride, last)[..3]);
-        for ((c, &j), &v) in clipped.iter_mut().zip(&self.nearest).zip(&self.valid) {
-            let p: &[u8; 3] = data[3 * j as usize..3 * j as usize + 3].try_into().unwrap();
-            *c = (v != 0 && p[0].max(p[1]).max(p[2]) >= clip_level) as u8;
+        for (raw, out) in raws.iter().zip(outs.iter_mut()) {
+            let v = sample(raw.as_raw(), stride, last);
+            out.rgb[3 * n - 3..].copy_from_slice(&v.to_array()[..3]);
+            out.rgb8[3 * n - 3..].copy_from_slice(&v.to_bytes()[..3]);
+            let data = raw.as_raw();
+            for ((c, &j), &v) in out.clipped.iter_mut().zip(&self.nearest).zip(&self.valid) {
+                let p: &[u8; 3] = data[3 * j as usize..3 * j as usize + 3].try_into().unwrap();
+                *c = (v != 0 && p[0].max(p[1]).max(p[2]) >= clip_level) as u8;
+            }
         }
     }
+}
+
+/// One frame's corrected output.
+#[derive(Debug)]
+pub struct Corrected<'a> {
+    /// Interleaved RGB f32, 0–255 scale, `3·W·H` long.
+    pub rgb: &'a mut [f32],
+    /// The same, rounded to RGB8.
+    pub rgb8: &'a mut [u8],
+    /// One byte per pixel: 1 where the nearest source pixel is clipped (a
+    /// channel at or above the clip level). Where the sensor clipped,
+    /// brightness comparisons between frames mean nothing.
+    pub clipped: &'a mut [u8],
 }
 
 /// One corrected pixel: the weighted sum of its four source pixels, on four
 /// lanes (R, G, B and a spare: the next pixel's red). Invalid taps (index 0,
 /// zero weights) read in bounds and give 0.
 #[inline(always)]
-fn sample(data: &[u8], stride: usize, tap: &Tap) -> [f32; 4] {
+fn sample(data: &[u8], stride: usize, tap: &Tap) -> F4 {
     let i = 3 * tap.src as usize;
     let w = &tap.weights;
     // Four bytes per tap, from one bounds-checked block, where the frame has
@@ -135,14 +160,13 @@ fn sample(data: &[u8], stride: usize, tap: &Tap) -> [f32; 4] {
         let at = |k: usize| data[i + k] as f32;
         let c =
             |c| w[0] * at(c) + w[1] * at(3 + c) + w[2] * at(stride + c) + w[3] * at(stride + 3 + c);
-        return [c(0), c(1), c(2), 0.0];
+        return F4::load(&[c(0), c(1), c(2), 0.0]);
     };
     let px = |j: usize| F4::from_bytes(block[j..j + 4].try_into().unwrap());
-    let sum = px(0) * F4::splat(w[0])
+    px(0) * F4::splat(w[0])
         + px(3) * F4::splat(w[1])
         + px(stride) * F4::splat(w[2])
-        + px(stride + 3) * F4::splat(w[3]);
-    sum.to_array()
+        + px(stride + 3) * F4::splat(w[3])
 }
 
 #[cfg(test)]
@@ -165,8 +189,20 @@ mod tests {
         });
         let corr = Correction::new(&model);
         let mut fused = vec![0.0; 96 * 72 * 3];
+        let mut fused8 = vec![0; 96 * 72 * 3];
         let mut clipped = vec![0; 96 * 72];
-        corr.apply(&raw, &mut fused, 250, &mut clipped);
+        let out = Corrected {
+            rgb: &mut fused,
+            rgb8: &mut fused8,
+            clipped: &mut clipped,
+        };
+        corr.apply([&raw], [out], 250);
+        assert!(
+            fused
+                .iter()
+                .zip(&fused8)
+                .all(|(&a, &b)| super::super::to_u8(a) == b)
+        );
 
         let mut stepwise = Rgb32FImage::from_fn(96, 72, |x, y| {
             let p = raw.get_pixel(x, y);
@@ -198,9 +234,25 @@ mod tests {
             shading: false,
         };
         let raw = RgbImage::from_fn(8, 6, |x, y| image::Rgb([x as u8 * 10, y as u8 * 20, 7]));
-        let mut out = vec![0.0; 8 * 6 * 3];
-        let mut clipped = vec![0; 8 * 6];
-        Correction::new(&model).apply(&raw, &mut out, 70, &mut clipped);
+        let (mut out, mut out8, mut clipped) =
+            (vec![0.0; 8 * 6 * 3], vec![0; 8 * 6 * 3], vec![0; 8 * 6]);
+        // The same frame twice: both outputs must be the frame.
+        let (mut out_b, mut out8_b, mut clipped_b) = (out.clone(), out8.clone(), clipped.clone());
+        let outs = [
+            Corrected {
+                rgb: &mut out,
+                rgb8: &mut out8,
+                clipped: &mut clipped,
+            },
+            Corrected {
+                rgb: &mut out_b,
+                rgb8: &mut out8_b,
+                clipped: &mut clipped_b,
+            },
+        ];
+        Correction::new(&model).apply([&raw, &raw], outs, 70);
+        assert_eq!(out8, *raw.as_raw());
+        assert_eq!((&out, &out8, &clipped), (&out_b, &out8_b, &clipped_b));
         for (a, &b) in out.iter().zip(raw.as_raw()) {
             assert!((a - b as f32).abs() < 1e-4);
         }

@@ -294,18 +294,26 @@ impl Pipeline {
             lap = Instant::now();
         };
 
-        // 1–2: shading and distortion, one fused resampling per frame.
+        // 1–2: shading and distortion, one fused resampling of both frames.
         let work = &mut self.work;
+        let mut corrected_reference = RgbImage::new(m.width, m.height);
+        let mut corrected_rotated = RgbImage::new(m.width, m.height);
         {
             let l0 = &mut self.levels[0];
-            self.correction.apply(
-                reference,
-                &mut l0.reference,
-                CLIP_LEVEL,
-                &mut work.ref_clipped,
-            );
+            let outs = [
+                correction::Corrected {
+                    rgb: &mut l0.reference,
+                    rgb8: &mut corrected_reference,
+                    clipped: &mut work.ref_clipped,
+                },
+                correction::Corrected {
+                    rgb: &mut l0.rotated,
+                    rgb8: &mut corrected_rotated,
+                    clipped: &mut work.rot_clipped,
+                },
+            ];
             self.correction
-                .apply(rotated, &mut l0.rotated, CLIP_LEVEL, &mut work.rot_clipped);
+                .apply([reference, rotated], outs, CLIP_LEVEL);
             l0.ref_valid.copy_from_slice(self.correction.valid());
             l0.rot_valid.copy_from_slice(self.correction.valid());
         }
@@ -318,12 +326,12 @@ impl Pipeline {
         // 5: the angle, each trial redoing positional and chromatic registration.
         let commanded = commanded_pan_deg.to_radians();
         let range = self.params.search_range_deg.to_radians();
-        let theta = angle::estimate(&self.levels, commanded, range, &mut self.scratch)
-            .map(|e| e.theta_rad)
-            .unwrap_or(commanded);
+        let estimate = angle::estimate(&self.levels, commanded, range, &mut self.scratch);
+        let theta = estimate.map(|e| e.theta_rad).unwrap_or(commanded);
         stop(&mut timings.angle);
 
-        // 3–4 at the estimated angle, full resolution.
+        // 3–4 at the estimated angle, full resolution; D (stage 6) applies
+        // the gain on its way.
         let l0 = &self.levels[0];
         let map = geometry::PanMap::new(theta, m.focal_px, cx, cy);
         let inverse = geometry::PanMap::inverse(theta, m.focal_px, cx, cy);
@@ -342,7 +350,7 @@ impl Pipeline {
         let gain = registration::chromatic_gain(&l0.reference, &work.transformed, &work.common);
         stop(&mut timings.registration);
 
-        // 6: D (applying the gain), thresholds, H.
+        // 6: D, thresholds, H.
         extract::difference(
             &l0.reference,
             &mut work.transformed,
@@ -477,8 +485,6 @@ impl Pipeline {
             .iter()
             .map(|&l| (l != 0 && is_moving[l as usize - 1]) as u8)
             .collect();
-        let corrected_reference = to_rgb8(&l0.reference, m.width, m.height);
-        let corrected_rotated = to_rgb8(&l0.rotated, m.width, m.height);
         let mut restored_ref = corrected_reference.clone();
         removal::fill(
             removal::FillPlan {

@@ -76,7 +76,7 @@ pub fn warp_into_reference(
             let (fx, fy) = (sx - x0 as f32, sy - y0 as f32);
             flags_row[x] = rot_flags[(y0 + (fy >= 0.5) as usize) * w + x0 + (fx >= 0.5) as usize];
             common_row[x] = 255;
-            bilinear4(rotated, 3 * (y0 * w + x0), row_px, fx, fy)
+            bilinear4(rotated, 3 * (y0 * w + x0), row_px, fx, fy).to_array()
         });
     }
 }
@@ -85,7 +85,7 @@ pub fn warp_into_reference(
 /// pixels whose top-left one starts at sample `j` (rows `stride` samples
 /// apart), at fractions `fx`, `fy`: R, G, B in the first three lanes.
 #[inline(always)]
-pub fn bilinear4(data: &[f32], j: usize, stride: usize, fx: f32, fy: f32) -> [f32; 4] {
+pub fn bilinear4(data: &[f32], j: usize, stride: usize, fx: f32, fy: f32) -> F4 {
     // Four samples per pixel, read from one bounds-checked block, where the
     // image has them: all but its bottom-right pixel, which has three.
     let Some(block) = data.get(j..j + stride + 7) else {
@@ -95,13 +95,13 @@ pub fn bilinear4(data: &[f32], j: usize, stride: usize, fx: f32, fy: f32) -> [f3
             let top = lerp(at(c), at(3 + c), fx);
             lerp(top, lerp(at(stride + c), at(stride + 3 + c), fx), fy)
         };
-        return [c(0), c(1), c(2), 0.0];
+        return F4::load(&[c(0), c(1), c(2), 0.0]);
     };
     let px = |k: usize| F4::load(&block[k..k + 4]);
     let (fx, fy) = (F4::splat(fx), F4::splat(fy));
     let top = px(0).lerp(px(3), fx);
     let bot = px(stride).lerp(px(stride + 3), fx);
-    top.lerp(bot, fy).to_array()
+    top.lerp(bot, fy)
 }
 
 /// The mapped positions of pixels `(k·stride, y)` of row `y`, for
@@ -116,7 +116,8 @@ pub fn map_row(map: &PanMap, y: usize, stride: usize, xs: &mut [f32], ys: &mut [
     let (ay, by) = ((hm[3] * stride as f64) as f32, (hm[4] * yf + hm[5]) as f32);
     let (aw, bw) = ((hm[6] * stride as f64) as f32, (hm[7] * yf + hm[8]) as f32);
     for (k, (sx, sy)) in xs.iter_mut().zip(ys.iter_mut()).enumerate() {
-        let kf = k as f32;
+        // Through i32, which converts to f32 four at a time (u64 does not).
+        let kf = k as i32 as f32;
         let den = aw * kf + bw;
         let inv = if den > 1e-9 { 1.0 / den } else { f32::NAN };
         *sx = (ax * kf + bx) * inv;

@@ -37,6 +37,17 @@ impl F4 {
         F4(unsafe { arch::_mm_loadu_ps(a.as_ptr()) })
     }
 
+    /// Lanes 0–2 kept, lane 3 zeroed, without a trip through memory (which
+    /// would stall: four narrow stores read back as one wide load).
+    #[inline(always)]
+    pub fn rgb(self) -> F4 {
+        // SAFETY: SSE2 is always present on x86-64; no memory is accessed.
+        unsafe {
+            let keep = arch::_mm_castsi128_ps(arch::_mm_set_epi32(0, -1, -1, -1));
+            F4(arch::_mm_and_ps(self.0, keep))
+        }
+    }
+
     /// Four bytes as four lanes.
     #[inline(always)]
     pub fn from_bytes(b: [u8; 4]) -> F4 {
@@ -55,6 +66,24 @@ impl F4 {
         // SAFETY: `out` is four writable f32; the store is unaligned.
         unsafe { arch::_mm_storeu_ps(out.as_mut_ptr(), self.0) };
         out
+    }
+
+    /// The lanes rounded to the nearest byte (ties to even), clamped to
+    /// 0–255; NaN gives 0.
+    #[inline(always)]
+    pub fn to_bytes(self) -> [u8; 4] {
+        // SAFETY: SSE2 is always present on x86-64; no memory is accessed.
+        // Rounding follows MXCSR, round-to-nearest-even unless changed.
+        // `min(255, v)` keeps NaN (the second operand wins when unordered)
+        // and bounds the rest below i32 overflow; NaN then converts to
+        // i32::MIN, which the saturating packs take to 0.
+        unsafe {
+            let v = arch::_mm_min_ps(arch::_mm_set1_ps(255.0), self.0);
+            let i = arch::_mm_cvtps_epi32(v);
+            let w = arch::_mm_packs_epi32(i, i);
+            let b = arch::_mm_packus_epi16(w, w);
+            arch::_mm_cvtsi128_si32(b).to_le_bytes()
+        }
     }
 }
 
@@ -92,6 +121,11 @@ impl F4 {
     }
 
     #[inline(always)]
+    pub fn rgb(self) -> F4 {
+        F4([self.0[0], self.0[1], self.0[2], 0.0])
+    }
+
+    #[inline(always)]
     pub fn from_bytes(b: [u8; 4]) -> F4 {
         F4(b.map(f32::from))
     }
@@ -99,6 +133,13 @@ impl F4 {
     #[inline(always)]
     pub fn to_array(self) -> [f32; 4] {
         self.0
+    }
+
+    /// The lanes rounded to the nearest byte (ties to even), clamped to
+    /// 0–255; NaN gives 0.
+    #[inline(always)]
+    pub fn to_bytes(self) -> [u8; 4] {
+        self.0.map(super::to_u8)
     }
 }
 
@@ -123,6 +164,23 @@ lanewise!(Sub, sub, -);
 lanewise!(Mul, mul, *);
 
 impl F4 {
+    /// The pixel at the start of `s` (interleaved RGB, at least three
+    /// values), lane 3 zero.
+    #[inline(always)]
+    pub fn load_rgb(s: &[f32]) -> F4 {
+        match s.get(..4) {
+            Some(four) => F4::load(four).rgb(),
+            None => F4::load(&[s[0], s[1], s[2], 0.0]),
+        }
+    }
+
+    /// Lanes 0 + 1 + 2.
+    #[inline(always)]
+    pub fn sum3(self) -> f32 {
+        let a = self.to_array();
+        a[0] + a[1] + a[2]
+    }
+
     /// Linear interpolation `self + t·(other − self)`.
     #[inline(always)]
     pub fn lerp(self, other: F4, t: F4) -> F4 {
@@ -171,9 +229,40 @@ mod tests {
         assert_eq!((a + b).to_array(), [11.0, 22.0, 33.0, 259.0]);
         assert_eq!((b - a).to_array(), [9.0, 18.0, 27.0, 251.0]);
         assert_eq!((a * F4::splat(0.5)).to_array(), [0.5, 1.0, 1.5, 2.0]);
+        assert_eq!(a.rgb().to_array(), [1.0, 2.0, 3.0, 0.0]);
+        assert_eq!(
+            F4::load_rgb(&[5.0, 6.0, 7.0]).to_array(),
+            [5.0, 6.0, 7.0, 0.0]
+        );
+        assert_eq!(
+            F4::load_rgb(&[5.0, 6.0, 7.0, 8.0]).to_array(),
+            [5.0, 6.0, 7.0, 0.0]
+        );
+        assert_eq!(a.sum3(), 6.0);
         assert_eq!(
             a.lerp(b, F4::splat(0.25)).to_array(),
             [3.25, 6.5, 9.75, 66.75]
         );
+    }
+
+    #[test]
+    fn bytes_round_and_saturate_like_to_u8() {
+        for v in [
+            0.0,
+            0.49,
+            0.5,
+            1.5,
+            2.5,
+            127.6,
+            254.5,
+            255.4,
+            300.0,
+            -7.0,
+            f32::NAN,
+            1e12,
+        ] {
+            let want = super::super::to_u8(v);
+            assert_eq!(F4::splat(v).to_bytes(), [want; 4], "{v}");
+        }
     }
 }
