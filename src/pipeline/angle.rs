@@ -10,6 +10,7 @@
 use super::geometry::PanMap;
 use super::registration::{bilinear4, map_row};
 use super::simd::F4;
+use multiversion::multiversion;
 
 /// One pyramid level of a corrected pair.
 #[derive(Debug, Clone, Default)]
@@ -112,6 +113,7 @@ impl ScoreScratch {
 /// (eq. 7) over the common view, then the mean RGB distance (eq. 8).
 /// Returns S and the chromatic gain (eq. 7) it used; `None` when the views do
 /// not overlap.
+#[multiversion(targets("x86_64+avx2+fma"))]
 pub fn score(
     level: &Level,
     theta_rad: f64,

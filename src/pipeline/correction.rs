@@ -11,6 +11,7 @@ use super::geometry::principal_point;
 use super::shading::cos4;
 use super::simd::F4;
 use image::RgbImage;
+use multiversion::multiversion;
 
 /// Where one corrected pixel comes from: the index of its top-left source
 /// pixel and four bilinear weights with the shading gain folded in. Kept
@@ -100,7 +101,7 @@ impl Correction {
     pub fn apply<const N: usize>(
         &self,
         raws: [&RgbImage; N],
-        mut outs: [Corrected<'_>; N],
+        outs: [Corrected<'_>; N],
         clip_level: u8,
     ) {
         let n = self.taps.len();
@@ -111,25 +112,50 @@ impl Correction {
             assert_eq!(out.clipped.len(), n);
         }
         let stride = 3 * self.width as usize;
-        // Four lanes written per pixel: the fourth lands on the next pixel's
-        // red, which that pixel then overwrites; the last pixel writes three.
-        let (last, taps) = self.taps.split_last().expect("a frame has pixels");
-        for (k, tap) in taps.iter().enumerate() {
-            for (raw, out) in raws.iter().zip(outs.iter_mut()) {
-                let v = sample(raw.as_raw(), stride, tap);
-                out.rgb[3 * k..3 * k + 4].copy_from_slice(&v.to_array());
-                out.rgb8[3 * k..3 * k + 4].copy_from_slice(&v.to_bytes());
-            }
-        }
+        correct(
+            &self.taps,
+            &self.nearest,
+            &self.valid,
+            stride,
+            raws,
+            outs,
+            clip_level,
+        );
+    }
+}
+
+/// [`Correction::apply`]'s loop, compiled also for AVX2 and FMA and chosen at
+/// run time (wider encodings, fused multiply-adds, one-instruction byte
+/// widening), so that one binary runs on any x86-64.
+#[multiversion(targets("x86_64+avx2+fma"))]
+fn correct<const N: usize>(
+    taps: &[Tap],
+    nearest: &[u32],
+    valid: &[u8],
+    stride: usize,
+    raws: [&RgbImage; N],
+    mut outs: [Corrected<'_>; N],
+    clip_level: u8,
+) {
+    let n = taps.len();
+    // Four lanes written per pixel: the fourth lands on the next pixel's
+    // red, which that pixel then overwrites; the last pixel writes three.
+    let (last, body) = taps.split_last().expect("a frame has pixels");
+    for (k, tap) in body.iter().enumerate() {
         for (raw, out) in raws.iter().zip(outs.iter_mut()) {
-            let v = sample(raw.as_raw(), stride, last);
-            out.rgb[3 * n - 3..].copy_from_slice(&v.to_array()[..3]);
-            out.rgb8[3 * n - 3..].copy_from_slice(&v.to_bytes()[..3]);
-            let data = raw.as_raw();
-            for ((c, &j), &v) in out.clipped.iter_mut().zip(&self.nearest).zip(&self.valid) {
-                let p: &[u8; 3] = data[3 * j as usize..3 * j as usize + 3].try_into().unwrap();
-                *c = (v != 0 && p[0].max(p[1]).max(p[2]) >= clip_level) as u8;
-            }
+            let v = sample(raw.as_raw(), stride, tap);
+            out.rgb[3 * k..3 * k + 4].copy_from_slice(&v.to_array());
+            out.rgb8[3 * k..3 * k + 4].copy_from_slice(&v.to_bytes());
+        }
+    }
+    for (raw, out) in raws.iter().zip(outs.iter_mut()) {
+        let v = sample(raw.as_raw(), stride, last);
+        out.rgb[3 * n - 3..].copy_from_slice(&v.to_array()[..3]);
+        out.rgb8[3 * n - 3..].copy_from_slice(&v.to_bytes()[..3]);
+        let data = raw.as_raw();
+        for ((c, &j), &v) in out.clipped.iter_mut().zip(nearest).zip(valid) {
+            let p: &[u8; 3] = data[3 * j as usize..3 * j as usize + 3].try_into().unwrap();
+            *c = (v != 0 && p[0].max(p[1]).max(p[2]) >= clip_level) as u8;
         }
     }
 }

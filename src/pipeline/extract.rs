@@ -9,6 +9,7 @@
 
 use super::label::{Blob, label};
 use super::morphology;
+use multiversion::multiversion;
 
 /// D(u, v) (eq. 8) after chromatic registration (eq. 7), 0 outside the
 /// common view, in one pass over the pair (the stage is memory-bound):
@@ -20,6 +21,7 @@ use super::morphology;
 ///   where the clipped frame is the darker (`ref_clipped` marks the
 ///   reference's clipped pixels).
 #[allow(clippy::too_many_arguments)]
+#[multiversion(targets("x86_64+avx2+fma"))]
 pub fn difference(
     reference: &[f32],
     transformed: &mut [f32],
@@ -56,6 +58,7 @@ pub fn rgb_distance(a: &[f32], b: &[f32], gain: f32) -> f32 {
 }
 
 /// Robust statistics of D over the common view: median and scaled MAD.
+#[multiversion(targets("x86_64+avx2+fma"))]
 pub fn robust_stats(d: &[f32], common: &[u8]) -> (f32, f32) {
     const BIN: f32 = 0.125;
     const BINS: usize = 2048;

@@ -481,10 +481,7 @@ impl Pipeline {
         );
         let mut to_fill = glass.clone();
         morphology::dilate(&mut to_fill, w, h, FILL_DILATION_PX);
-        let moving: Vec<u8> = labels
-            .iter()
-            .map(|&l| (l != 0 && is_moving[l as usize - 1]) as u8)
-            .collect();
+        let moving = removal::selected_mask(&labels, &blobs, &is_moving, w, h);
         let mut restored_ref = corrected_reference.clone();
         removal::fill(
             removal::FillPlan {

@@ -2,10 +2,13 @@
 //! structuring element, separable so the inner loops stay flat.
 
 use super::label::Blob;
+use multiversion::multiversion;
 
-/// One 3×3 erosion (`min`) or dilation (`max`). Pixels beyond the border are
+/// One 3×3 erosion (`min`) or dilation (`max`), the definition
+/// [`square_pass`] is tested against. Pixels beyond the border are
 /// ignored, so a region touching the border is not eaten from outside.
 /// Written as whole-row slice operations so the compiler vectorises them.
+#[cfg(test)]
 fn pass3(src: &[u8], dst: &mut [u8], tmp: &mut [u8], w: usize, h: usize, erode: bool) {
     let op = |a: u8, b: u8| if erode { a.min(b) } else { a.max(b) };
     for (r, t) in src.chunks_exact(w).zip(tmp.chunks_exact_mut(w)) {
@@ -36,23 +39,48 @@ fn pass3(src: &[u8], dst: &mut [u8], tmp: &mut [u8], w: usize, h: usize, erode: 
 
 /// Erodes `mask` in place `n` times.
 pub fn erode(mask: &mut [u8], w: usize, h: usize, n: u32) {
-    repeat(mask, w, h, n, true);
+    square_pass(mask, w, h, n as usize, true);
 }
 
 /// Dilates `mask` in place `n` times.
 pub fn dilate(mask: &mut [u8], w: usize, h: usize, n: u32) {
-    repeat(mask, w, h, n, false);
+    square_pass(mask, w, h, n as usize, false);
 }
 
-fn repeat(mask: &mut [u8], w: usize, h: usize, n: u32, erode: bool) {
+/// `n` 3×3 erosions or dilations at once: n 3×3 squares add up to one
+/// (2n+1)×(2n+1) square, which is separable, so two passes (a row window,
+/// then a column window) replace 2n. Windows are cut at the border, as in
+/// [`pass3`].
+#[multiversion(targets("x86_64+avx2+fma"))]
+fn square_pass(mask: &mut [u8], w: usize, h: usize, n: usize, erode: bool) {
     if n == 0 || mask.is_empty() {
         return;
     }
-    let mut tmp = vec![0u8; mask.len()];
-    let mut out = vec![0u8; mask.len()];
-    for _ in 0..n {
-        pass3(mask, &mut out, &mut tmp, w, h, erode);
-        mask.copy_from_slice(&out);
+    let op = |a: u8, b: u8| if erode { a.min(b) } else { a.max(b) };
+    let mut tmp = mask.to_vec();
+    // Rows: tmp[x] = op over mask[x−n ..= x+n], by whole shifted slices.
+    for (row, out) in mask.chunks_exact(w).zip(tmp.chunks_exact_mut(w)) {
+        for k in 1..=n.min(w - 1) {
+            for (o, &v) in out[k..].iter_mut().zip(&row[..w - k]) {
+                *o = op(*o, v);
+            }
+            for (o, &v) in out[..w - k].iter_mut().zip(&row[k..]) {
+                *o = op(*o, v);
+            }
+        }
+    }
+    // Columns: mask row y = op over tmp rows y−n ..= y+n.
+    for y in 0..h {
+        let out = &mut mask[y * w..(y + 1) * w];
+        out.copy_from_slice(&tmp[y * w..(y + 1) * w]);
+        for yy in y.saturating_sub(n)..(y + n + 1).min(h) {
+            if yy == y {
+                continue;
+            }
+            for (o, &v) in out.iter_mut().zip(&tmp[yy * w..(yy + 1) * w]) {
+                *o = op(*o, v);
+            }
+        }
     }
 }
 
@@ -164,6 +192,27 @@ mod tests {
         assert_eq!(m, square(w, h, 6, 6, 6));
         erode(&mut m, w, h, 2);
         assert_eq!(m, square(w, h, 8, 8, 2));
+    }
+
+    proptest::proptest! {
+        /// One pass with the big square is n passes with the 3×3 one.
+        #[test]
+        fn square_is_repeated_3x3(
+            bits in proptest::collection::vec(proptest::prop_oneof![3 => proptest::strategy::Just(0u8), 1 => proptest::strategy::Just(1u8)], 23 * 17),
+            n in 1u32..5,
+            erode in proptest::bool::ANY,
+        ) {
+            let (w, h) = (23, 17);
+            let mut want = bits.clone();
+            let (mut out, mut tmp) = (vec![0; w * h], vec![0; w * h]);
+            for _ in 0..n {
+                pass3(&want, &mut out, &mut tmp, w, h, erode);
+                want.copy_from_slice(&out);
+            }
+            let mut got = bits;
+            square_pass(&mut got, w, h, n as usize, erode);
+            proptest::prop_assert_eq!(got, want);
+        }
     }
 
     #[test]

@@ -8,6 +8,7 @@
 
 use super::geometry::PanMap;
 use super::simd::{F4, fill_rgb_row};
+use multiversion::multiversion;
 
 /// Bilinear sample of an interleaved RGB f32 image at `(x, y)`; `None`
 /// outside `[0, w−1] × [0, h−1]`.
@@ -37,6 +38,7 @@ pub fn sample_bilinear(data: &[f32], w: u32, h: u32, x: f32, y: f32) -> Option<[
 /// `rot_flags` (one byte per rotated pixel) is carried along to `flags_out`
 /// by nearest neighbour.
 #[allow(clippy::too_many_arguments)]
+#[multiversion(targets("x86_64+avx2+fma"))]
 pub fn warp_into_reference(
     rotated: &[f32],
     rot_valid: &[u8],
@@ -129,6 +131,7 @@ pub fn map_row(map: &PanMap, y: usize, stride: usize, xs: &mut [f32], ys: &mut [
 /// transformed image to the reference's brightness over the common view,
 /// A being the mean brightness (mean over the three channels). Both means
 /// come from one pass; rows are summed in f32 and added up in f64.
+#[multiversion(targets("x86_64+avx2+fma"))]
 pub fn chromatic_gain(reference: &[f32], transformed: &[f32], common: &[u8]) -> f32 {
     let (mut a1, mut a2) = (0.0f64, 0.0f64);
     let chunk = 1024;

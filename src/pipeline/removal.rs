@@ -97,12 +97,38 @@ pub fn glass_mask(
     inverse: &PanMap,
 ) -> Vec<u8> {
     let (mut g, _) = regions_in_rotated(labels, blobs, is_rotated_noise, w, h, map, inverse);
-    for (i, &l) in labels.iter().enumerate() {
-        if l != 0 && is_reference_noise[l as usize - 1] {
-            g[i] = 1;
+    mark_selected(&mut g, labels, blobs, is_reference_noise, w);
+    g
+}
+
+/// The selected regions as a mask (0/1).
+pub fn selected_mask(
+    labels: &[u32],
+    blobs: &[Blob],
+    selected: &[bool],
+    w: usize,
+    h: usize,
+) -> Vec<u8> {
+    let mut out = vec![0u8; w * h];
+    mark_selected(&mut out, labels, blobs, selected, w);
+    out
+}
+
+/// Sets `mask` on the pixels of the selected regions, visiting their
+/// bounding boxes only.
+fn mark_selected(mask: &mut [u8], labels: &[u32], blobs: &[Blob], selected: &[bool], w: usize) {
+    for (k, b) in blobs.iter().enumerate() {
+        if !selected[k] {
+            continue;
+        }
+        let id = k as u32 + 1;
+        for y in b.y0 as usize..=b.y1 as usize {
+            let row = y * w + b.x0 as usize..=y * w + b.x1 as usize;
+            for (m, &l) in mask[row.clone()].iter_mut().zip(&labels[row]) {
+                *m |= (l == id) as u8;
+            }
         }
     }
-    g
 }
 
 /// How a frame's noise pixels are refilled.
