@@ -13,24 +13,33 @@ use super::simd::F4;
 use image::RgbImage;
 use multiversion::multiversion;
 
-/// Where one corrected pixel comes from: the index of its top-left source
-/// pixel and four bilinear weights with the shading gain folded in. Kept
-/// together so that applying the table streams through one array.
+/// Where one corrected pixel comes from, in 12 bytes (the table is streamed
+/// once per pair, and at camera resolutions that traffic is the cost):
+/// - `src`: the index of the top-left source pixel (bits 0–29), and which of
+///   the four source pixels is the nearest, where clipping is judged (bit 30:
+///   the right column, bit 31: the lower row);
+/// - `fx`, `fy`: the bilinear fractions, in units of 1/65535;
+/// - `gain`: the shading gain, 0 where the source falls outside the raw frame.
 #[derive(Debug, Clone, Copy)]
 struct Tap {
     src: u32,
-    weights: [f32; 4],
+    fx: u16,
+    fy: u16,
+    gain: f32,
 }
 
-/// Per corrected pixel, its [`Tap`] and its nearest source pixel (where
-/// clipping is judged). Pixels whose source falls outside the raw frame have
-/// zero weights and are not `valid`.
+const INDEX_BITS: u32 = (1 << 30) - 1;
+const NEAREST_RIGHT: u32 = 1 << 30;
+const NEAREST_BELOW: u32 = 1 << 31;
+const FRACTION: f32 = 1.0 / 65535.0;
+
+/// Per corrected pixel, its [`Tap`]. Pixels whose source falls outside the
+/// raw frame have zero gain and are not `valid`.
 #[derive(Debug, Clone)]
 pub struct Correction {
     width: u32,
     height: u32,
     taps: Vec<Tap>,
-    nearest: Vec<u32>,
     valid: Vec<u8>,
 }
 
@@ -41,7 +50,6 @@ impl Correction {
         let f = model.focal_px;
         let n = (w * h) as usize;
         let mut taps = Vec::with_capacity(n);
-        let mut nearest = Vec::with_capacity(n);
         let mut valid = Vec::with_capacity(n);
         for y in 0..h {
             for x in 0..w {
@@ -53,9 +61,10 @@ impl Correction {
                 if !inside {
                     taps.push(Tap {
                         src: 0,
-                        weights: [0.0; 4],
+                        fx: 0,
+                        fy: 0,
+                        gain: 0.0,
                     });
-                    nearest.push(0);
                     valid.push(0);
                     continue;
                 }
@@ -68,16 +77,14 @@ impl Correction {
                 let x0 = (sx.floor() as u32).min(w.saturating_sub(2));
                 let y0 = (sy.floor() as u32).min(h.saturating_sub(2));
                 let (fx, fy) = (sx - x0 as f64, sy - y0 as f64);
+                let nearest = if fx >= 0.5 { NEAREST_RIGHT } else { 0 }
+                    | if fy >= 0.5 { NEAREST_BELOW } else { 0 };
                 taps.push(Tap {
-                    src: y0 * w + x0,
-                    weights: [
-                        (gain * (1.0 - fx) * (1.0 - fy)) as f32,
-                        (gain * fx * (1.0 - fy)) as f32,
-                        (gain * (1.0 - fx) * fy) as f32,
-                        (gain * fx * fy) as f32,
-                    ],
+                    src: (y0 * w + x0) | nearest,
+                    fx: (fx * 65535.0).round() as u16,
+                    fy: (fy * 65535.0).round() as u16,
+                    gain: gain as f32,
                 });
-                nearest.push((y0 + (fy >= 0.5) as u32) * w + x0 + (fx >= 0.5) as u32);
                 valid.push(255);
             }
         }
@@ -85,7 +92,6 @@ impl Correction {
             width: w,
             height: h,
             taps,
-            nearest,
             valid,
         }
     }
@@ -112,15 +118,7 @@ impl Correction {
             assert_eq!(out.clipped.len(), n);
         }
         let stride = 3 * self.width as usize;
-        correct(
-            &self.taps,
-            &self.nearest,
-            &self.valid,
-            stride,
-            raws,
-            outs,
-            clip_level,
-        );
+        correct(&self.taps, stride, raws, outs, clip_level);
     }
 }
 
@@ -130,8 +128,6 @@ impl Correction {
 #[multiversion(targets("x86_64+avx2+fma"))]
 fn correct<const N: usize>(
     taps: &[Tap],
-    nearest: &[u32],
-    valid: &[u8],
     stride: usize,
     raws: [&RgbImage; N],
     mut outs: [Corrected<'_>; N],
@@ -143,20 +139,17 @@ fn correct<const N: usize>(
     let (last, body) = taps.split_last().expect("a frame has pixels");
     for (k, tap) in body.iter().enumerate() {
         for (raw, out) in raws.iter().zip(outs.iter_mut()) {
-            let v = sample(raw.as_raw(), stride, tap);
+            let (v, peak) = sample(raw.as_raw(), stride, tap);
             out.rgb[3 * k..3 * k + 4].copy_from_slice(&v.to_array());
             out.rgb8[3 * k..3 * k + 4].copy_from_slice(&v.to_bytes());
+            out.clipped[k] = (tap.gain != 0.0 && peak >= clip_level) as u8;
         }
     }
     for (raw, out) in raws.iter().zip(outs.iter_mut()) {
-        let v = sample(raw.as_raw(), stride, last);
+        let (v, peak) = sample(raw.as_raw(), stride, last);
         out.rgb[3 * n - 3..].copy_from_slice(&v.to_array()[..3]);
         out.rgb8[3 * n - 3..].copy_from_slice(&v.to_bytes()[..3]);
-        let data = raw.as_raw();
-        for ((c, &j), &v) in out.clipped.iter_mut().zip(nearest).zip(valid) {
-            let p: &[u8; 3] = data[3 * j as usize..3 * j as usize + 3].try_into().unwrap();
-            *c = (v != 0 && p[0].max(p[1]).max(p[2]) >= clip_level) as u8;
-        }
+        out.clipped[n - 1] = (last.gain != 0.0 && peak >= clip_level) as u8;
     }
 }
 
@@ -173,26 +166,42 @@ pub struct Corrected<'a> {
     pub clipped: &'a mut [u8],
 }
 
-/// One corrected pixel: the weighted sum of its four source pixels, on four
-/// lanes (R, G, B and a spare: the next pixel's red). Invalid taps (index 0,
-/// zero weights) read in bounds and give 0.
+/// One corrected pixel: bilinear between its four source pixels, on four
+/// lanes (R, G, B and a spare: the next pixel's red), times the shading
+/// gain; and the largest channel of the nearest source pixel. Invalid taps
+/// (index 0, zero gain) read in bounds and give 0.
 #[inline(always)]
-fn sample(data: &[u8], stride: usize, tap: &Tap) -> F4 {
-    let i = 3 * tap.src as usize;
-    let w = &tap.weights;
+fn sample(data: &[u8], stride: usize, tap: &Tap) -> (F4, u8) {
+    let i = 3 * (tap.src & INDEX_BITS) as usize;
+    let (fx, fy) = (tap.fx as f32 * FRACTION, tap.fy as f32 * FRACTION);
+    let near = match (tap.src & NEAREST_RIGHT != 0, tap.src & NEAREST_BELOW != 0) {
+        (false, false) => 0,
+        (true, false) => 3,
+        (false, true) => stride,
+        (true, true) => stride + 3,
+    };
     // Four bytes per tap, from one bounds-checked block, where the frame has
     // them: all but its bottom-right pixel, which has three.
     let Some(block) = data.get(i..i + stride + 7) else {
         let at = |k: usize| data[i + k] as f32;
-        let c =
-            |c| w[0] * at(c) + w[1] * at(3 + c) + w[2] * at(stride + c) + w[3] * at(stride + 3 + c);
-        return F4::load(&[c(0), c(1), c(2), 0.0]);
+        let lerp = |a: f32, b: f32, t: f32| a + t * (b - a);
+        let c = |c: usize| {
+            let top = lerp(at(c), at(3 + c), fx);
+            tap.gain * lerp(top, lerp(at(stride + c), at(stride + 3 + c), fx), fy)
+        };
+        let p = &data[i + near..i + near + 3];
+        return (F4::load(&[c(0), c(1), c(2), 0.0]), p[0].max(p[1]).max(p[2]));
     };
-    let px = |j: usize| F4::from_bytes(block[j..j + 4].try_into().unwrap());
-    px(0) * F4::splat(w[0])
-        + px(3) * F4::splat(w[1])
-        + px(stride) * F4::splat(w[2])
-        + px(stride + 3) * F4::splat(w[3])
+    let bytes = |j: usize| -> [u8; 4] { block[j..j + 4].try_into().unwrap() };
+    let px = |j: usize| F4::from_bytes(bytes(j));
+    let (tx, ty) = (F4::splat(fx), F4::splat(fy));
+    let top = px(0).lerp(px(3), tx);
+    let bot = px(stride).lerp(px(stride + 3), tx);
+    let p = bytes(near);
+    (
+        top.lerp(bot, ty) * F4::splat(tap.gain),
+        p[0].max(p[1]).max(p[2]),
+    )
 }
 
 #[cfg(test)]
