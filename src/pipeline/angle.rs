@@ -9,7 +9,7 @@
 
 use super::geometry::PanMap;
 use super::registration::{bilinear4, map_row};
-use super::simd::F4;
+use super::simd::{F4, fill_rgb_row};
 use multiversion::multiversion;
 
 /// One pyramid level of a corrected pair.
@@ -58,28 +58,42 @@ impl Level {
                 &mut self.rot_valid,
             ),
         ] {
-            let (w, fw) = (w as usize, fw);
-            for y in 0..h as usize {
-                let r0 = &src[6 * y * fw..6 * y * fw + 3 * fw];
-                let r1 = &src[(6 * y + 3) * fw..(6 * y + 3) * fw + 3 * fw];
-                let out = &mut dst[3 * y * w..3 * (y + 1) * w];
-                for (x, o) in out.chunks_exact_mut(3).enumerate() {
-                    let (a, b) = (&r0[6 * x..6 * x + 6], &r1[6 * x..6 * x + 6]);
-                    for c in 0..3 {
-                        o[c] = 0.25 * (a[c] + a[3 + c] + b[c] + b[3 + c]);
-                    }
-                }
-                let (v0, v1) = (
-                    &valid_src[2 * y * fw..(2 * y + 1) * fw],
-                    &valid_src[(2 * y + 1) * fw..(2 * y + 2) * fw],
-                );
-                for (x, v) in valid_dst[y * w..(y + 1) * w].iter_mut().enumerate() {
-                    *v = v0[2 * x]
-                        .min(v0[2 * x + 1])
-                        .min(v1[2 * x])
-                        .min(v1[2 * x + 1]);
-                }
-            }
+            halve(src, dst, valid_src, valid_dst, w as usize, h as usize, fw);
+        }
+    }
+}
+
+/// 2×2 box filter of an interleaved RGB f32 image `fw` pixels wide (and of
+/// its validity, a pixel valid where all four are) into `w`×`h`.
+#[multiversion(targets("x86_64+avx2+fma"))]
+fn halve(
+    src: &[f32],
+    dst: &mut [f32],
+    valid_src: &[u8],
+    valid_dst: &mut [u8],
+    w: usize,
+    h: usize,
+    fw: usize,
+) {
+    let quarter = F4::splat(0.25);
+    for y in 0..h {
+        let r0 = &src[6 * y * fw..6 * y * fw + 3 * fw];
+        let r1 = &src[(6 * y + 3) * fw..(6 * y + 3) * fw + 3 * fw];
+        fill_rgb_row(&mut dst[3 * y * w..3 * (y + 1) * w], |x| {
+            let (a, b) = (&r0[6 * x..], &r1[6 * x..]);
+            let sum =
+                F4::load_rgb(a) + F4::load_rgb(&a[3..]) + F4::load_rgb(b) + F4::load_rgb(&b[3..]);
+            (sum * quarter).to_array()
+        });
+        let (v0, v1) = (
+            &valid_src[2 * y * fw..(2 * y + 1) * fw],
+            &valid_src[(2 * y + 1) * fw..(2 * y + 2) * fw],
+        );
+        for (x, v) in valid_dst[y * w..(y + 1) * w].iter_mut().enumerate() {
+            *v = v0[2 * x]
+                .min(v0[2 * x + 1])
+                .min(v1[2 * x])
+                .min(v1[2 * x + 1]);
         }
     }
 }
@@ -211,7 +225,7 @@ pub struct AngleEstimate {
 
 /// About how many pixels one S(θ) evaluation samples on a refinement level:
 /// enough that S is smooth at a hundredth of a pixel, few enough to be cheap.
-pub const REFINE_SAMPLES: u32 = 20_000;
+pub const REFINE_SAMPLES: u32 = 10_000;
 
 /// The sampling stride of `level` (index `l`, 0 finest, `top` coarsest):
 /// every pixel on the coarsest level, where the grid search needs every bit

@@ -347,7 +347,13 @@ impl Pipeline {
             &work.rot_clipped,
             &mut work.unreliable,
         );
-        let gain = registration::chromatic_gain(&l0.reference, &work.transformed, &work.common);
+        // Eq. 7's gain: as the angle search measured it at θ_opt on the
+        // finest level (over the common view, on its sample grid), which
+        // saves a pass over both frames; over every pixel without one.
+        let gain = match estimate {
+            Some(e) => e.gain,
+            None => registration::chromatic_gain(&l0.reference, &work.transformed, &work.common),
+        };
         stop(&mut timings.registration);
 
         // 6: D, thresholds, H.
@@ -482,6 +488,8 @@ impl Pipeline {
         let mut to_fill = glass.clone();
         morphology::dilate(&mut to_fill, w, h, FILL_DILATION_PX);
         let moving = removal::selected_mask(&labels, &blobs, &is_moving, w, h);
+        let mut fill_labels = Vec::new();
+        let fill_blobs = label::label(&to_fill, w, h, &mut fill_labels);
         let mut restored_ref = corrected_reference.clone();
         removal::fill(
             removal::FillPlan {
@@ -491,6 +499,8 @@ impl Pipeline {
                 to_other: &map,
                 gain,
                 noise: &to_fill,
+                noise_labels: &fill_labels,
+                noise_blobs: &fill_blobs,
                 exclude: &moving,
                 other_moving: &moving_rot,
             },
@@ -506,6 +516,8 @@ impl Pipeline {
                 to_other: &inverse,
                 gain: 1.0 / gain,
                 noise: &to_fill,
+                noise_labels: &fill_labels,
+                noise_blobs: &fill_blobs,
                 exclude: &moving_rot,
                 other_moving: &moving,
             },

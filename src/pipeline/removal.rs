@@ -10,7 +10,7 @@
 //! noise too) are inpainted from their surroundings.
 
 use super::geometry::PanMap;
-use super::label::{Blob, label};
+use super::label::Blob;
 use super::registration::sample_bilinear;
 use super::to_u8;
 
@@ -146,6 +146,9 @@ pub struct FillPlan<'a> {
     pub gain: f32,
     /// The dilated glass mask (0/1): the pixels to refill, in both frames.
     pub noise: &'a [u8],
+    /// Its regions, as [`label`] gives them (both frames share them).
+    pub noise_labels: &'a [u32],
+    pub noise_blobs: &'a [Blob],
     /// Pixels to keep out of the offset ring (moving objects).
     pub exclude: &'a [u8],
     /// Moving objects in the other frame's pixels: never a fill source, or
@@ -168,6 +171,8 @@ pub fn fill(plan: FillPlan<'_>, w: usize, h: usize) -> usize {
         to_other,
         gain,
         noise,
+        noise_labels: labels,
+        noise_blobs: blobs,
         exclude,
         other_moving,
     } = plan;
@@ -185,8 +190,6 @@ pub fn fill(plan: FillPlan<'_>, w: usize, h: usize) -> usize {
         let rgb = sample_bilinear(other, w as u32, h as u32, sx as f32, sy as f32)?;
         Some([rgb[0] * gain, rgb[1] * gain, rgb[2] * gain])
     };
-    let mut labels = Vec::new();
-    let blobs = label(noise, w, h, &mut labels);
     let mut unknown = Vec::new();
     let mut inpainted = 0;
     for (k, b) in blobs.iter().enumerate() {
@@ -314,6 +317,7 @@ fn inpaint_window(
 
 #[cfg(test)]
 mod tests {
+    use super::super::label::label;
     use super::*;
 
     #[test]
@@ -361,6 +365,8 @@ mod tests {
         }
         let valid = vec![255u8; w * h];
         let none = vec![0u8; w * h];
+        let mut noise_labels = Vec::new();
+        let noise_blobs = label(&noise, w, h, &mut noise_labels);
         let plan = FillPlan {
             target: &mut target,
             other: &other,
@@ -368,6 +374,8 @@ mod tests {
             to_other: &map,
             gain: 1.0,
             noise: &noise,
+            noise_labels: &noise_labels,
+            noise_blobs: &noise_blobs,
             exclude: &none,
             other_moving: &none,
         };
