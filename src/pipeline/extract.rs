@@ -11,21 +11,17 @@ use super::label::{Blob, label};
 use super::morphology;
 use multiversion::multiversion;
 
-/// D(u, v) (eq. 8) after chromatic registration (eq. 7), 0 outside the
-/// common view, in one pass over the pair (the stage is memory-bound):
-/// - `transformed` is scaled by `gain` in place, so later stages see the
-///   registered image;
-/// - `unreliable` comes in holding the rotated frame's clipped pixels carried
-///   into reference coordinates, and leaves marking the differences that
-///   clipping would explain. Clipping only ever lowers a value, so that is
-///   where the clipped frame is the darker (`ref_clipped` marks the
-///   reference's clipped pixels).
-#[allow(clippy::too_many_arguments)]
+/// D(u, v) (eq. 8) between the reference and the registered (positionally
+/// and chromatically) transformed image, 0 outside the common view.
+/// `unreliable` comes in holding the rotated frame's clipped pixels carried
+/// into reference coordinates, and leaves marking the differences that
+/// clipping would explain. Clipping only ever lowers a value, so that is
+/// where the clipped frame is the darker (`ref_clipped` marks the
+/// reference's clipped pixels).
 #[multiversion(targets("x86_64+avx2+fma"))]
 pub fn difference(
     reference: &[f32],
-    transformed: &mut [f32],
-    gain: f32,
+    transformed: &[f32],
     common: &[u8],
     ref_clipped: &[u8],
     unreliable: &mut [u8],
@@ -34,17 +30,14 @@ pub fn difference(
     let pixels = d
         .iter_mut()
         .zip(reference.chunks_exact(3))
-        .zip(transformed.chunks_exact_mut(3))
+        .zip(transformed.chunks_exact(3))
         .zip(common.iter().zip(ref_clipped))
         .zip(unreliable.iter_mut());
     for ((((o, r), t), (&c, &rc)), u) in pixels {
-        for v in t.iter_mut() {
-            *v *= gain;
-        }
         let (x, y, z) = (r[0] - t[0], r[1] - t[1], r[2] - t[2]);
         let dist = (x * x + y * y + z * z).sqrt();
         *o = if c != 0 { dist } else { 0.0 };
-        let darker = r[0] + r[1] + r[2] - (t[0] + t[1] + t[2]);
+        let darker = x + y + z;
         *u = ((*u != 0 && darker > 0.0) || (rc != 0 && darker < 0.0)) as u8 & (c != 0) as u8;
     }
 }
@@ -62,14 +55,25 @@ pub fn rgb_distance(a: &[f32], b: &[f32], gain: f32) -> f32 {
 pub fn robust_stats(d: &[f32], common: &[u8]) -> (f32, f32) {
     const BIN: f32 = 0.125;
     const BINS: usize = 2048;
-    let mut hist = [0u32; BINS];
-    let mut n = 0u32;
-    for (&v, &c) in d.iter().zip(common) {
-        if c != 0 {
-            hist[((v / BIN) as usize).min(BINS - 1)] += 1;
-            n += 1;
+    // Four histograms filled in turn, added up after: D clusters in a few
+    // bins, and one histogram would chain each increment on the last.
+    let mut hists = [[0u32; BINS]; 4];
+    let bin = |v: f32| (v * (1.0 / BIN)).min((BINS - 1) as f32) as i32 as usize;
+    let mut quads = d.chunks_exact(4).zip(common.chunks_exact(4));
+    for (v, c) in &mut quads {
+        for k in 0..4 {
+            hists[k][bin(v[k])] += (c[k] != 0) as u32;
         }
     }
+    let tail = d.len() / 4 * 4;
+    for (&v, &c) in d[tail..].iter().zip(&common[tail..]) {
+        hists[0][bin(v)] += (c != 0) as u32;
+    }
+    let mut hist = [0u32; BINS];
+    for (i, h) in hist.iter_mut().enumerate() {
+        *h = hists[0][i] + hists[1][i] + hists[2][i] + hists[3][i];
+    }
+    let n: u32 = hist.iter().sum();
     if n == 0 {
         return (0.0, 0.0);
     }
@@ -206,34 +210,31 @@ mod tests {
     use super::*;
 
     #[test]
-    fn difference_is_the_rgb_distance_after_the_gain() {
+    fn difference_is_the_rgb_distance_with_its_clipping_test() {
         let r = [
             10.0, 20.0, 30.0, 0.0, 0.0, 0.0, 50.0, 50.0, 50.0, 50.0, 50.0, 50.0,
         ];
-        let mut t = [
-            6.5, 12.0, 15.0, 4.5, 4.5, 4.5, 30.0, 30.0, 30.0, 30.0, 30.0, 30.0,
+        let t = [
+            13.0, 24.0, 30.0, 9.0, 9.0, 9.0, 60.0, 60.0, 60.0, 60.0, 60.0, 60.0,
         ];
         let mut d = [0.0; 4];
-        // Pixel 2: the rotated frame clipped yet is the brighter after the
-        // gain, not a difference clipping explains; pixel 3: the reference
-        // clipped and is the darker, one it explains.
+        // Pixel 2: the rotated frame clipped yet is the brighter, not a
+        // difference clipping explains; pixel 3: the reference clipped and
+        // is the darker, one it explains.
         let mut unreliable = [0, 0, 1, 0];
         difference(
             &r,
-            &mut t,
-            2.0,
+            &t,
             &[255, 0, 255, 255],
             &[0, 0, 0, 1],
             &mut unreliable,
             &mut d,
         );
         assert_eq!(d[..2], [5.0, 0.0]);
-        assert_eq!(t[..6], [13.0, 24.0, 30.0, 9.0, 9.0, 9.0]);
         assert_eq!(unreliable, [0, 0, 0, 1]);
         // Clipped and darker: explained by clipping.
-        let mut t2 = [30.0; 3];
         let mut u2 = [1];
-        difference(&r[6..9], &mut t2, 1.0, &[255], &[0], &mut u2, &mut d[..1]);
+        difference(&r[6..9], &[30.0; 3], &[255], &[0], &mut u2, &mut d[..1]);
         assert_eq!(u2, [1]);
     }
 

@@ -335,6 +335,11 @@ impl Pipeline {
         let l0 = &self.levels[0];
         let map = geometry::PanMap::new(theta, m.focal_px, cx, cy);
         let inverse = geometry::PanMap::inverse(theta, m.focal_px, cx, cy);
+        // Eq. 7's gain: as the angle search measured it at θ_opt on the
+        // finest level (over the common view, on its sample grid), applied
+        // as the warp samples; without an estimate, over every pixel of the
+        // view, after the warp.
+        let gain = estimate.map_or(1.0, |e| e.gain);
         registration::warp_into_reference(
             &l0.rotated,
             &l0.rot_valid,
@@ -342,25 +347,27 @@ impl Pipeline {
             m.width,
             m.height,
             &map,
+            gain,
             &mut work.transformed,
             &mut work.common,
             &work.rot_clipped,
             &mut work.unreliable,
         );
-        // Eq. 7's gain: as the angle search measured it at θ_opt on the
-        // finest level (over the common view, on its sample grid), which
-        // saves a pass over both frames; over every pixel without one.
         let gain = match estimate {
-            Some(e) => e.gain,
-            None => registration::chromatic_gain(&l0.reference, &work.transformed, &work.common),
+            Some(_) => gain,
+            None => {
+                let g =
+                    registration::chromatic_gain(&l0.reference, &work.transformed, &work.common);
+                work.transformed.iter_mut().for_each(|v| *v *= g);
+                g
+            }
         };
         stop(&mut timings.registration);
 
         // 6: D, thresholds, H.
         extract::difference(
             &l0.reference,
-            &mut work.transformed,
-            gain,
+            &work.transformed,
             &work.common,
             &work.ref_clipped,
             &mut work.unreliable,
@@ -524,6 +531,7 @@ impl Pipeline {
             w,
             h,
         );
+        let noise_mask = to_mask(&glass, m.width, m.height);
         let out = Restoration {
             pan_deg: theta.to_degrees(),
             thresholds: Thresholds { t1, t1_low, t2 },
@@ -531,8 +539,8 @@ impl Pipeline {
             corrected_rotated,
             restored_reference: restored_ref,
             restored_rotated: restored_rot,
-            noise_reference: to_mask(&glass, m.width, m.height),
-            noise_rotated: to_mask(&glass, m.width, m.height),
+            noise_reference: noise_mask.clone(),
+            noise_rotated: noise_mask,
             moving: to_mask(&moving, m.width, m.height),
             common_view: to_mask(common, m.width, m.height),
             regions,

@@ -32,8 +32,9 @@ pub fn sample_bilinear(data: &[f32], w: u32, h: u32, x: f32, y: f32) -> Option<[
 }
 
 /// Positional registration: writes into `out` the rotated image resampled in
-/// reference coordinates through `map` (reference → rotated), and into
-/// `common` 255 for the common field of view. `rot_valid` marks the rotated
+/// reference coordinates through `map` (reference → rotated) and multiplied
+/// by `gain` (chromatic registration, when the gain is already known; 1
+/// otherwise), and into `common` 255 for the common field of view. `rot_valid` marks the rotated
 /// pixels that hold data; `ref_valid` the reference pixels that do.
 /// `rot_flags` (one byte per rotated pixel) is carried along to `flags_out`
 /// by nearest neighbour.
@@ -46,12 +47,14 @@ pub fn warp_into_reference(
     w: u32,
     h: u32,
     map: &PanMap,
+    gain: f32,
     out: &mut [f32],
     common: &mut [u8],
     rot_flags: &[u8],
     flags_out: &mut [u8],
 ) {
     let (w, h) = (w as usize, h as usize);
+    let gain = F4::splat(gain);
     let row_px = 3 * w;
     let (xmax, ymax) = ((w - 1) as f32, (h - 1) as f32);
     let mut xs = vec![0.0f32; w];
@@ -78,7 +81,7 @@ pub fn warp_into_reference(
             let (fx, fy) = (sx - x0 as f32, sy - y0 as f32);
             flags_row[x] = rot_flags[(y0 + (fy >= 0.5) as usize) * w + x0 + (fx >= 0.5) as usize];
             common_row[x] = 255;
-            bilinear4(rotated, 3 * (y0 * w + x0), row_px, fx, fy).to_array()
+            (bilinear4(rotated, 3 * (y0 * w + x0), row_px, fx, fy) * gain).to_array()
         });
     }
 }
@@ -201,6 +204,7 @@ mod tests {
             w,
             h,
             map,
+            1.0,
             &mut out,
             &mut common,
             &ones,
