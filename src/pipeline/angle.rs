@@ -151,7 +151,7 @@ pub fn score(
     // view, with both brightness sums for eq. 7.
     let nx = w.div_ceil(step);
     for y in (0..h).step_by(step) {
-        map_row(&map, y, step, &mut xs[..nx], &mut ys[..nx]);
+        map_row(&map, y, 0, step, &mut xs[..nx], &mut ys[..nx]);
         let (mut row_ref, mut row_rot) = (F4::splat(0.0), F4::splat(0.0));
         let ref_row = &level.ref_valid[y * w..(y + 1) * w];
         let ref_px = &refi[3 * y * w..3 * (y + 1) * w];

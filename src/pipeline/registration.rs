@@ -60,7 +60,7 @@ pub fn warp_into_reference(
     let mut xs = vec![0.0f32; w];
     let mut ys = vec![0.0f32; w];
     for y in 0..h {
-        map_row(map, y, 1, &mut xs, &mut ys);
+        map_row(map, y, 0, 1, &mut xs, &mut ys);
         let out_row = &mut out[y * row_px..(y + 1) * row_px];
         let common_row = &mut common[y * w..(y + 1) * w];
         let flags_row = &mut flags_out[y * w..(y + 1) * w];
@@ -109,17 +109,26 @@ pub fn bilinear4(data: &[f32], j: usize, stride: usize, fx: f32, fy: f32) -> F4 
     top.lerp(bot, fy)
 }
 
-/// The mapped positions of pixels `(k·stride, y)` of row `y`, for
+/// The mapped positions of pixels `(x0 + k·stride, y)` of row `y`, for
 /// `k < xs.len()`, into `xs` and `ys`. Kept apart from the sampling loops so
 /// that it vectorises: a row of the homography is affine over a row of
 /// pixels, one division per pixel, f32 (positions stay within 10⁻⁴ px).
 /// Positions behind the camera come out negative.
-pub fn map_row(map: &PanMap, y: usize, stride: usize, xs: &mut [f32], ys: &mut [f32]) {
+pub fn map_row(map: &PanMap, y: usize, x0: usize, stride: usize, xs: &mut [f32], ys: &mut [f32]) {
     let hm = &map.h;
-    let yf = y as f64;
-    let (ax, bx) = ((hm[0] * stride as f64) as f32, (hm[1] * yf + hm[2]) as f32);
-    let (ay, by) = ((hm[3] * stride as f64) as f32, (hm[4] * yf + hm[5]) as f32);
-    let (aw, bw) = ((hm[6] * stride as f64) as f32, (hm[7] * yf + hm[8]) as f32);
+    let (xf, yf) = (x0 as f64, y as f64);
+    let (ax, bx) = (
+        (hm[0] * stride as f64) as f32,
+        (hm[0] * xf + hm[1] * yf + hm[2]) as f32,
+    );
+    let (ay, by) = (
+        (hm[3] * stride as f64) as f32,
+        (hm[3] * xf + hm[4] * yf + hm[5]) as f32,
+    );
+    let (aw, bw) = (
+        (hm[6] * stride as f64) as f32,
+        (hm[6] * xf + hm[7] * yf + hm[8]) as f32,
+    );
     for (k, (sx, sy)) in xs.iter_mut().zip(ys.iter_mut()).enumerate() {
         // Through i32, which converts to f32 four at a time (u64 does not).
         let kf = k as i32 as f32;

@@ -11,7 +11,8 @@
 
 use super::geometry::PanMap;
 use super::label::Blob;
-use super::registration::sample_bilinear;
+use super::registration::{bilinear4, map_row};
+use super::simd::F4;
 use super::to_u8;
 
 /// The selected regions (reference coordinates) as they lie in the rotated
@@ -176,20 +177,25 @@ pub fn fill(plan: FillPlan<'_>, w: usize, h: usize) -> usize {
         exclude,
         other_moving,
     } = plan;
-    // The other frame's clean value for this frame's pixel (x, y).
-    let lookup = |x: usize, y: usize| -> Option<[f32; 3]> {
-        let (sx, sy) = to_other.apply(x as f64, y as f64)?;
-        let (rx, ry) = (sx.round(), sy.round());
-        if rx < 0.0 || ry < 0.0 || rx >= w as f64 || ry >= h as f64 {
+    // The other frame's clean value at its position (sx, sy) for a pixel
+    // of this frame, brought to this frame's brightness.
+    let (xmax, ymax) = ((w - 1) as f32, (h - 1) as f32);
+    let g = F4::splat(gain);
+    let source = |sx: f32, sy: f32| -> Option<F4> {
+        if !(sx >= 0.0 && sy >= 0.0 && sx <= xmax && sy <= ymax) {
             return None;
         }
-        let j = ry as usize * w + rx as usize;
+        // In range, so the casts truncate; +0.5 rounds to the nearest.
+        let j = (sy + 0.5) as usize * w + (sx + 0.5) as usize;
         if noise[j] != 0 || other_valid[j] == 0 || other_moving[j] != 0 {
             return None;
         }
-        let rgb = sample_bilinear(other, w as u32, h as u32, sx as f32, sy as f32)?;
-        Some([rgb[0] * gain, rgb[1] * gain, rgb[2] * gain])
+        let (x0, y0) = ((sx as usize).min(w - 2), (sy as usize).min(h - 2));
+        let (fx, fy) = (sx - x0 as f32, sy - y0 as f32);
+        Some(bilinear4(other, 3 * (y0 * w + x0), 3 * w, fx, fy).rgb() * g)
     };
+    // Positions in the other frame, a row of a window at a time.
+    let (mut xs, mut ys) = (vec![0.0f32; w], vec![0.0f32; w]);
     let mut unknown = Vec::new();
     let mut inpainted = 0;
     for (k, b) in blobs.iter().enumerate() {
@@ -198,44 +204,47 @@ pub fn fill(plan: FillPlan<'_>, w: usize, h: usize) -> usize {
         let y0 = (b.y0 as usize).saturating_sub(RING_PX);
         let x1 = (b.x1 as usize + RING_PX).min(w - 1);
         let y1 = (b.y1 as usize + RING_PX).min(h - 1);
+        let (bw, bh) = (x1 - x0 + 1, y1 - y0 + 1);
         // Offset between the frames just outside the region: the fill then
         // meets its surroundings at their level, without a seam.
         let (mut sum, mut n) = ([0.0f64; 3], 0u32);
         for y in y0..=y1 {
+            map_row(to_other, y, x0, 1, &mut xs[..bw], &mut ys[..bw]);
             for x in x0..=x1 {
                 let i = y * w + x;
                 if noise[i] != 0 || exclude[i] != 0 {
                     continue;
                 }
-                if let Some(rgb) = lookup(x, y) {
+                if let Some(v) = source(xs[x - x0], ys[x - x0]) {
+                    let v = v.to_array();
                     for c in 0..3 {
-                        sum[c] += (target[3 * i + c] as f32 - rgb[c]) as f64;
+                        sum[c] += (target[3 * i + c] as f32 - v[c]) as f64;
                     }
                     n += 1;
                 }
             }
         }
         let offset = if n < 4 {
-            [0.0f32; 3]
+            F4::splat(0.0)
         } else {
-            sum.map(|s| (s / n as f64) as f32)
+            let m = sum.map(|s| (s / n as f64) as f32);
+            F4::load(&[m[0], m[1], m[2], 0.0])
         };
         // Fill from the other view where it is clean; inpaint the rest.
-        let (bw, bh) = (x1 - x0 + 1, y1 - y0 + 1);
         unknown.clear();
         unknown.resize(bw * bh, 0u8);
         let mut any_unknown = false;
+        let (rx0, rw) = (b.x0 as usize, (b.x1 - b.x0 + 1) as usize);
         for y in b.y0 as usize..=b.y1 as usize {
-            for x in b.x0 as usize..=b.x1 as usize {
+            map_row(to_other, y, rx0, 1, &mut xs[..rw], &mut ys[..rw]);
+            for x in rx0..rx0 + rw {
                 let i = y * w + x;
                 if labels[i] != id {
                     continue;
                 }
-                match lookup(x, y) {
-                    Some(rgb) => {
-                        for c in 0..3 {
-                            target[3 * i + c] = to_u8(rgb[c] + offset[c]);
-                        }
+                match source(xs[x - rx0], ys[x - rx0]) {
+                    Some(v) => {
+                        target[3 * i..3 * i + 3].copy_from_slice(&(v + offset).to_bytes()[..3])
                     }
                     None => {
                         unknown[(y - y0) * bw + (x - x0)] = 1;
@@ -258,7 +267,11 @@ pub fn inpaint(img: &mut [u8], unknown: &mut [u8], w: usize, h: usize) -> usize 
 }
 
 /// [`inpaint`] inside the window `(x0, y0, ww, wh)` of an image `w` wide;
-/// `unknown` covers the window only.
+/// `unknown` covers the window only. Each ring is the unknown pixels next to
+/// a known one; its values are the weighted means of their known neighbours
+/// (diagonals weigh 0.7), all computed before any is written. The next ring
+/// is found among the neighbours of the last, so the work is proportional to
+/// the unknown area.
 fn inpaint_window(
     img: &mut [u8],
     w: usize,
@@ -266,53 +279,56 @@ fn inpaint_window(
     win: (usize, usize, usize, usize),
 ) -> usize {
     let (x0, y0, ww, wh) = win;
+    let neighbours = |p: usize| {
+        let (px, py) = ((p % ww) as isize, (p / ww) as isize);
+        (-1isize..=1)
+            .flat_map(move |dy| (-1isize..=1).map(move |dx| (dx, dy)))
+            .filter(|&(dx, dy)| dx != 0 || dy != 0)
+            .filter_map(move |(dx, dy)| {
+                let (nx, ny) = (px + dx, py + dy);
+                let inside = nx >= 0 && ny >= 0 && nx < ww as isize && ny < wh as isize;
+                let weight = if dx == 0 || dy == 0 { 1.0 } else { 0.7 };
+                inside.then(|| (ny as usize * ww + nx as usize, weight))
+            })
+    };
+    let mut queued = vec![false; ww * wh];
+    let mut ring: Vec<usize> = (0..ww * wh)
+        .filter(|&p| unknown[p] != 0 && neighbours(p).any(|(q, _)| unknown[q] == 0))
+        .collect();
+    ring.iter().for_each(|&p| queued[p] = true);
+    let (mut values, mut next) = (Vec::new(), Vec::new());
     let mut filled = 0;
-    let mut frontier: Vec<(usize, usize, [f32; 3])> = Vec::new();
-    loop {
-        frontier.clear();
-        for wy in 0..wh {
-            for wx in 0..ww {
-                if unknown[wy * ww + wx] == 0 {
-                    continue;
+    while !ring.is_empty() {
+        values.clear();
+        for &p in &ring {
+            let (mut acc, mut wsum) = ([0.0f32; 3], 0.0f32);
+            for (q, wt) in neighbours(p).filter(|&(q, _)| unknown[q] == 0) {
+                let j = (y0 + q / ww) * w + x0 + q % ww;
+                for c in 0..3 {
+                    acc[c] += wt * img[3 * j + c] as f32;
                 }
-                let (mut acc, mut wsum) = ([0.0f32; 3], 0.0f32);
-                for dy in -1isize..=1 {
-                    for dx in -1isize..=1 {
-                        let (nx, ny) = (wx as isize + dx, wy as isize + dy);
-                        if (dx == 0 && dy == 0)
-                            || nx < 0
-                            || ny < 0
-                            || nx >= ww as isize
-                            || ny >= wh as isize
-                        {
-                            continue;
-                        }
-                        if unknown[ny as usize * ww + nx as usize] != 0 {
-                            continue;
-                        }
-                        let j = (y0 + ny as usize) * w + x0 + nx as usize;
-                        let wt = if dx == 0 || dy == 0 { 1.0 } else { 0.7 };
-                        for c in 0..3 {
-                            acc[c] += wt * img[3 * j + c] as f32;
-                        }
-                        wsum += wt;
-                    }
-                }
-                if wsum > 0.0 {
-                    frontier.push((wx, wy, acc.map(|a| a / wsum)));
+                wsum += wt;
+            }
+            values.push(acc.map(|a| to_u8(a / wsum)));
+        }
+        for (&p, rgb) in ring.iter().zip(&values) {
+            let i = (y0 + p / ww) * w + x0 + p % ww;
+            img[3 * i..3 * i + 3].copy_from_slice(rgb);
+            unknown[p] = 0;
+        }
+        filled += ring.len();
+        next.clear();
+        for &p in &ring {
+            for (q, _) in neighbours(p) {
+                if unknown[q] != 0 && !queued[q] {
+                    queued[q] = true;
+                    next.push(q);
                 }
             }
         }
-        if frontier.is_empty() {
-            return filled;
-        }
-        for &(wx, wy, rgb) in &frontier {
-            let i = (y0 + wy) * w + x0 + wx;
-            img[3 * i..3 * i + 3].copy_from_slice(&rgb.map(to_u8));
-            unknown[wy * ww + wx] = 0;
-        }
-        filled += frontier.len();
+        std::mem::swap(&mut ring, &mut next);
     }
+    filled
 }
 
 #[cfg(test)]
