@@ -279,36 +279,55 @@ fn inpaint_window(
     win: (usize, usize, usize, usize),
 ) -> usize {
     let (x0, y0, ww, wh) = win;
-    let neighbours = |p: usize| {
+    // The eight neighbours of window pixel p inside the window, with their
+    // weights; `visit` gets (neighbour, weight).
+    const AROUND: [(isize, isize, f32); 8] = [
+        (-1, -1, 0.7),
+        (0, -1, 1.0),
+        (1, -1, 0.7),
+        (-1, 0, 1.0),
+        (1, 0, 1.0),
+        (-1, 1, 0.7),
+        (0, 1, 1.0),
+        (1, 1, 0.7),
+    ];
+    let neighbours = |p: usize, visit: &mut dyn FnMut(usize, f32)| {
         let (px, py) = ((p % ww) as isize, (p / ww) as isize);
-        (-1isize..=1)
-            .flat_map(move |dy| (-1isize..=1).map(move |dx| (dx, dy)))
-            .filter(|&(dx, dy)| dx != 0 || dy != 0)
-            .filter_map(move |(dx, dy)| {
-                let (nx, ny) = (px + dx, py + dy);
-                let inside = nx >= 0 && ny >= 0 && nx < ww as isize && ny < wh as isize;
-                let weight = if dx == 0 || dy == 0 { 1.0 } else { 0.7 };
-                inside.then(|| (ny as usize * ww + nx as usize, weight))
-            })
+        for &(dx, dy, wt) in &AROUND {
+            let (nx, ny) = (px + dx, py + dy);
+            if nx >= 0 && ny >= 0 && nx < ww as isize && ny < wh as isize {
+                visit(ny as usize * ww + nx as usize, wt);
+            }
+        }
     };
     let mut queued = vec![false; ww * wh];
-    let mut ring: Vec<usize> = (0..ww * wh)
-        .filter(|&p| unknown[p] != 0 && neighbours(p).any(|(q, _)| unknown[q] == 0))
-        .collect();
-    ring.iter().for_each(|&p| queued[p] = true);
+    let mut ring = Vec::new();
+    for p in 0..ww * wh {
+        if unknown[p] == 0 {
+            continue;
+        }
+        let mut touches = false;
+        neighbours(p, &mut |q, _| touches |= unknown[q] == 0);
+        if touches {
+            queued[p] = true;
+            ring.push(p);
+        }
+    }
     let (mut values, mut next) = (Vec::new(), Vec::new());
     let mut filled = 0;
     while !ring.is_empty() {
         values.clear();
         for &p in &ring {
             let (mut acc, mut wsum) = ([0.0f32; 3], 0.0f32);
-            for (q, wt) in neighbours(p).filter(|&(q, _)| unknown[q] == 0) {
-                let j = (y0 + q / ww) * w + x0 + q % ww;
-                for c in 0..3 {
-                    acc[c] += wt * img[3 * j + c] as f32;
+            neighbours(p, &mut |q, wt| {
+                if unknown[q] == 0 {
+                    let j = 3 * ((y0 + q / ww) * w + x0 + q % ww);
+                    for c in 0..3 {
+                        acc[c] += wt * img[j + c] as f32;
+                    }
+                    wsum += wt;
                 }
-                wsum += wt;
-            }
+            });
             values.push(acc.map(|a| to_u8(a / wsum)));
         }
         for (&p, rgb) in ring.iter().zip(&values) {
@@ -319,12 +338,12 @@ fn inpaint_window(
         filled += ring.len();
         next.clear();
         for &p in &ring {
-            for (q, _) in neighbours(p) {
+            neighbours(p, &mut |q, _| {
                 if unknown[q] != 0 && !queued[q] {
                     queued[q] = true;
                     next.push(q);
                 }
-            }
+            });
         }
         std::mem::swap(&mut ring, &mut next);
     }
@@ -335,6 +354,82 @@ fn inpaint_window(
 mod tests {
     use super::super::label::label;
     use super::*;
+    use proptest::prelude::*;
+
+    /// Inpainting as first written, rescanning the window for every ring:
+    /// the reference for the ring walk.
+    fn inpaint_by_scans(
+        img: &mut [u8],
+        w: usize,
+        unknown: &mut [u8],
+        win: (usize, usize, usize, usize),
+    ) -> usize {
+        let (x0, y0, ww, wh) = win;
+        let mut filled = 0;
+        let mut frontier: Vec<(usize, usize, [f32; 3])> = Vec::new();
+        loop {
+            frontier.clear();
+            for wy in 0..wh {
+                for wx in 0..ww {
+                    if unknown[wy * ww + wx] == 0 {
+                        continue;
+                    }
+                    let (mut acc, mut wsum) = ([0.0f32; 3], 0.0f32);
+                    for dy in -1isize..=1 {
+                        for dx in -1isize..=1 {
+                            let (nx, ny) = (wx as isize + dx, wy as isize + dy);
+                            if (dx == 0 && dy == 0)
+                                || nx < 0
+                                || ny < 0
+                                || nx >= ww as isize
+                                || ny >= wh as isize
+                            {
+                                continue;
+                            }
+                            if unknown[ny as usize * ww + nx as usize] != 0 {
+                                continue;
+                            }
+                            let j = (y0 + ny as usize) * w + x0 + nx as usize;
+                            let wt = if dx == 0 || dy == 0 { 1.0 } else { 0.7 };
+                            for c in 0..3 {
+                                acc[c] += wt * img[3 * j + c] as f32;
+                            }
+                            wsum += wt;
+                        }
+                    }
+                    if wsum > 0.0 {
+                        frontier.push((wx, wy, acc.map(|a| a / wsum)));
+                    }
+                }
+            }
+            if frontier.is_empty() {
+                return filled;
+            }
+            for &(wx, wy, rgb) in &frontier {
+                let i = (y0 + wy) * w + x0 + wx;
+                img[3 * i..3 * i + 3].copy_from_slice(&rgb.map(to_u8));
+                unknown[wy * ww + wx] = 0;
+            }
+            filled += frontier.len();
+        }
+    }
+
+    proptest! {
+        #[test]
+        fn ring_walk_inpaints_like_window_scans(
+            img in proptest::collection::vec(any::<u8>(), 3 * 14 * 9),
+            holes in proptest::collection::vec(prop_oneof![2 => Just(0u8), 3 => Just(1u8)], 14 * 9),
+        ) {
+            let (w, h) = (14, 9);
+            let (mut a, mut b) = (img.clone(), img);
+            let (mut ua, mut ub) = (holes.clone(), holes);
+            let na = inpaint_window(&mut a, w, &mut ua, (0, 0, w, h));
+            let nb = inpaint_by_scans(&mut b, w, &mut ub, (0, 0, w, h));
+            prop_assert_eq!(na, nb);
+            prop_assert_eq!(a, b);
+            prop_assert_eq!(ua, ub);
+        }
+    }
 
     #[test]
     fn inpaint_reproduces_a_smooth_ramp() {
