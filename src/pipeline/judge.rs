@@ -14,6 +14,7 @@
 use super::extract::rgb_distance;
 use super::geometry::PanMap;
 use super::label::Blob;
+use super::registration::map_row;
 use super::{FrameSide, RegionKind};
 
 /// Existence rates `(E_reference, E_rotated)` of every labelled region.
@@ -32,13 +33,13 @@ pub fn existence_rates(
     // drop separates the two. A twin position inside the region itself is
     // the region overlapping its own shifted copy, as a slow object whose two
     // positions merged does, and scores 0.
-    let score = |pos: Option<(f64, f64)>, id: u32| -> f32 {
-        let Some((x, y)) = pos else { return 0.5 };
-        let (xi, yi) = (x.round(), y.round());
-        if xi < 0.0 || yi < 0.0 || xi >= w as f64 || yi >= h as f64 {
+    let score = |x: f32, y: f32, id: u32| -> f32 {
+        // Nearest pixel; positions behind the camera come as NaN.
+        let (xr, yr) = (x + 0.5, y + 0.5);
+        if !(xr >= 0.0 && yr >= 0.0 && xr < w as f32 && yr < h as f32) {
             return 0.5;
         }
-        let j = yi as usize * w + xi as usize;
+        let j = yr as usize * w + xr as usize;
         if common[j] == 0 {
             0.5
         } else if h_mask[j] != 0 && labels[j] != id {
@@ -47,21 +48,30 @@ pub fn existence_rates(
             0.0
         }
     };
+    // Twin positions a row of a bounding box at a time.
+    let mut buf = vec![0.0f32; 4 * w];
     blobs
         .iter()
         .enumerate()
         .map(|(k, b)| {
             let id = k as u32 + 1;
+            let (x0, bw) = (b.x0 as usize, (b.x1 - b.x0 + 1) as usize);
+            let (ix, rest) = buf.split_at_mut(w);
+            let (iy, rest) = rest.split_at_mut(w);
+            let (mx, my) = rest.split_at_mut(w);
             let (mut n_ref, mut n_rot) = (0.0f64, 0.0f64);
-            for y in b.y0..=b.y1 {
-                for x in b.x0..=b.x1 {
-                    if labels[y as usize * w + x as usize] != id {
-                        continue;
+            for y in b.y0 as usize..=b.y1 as usize {
+                map_row(inverse, y, x0, 1, &mut ix[..bw], &mut iy[..bw]);
+                map_row(map, y, x0, 1, &mut mx[..bw], &mut my[..bw]);
+                let (mut row_ref, mut row_rot) = (0.0f32, 0.0f32);
+                for (k, &l) in labels[y * w + x0..y * w + x0 + bw].iter().enumerate() {
+                    if l == id {
+                        row_ref += score(ix[k], iy[k], id);
+                        row_rot += score(mx[k], my[k], id);
                     }
-                    let (xf, yf) = (x as f64, y as f64);
-                    n_ref += score(inverse.apply(xf, yf), id) as f64;
-                    n_rot += score(map.apply(xf, yf), id) as f64;
                 }
+                n_ref += row_ref as f64;
+                n_rot += row_rot as f64;
             }
             let n = b.pixels.max(1) as f64;
             ((n_ref / n) as f32, (n_rot / n) as f32)
@@ -431,6 +441,38 @@ pub fn moving_side(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_drop_and_its_twin_have_the_rates_of_their_hypotheses() {
+        // Drop A on the reference at p; its twin B where the transformed image
+        // shows it, M⁻¹(p). A must score 1 as reference noise and 0 as
+        // rotated noise; B the other way round. Outside the common view, ½.
+        let (w, h, f) = (120usize, 80usize, 100.0);
+        let (cx, cy) = ((w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0);
+        let map = PanMap::new(0.1, f, cx, cy);
+        let inverse = PanMap::inverse(0.1, f, cx, cy);
+        let (tx, ty) = inverse.apply(60.0, 40.0).unwrap();
+        let mut mask = vec![0u8; w * h];
+        for y in 0..h {
+            for x in 0..w {
+                let (xf, yf) = (x as f64, y as f64);
+                let disc = |cx: f64, cy: f64| (xf - cx).powi(2) + (yf - cy).powi(2) <= 16.0;
+                mask[y * w + x] = (disc(60.0, 40.0) || disc(tx, ty)) as u8;
+            }
+        }
+        let mut labels = Vec::new();
+        let blobs = super::super::label::label(&mask, w, h, &mut labels);
+        assert_eq!(blobs.len(), 2);
+        let a = labels[40 * w + 60] as usize - 1;
+        let b = labels[ty.round() as usize * w + tx.round() as usize] as usize - 1;
+        let common = vec![255u8; w * h];
+        let rates = existence_rates(&labels, &blobs, &mask, &common, w, h, &map, &inverse);
+        assert!(rates[a].0 > 0.9 && rates[a].1 < 0.1, "{:?}", rates[a]);
+        assert!(rates[b].1 > 0.9 && rates[b].0 < 0.1, "{:?}", rates[b]);
+        let none = vec![0u8; w * h];
+        let rates = existence_rates(&labels, &blobs, &mask, &none, w, h, &map, &inverse);
+        assert_eq!(rates[a], (0.5, 0.5));
+    }
 
     #[test]
     fn table_two() {

@@ -30,6 +30,7 @@ pub fn regions_in_rotated(
 ) -> (Vec<u8>, Vec<Option<[u32; 4]>>) {
     let mut out = vec![0u8; w * h];
     let mut boxes = vec![None; blobs.len()];
+    let (mut px, mut py) = (vec![0.0f32; w], vec![0.0f32; w]);
     for (k, b) in blobs.iter().enumerate() {
         if !selected[k] {
             continue;
@@ -55,16 +56,16 @@ pub fn regions_in_rotated(
         }
         let id = k as u32 + 1;
         let mut bb = (u32::MAX, u32::MAX, 0u32, 0u32);
+        let bw = xe as usize - xs + 1;
         for y in ys..=ye as usize {
+            map_row(inverse, y, xs, 1, &mut px[..bw], &mut py[..bw]);
             for x in xs..=xe as usize {
-                let Some((sx, sy)) = inverse.apply(x as f64, y as f64) else {
-                    continue;
-                };
-                let (sx, sy) = (sx.round(), sy.round());
+                // Nearest pixel; positions behind the camera come as NaN.
+                let (sx, sy) = (px[x - xs] + 0.5, py[x - xs] + 0.5);
                 if sx >= 0.0
                     && sy >= 0.0
-                    && sx < w as f64
-                    && sy < h as f64
+                    && sx < w as f32
+                    && sy < h as f32
                     && labels[sy as usize * w + sx as usize] == id
                 {
                     out[y * w + x] = 1;
