@@ -174,12 +174,10 @@ pub struct Corrected<'a> {
 fn sample(data: &[u8], stride: usize, tap: &Tap) -> (F4, u8) {
     let i = 3 * (tap.src & INDEX_BITS) as usize;
     let (fx, fy) = (tap.fx as f32 * FRACTION, tap.fy as f32 * FRACTION);
-    let near = match (tap.src & NEAREST_RIGHT != 0, tap.src & NEAREST_BELOW != 0) {
-        (false, false) => 0,
-        (true, false) => 3,
-        (false, true) => stride,
-        (true, true) => stride + 3,
-    };
+    // Arithmetic, not a branch: which neighbour is nearest changes from
+    // pixel to pixel without a pattern a predictor could learn.
+    let near = 3 * (tap.src & NEAREST_RIGHT != 0) as usize
+        + stride * (tap.src & NEAREST_BELOW != 0) as usize;
     // Four bytes per tap, from one bounds-checked block, where the frame has
     // them: all but its bottom-right pixel, which has three.
     let Some(block) = data.get(i..i + stride + 7) else {

@@ -178,26 +178,50 @@ pub fn grow(
     t_low: f32,
     max_steps: u32,
 ) {
-    let mut ring: Vec<usize> = (0..mask.len()).filter(|&i| mask[i] != 0).collect();
+    // The seeds, skipping empty mask eight bytes at a time.
+    let mut ring: Vec<usize> = Vec::new();
+    for (c, chunk) in mask.chunks(8).enumerate() {
+        if chunk.iter().any(|&m| m != 0) {
+            ring.extend(
+                (0..chunk.len())
+                    .filter(|&k| chunk[k] != 0)
+                    .map(|k| 8 * c + k),
+            );
+        }
+    }
     let mut next = Vec::new();
+    let take = |j: usize, mask: &mut [u8], next: &mut Vec<usize>| {
+        if mask[j] == 0 && common[j] != 0 && d[j] > t_low {
+            mask[j] = 1;
+            next.push(j);
+        }
+    };
     for _ in 0..max_steps {
         if ring.is_empty() {
             break;
         }
         next.clear();
         for &i in &ring {
-            let (x, y) = ((i % w) as isize, (i / w) as isize);
-            for dy in -1..=1isize {
-                for dx in -1..=1isize {
-                    let (nx, ny) = (x + dx, y + dy);
-                    if nx < 0 || ny < 0 || nx >= w as isize || ny >= h as isize {
-                        continue;
-                    }
-                    let j = ny as usize * w + nx as usize;
-                    if mask[j] == 0 && common[j] != 0 && d[j] > t_low {
-                        mask[j] = 1;
-                        next.push(j);
-                    }
+            let (x, y) = (i % w, i / w);
+            if x > 0 && y > 0 && x + 1 < w && y + 1 < h {
+                // Inside the frame: all eight neighbours exist.
+                for j in [
+                    i - w - 1,
+                    i - w,
+                    i - w + 1,
+                    i - 1,
+                    i + 1,
+                    i + w - 1,
+                    i + w,
+                    i + w + 1,
+                ] {
+                    take(j, mask, &mut next);
+                }
+                continue;
+            }
+            for ny in y.saturating_sub(1)..(y + 2).min(h) {
+                for nx in x.saturating_sub(1)..(x + 2).min(w) {
+                    take(ny * w + nx, mask, &mut next);
                 }
             }
         }
