@@ -50,24 +50,27 @@ pub fn rgb_distance(a: &[f32], b: &[f32], gain: f32) -> f32 {
     (x * x + y * y + z * z).sqrt()
 }
 
-/// Robust statistics of D over the common view: median and scaled MAD.
+/// Robust statistics of D over the common view: median and scaled MAD, from
+/// every `row_step`-th row of an image `w` wide.
 #[multiversion(targets("x86_64+avx2+fma"))]
-pub fn robust_stats(d: &[f32], common: &[u8]) -> (f32, f32) {
+pub fn robust_stats(d: &[f32], common: &[u8], w: usize, row_step: usize) -> (f32, f32) {
     const BIN: f32 = 0.125;
     const BINS: usize = 2048;
     // Four histograms filled in turn, added up after: D clusters in a few
     // bins, and one histogram would chain each increment on the last.
     let mut hists = [[0u32; BINS]; 4];
     let bin = |v: f32| (v * (1.0 / BIN)).min((BINS - 1) as f32) as i32 as usize;
-    let mut quads = d.chunks_exact(4).zip(common.chunks_exact(4));
-    for (v, c) in &mut quads {
-        for k in 0..4 {
-            hists[k][bin(v[k])] += (c[k] != 0) as u32;
+    for (d, common) in d.chunks(w).zip(common.chunks(w)).step_by(row_step.max(1)) {
+        let mut quads = d.chunks_exact(4).zip(common.chunks_exact(4));
+        for (v, c) in &mut quads {
+            for k in 0..4 {
+                hists[k][bin(v[k])] += (c[k] != 0) as u32;
+            }
         }
-    }
-    let tail = d.len() / 4 * 4;
-    for (&v, &c) in d[tail..].iter().zip(&common[tail..]) {
-        hists[0][bin(v)] += (c != 0) as u32;
+        let tail = d.len() / 4 * 4;
+        for (&v, &c) in d[tail..].iter().zip(&common[tail..]) {
+            hists[0][bin(v)] += (c != 0) as u32;
+        }
     }
     let mut hist = [0u32; BINS];
     for (i, h) in hist.iter_mut().enumerate() {
@@ -109,8 +112,10 @@ pub fn robust_stats(d: &[f32], common: &[u8]) -> (f32, f32) {
 
 /// T1 and the hysteresis threshold chosen from the pair: far enough above the
 /// background's spread that sensor noise and interpolation residue stay out.
-pub fn auto_thresholds(d: &[f32], common: &[u8]) -> (f32, f32) {
-    let (median, sigma) = robust_stats(d, common);
+/// The statistics come from every other row of the `w`-wide D: hundreds of
+/// thousands of samples at camera resolutions, at half the cost.
+pub fn auto_thresholds(d: &[f32], common: &[u8], w: usize) -> (f32, f32) {
+    let (median, sigma) = robust_stats(d, common, w, 2);
     let t1 = (median + 9.0 * sigma).clamp(14.0, 80.0);
     let low = (median + 4.5 * sigma).clamp(8.0, t1);
     (t1, low)
@@ -267,7 +272,11 @@ mod tests {
         // Values 0..1000 uniformly spread in [0, 10): median 5, MAD 2.5.
         let d: Vec<f32> = (0..1000).map(|i| i as f32 / 100.0).collect();
         let c = vec![1u8; d.len()];
-        let (m, s) = robust_stats(&d, &c);
+        let (m, s) = robust_stats(&d, &c, 1000, 1);
+        // Every other row: a second row of zeros is left out.
+        let d2 = [&d[..], &[0.0; 1000][..]].concat();
+        let (m2, s2) = robust_stats(&d2, &[&c[..], &c[..]].concat(), 1000, 2);
+        assert_eq!((m2, s2), (m, s));
         assert!((m - 5.0).abs() < 0.2, "median {m}");
         assert!((s - 1.4826 * 2.5).abs() < 0.3, "sigma {s}");
     }

@@ -379,7 +379,7 @@ impl Pipeline {
             &work.unreliable[..],
             &work.d[..],
         );
-        let (auto_t1, auto_low) = extract::auto_thresholds(d, common);
+        let (auto_t1, auto_low) = extract::auto_thresholds(d, common, w);
         let (t1, t1_low) = match self.params.t1 {
             Some(t) => (t, (0.5 * t).min(auto_low.max(0.5 * t))),
             None => (auto_t1, auto_low),
