@@ -134,19 +134,24 @@ fn correct<const N: usize>(
     clip_level: u8,
 ) {
     let n = taps.len();
+    let data: [&[u8]; N] = std::array::from_fn(|f| raws[f].as_raw().as_slice());
     // Four lanes written per pixel: the fourth lands on the next pixel's
     // red, which that pixel then overwrites; the last pixel writes three.
     let (last, body) = taps.split_last().expect("a frame has pixels");
     for (k, tap) in body.iter().enumerate() {
-        for (raw, out) in raws.iter().zip(outs.iter_mut()) {
-            let (v, peak) = sample(raw.as_raw(), stride, tap);
+        let at = Where::of(tap, stride);
+        for f in 0..N {
+            let (v, peak) = at.sample(data[f], stride);
+            let out = &mut outs[f];
             out.rgb[3 * k..3 * k + 4].copy_from_slice(&v.to_array());
             out.rgb8[3 * k..3 * k + 4].copy_from_slice(&v.to_bytes());
             out.clipped[k] = (tap.gain != 0.0 && peak >= clip_level) as u8;
         }
     }
-    for (raw, out) in raws.iter().zip(outs.iter_mut()) {
-        let (v, peak) = sample(raw.as_raw(), stride, last);
+    let at = Where::of(last, stride);
+    for f in 0..N {
+        let (v, peak) = at.sample(data[f], stride);
+        let out = &mut outs[f];
         out.rgb[3 * n - 3..].copy_from_slice(&v.to_array()[..3]);
         out.rgb8[3 * n - 3..].copy_from_slice(&v.to_bytes()[..3]);
         out.clipped[n - 1] = (last.gain != 0.0 && peak >= clip_level) as u8;
@@ -166,40 +171,68 @@ pub struct Corrected<'a> {
     pub clipped: &'a mut [u8],
 }
 
-/// One corrected pixel: bilinear between its four source pixels, on four
-/// lanes (R, G, B and a spare: the next pixel's red), times the shading
-/// gain; and the largest channel of the nearest source pixel. Invalid taps
-/// (index 0, zero gain) read in bounds and give 0.
-#[inline(always)]
-fn sample(data: &[u8], stride: usize, tap: &Tap) -> (F4, u8) {
-    let i = 3 * (tap.src & INDEX_BITS) as usize;
-    let (fx, fy) = (tap.fx as f32 * FRACTION, tap.fy as f32 * FRACTION);
-    // Arithmetic, not a branch: which neighbour is nearest changes from
-    // pixel to pixel without a pattern a predictor could learn.
-    let near = 3 * (tap.src & NEAREST_RIGHT != 0) as usize
-        + stride * (tap.src & NEAREST_BELOW != 0) as usize;
-    // Four bytes per tap, from one bounds-checked block, where the frame has
-    // them: all but its bottom-right pixel, which has three.
-    let Some(block) = data.get(i..i + stride + 7) else {
-        let at = |k: usize| data[i + k] as f32;
-        let lerp = |a: f32, b: f32, t: f32| a + t * (b - a);
-        let c = |c: usize| {
-            let top = lerp(at(c), at(3 + c), fx);
-            tap.gain * lerp(top, lerp(at(stride + c), at(stride + 3 + c), fx), fy)
+/// A tap unpacked, once for all the frames it is applied to.
+#[derive(Clone, Copy)]
+struct Where {
+    /// First byte of the top-left source pixel.
+    i: usize,
+    /// Offset of the nearest source pixel from it, bytes.
+    near: usize,
+    fx: f32,
+    fy: f32,
+    gain: F4,
+}
+
+impl Where {
+    #[inline(always)]
+    fn of(tap: &Tap, stride: usize) -> Where {
+        Where {
+            i: 3 * (tap.src & INDEX_BITS) as usize,
+            // Arithmetic, not a branch: which neighbour is nearest changes
+            // from pixel to pixel without a pattern a predictor could learn.
+            near: 3 * (tap.src & NEAREST_RIGHT != 0) as usize
+                + stride * (tap.src & NEAREST_BELOW != 0) as usize,
+            fx: tap.fx as f32 * FRACTION,
+            fy: tap.fy as f32 * FRACTION,
+            gain: F4::splat(tap.gain),
+        }
+    }
+
+    /// The corrected pixel of frame `data`: bilinear between the four
+    /// source pixels, on four lanes (R, G, B and a spare: the next pixel's
+    /// red), times the shading gain; and the largest channel of the nearest
+    /// source pixel. Invalid taps (index 0, zero gain) read in bounds and
+    /// give 0.
+    #[inline(always)]
+    fn sample(&self, data: &[u8], stride: usize) -> (F4, u8) {
+        let Where {
+            i,
+            near,
+            fx,
+            fy,
+            gain,
+        } = *self;
+        // Four bytes per tap, from one bounds-checked block, where the frame
+        // has them: all but its bottom-right pixel, which has three.
+        let Some(block) = data.get(i..i + stride + 7) else {
+            let at = |k: usize| data[i + k] as f32;
+            let lerp = |a: f32, b: f32, t: f32| a + t * (b - a);
+            let c = |c: usize| {
+                let top = lerp(at(c), at(3 + c), fx);
+                lerp(top, lerp(at(stride + c), at(stride + 3 + c), fx), fy)
+            };
+            let p = &data[i + near..i + near + 3];
+            let v = F4::load(&[c(0), c(1), c(2), 0.0]) * gain;
+            return (v, p[0].max(p[1]).max(p[2]));
         };
-        let p = &data[i + near..i + near + 3];
-        return (F4::load(&[c(0), c(1), c(2), 0.0]), p[0].max(p[1]).max(p[2]));
-    };
-    let bytes = |j: usize| -> [u8; 4] { block[j..j + 4].try_into().unwrap() };
-    let px = |j: usize| F4::from_bytes(bytes(j));
-    let (tx, ty) = (F4::splat(fx), F4::splat(fy));
-    let top = px(0).lerp(px(3), tx);
-    let bot = px(stride).lerp(px(stride + 3), tx);
-    let p = bytes(near);
-    (
-        top.lerp(bot, ty) * F4::splat(tap.gain),
-        p[0].max(p[1]).max(p[2]),
-    )
+        let bytes = |j: usize| -> [u8; 4] { block[j..j + 4].try_into().unwrap() };
+        let px = |j: usize| F4::from_bytes(bytes(j));
+        let (tx, ty) = (F4::splat(fx), F4::splat(fy));
+        let top = px(0).lerp(px(3), tx);
+        let bot = px(stride).lerp(px(stride + 3), tx);
+        let p = bytes(near);
+        (top.lerp(bot, ty) * gain, p[0].max(p[1]).max(p[2]))
+    }
 }
 
 #[cfg(test)]

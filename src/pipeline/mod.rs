@@ -225,6 +225,9 @@ impl Pipeline {
         }
         let mut levels = vec![angle::Level::default(); count];
         levels[0].resize(model.width, model.height, model.focal_px);
+        // Which corrected pixels hold data depends on the camera only.
+        levels[0].ref_valid.copy_from_slice(correction.valid());
+        levels[0].rot_valid.copy_from_slice(correction.valid());
         for l in 1..count {
             let (w, h, f) = (
                 levels[l - 1].width / 2,
@@ -314,8 +317,6 @@ impl Pipeline {
             ];
             self.correction
                 .apply([reference, rotated], outs, CLIP_LEVEL);
-            l0.ref_valid.copy_from_slice(self.correction.valid());
-            l0.rot_valid.copy_from_slice(self.correction.valid());
         }
         for l in 1..self.levels.len() {
             let (finer, coarser) = self.levels.split_at_mut(l);
