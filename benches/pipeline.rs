@@ -6,8 +6,9 @@
 //! is built once per camera, as the daemon does, so the camera-dependent
 //! tables are not timed. Times are this thread's CPU time
 //! (`CLOCK_THREAD_CPUTIME_ID`) so that a machine busy with other work still
-//! measures what one core needs. After the criterion runs, each stage's share
-//! of the total is printed from the pipeline's own timings.
+//! measures what one core needs. The allocator keeps freed buffers, as in
+//! the daemon (`wiperd::memory`). After the criterion runs, each stage's
+//! share of the total is printed from the pipeline's own timings.
 
 use criterion::Criterion;
 use std::hint::black_box;
@@ -58,6 +59,8 @@ fn add(acc: &mut StageTimings, t: &StageTimings) {
 }
 
 fn main() {
+    // As the daemon and `wiperd restore` do.
+    wiperd::memory::keep_freed_buffers();
     let mut c = Criterion::default().configure_from_args();
     let mut shares = Vec::new();
     for (w, h) in [(640, 480), (1280, 720)] {

@@ -7,12 +7,14 @@
 //!   simulator's ground truth.
 //! - [`ptz_cmd`]: `wiperd ptz` and `wiperd simulate-ptz`, for installers.
 //! - [`daemon`]: the long-running service.
+//! - [`memory`]: the allocator setting for processes that restore frames.
 //!
 //! Hardware lives in the `wiperd-hal` crate.
 
 pub mod daemon;
 pub mod eval;
 pub mod failure;
+pub mod memory;
 pub mod pipeline;
 pub mod ptz_cmd;
 pub mod restore;

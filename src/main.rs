@@ -31,6 +31,7 @@ enum Command {
 }
 
 fn main() -> ExitCode {
+    wiperd::memory::keep_freed_buffers();
     let cli = Cli::parse();
     let result = match cli.command {
         Some(Command::Restore(args)) => restore::run(args),

@@ -150,6 +150,7 @@ pub fn extract(
     t1: f32,
     t_low: f32,
     opening: u32,
+    mut labels: Vec<u32>,
 ) -> Extraction {
     let mut mask: Vec<u8> = d
         .iter()
@@ -160,7 +161,6 @@ pub fn extract(
     morphology::open(&mut mask, w, h, opening);
     grow(&mut mask, d, common, w, h, t_low, GROW_PX);
     morphology::open(&mut mask, w, h, opening);
-    let mut labels = Vec::new();
     let mut blobs = label(&mask, w, h, &mut labels);
     morphology::fill_holes(&mut mask, &mut labels, &mut blobs, w);
     Extraction {
@@ -303,7 +303,7 @@ mod tests {
         }
         let c = vec![1u8; w * h];
         let none = vec![0u8; w * h];
-        let m = extract(&d, &c, &none, w, h, 30.0, 8.0, 1).mask;
+        let m = extract(&d, &c, &none, w, h, 30.0, 8.0, 1, Vec::new()).mask;
         let rim_in = (0..w * h)
             .filter(|&i| d[i] == 12.0 && m[i] != 0 && i % w < 25)
             .count();

@@ -196,6 +196,11 @@ struct Workspace {
     common: Vec<u8>,
     unreliable: Vec<u8>,
     d: Vec<f32>,
+    /// Region labels of H and of the dilated glass mask: lent to the stages
+    /// that fill them and given back at the end, so that their 4 bytes a
+    /// pixel are not returned to the kernel and faulted in again each pair.
+    labels: Vec<u32>,
+    fill_labels: Vec<u32>,
 }
 
 impl Workspace {
@@ -207,6 +212,8 @@ impl Workspace {
             common: vec![0; pixels],
             unreliable: vec![0; pixels],
             d: vec![0.0; pixels],
+            labels: Vec::with_capacity(pixels),
+            fill_labels: Vec::with_capacity(pixels),
         }
     }
 }
@@ -389,7 +396,17 @@ impl Pipeline {
             mask: h_mask,
             mut labels,
             mut blobs,
-        } = extract::extract(d, common, unreliable, w, h, t1, t1_low, OPENING_ITERATIONS);
+        } = extract::extract(
+            d,
+            common,
+            unreliable,
+            w,
+            h,
+            t1,
+            t1_low,
+            OPENING_ITERATIONS,
+            std::mem::take(&mut work.labels),
+        );
         stop(&mut timings.extraction);
 
         // 7: existence rates, Table 2.
@@ -496,7 +513,7 @@ impl Pipeline {
         let mut to_fill = glass.clone();
         morphology::dilate(&mut to_fill, w, h, FILL_DILATION_PX);
         let moving = removal::selected_mask(&labels, &blobs, &is_moving, w, h);
-        let mut fill_labels = Vec::new();
+        let mut fill_labels = std::mem::take(&mut work.fill_labels);
         let fill_blobs = label::label(&to_fill, w, h, &mut fill_labels);
         let mut restored_ref = corrected_reference.clone();
         removal::fill(
@@ -548,6 +565,8 @@ impl Pipeline {
             timings,
         };
         let mut out = out;
+        self.work.labels = labels;
+        self.work.fill_labels = fill_labels;
         stop(&mut out.timings.removal);
         out.timings.total = started.elapsed().as_secs_f64() * 1e3;
         Ok(out)
