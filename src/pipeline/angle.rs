@@ -79,11 +79,14 @@ fn halve(
     for y in 0..h {
         let r0 = &src[6 * y * fw..6 * y * fw + 3 * fw];
         let r1 = &src[(6 * y + 3) * fw..(6 * y + 3) * fw + 3 * fw];
+        // Lane 3 carries the next pixel's red along: fill_rgb_row overwrites
+        // it. Seven samples a pixel where the row has them, six at its end.
+        let px = |row: &[f32], j: usize| match row.get(j..j + 7) {
+            Some(s) => F4::load(&s[..4]) + F4::load(&s[3..]),
+            None => F4::load_rgb(&row[j..]) + F4::load_rgb(&row[j + 3..]),
+        };
         fill_rgb_row(&mut dst[3 * y * w..3 * (y + 1) * w], |x| {
-            let (a, b) = (&r0[6 * x..], &r1[6 * x..]);
-            let sum =
-                F4::load_rgb(a) + F4::load_rgb(&a[3..]) + F4::load_rgb(b) + F4::load_rgb(&b[3..]);
-            (sum * quarter).to_array()
+            ((px(r0, 6 * x) + px(r1, 6 * x)) * quarter).to_array()
         });
         let (v0, v1) = (
             &valid_src[2 * y * fw..(2 * y + 1) * fw],
