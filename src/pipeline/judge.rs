@@ -226,16 +226,23 @@ pub fn split_mixed(
     inverse: &PanMap,
 ) {
     let (reference, rotated, gain) = frames;
-    // The twin's pixel index, where it lies in H inside the common view.
-    let twin = |pos: Option<(f64, f64)>| -> Option<usize> {
-        let (x, y) = pos?;
-        let (xi, yi) = (x.round(), y.round());
-        if xi < 0.0 || yi < 0.0 || xi >= w as f64 || yi >= h as f64 {
-            return None;
-        }
-        let j = yi as usize * w + xi as usize;
-        (common[j] != 0 && h_mask[j] != 0).then_some(j)
+    // The nearest pixel to a mapped position (NaN behind the camera).
+    let nearest = |x: f32, y: f32| -> Option<usize> {
+        let (xr, yr) = (x + 0.5, y + 0.5);
+        (xr >= 0.0 && yr >= 0.0 && xr < w as f32 && yr < h as f32)
+            .then(|| yr as usize * w + xr as usize)
     };
+    // The twin's pixel index, where it lies in H inside the common view.
+    let twin = |x: f32, y: f32| -> Option<usize> {
+        nearest(x, y).filter(|&j| common[j] != 0 && h_mask[j] != 0)
+    };
+    // Twin positions under both hypotheses, a row of a bounding box at a time.
+    let (mut ix, mut iy, mut mx, mut my) = (
+        vec![0.0f32; w],
+        vec![0.0f32; w],
+        vec![0.0f32; w],
+        vec![0.0f32; w],
+    );
     let raw_change = |r: usize| {
         rgb_distance(
             &reference[3 * r..3 * r + 3],
@@ -257,22 +264,19 @@ pub fn split_mixed(
         local.clear();
         local.resize(bw * bh, 0u8);
         for ly in 0..bh {
+            let y = b.y0 as usize + ly;
+            map_row(inverse, y, b.x0 as usize, 1, &mut ix[..bw], &mut iy[..bw]);
+            map_row(map, y, b.x0 as usize, 1, &mut mx[..bw], &mut my[..bw]);
             for lx in 0..bw {
-                let (x, y) = (b.x0 as usize + lx, b.y0 as usize + ly);
-                let i = y * w + x;
+                let i = y * w + b.x0 as usize + lx;
                 if labels[i] != id {
                     continue;
                 }
-                let (xf, yf) = (x as f64, y as f64);
                 let mut best: Option<(u8, f32)> = None;
-                for (class, pos) in [(1u8, inverse.apply(xf, yf)), (2u8, map.apply(xf, yf))] {
-                    let Some(j) = twin(pos) else { continue };
+                for (class, (px, py)) in [(1u8, (ix[lx], iy[lx])), (2u8, (mx[lx], my[lx]))] {
+                    let Some(j) = twin(px, py) else { continue };
                     // The raw pixel that would be on the glass.
-                    let glass = if class == 1 {
-                        Some(i)
-                    } else {
-                        twin_raw(pos, w, h)
-                    };
+                    let glass = if class == 1 { Some(i) } else { nearest(px, py) };
                     let change = glass.map(raw_change).unwrap_or(f32::INFINITY);
                     // A twin in another region counts unless that region is a
                     // moving object (whose parts match each other's shifts).
