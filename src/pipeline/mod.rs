@@ -338,16 +338,14 @@ impl Pipeline {
         let theta = estimate.map(|e| e.theta_rad).unwrap_or(commanded);
         stop(&mut timings.angle);
 
-        // 3–4 at the estimated angle, full resolution; D (stage 6) applies
-        // the gain on its way.
+        // 3–4 at the estimated angle, full resolution. Eq. 7's gain is the
+        // one the angle search measured at θ_opt on the finest level (over
+        // the common view, on its sample grid), applied as the warp samples;
+        // without an estimate, eq. 7 over every pixel of the view, after it.
         let l0 = &self.levels[0];
         let map = geometry::PanMap::new(theta, m.focal_px, cx, cy);
         let inverse = geometry::PanMap::inverse(theta, m.focal_px, cx, cy);
-        // Eq. 7's gain: as the angle search measured it at θ_opt on the
-        // finest level (over the common view, on its sample grid), applied
-        // as the warp samples; without an estimate, over every pixel of the
-        // view, after the warp.
-        let gain = estimate.map_or(1.0, |e| e.gain);
+        let searched_gain = estimate.map(|e| e.gain);
         registration::warp_into_reference(
             &l0.rotated,
             &l0.rot_valid,
@@ -355,14 +353,14 @@ impl Pipeline {
             m.width,
             m.height,
             &map,
-            gain,
+            searched_gain.unwrap_or(1.0),
             &mut work.transformed,
             &mut work.common,
             &work.rot_clipped,
             &mut work.unreliable,
         );
-        let gain = match estimate {
-            Some(_) => gain,
+        let gain = match searched_gain {
+            Some(g) => g,
             None => {
                 let g =
                     registration::chromatic_gain(&l0.reference, &work.transformed, &work.common);

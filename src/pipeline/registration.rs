@@ -113,7 +113,7 @@ pub fn bilinear4(data: &[f32], j: usize, stride: usize, fx: f32, fy: f32) -> F4 
 /// `k < xs.len()`, into `xs` and `ys`. Kept apart from the sampling loops so
 /// that it vectorises: a row of the homography is affine over a row of
 /// pixels, one division per pixel, f32 (positions stay within 10⁻⁴ px).
-/// Positions behind the camera come out negative.
+/// Positions behind the camera come out NaN, which every range test rejects.
 pub fn map_row(map: &PanMap, y: usize, x0: usize, stride: usize, xs: &mut [f32], ys: &mut [f32]) {
     let hm = &map.h;
     let (xf, yf) = (x0 as f64, y as f64);
