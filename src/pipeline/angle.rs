@@ -11,6 +11,7 @@ use super::geometry::PanMap;
 use super::registration::{bilinear4, map_row};
 use super::simd::{F4, fill_rgb_row};
 use multiversion::multiversion;
+use std::ops::Range;
 
 /// One pyramid level of a corrected pair.
 #[derive(Debug, Clone, Default)]
@@ -37,46 +38,68 @@ impl Level {
         self.rot_valid.resize(n, 0);
     }
 
-    /// Fills this level as the 2×2 box-filtered half of `finer`. Pixel centres
-    /// line up so that the principal point stays the centre of the image and
-    /// the image distance halves.
+    /// Fills this level as the 2×2 box-filtered half of `finer`, pixels and
+    /// validity. Pixel centres line up so that the principal point stays the
+    /// centre of the image and the image distance halves.
     pub fn downsample_from(&mut self, finer: &Level) {
+        self.resize(finer.width / 2, finer.height / 2, finer.focal_px / 2.0);
+        let (w, h, fw) = (
+            self.width as usize,
+            self.height as usize,
+            finer.width as usize,
+        );
+        halve_validity(&finer.ref_valid, &mut self.ref_valid, w, h, fw);
+        halve_validity(&finer.rot_valid, &mut self.rot_valid, w, h, fw);
+        self.downsample_pixels_from(finer);
+    }
+
+    /// [`Self::downsample_from`] for the pixels only, the validity being
+    /// already there: it depends on the camera alone, so a pipeline halves
+    /// it once, not every pair.
+    pub fn downsample_pixels_from(&mut self, finer: &Level) {
+        self.downsample_rows_from(finer, 0..finer.height / 2);
+    }
+
+    /// [`Self::downsample_pixels_from`] for this level's rows `rows` only
+    /// (sized already), which read `finer`'s rows `2·rows.start` to
+    /// `2·rows.end`.
+    pub fn downsample_rows_from(&mut self, finer: &Level, rows: Range<u32>) {
         let (w, h) = (finer.width / 2, finer.height / 2);
         self.resize(w, h, finer.focal_px / 2.0);
         let fw = finer.width as usize;
-        for (src, dst, valid_src, valid_dst) in [
-            (
-                &finer.reference,
-                &mut self.reference,
-                &finer.ref_valid,
-                &mut self.ref_valid,
-            ),
-            (
-                &finer.rotated,
-                &mut self.rotated,
-                &finer.rot_valid,
-                &mut self.rot_valid,
-            ),
+        let rows = rows.start as usize..(rows.end.min(h)) as usize;
+        for (src, dst) in [
+            (&finer.reference, &mut self.reference),
+            (&finer.rotated, &mut self.rotated),
         ] {
-            halve(src, dst, valid_src, valid_dst, w as usize, h as usize, fw);
+            halve(src, dst, w as usize, rows.clone(), fw);
         }
     }
 }
 
-/// 2×2 box filter of an interleaved RGB f32 image `fw` pixels wide (and of
-/// its validity, a pixel valid where all four are) into `w`×`h`.
-#[multiversion(targets("x86_64+avx2+fma"))]
-fn halve(
-    src: &[f32],
-    dst: &mut [f32],
-    valid_src: &[u8],
-    valid_dst: &mut [u8],
-    w: usize,
-    h: usize,
-    fw: usize,
-) {
-    let quarter = F4::splat(0.25);
+/// 2×2 reduction of a validity mask `fw` pixels wide into `w`×`h`: a pixel
+/// is valid where all four are.
+fn halve_validity(src: &[u8], dst: &mut [u8], w: usize, h: usize, fw: usize) {
     for y in 0..h {
+        let (v0, v1) = (
+            &src[2 * y * fw..(2 * y + 1) * fw],
+            &src[(2 * y + 1) * fw..(2 * y + 2) * fw],
+        );
+        for (x, v) in dst[y * w..(y + 1) * w].iter_mut().enumerate() {
+            *v = v0[2 * x]
+                .min(v0[2 * x + 1])
+                .min(v1[2 * x])
+                .min(v1[2 * x + 1]);
+        }
+    }
+}
+
+/// 2×2 box filter of an interleaved RGB f32 image `fw` pixels wide into
+/// rows `rows` of one `w` pixels wide.
+#[multiversion(targets("x86_64+avx2+fma"))]
+fn halve(src: &[f32], dst: &mut [f32], w: usize, rows: Range<usize>, fw: usize) {
+    let quarter = F4::splat(0.25);
+    for y in rows {
         let r0 = &src[6 * y * fw..6 * y * fw + 3 * fw];
         let r1 = &src[(6 * y + 3) * fw..(6 * y + 3) * fw + 3 * fw];
         // Lane 3 carries the next pixel's red along: fill_rgb_row overwrites
@@ -88,16 +111,6 @@ fn halve(
         fill_rgb_row(&mut dst[3 * y * w..3 * (y + 1) * w], |x| {
             ((px(r0, 6 * x) + px(r1, 6 * x)) * quarter).to_array()
         });
-        let (v0, v1) = (
-            &valid_src[2 * y * fw..(2 * y + 1) * fw],
-            &valid_src[(2 * y + 1) * fw..(2 * y + 2) * fw],
-        );
-        for (x, v) in valid_dst[y * w..(y + 1) * w].iter_mut().enumerate() {
-            *v = v0[2 * x]
-                .min(v0[2 * x + 1])
-                .min(v1[2 * x])
-                .min(v1[2 * x + 1]);
-        }
     }
 }
 
@@ -374,5 +387,30 @@ mod tests {
             let u = x as f32 - 3.5;
             assert!((coarse.reference[3 * x] - 2.0 * u).abs() < 1e-6);
         }
+    }
+
+    #[test]
+    fn halving_in_bands_of_rows_equals_halving_the_whole() {
+        let mut fine = Level::default();
+        fine.resize(14, 11, 20.0);
+        for (i, v) in fine.reference.iter_mut().enumerate() {
+            *v = (i * 37 % 101) as f32;
+        }
+        for (i, v) in fine.rotated.iter_mut().enumerate() {
+            *v = (i * 53 % 89) as f32;
+        }
+        fine.ref_valid.fill(255);
+        fine.rot_valid.fill(255);
+        let mut whole = Level::default();
+        whole.downsample_from(&fine);
+        let mut banded = whole.clone();
+        banded.reference.fill(-1.0);
+        banded.rotated.fill(-1.0);
+        for rows in [3..5, 0..3, 5..9] {
+            banded.downsample_rows_from(&fine, rows);
+        }
+        assert_eq!(banded.reference, whole.reference);
+        assert_eq!(banded.rotated, whole.rotated);
+        assert_eq!(whole.height, 5);
     }
 }

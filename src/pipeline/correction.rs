@@ -12,6 +12,7 @@ use super::shading::cos4;
 use super::simd::F4;
 use image::RgbImage;
 use multiversion::multiversion;
+use std::ops::Range;
 
 /// Where one corrected pixel comes from, in 12 bytes (the table is streamed
 /// once per pair, and at camera resolutions that traffic is the cost):
@@ -110,6 +111,19 @@ impl Correction {
         outs: [Corrected<'_>; N],
         clip_level: u8,
     ) {
+        self.apply_rows(raws, outs, clip_level, 0..self.height);
+    }
+
+    /// [`Self::apply`] for the corrected rows `rows` only, the buffers being
+    /// whole frames: a caller can consume a band of rows while it is still
+    /// in cache.
+    pub fn apply_rows<const N: usize>(
+        &self,
+        raws: [&RgbImage; N],
+        outs: [Corrected<'_>; N],
+        clip_level: u8,
+        rows: Range<u32>,
+    ) {
         let n = self.taps.len();
         for (raw, out) in raws.iter().zip(&outs) {
             assert_eq!(raw.dimensions(), (self.width, self.height));
@@ -117,28 +131,35 @@ impl Correction {
             assert_eq!(out.rgb8.len(), 3 * n);
             assert_eq!(out.clipped.len(), n);
         }
-        let stride = 3 * self.width as usize;
-        correct(&self.taps, stride, raws, outs, clip_level);
+        assert!(rows.start <= rows.end && rows.end <= self.height);
+        let w = self.width as usize;
+        let pixels = rows.start as usize * w..rows.end as usize * w;
+        correct(&self.taps, pixels, 3 * w, raws, outs, clip_level);
     }
 }
 
-/// [`Correction::apply`]'s loop, compiled also for AVX2 and FMA and chosen at
-/// run time (wider encodings, fused multiply-adds, one-instruction byte
-/// widening), so that one binary runs on any x86-64.
+/// [`Correction::apply_rows`]'s loop over the corrected `pixels`, compiled
+/// also for AVX2 and FMA and chosen at run time (wider encodings, fused
+/// multiply-adds, one-instruction byte widening), so that one binary runs on
+/// any x86-64.
 #[multiversion(targets("x86_64+avx2+fma"))]
 fn correct<const N: usize>(
     taps: &[Tap],
+    pixels: Range<usize>,
     stride: usize,
     raws: [&RgbImage; N],
     mut outs: [Corrected<'_>; N],
     clip_level: u8,
 ) {
-    let n = taps.len();
     let data: [&[u8]; N] = std::array::from_fn(|f| raws[f].as_raw().as_slice());
     // Four lanes written per pixel: the fourth lands on the next pixel's
-    // red, which that pixel then overwrites; the last pixel writes three.
-    let (last, body) = taps.split_last().expect("a frame has pixels");
-    for (k, tap) in body.iter().enumerate() {
+    // red, which that pixel then overwrites; the last pixel of the range
+    // writes three, so that ranges can be corrected in any order.
+    let Some(last) = pixels.end.checked_sub(1).filter(|&l| l >= pixels.start) else {
+        return;
+    };
+    for (k, tap) in taps[pixels.start..last].iter().enumerate() {
+        let k = pixels.start + k;
         let at = Where::of(tap, stride);
         for f in 0..N {
             let (v, peak) = at.sample(data[f], stride);
@@ -148,13 +169,14 @@ fn correct<const N: usize>(
             out.clipped[k] = (tap.gain != 0.0 && peak >= clip_level) as u8;
         }
     }
-    let at = Where::of(last, stride);
+    let tap = &taps[last];
+    let at = Where::of(tap, stride);
     for f in 0..N {
         let (v, peak) = at.sample(data[f], stride);
         let out = &mut outs[f];
-        out.rgb[3 * n - 3..].copy_from_slice(&v.to_array()[..3]);
-        out.rgb8[3 * n - 3..].copy_from_slice(&v.to_bytes()[..3]);
-        out.clipped[n - 1] = (last.gain != 0.0 && peak >= clip_level) as u8;
+        out.rgb[3 * last..3 * last + 3].copy_from_slice(&v.to_array()[..3]);
+        out.rgb8[3 * last..3 * last + 3].copy_from_slice(&v.to_bytes()[..3]);
+        out.clipped[last] = (tap.gain != 0.0 && peak >= clip_level) as u8;
     }
 }
 
@@ -288,6 +310,39 @@ mod tests {
             }
         }
         assert_eq!(corr.valid(), valid.as_raw().as_slice());
+    }
+
+    #[test]
+    fn bands_of_rows_equal_the_whole_frame() {
+        let model = CameraModel {
+            width: 40,
+            height: 31,
+            focal_px: 36.0,
+            k1: -0.1,
+            shading: true,
+        };
+        let raw = RgbImage::from_fn(40, 31, |x, y| {
+            image::Rgb([(x * 6) as u8, (y * 8) as u8, (255 - x - y) as u8])
+        });
+        let corr = Correction::new(&model);
+        let n = 40 * 31;
+        let run = |bands: &[std::ops::Range<u32>]| {
+            let (mut rgb, mut rgb8, mut clipped) = (vec![-1.0; 3 * n], vec![7; 3 * n], vec![9; n]);
+            for rows in bands {
+                let out = Corrected {
+                    rgb: &mut rgb,
+                    rgb8: &mut rgb8,
+                    clipped: &mut clipped,
+                };
+                corr.apply_rows([&raw], [out], 240, rows.clone());
+            }
+            (rgb, rgb8, clipped)
+        };
+        // Uneven bands, out of order: every row written once, as a whole.
+        let banded = run(&[10..31, 0..3, 3..10]);
+        let whole = 0..31;
+        assert_eq!(banded, run(std::slice::from_ref(&whole)));
+        assert!(banded.0.iter().all(|&v| v >= 0.0));
     }
 
     #[test]

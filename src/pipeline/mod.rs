@@ -171,6 +171,10 @@ pub const FILL_DILATION_PX: u32 = 4;
 pub const MIN_MOVER_FRACTION: f64 = 2e-4;
 /// A raw channel at or above this is taken as clipped by the sensor.
 pub const CLIP_LEVEL: u8 = 250;
+/// Rows corrected per band: an even number (the next pyramid level halves
+/// pairs of rows), small enough that a band of both frames stays in a
+/// core's L2 cache (16 rows of 1280 f32 RGB pixels, two frames: 1 MB).
+const CORRECTION_BAND_ROWS: usize = 16;
 /// Largest frame accepted, in pixels per side.
 pub const MAX_SIDE: u32 = 8192;
 
@@ -236,12 +240,8 @@ impl Pipeline {
         levels[0].ref_valid.copy_from_slice(correction.valid());
         levels[0].rot_valid.copy_from_slice(correction.valid());
         for l in 1..count {
-            let (w, h, f) = (
-                levels[l - 1].width / 2,
-                levels[l - 1].height / 2,
-                levels[l - 1].focal_px / 2.0,
-            );
-            levels[l].resize(w, h, f);
+            let (finer, coarser) = levels.split_at_mut(l);
+            coarser[0].downsample_from(&finer[l - 1]);
         }
         let mut scratch = angle::ScoreScratch::default();
         for (l, level) in levels.iter().enumerate() {
@@ -308,8 +308,12 @@ impl Pipeline {
         let work = &mut self.work;
         let mut corrected_reference = RgbImage::new(m.width, m.height);
         let mut corrected_rotated = RgbImage::new(m.width, m.height);
-        {
-            let l0 = &mut self.levels[0];
+        // A band of rows at a time, so that the next level's halving reads
+        // them while they are still in cache.
+        let height = m.height;
+        for y0 in (0..height).step_by(CORRECTION_BAND_ROWS) {
+            let y1 = (y0 + CORRECTION_BAND_ROWS as u32).min(height);
+            let (l0, coarser) = self.levels.split_first_mut().expect("a level");
             let outs = [
                 correction::Corrected {
                     rgb: &mut l0.reference,
@@ -323,11 +327,14 @@ impl Pipeline {
                 },
             ];
             self.correction
-                .apply([reference, rotated], outs, CLIP_LEVEL);
+                .apply_rows([reference, rotated], outs, CLIP_LEVEL, y0..y1);
+            if let Some(l1) = coarser.first_mut() {
+                l1.downsample_rows_from(l0, y0 / 2..y1 / 2);
+            }
         }
-        for l in 1..self.levels.len() {
+        for l in 2..self.levels.len() {
             let (finer, coarser) = self.levels.split_at_mut(l);
-            coarser[0].downsample_from(&finer[l - 1]);
+            coarser[0].downsample_pixels_from(&finer[l - 1]);
         }
         stop(&mut timings.correction);
 
