@@ -9,7 +9,7 @@
 
 use super::geometry::PanMap;
 use super::registration::{bilinear4, map_row};
-use super::simd::{F4, fill_rgb_row};
+use super::simd::{F4, fill_rgb_row, truncate};
 use multiversion::multiversion;
 use std::ops::Range;
 
@@ -176,8 +176,7 @@ pub fn score(
             if ref_row[x] == 0 || !(sx >= 0.0 && sy >= 0.0 && sx < xmax && sy < ymax) {
                 continue;
             }
-            // In range, so `as i32` is a plain truncation.
-            let (x0, y0) = (sx as i32 as usize, sy as i32 as usize);
+            let (x0, y0) = (truncate(sx) as usize, truncate(sy) as usize);
             let j = y0 * w + x0;
             if level.rot_valid[j] == 0 {
                 continue;

@@ -7,7 +7,7 @@
 //! inside the part of it the correction could fill).
 
 use super::geometry::PanMap;
-use super::simd::{F4, fill_rgb_row};
+use super::simd::{F4, fill_rgb_row, truncate};
 use multiversion::multiversion;
 
 /// Bilinear sample of an interleaved RGB f32 image at `(x, y)`; `None`
@@ -69,10 +69,10 @@ pub fn warp_into_reference(
             let (sx, sy) = (xs[x], ys[x]);
             let inside = sx >= 0.0 && sy >= 0.0 && sx <= xmax && sy <= ymax;
             // On the last row or column the taps step back one pixel (weight 1
-            // on the far tap), so all four exist. In range, so `as i32` is a
-            // plain truncation.
-            let x0 = (sx as i32).min(w as i32 - 2) as usize;
-            let y0 = (sy as i32).min(h as i32 - 2) as usize;
+            // on the far tap), so all four exist. Out of range, x0 and y0
+            // are not used.
+            let x0 = truncate(sx).min(w as i32 - 2) as usize;
+            let y0 = truncate(sy).min(h as i32 - 2) as usize;
             if !inside || valid_row[x] == 0 || rot_valid[y0 * w + x0] == 0 {
                 common_row[x] = 0;
                 flags_row[x] = 0;

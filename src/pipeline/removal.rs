@@ -12,7 +12,7 @@
 use super::geometry::PanMap;
 use super::label::Blob;
 use super::registration::{bilinear4, map_row};
-use super::simd::F4;
+use super::simd::{F4, truncate};
 use super::to_u8;
 
 /// The selected regions (reference coordinates) as they lie in the rotated
@@ -186,12 +186,15 @@ pub fn fill(plan: FillPlan<'_>, w: usize, h: usize) -> usize {
         if !(sx >= 0.0 && sy >= 0.0 && sx <= xmax && sy <= ymax) {
             return None;
         }
-        // In range, so the casts truncate; +0.5 rounds to the nearest.
-        let j = (sy + 0.5) as usize * w + (sx + 0.5) as usize;
+        // In range, so truncating after +0.5 rounds to the nearest.
+        let j = truncate(sy + 0.5) as usize * w + truncate(sx + 0.5) as usize;
         if noise[j] != 0 || other_valid[j] == 0 || other_moving[j] != 0 {
             return None;
         }
-        let (x0, y0) = ((sx as usize).min(w - 2), (sy as usize).min(h - 2));
+        let (x0, y0) = (
+            (truncate(sx) as usize).min(w - 2),
+            (truncate(sy) as usize).min(h - 2),
+        );
         let (fx, fy) = (sx - x0 as f32, sy - y0 as f32);
         Some(bilinear4(other, 3 * (y0 * w + x0), 3 * w, fx, fy).rgb() * g)
     };

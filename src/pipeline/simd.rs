@@ -188,6 +188,19 @@ impl F4 {
     }
 }
 
+/// `v` truncated toward zero, for `v` within i32's range; any other input
+/// (NaN included) gives some value, never undefined behaviour. Callers test
+/// the range first. One instruction, where `as i32` adds fix-ups for NaN
+/// and saturation that the compiler cannot prove unneeded.
+#[inline(always)]
+pub fn truncate(v: f32) -> i32 {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: SSE is part of x86-64; no memory is accessed.
+    return unsafe { arch::_mm_cvttss_si32(arch::_mm_set_ss(v)) };
+    #[cfg(not(target_arch = "x86_64"))]
+    return v as i32;
+}
+
 /// Fills an interleaved RGB row with `px(x)` for each of its pixels, four
 /// lanes a pixel: the fourth lands on the next pixel's red, which that pixel
 /// then overwrites, and the last pixel writes three. `px` is called at one
@@ -243,6 +256,13 @@ mod tests {
             a.lerp(b, F4::splat(0.25)).to_array(),
             [3.25, 6.5, 9.75, 66.75]
         );
+    }
+
+    #[test]
+    fn truncation_agrees_with_a_cast_in_range() {
+        for v in [0.0f32, 0.25, 0.999, 1.0, 7.5, 1279.99, 2e9, -0.5, -3.7] {
+            assert_eq!(truncate(v), v as i32, "{v}");
+        }
     }
 
     #[test]
