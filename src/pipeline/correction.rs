@@ -158,15 +158,26 @@ fn correct<const N: usize>(
     let Some(last) = pixels.end.checked_sub(1).filter(|&l| l >= pixels.start) else {
         return;
     };
-    for (k, tap) in taps[pixels.start..last].iter().enumerate() {
-        let k = pixels.start + k;
-        let at = Where::of(tap, stride);
-        for f in 0..N {
-            let (v, peak) = at.sample(data[f], stride);
-            let out = &mut outs[f];
-            out.rgb[3 * k..3 * k + 4].copy_from_slice(&v.to_array());
-            out.rgb8[3 * k..3 * k + 4].copy_from_slice(&v.to_bytes());
-            out.clipped[k] = (tap.gain != 0.0 && peak >= clip_level) as u8;
+    {
+        // Windows on the range, one sample longer for the fourth lane, so
+        // that each store's bounds follow from the loop's.
+        let start = pixels.start;
+        let count = last - start;
+        let mut windows = outs.each_mut().map(|o| {
+            (
+                &mut o.rgb[3 * start..3 * start + 3 * count + 1],
+                &mut o.rgb8[3 * start..3 * start + 3 * count + 1],
+                &mut o.clipped[start..start + count],
+            )
+        });
+        for (q, tap) in taps[start..start + count].iter().enumerate() {
+            let at = Where::of(tap, stride);
+            for (f, (rgb, rgb8, clipped)) in windows.iter_mut().enumerate() {
+                let (v, peak) = at.sample(data[f], stride);
+                rgb[3 * q..3 * q + 4].copy_from_slice(&v.to_array());
+                rgb8[3 * q..3 * q + 4].copy_from_slice(&v.to_bytes());
+                clipped[q] = (tap.gain != 0.0 && peak >= clip_level) as u8;
+            }
         }
     }
     let tap = &taps[last];
