@@ -4,7 +4,9 @@
 //! Pairs come from the simulator (real photographs, drops, mud, a walker,
 //! lens distortion and shading, sensor noise), rendered once. The pipeline
 //! is built once per camera, as the daemon does, so the camera-dependent
-//! tables are not timed. Times are this thread's CPU time
+//! tables are not timed, and it restores into one [`Restoration`] pair
+//! after pair, as the daemon's restore stage does
+//! ([`Pipeline::restore_into`]). Times are this thread's CPU time
 //! (`CLOCK_THREAD_CPUTIME_ID`) so that a machine busy with other work still
 //! measures what one core needs. The allocator keeps freed buffers, as in
 //! the daemon (`wiperd::memory`). After the criterion runs, each stage's
@@ -14,7 +16,7 @@ use criterion::Criterion;
 use std::hint::black_box;
 use std::time::Duration;
 use wiperd::eval::suite::PairSpec;
-use wiperd::pipeline::{Params, Pipeline, StageTimings};
+use wiperd::pipeline::{Params, Pipeline, Restoration, StageTimings};
 use wiperd_hal::sim::scene::{Photo, SceneConfig};
 
 fn thread_cpu_time() -> Duration {
@@ -66,15 +68,15 @@ fn main() {
     for (w, h) in [(640, 480), (1280, 720)] {
         let (spec, reference, rotated) = pair(w, h);
         let mut pipeline = Pipeline::new(spec.camera_model(), Params::default()).unwrap();
+        let mut out = Restoration::default();
         c.bench_function(&format!("restore {w}x{h}"), |b| {
             b.iter_custom(|iters| {
                 let start = thread_cpu_time();
                 for _ in 0..iters {
-                    black_box(
-                        pipeline
-                            .restore(&reference, &rotated, spec.commanded_deg)
-                            .unwrap(),
-                    );
+                    pipeline
+                        .restore_into(&reference, &rotated, spec.commanded_deg, &mut out)
+                        .unwrap();
+                    black_box(&out);
                 }
                 thread_cpu_time() - start
             })
@@ -82,13 +84,10 @@ fn main() {
         let mut acc = StageTimings::default();
         let runs = 10;
         for _ in 0..runs {
-            add(
-                &mut acc,
-                &pipeline
-                    .restore(&reference, &rotated, spec.commanded_deg)
-                    .unwrap()
-                    .timings,
-            );
+            pipeline
+                .restore_into(&reference, &rotated, spec.commanded_deg, &mut out)
+                .unwrap();
+            add(&mut acc, &out.timings);
         }
         shares.push((w, h, acc, runs));
     }

@@ -25,25 +25,29 @@ use wiperd_hal::{ErrorKind, Frame, MoveDone, Timestamp};
 
 /// Restores a pair; the real one is [`Pipeline`], tests use fakes.
 pub trait Restorer: Send + 'static {
-    /// `seed_deg`: where the angle search starts (rotated minus reference).
-    fn restore(
+    /// Restores into `out`, which the restore stage keeps from pair to pair
+    /// so that its frames are not allocated again. `seed_deg`: where the
+    /// angle search starts (rotated minus reference).
+    fn restore_into(
         &mut self,
         reference: &RgbImage,
         rotated: &RgbImage,
         seed_deg: f64,
-    ) -> Result<Restoration, String>;
+        out: &mut Restoration,
+    ) -> Result<(), String>;
     /// New thresholds from a config reload.
     fn set_params(&mut self, params: Params);
 }
 
 impl Restorer for Pipeline {
-    fn restore(
+    fn restore_into(
         &mut self,
         reference: &RgbImage,
         rotated: &RgbImage,
         seed_deg: f64,
-    ) -> Result<Restoration, String> {
-        Pipeline::restore(self, reference, rotated, seed_deg).map_err(|e| e.to_string())
+        out: &mut Restoration,
+    ) -> Result<(), String> {
+        Pipeline::restore_into(self, reference, rotated, seed_deg, out).map_err(|e| e.to_string())
     }
 
     fn set_params(&mut self, params: Params) {
@@ -684,6 +688,8 @@ fn restore_stage(
     search_range_deg: f64,
 ) {
     let mut calibration = Calibration::new(6, search_range_deg);
+    // Restored into pair after pair; the frames written are copied out.
+    let mut restoration = Restoration::default();
     let mut dropped_log = RateLimit::new(Duration::from_secs(10));
     while let Some(job) = jobs.blocking_recv() {
         if live.has_changed().unwrap_or(false) {
@@ -707,12 +713,16 @@ fn restore_stage(
                     (Instant::now().duration_since(epoch).as_millis() as u64).max(1),
                     Ordering::Relaxed,
                 );
-                let result =
-                    restorer.restore(&reference.frame.image, &rotated.frame.image, seed_deg);
+                let result = restorer.restore_into(
+                    &reference.frame.image,
+                    &rotated.frame.image,
+                    seed_deg,
+                    &mut restoration,
+                );
                 busy.store(0, Ordering::Relaxed);
                 match result {
-                    Ok(r) => pair_batch(
-                        &r,
+                    Ok(()) => pair_batch(
+                        &restoration,
                         &reference,
                         &rotated,
                         commanded_deg,
@@ -1062,17 +1072,18 @@ mod cycle_tests {
     }
 
     impl Restorer for FakeRestorer {
-        fn restore(
+        fn restore_into(
             &mut self,
             reference: &RgbImage,
             rotated: &RgbImage,
             seed_deg: f64,
-        ) -> Result<Restoration, String> {
+            out: &mut Restoration,
+        ) -> Result<(), String> {
             std::thread::sleep(self.delay);
             let (w, h) = reference.dimensions();
             let mut noise = GrayImage::new(w, h);
             noise.put_pixel(0, 0, image::Luma([255]));
-            Ok(Restoration {
+            *out = Restoration {
                 pan_deg: seed_deg * self.scale,
                 thresholds: Thresholds {
                     t1: 30.0,
@@ -1089,7 +1100,8 @@ mod cycle_tests {
                 common_view: GrayImage::new(w, h),
                 regions: Vec::new(),
                 timings: StageTimings::default(),
-            })
+            };
+            Ok(())
         }
         fn set_params(&mut self, _params: Params) {}
     }

@@ -7,7 +7,7 @@
 //! threshold, so that a drop's faint rim is taken with its core; enclosed holes
 //! (a drop whose centre happens to match the scene) are filled.
 
-use super::label::{Blob, label};
+use super::label::{Blob, label_cleared};
 use super::morphology;
 use multiversion::multiversion;
 
@@ -140,6 +140,8 @@ pub const GROW_PX: u32 = 16;
 /// either frame), `opening` iterations of 3×3 opening, growth into connected
 /// pixels with D > `t_low` at most [`GROW_PX`] steps from the seeds, a second opening
 /// against threads the growth leaves along edges, labelling, hole filling.
+/// `labels` is the buffer for the region labels: `w·h` zeros (as
+/// [`super::label::clear`] leaves it) or, of any other length, resized.
 #[allow(clippy::too_many_arguments)]
 pub fn extract(
     d: &[f32],
@@ -161,7 +163,11 @@ pub fn extract(
     morphology::open(&mut mask, w, h, opening);
     grow(&mut mask, d, common, w, h, t_low, GROW_PX);
     morphology::open(&mut mask, w, h, opening);
-    let mut blobs = label(&mask, w, h, &mut labels);
+    if labels.len() != w * h {
+        labels.clear();
+        labels.resize(w * h, 0);
+    }
+    let mut blobs = label_cleared(&mask, w, h, &mut labels);
     morphology::fill_holes(&mut mask, &mut labels, &mut blobs, w);
     Extraction {
         mask,

@@ -79,6 +79,15 @@ fn find_runs(row: &[u8], y: u32, runs: &mut Vec<Run>) {
 pub fn label(mask: &[u8], w: usize, h: usize, labels: &mut Vec<u32>) -> Vec<Blob> {
     labels.clear();
     labels.resize(w * h, 0);
+    label_cleared(mask, w, h, labels)
+}
+
+/// [`label`] into `labels` that are already `w·h` zeros, as [`clear`]
+/// leaves them: a pipeline that labels a frame per pair then writes only
+/// the regions' pixels, not the whole map.
+pub fn label_cleared(mask: &[u8], w: usize, h: usize, labels: &mut [u32]) -> Vec<Blob> {
+    assert_eq!(labels.len(), w * h, "a label per pixel");
+    debug_assert!(labels.iter().all(|&l| l == 0), "labels must come cleared");
     let mut runs: Vec<Run> = Vec::new();
     let mut parent: Vec<u32> = vec![0];
     let mut above = 0..0;
@@ -139,6 +148,17 @@ pub fn label(mask: &[u8], w: usize, h: usize, labels: &mut Vec<u32>) -> Vec<Blob
         b.y1 = run.y;
     }
     blobs
+}
+
+/// Zeroes every label inside the bounding boxes of `blobs`, which leaves a
+/// map of zeros when every labelled pixel lies in one of them (as for
+/// [`label`]'s regions, and the regions split from them).
+pub fn clear(labels: &mut [u32], blobs: &[Blob], w: usize) {
+    for b in blobs {
+        for y in b.y0 as usize..=b.y1 as usize {
+            labels[y * w + b.x0 as usize..=y * w + b.x1 as usize].fill(0);
+        }
+    }
 }
 
 #[cfg(test)]
@@ -242,6 +262,13 @@ mod tests {
                 prop_assert_eq!(b.y0 as usize, pix[0] / w);
                 prop_assert_eq!(b.y1 as usize, pix[pix.len() - 1] / w);
             }
+            // Cleared by its regions, the map is all zeros again, and
+            // labelling into it gives the same map.
+            let mut reused = labels.clone();
+            clear(&mut reused, &blobs, w);
+            prop_assert!(reused.iter().all(|&l| l == 0));
+            prop_assert_eq!(label_cleared(&bits, w, h, &mut reused), blobs);
+            prop_assert_eq!(&reused, &want);
         }
 
         /// Every set pixel gets a label, neighbours share it, pixel counts add up.

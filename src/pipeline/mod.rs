@@ -112,7 +112,7 @@ pub struct StageTimings {
 }
 
 /// The thresholds a restoration used.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
 pub struct Thresholds {
     pub t1: f32,
     pub t1_low: f32,
@@ -122,7 +122,10 @@ pub struct Thresholds {
 /// Everything a restoration produces. Images are in corrected (undistorted,
 /// shading-corrected) geometry, the input's size; each frame's images in that
 /// frame's own pixels.
-#[derive(Debug, Clone)]
+///
+/// [`Pipeline::restore_into`] reuses one: its images are overwritten, not
+/// allocated again, when the frame size stays the same.
+#[derive(Debug, Clone, Default)]
 pub struct Restoration {
     /// The estimated pan angle, degrees (the paper README's sign).
     pub pan_deg: f64,
@@ -201,8 +204,8 @@ struct Workspace {
     unreliable: Vec<u8>,
     d: Vec<f32>,
     /// Region labels of H and of the dilated glass mask: lent to the stages
-    /// that fill them and given back at the end, so that their 4 bytes a
-    /// pixel are not returned to the kernel and faulted in again each pair.
+    /// that fill them and given back at the end, cleared region by region,
+    /// so that 4 bytes a pixel are neither allocated nor zeroed each pair.
     labels: Vec<u32>,
     fill_labels: Vec<u32>,
 }
@@ -216,8 +219,8 @@ impl Workspace {
             common: vec![0; pixels],
             unreliable: vec![0; pixels],
             d: vec![0.0; pixels],
-            labels: Vec::with_capacity(pixels),
-            fill_labels: Vec::with_capacity(pixels),
+            labels: vec![0; pixels],
+            fill_labels: vec![0; pixels],
         }
     }
 }
@@ -280,6 +283,21 @@ impl Pipeline {
         rotated: &RgbImage,
         commanded_pan_deg: f64,
     ) -> Result<Restoration, PipelineError> {
+        let mut out = Restoration::default();
+        self.restore_into(reference, rotated, commanded_pan_deg, &mut out)?;
+        Ok(out)
+    }
+
+    /// [`Self::restore`] into `out`, reusing its images: a daemon restoring
+    /// pair after pair into the same [`Restoration`] neither allocates nor
+    /// zeroes its frames. On error `out` is left as it was.
+    pub fn restore_into(
+        &mut self,
+        reference: &RgbImage,
+        rotated: &RgbImage,
+        commanded_pan_deg: f64,
+        out: &mut Restoration,
+    ) -> Result<(), PipelineError> {
         let m = self.model;
         for img in [reference, rotated] {
             if img.dimensions() != (m.width, m.height) {
@@ -306,8 +324,18 @@ impl Pipeline {
 
         // 1–2: shading and distortion, one fused resampling of both frames.
         let work = &mut self.work;
-        let mut corrected_reference = RgbImage::new(m.width, m.height);
-        let mut corrected_rotated = RgbImage::new(m.width, m.height);
+        for img in [
+            &mut out.corrected_reference,
+            &mut out.corrected_rotated,
+            &mut out.restored_reference,
+            &mut out.restored_rotated,
+        ] {
+            if img.dimensions() != (m.width, m.height) {
+                *img = RgbImage::new(m.width, m.height);
+            }
+        }
+        let (corrected_reference, corrected_rotated) =
+            (&mut out.corrected_reference, &mut out.corrected_rotated);
         // A band of rows at a time, so that the next level's halving reads
         // them while they are still in cache.
         let height = m.height;
@@ -317,12 +345,12 @@ impl Pipeline {
             let outs = [
                 correction::Corrected {
                     rgb: &mut l0.reference,
-                    rgb8: &mut corrected_reference,
+                    rgb8: corrected_reference,
                     clipped: &mut work.ref_clipped,
                 },
                 correction::Corrected {
                     rgb: &mut l0.rotated,
-                    rgb8: &mut corrected_rotated,
+                    rgb8: corrected_rotated,
                     clipped: &mut work.rot_clipped,
                 },
             ];
@@ -479,7 +507,8 @@ impl Pipeline {
         );
         let (moving_rot, moving_rot_boxes) =
             removal::regions_in_rotated(&labels, &blobs, &is_moving, w, h, &map, &inverse);
-        let mut regions = Vec::with_capacity(blobs.len());
+        let regions = &mut out.regions;
+        regions.clear();
         for (k, b) in blobs.iter().enumerate() {
             let id = k as u32 + 1;
             if b.pixels == 0 || speck(k) {
@@ -519,11 +548,12 @@ impl Pipeline {
         morphology::dilate(&mut to_fill, w, h, FILL_DILATION_PX);
         let moving = removal::selected_mask(&labels, &blobs, &is_moving, w, h);
         let mut fill_labels = std::mem::take(&mut work.fill_labels);
-        let fill_blobs = label::label(&to_fill, w, h, &mut fill_labels);
-        let mut restored_ref = corrected_reference.clone();
+        let fill_blobs = label::label_cleared(&to_fill, w, h, &mut fill_labels);
+        out.restored_reference
+            .copy_from_slice(&out.corrected_reference);
         removal::fill(
             removal::FillPlan {
-                target: &mut restored_ref,
+                target: &mut out.restored_reference,
                 other: &l0.rotated,
                 other_valid: &l0.rot_valid,
                 to_other: &map,
@@ -537,10 +567,10 @@ impl Pipeline {
             w,
             h,
         );
-        let mut restored_rot = corrected_rotated.clone();
+        out.restored_rotated.copy_from_slice(&out.corrected_rotated);
         removal::fill(
             removal::FillPlan {
-                target: &mut restored_rot,
+                target: &mut out.restored_rotated,
                 other: &l0.reference,
                 other_valid: &l0.ref_valid,
                 to_other: &inverse,
@@ -554,27 +584,20 @@ impl Pipeline {
             w,
             h,
         );
-        let noise_mask = to_mask(&glass, m.width, m.height);
-        let out = Restoration {
-            pan_deg: theta.to_degrees(),
-            thresholds: Thresholds { t1, t1_low, t2 },
-            corrected_reference,
-            corrected_rotated,
-            restored_reference: restored_ref,
-            restored_rotated: restored_rot,
-            noise_reference: noise_mask.clone(),
-            noise_rotated: noise_mask,
-            moving: to_mask(&moving, m.width, m.height),
-            common_view: to_mask(common, m.width, m.height),
-            regions,
-            timings,
-        };
-        let mut out = out;
+        write_mask(&mut out.noise_reference, &glass, m.width, m.height);
+        out.noise_rotated.clone_from(&out.noise_reference);
+        write_mask(&mut out.moving, &moving, m.width, m.height);
+        write_mask(&mut out.common_view, common, m.width, m.height);
+        out.pan_deg = theta.to_degrees();
+        out.thresholds = Thresholds { t1, t1_low, t2 };
+        out.timings = timings;
+        label::clear(&mut labels, &blobs, w);
+        label::clear(&mut fill_labels, &fill_blobs, w);
         self.work.labels = labels;
         self.work.fill_labels = fill_labels;
         stop(&mut out.timings.removal);
         out.timings.total = started.elapsed().as_secs_f64() * 1e3;
-        Ok(out)
+        Ok(())
     }
 }
 
@@ -628,8 +651,19 @@ pub(crate) fn to_u8(v: f32) -> u8 {
 
 /// A 0/1 mask as an 8-bit image: 255 where set.
 pub fn to_mask(mask: &[u8], w: u32, h: u32) -> GrayImage {
-    let bytes = mask.iter().map(|&v| if v != 0 { 255 } else { 0 }).collect();
-    GrayImage::from_raw(w, h, bytes).expect("buffer matches its dimensions")
+    let mut img = GrayImage::default();
+    write_mask(&mut img, mask, w, h);
+    img
+}
+
+/// [`to_mask`] into `img`, reusing its buffer when it has the size.
+pub fn write_mask(img: &mut GrayImage, mask: &[u8], w: u32, h: u32) {
+    if img.dimensions() != (w, h) {
+        *img = GrayImage::new(w, h);
+    }
+    for (o, &v) in img.iter_mut().zip(mask) {
+        *o = if v != 0 { 255 } else { 0 };
+    }
 }
 
 #[cfg(test)]
@@ -725,6 +759,60 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn a_pipeline_restores_pair_after_pair_as_a_fresh_one_would() {
+        // Its buffers, and the restoration it writes into, are kept between
+        // pairs: nothing of one pair may leak into the next.
+        let drop = |x: f64, y: f64, radius: f64| Blob {
+            x,
+            y,
+            radius,
+            rgb: [230.0, 235.0, 250.0],
+        };
+        let walker = Object {
+            azimuth: -0.05,
+            elevation: 0.02,
+            radius: 0.03,
+            rgb: [200.0, 30.0, 40.0],
+        };
+        let pairs = [
+            (
+                5.0,
+                vec![drop(150.0, 120.0, 12.0), drop(60.0, 60.0, 8.0)],
+                0.01,
+            ),
+            (-5.0, vec![drop(250.0, 180.0, 10.0)], -0.1),
+            (5.5, vec![], 0.0),
+        ];
+        let mut reused = pipeline();
+        let mut got = Restoration::default();
+        for (theta, drops, walked) in pairs {
+            let moved = Object {
+                azimuth: walker.azimuth + walked,
+                ..walker
+            };
+            let a = render(W, H, F, 0.0, &drops, &[walker]);
+            let b = render(W, H, F, f64::to_radians(theta), &drops, &[moved]);
+            reused.restore_into(&a, &b, theta, &mut got).unwrap();
+            let want = pipeline().restore(&a, &b, theta).unwrap();
+            assert_eq!(got.pan_deg, want.pan_deg);
+            assert_eq!(got.regions, want.regions);
+            assert!(got.restored_reference == want.restored_reference);
+            assert!(got.restored_rotated == want.restored_rotated);
+            assert!(got.noise_reference == want.noise_reference);
+            assert!(got.noise_rotated == want.noise_rotated);
+            assert!(got.moving == want.moving);
+            assert!(got.common_view == want.common_view);
+            assert!(got.corrected_rotated == want.corrected_rotated);
+        }
+        // A refused pair leaves the last restoration as it was.
+        let before = got.clone();
+        let small = RgbImage::new(W / 2, H / 2);
+        assert!(reused.restore_into(&small, &small, 5.0, &mut got).is_err());
+        assert_eq!(got.regions, before.regions);
+        assert!(got.restored_rotated == before.restored_rotated);
     }
 
     #[test]
