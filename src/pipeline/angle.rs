@@ -9,7 +9,7 @@
 
 use super::geometry::PanMap;
 use super::registration::{bilinear4, map_row};
-use super::simd::{F4, fill_rgb_row, truncate};
+use super::simd::{F4, fill_rgb_row};
 use multiversion::multiversion;
 use std::ops::Range;
 
@@ -121,7 +121,11 @@ pub struct ScoreScratch {
     pairs: Vec<[[f32; 4]; 2]>,
     xs: Vec<f32>,
     ys: Vec<f32>,
+    taps: Vec<u32>,
 }
+
+/// No tap: the position falls outside the rotated frame.
+const NONE: u32 = u32::MAX;
 
 impl ScoreScratch {
     /// Makes room for evaluating `level` at `stride` without allocating.
@@ -134,6 +138,7 @@ impl ScoreScratch {
         if self.xs.len() < nx {
             self.xs.resize(nx, 0.0);
             self.ys.resize(nx, 0.0);
+            self.taps.resize(nx, 0);
         }
     }
 }
@@ -159,7 +164,12 @@ pub fn score(
     let (xmax, ymax) = ((w - 1) as f32, (h - 1) as f32);
     let (rot, refi) = (&level.rotated[..], &level.reference[..]);
     scratch.reserve_for(level, stride);
-    let ScoreScratch { pairs, xs, ys } = scratch;
+    let ScoreScratch {
+        pairs,
+        xs,
+        ys,
+        taps,
+    } = scratch;
     let mut n = 0usize;
     let (mut sum_ref, mut sum_rot) = (0.0f64, 0.0f64);
 
@@ -171,17 +181,27 @@ pub fn score(
         let (mut row_ref, mut row_rot) = (F4::splat(0.0), F4::splat(0.0));
         let ref_row = &level.ref_valid[y * w..(y + 1) * w];
         let ref_px = &refi[3 * y * w..3 * (y + 1) * w];
-        for (k, (&sx, &sy)) in xs[..nx].iter().zip(&ys[..nx]).enumerate() {
+        // The row's taps first, in a loop of plain arithmetic that the
+        // compiler vectorises: the top-left source pixel, or NONE outside
+        // the rotated frame; `xs`, `ys` become the bilinear fractions.
+        let taps = &mut taps[..nx];
+        for ((sx, sy), tap) in xs[..nx].iter_mut().zip(&mut ys[..nx]).zip(taps.iter_mut()) {
+            let inside = *sx >= 0.0 && *sy >= 0.0 && *sx < xmax && *sy < ymax;
+            let (x0, y0) = (*sx as i32, *sy as i32);
+            *tap = if inside {
+                (y0 * w as i32 + x0) as u32
+            } else {
+                NONE
+            };
+            *sx -= x0 as f32;
+            *sy -= y0 as f32;
+        }
+        for (k, ((&fx, &fy), &tap)) in xs[..nx].iter().zip(&ys[..nx]).zip(taps.iter()).enumerate() {
             let x = k * step;
-            if ref_row[x] == 0 || !(sx >= 0.0 && sy >= 0.0 && sx < xmax && sy < ymax) {
+            let j = tap as usize;
+            if tap == NONE || ref_row[x] == 0 || level.rot_valid[j] == 0 {
                 continue;
             }
-            let (x0, y0) = (truncate(sx) as usize, truncate(sy) as usize);
-            let j = y0 * w + x0;
-            if level.rot_valid[j] == 0 {
-                continue;
-            }
-            let (fx, fy) = (sx - x0 as f32, sy - y0 as f32);
             let t = bilinear4(rot, 3 * j, row_px, fx, fy).rgb();
             let r = F4::load_rgb(&ref_px[3 * x..]);
             row_ref = row_ref + r;

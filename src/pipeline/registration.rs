@@ -7,7 +7,7 @@
 //! inside the part of it the correction could fill).
 
 use super::geometry::PanMap;
-use super::simd::{F4, fill_rgb_row, truncate};
+use super::simd::{F4, fill_rgb_row};
 use multiversion::multiversion;
 
 /// Bilinear sample of an interleaved RGB f32 image at `(x, y)`; `None`
@@ -57,34 +57,49 @@ pub fn warp_into_reference(
     let gain = F4::splat(gain);
     let row_px = 3 * w;
     let (xmax, ymax) = ((w - 1) as f32, (h - 1) as f32);
-    let mut xs = vec![0.0f32; w];
-    let mut ys = vec![0.0f32; w];
+    let (mut xs, mut ys) = (vec![0.0f32; w], vec![0.0f32; w]);
+    let mut taps = vec![0u32; w];
     for y in 0..h {
         map_row(map, y, 0, 1, &mut xs, &mut ys);
+        // A row's taps first, in a loop of plain arithmetic that the
+        // compiler vectorises: the top-left source pixel, or NONE where the
+        // position is outside the rotated frame or the reference pixel holds
+        // no data; `xs`, `ys` become the bilinear fractions. On the last row
+        // or column the taps step back one pixel (weight 1 on the far tap),
+        // so all four exist.
+        let valid_row = &ref_valid[y * w..(y + 1) * w];
+        for (((sx, sy), tap), &valid) in xs.iter_mut().zip(&mut ys).zip(&mut taps).zip(valid_row) {
+            let inside = *sx >= 0.0 && *sy >= 0.0 && *sx <= xmax && *sy <= ymax;
+            let x0 = (*sx as i32).min(w as i32 - 2);
+            let y0 = (*sy as i32).min(h as i32 - 2);
+            *tap = if inside && valid != 0 {
+                (y0 * w as i32 + x0) as u32
+            } else {
+                NONE
+            };
+            *sx -= x0 as f32;
+            *sy -= y0 as f32;
+        }
         let out_row = &mut out[y * row_px..(y + 1) * row_px];
         let common_row = &mut common[y * w..(y + 1) * w];
         let flags_row = &mut flags_out[y * w..(y + 1) * w];
-        let valid_row = &ref_valid[y * w..(y + 1) * w];
         fill_rgb_row(out_row, |x| {
-            let (sx, sy) = (xs[x], ys[x]);
-            let inside = sx >= 0.0 && sy >= 0.0 && sx <= xmax && sy <= ymax;
-            // On the last row or column the taps step back one pixel (weight 1
-            // on the far tap), so all four exist. Out of range, x0 and y0
-            // are not used.
-            let x0 = truncate(sx).min(w as i32 - 2) as usize;
-            let y0 = truncate(sy).min(h as i32 - 2) as usize;
-            if !inside || valid_row[x] == 0 || rot_valid[y0 * w + x0] == 0 {
+            let j = taps[x] as usize;
+            if taps[x] == NONE || rot_valid[j] == 0 {
                 common_row[x] = 0;
                 flags_row[x] = 0;
                 return [0.0; 4];
             }
-            let (fx, fy) = (sx - x0 as f32, sy - y0 as f32);
-            flags_row[x] = rot_flags[(y0 + (fy >= 0.5) as usize) * w + x0 + (fx >= 0.5) as usize];
+            let (fx, fy) = (xs[x], ys[x]);
+            flags_row[x] = rot_flags[j + (fy >= 0.5) as usize * w + (fx >= 0.5) as usize];
             common_row[x] = 255;
-            (bilinear4(rotated, 3 * (y0 * w + x0), row_px, fx, fy) * gain).to_array()
+            (bilinear4(rotated, 3 * j, row_px, fx, fy) * gain).to_array()
         });
     }
 }
+
+/// No tap: the position falls outside the image.
+const NONE: u32 = u32::MAX;
 
 /// Bilinear interpolation of an interleaved RGB f32 image between the four
 /// pixels whose top-left one starts at sample `j` (rows `stride` samples
