@@ -248,15 +248,7 @@ impl Where {
         // Four bytes per tap, from one bounds-checked block, where the frame
         // has them: all but its bottom-right pixel, which has three.
         let Some(block) = data.get(i..i + stride + 7) else {
-            let at = |k: usize| data[i + k] as f32;
-            let lerp = |a: f32, b: f32, t: f32| a + t * (b - a);
-            let c = |c: usize| {
-                let top = lerp(at(c), at(3 + c), fx);
-                lerp(top, lerp(at(stride + c), at(stride + 3 + c), fx), fy)
-            };
-            let p = &data[i + near..i + near + 3];
-            let v = F4::load(&[c(0), c(1), c(2), 0.0]) * gain;
-            return (v, p[0].max(p[1]).max(p[2]));
+            return self.sample_last(data, stride);
         };
         let bytes = |j: usize| -> [u8; 4] { block[j..j + 4].try_into().unwrap() };
         let px = |j: usize| F4::from_bytes(bytes(j));
@@ -265,6 +257,30 @@ impl Where {
         let bot = px(stride).lerp(px(stride + 3), tx);
         let p = bytes(near);
         (top.lerp(bot, ty) * gain, p[0].max(p[1]).max(p[2]))
+    }
+
+    /// [`Self::sample`] where the frame's bottom-right pixel is a tap: it
+    /// has three bytes, not four. Kept out of line, so that the hot loop
+    /// does not prepare this path's addresses for every pixel.
+    #[cold]
+    #[inline(never)]
+    fn sample_last(&self, data: &[u8], stride: usize) -> (F4, u8) {
+        let Where {
+            i,
+            near,
+            fx,
+            fy,
+            gain,
+        } = *self;
+        let at = |k: usize| data[i + k] as f32;
+        let lerp = |a: f32, b: f32, t: f32| a + t * (b - a);
+        let c = |c: usize| {
+            let top = lerp(at(c), at(3 + c), fx);
+            lerp(top, lerp(at(stride + c), at(stride + 3 + c), fx), fy)
+        };
+        let p = &data[i + near..i + near + 3];
+        let v = F4::load(&[c(0), c(1), c(2), 0.0]) * gain;
+        (v, p[0].max(p[1]).max(p[2]))
     }
 }
 

@@ -109,19 +109,28 @@ pub fn bilinear4(data: &[f32], j: usize, stride: usize, fx: f32, fy: f32) -> F4 
     // Four samples per pixel, read from one bounds-checked block, where the
     // image has them: all but its bottom-right pixel, which has three.
     let Some(block) = data.get(j..j + stride + 7) else {
-        let at = |k: usize| data[j + k];
-        let lerp = |a: f32, b: f32, t: f32| a + t * (b - a);
-        let c = |c: usize| {
-            let top = lerp(at(c), at(3 + c), fx);
-            lerp(top, lerp(at(stride + c), at(stride + 3 + c), fx), fy)
-        };
-        return F4::load(&[c(0), c(1), c(2), 0.0]);
+        return bilinear_last(data, j, stride, fx, fy);
     };
     let px = |k: usize| F4::load(&block[k..k + 4]);
     let (fx, fy) = (F4::splat(fx), F4::splat(fy));
     let top = px(0).lerp(px(3), fx);
     let bot = px(stride).lerp(px(stride + 3), fx);
     top.lerp(bot, fy)
+}
+
+/// [`bilinear4`] where the image's bottom-right pixel is a tap: it has
+/// three samples, not four. Kept out of line, so that the hot loops do not
+/// prepare this path's addresses for every pixel.
+#[cold]
+#[inline(never)]
+fn bilinear_last(data: &[f32], j: usize, stride: usize, fx: f32, fy: f32) -> F4 {
+    let at = |k: usize| data[j + k];
+    let lerp = |a: f32, b: f32, t: f32| a + t * (b - a);
+    let c = |c: usize| {
+        let top = lerp(at(c), at(3 + c), fx);
+        lerp(top, lerp(at(stride + c), at(stride + 3 + c), fx), fy)
+    };
+    F4::load(&[c(0), c(1), c(2), 0.0])
 }
 
 /// The mapped positions of pixels `(x0 + k·stride, y)` of row `y`, for
