@@ -106,12 +106,21 @@ fn halve(src: &[f32], dst: &mut [f32], w: usize, rows: Range<usize>, fw: usize) 
         // it. Seven samples a pixel where the row has them, six at its end.
         let px = |row: &[f32], j: usize| match row.get(j..j + 7) {
             Some(s) => F4::load(&s[..4]) + F4::load(&s[3..]),
-            None => F4::load_rgb(&row[j..]) + F4::load_rgb(&row[j + 3..]),
+            None => pair_at_row_end(row, j),
         };
         fill_rgb_row(&mut dst[3 * y * w..3 * (y + 1) * w], |x| {
             ((px(r0, 6 * x) + px(r1, 6 * x)) * quarter).to_array()
         });
     }
+}
+
+/// The sum of the pixel pair at sample `j` of `row`, the row's last pair:
+/// six samples, not seven. Out of line, so that the hot loop does not
+/// prepare this path for every pixel.
+#[cold]
+#[inline(never)]
+fn pair_at_row_end(row: &[f32], j: usize) -> F4 {
+    F4::load_rgb(&row[j..]) + F4::load_rgb(&row[j + 3..])
 }
 
 /// Preallocated storage for S(θ) evaluations: the sampled pairs, reference
