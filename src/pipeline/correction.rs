@@ -265,13 +265,7 @@ impl Where {
     #[cold]
     #[inline(never)]
     fn sample_last(&self, data: &[u8], stride: usize) -> (F4, u8) {
-        let Where {
-            i,
-            near,
-            fx,
-            fy,
-            gain,
-        } = *self;
+        let (i, near, fx, fy) = (self.i, self.near, self.fx, self.fy);
         let at = |k: usize| data[i + k] as f32;
         let lerp = |a: f32, b: f32, t: f32| a + t * (b - a);
         let c = |c: usize| {
@@ -279,7 +273,7 @@ impl Where {
             lerp(top, lerp(at(stride + c), at(stride + 3 + c), fx), fy)
         };
         let p = &data[i + near..i + near + 3];
-        let v = F4::load(&[c(0), c(1), c(2), 0.0]) * gain;
+        let v = F4::load(&[c(0), c(1), c(2), 0.0]) * self.gain;
         (v, p[0].max(p[1]).max(p[2]))
     }
 }
