@@ -15,6 +15,7 @@ use super::extract::rgb_distance;
 use super::geometry::PanMap;
 use super::label::Blob;
 use super::registration::map_row;
+use super::simd::truncate;
 use super::{FrameSide, RegionKind};
 
 /// Existence rates `(E_reference, E_rotated)` of every labelled region.
@@ -39,7 +40,7 @@ pub fn existence_rates(
         if !(xr >= 0.0 && yr >= 0.0 && xr < w as f32 && yr < h as f32) {
             return 0.5;
         }
-        let j = yr as usize * w + xr as usize;
+        let j = truncate(yr) as usize * w + truncate(xr) as usize;
         if common[j] == 0 {
             0.5
         } else if h_mask[j] != 0 && labels[j] != id {
@@ -230,7 +231,7 @@ pub fn split_mixed(
     let nearest = |x: f32, y: f32| -> Option<usize> {
         let (xr, yr) = (x + 0.5, y + 0.5);
         (xr >= 0.0 && yr >= 0.0 && xr < w as f32 && yr < h as f32)
-            .then(|| yr as usize * w + xr as usize)
+            .then(|| truncate(yr) as usize * w + truncate(xr) as usize)
     };
     // The twin's pixel index, where it lies in H inside the common view.
     let twin = |x: f32, y: f32| -> Option<usize> {

@@ -66,7 +66,7 @@ pub fn regions_in_rotated(
                     && sy >= 0.0
                     && sx < w as f32
                     && sy < h as f32
-                    && labels[sy as usize * w + sx as usize] == id
+                    && labels[truncate(sy) as usize * w + truncate(sx) as usize] == id
                 {
                     out[y * w + x] = 1;
                     bb = (
