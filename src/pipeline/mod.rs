@@ -634,12 +634,6 @@ fn validate_params(p: &Params) -> Result<(), PipelineError> {
     Ok(())
 }
 
-/// Rounds and clamps an interleaved f32 image to RGB8.
-pub fn to_rgb8(data: &[f32], w: u32, h: u32) -> RgbImage {
-    let bytes = data.iter().map(|&v| to_u8(v)).collect();
-    RgbImage::from_raw(w, h, bytes).expect("buffer matches its dimensions")
-}
-
 /// Rounds a 0–255 sample to the nearest byte, clamping. Adding 1.5·2²³
 /// leaves the rounded integer in the low mantissa bits: plain float adds and
 /// bit operations, which vectorise, where a saturating `as u8` does not.
@@ -649,14 +643,8 @@ pub(crate) fn to_u8(v: f32) -> u8 {
     (v.max(0.0).min(255.0) + 12_582_912.0).to_bits() as u8
 }
 
-/// A 0/1 mask as an 8-bit image: 255 where set.
-pub fn to_mask(mask: &[u8], w: u32, h: u32) -> GrayImage {
-    let mut img = GrayImage::default();
-    write_mask(&mut img, mask, w, h);
-    img
-}
-
-/// [`to_mask`] into `img`, reusing its buffer when it has the size.
+/// A 0/1 mask as an 8-bit image, 255 where set, into `img` (its buffer
+/// reused when it has the size).
 pub fn write_mask(img: &mut GrayImage, mask: &[u8], w: u32, h: u32) {
     if img.dimensions() != (w, h) {
         *img = GrayImage::new(w, h);
