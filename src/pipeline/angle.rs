@@ -8,7 +8,7 @@
 //! registrations, as the paper asks, and allocates nothing.
 
 use super::geometry::PanMap;
-use super::registration::{bilinear4, map_row};
+use super::registration::{NO_TAP, bilinear4, map_row};
 use super::simd::{F4, fill_rgb_row};
 use multiversion::multiversion;
 use std::ops::Range;
@@ -133,9 +133,6 @@ pub struct ScoreScratch {
     taps: Vec<u32>,
 }
 
-/// No tap: the position falls outside the rotated frame.
-const NONE: u32 = u32::MAX;
-
 impl ScoreScratch {
     /// Makes room for evaluating `level` at `stride` without allocating.
     pub fn reserve_for(&mut self, level: &Level, stride: u32) {
@@ -191,7 +188,7 @@ pub fn score(
         let ref_row = &level.ref_valid[y * w..(y + 1) * w];
         let ref_px = &refi[3 * y * w..3 * (y + 1) * w];
         // The row's taps first, in a loop of plain arithmetic that the
-        // compiler vectorises: the top-left source pixel, or NONE outside
+        // compiler vectorises: the top-left source pixel, or NO_TAP outside
         // the rotated frame; `xs`, `ys` become the bilinear fractions.
         let taps = &mut taps[..nx];
         for ((sx, sy), tap) in xs[..nx].iter_mut().zip(&mut ys[..nx]).zip(taps.iter_mut()) {
@@ -200,7 +197,7 @@ pub fn score(
             *tap = if inside {
                 (y0 * w as i32 + x0) as u32
             } else {
-                NONE
+                NO_TAP
             };
             *sx -= x0 as f32;
             *sy -= y0 as f32;
@@ -208,7 +205,7 @@ pub fn score(
         for (k, ((&fx, &fy), &tap)) in xs[..nx].iter().zip(&ys[..nx]).zip(taps.iter()).enumerate() {
             let x = k * step;
             let j = tap as usize;
-            if tap == NONE || ref_row[x] == 0 || level.rot_valid[j] == 0 {
+            if tap == NO_TAP || ref_row[x] == 0 || level.rot_valid[j] == 0 {
                 continue;
             }
             let t = bilinear4(rot, 3 * j, row_px, fx, fy).rgb();

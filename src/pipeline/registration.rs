@@ -62,7 +62,7 @@ pub fn warp_into_reference(
     for y in 0..h {
         map_row(map, y, 0, 1, &mut xs, &mut ys);
         // A row's taps first, in a loop of plain arithmetic that the
-        // compiler vectorises: the top-left source pixel, or NONE where the
+        // compiler vectorises: the top-left source pixel, or NO_TAP where the
         // position is outside the rotated frame or the reference pixel holds
         // no data; `xs`, `ys` become the bilinear fractions. On the last row
         // or column the taps step back one pixel (weight 1 on the far tap),
@@ -75,7 +75,7 @@ pub fn warp_into_reference(
             *tap = if inside && valid != 0 {
                 (y0 * w as i32 + x0) as u32
             } else {
-                NONE
+                NO_TAP
             };
             *sx -= x0 as f32;
             *sy -= y0 as f32;
@@ -85,7 +85,7 @@ pub fn warp_into_reference(
         let flags_row = &mut flags_out[y * w..(y + 1) * w];
         fill_rgb_row(out_row, |x| {
             let j = taps[x] as usize;
-            if taps[x] == NONE || rot_valid[j] == 0 {
+            if taps[x] == NO_TAP || rot_valid[j] == 0 {
                 common_row[x] = 0;
                 flags_row[x] = 0;
                 return [0.0; 4];
@@ -98,8 +98,9 @@ pub fn warp_into_reference(
     }
 }
 
-/// No tap: the position falls outside the image.
-const NONE: u32 = u32::MAX;
+/// No tap: the position falls outside the image (or holds no data). Shared
+/// by the loops that find a row's taps before sampling (warp, S(θ)).
+pub(super) const NO_TAP: u32 = u32::MAX;
 
 /// Bilinear interpolation of an interleaved RGB f32 image between the four
 /// pixels whose top-left one starts at sample `j` (rows `stride` samples
