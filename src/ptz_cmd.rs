@@ -12,9 +12,8 @@ use crate::Failure;
 use std::io::Write;
 use std::time::Duration;
 use wiperd_hal::ErrorKind;
-use wiperd_hal::HalError;
 use wiperd_hal::PanAxis;
-use wiperd_hal::ptz::{Protocol, PtzError, PtzSettings, open_pan};
+use wiperd_hal::ptz::{Protocol, PtzSettings, open_pan};
 use wiperd_hal::sim::ptz::{Fault, SimPtz, SimPtzOptions};
 
 #[derive(Debug, clap::Args)]
@@ -129,11 +128,11 @@ fn exit_code(kind: ErrorKind) -> u8 {
     match kind {
         ErrorKind::Timeout | ErrorKind::Disconnected => Failure::UNAVAILABLE,
         ErrorKind::InvalidInput => Failure::USAGE,
-        ErrorKind::Protocol | ErrorKind::Rejected | ErrorKind::Other => Failure::GENERIC,
+        _ => Failure::GENERIC,
     }
 }
 
-fn device_failure(path: &str, e: PtzError) -> Failure {
+fn device_failure(path: &str, e: wiperd_hal::Error) -> Failure {
     Failure::new(exit_code(e.kind()), format!("ptz {path}: {e}"))
 }
 
@@ -331,7 +330,10 @@ mod tests {
     fn device_errors_map_to_exit_codes() {
         assert_eq!(exit_code(ErrorKind::Timeout), Failure::UNAVAILABLE);
         assert_eq!(exit_code(ErrorKind::Rejected), Failure::GENERIC);
-        let f = device_failure("/dev/x", PtzError::new(ErrorKind::Timeout, "no answer"));
+        let f = device_failure(
+            "/dev/x",
+            wiperd_hal::Error::new(ErrorKind::Timeout, "no answer"),
+        );
         assert_eq!(f.message, "ptz /dev/x: no answer");
     }
 }

@@ -1,6 +1,6 @@
 //! The camera capability.
 
-use crate::error::HalError;
+use crate::error::Result;
 use crate::time::Timestamp;
 use std::time::SystemTime;
 
@@ -43,20 +43,19 @@ pub struct Frame {
 /// A camera that streams RGB frames.
 ///
 /// Blocking by design: a driver waits at most its configured timeout in any
-/// call. The daemon runs cameras on a thread of their own.
+/// call. The daemon runs cameras on a thread of their own. Object-safe, so
+/// the daemon holds a `Box<dyn Camera>`.
 pub trait Camera: Send {
-    type Error: HalError;
-
     /// Starts streaming. Calling it while streaming is a no-op.
-    fn start(&mut self) -> Result<(), Self::Error>;
+    fn start(&mut self) -> Result<()>;
 
     /// Stops streaming and releases the buffers.
-    fn stop(&mut self) -> Result<(), Self::Error>;
+    fn stop(&mut self) -> Result<()>;
 
     /// The next frame, waiting at most the driver's timeout (an error of kind
     /// `Timeout`). Frames older than the last [`Camera::discard_before`] are
     /// skipped.
-    fn next_frame(&mut self) -> Result<Frame, Self::Error>;
+    fn next_frame(&mut self) -> Result<Frame>;
 
     /// From now on, skip frames whose capture timestamp is before `instant`:
     /// after a pan move, the frames already buffered were exposed while the
@@ -65,4 +64,11 @@ pub trait Camera: Send {
 
     /// The negotiated format.
     fn format(&self) -> FrameFormat;
+
+    /// Closes the device, opens it again and starts streaming: after an
+    /// error of kind `Disconnected` (camera unplugged and back) or a camera
+    /// that stopped delivering. On failure the camera stays closed, and
+    /// [`Camera::next_frame`] fails with `Disconnected` until a reopen
+    /// succeeds.
+    fn reopen(&mut self) -> Result<()>;
 }

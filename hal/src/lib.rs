@@ -17,6 +17,6 @@ pub mod v4l2;
 pub mod visca;
 
 pub use camera::{Camera, Frame, FrameFormat, PixelFormat};
-pub use error::{ErrorKind, HalError};
+pub use error::{Error, ErrorKind, Result};
 pub use pan::{MoveDone, MoveEvidence, PanAxis};
 pub use time::Timestamp;

@@ -4,7 +4,7 @@
 //! counter-clockwise seen from above (the camera turns left). Drivers whose
 //! device turns the other way apply their configured direction sign.
 
-use crate::error::HalError;
+use crate::error::Result;
 use std::time::Duration;
 
 /// How the driver knows a move finished.
@@ -31,28 +31,38 @@ pub struct MoveDone {
 ///
 /// Blocking by design; every call waits at most the driver's timeouts. A move
 /// command returns once the device has accepted it; [`PanAxis::wait_done`]
-/// then blocks until it finishes.
+/// then blocks until it finishes. Object-safe, so the daemon holds a
+/// `Box<dyn PanAxis>`.
 pub trait PanAxis: Send {
-    type Error: HalError;
-
     /// Starts a move to an absolute pan angle (degrees).
-    fn move_to(&mut self, deg: f64) -> Result<(), Self::Error>;
+    fn move_to(&mut self, deg: f64) -> Result<()>;
 
     /// Starts a move by a relative angle (degrees).
-    fn move_by(&mut self, delta_deg: f64) -> Result<(), Self::Error>;
+    fn move_by(&mut self, delta_deg: f64) -> Result<()>;
 
     /// Stops any motion.
-    fn stop(&mut self) -> Result<(), Self::Error>;
+    fn stop(&mut self) -> Result<()>;
 
     /// Moves to the home (zero) position.
-    fn home(&mut self) -> Result<(), Self::Error> {
+    fn home(&mut self) -> Result<()> {
         self.move_to(0.0)
     }
 
     /// The current pan angle where the device can report it, `None` where it
     /// cannot.
-    fn position(&mut self) -> Result<Option<f64>, Self::Error>;
+    fn position(&mut self) -> Result<Option<f64>>;
+
+    /// The longest the move last started may take to finish and settle, by
+    /// the driver's settings: what to give [`PanAxis::wait_done`] when the
+    /// caller has no deadline of its own.
+    fn move_wait(&self) -> Duration;
 
     /// Blocks until the last move has finished, at most `timeout`.
-    fn wait_done(&mut self, timeout: Duration) -> Result<MoveDone, Self::Error>;
+    fn wait_done(&mut self, timeout: Duration) -> Result<MoveDone>;
+
+    /// Closes the port and opens it again, with the handshake of the first
+    /// open (after a USB adapter came back). On failure the unit stays
+    /// closed and every call fails with `Disconnected` until a reopen
+    /// succeeds.
+    fn reopen(&mut self) -> Result<()>;
 }

@@ -1,9 +1,9 @@
 //! Protocol-independent pan-unit settings and driver selection.
 //!
 //! The daemon and `wiperd ptz` configure a pan unit with [`PtzSettings`] and
-//! get a [`PanDriver`] from [`open_pan`]; both drivers report [`PtzError`].
+//! get a [`PanDriver`] from [`open_pan`]; both drivers report [`crate::Error`].
 
-use crate::error::{ErrorKind, HalError};
+use crate::error::{Error, ErrorKind, Result};
 use crate::pan::{MoveDone, PanAxis};
 use crate::{pelco_d, visca};
 use std::fmt;
@@ -201,39 +201,6 @@ impl PtzSettings {
     }
 }
 
-/// A pan-unit failure: what kind, and a one-line message for the user.
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("{message}")]
-pub struct PtzError {
-    kind: ErrorKind,
-    message: String,
-}
-
-impl PtzError {
-    pub fn new(kind: ErrorKind, message: impl Into<String>) -> Self {
-        let message: String = message.into();
-        // One line, always: device text or OS messages must not break logs.
-        let message = message.replace(['\n', '\r'], " ");
-        PtzError { kind, message }
-    }
-
-    pub fn message(&self) -> &str {
-        &self.message
-    }
-}
-
-impl HalError for PtzError {
-    fn kind(&self) -> ErrorKind {
-        self.kind
-    }
-}
-
-impl From<crate::serial::SerialError> for PtzError {
-    fn from(e: crate::serial::SerialError) -> Self {
-        PtzError::new(e.kind(), e.to_string())
-    }
-}
-
 /// Either driver, chosen by [`PtzSettings::protocol`].
 #[derive(Debug)]
 pub enum PanDriver {
@@ -271,10 +238,10 @@ impl PanDriver {
 /// VISCA assigns addresses, clears the interface and reads the position
 /// here, so a silent or miswired camera fails now; Pelco-D with position
 /// feedback queries the position once for the same reason.
-pub fn open_pan(path: &str, settings: &PtzSettings) -> Result<PanDriver, PtzError> {
+pub fn open_pan(path: &str, settings: &PtzSettings) -> Result<PanDriver> {
     settings
         .validate()
-        .map_err(|m| PtzError::new(ErrorKind::InvalidInput, m))?;
+        .map_err(|m| Error::new(ErrorKind::InvalidInput, m))?;
     match settings.protocol {
         Protocol::PelcoD => pelco_d::PelcoD::open(path, settings).map(PanDriver::PelcoD),
         Protocol::Visca => visca::Visca::open(path, settings).map(PanDriver::Visca),
@@ -282,47 +249,59 @@ pub fn open_pan(path: &str, settings: &PtzSettings) -> Result<PanDriver, PtzErro
 }
 
 impl PanAxis for PanDriver {
-    type Error = PtzError;
-
-    fn move_to(&mut self, deg: f64) -> Result<(), PtzError> {
+    fn move_to(&mut self, deg: f64) -> Result<()> {
         match self {
             PanDriver::PelcoD(d) => d.move_to(deg),
             PanDriver::Visca(d) => d.move_to(deg),
         }
     }
 
-    fn move_by(&mut self, delta_deg: f64) -> Result<(), PtzError> {
+    fn move_by(&mut self, delta_deg: f64) -> Result<()> {
         match self {
             PanDriver::PelcoD(d) => d.move_by(delta_deg),
             PanDriver::Visca(d) => d.move_by(delta_deg),
         }
     }
 
-    fn stop(&mut self) -> Result<(), PtzError> {
+    fn stop(&mut self) -> Result<()> {
         match self {
             PanDriver::PelcoD(d) => d.stop(),
             PanDriver::Visca(d) => d.stop(),
         }
     }
 
-    fn home(&mut self) -> Result<(), PtzError> {
+    fn home(&mut self) -> Result<()> {
         match self {
             PanDriver::PelcoD(d) => d.home(),
             PanDriver::Visca(d) => d.home(),
         }
     }
 
-    fn position(&mut self) -> Result<Option<f64>, PtzError> {
+    fn position(&mut self) -> Result<Option<f64>> {
         match self {
             PanDriver::PelcoD(d) => d.position(),
             PanDriver::Visca(d) => d.position(),
         }
     }
 
-    fn wait_done(&mut self, timeout: Duration) -> Result<MoveDone, PtzError> {
+    fn move_wait(&self) -> Duration {
+        match self {
+            PanDriver::PelcoD(d) => d.move_wait(),
+            PanDriver::Visca(d) => d.move_wait(),
+        }
+    }
+
+    fn wait_done(&mut self, timeout: Duration) -> Result<MoveDone> {
         match self {
             PanDriver::PelcoD(d) => d.wait_done(timeout),
             PanDriver::Visca(d) => d.wait_done(timeout),
+        }
+    }
+
+    fn reopen(&mut self) -> Result<()> {
+        match self {
+            PanDriver::PelcoD(d) => d.reopen(),
+            PanDriver::Visca(d) => d.reopen(),
         }
     }
 }
@@ -338,12 +317,31 @@ pub(crate) fn deadline_after(timeout: Duration) -> std::time::Instant {
     std::time::Instant::now() + timeout.min(Duration::from_secs(86_400))
 }
 
+/// The longest a move of `distance_deg` may take and settle at the
+/// configured speed (a half turn where the start is unknown), with a second
+/// of margin; never less than `move_timeout_ms`.
+pub(crate) fn move_wait(settings: &PtzSettings, distance_deg: Option<f64>) -> Duration {
+    let distance = distance_deg.unwrap_or(180.0).clamp(0.0, 180.0);
+    let travel = Duration::from_secs_f64(distance / settings.speed_deg_s);
+    settings
+        .move_timeout()
+        .max(travel + settings.settle() + Duration::from_secs(1))
+}
+
+/// The error of a driver whose port is closed after a failed reopen.
+pub(crate) fn not_open(device: &str, path: &str) -> Error {
+    Error::new(
+        ErrorKind::Disconnected,
+        format!("{device} on {path}: port not open; reopen it"),
+    )
+}
+
 /// Rejects NaN and infinities with a message naming the value.
-pub(crate) fn check_finite(what: &str, deg: f64) -> Result<(), PtzError> {
+pub(crate) fn check_finite(what: &str, deg: f64) -> Result<()> {
     if deg.is_finite() {
         Ok(())
     } else {
-        Err(PtzError::new(
+        Err(Error::new(
             ErrorKind::InvalidInput,
             format!("{what} must be a finite angle in degrees, got {deg}"),
         ))
@@ -461,12 +459,5 @@ mod tests {
         assert_eq!(normalize_deg(190.0), -170.0);
         assert_eq!(normalize_deg(-190.0), 170.0);
         assert_eq!(normalize_deg(725.0), 5.0);
-    }
-
-    #[test]
-    fn error_display_is_one_line() {
-        let e = PtzError::new(ErrorKind::Timeout, "line one\nline two");
-        assert_eq!(e.to_string(), "line one line two");
-        assert_eq!(e.kind(), ErrorKind::Timeout);
     }
 }

@@ -1,33 +1,10 @@
 //! Serial transport shared by the Pelco-D and VISCA drivers: open a port at a
 //! baud rate, write, read with a deadline, and map failures to [`ErrorKind`].
 
-use crate::error::{ErrorKind, HalError, io_error_kind};
+use crate::error::{Error, ErrorKind, Result, io_error_kind};
 use serialport::SerialPort;
 use std::io::{Read, Write};
 use std::time::{Duration, Instant};
-
-/// A serial-port failure with a one-line message naming the port.
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("{message}")]
-pub struct SerialError {
-    kind: ErrorKind,
-    message: String,
-}
-
-impl SerialError {
-    pub fn new(kind: ErrorKind, message: impl Into<String>) -> Self {
-        SerialError {
-            kind,
-            message: message.into(),
-        }
-    }
-}
-
-impl HalError for SerialError {
-    fn kind(&self) -> ErrorKind {
-        self.kind
-    }
-}
 
 /// Maps a `serialport` error to the kind a caller acts on.
 pub fn serialport_error_kind(e: &serialport::Error) -> ErrorKind {
@@ -50,7 +27,7 @@ pub struct SerialLink {
 impl SerialLink {
     /// Opens `path` at `baud`, exclusively, and drops anything already
     /// waiting in the input buffer.
-    pub fn open(path: &str, baud: u32) -> Result<SerialLink, SerialError> {
+    pub fn open(path: &str, baud: u32) -> Result<SerialLink> {
         let port = serialport::new(path, baud)
             .data_bits(serialport::DataBits::Eight)
             .parity(serialport::Parity::None)
@@ -65,10 +42,8 @@ impl SerialLink {
                     ErrorKind::Other => ErrorKind::Disconnected,
                     k => k,
                 };
-                SerialError::new(
-                    kind,
-                    format!("cannot open serial port {path}: {e}; check the path and that no other program holds it"),
-                )
+                Error::with_source(kind, format!("cannot open serial port {path}"), e)
+                    .with_hint("check the path and that no other program holds it")
             })?;
         let link = SerialLink {
             port,
@@ -83,13 +58,13 @@ impl SerialLink {
     }
 
     /// Writes all of `bytes`, waiting at most `timeout` in total.
-    pub fn write_all(&mut self, bytes: &[u8], timeout: Duration) -> Result<(), SerialError> {
+    pub fn write_all(&mut self, bytes: &[u8], timeout: Duration) -> Result<()> {
         let deadline = Instant::now() + timeout;
         let mut rest = bytes;
         while !rest.is_empty() {
             let left = deadline.saturating_duration_since(Instant::now());
             if left.is_zero() {
-                return Err(SerialError::new(
+                return Err(Error::new(
                     ErrorKind::Timeout,
                     format!(
                         "writing to {} timed out after {} ms",
@@ -101,7 +76,7 @@ impl SerialLink {
             self.set_timeout(left)?;
             match self.port.write(rest) {
                 Ok(0) => {
-                    return Err(SerialError::new(
+                    return Err(Error::new(
                         ErrorKind::Disconnected,
                         format!("serial port {} accepts no more data", self.path),
                     ));
@@ -109,7 +84,7 @@ impl SerialLink {
                 Ok(n) => rest = &rest[n..],
                 Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
                 Err(e) if e.kind() == std::io::ErrorKind::TimedOut => {}
-                Err(e) => return Err(self.io_error("writing to", &e)),
+                Err(e) => return Err(self.io_error("writing to", e)),
             }
         }
         Ok(())
@@ -117,7 +92,7 @@ impl SerialLink {
 
     /// Reads what is available into `buf`, waiting until `deadline` for the
     /// first byte. `Ok(0)` means nothing arrived by the deadline.
-    pub fn read_until(&mut self, buf: &mut [u8], deadline: Instant) -> Result<usize, SerialError> {
+    pub fn read_until(&mut self, buf: &mut [u8], deadline: Instant) -> Result<usize> {
         loop {
             let left = deadline.saturating_duration_since(Instant::now());
             if left.is_zero() {
@@ -126,7 +101,7 @@ impl SerialLink {
             self.set_timeout(left)?;
             match self.port.read(buf) {
                 Ok(0) => {
-                    return Err(SerialError::new(
+                    return Err(Error::new(
                         ErrorKind::Disconnected,
                         format!("serial port {} closed (end of file)", self.path),
                     ));
@@ -134,30 +109,33 @@ impl SerialLink {
                 Ok(n) => return Ok(n),
                 Err(e) if e.kind() == std::io::ErrorKind::TimedOut => return Ok(0),
                 Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
-                Err(e) => return Err(self.io_error("reading from", &e)),
+                Err(e) => return Err(self.io_error("reading from", e)),
             }
         }
     }
 
-    fn set_timeout(&mut self, timeout: Duration) -> Result<(), SerialError> {
+    fn set_timeout(&mut self, timeout: Duration) -> Result<()> {
         // A zero timeout would make poll return at once; one millisecond is
         // the shortest wait that still lets a byte in.
         let timeout = timeout.max(Duration::from_millis(1));
         self.port.set_timeout(timeout).map_err(|e| {
-            SerialError::new(
+            Error::with_source(
                 serialport_error_kind(&e),
-                format!("cannot set the timeout on {}: {e}", self.path),
+                format!("cannot set the timeout on {}", self.path),
+                e,
             )
         })
     }
 
-    fn io_error(&self, doing: &str, e: &std::io::Error) -> SerialError {
-        let kind = io_error_kind(e);
-        let hint = match kind {
-            ErrorKind::Disconnected => "; the device or adapter is gone: reconnect it",
-            _ => "",
-        };
-        SerialError::new(kind, format!("{doing} {} failed: {e}{hint}", self.path))
+    fn io_error(&self, doing: &str, e: std::io::Error) -> Error {
+        let kind = io_error_kind(&e);
+        let error = Error::with_source(kind, format!("{doing} {} failed", self.path), e);
+        match kind {
+            ErrorKind::Disconnected => {
+                error.with_hint("the device or adapter is gone: reconnect it")
+            }
+            _ => error,
+        }
     }
 }
 

@@ -10,7 +10,7 @@
 //! an injected future; the stages drain what they hold and stop.
 
 use super::cycle::{Alternation, Backoff, Calibration, Captured, Job, Pairing, Unpaired};
-use super::hardware::{CameraSource, DeviceError, PanUnit, Rig};
+use super::hardware::Rig;
 use super::notify::Notifier;
 use super::output::{self, FrameRecord, Mover, MoverFrame, OutFrame, OutputSettings, Role};
 use crate::pipeline::{FrameSide, Params, Pipeline, RegionKind, Restoration};
@@ -21,7 +21,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tokio::sync::{mpsc, watch};
 use tracing::{debug, info, warn};
-use wiperd_hal::{ErrorKind, Frame, MoveDone, Timestamp};
+use wiperd_hal::{Camera, ErrorKind, Frame, MoveDone, PanAxis, Timestamp};
 
 /// Restores a pair; the real one is [`Pipeline`], tests use fakes.
 pub trait Restorer: Send + 'static {
@@ -329,8 +329,8 @@ pub async fn serve(
 
 /// The capture stage's state.
 struct Capture {
-    camera: Arc<Mutex<Box<dyn CameraSource>>>,
-    pan: Arc<Mutex<Box<dyn PanUnit>>>,
+    camera: Arc<Mutex<Box<dyn Camera>>>,
+    pan: Arc<Mutex<Box<dyn PanAxis>>>,
     settings: ServiceSettings,
     live: watch::Receiver<Live>,
     jobs: mpsc::Sender<Job<Arc<Frame>>>,
@@ -345,8 +345,8 @@ struct Capture {
 /// Runs `f` on a blocking thread with the device locked.
 async fn on_device<D: ?Sized + Send + 'static, T: Send + 'static>(
     device: &Arc<Mutex<Box<D>>>,
-    f: impl FnOnce(&mut D) -> Result<T, DeviceError> + Send + 'static,
-) -> Result<T, DeviceError> {
+    f: impl FnOnce(&mut D) -> Result<T, wiperd_hal::Error> + Send + 'static,
+) -> Result<T, wiperd_hal::Error> {
     let device = device.clone();
     tokio::task::spawn_blocking(move || {
         let mut guard = device
@@ -356,7 +356,7 @@ async fn on_device<D: ?Sized + Send + 'static, T: Send + 'static>(
     })
     .await
     .unwrap_or_else(|e| {
-        Err(DeviceError::new(
+        Err(wiperd_hal::Error::new(
             ErrorKind::Other,
             format!("device thread failed: {e}"),
         ))
@@ -449,20 +449,21 @@ impl Capture {
 
     /// Moves to `deg` and waits for the move to finish; reopens the port
     /// first if it was lost.
-    async fn pan_to(&self, deg: f64, reopen: bool) -> Option<Result<MoveDone, DeviceError>> {
-        self.or_stop(on_device(&self.pan, move |pan: &mut dyn PanUnit| {
+    async fn pan_to(&self, deg: f64, reopen: bool) -> Option<Result<MoveDone, wiperd_hal::Error>> {
+        self.or_stop(on_device(&self.pan, move |pan| {
             if reopen {
                 pan.reopen()?;
             }
             pan.move_to(deg)?;
-            pan.wait_done()
+            let wait = pan.move_wait();
+            pan.wait_done(wait)
         }))
         .await
     }
 
     async fn discard_before_now(&self) {
         let now = Timestamp::now();
-        let _ = on_device(&self.camera, move |camera: &mut dyn CameraSource| {
+        let _ = on_device(&self.camera, move |camera| {
             camera.discard_before(now);
             Ok(())
         })
@@ -490,7 +491,7 @@ impl Capture {
             Some(Err(e)) => {
                 bump(&self.counters.ptz_lost);
                 warn!(event = "ptz_lost", error = %e, "pan unit not answering: capturing unrestored frames until it does");
-                pan_gone = e.kind == ErrorKind::Disconnected;
+                pan_gone = e.kind() == ErrorKind::Disconnected;
                 pan_retry_at += pan_backoff.next_delay();
                 false
             }
@@ -517,9 +518,7 @@ impl Capture {
             // Capture at the current position.
             last_capture = Some(tokio::time::Instant::now());
             let frame = match self
-                .or_stop(on_device(&self.camera, |c: &mut dyn CameraSource| {
-                    c.next_frame()
-                }))
+                .or_stop(on_device(&self.camera, |c| c.next_frame()))
                 .await
             {
                 None => break,
@@ -528,7 +527,7 @@ impl Capture {
                     if !camera_down {
                         camera_down = true;
                         bump(&self.counters.camera_lost);
-                        warn!(event = "camera_lost", kind = %e.kind, error = %e, "camera lost: reopening with backoff");
+                        warn!(event = "camera_lost", kind = %e.kind(), error = %e, "camera lost: reopening with backoff");
                         if let Some(job) = pairing.break_chain(Unpaired::CameraLost) {
                             self.dispatch(job);
                         }
@@ -536,11 +535,7 @@ impl Capture {
                     if !self.pause(camera_backoff.next_delay()).await {
                         break;
                     }
-                    let reopened = self
-                        .or_stop(on_device(&self.camera, |c: &mut dyn CameraSource| {
-                            c.reopen()
-                        }))
-                        .await;
+                    let reopened = self.or_stop(on_device(&self.camera, |c| c.reopen())).await;
                     match reopened {
                         None => break,
                         Some(Ok(())) => debug!("camera reopened"),
@@ -604,12 +599,12 @@ impl Capture {
                 Some(Err(e)) => {
                     if pan_ok {
                         bump(&self.counters.ptz_lost);
-                        warn!(event = "ptz_lost", kind = %e.kind, error = %e, "pan unit not answering: capturing unrestored frames until it does");
+                        warn!(event = "ptz_lost", kind = %e.kind(), error = %e, "pan unit not answering: capturing unrestored frames until it does");
                     } else {
                         debug!(error = %e, "pan unit still not answering");
                     }
                     pan_ok = false;
-                    pan_gone = e.kind == ErrorKind::Disconnected;
+                    pan_gone = e.kind() == ErrorKind::Disconnected;
                     pan_retry_at = tokio::time::Instant::now() + pan_backoff.next_delay();
                 }
             }
@@ -982,15 +977,29 @@ mod cycle_tests {
         dead: bool,
     }
 
-    impl CameraSource for FakeCamera {
-        fn next_frame(&mut self) -> Result<Frame, DeviceError> {
+    impl Camera for FakeCamera {
+        fn start(&mut self) -> wiperd_hal::Result<()> {
+            Ok(())
+        }
+        fn stop(&mut self) -> wiperd_hal::Result<()> {
+            Ok(())
+        }
+        fn format(&self) -> wiperd_hal::FrameFormat {
+            wiperd_hal::FrameFormat {
+                width: 32,
+                height: 24,
+                pixel_format: wiperd_hal::PixelFormat::Rgb3,
+                fps: 60.0,
+            }
+        }
+        fn next_frame(&mut self) -> wiperd_hal::Result<Frame> {
             if self.dead || self.script.fail_frames.load(Ordering::SeqCst) > 0 {
                 let _ =
                     self.script
                         .fail_frames
                         .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |n| n.checked_sub(1));
                 self.dead = true;
-                return Err(DeviceError::new(
+                return Err(wiperd_hal::Error::new(
                     ErrorKind::Disconnected,
                     "fake camera unplugged",
                 ));
@@ -1015,7 +1024,7 @@ mod cycle_tests {
             })
         }
         fn discard_before(&mut self, _instant: Timestamp) {}
-        fn reopen(&mut self) -> Result<(), DeviceError> {
+        fn reopen(&mut self) -> wiperd_hal::Result<()> {
             self.script
                 .reopen_times
                 .lock()
@@ -1023,7 +1032,10 @@ mod cycle_tests {
                 .push(tokio::time::Instant::now());
             if self.script.fail_reopens.load(Ordering::SeqCst) > 0 {
                 self.script.fail_reopens.fetch_sub(1, Ordering::SeqCst);
-                return Err(DeviceError::new(ErrorKind::Disconnected, "still unplugged"));
+                return Err(wiperd_hal::Error::new(
+                    ErrorKind::Disconnected,
+                    "still unplugged",
+                ));
             }
             self.dead = false;
             Ok(())
@@ -1041,11 +1053,23 @@ mod cycle_tests {
         target: f64,
     }
 
-    impl PanUnit for FakePan {
-        fn move_to(&mut self, deg: f64) -> Result<(), DeviceError> {
+    impl PanAxis for FakePan {
+        fn move_by(&mut self, delta_deg: f64) -> wiperd_hal::Result<()> {
+            self.move_to(self.target + delta_deg)
+        }
+        fn stop(&mut self) -> wiperd_hal::Result<()> {
+            Ok(())
+        }
+        fn position(&mut self) -> wiperd_hal::Result<Option<f64>> {
+            Ok(Some(self.target))
+        }
+        fn move_wait(&self) -> Duration {
+            Duration::from_secs(1)
+        }
+        fn move_to(&mut self, deg: f64) -> wiperd_hal::Result<()> {
             let s = &self.script;
             if s.silent.load(Ordering::SeqCst) {
-                return Err(DeviceError::new(
+                return Err(wiperd_hal::Error::new(
                     ErrorKind::Timeout,
                     "fake pan unit: no reply",
                 ));
@@ -1053,13 +1077,13 @@ mod cycle_tests {
             self.target = deg;
             Ok(())
         }
-        fn wait_done(&mut self) -> Result<MoveDone, DeviceError> {
+        fn wait_done(&mut self, _timeout: Duration) -> wiperd_hal::Result<MoveDone> {
             Ok(MoveDone {
                 evidence: MoveEvidence::PositionFeedback,
                 position_deg: Some(self.target),
             })
         }
-        fn reopen(&mut self) -> Result<(), DeviceError> {
+        fn reopen(&mut self) -> wiperd_hal::Result<()> {
             Ok(())
         }
     }

@@ -6,7 +6,7 @@
 use std::time::Duration;
 
 use wiperd_hal::v4l2::{V4l2Camera, V4l2Settings, convert};
-use wiperd_hal::{Camera, ErrorKind, HalError, PixelFormat, Timestamp};
+use wiperd_hal::{Camera, ErrorKind, PixelFormat, Timestamp};
 
 #[test]
 fn missing_camera_reads_as_disconnected_and_names_the_path() {

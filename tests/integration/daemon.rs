@@ -11,14 +11,15 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tokio::sync::watch;
 use wiperd::daemon::config::Config;
-use wiperd::daemon::hardware::{self, CameraSource, DeviceError, Rig, SerialPan, SimSource};
+use wiperd::daemon::hardware::{self, Rig};
 use wiperd::daemon::output::{FrameRecord, LOG_NAME, MoverFrame, Role, Writer};
 use wiperd::daemon::service::{self, Live, ServiceSettings, Summary};
 use wiperd::pipeline::Pipeline;
+use wiperd_hal::ptz::open_pan;
 use wiperd_hal::sim::camera::{SimCamera, SimCameraOptions};
 use wiperd_hal::sim::ptz::{Fault, SimPtz, SimPtzOptions};
 use wiperd_hal::sim::scene::{Scene, Truth};
-use wiperd_hal::{Frame, Timestamp};
+use wiperd_hal::{Camera, Frame, FrameFormat, Timestamp};
 
 const WIPERD: &str = env!("CARGO_BIN_EXE_wiperd");
 
@@ -114,14 +115,23 @@ fn check_output_consistent(dir: &Path) -> Vec<FrameRecord> {
 
 /// A simulated camera that keeps each frame and its truth by sequence.
 struct TruthTap {
-    inner: SimSource,
+    inner: SimCamera,
     seen: Arc<Mutex<HashMap<u64, (RgbImage, Truth)>>>,
 }
 
-impl CameraSource for TruthTap {
-    fn next_frame(&mut self) -> Result<Frame, DeviceError> {
+impl Camera for TruthTap {
+    fn start(&mut self) -> wiperd_hal::Result<()> {
+        self.inner.start()
+    }
+    fn stop(&mut self) -> wiperd_hal::Result<()> {
+        self.inner.stop()
+    }
+    fn format(&self) -> FrameFormat {
+        self.inner.format()
+    }
+    fn next_frame(&mut self) -> wiperd_hal::Result<Frame> {
         let frame = self.inner.next_frame()?;
-        let truth = self.inner.camera().last_truth().expect("a frame has truth");
+        let truth = self.inner.last_truth().expect("a frame has truth");
         self.seen
             .lock()
             .unwrap()
@@ -131,7 +141,7 @@ impl CameraSource for TruthTap {
     fn discard_before(&mut self, instant: Timestamp) {
         self.inner.discard_before(instant)
     }
-    fn reopen(&mut self) -> Result<(), DeviceError> {
+    fn reopen(&mut self) -> wiperd_hal::Result<()> {
         self.inner.reopen()
     }
 }
@@ -157,8 +167,8 @@ fn tapped_rig(
     );
     let mut settings = config.ptz.clone();
     settings.position_feedback = true;
-    let pan = SerialPan::open(&ptz.tty_path().to_string_lossy(), &settings).unwrap();
-    let camera = SimCamera::new(
+    let pan = open_pan(&ptz.tty_path().to_string_lossy(), &settings).unwrap();
+    let mut camera = SimCamera::new(
         scene,
         ptz.pan_source(),
         SimCameraOptions {
@@ -169,7 +179,10 @@ fn tapped_rig(
     let faults = camera.faults();
     let seen: Seen = Arc::default();
     let camera = TruthTap {
-        inner: SimSource::new(camera).unwrap(),
+        inner: {
+            camera.start().unwrap();
+            camera
+        },
         seen: seen.clone(),
     };
     (
@@ -637,7 +650,8 @@ fn hardware_builder_opens_the_simulated_rig() {
     let frame = rig.camera.next_frame().unwrap();
     assert_eq!(frame.image.dimensions(), (320, 240));
     rig.pan.move_to(2.0).unwrap();
-    let done = rig.pan.wait_done().unwrap();
+    let wait = rig.pan.move_wait();
+    let done = rig.pan.wait_done(wait).unwrap();
     assert!((handles.ptz.pan_deg() - 2.0).abs() < 0.1);
     assert!(done.position_deg.is_some_and(|p| (p - 2.0).abs() < 0.1));
 }

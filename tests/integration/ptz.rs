@@ -5,9 +5,9 @@
 use std::io::{BufRead, BufReader};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
-use wiperd_hal::ptz::{PanDriver, Protocol, PtzError, PtzSettings, open_pan};
+use wiperd_hal::ptz::{PanDriver, Protocol, PtzSettings, open_pan};
 use wiperd_hal::sim::ptz::{Fault, SimPtz, SimPtzOptions};
-use wiperd_hal::{ErrorKind, HalError, MoveEvidence, PanAxis};
+use wiperd_hal::{ErrorKind, MoveEvidence, PanAxis};
 
 /// Fast units and short timeouts keep the whole module to a few seconds.
 const SIM_SPEED: f64 = 400.0;
@@ -34,7 +34,7 @@ fn settings(protocol: Protocol) -> PtzSettings {
     }
 }
 
-fn open(sim: &SimPtz, settings: &PtzSettings) -> Result<PanDriver, PtzError> {
+fn open(sim: &SimPtz, settings: &PtzSettings) -> Result<PanDriver, wiperd_hal::Error> {
     open_pan(sim.tty_path().to_str().unwrap(), settings)
 }
 
@@ -57,7 +57,10 @@ fn tolerance(protocol: Protocol) -> f64 {
     }
 }
 
-fn expect_err<T: std::fmt::Debug>(result: Result<T, PtzError>, kind: ErrorKind) -> PtzError {
+fn expect_err<T: std::fmt::Debug>(
+    result: Result<T, wiperd_hal::Error>,
+    kind: ErrorKind,
+) -> wiperd_hal::Error {
     let e = result.expect_err("expected an error");
     assert_eq!(e.kind(), kind, "{e}");
     assert!(!e.to_string().contains('\n'));

@@ -6,7 +6,7 @@ use std::time::Duration;
 use wiperd_hal::sim::FixedPan;
 use wiperd_hal::sim::camera::{SimCamera, SimCameraError, SimCameraOptions};
 use wiperd_hal::sim::scene::{BlobKind, Photo, Scene, SceneConfig};
-use wiperd_hal::{Camera, ErrorKind, HalError, Timestamp};
+use wiperd_hal::{Camera, ErrorKind, Timestamp};
 
 /// A plain scene: no lens effects, no noise, no blobs, no walkers.
 fn plain(width: u32, height: u32, focal_px: f64) -> SceneConfig {
@@ -626,24 +626,24 @@ fn unplug_disconnects_and_reopen_recovers() {
     let faults = cam.faults();
     faults.unplug();
     let e = cam.next_frame().unwrap_err();
-    assert_eq!(e, SimCameraError::Disconnected);
+    let cause = std::error::Error::source(&e).and_then(|s| s.downcast_ref());
+    assert_eq!(cause, Some(&SimCameraError::Disconnected), "{e}");
     assert_eq!(e.kind(), ErrorKind::Disconnected);
     assert_eq!(cam.reopen().unwrap_err().kind(), ErrorKind::Disconnected);
     faults.replug();
-    // The old handle stays dead, as a V4L2 descriptor would.
+    // The camera stays dead until reopened, as a V4L2 descriptor would.
     assert_eq!(
         cam.next_frame().unwrap_err().kind(),
         ErrorKind::Disconnected
     );
-    let mut again = cam.reopen().unwrap();
-    again.start().unwrap();
-    let frame = again.next_frame().unwrap();
+    cam.reopen().unwrap();
+    let frame = cam.next_frame().unwrap();
     assert_eq!(frame.image.dimensions(), (160, 120));
-    // The reopened camera shares the fault handle.
+    // The reopened camera still obeys the fault handle.
     faults.stall(true);
-    assert_eq!(again.next_frame().unwrap_err().kind(), ErrorKind::Timeout);
+    assert_eq!(cam.next_frame().unwrap_err().kind(), ErrorKind::Timeout);
     faults.stall(false);
-    assert!(again.next_frame().is_ok());
+    assert!(cam.next_frame().is_ok());
 }
 
 #[test]

@@ -256,6 +256,8 @@ impl std::fmt::Display for DecodeError {
     }
 }
 
+impl std::error::Error for DecodeError {}
+
 /// Most bytes held between calls; more than this is garbage by definition.
 const MAX_BUFFERED: usize = 256;
 

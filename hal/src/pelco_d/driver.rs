@@ -1,9 +1,9 @@
 //! The Pelco-D pan driver: the codec over a [`SerialLink`].
 
 use super::codec::{self, Command, DecodeError, Decoder, Message};
-use crate::error::{ErrorKind, HalError};
+use crate::error::{Error, ErrorKind, Result};
 use crate::pan::{MoveDone, MoveEvidence, PanAxis};
-use crate::ptz::{PtzError, PtzSettings, check_finite, deadline_after, normalize_deg};
+use crate::ptz::{PtzSettings, check_finite, deadline_after, move_wait, normalize_deg, not_open};
 use crate::serial::SerialLink;
 use std::time::{Duration, Instant};
 
@@ -20,7 +20,10 @@ const UNKNOWN_DISTANCE_DEG: f64 = 180.0;
 /// A Pelco-D dome's pan axis.
 #[derive(Debug)]
 pub struct PelcoD {
-    link: SerialLink,
+    /// The open port; `None` after a reopen failed.
+    link: Option<SerialLink>,
+    path: String,
+    settings: PtzSettings,
     decoder: Decoder,
     address: u8,
     sign: f64,
@@ -43,13 +46,15 @@ struct PendingMove {
 impl PelcoD {
     /// Opens the port; with position feedback, queries the position once so
     /// a silent dome fails here.
-    pub fn open(path: &str, settings: &PtzSettings) -> Result<PelcoD, PtzError> {
+    pub fn open(path: &str, settings: &PtzSettings) -> Result<PelcoD> {
         settings
             .validate()
-            .map_err(|m| PtzError::new(ErrorKind::InvalidInput, m))?;
+            .map_err(|m| Error::new(ErrorKind::InvalidInput, m))?;
         let link = SerialLink::open(path, settings.baud)?;
         let mut dome = PelcoD {
-            link,
+            link: Some(link),
+            path: path.to_string(),
+            settings: settings.clone(),
             decoder: Decoder::new(),
             address: settings.address,
             sign: settings.sign(),
@@ -76,18 +81,25 @@ impl PelcoD {
         self.commanded_deg
     }
 
-    fn send(&mut self, message: Message) -> Result<(), PtzError> {
-        self.link.write_all(&message.encode(), self.reply_timeout)?;
-        Ok(())
+    fn link(&mut self) -> Result<&mut SerialLink> {
+        match &mut self.link {
+            Some(link) => Ok(link),
+            None => Err(not_open("Pelco-D dome", &self.path)),
+        }
+    }
+
+    fn send(&mut self, message: Message) -> Result<()> {
+        let timeout = self.reply_timeout;
+        self.link()?.write_all(&message.encode(), timeout)
     }
 
     /// Drops bytes already waiting, so an old answer is not taken for the
     /// reply to a new query.
-    fn drain_input(&mut self) -> Result<(), PtzError> {
+    fn drain_input(&mut self) -> Result<()> {
         let mut buf = [0u8; 64];
         for _ in 0..64 {
             if self
-                .link
+                .link()?
                 .read_until(&mut buf, Instant::now() + Duration::from_millis(1))?
                 == 0
             {
@@ -99,7 +111,7 @@ impl PelcoD {
     }
 
     /// Asks the dome for its pan angle; paper convention, (-180, 180].
-    fn query_position(&mut self, deadline: Instant) -> Result<f64, PtzError> {
+    fn query_position(&mut self, deadline: Instant) -> Result<f64> {
         self.drain_input()?;
         self.send(codec::query_pan_position(self.address))?;
         let started = Instant::now();
@@ -114,7 +126,7 @@ impl PelcoD {
                     Ok(m) => {
                         if let Command::PanPositionResponse { hundredths } = m.command() {
                             let device_deg = codec::hundredths_to_deg(hundredths).ok_or_else(|| {
-                                PtzError::new(
+                                Error::new(
                                     ErrorKind::Protocol,
                                     format!(
                                         "Pelco-D dome at address {} reported pan {:.2}°, past a full turn",
@@ -135,32 +147,28 @@ impl PelcoD {
                     }
                 }
             }
-            let n = self.link.read_until(&mut buf, deadline)?;
+            let n = self.link()?.read_until(&mut buf, deadline)?;
             if n == 0 {
                 break;
             }
             self.decoder.push(&buf[..n]);
         }
         let waited = started.elapsed().as_millis();
-        let who = format!(
-            "Pelco-D dome at address {} on {}",
-            self.address,
-            self.link.path()
-        );
+        let who = format!("Pelco-D dome at address {} on {}", self.address, self.path);
         Err(match (last_invalid, foreign) {
-            (Some(e), _) => PtzError::new(
+            (Some(e), _) => Error::new(
                 ErrorKind::Protocol,
                 format!(
                     "{who} sent {invalid} invalid frame(s) (last: {e}) and no position reply in {waited} ms; check the baud rate and cabling"
                 ),
             ),
-            (None, Some(other)) => PtzError::new(
+            (None, Some(other)) => Error::new(
                 ErrorKind::Timeout,
                 format!(
                     "{who}: no position reply in {waited} ms, only replies from address {other}; check the configured address"
                 ),
             ),
-            (None, None) => PtzError::new(
+            (None, None) => Error::new(
                 ErrorKind::Timeout,
                 format!(
                     "{who} did not answer a position query in {waited} ms; check wiring, baud rate and address, or turn position_feedback off if the dome does not report"
@@ -169,9 +177,9 @@ impl PelcoD {
         })
     }
 
-    fn not_reached(&self, target_deg: f64, last_deg: Option<f64>, timeout: Duration) -> PtzError {
+    fn not_reached(&self, target_deg: f64, last_deg: Option<f64>, timeout: Duration) -> Error {
         let reports = last_deg.map_or(String::new(), |d| format!(" (it reports {d:.2}°)"));
-        PtzError::new(
+        Error::new(
             ErrorKind::Timeout,
             format!(
                 "Pelco-D dome at address {} did not reach pan {target_deg:.2}° in {} ms{reports}; raise move_timeout_ms or check the dome",
@@ -195,9 +203,7 @@ impl PelcoD {
 }
 
 impl PanAxis for PelcoD {
-    type Error = PtzError;
-
-    fn move_to(&mut self, deg: f64) -> Result<(), PtzError> {
+    fn move_to(&mut self, deg: f64) -> Result<()> {
         check_finite("pan target", deg)?;
         let target = normalize_deg(deg);
         let device_deg = self.sign * target;
@@ -214,13 +220,13 @@ impl PanAxis for PelcoD {
         Ok(())
     }
 
-    fn move_by(&mut self, delta_deg: f64) -> Result<(), PtzError> {
+    fn move_by(&mut self, delta_deg: f64) -> Result<()> {
         check_finite("pan step", delta_deg)?;
         let base = if self.position_feedback {
             self.query_position(Instant::now() + self.reply_timeout)?
         } else {
             self.commanded_deg.ok_or_else(|| {
-                PtzError::new(
+                Error::new(
                     ErrorKind::InvalidInput,
                     "Pelco-D dome without position feedback: the start of a relative move is unknown; send goto or home first, or enable position_feedback",
                 )
@@ -229,7 +235,7 @@ impl PanAxis for PelcoD {
         self.move_to(base + delta_deg)
     }
 
-    fn stop(&mut self) -> Result<(), PtzError> {
+    fn stop(&mut self) -> Result<()> {
         self.send(codec::stop(self.address))?;
         if let Some(pending) = self.last_move.take() {
             let distance = pending.from_deg.map_or(UNKNOWN_DISTANCE_DEG, |f| {
@@ -247,7 +253,7 @@ impl PanAxis for PelcoD {
         Ok(())
     }
 
-    fn position(&mut self) -> Result<Option<f64>, PtzError> {
+    fn position(&mut self) -> Result<Option<f64>> {
         if self.position_feedback {
             self.query_position(Instant::now() + self.reply_timeout)
                 .map(Some)
@@ -256,7 +262,22 @@ impl PanAxis for PelcoD {
         }
     }
 
-    fn wait_done(&mut self, timeout: Duration) -> Result<MoveDone, PtzError> {
+    fn move_wait(&self) -> Duration {
+        let distance = self.last_move.and_then(|m| {
+            m.from_deg
+                .map(|from| normalize_deg(m.target_deg - from).abs())
+        });
+        move_wait(&self.settings, distance)
+    }
+
+    fn reopen(&mut self) -> Result<()> {
+        // Close first: the port is opened exclusively.
+        self.link = None;
+        *self = PelcoD::open(&self.path, &self.settings)?;
+        Ok(())
+    }
+
+    fn wait_done(&mut self, timeout: Duration) -> Result<MoveDone> {
         let deadline = deadline_after(timeout);
         let Some(pending) = self.last_move else {
             let evidence = if self.position_feedback {
@@ -306,7 +327,7 @@ impl PanAxis for PelcoD {
         });
         let done_at = pending.sent_at + self.settle_time(distance);
         if done_at > deadline {
-            return Err(PtzError::new(
+            return Err(Error::new(
                 ErrorKind::Timeout,
                 format!(
                     "a {distance:.1}° move at {} °/s needs {:.2} s to settle, more than the {} ms allowed; raise move_timeout_ms or speed_deg_s",

@@ -11,7 +11,7 @@ use super::PanSource;
 use super::rng::{Rng, derive_seed};
 use super::scene::{Scene, Truth};
 use crate::camera::{Camera, Frame, FrameFormat, PixelFormat};
-use crate::error::{ErrorKind, HalError};
+use crate::error::{Error, ErrorKind, Result};
 use crate::time::Timestamp;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -48,27 +48,30 @@ impl Default for SimCameraOptions {
     }
 }
 
-/// What went wrong with a simulated camera.
+/// What went wrong with a simulated camera: the source of the [`Error`]
+/// its [`Camera`] methods return.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[non_exhaustive]
 pub enum SimCameraError {
-    #[error("simulated camera is unplugged: replug it and reopen the camera")]
+    /// Unplugged by [`CameraFaults::unplug`].
+    #[error("unplugged (replug it and reopen the camera)")]
     Disconnected,
-    #[error("simulated camera sent no frame within {0} ms")]
+    /// No frame within the timeout, milliseconds.
+    #[error("no frame within {0} ms")]
     Timeout(u64),
-    #[error("simulated camera is not streaming: call start() first")]
+    /// `next_frame` before `start`.
+    #[error("not streaming (call start() first)")]
     NotStreaming,
-    #[error("simulated camera options are invalid: {0}")]
-    BadOptions(&'static str),
 }
 
-impl HalError for SimCameraError {
-    fn kind(&self) -> ErrorKind {
-        match self {
+impl From<SimCameraError> for Error {
+    fn from(e: SimCameraError) -> Error {
+        let kind = match e {
             SimCameraError::Disconnected => ErrorKind::Disconnected,
             SimCameraError::Timeout(_) => ErrorKind::Timeout,
             SimCameraError::NotStreaming => ErrorKind::Other,
-            SimCameraError::BadOptions(_) => ErrorKind::InvalidInput,
-        }
+        };
+        Error::with_source(kind, "simulated camera", e)
     }
 }
 
@@ -200,26 +203,6 @@ impl SimCamera {
         &self.opts
     }
 
-    /// Opens the camera again after a disconnect: same scene, pan source,
-    /// options, fault handle and clock (walkers do not jump). Not streaming.
-    pub fn reopen(&self) -> Result<SimCamera, SimCameraError> {
-        if self.faults.is_unplugged() {
-            return Err(SimCameraError::Disconnected);
-        }
-        Ok(SimCamera {
-            scene: self.scene.clone(),
-            pan: self.pan.clone(),
-            opts: self.opts.clone(),
-            faults: self.faults.clone(),
-            epoch: self.epoch,
-            next_slot: self.slot_at(Timestamp::now()),
-            streaming: false,
-            dead: false,
-            discard_before: None,
-            last_render: None,
-        })
-    }
-
     fn slot_time(&self, slot: u64) -> Timestamp {
         self.epoch + Duration::from_secs_f64(slot as f64 / self.opts.fps)
     }
@@ -264,9 +247,7 @@ impl SimCamera {
 }
 
 impl Camera for SimCamera {
-    type Error = SimCameraError;
-
-    fn start(&mut self) -> Result<(), SimCameraError> {
+    fn start(&mut self) -> Result<()> {
         self.check_plugged()?;
         if !self.streaming {
             self.streaming = true;
@@ -276,16 +257,16 @@ impl Camera for SimCamera {
         Ok(())
     }
 
-    fn stop(&mut self) -> Result<(), SimCameraError> {
+    fn stop(&mut self) -> Result<()> {
         self.check_plugged()?;
         self.streaming = false;
         Ok(())
     }
 
-    fn next_frame(&mut self) -> Result<Frame, SimCameraError> {
+    fn next_frame(&mut self) -> Result<Frame> {
         self.check_plugged()?;
         if !self.streaming {
-            return Err(SimCameraError::NotStreaming);
+            return Err(SimCameraError::NotStreaming.into());
         }
         let timeout = Duration::from_millis(self.opts.timeout_ms);
         if self.faults.is_stalled() {
@@ -293,7 +274,7 @@ impl Camera for SimCamera {
             self.check_plugged()?;
             // Frames exposed during the stall were lost.
             self.next_slot = self.next_slot.max(self.slot_at(Timestamp::now()));
-            return Err(SimCameraError::Timeout(self.opts.timeout_ms));
+            return Err(SimCameraError::Timeout(self.opts.timeout_ms).into());
         }
         let now = Timestamp::now();
         // A slow reader finds only the last few exposed frames queued.
@@ -310,7 +291,7 @@ impl Camera for SimCamera {
         let wait = due.since(now);
         if wait > timeout {
             std::thread::sleep(timeout);
-            return Err(SimCameraError::Timeout(self.opts.timeout_ms));
+            return Err(SimCameraError::Timeout(self.opts.timeout_ms).into());
         }
         if !wait.is_zero() {
             std::thread::sleep(wait);
@@ -332,6 +313,21 @@ impl Camera for SimCamera {
             pixel_format: PixelFormat::Rgb3,
             fps: self.opts.fps,
         }
+    }
+
+    /// Opens the camera again after a disconnect: same scene, pan source,
+    /// options, fault handle and clock (walkers do not jump); streaming.
+    /// Fails while the fault handle has it unplugged.
+    fn reopen(&mut self) -> Result<()> {
+        if self.faults.is_unplugged() {
+            return Err(SimCameraError::Disconnected.into());
+        }
+        self.next_slot = self.slot_at(Timestamp::now());
+        self.streaming = false;
+        self.dead = false;
+        self.discard_before = None;
+        self.last_render = None;
+        self.start()
     }
 }
 
@@ -392,7 +388,9 @@ mod tests {
             Arc::new(FixedPan::new(0.0)),
             SimCameraOptions::default(),
         );
-        assert_eq!(cam.next_frame().unwrap_err(), SimCameraError::NotStreaming);
+        let e = cam.next_frame().unwrap_err();
+        let cause = std::error::Error::source(&e).and_then(|s| s.downcast_ref());
+        assert_eq!(cause, Some(&SimCameraError::NotStreaming), "{e}");
     }
 
     #[test]

@@ -11,7 +11,7 @@ use std::io;
 use std::time::{Duration, Instant, SystemTime};
 
 use crate::camera::{Camera, Frame, FrameFormat, PixelFormat};
-use crate::error::{ErrorKind, HalError, io_error_kind};
+use crate::error::{Error, ErrorKind, Result, io_error_kind};
 use crate::time::Timestamp;
 use device::{BufferRing, Dequeued, Device};
 
@@ -101,50 +101,29 @@ impl V4l2Settings {
     }
 }
 
-/// A V4L2 failure, naming the device path and what to do about it.
-#[derive(Debug, thiserror::Error)]
-#[error("camera {path}: {message}")]
-pub struct V4l2Error {
-    path: String,
-    kind: ErrorKind,
-    message: String,
+/// A V4L2 failure on the device at `path`, with a hint chosen from it.
+fn error(path: &str, kind: ErrorKind, message: impl std::fmt::Display) -> Error {
+    Error::new(kind, format!("camera {path}: {message}"))
 }
 
-impl V4l2Error {
-    fn new(path: &str, kind: ErrorKind, message: impl Into<String>) -> Self {
-        V4l2Error {
-            path: path.to_owned(),
-            kind,
-            message: message.into(),
+/// An I/O failure during `what`, with a hint chosen from the error.
+fn io_error(path: &str, what: &str, e: io::Error) -> Error {
+    let kind = io_error_kind(&e);
+    let hint = match (kind, e.kind(), e.raw_os_error()) {
+        (ErrorKind::Disconnected, _, _) => Some(
+            "is the camera plugged in and the path right? (see `ls /dev/v4l/by-id/ /dev/video*`)",
+        ),
+        (_, io::ErrorKind::PermissionDenied, _) => {
+            Some("add the user running wiperd to the 'video' group")
         }
-    }
-
-    /// An I/O failure during `what`, with a hint chosen from the error.
-    fn io(path: &str, what: &str, e: &io::Error) -> Self {
-        let kind = io_error_kind(e);
-        let hint = match (kind, e.kind(), e.raw_os_error()) {
-            (ErrorKind::Disconnected, _, _) => {
-                "; is the camera plugged in and the path right? (see `ls /dev/v4l/by-id/ /dev/video*`)"
-            }
-            (_, io::ErrorKind::PermissionDenied, _) => {
-                "; add the user running wiperd to the 'video' group"
-            }
-            (_, _, Some(libc::EBUSY)) => "; another program is using the camera, stop it first",
-            (ErrorKind::Timeout, _, _) => "; the camera is not delivering frames",
-            _ => "",
-        };
-        V4l2Error::new(path, kind, format!("{what}: {e}{hint}"))
-    }
-
-    /// The device path the error is about.
-    pub fn path(&self) -> &str {
-        &self.path
-    }
-}
-
-impl HalError for V4l2Error {
-    fn kind(&self) -> ErrorKind {
-        self.kind
+        (_, _, Some(libc::EBUSY)) => Some("another program is using the camera, stop it first"),
+        (ErrorKind::Timeout, _, _) => Some("the camera is not delivering frames"),
+        _ => None,
+    };
+    let error = Error::with_source(kind, format!("camera {path}: {what}"), e);
+    match hint {
+        Some(hint) => error.with_hint(hint),
+        None => error,
     }
 }
 
@@ -219,7 +198,8 @@ impl SequenceCounter {
 #[derive(Debug)]
 pub struct V4l2Camera {
     settings: V4l2Settings,
-    device: Device,
+    /// The open device; `None` after a reopen failed.
+    device: Option<Device>,
     /// The mmap buffers, while streaming.
     ring: Option<BufferRing>,
     capture: Capture,
@@ -228,127 +208,11 @@ pub struct V4l2Camera {
 impl V4l2Camera {
     /// Opens `path` (`/dev/video0`, `/dev/v4l/by-id/...`) and negotiates size,
     /// frame rate and pixel format.
-    pub fn open(path: &str, settings: &V4l2Settings) -> Result<V4l2Camera, V4l2Error> {
-        settings.validate().map_err(|m| {
-            V4l2Error::new(
-                path,
-                ErrorKind::InvalidInput,
-                format!("invalid settings: {m}"),
-            )
-        })?;
-        let device = Device::open(path).map_err(|e| V4l2Error::io(path, "cannot open", &e))?;
-        let caps = device.query_caps().map_err(|e| match e.raw_os_error() {
-            Some(libc::ENOTTY) | Some(libc::EINVAL) => V4l2Error::new(
-                path,
-                ErrorKind::InvalidInput,
-                "not a V4L2 device (VIDIOC_QUERYCAP refused); give the camera's /dev/videoN or /dev/v4l/by-id/ path",
-            ),
-            _ => V4l2Error::io(path, "VIDIOC_QUERYCAP", &e),
-        })?;
-        let needed = v4l::v4l_sys::V4L2_CAP_VIDEO_CAPTURE | v4l::v4l_sys::V4L2_CAP_STREAMING;
-        if caps.device_caps & needed != needed {
-            return Err(V4l2Error::new(
-                path,
-                ErrorKind::InvalidInput,
-                format!(
-                    "{} ({}) is not a single-planar capture node with streaming I/O; \
-                     USB cameras also create metadata nodes, try the neighbouring /dev/videoN",
-                    caps.card, caps.driver
-                ),
-            ));
-        }
-        let offered = device
-            .pixel_formats()
-            .map_err(|e| V4l2Error::io(path, "VIDIOC_ENUM_FMT", &e))?;
-        let choices = candidates(&offered, settings.pixel_format);
-        if choices.is_empty() {
-            let names: Vec<String> = offered.iter().map(|&c| fourcc_name(c)).collect();
-            return Err(V4l2Error::new(
-                path,
-                ErrorKind::InvalidInput,
-                format!(
-                    "offers none of YUYV, MJPG, RGB3 (it offers: {})",
-                    names.join(", ")
-                ),
-            ));
-        }
-        if let Some(want) = settings.pixel_format
-            && choices[0].0 != want
-        {
-            tracing::warn!(path, ?want, using = ?choices[0].0, "camera does not offer the configured pixel format");
-        }
-
-        let mut negotiated = None;
-        for &(pixel_format, code) in &choices {
-            let got = match device.set_format(settings.width, settings.height, code) {
-                Ok(got) => got,
-                // Some drivers refuse a format they offered at this size
-                // instead of adjusting it: try the next one.
-                Err(e) if e.raw_os_error() == Some(libc::EINVAL) => {
-                    tracing::debug!(path, format = %fourcc_name(code), "driver refused the format");
-                    continue;
-                }
-                Err(e) => return Err(V4l2Error::io(path, "VIDIOC_S_FMT", &e)),
-            };
-            if got.fourcc == code {
-                negotiated = Some((pixel_format, got));
-                break;
-            }
-            tracing::debug!(path, asked = %fourcc_name(code), got = %fourcc_name(got.fourcc), "driver changed the format");
-        }
-        let Some((pixel_format, pix)) = negotiated else {
-            return Err(V4l2Error::new(
-                path,
-                ErrorKind::Protocol,
-                "the driver accepted none of its own offered formats",
-            ));
-        };
-        if convert::rgb_len(pix.width, pix.height).is_err() {
-            return Err(V4l2Error::new(
-                path,
-                ErrorKind::Protocol,
-                format!(
-                    "the driver chose an unusable size {}x{}",
-                    pix.width, pix.height
-                ),
-            ));
-        }
-        if (pix.width, pix.height) != (settings.width, settings.height) {
-            tracing::warn!(
-                path,
-                asked = %format!("{}x{}", settings.width, settings.height),
-                got = %format!("{}x{}", pix.width, pix.height),
-                "camera does not offer the configured size; using the nearest"
-            );
-        }
-        let packed_stride = match pixel_format {
-            PixelFormat::Yuyv => convert::yuyv_row_bytes(pix.width),
-            PixelFormat::Rgb3 | PixelFormat::Mjpg => pix.width as usize * 3,
-        };
-        let stride = (pix.bytes_per_line as usize).max(packed_stride);
-
-        let (numerator, denominator) = frame_interval(settings.fps);
-        let fps = match device.set_frame_interval(numerator, denominator) {
-            Ok(Some((n, d))) => f64::from(d) / f64::from(n),
-            Ok(None) => {
-                tracing::debug!(
-                    path,
-                    "driver has no frame-rate control; assuming the configured rate"
-                );
-                settings.fps
-            }
-            Err(e) => return Err(V4l2Error::io(path, "VIDIOC_S_PARM", &e)),
-        };
-        let format = FrameFormat {
-            width: pix.width,
-            height: pix.height,
-            pixel_format,
-            fps,
-        };
-        tracing::info!(path, card = %caps.card, ?format, "camera opened");
+    pub fn open(path: &str, settings: &V4l2Settings) -> Result<V4l2Camera> {
+        let (device, format, stride) = negotiate(path, settings)?;
         Ok(V4l2Camera {
             settings: settings.clone(),
-            device,
+            device: Some(device),
             ring: None,
             capture: Capture::new(path, format, stride, settings.timeout()),
         })
@@ -364,6 +228,139 @@ impl V4l2Camera {
     pub fn path(&self) -> &str {
         &self.capture.path
     }
+
+    fn device(&self) -> Result<&Device> {
+        self.device.as_ref().ok_or_else(|| {
+            error(
+                &self.capture.path,
+                ErrorKind::Disconnected,
+                "not open; reopen it",
+            )
+        })
+    }
+}
+
+/// Opens `path`, checks it is a streaming capture node and negotiates size,
+/// frame rate and pixel format: the device, its format and its row stride.
+fn negotiate(path: &str, settings: &V4l2Settings) -> Result<(Device, FrameFormat, usize)> {
+    settings.validate().map_err(|m| {
+        error(
+            path,
+            ErrorKind::InvalidInput,
+            format!("invalid settings: {m}"),
+        )
+    })?;
+    let device = Device::open(path).map_err(|e| io_error(path, "cannot open", e))?;
+    let caps = device.query_caps().map_err(|e| match e.raw_os_error() {
+            Some(libc::ENOTTY) | Some(libc::EINVAL) => error(
+                path,
+                ErrorKind::InvalidInput,
+                "not a V4L2 device (VIDIOC_QUERYCAP refused); give the camera's /dev/videoN or /dev/v4l/by-id/ path",
+            ),
+            _ => io_error(path, "VIDIOC_QUERYCAP", e),
+        })?;
+    let needed = v4l::v4l_sys::V4L2_CAP_VIDEO_CAPTURE | v4l::v4l_sys::V4L2_CAP_STREAMING;
+    if caps.device_caps & needed != needed {
+        return Err(error(
+            path,
+            ErrorKind::InvalidInput,
+            format!(
+                "{} ({}) is not a single-planar capture node with streaming I/O; \
+                     USB cameras also create metadata nodes, try the neighbouring /dev/videoN",
+                caps.card, caps.driver
+            ),
+        ));
+    }
+    let offered = device
+        .pixel_formats()
+        .map_err(|e| io_error(path, "VIDIOC_ENUM_FMT", e))?;
+    let choices = candidates(&offered, settings.pixel_format);
+    if choices.is_empty() {
+        let names: Vec<String> = offered.iter().map(|&c| fourcc_name(c)).collect();
+        return Err(error(
+            path,
+            ErrorKind::InvalidInput,
+            format!(
+                "offers none of YUYV, MJPG, RGB3 (it offers: {})",
+                names.join(", ")
+            ),
+        ));
+    }
+    if let Some(want) = settings.pixel_format
+        && choices[0].0 != want
+    {
+        tracing::warn!(path, ?want, using = ?choices[0].0, "camera does not offer the configured pixel format");
+    }
+
+    let mut negotiated = None;
+    for &(pixel_format, code) in &choices {
+        let got = match device.set_format(settings.width, settings.height, code) {
+            Ok(got) => got,
+            // Some drivers refuse a format they offered at this size
+            // instead of adjusting it: try the next one.
+            Err(e) if e.raw_os_error() == Some(libc::EINVAL) => {
+                tracing::debug!(path, format = %fourcc_name(code), "driver refused the format");
+                continue;
+            }
+            Err(e) => return Err(io_error(path, "VIDIOC_S_FMT", e)),
+        };
+        if got.fourcc == code {
+            negotiated = Some((pixel_format, got));
+            break;
+        }
+        tracing::debug!(path, asked = %fourcc_name(code), got = %fourcc_name(got.fourcc), "driver changed the format");
+    }
+    let Some((pixel_format, pix)) = negotiated else {
+        return Err(error(
+            path,
+            ErrorKind::Protocol,
+            "the driver accepted none of its own offered formats",
+        ));
+    };
+    if convert::rgb_len(pix.width, pix.height).is_err() {
+        return Err(error(
+            path,
+            ErrorKind::Protocol,
+            format!(
+                "the driver chose an unusable size {}x{}",
+                pix.width, pix.height
+            ),
+        ));
+    }
+    if (pix.width, pix.height) != (settings.width, settings.height) {
+        tracing::warn!(
+            path,
+            asked = %format!("{}x{}", settings.width, settings.height),
+            got = %format!("{}x{}", pix.width, pix.height),
+            "camera does not offer the configured size; using the nearest"
+        );
+    }
+    let packed_stride = match pixel_format {
+        PixelFormat::Yuyv => convert::yuyv_row_bytes(pix.width),
+        PixelFormat::Rgb3 | PixelFormat::Mjpg => pix.width as usize * 3,
+    };
+    let stride = (pix.bytes_per_line as usize).max(packed_stride);
+
+    let (numerator, denominator) = frame_interval(settings.fps);
+    let fps = match device.set_frame_interval(numerator, denominator) {
+        Ok(Some((n, d))) => f64::from(d) / f64::from(n),
+        Ok(None) => {
+            tracing::debug!(
+                path,
+                "driver has no frame-rate control; assuming the configured rate"
+            );
+            settings.fps
+        }
+        Err(e) => return Err(io_error(path, "VIDIOC_S_PARM", e)),
+    };
+    let format = FrameFormat {
+        width: pix.width,
+        height: pix.height,
+        pixel_format,
+        fps,
+    };
+    tracing::info!(path, card = %caps.card, ?format, "camera opened");
+    Ok((device, format, stride))
 }
 
 /// What the capture loop needs from the driver: the ioctl layer on a real
@@ -478,24 +475,24 @@ impl Capture {
     }
 
     /// The next usable frame from `source`, waiting at most the timeout.
-    fn next_frame(&mut self, source: &impl BufferSource) -> Result<Frame, V4l2Error> {
+    fn next_frame(&mut self, source: &impl BufferSource) -> Result<Frame> {
         let deadline = Instant::now() + self.timeout;
         let (mut stale, mut corrupt) = (0u32, 0u32);
         loop {
             let left = deadline.saturating_duration_since(Instant::now());
             let ready = source
                 .wait_readable(left)
-                .map_err(|e| V4l2Error::io(&self.path, "poll", &e))?;
+                .map_err(|e| io_error(&self.path, "poll", e))?;
             let buf = if ready {
                 source
                     .dequeue()
-                    .map_err(|e| V4l2Error::io(&self.path, "VIDIOC_DQBUF", &e))?
+                    .map_err(|e| io_error(&self.path, "VIDIOC_DQBUF", e))?
             } else {
                 None
             };
             let Some(buf) = buf else {
                 if Instant::now() >= deadline {
-                    return Err(V4l2Error::new(
+                    return Err(error(
                         &self.path,
                         ErrorKind::Timeout,
                         format!(
@@ -516,7 +513,7 @@ impl Capture {
             // The buffer goes back to the driver whatever we made of it.
             source
                 .queue(buf.index)
-                .map_err(|e| V4l2Error::io(&self.path, "VIDIOC_QBUF", &e))?;
+                .map_err(|e| io_error(&self.path, "VIDIOC_QBUF", e))?;
             match taken {
                 Taken::Frame(frame) => return Ok(frame),
                 Taken::Stale => stale += 1,
@@ -537,41 +534,39 @@ enum Taken {
 }
 
 impl Camera for V4l2Camera {
-    type Error = V4l2Error;
-
-    fn start(&mut self) -> Result<(), V4l2Error> {
+    fn start(&mut self) -> Result<()> {
         if self.ring.is_none() {
             let path = &self.capture.path;
-            let ring = BufferRing::start(&self.device, self.settings.buffers)
-                .map_err(|e| V4l2Error::io(path, "cannot start streaming", &e))?;
+            let ring = BufferRing::start(self.device()?, self.settings.buffers)
+                .map_err(|e| io_error(path, "cannot start streaming", e))?;
             tracing::debug!(%path, buffers = ring.len(), "streaming");
             self.ring = Some(ring);
         }
         Ok(())
     }
 
-    fn stop(&mut self) -> Result<(), V4l2Error> {
-        match self.ring.take() {
-            Some(ring) => ring
-                .release(&self.device)
-                .map_err(|e| V4l2Error::io(&self.capture.path, "cannot stop streaming", &e)),
-            None => Ok(()),
+    fn stop(&mut self) -> Result<()> {
+        match (self.ring.take(), &self.device) {
+            (Some(ring), Some(device)) => ring
+                .release(device)
+                .map_err(|e| io_error(&self.capture.path, "cannot stop streaming", e)),
+            _ => Ok(()),
         }
     }
 
-    fn next_frame(&mut self) -> Result<Frame, V4l2Error> {
+    fn next_frame(&mut self) -> Result<Frame> {
         self.start()?;
         let Some(ring) = &self.ring else {
-            return Err(V4l2Error::new(
+            return Err(error(
                 &self.capture.path,
                 ErrorKind::Other,
                 "streaming did not start",
             ));
         };
-        self.capture.next_frame(&Live {
-            device: &self.device,
-            ring,
-        })
+        let Some(device) = &self.device else {
+            return Err(self.device().unwrap_err());
+        };
+        self.capture.next_frame(&Live { device, ring })
     }
 
     fn discard_before(&mut self, instant: Timestamp) {
@@ -580,6 +575,19 @@ impl Camera for V4l2Camera {
 
     fn format(&self) -> FrameFormat {
         self.capture.format
+    }
+
+    fn reopen(&mut self) -> Result<()> {
+        // Close the old descriptor first: some drivers refuse a second open.
+        let _ = self.stop();
+        self.device = None;
+        let (device, format, stride) = negotiate(&self.capture.path, &self.settings)?;
+        self.device = Some(device);
+        // The frame counter and the discard limit carry over: the sequence
+        // stays monotonic across the restart.
+        self.capture.format = format;
+        self.capture.stride = stride;
+        self.start()
     }
 }
 
@@ -1017,7 +1025,7 @@ mod tests {
         let path = "/dev/video-wiperd-test-missing";
         let e = V4l2Camera::open(path, &V4l2Settings::default()).unwrap_err();
         assert_eq!(e.kind(), ErrorKind::Disconnected);
-        assert_eq!(e.path(), path);
+        assert!(e.context().starts_with(&format!("camera {path}:")), "{e}");
         let text = e.to_string();
         assert!(text.contains(path) && text.contains("plugged in"), "{text}");
     }
@@ -1049,19 +1057,19 @@ mod tests {
     fn io_error_hints() {
         let denied = io::Error::from_raw_os_error(libc::EACCES);
         assert!(
-            V4l2Error::io("/dev/video0", "cannot open", &denied)
+            io_error("/dev/video0", "cannot open", denied)
                 .to_string()
                 .contains("'video' group")
         );
         let busy = io::Error::from_raw_os_error(libc::EBUSY);
         assert!(
-            V4l2Error::io("/dev/video0", "VIDIOC_S_FMT", &busy)
+            io_error("/dev/video0", "VIDIOC_S_FMT", busy)
                 .to_string()
                 .contains("another program")
         );
         let gone = io::Error::from_raw_os_error(libc::ENODEV);
         assert_eq!(
-            V4l2Error::io("/dev/video0", "VIDIOC_DQBUF", &gone).kind(),
+            io_error("/dev/video0", "VIDIOC_DQBUF", gone).kind(),
             ErrorKind::Disconnected
         );
     }

@@ -294,6 +294,8 @@ impl std::fmt::Display for PacketError {
     }
 }
 
+impl std::error::Error for PacketError {}
+
 impl Reply {
     /// Parses one whole packet, terminator included.
     pub fn parse(packet: &[u8]) -> Result<Reply, PacketError> {

@@ -1,9 +1,9 @@
 //! The VISCA pan driver: the codec over a [`SerialLink`].
 
 use super::codec::{self, Decoder, ErrorCode, PacketError, Reply};
-use crate::error::{ErrorKind, HalError};
+use crate::error::{Error, ErrorKind, Result};
 use crate::pan::{MoveDone, MoveEvidence, PanAxis};
-use crate::ptz::{PtzError, PtzSettings, check_finite, deadline_after, normalize_deg};
+use crate::ptz::{PtzSettings, check_finite, deadline_after, move_wait, normalize_deg, not_open};
 use crate::serial::SerialLink;
 use std::time::{Duration, Instant};
 
@@ -18,7 +18,10 @@ const SOCKETS: usize = 16;
 /// A VISCA camera's pan axis.
 #[derive(Debug)]
 pub struct Visca {
-    link: SerialLink,
+    /// The open port; `None` after a reopen failed.
+    link: Option<SerialLink>,
+    path: String,
+    settings: PtzSettings,
     decoder: Decoder,
     address: u8,
     sign: f64,
@@ -29,6 +32,8 @@ pub struct Visca {
     /// Tilt counts to hold during absolute pan moves.
     tilt: i16,
     commanded_deg: Option<f64>,
+    /// How far the move last started goes, where known.
+    move_distance_deg: Option<f64>,
     /// The socket of the move `wait_done` waits for.
     pending: Option<u8>,
     /// Completions and errors that arrived while waiting for something else.
@@ -51,15 +56,17 @@ impl Visca {
     /// Opens the port, assigns addresses (Address Set), clears the
     /// interface (IF_Clear) and reads the position, so a silent or miswired
     /// camera fails here.
-    pub fn open(path: &str, settings: &PtzSettings) -> Result<Visca, PtzError> {
+    pub fn open(path: &str, settings: &PtzSettings) -> Result<Visca> {
         settings
             .validate()
-            .map_err(|m| PtzError::new(ErrorKind::InvalidInput, m))?;
+            .map_err(|m| Error::new(ErrorKind::InvalidInput, m))?;
         let link = SerialLink::open(path, settings.baud)?;
         let speed_code =
             (settings.speed_deg_s / FASTEST_PAN_DEG_S * f64::from(codec::MAX_PAN_SPEED)).ceil();
         let mut cam = Visca {
-            link,
+            link: Some(link),
+            path: path.to_string(),
+            settings: settings.clone(),
             decoder: Decoder::new(),
             address: settings.address,
             sign: settings.sign(),
@@ -69,6 +76,7 @@ impl Visca {
             settle: settings.settle(),
             tilt: 0,
             commanded_deg: None,
+            move_distance_deg: None,
             pending: None,
             completed: [false; SOCKETS],
             failed: [None; SOCKETS],
@@ -81,7 +89,7 @@ impl Visca {
         })?;
         let cameras = next.saturating_sub(1);
         if cam.address > cameras {
-            return Err(PtzError::new(
+            return Err(Error::new(
                 ErrorKind::InvalidInput,
                 format!(
                     "VISCA Address Set on {path} found {cameras} camera(s), so address {} is not on the chain; set address to 1..={cameras}",
@@ -110,16 +118,19 @@ impl Visca {
     }
 
     fn who(&self) -> String {
-        format!("VISCA camera {} on {}", self.address, self.link.path())
+        format!("VISCA camera {} on {}", self.address, self.path)
     }
 
-    fn write(&mut self, bytes: &[u8]) -> Result<(), PtzError> {
-        self.link.write_all(bytes, self.reply_timeout)?;
-        Ok(())
+    fn write(&mut self, bytes: &[u8]) -> Result<()> {
+        let timeout = self.reply_timeout;
+        match &mut self.link {
+            Some(link) => link.write_all(bytes, timeout),
+            None => Err(not_open("VISCA camera", &self.path)),
+        }
     }
 
-    fn rejected(&self, what: &str, code: ErrorCode) -> PtzError {
-        PtzError::new(
+    fn rejected(&self, what: &str, code: ErrorCode) -> Error {
+        Error::new(
             ErrorKind::Rejected,
             format!("{} refused {what}: {}", self.who(), code.describe()),
         )
@@ -141,8 +152,8 @@ impl Visca {
         &mut self,
         deadline: Instant,
         what: &str,
-        mut pick: impl FnMut(Reply) -> Option<Result<T, PtzError>>,
-    ) -> Result<T, PtzError> {
+        mut pick: impl FnMut(Reply) -> Option<Result<T>>,
+    ) -> Result<T> {
         let started = Instant::now();
         let mut invalid = 0usize;
         let mut last_invalid: Option<PacketError> = None;
@@ -169,7 +180,11 @@ impl Visca {
                     }
                 }
             }
-            let n = self.link.read_until(&mut buf, deadline)?;
+            let link = self
+                .link
+                .as_mut()
+                .ok_or_else(|| not_open("VISCA camera", &self.path))?;
+            let n = link.read_until(&mut buf, deadline)?;
             if n == 0 {
                 break;
             }
@@ -178,19 +193,19 @@ impl Visca {
         let waited = started.elapsed().as_millis();
         let who = self.who();
         Err(match (last_invalid, foreign) {
-            (Some(e), _) => PtzError::new(
+            (Some(e), _) => Error::new(
                 ErrorKind::Protocol,
                 format!(
                     "{who} sent {invalid} invalid packet(s) (last: {e}) and no reply to {what} in {waited} ms; check the baud rate and cabling"
                 ),
             ),
-            (None, Some(other)) => PtzError::new(
+            (None, Some(other)) => Error::new(
                 ErrorKind::Timeout,
                 format!(
                     "{who}: no reply to {what} in {waited} ms, only replies from camera {other}; check the configured address"
                 ),
             ),
-            (None, None) => PtzError::new(
+            (None, None) => Error::new(
                 ErrorKind::Timeout,
                 format!(
                     "{who} did not reply to {what} in {waited} ms; check wiring, baud rate and address"
@@ -200,7 +215,7 @@ impl Visca {
     }
 
     /// Sends a command and waits for its ACK; returns the socket.
-    fn send_command(&mut self, bytes: &[u8], what: &str) -> Result<u8, PtzError> {
+    fn send_command(&mut self, bytes: &[u8], what: &str) -> Result<u8> {
         self.write(bytes)?;
         let deadline = Instant::now() + self.reply_timeout;
         let pending = self.pending;
@@ -223,12 +238,7 @@ impl Visca {
     }
 
     /// Waits for the Completion of the command in `socket`.
-    fn wait_completion(
-        &mut self,
-        socket: u8,
-        deadline: Instant,
-        what: &str,
-    ) -> Result<(), PtzError> {
+    fn wait_completion(&mut self, socket: u8, deadline: Instant, what: &str) -> Result<()> {
         let slot = usize::from(socket);
         if std::mem::take(&mut self.completed[slot]) {
             return Ok(());
@@ -247,7 +257,7 @@ impl Visca {
         match result {
             Ok(None) => Ok(()),
             Ok(Some(code)) => Err(self.rejected(what, code)),
-            Err(e) if e.kind() == ErrorKind::Timeout => Err(PtzError::new(
+            Err(e) if e.kind() == ErrorKind::Timeout => Err(Error::new(
                 ErrorKind::Timeout,
                 format!(
                     "{} acknowledged {what} but sent no Completion in {} ms; raise move_timeout_ms or check the camera",
@@ -260,7 +270,7 @@ impl Visca {
     }
 
     /// Reads pan and tilt counts.
-    fn position_counts(&mut self, deadline: Instant) -> Result<(i16, i16), PtzError> {
+    fn position_counts(&mut self, deadline: Instant) -> Result<(i16, i16)> {
         self.write(&codec::pan_tilt_position_inquiry(self.address))?;
         let pending = self.pending;
         let result = self.wait_for(deadline, "the position inquiry", |r| match r {
@@ -272,16 +282,16 @@ impl Visca {
         result.map_err(|code| self.rejected("the position inquiry", code))
     }
 
-    fn position_deg(&mut self) -> Result<f64, PtzError> {
+    fn position_deg(&mut self) -> Result<f64> {
         let (pan, tilt) = self.position_counts(Instant::now() + self.reply_timeout)?;
         self.tilt = tilt;
         Ok(self.sign * f64::from(pan) / self.units_per_degree)
     }
 
-    fn counts(&self, what: &str, deg: f64) -> Result<i16, PtzError> {
+    fn counts(&self, what: &str, deg: f64) -> Result<i16> {
         let counts = (self.sign * deg * self.units_per_degree).round();
         if counts < f64::from(i16::MIN) || counts > f64::from(i16::MAX) {
-            return Err(PtzError::new(
+            return Err(Error::new(
                 ErrorKind::InvalidInput,
                 format!(
                     "{what} {deg:.2}° is {counts} position counts at {:.3} counts per degree, outside VISCA's 16-bit range",
@@ -294,9 +304,7 @@ impl Visca {
 }
 
 impl PanAxis for Visca {
-    type Error = PtzError;
-
-    fn move_to(&mut self, deg: f64) -> Result<(), PtzError> {
+    fn move_to(&mut self, deg: f64) -> Result<()> {
         check_finite("pan target", deg)?;
         let target = normalize_deg(deg);
         let pan = self.counts("pan target", target)?;
@@ -304,21 +312,25 @@ impl PanAxis for Visca {
             codec::pan_tilt_absolute(self.address, self.pan_speed, TILT_SPEED, pan, self.tilt);
         let socket = self.send_command(&packet, "the absolute pan move")?;
         self.pending = Some(socket);
+        self.move_distance_deg = self
+            .commanded_deg
+            .map(|from| normalize_deg(target - from).abs());
         self.commanded_deg = Some(target);
         Ok(())
     }
 
-    fn move_by(&mut self, delta_deg: f64) -> Result<(), PtzError> {
+    fn move_by(&mut self, delta_deg: f64) -> Result<()> {
         check_finite("pan step", delta_deg)?;
         let pan = self.counts("pan step", delta_deg)?;
         let packet = codec::pan_tilt_relative(self.address, self.pan_speed, TILT_SPEED, pan, 0);
         let socket = self.send_command(&packet, "the relative pan move")?;
         self.pending = Some(socket);
+        self.move_distance_deg = Some(delta_deg.abs());
         self.commanded_deg = self.commanded_deg.map(|c| normalize_deg(c + delta_deg));
         Ok(())
     }
 
-    fn stop(&mut self) -> Result<(), PtzError> {
+    fn stop(&mut self) -> Result<()> {
         let packet = codec::pan_tilt_stop(self.address, self.pan_speed, TILT_SPEED);
         let socket = self.send_command(&packet, "stop")?;
         self.pending = None;
@@ -327,19 +339,31 @@ impl PanAxis for Visca {
         Ok(())
     }
 
-    fn home(&mut self) -> Result<(), PtzError> {
+    fn home(&mut self) -> Result<()> {
         let socket = self.send_command(&codec::pan_tilt_home(self.address), "home")?;
         self.pending = Some(socket);
+        self.move_distance_deg = self.commanded_deg.map(|from| normalize_deg(from).abs());
         self.commanded_deg = Some(0.0);
         self.tilt = 0;
         Ok(())
     }
 
-    fn position(&mut self) -> Result<Option<f64>, PtzError> {
+    fn position(&mut self) -> Result<Option<f64>> {
         self.position_deg().map(Some)
     }
 
-    fn wait_done(&mut self, timeout: Duration) -> Result<MoveDone, PtzError> {
+    fn move_wait(&self) -> Duration {
+        move_wait(&self.settings, self.move_distance_deg)
+    }
+
+    fn reopen(&mut self) -> Result<()> {
+        // Close first: the port is opened exclusively.
+        self.link = None;
+        *self = Visca::open(&self.path, &self.settings)?;
+        Ok(())
+    }
+
+    fn wait_done(&mut self, timeout: Duration) -> Result<MoveDone> {
         let deadline = deadline_after(timeout);
         if let Some(socket) = self.pending {
             let done = self.wait_completion(socket, deadline, "the pan move");
