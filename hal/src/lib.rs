@@ -7,6 +7,7 @@
 
 pub mod camera;
 pub mod error;
+pub mod exchange;
 pub mod pan;
 pub mod pelco_d;
 pub mod ptz;

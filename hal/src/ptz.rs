@@ -126,7 +126,8 @@ impl PtzSettings {
             && !(upd.is_finite() && upd > 0.0 && upd <= 1000.0)
         {
             return Err(format!(
-                "units_per_degree: must be a positive number of position counts per degree (at most 1000), got {upd}"
+                "units_per_degree: must be a positive number of position counts per degree (at most 1000), got {}",
+                show(upd)
             ));
         }
         if let Some(model) = &self.model
@@ -144,10 +145,11 @@ impl PtzSettings {
                 self.direction_sign
             ));
         }
-        if !(self.speed_deg_s.is_finite() && self.speed_deg_s > 0.0 && self.speed_deg_s <= 1000.0) {
+        if !(self.speed_deg_s.is_finite() && (MIN_SPEED_DEG_S..=1000.0).contains(&self.speed_deg_s))
+        {
             return Err(format!(
-                "speed_deg_s: must be a pan speed in degrees per second, above 0 and at most 1000, got {}",
-                self.speed_deg_s
+                "speed_deg_s: must be a pan speed in degrees per second, {MIN_SPEED_DEG_S} to 1000, got {}",
+                show(self.speed_deg_s)
             ));
         }
         if !(1..=60_000).contains(&self.reply_timeout_ms) {
@@ -312,20 +314,36 @@ pub fn normalize_deg(deg: f64) -> f64 {
     if r > 180.0 { r - 360.0 } else { r }
 }
 
-/// `timeout` from now, capped at a day so a huge timeout cannot overflow.
-pub(crate) fn deadline_after(timeout: Duration) -> std::time::Instant {
-    std::time::Instant::now() + timeout.min(Duration::from_secs(86_400))
-}
+/// Longest wait any call accepts; a larger timeout is cut to it, so that
+/// adding it to a time cannot overflow.
+pub(crate) const MAX_WAIT: Duration = Duration::from_secs(86_400);
+
+/// The slowest pan speed accepted, degrees per second: slower, a half turn
+/// would take minutes and every wait would be that long.
+pub const MIN_SPEED_DEG_S: f64 = 1.0;
+
+/// The longest wait for one move derived from speed and distance, unless
+/// `move_timeout_ms` is longer.
+pub const MAX_MOVE_WAIT: Duration = Duration::from_secs(60);
+
+/// The largest pan target or step accepted, degrees: one turn either way.
+pub const MAX_ANGLE_DEG: f64 = 360.0;
 
 /// The longest a move of `distance_deg` may take and settle at the
 /// configured speed (a half turn where the start is unknown), with a second
-/// of margin; never less than `move_timeout_ms`.
-pub(crate) fn move_wait(settings: &PtzSettings, distance_deg: Option<f64>) -> Duration {
-    let distance = distance_deg.unwrap_or(180.0).clamp(0.0, 180.0);
-    let travel = Duration::from_secs_f64(distance / settings.speed_deg_s);
-    settings
-        .move_timeout()
-        .max(travel + settings.settle() + Duration::from_secs(1))
+/// of margin: at least `move_timeout_ms`, and at most [`MAX_MOVE_WAIT`]
+/// unless `move_timeout_ms` is longer.
+pub fn move_wait(settings: &PtzSettings, distance_deg: Option<f64>) -> Duration {
+    let distance = distance_deg.unwrap_or(180.0);
+    let distance = if distance.is_finite() {
+        distance.clamp(0.0, 180.0)
+    } else {
+        180.0
+    };
+    let speed = settings.speed_deg_s.max(MIN_SPEED_DEG_S);
+    let travel = Duration::from_secs_f64(distance / speed);
+    let derived = (travel + settings.settle() + Duration::from_secs(1)).min(MAX_MOVE_WAIT);
+    settings.move_timeout().max(derived)
 }
 
 /// The error of a driver whose port is closed after a failed reopen.
@@ -336,15 +354,30 @@ pub(crate) fn not_open(device: &str, path: &str) -> Error {
     )
 }
 
-/// Rejects NaN and infinities with a message naming the value.
-pub(crate) fn check_finite(what: &str, deg: f64) -> Result<()> {
-    if deg.is_finite() {
+/// Rejects NaN, infinities and angles beyond one turn, with a message
+/// naming the value.
+pub(crate) fn check_angle(what: &str, deg: f64) -> Result<()> {
+    if deg.is_finite() && deg.abs() <= MAX_ANGLE_DEG {
         Ok(())
     } else {
         Err(Error::new(
             ErrorKind::InvalidInput,
-            format!("{what} must be a finite angle in degrees, got {deg}"),
+            format!(
+                "{what} must be an angle in degrees within ±{MAX_ANGLE_DEG}, got {}",
+                show(deg)
+            ),
         ))
+    }
+}
+
+/// A number for a message: as written where it is of a sane size,
+/// in scientific notation where plain digits would run to hundreds.
+pub fn show(x: f64) -> String {
+    let magnitude = x.abs();
+    if x == 0.0 || !x.is_finite() || (1e-4..1e9).contains(&magnitude) {
+        format!("{x}")
+    } else {
+        format!("{x:e}")
     }
 }
 

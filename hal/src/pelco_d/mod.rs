@@ -1,5 +1,5 @@
-//! Pelco-D: a pure codec ([`codec`]) and a driver over a serial port
-//! ([`PelcoD`]).
+//! Pelco-D: a pure codec ([`codec`]), the exchanges as state machines with
+//! no I/O ([`exchange`]) and a driver over a serial port ([`PelcoD`]).
 //!
 //! Pelco-D is fire-and-forget: the dome acknowledges nothing. Where the dome
 //! answers pan position queries (`position_feedback`), a move is finished
@@ -8,5 +8,6 @@
 
 pub mod codec;
 mod driver;
+pub mod exchange;
 
 pub use driver::PelcoD;

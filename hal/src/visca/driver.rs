@@ -1,9 +1,11 @@
 //! The VISCA pan driver: the codec over a [`SerialLink`].
 
-use super::codec::{self, Decoder, ErrorCode, PacketError, Reply};
+use super::codec::{self, Decoder, ErrorCode, Reply};
+use super::exchange::{self, MovePlan, MoveWait, ReplyWatch};
 use crate::error::{Error, ErrorKind, Result};
+use crate::exchange::drive;
 use crate::pan::{MoveDone, MoveEvidence, PanAxis};
-use crate::ptz::{PtzSettings, check_finite, deadline_after, move_wait, normalize_deg, not_open};
+use crate::ptz::{MAX_WAIT, PtzSettings, check_angle, move_wait, normalize_deg, not_open};
 use crate::serial::SerialLink;
 use std::time::{Duration, Instant};
 
@@ -34,22 +36,13 @@ pub struct Visca {
     commanded_deg: Option<f64>,
     /// How far the move last started goes, where known.
     move_distance_deg: Option<f64>,
+    /// When the pending move was accepted.
+    move_sent_at: Option<Instant>,
     /// The socket of the move `wait_done` waits for.
     pending: Option<u8>,
     /// Completions and errors that arrived while waiting for something else.
     completed: [bool; SOCKETS],
     failed: [Option<ErrorCode>; SOCKETS],
-}
-
-fn reply_sender(reply: &Reply) -> Option<u8> {
-    match *reply {
-        Reply::Ack { from, .. }
-        | Reply::Completion { from, .. }
-        | Reply::Position { from, .. }
-        | Reply::InquiryReply { from, .. }
-        | Reply::Error { from, .. } => Some(from),
-        Reply::AddressSet { .. } | Reply::IfClear => None,
-    }
 }
 
 impl Visca {
@@ -77,6 +70,7 @@ impl Visca {
             tilt: 0,
             commanded_deg: None,
             move_distance_deg: None,
+            move_sent_at: None,
             pending: None,
             completed: [false; SOCKETS],
             failed: [None; SOCKETS],
@@ -130,10 +124,7 @@ impl Visca {
     }
 
     fn rejected(&self, what: &str, code: ErrorCode) -> Error {
-        Error::new(
-            ErrorKind::Rejected,
-            format!("{} refused {what}: {}", self.who(), code.describe()),
-        )
+        exchange::rejected(&self.who(), what, code)
     }
 
     /// Records a reply nobody is waiting for right now.
@@ -155,30 +146,14 @@ impl Visca {
         mut pick: impl FnMut(Reply) -> Option<Result<T>>,
     ) -> Result<T> {
         let started = Instant::now();
-        let mut invalid = 0usize;
-        let mut last_invalid: Option<PacketError> = None;
-        let mut foreign: Option<u8> = None;
+        let mut watch = ReplyWatch::default();
         let mut buf = [0u8; 64];
         loop {
-            while let Some(item) = self.decoder.next_reply() {
-                match item {
-                    Err(e) => {
-                        invalid += 1;
-                        last_invalid = Some(e);
-                    }
-                    Ok(reply) => {
-                        if let Some(from) = reply_sender(&reply)
-                            && from != self.address
-                        {
-                            foreign = Some(from);
-                            continue;
-                        }
-                        if let Some(result) = pick(reply) {
-                            return result;
-                        }
-                        self.note(reply);
-                    }
+            while let Some(reply) = watch.next(&mut self.decoder, self.address) {
+                if let Some(result) = pick(reply) {
+                    return result;
                 }
+                self.note(reply);
             }
             let link = self
                 .link
@@ -190,28 +165,7 @@ impl Visca {
             }
             self.decoder.push(&buf[..n]);
         }
-        let waited = started.elapsed().as_millis();
-        let who = self.who();
-        Err(match (last_invalid, foreign) {
-            (Some(e), _) => Error::new(
-                ErrorKind::Protocol,
-                format!(
-                    "{who} sent {invalid} invalid packet(s) (last: {e}) and no reply to {what} in {waited} ms; check the baud rate and cabling"
-                ),
-            ),
-            (None, Some(other)) => Error::new(
-                ErrorKind::Timeout,
-                format!(
-                    "{who}: no reply to {what} in {waited} ms, only replies from camera {other}; check the configured address"
-                ),
-            ),
-            (None, None) => Error::new(
-                ErrorKind::Timeout,
-                format!(
-                    "{who} did not reply to {what} in {waited} ms; check wiring, baud rate and address"
-                ),
-            ),
-        })
+        Err(watch.silence_error(&self.who(), what, started.elapsed()))
     }
 
     /// Sends a command and waits for its ACK; returns the socket.
@@ -305,13 +259,14 @@ impl Visca {
 
 impl PanAxis for Visca {
     fn move_to(&mut self, deg: f64) -> Result<()> {
-        check_finite("pan target", deg)?;
+        check_angle("pan target", deg)?;
         let target = normalize_deg(deg);
         let pan = self.counts("pan target", target)?;
         let packet =
             codec::pan_tilt_absolute(self.address, self.pan_speed, TILT_SPEED, pan, self.tilt);
         let socket = self.send_command(&packet, "the absolute pan move")?;
         self.pending = Some(socket);
+        self.move_sent_at = Some(Instant::now());
         self.move_distance_deg = self
             .commanded_deg
             .map(|from| normalize_deg(target - from).abs());
@@ -320,11 +275,12 @@ impl PanAxis for Visca {
     }
 
     fn move_by(&mut self, delta_deg: f64) -> Result<()> {
-        check_finite("pan step", delta_deg)?;
+        check_angle("pan step", delta_deg)?;
         let pan = self.counts("pan step", delta_deg)?;
         let packet = codec::pan_tilt_relative(self.address, self.pan_speed, TILT_SPEED, pan, 0);
         let socket = self.send_command(&packet, "the relative pan move")?;
         self.pending = Some(socket);
+        self.move_sent_at = Some(Instant::now());
         self.move_distance_deg = Some(delta_deg.abs());
         self.commanded_deg = self.commanded_deg.map(|c| normalize_deg(c + delta_deg));
         Ok(())
@@ -342,6 +298,7 @@ impl PanAxis for Visca {
     fn home(&mut self) -> Result<()> {
         let socket = self.send_command(&codec::pan_tilt_home(self.address), "home")?;
         self.pending = Some(socket);
+        self.move_sent_at = Some(Instant::now());
         self.move_distance_deg = self.commanded_deg.map(|from| normalize_deg(from).abs());
         self.commanded_deg = Some(0.0);
         self.tilt = 0;
@@ -364,21 +321,60 @@ impl PanAxis for Visca {
     }
 
     fn wait_done(&mut self, timeout: Duration) -> Result<MoveDone> {
-        let deadline = deadline_after(timeout);
-        if let Some(socket) = self.pending {
-            let done = self.wait_completion(socket, deadline, "the pan move");
-            // A refused move is over; one that timed out may still finish.
-            if !matches!(&done, Err(e) if e.kind() == ErrorKind::Timeout) {
-                self.pending = None;
-            }
-            done?;
-            let settle_until = deadline.min(Instant::now() + self.settle);
-            std::thread::sleep(settle_until.saturating_duration_since(Instant::now()));
+        let Some(socket) = self.pending else {
+            let deg = self.position_deg()?;
+            return Ok(MoveDone {
+                evidence: MoveEvidence::Completion,
+                position_deg: Some(deg),
+            });
+        };
+        let slot = usize::from(socket);
+        let early = if std::mem::take(&mut self.completed[slot]) {
+            Some(Ok(()))
+        } else {
+            self.failed[slot].take().map(Err)
+        };
+        let elapsed = self.move_sent_at.map_or(Duration::ZERO, |t| t.elapsed());
+        let plan = MovePlan {
+            who: self.who(),
+            address: self.address,
+            socket,
+            early,
+            target_deg: self.commanded_deg,
+            sign: self.sign,
+            units_per_degree: self.units_per_degree,
+            deadline: timeout.min(MAX_WAIT),
+            // A caller waiting as long as the move may take gives up for
+            // good: stop the camera rather than leave it turning.
+            stop_on_timeout: elapsed + timeout >= self.move_wait(),
+            stop: codec::pan_tilt_stop(self.address, self.pan_speed, TILT_SPEED).to_vec(),
+            reply_timeout: self.reply_timeout,
+            settle: self.settle,
+        };
+        let mut wait = MoveWait::new(plan, std::mem::take(&mut self.decoder));
+        let write_timeout = self.reply_timeout;
+        let result = match self.link.as_mut() {
+            Some(link) => drive(link, write_timeout, &mut wait),
+            None => Err(not_open("VISCA camera", &self.path)),
+        };
+        if wait.is_over() {
+            self.pending = None;
         }
-        let deg = self.position_deg()?;
-        Ok(MoveDone {
-            evidence: MoveEvidence::Completion,
-            position_deg: Some(deg),
-        })
+        if wait.stopped() {
+            // Stopped part-way: where is unknown until the camera says.
+            self.commanded_deg = None;
+        }
+        if let (Some(off), Ok(arrived)) = (wait.off_target_deg(), &result) {
+            tracing::warn!(
+                camera = %self.who(),
+                reported_deg = arrived.done.position_deg,
+                off_deg = off,
+                "the camera reported Completion but stands {off:.2}° from the target; check units_per_degree and the camera"
+            );
+        }
+        self.decoder = wait.into_decoder();
+        let arrived = result?;
+        self.tilt = arrived.tilt;
+        Ok(arrived.done)
     }
 }

@@ -1,4 +1,5 @@
-//! Sony VISCA: a pure codec ([`codec`]) and a pan driver over a serial port
+//! Sony VISCA: a pure codec ([`codec`]), the move exchange as a state
+//! machine with no I/O ([`exchange`]) and a pan driver over a serial port
 //! ([`Visca`]).
 //!
 //! VISCA position units differ per camera model; [`units_per_degree_for_model`]
@@ -6,6 +7,7 @@
 
 pub mod codec;
 mod driver;
+pub mod exchange;
 
 pub use driver::Visca;
 
