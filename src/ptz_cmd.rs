@@ -10,11 +10,11 @@
 
 use crate::Failure;
 use std::io::Write;
-use std::time::Duration;
 use wiperd_hal::ErrorKind;
 use wiperd_hal::PanAxis;
 use wiperd_hal::ptz::{Protocol, PtzSettings, open_pan};
 use wiperd_hal::sim::ptz::{Fault, SimPtz, SimPtzOptions};
+use wiperd_hal::visca::exchange::POSITION_TOLERANCE_DEG;
 
 #[derive(Debug, clap::Args)]
 pub struct PtzArgs {
@@ -145,21 +145,38 @@ pub fn format_pan(deg: Option<f64>) -> String {
     }
 }
 
+/// A warning when the unit reports a position far from where it was sent.
+fn off_target_warning(reported: Option<f64>, commanded: Option<f64>) -> Option<String> {
+    let (reported, commanded) = (reported?, commanded?);
+    let off = wiperd_hal::ptz::normalize_deg(reported - commanded);
+    (off.abs() > POSITION_TOLERANCE_DEG).then(|| {
+        format!(
+            "warning: the unit reports pan {reported:.2}° after the move to {commanded:.2}°; check units_per_degree, direction_sign and the unit"
+        )
+    })
+}
+
 pub fn run_ptz(args: PtzArgs) -> Result<(), Failure> {
-    let settings = args.settings();
-    settings
-        .validate()
-        .map_err(|m| Failure::new(Failure::USAGE, m))?;
+    let mut settings = args.settings();
     let path = args.ptz.as_str();
     let fail = |e| device_failure(path, e);
-    let mut pan = open_pan(path, &settings).map_err(fail)?;
-    let mut move_timeout = settings.move_timeout();
-    if !pan.reports_position() {
-        // A fresh process does not know where a silent dome stands: its
-        // settle estimate assumes a half turn, so allow for that.
-        let half_turn = Duration::from_secs_f64(180.0 / settings.speed_deg_s);
-        move_timeout = move_timeout.max(half_turn + settings.settle() + Duration::from_millis(500));
+    // A wiring check asks even a dome said not to report: it may.
+    let ask_anyway = args.command == PtzCommand::Position
+        && settings.protocol == Protocol::PelcoD
+        && !settings.position_feedback;
+    if ask_anyway {
+        settings.position_feedback = true;
     }
+    let mut pan = match open_pan(path, &settings) {
+        Err(e) if ask_anyway && e.kind() == ErrorKind::Timeout => {
+            eprintln!(
+                "wiperd: nothing answered a position query on {path}: the pelco-d unit does not report its position, or check wiring, baud rate and address"
+            );
+            println!("{}", format_pan(None));
+            return Ok(());
+        }
+        opened => opened.map_err(fail)?,
+    };
     let reported = match args.command {
         PtzCommand::Position => pan.position().map_err(fail)?,
         PtzCommand::Stop => {
@@ -172,13 +189,20 @@ pub fn run_ptz(args: PtzArgs) -> Result<(), Failure> {
             } else {
                 pan.move_by(deg).map_err(fail)?;
             }
-            pan.wait_done(move_timeout).map_err(fail)?.position_deg
+            let wait = pan.move_wait();
+            pan.wait_done(wait).map_err(fail)?.position_deg
         }
         PtzCommand::Home => {
             pan.home().map_err(fail)?;
-            pan.wait_done(move_timeout).map_err(fail)?.position_deg
+            let wait = pan.move_wait();
+            pan.wait_done(wait).map_err(fail)?.position_deg
         }
     };
+    if let PtzCommand::Goto { .. } | PtzCommand::Move { .. } | PtzCommand::Home = args.command
+        && let Some(warning) = off_target_warning(reported, pan.commanded_deg())
+    {
+        eprintln!("wiperd: {warning}");
+    }
     let shown = match reported {
         Some(deg) => Some(deg),
         None => {
@@ -324,6 +348,20 @@ mod tests {
         let f = run_ptz(cli.args).unwrap_err();
         assert_eq!(f.code, Failure::USAGE);
         assert!(f.message.contains("address"), "{}", f.message);
+    }
+
+    #[test]
+    fn far_positions_after_a_move_are_flagged() {
+        let warning = off_target_warning(Some(172.0), Some(5.0)).unwrap();
+        assert!(
+            warning.contains("172.00° after the move to 5.00°"),
+            "{warning}"
+        );
+        assert_eq!(off_target_warning(Some(5.07), Some(5.0)), None);
+        // Across the ±180° seam the distance is short.
+        assert_eq!(off_target_warning(Some(-179.8), Some(179.9)), None);
+        assert_eq!(off_target_warning(None, Some(5.0)), None);
+        assert_eq!(off_target_warning(Some(5.0), None), None);
     }
 
     #[test]

@@ -173,6 +173,12 @@ impl PtzSettings {
         Ok(())
     }
 
+    /// [`PtzSettings::validate`] as an error of kind `InvalidInput`.
+    pub fn check(&self) -> Result<()> {
+        self.validate()
+            .map_err(|m| Error::new(ErrorKind::InvalidInput, m))
+    }
+
     /// The VISCA counts per degree these settings mean: the explicit value,
     /// else the model's, else the default model's.
     pub fn visca_units_per_degree(&self) -> f64 {
@@ -241,12 +247,10 @@ impl PanDriver {
 /// here, so a silent or miswired camera fails now; Pelco-D with position
 /// feedback queries the position once for the same reason.
 pub fn open_pan(path: &str, settings: &PtzSettings) -> Result<PanDriver> {
-    settings
-        .validate()
-        .map_err(|m| Error::new(ErrorKind::InvalidInput, m))?;
+    settings.check()?;
     match settings.protocol {
-        Protocol::PelcoD => pelco_d::PelcoD::open(path, settings).map(PanDriver::PelcoD),
-        Protocol::Visca => visca::Visca::open(path, settings).map(PanDriver::Visca),
+        Protocol::PelcoD => pelco_d::PelcoD::open_checked(path, settings).map(PanDriver::PelcoD),
+        Protocol::Visca => visca::Visca::open_checked(path, settings).map(PanDriver::Visca),
     }
 }
 

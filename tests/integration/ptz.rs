@@ -534,17 +534,15 @@ impl Drop for SimProcess {
 }
 
 fn wiperd_ptz(sim: &SimProcess, args: &[&str]) -> (i32, String, String) {
+    let with_speed: Vec<&str> = ["--speed", "400"].iter().chain(args).copied().collect();
+    wiperd_ptz_as_given(sim, &with_speed)
+}
+
+/// `wiperd ptz` with only the port and reply timeout set.
+fn wiperd_ptz_as_given(sim: &SimProcess, args: &[&str]) -> (i32, String, String) {
     let start = Instant::now();
     let out = Command::new(env!("CARGO_BIN_EXE_wiperd"))
-        .args([
-            "ptz",
-            "--ptz",
-            &sim.path,
-            "--reply-timeout-ms",
-            "300",
-            "--speed",
-            "400",
-        ])
+        .args(["ptz", "--ptz", &sim.path, "--reply-timeout-ms", "300"])
         .args(args)
         .stdin(Stdio::null())
         .output()
@@ -658,4 +656,113 @@ fn settings_read_from_toml_with_defaults_and_named_errors() {
     assert!(e.to_string().contains("pelco-p"), "{e}");
     let e = toml::from_str::<PtzSettings>("adress = 3").unwrap_err();
     assert!(e.to_string().contains("adress"), "{e}");
+}
+
+#[test]
+fn wiperd_ptz_refuses_garbage_targets_and_speeds() {
+    // Issue 14 #7 and #4: these used to move to -64°, -80°, do nothing, or
+    // wait for ever.
+    let sim = SimProcess::start(&["--protocol", "pelco-d", "--speed", "400"]);
+    for args in [
+        &["--position-feedback", "goto", "1e308"][..],
+        &["--position-feedback", "goto", "1e18"],
+        &["--position-feedback", "goto", "400"],
+        &["--position-feedback", "move", "1e308"],
+        &["goto", "5", "move", "1e308"][2..],
+    ] {
+        let (code, stdout, stderr) = wiperd_ptz(&sim, args);
+        assert_eq!(code, 64, "{args:?}: {stdout}{stderr}");
+        assert!(stderr.contains("within ±360"), "{args:?}: {stderr}");
+        assert!(stderr.len() < 200, "numbers are shown short: {stderr}");
+        assert_eq!(stdout, "");
+    }
+    let (code, _, stderr) = wiperd_ptz(&sim, &["--position-feedback", "goto", "1e308"]);
+    assert_eq!(code, 64);
+    assert!(stderr.contains("got 1e308"), "{stderr}");
+    let (code, _, stderr) = wiperd_ptz_as_given(&sim, &["--speed", "1e-9", "goto", "5"]);
+    assert_eq!(code, 64, "{stderr}");
+    assert!(
+        stderr.contains("speed_deg_s") && stderr.contains("got 1e-9"),
+        "{stderr}"
+    );
+    // Nothing moved.
+    assert_eq!(
+        wiperd_ptz(&sim, &["--position-feedback", "position"]).1,
+        "pan 0.00\n"
+    );
+    assert!(sim.terminate().success());
+}
+
+#[test]
+fn wiperd_ptz_slow_speed_without_feedback_is_refused_not_waited_out() {
+    // Issue 14 #4: `goto 5 --speed 1` on a dome that does not report used
+    // to wait 180 s (a half turn at 1°/s from an unknown start).
+    let sim = SimProcess::start(&["--protocol", "pelco-d", "--no-position-feedback"]);
+    let (code, stdout, stderr) = wiperd_ptz_as_given(&sim, &["--speed", "1", "goto", "5"]);
+    assert_eq!(code, 69, "{stdout}{stderr}");
+    assert!(
+        stderr.contains("needs 180.10 s to settle, more than the 60000 ms allowed"),
+        "{stderr}"
+    );
+    assert!(sim.terminate().success());
+}
+
+#[test]
+fn wiperd_ptz_position_asks_a_pelco_dome_even_without_the_flag() {
+    // A wiring check: the dome is asked, and says where it is.
+    let sim = SimProcess::start(&["--protocol", "pelco-d", "--start", "12.5"]);
+    let (code, stdout, stderr) = wiperd_ptz(&sim, &["position"]);
+    assert_eq!((code, stdout.as_str()), (0, "pan 12.50\n"), "{stderr}");
+    assert!(sim.terminate().success());
+    // Nothing answers: said plainly.
+    let sim = SimProcess::start(&["--protocol", "pelco-d", "--no-position-feedback"]);
+    let (code, stdout, stderr) = wiperd_ptz(&sim, &["position"]);
+    assert_eq!((code, stdout.as_str()), (0, "pan unknown\n"), "{stderr}");
+    assert!(
+        stderr.contains("nothing answered a position query"),
+        "{stderr}"
+    );
+    assert!(sim.terminate().success());
+}
+
+#[test]
+fn a_move_that_overruns_its_wait_is_stopped() {
+    // Issue 14 #6: the unit turns at 20°/s, but the settings say 1000°/s,
+    // so a half turn is given about a second; the unit must not keep
+    // turning after the wait gives up.
+    for protocol in [Protocol::PelcoD, Protocol::Visca] {
+        let unit = SimPtz::spawn(SimPtzOptions {
+            speed_deg_s: 20.0,
+            ..sim(protocol)
+        })
+        .unwrap();
+        let settings = PtzSettings {
+            speed_deg_s: 1000.0,
+            move_timeout_ms: 300,
+            ..settings(protocol)
+        };
+        let mut pan = open(&unit, &settings).unwrap();
+        pan.move_to(180.0).unwrap();
+        let wait = pan.move_wait();
+        let e = expect_err(pan.wait_done(wait), ErrorKind::Timeout);
+        // The simulator reads the stop on its own thread: give it a moment.
+        let mut log = unit.command_log();
+        for _ in 0..100 {
+            if log.iter().any(|c| c.contains("Stop")) {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+            log = unit.command_log();
+        }
+        assert!(
+            log.iter().any(|c| c.contains("Stop")),
+            "{protocol}: {e}; commands: {log:?}"
+        );
+        let stopped_at = unit.pan_deg();
+        assert!(stopped_at < 90.0, "{protocol}: {stopped_at}");
+        std::thread::sleep(Duration::from_millis(200));
+        assert_eq!(unit.pan_deg(), stopped_at, "{protocol}: still turning");
+        // Where it stands is unknown to the driver now.
+        assert_eq!(pan.commanded_deg(), None, "{protocol}");
+    }
 }

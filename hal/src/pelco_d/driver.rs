@@ -42,9 +42,12 @@ impl PelcoD {
     /// Opens the port; with position feedback, queries the position once so
     /// a silent dome fails here.
     pub fn open(path: &str, settings: &PtzSettings) -> Result<PelcoD> {
-        settings
-            .validate()
-            .map_err(|m| Error::new(ErrorKind::InvalidInput, m))?;
+        settings.check()?;
+        PelcoD::open_checked(path, settings)
+    }
+
+    /// [`PelcoD::open`] with settings already validated.
+    pub(crate) fn open_checked(path: &str, settings: &PtzSettings) -> Result<PelcoD> {
         let link = SerialLink::open(path, settings.baud)?;
         let mut dome = PelcoD {
             link: Some(link),
@@ -197,7 +200,7 @@ impl PanAxis for PelcoD {
     fn reopen(&mut self) -> Result<()> {
         // Close first: the port is opened exclusively.
         self.link = None;
-        *self = PelcoD::open(&self.path, &self.settings)?;
+        *self = PelcoD::open_checked(&self.path, &self.settings)?;
         Ok(())
     }
 

@@ -50,9 +50,12 @@ impl Visca {
     /// interface (IF_Clear) and reads the position, so a silent or miswired
     /// camera fails here.
     pub fn open(path: &str, settings: &PtzSettings) -> Result<Visca> {
-        settings
-            .validate()
-            .map_err(|m| Error::new(ErrorKind::InvalidInput, m))?;
+        settings.check()?;
+        Visca::open_checked(path, settings)
+    }
+
+    /// [`Visca::open`] with settings already validated.
+    pub(crate) fn open_checked(path: &str, settings: &PtzSettings) -> Result<Visca> {
         let link = SerialLink::open(path, settings.baud)?;
         let speed_code =
             (settings.speed_deg_s / FASTEST_PAN_DEG_S * f64::from(codec::MAX_PAN_SPEED)).ceil();
@@ -82,6 +85,15 @@ impl Visca {
             _ => None,
         })?;
         let cameras = next.saturating_sub(1);
+        if cameras == 0 {
+            // Our own broadcast came back unchanged: no camera numbered it.
+            return Err(Error::new(
+                ErrorKind::Protocol,
+                format!(
+                    "VISCA Address Set on {path} came back unchanged, so no camera answered and the line echoes what is sent; check that the camera is on and that TX and RX are not looped"
+                ),
+            ));
+        }
         if cam.address > cameras {
             return Err(Error::new(
                 ErrorKind::InvalidInput,
@@ -316,7 +328,7 @@ impl PanAxis for Visca {
     fn reopen(&mut self) -> Result<()> {
         // Close first: the port is opened exclusively.
         self.link = None;
-        *self = Visca::open(&self.path, &self.settings)?;
+        *self = Visca::open_checked(&self.path, &self.settings)?;
         Ok(())
     }
 
