@@ -390,3 +390,43 @@ impl PanAxis for Visca {
         Ok(arrived.done)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serialport::SerialPort;
+    use std::io::{Read, Write};
+
+    #[test]
+    fn an_echoing_line_is_named_not_given_an_impossible_address_range() {
+        // A looped-back line returns Address Set unchanged (`88 30 01 FF`):
+        // it used to say "set address to 1..=0".
+        let (mut master, slave) = serialport::TTYPort::pair().unwrap();
+        let path = slave.name().unwrap();
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let echo = {
+            let stop = stop.clone();
+            std::thread::spawn(move || {
+                master.set_timeout(Duration::from_millis(20)).unwrap();
+                let mut buf = [0u8; 64];
+                while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                    if let Ok(n) = master.read(&mut buf) {
+                        let _ = master.write_all(&buf[..n]);
+                    }
+                }
+            })
+        };
+        let settings = PtzSettings {
+            protocol: crate::ptz::Protocol::Visca,
+            ..PtzSettings::default()
+        };
+        let e = Visca::open(&path, &settings).unwrap_err();
+        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        echo.join().unwrap();
+        assert_eq!(e.kind(), ErrorKind::Protocol, "{e}");
+        let text = e.to_string();
+        assert!(text.contains("came back unchanged"), "{text}");
+        assert!(!text.contains("1..=0"), "{text}");
+        drop(slave);
+    }
+}
