@@ -25,6 +25,8 @@ pub enum ConvertError {
     OutputSize { needed: usize, got: usize },
     #[error("corrupt JPEG frame: {0}")]
     Jpeg(String),
+    #[error("MJPEG frame is cut short: {0}")]
+    Truncated(&'static str),
     #[error("JPEG frame is {got_width}x{got_height}, {width}x{height} expected")]
     JpegSize {
         width: u32,
@@ -184,6 +186,11 @@ pub fn rgb3_copy_strided(
 
 /// The standard Huffman tables of JPEG (ITU-T T.81 Annex K.3): per table,
 /// its class/id byte, the count of codes of each length 1..=16, the values.
+///
+/// Hand-written on purpose: the `image` crate's JPEG decoder refuses a scan
+/// without a DHT segment and has no way to be given default tables, and no
+/// crate we keep inserts them. The tables are data copied from the
+/// standard, and inserting them is one segment prepended to the frame.
 const STD_HUFFMAN_TABLES: [(u8, [u8; 16], &[u8]); 4] = [
     // K.3: luminance DC.
     (
@@ -237,27 +244,76 @@ const STD_HUFFMAN_TABLES: [(u8, [u8; 16], &[u8]); 4] = [
     ),
 ];
 
-/// Whether a JPEG defines Huffman tables (a DHT segment) before its first
-/// scan. A frame too malformed to tell counts as having them: the decoder
-/// then reports what is wrong with it.
-fn has_huffman_tables(jpeg: &[u8]) -> bool {
+/// What the marker segments before a JPEG's first scan say.
+struct Layout {
+    /// A DHT (define Huffman table) segment came before the scan.
+    huffman_tables: bool,
+    /// Where the first scan's entropy-coded data begins.
+    scan_data: usize,
+}
+
+/// Walks the marker segments from SOI to the first SOS; `None` when the
+/// bytes are not a JPEG or end before a scan begins.
+fn layout(jpeg: &[u8]) -> Option<Layout> {
     if !jpeg.starts_with(&[0xFF, 0xD8]) {
-        return true;
+        return None;
     }
+    let mut huffman_tables = false;
     let mut i = 2;
     while i + 4 <= jpeg.len() {
         if jpeg[i] != 0xFF {
-            return true;
+            return None;
         }
-        match jpeg[i + 1] {
-            0xC4 => return true,
-            0xDA => return false,
-            // A fill byte before a marker.
-            0xFF => i += 1,
-            _ => i += 2 + usize::from(u16::from_be_bytes([jpeg[i + 2], jpeg[i + 3]])),
+        let marker = jpeg[i + 1];
+        // A fill byte before a marker.
+        if marker == 0xFF {
+            i += 1;
+            continue;
         }
+        let next = i + 2 + usize::from(u16::from_be_bytes([jpeg[i + 2], jpeg[i + 3]]));
+        match marker {
+            0xC4 => huffman_tables = true,
+            0xDA => {
+                return (next <= jpeg.len()).then_some(Layout {
+                    huffman_tables,
+                    scan_data: next,
+                });
+            }
+            _ => {}
+        }
+        i = next;
     }
-    true
+    None
+}
+
+/// Whether a JPEG defines Huffman tables before its first scan. A frame
+/// too malformed to tell counts as having them: the decoder then reports
+/// what is wrong with it.
+fn has_huffman_tables(jpeg: &[u8]) -> bool {
+    layout(jpeg).is_none_or(|l| l.huffman_tables)
+}
+
+/// Refuses a frame cut short: the decoder would fill the missing part
+/// grey and call it a picture. A whole frame has a scan and, after it, the
+/// EOI marker (`FF D9` cannot occur inside entropy-coded data, where every
+/// `FF` is followed by `00` or a restart marker); cameras may pad after EOI.
+fn check_complete(jpeg: &[u8]) -> Result<(), ConvertError> {
+    if !jpeg.starts_with(&[0xFF, 0xD8]) {
+        // Not a JPEG at all: the decoder says so.
+        return Ok(());
+    }
+    let layout = layout(jpeg).ok_or(ConvertError::Truncated("it ends before its scan"))?;
+    if jpeg[layout.scan_data..]
+        .windows(2)
+        .rev()
+        .any(|w| w == [0xFF, 0xD9])
+    {
+        Ok(())
+    } else {
+        Err(ConvertError::Truncated(
+            "no end-of-image marker after the scan",
+        ))
+    }
 }
 
 /// `jpeg` with the standard Huffman tables inserted after its SOI marker.
@@ -282,7 +338,8 @@ fn with_standard_huffman_tables(jpeg: &[u8]) -> Vec<u8> {
 
 /// One Motion-JPEG frame to RGB8. The frame must have the negotiated size
 /// (checked from the header before anything is decoded, so a corrupt header
-/// cannot make us allocate a huge image). Grey JPEGs are expanded to RGB.
+/// cannot make us allocate a huge image) and be whole: a frame cut short is
+/// an error, not a partly grey picture. Grey JPEGs are expanded to RGB.
 /// Webcam MJPEG often omits the Huffman tables (it relies on the standard
 /// ones, as Motion-JPEG in AVI did); they are inserted when missing.
 pub fn mjpeg_to_rgb(
@@ -292,6 +349,7 @@ pub fn mjpeg_to_rgb(
     out: &mut [u8],
 ) -> Result<(), ConvertError> {
     check_out(out, width, height)?;
+    check_complete(src)?;
     let jpeg_err = |e: image::ImageError| ConvertError::Jpeg(e.to_string());
     let patched;
     let src = if has_huffman_tables(src) {
@@ -574,7 +632,7 @@ mod tests {
         let bytes = encode_jpeg(&test_image(64, 48));
         assert!(matches!(
             mjpeg_to_rgb(&bytes[..20], 64, 48, &mut out),
-            Err(ConvertError::Jpeg(_))
+            Err(ConvertError::Truncated(_))
         ));
         let mut small = vec![0u8; 32 * 48 * 3];
         assert_eq!(
@@ -586,6 +644,44 @@ mod tests {
                 got_height: 48
             })
         );
+    }
+
+    #[test]
+    fn truncated_mjpeg_frames_are_refused() {
+        // Issue 14 #1: a frame cut after its scan header, or at 10 % or 50 %
+        // of its bytes, used to decode into a flat grey picture.
+        let img = test_image(64, 48);
+        let whole = encode_jpeg(&img);
+        let scan = layout(&whole).unwrap().scan_data;
+        let mut out = vec![0u8; 64 * 48 * 3];
+        for cut in [
+            whole.len() / 10,
+            scan - 1,
+            scan,
+            scan + 1,
+            whole.len() / 2,
+            whole.len() * 9 / 10,
+            whole.len() - 2,
+            whole.len() - 1,
+        ] {
+            let e = mjpeg_to_rgb(&whole[..cut], 64, 48, &mut out).unwrap_err();
+            assert!(
+                matches!(e, ConvertError::Truncated(_)),
+                "cut at {cut} of {}: {e}",
+                whole.len()
+            );
+        }
+        // Webcams tables stripped, then cut: still refused.
+        let stripped = strip_huffman_tables(&whole);
+        let e = mjpeg_to_rgb(&stripped[..stripped.len() / 2], 64, 48, &mut out).unwrap_err();
+        assert!(matches!(e, ConvertError::Truncated(_)), "{e}");
+        // Padding after EOI, as some drivers' bytesused include, is fine.
+        let mut padded = whole.clone();
+        padded.extend([0u8; 64]);
+        mjpeg_to_rgb(&padded, 64, 48, &mut out).unwrap();
+        let mut whole_out = vec![0u8; 64 * 48 * 3];
+        mjpeg_to_rgb(&whole, 64, 48, &mut whole_out).unwrap();
+        assert_eq!(out, whole_out);
     }
 
     proptest! {
