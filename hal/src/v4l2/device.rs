@@ -42,10 +42,32 @@ unsafe fn xioctl<T>(fd: c_int, request: vidioc::_IOC_TYPE, arg: &mut T) -> io::R
     }
 }
 
-fn zeroed<T: Copy>() -> T {
-    // SAFETY: only used for the plain-data bindgen structs of the V4L2 API,
-    // for which all-zero bytes are a valid value (the kernel API's own way of
-    // initialising them).
+/// Plain-old-data structs of the V4L2 API: all-zero bytes are a valid
+/// value (the kernel API's own way of initialising them).
+///
+/// # Safety
+/// Implement only for types with no references, no `NonNull`, no enums with
+/// a missing zero discriminant: every field valid as all-zero bytes.
+unsafe trait Zeroable: Sized {}
+
+// SAFETY: bindgen structs of integers, integer arrays and unions of such.
+unsafe impl Zeroable for v4l2_capability {}
+// SAFETY: as above.
+unsafe impl Zeroable for v4l2_fmtdesc {}
+// SAFETY: as above (the union's members are integer structs and a raw
+// pointer, for which null is valid).
+unsafe impl Zeroable for v4l2_format {}
+// SAFETY: as above.
+unsafe impl Zeroable for v4l2_streamparm {}
+// SAFETY: as above.
+unsafe impl Zeroable for v4l2_requestbuffers {}
+// SAFETY: as above (the `m` union holds integers and raw pointers).
+unsafe impl Zeroable for v4l2_buffer {}
+
+/// A zero-initialised V4L2 struct. Only [`Zeroable`] types, so
+/// `zeroed::<&u8>()` does not compile.
+fn zeroed<T: Zeroable>() -> T {
+    // SAFETY: `Zeroable` promises all-zero bytes are a valid `T`.
     unsafe { std::mem::zeroed() }
 }
 
@@ -72,15 +94,46 @@ pub(crate) struct PixFormat {
     pub bytes_per_line: u32,
 }
 
-/// A buffer the driver has filled.
-#[derive(Debug, Clone, Copy)]
+/// A buffer the driver has filled, and the right to read it: the driver
+/// does not write a buffer while it is dequeued, so the data borrowed
+/// through [`BufferRing::data`] is stable until the token goes back with
+/// [`BufferRing::queue`], which takes it by value. Not `Copy` or `Clone`,
+/// so a buffer cannot be queued twice or read after it was queued.
+#[derive(Debug)]
+#[must_use = "a dequeued buffer must be queued again, or the ring loses it"]
 pub(crate) struct Dequeued {
-    pub index: usize,
+    index: usize,
     pub bytes_used: usize,
     pub flags: u32,
     /// The driver's `CLOCK_MONOTONIC` stamp, when it gives one.
     pub monotonic: Option<Duration>,
     pub sequence: u32,
+}
+
+impl Dequeued {
+    /// A token for a scripted buffer source in tests.
+    #[cfg(test)]
+    pub(crate) fn scripted(
+        index: usize,
+        bytes_used: usize,
+        flags: u32,
+        monotonic: Option<Duration>,
+        sequence: u32,
+    ) -> Dequeued {
+        Dequeued {
+            index,
+            bytes_used,
+            flags,
+            monotonic,
+            sequence,
+        }
+    }
+
+    /// Which buffer of the ring this is.
+    #[cfg(test)]
+    pub(crate) fn index(&self) -> usize {
+        self.index
+    }
 }
 
 /// An open V4L2 device node.
@@ -288,7 +341,8 @@ impl BufferRing {
             ring.maps.push(Mapping { ptr, len });
         }
         for index in 0..ring.maps.len() {
-            ring.queue(device, index)?;
+            // Fresh buffers: never dequeued, so no token exists for them.
+            ring.queue_index(device, index)?;
         }
         let mut buf_type = CAPTURE as c_int;
         // SAFETY: STREAMON takes an int holding the buffer type.
@@ -301,8 +355,13 @@ impl BufferRing {
         self.maps.len()
     }
 
-    /// Hands buffer `index` back to the driver.
-    pub fn queue(&self, device: &Device, index: usize) -> io::Result<()> {
+    /// Hands a dequeued buffer back to the driver; the token is used up, so
+    /// no borrow of its data can outlive this.
+    pub fn queue(&self, device: &Device, buf: Dequeued) -> io::Result<()> {
+        self.queue_index(device, buf.index)
+    }
+
+    fn queue_index(&self, device: &Device, index: usize) -> io::Result<()> {
         let mut buf = buffer_desc(index as u32);
         // SAFETY: QBUF takes a v4l2_buffer.
         unsafe { xioctl(device.fd(), vidioc::VIDIOC_QBUF, &mut buf) }
@@ -342,12 +401,14 @@ impl BufferRing {
         }))
     }
 
-    /// The filled part of a dequeued buffer.
-    pub fn data(&self, buf: &Dequeued) -> &[u8] {
+    /// The filled part of a dequeued buffer, borrowed for as long as the
+    /// token is.
+    pub fn data<'a>(&'a self, buf: &'a Dequeued) -> &'a [u8] {
         let map = &self.maps[buf.index];
-        // SAFETY: the mapping is `len` bytes, `bytes_used <= len` (clamped in
-        // dequeue), and the driver does not write a buffer while it is
-        // dequeued, which it stays until the caller queues it again.
+        // SAFETY: the mapping is `len` bytes and `bytes_used <= len` (clamped
+        // in dequeue). The driver does not write a buffer while it is
+        // dequeued; it stays dequeued while the token lives, and this borrow
+        // ends before `queue` can take the token.
         unsafe { std::slice::from_raw_parts(map.ptr.as_ptr(), buf.bytes_used) }
     }
 

@@ -371,9 +371,9 @@ trait BufferSource {
     /// A filled buffer, `None` if none is ready after all.
     fn dequeue(&self) -> io::Result<Option<Dequeued>>;
     /// The bytes of a dequeued buffer.
-    fn data(&self, buf: &Dequeued) -> &[u8];
+    fn data<'a>(&'a self, buf: &'a Dequeued) -> &'a [u8];
     /// Gives a buffer back to the driver.
-    fn queue(&self, index: usize) -> io::Result<()>;
+    fn queue(&self, buf: Dequeued) -> io::Result<()>;
 }
 
 /// The real device and its buffer ring.
@@ -389,11 +389,11 @@ impl BufferSource for Live<'_> {
     fn dequeue(&self) -> io::Result<Option<Dequeued>> {
         self.ring.dequeue(self.device)
     }
-    fn data(&self, buf: &Dequeued) -> &[u8] {
+    fn data<'a>(&'a self, buf: &'a Dequeued) -> &'a [u8] {
         self.ring.data(buf)
     }
-    fn queue(&self, index: usize) -> io::Result<()> {
-        self.ring.queue(self.device, index)
+    fn queue(&self, buf: Dequeued) -> io::Result<()> {
+        self.ring.queue(self.device, buf)
     }
 }
 
@@ -512,7 +512,7 @@ impl Capture {
             let taken = self.take(source.data(&buf), &buf);
             // The buffer goes back to the driver whatever we made of it.
             source
-                .queue(buf.index)
+                .queue(buf)
                 .map_err(|e| io_error(&self.path, "VIDIOC_QBUF", e))?;
             match taken {
                 Taken::Frame(frame) => return Ok(frame),
@@ -656,25 +656,25 @@ mod tests {
                 Some(Step::Buffer(index, monotonic, flags)) => {
                     let sequence = self.sequence.get();
                     self.sequence.set(sequence + 1);
-                    Ok(Some(Dequeued {
+                    Ok(Some(Dequeued::scripted(
                         index,
-                        bytes_used: self.buffers[index].len(),
+                        self.buffers[index].len(),
                         flags,
                         monotonic,
                         sequence,
-                    }))
+                    )))
                 }
                 Some(Step::Fail(errno)) => Err(io::Error::from_raw_os_error(errno)),
                 Some(Step::Nothing) | None => Ok(None),
             }
         }
 
-        fn data(&self, buf: &Dequeued) -> &[u8] {
-            &self.buffers[buf.index][..buf.bytes_used]
+        fn data<'a>(&'a self, buf: &'a Dequeued) -> &'a [u8] {
+            &self.buffers[buf.index()][..buf.bytes_used]
         }
 
-        fn queue(&self, index: usize) -> io::Result<()> {
-            self.requeued.borrow_mut().push(index);
+        fn queue(&self, buf: Dequeued) -> io::Result<()> {
+            self.requeued.borrow_mut().push(buf.index());
             Ok(())
         }
     }
