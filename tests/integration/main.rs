@@ -1,6 +1,5 @@
 //! wiperd's integration tests: one binary, a module per area.
 
-mod camera;
 mod daemon;
 mod ptz;
 mod restore;

@@ -1,7 +1,7 @@
-//! Integration tests: the V4L2 camera through its public API, as far as a
+//! The V4L2 camera through its public API, as far as a
 //! machine without a camera allows, plus a real-camera test that runs when
 //! `WIPERD_TEST_CAMERA` names a device:
-//! `WIPERD_TEST_CAMERA=/dev/video0 cargo test --test integration camera:: -- --ignored`.
+//! `WIPERD_TEST_CAMERA=/dev/video0 cargo test -p wiperd-hal --test hal camera:: -- --ignored`.
 
 use std::time::Duration;
 

@@ -1,0 +1,6 @@
+//! The HAL's integration tests: one binary, a module per area. Drivers run
+//! against simulated units on real ptys and against device files.
+
+mod camera;
+mod ptz;
+mod sim;
