@@ -1,5 +1,7 @@
 //! The camera capability.
 
+#![warn(missing_docs)]
+
 use crate::error::Result;
 use crate::time::Timestamp;
 use std::time::SystemTime;
@@ -20,7 +22,9 @@ pub enum PixelFormat {
 /// What the camera delivers.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FrameFormat {
+    /// Frame width, pixels.
     pub width: u32,
+    /// Frame height, pixels.
     pub height: u32,
     /// The wire format negotiated with the device.
     pub pixel_format: PixelFormat,
@@ -31,6 +35,7 @@ pub struct FrameFormat {
 /// One captured frame, converted to RGB8.
 #[derive(Debug, Clone)]
 pub struct Frame {
+    /// The frame, RGB8.
     pub image: image::RgbImage,
     /// When the driver says the frame was captured (`CLOCK_MONOTONIC`).
     pub timestamp: Timestamp,

@@ -7,6 +7,8 @@
 //! actions out over a [`SerialLink`] ([`drive`]); tests feed them scripted
 //! events, split at any point, with no pty and no sleep.
 
+#![warn(missing_docs)]
+
 use crate::error::Result;
 use crate::serial::SerialLink;
 use std::time::{Duration, Instant};

@@ -4,6 +4,8 @@
 //! counter-clockwise seen from above (the camera turns left). Drivers whose
 //! device turns the other way apply their configured direction sign.
 
+#![warn(missing_docs)]
+
 use crate::error::Result;
 use std::time::Duration;
 
@@ -22,6 +24,7 @@ pub enum MoveEvidence {
 /// A finished move.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct MoveDone {
+    /// How the end of the move is known.
     pub evidence: MoveEvidence,
     /// The pan position after the move, where the device reports one.
     pub position_deg: Option<f64>,

@@ -3,6 +3,8 @@
 //! The daemon and `wiperd ptz` configure a pan unit with [`PtzSettings`] and
 //! get a [`PanDriver`] from [`open_pan`]; both drivers report [`crate::Error`].
 
+#![warn(missing_docs)]
+
 use crate::error::{Error, ErrorKind, Result};
 use crate::pan::{MoveDone, PanAxis};
 use crate::{pelco_d, visca};
@@ -21,6 +23,7 @@ pub enum Protocol {
 }
 
 impl Protocol {
+    /// The name used on the command line and in the config.
     pub fn as_str(self) -> &'static str {
         match self {
             Protocol::PelcoD => "pelco-d",
@@ -54,6 +57,7 @@ pub const BAUD_RATES: [u32; 6] = [2400, 4800, 9600, 19200, 38400, 115200];
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PtzSettings {
+    /// The serial protocol.
     pub protocol: Protocol,
     /// Serial line speed; one of [`BAUD_RATES`].
     pub baud: u32,
@@ -191,14 +195,17 @@ impl PtzSettings {
             .unwrap_or(visca::DEFAULT_UNITS_PER_DEGREE)
     }
 
+    /// `reply_timeout_ms` as a duration.
     pub fn reply_timeout(&self) -> Duration {
         Duration::from_millis(self.reply_timeout_ms)
     }
 
+    /// `move_timeout_ms` as a duration.
     pub fn move_timeout(&self) -> Duration {
         Duration::from_millis(self.move_timeout_ms)
     }
 
+    /// `settle_ms` as a duration.
     pub fn settle(&self) -> Duration {
         Duration::from_millis(self.settle_ms)
     }
@@ -212,11 +219,14 @@ impl PtzSettings {
 /// Either driver, chosen by [`PtzSettings::protocol`].
 #[derive(Debug)]
 pub enum PanDriver {
+    /// A Pelco-D dome.
     PelcoD(pelco_d::PelcoD),
+    /// A VISCA camera.
     Visca(visca::Visca),
 }
 
 impl PanDriver {
+    /// The protocol of this driver.
     pub fn protocol(&self) -> Protocol {
         match self {
             PanDriver::PelcoD(_) => Protocol::PelcoD,

@@ -3,6 +3,8 @@
 //! V4L2 stamps buffers with `CLOCK_MONOTONIC`; `std::time::Instant` cannot be
 //! built from such a stamp, so frames carry a [`Timestamp`] on that clock.
 
+#![warn(missing_docs)]
+
 use std::time::Duration;
 
 /// A point on `CLOCK_MONOTONIC`, as the time since the clock's origin.
@@ -26,6 +28,7 @@ impl Timestamp {
         self.0.saturating_sub(earlier.0)
     }
 
+    /// Seconds since the clock's origin.
     pub fn as_secs_f64(self) -> f64 {
         self.0.as_secs_f64()
     }

@@ -1,5 +1,7 @@
 //! The Pelco-D pan driver: the codec over a [`SerialLink`].
 
+#![warn(missing_docs)]
+
 use super::codec::{self, Decoder, Message};
 use super::exchange::{Dome, Evidence, MovePlan, MoveWait, PositionQuery};
 use crate::error::{Error, ErrorKind, Result};
@@ -70,6 +72,7 @@ impl PelcoD {
         Ok(dome)
     }
 
+    /// Whether the dome was configured to answer position queries.
     pub fn has_position_feedback(&self) -> bool {
         self.position_feedback
     }

@@ -3,6 +3,8 @@
 //! settle time from speed and distance), which sends a stop when the move
 //! overruns its time.
 
+#![warn(missing_docs)]
+
 use super::codec::{self, Command, DecodeError, Decoder};
 use crate::error::{Error, ErrorKind};
 use crate::exchange::{Action, Event, Exchange};
@@ -21,9 +23,11 @@ pub const POLL_INTERVAL: Duration = Duration::from_millis(20);
 /// Who the messages are about: "Pelco-D dome at address A on PATH".
 #[derive(Debug, Clone)]
 pub struct Dome {
+    /// The dome's Pelco-D address.
     pub address: u8,
     /// The configured direction sign, as a multiplier.
     pub sign: f64,
+    /// The serial port, for messages.
     pub path: String,
 }
 
@@ -189,9 +193,11 @@ pub enum Evidence {
 /// What a [`MoveWait`] needs to know about the move.
 #[derive(Debug, Clone)]
 pub struct MovePlan {
+    /// The dome moved.
     pub dome: Dome,
     /// Target, paper convention, (-180, 180].
     pub target_deg: f64,
+    /// How the end of the move is known.
     pub evidence: Evidence,
     /// Give up at this time (since the exchange began).
     pub deadline: Duration,
@@ -200,12 +206,16 @@ pub struct MovePlan {
     /// turning. False for a caller's shorter wait, after which the move may
     /// still finish.
     pub stop_on_timeout: bool,
+    /// Longest wait for one position reply.
     pub reply_timeout: Duration,
+    /// Extra mechanical settle time after arrival.
     pub settle: Duration,
     /// For the messages: the wait the caller allowed, and the move's
     /// distance and speed.
     pub allowed: Duration,
+    /// Degrees the move covers (a half turn where the start is unknown).
     pub distance_deg: f64,
+    /// The configured pan speed, degrees per second.
     pub speed_deg_s: f64,
 }
 
@@ -229,6 +239,7 @@ pub struct MoveWait {
 }
 
 impl MoveWait {
+    /// A wait for the move in `plan`.
     pub fn new(plan: MovePlan) -> Self {
         let query = PositionQuery::new(plan.dome.clone(), plan.reply_timeout);
         MoveWait {

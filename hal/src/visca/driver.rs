@@ -1,5 +1,7 @@
 //! The VISCA pan driver: the codec over a [`SerialLink`].
 
+#![warn(missing_docs)]
+
 use super::codec::{self, Decoder, ErrorCode, Reply};
 use super::exchange::{self, MovePlan, MoveWait, ReplyWatch};
 use crate::error::{Error, ErrorKind, Result};

@@ -3,6 +3,8 @@
 //! stopped. [`ReplyWatch`] keeps what the driver's other waits report when
 //! nothing useful came.
 
+#![warn(missing_docs)]
+
 use super::codec::{self, Decoder, ErrorCode, PacketError, Reply};
 use crate::error::{Error, ErrorKind};
 use crate::exchange::{Action, Event, Exchange};
@@ -94,6 +96,7 @@ pub fn rejected(who: &str, what: &str, code: ErrorCode) -> Error {
 pub struct MovePlan {
     /// "VISCA camera N on PATH", for messages.
     pub who: String,
+    /// The camera's VISCA address, 1..=7.
     pub address: u8,
     /// The socket the move's ACK named.
     pub socket: u8,
@@ -102,7 +105,9 @@ pub struct MovePlan {
     pub early: Option<Result<(), ErrorCode>>,
     /// Where the move should end, paper convention, where known.
     pub target_deg: Option<f64>,
+    /// The configured direction sign, as a multiplier.
     pub sign: f64,
+    /// Position counts per degree.
     pub units_per_degree: f64,
     /// Give up at this time (since the exchange began).
     pub deadline: Duration,
@@ -112,7 +117,9 @@ pub struct MovePlan {
     pub stop_on_timeout: bool,
     /// The stop command's bytes.
     pub stop: Vec<u8>,
+    /// Longest wait for the position reply.
     pub reply_timeout: Duration,
+    /// Extra mechanical settle time after Completion.
     pub settle: Duration,
 }
 
@@ -137,7 +144,9 @@ enum State {
 /// counts read after it.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Arrived {
+    /// The end of the move.
     pub done: MoveDone,
+    /// The tilt counts read with the pan position.
     pub tilt: i16,
 }
 
@@ -171,6 +180,7 @@ impl MoveWait {
         }
     }
 
+    /// The decoder, with whatever it still holds, for the driver's next wait.
     pub fn into_decoder(self) -> Decoder {
         self.decoder
     }
