@@ -53,6 +53,77 @@ pub trait Exchange {
     fn step(&mut self, now: Duration, event: Event<'_>) -> Action<Self::Output>;
 }
 
+/// What came instead of an awaited reply, to say why it never came.
+#[derive(Debug, Clone)]
+pub struct Unanswered<E> {
+    /// Invalid frames or packets seen.
+    pub invalid: usize,
+    /// The most telling of them.
+    pub last_invalid: Option<E>,
+    /// A device at another address that did answer.
+    pub foreign: Option<u8>,
+}
+
+impl<E> Default for Unanswered<E> {
+    fn default() -> Self {
+        Unanswered {
+            invalid: 0,
+            last_invalid: None,
+            foreign: None,
+        }
+    }
+}
+
+/// How a protocol words [`Unanswered::error`].
+#[derive(Debug, Clone, Copy)]
+pub struct Wording<'a> {
+    /// The device, "VISCA camera 1 on /dev/ttyUSB0".
+    pub who: &'a str,
+    /// "frame" or "packet".
+    pub unit: &'a str,
+    /// What was awaited: "position reply", "reply to IF_Clear".
+    pub reply: &'a str,
+    /// How other devices are named: "address", "camera".
+    pub other: &'a str,
+    /// The sentence for plain silence, after `who`.
+    pub silent: &'a str,
+}
+
+impl<E: std::fmt::Display> Unanswered<E> {
+    /// Why no reply came in `waited`: invalid bytes (a protocol error),
+    /// another device answering, or silence (timeouts).
+    pub fn error(&self, wording: Wording<'_>, waited: Duration) -> crate::Error {
+        use crate::error::ErrorKind;
+        let Wording {
+            who,
+            unit,
+            reply,
+            other,
+            silent,
+        } = wording;
+        let waited = waited.as_millis();
+        match (&self.last_invalid, self.foreign) {
+            (Some(e), _) => crate::Error::new(
+                ErrorKind::Protocol,
+                format!(
+                    "{who} sent {} invalid {unit}(s) (last: {e}) and no {reply} in {waited} ms; check the baud rate and cabling",
+                    self.invalid
+                ),
+            ),
+            (None, Some(from)) => crate::Error::new(
+                ErrorKind::Timeout,
+                format!(
+                    "{who}: no {reply} in {waited} ms, only replies from {other} {from}; check the configured address"
+                ),
+            ),
+            (None, None) => crate::Error::new(
+                ErrorKind::Timeout,
+                format!("{who} {}", silent.replace("{waited}", &waited.to_string())),
+            ),
+        }
+    }
+}
+
 /// Carries out `exchange` over `link`: writes wait at most `write_timeout`.
 pub(crate) fn drive<X: Exchange>(
     link: &mut SerialLink,
@@ -88,6 +159,34 @@ pub(crate) fn drive<X: Exchange>(
             Action::Failed(e) => return Err(e),
         };
     }
+}
+
+/// Runs `exchange` against a device that never answers and returns the
+/// error it must end with, and what it wrote; for tests.
+#[cfg(test)]
+pub(crate) fn fail_in_silence<X: Exchange>(exchange: &mut X) -> (crate::Error, Vec<Vec<u8>>)
+where
+    X::Output: std::fmt::Debug,
+{
+    let (result, written) = simulate(exchange, |_: &[u8], _| Vec::new(), 1000);
+    (result.expect_err("silence must fail the exchange"), written)
+}
+
+/// `stream` cut at `cuts` (clamped, any order), for tests that deliver a
+/// reply in pieces.
+#[cfg(test)]
+pub(crate) fn split_at(stream: &[u8], cuts: &[usize]) -> Vec<Vec<u8>> {
+    let mut cuts: Vec<usize> = cuts.iter().map(|&c| c.min(stream.len())).collect();
+    cuts.sort_unstable();
+    let mut chunks = Vec::new();
+    let mut from = 0;
+    for c in cuts.into_iter().chain([stream.len()]) {
+        if c > from {
+            chunks.push(stream[from..c].to_vec());
+            from = c;
+        }
+    }
+    chunks
 }
 
 /// Runs `exchange` against a scripted device, for tests: `device` answers

@@ -7,7 +7,7 @@
 
 use super::codec::{self, Command, DecodeError, Decoder};
 use crate::error::{Error, ErrorKind};
-use crate::exchange::{Action, Event, Exchange};
+use crate::exchange::{Action, Event, Exchange, Unanswered, Wording};
 use crate::pan::{MoveDone, MoveEvidence};
 use crate::ptz::normalize_deg;
 use std::time::Duration;
@@ -43,9 +43,7 @@ pub struct PositionQuery {
     decoder: Decoder,
     sent_at: Option<Duration>,
     until: Duration,
-    invalid: usize,
-    last_invalid: Option<DecodeError>,
-    foreign: Option<u8>,
+    unanswered: Unanswered<DecodeError>,
 }
 
 impl PositionQuery {
@@ -58,9 +56,7 @@ impl PositionQuery {
             decoder: Decoder::new(),
             sent_at: None,
             until: Duration::ZERO,
-            invalid: 0,
-            last_invalid: None,
-            foreign: None,
+            unanswered: Unanswered::default(),
         }
     }
 
@@ -83,7 +79,9 @@ impl PositionQuery {
     fn scan(&mut self) -> Option<Result<f64, Error>> {
         while let Some(event) = self.decoder.next_event() {
             match event {
-                Ok(m) if m.address != self.dome.address => self.foreign = Some(m.address),
+                Ok(m) if m.address != self.dome.address => {
+                    self.unanswered.foreign = Some(m.address)
+                }
                 Ok(m) => {
                     if let Command::PanPositionResponse { hundredths } = m.command() {
                         return Some(match codec::hundredths_to_deg(hundredths) {
@@ -100,10 +98,11 @@ impl PositionQuery {
                     }
                 }
                 Err(e) => {
-                    self.invalid += 1;
+                    let seen = &mut self.unanswered;
+                    seen.invalid += 1;
                     // A bad checksum says more than the stray bytes around it.
-                    if !matches!(self.last_invalid, Some(DecodeError::BadChecksum { .. })) {
-                        self.last_invalid = Some(e);
+                    if !matches!(seen.last_invalid, Some(DecodeError::BadChecksum { .. })) {
+                        seen.last_invalid = Some(e);
                     }
                 }
             }
@@ -114,28 +113,14 @@ impl PositionQuery {
     /// Why no answer came in `waited`.
     fn silence_error(&self, waited: Duration) -> Error {
         let who = self.who();
-        let waited = waited.as_millis();
-        match (self.last_invalid, self.foreign) {
-            (Some(e), _) => Error::new(
-                ErrorKind::Protocol,
-                format!(
-                    "{who} sent {} invalid frame(s) (last: {e}) and no position reply in {waited} ms; check the baud rate and cabling",
-                    self.invalid
-                ),
-            ),
-            (None, Some(other)) => Error::new(
-                ErrorKind::Timeout,
-                format!(
-                    "{who}: no position reply in {waited} ms, only replies from address {other}; check the configured address"
-                ),
-            ),
-            (None, None) => Error::new(
-                ErrorKind::Timeout,
-                format!(
-                    "{who} did not answer a position query in {waited} ms; check wiring, baud rate and address, or turn position_feedback off if the dome does not report"
-                ),
-            ),
-        }
+        let wording = Wording {
+            who: &who,
+            unit: "frame",
+            reply: "position reply",
+            other: "address",
+            silent: "did not answer a position query in {waited} ms; check wiring, baud rate and address, or turn position_feedback off if the dome does not report",
+        };
+        self.unanswered.error(wording, waited)
     }
 }
 
@@ -373,7 +358,7 @@ impl Exchange for MoveWait {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::exchange::simulate;
+    use crate::exchange::{fail_in_silence, simulate, split_at};
     use proptest::prelude::*;
 
     const ADDRESS: u8 = 3;
@@ -480,26 +465,25 @@ mod tests {
         assert!(is_query(&written[0]) && is_stop(&written[1]));
     }
 
-    #[test]
-    fn settle_time_ends_the_move_or_is_refused_up_front() {
-        let mut wait = MoveWait::new(plan(
-            Evidence::SettleAt(Duration::from_millis(600)),
+    /// A dome without feedback, settled `at_ms` into a 1 s wait.
+    fn settling(at_ms: u64) -> MoveWait {
+        MoveWait::new(plan(
+            Evidence::SettleAt(Duration::from_millis(at_ms)),
             1000,
             true,
-        ));
+        ))
+    }
+
+    #[test]
+    fn settle_time_ends_the_move_or_is_refused_up_front() {
+        let mut wait = settling(600);
         let (done, written) = simulate(&mut wait, |_: &[u8], _| vec![], 10);
         let done = done.unwrap();
         assert_eq!(done.evidence, MoveEvidence::SettleTime);
         assert_eq!(done.position_deg, None);
         assert!(written.is_empty());
 
-        let mut wait = MoveWait::new(plan(
-            Evidence::SettleAt(Duration::from_millis(1500)),
-            1000,
-            true,
-        ));
-        let (e, written) = simulate(&mut wait, |_: &[u8], _| vec![], 10);
-        let e = e.unwrap_err();
+        let (e, written) = fail_in_silence(&mut settling(1500));
         assert!(
             e.to_string()
                 .contains("needs 1.50 s to settle, more than the 1000 ms allowed"),
@@ -535,16 +519,7 @@ mod tests {
         ) {
             let mut stream = noise.clone();
             stream.extend(answer(deg));
-            let mut cuts: Vec<usize> = cuts.into_iter().map(|c| c.min(stream.len())).collect();
-            cuts.sort_unstable();
-            let mut chunks = Vec::new();
-            let mut from = 0;
-            for c in cuts.into_iter().chain([stream.len()]) {
-                if c > from {
-                    chunks.push(stream[from..c].to_vec());
-                    from = c;
-                }
-            }
+            let chunks = split_at(&stream, &cuts);
             let mut query = PositionQuery::new(dome(), REPLY);
             let (got, _) = simulate(&mut query, |_: &[u8], _| chunks.clone(), 1000);
             let got = got.unwrap();

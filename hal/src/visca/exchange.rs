@@ -7,7 +7,7 @@
 
 use super::codec::{self, Decoder, ErrorCode, PacketError, Reply};
 use crate::error::{Error, ErrorKind};
-use crate::exchange::{Action, Event, Exchange};
+use crate::exchange::{Action, Event, Exchange, Unanswered, Wording};
 use crate::pan::{MoveDone, MoveEvidence};
 use crate::ptz::normalize_deg;
 use std::time::Duration;
@@ -31,11 +31,7 @@ pub fn reply_sender(reply: &Reply) -> Option<u8> {
 
 /// Counts what came instead of the awaited reply, to say why it never came.
 #[derive(Debug, Default, Clone)]
-pub struct ReplyWatch {
-    invalid: usize,
-    last_invalid: Option<PacketError>,
-    foreign: Option<u8>,
-}
+pub struct ReplyWatch(Unanswered<PacketError>);
 
 impl ReplyWatch {
     /// The next reply from camera `address` in `decoder`; invalid packets
@@ -44,11 +40,11 @@ impl ReplyWatch {
         while let Some(item) = decoder.next_reply() {
             match item {
                 Err(e) => {
-                    self.invalid += 1;
-                    self.last_invalid = Some(e);
+                    self.0.invalid += 1;
+                    self.0.last_invalid = Some(e);
                 }
                 Ok(reply) => match reply_sender(&reply) {
-                    Some(from) if from != address => self.foreign = Some(from),
+                    Some(from) if from != address => self.0.foreign = Some(from),
                     _ => return Some(reply),
                 },
             }
@@ -58,28 +54,18 @@ impl ReplyWatch {
 
     /// Why `who` sent no reply to `what` in `waited`.
     pub fn silence_error(&self, who: &str, what: &str, waited: Duration) -> Error {
-        let waited = waited.as_millis();
-        match (self.last_invalid, self.foreign) {
-            (Some(e), _) => Error::new(
-                ErrorKind::Protocol,
-                format!(
-                    "{who} sent {} invalid packet(s) (last: {e}) and no reply to {what} in {waited} ms; check the baud rate and cabling",
-                    self.invalid
-                ),
-            ),
-            (None, Some(other)) => Error::new(
-                ErrorKind::Timeout,
-                format!(
-                    "{who}: no reply to {what} in {waited} ms, only replies from camera {other}; check the configured address"
-                ),
-            ),
-            (None, None) => Error::new(
-                ErrorKind::Timeout,
-                format!(
-                    "{who} did not reply to {what} in {waited} ms; check wiring, baud rate and address"
-                ),
-            ),
-        }
+        let reply = format!("reply to {what}");
+        let silent = format!(
+            "did not reply to {what} in {{waited}} ms; check wiring, baud rate and address"
+        );
+        let wording = Wording {
+            who,
+            unit: "packet",
+            reply: &reply,
+            other: "camera",
+            silent: &silent,
+        };
+        self.0.error(wording, waited)
     }
 }
 
@@ -371,7 +357,7 @@ impl Exchange for MoveWait {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::exchange::{simulate, simulate_from};
+    use crate::exchange::{fail_in_silence, simulate, simulate_from, split_at};
     use proptest::prelude::*;
 
     const ADDRESS: u8 = 1;
@@ -416,12 +402,17 @@ mod tests {
         }
     }
 
-    #[test]
-    fn completion_then_position() {
-        let mut w = wait(
+    /// A wait whose Completion is already on the line.
+    fn completed() -> MoveWait {
+        wait(
             plan(1000, true),
             codec::completion(ADDRESS, SOCKET).to_vec(),
-        );
+        )
+    }
+
+    #[test]
+    fn completion_then_position() {
+        let mut w = completed();
         let (arrived, written) = simulate(&mut w, camera_at(50), 100);
         let arrived = arrived.unwrap();
         assert_eq!(arrived.done.evidence, MoveEvidence::Completion);
@@ -435,10 +426,7 @@ mod tests {
     #[test]
     fn completion_far_from_the_target_is_flagged() {
         // Completion, then 172°: the camera did not go to 5°.
-        let mut w = wait(
-            plan(1000, true),
-            codec::completion(ADDRESS, SOCKET).to_vec(),
-        );
+        let mut w = completed();
         let (arrived, _) = simulate(&mut w, camera_at(1720), 100);
         assert_eq!(arrived.unwrap().done.position_deg, Some(172.0));
         assert!((w.off_target_deg().unwrap() - 167.0).abs() < 1e-9);
@@ -503,12 +491,7 @@ mod tests {
 
     #[test]
     fn a_silent_inquiry_says_so() {
-        let mut w = wait(
-            plan(1000, true),
-            codec::completion(ADDRESS, SOCKET).to_vec(),
-        );
-        let (e, _) = simulate(&mut w, |_: &[u8], _| vec![], 100);
-        let e = e.unwrap_err();
+        let (e, _) = fail_in_silence(&mut completed());
         assert!(
             e.to_string()
                 .contains("did not reply to the position inquiry in 100 ms"),
@@ -529,16 +512,7 @@ mod tests {
             stream.extend(codec::completion(3, SOCKET));
             stream.extend(codec::ack(ADDRESS, 1));
             stream.extend(codec::completion(ADDRESS, SOCKET));
-            let mut cuts: Vec<usize> = cuts.into_iter().map(|c| c.min(stream.len())).collect();
-            cuts.sort_unstable();
-            let mut chunks = Vec::new();
-            let mut from = 0;
-            for c in cuts.into_iter().chain([stream.len()]) {
-                if c > from {
-                    chunks.push(stream[from..c].to_vec());
-                    from = c;
-                }
-            }
+            let chunks = split_at(&stream, &cuts);
             let mut w = wait(plan(1000, true), vec![]);
             let (arrived, _) = simulate_from(&mut w, chunks, camera_at(pan), 1000);
             prop_assert_eq!(arrived.unwrap().done.position_deg, Some(f64::from(pan) / UPD));
