@@ -399,6 +399,9 @@ mod tests {
             small_scene(),
             Arc::new(FixedPan::new(0.0)),
             SimCameraOptions {
+                // Frames 10 ms apart: one is always due within the timeout
+                // once the stall ends (at 30 fps the next could be 33 ms off).
+                fps: 100.0,
                 timeout_ms: 30,
                 ..SimCameraOptions::default()
             },
