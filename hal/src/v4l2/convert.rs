@@ -718,6 +718,18 @@ mod tests {
             }
         }
 
+        /// Any frame cut before its end-of-image marker is refused as cut
+        /// short: never a partly grey picture.
+        #[test]
+        fn every_cut_frame_is_refused(cut in any::<prop::sample::Index>()) {
+            let whole = encode_jpeg(&test_image(24, 16));
+            let cut = cut.index(whole.len() - 1);
+            let mut out = vec![0u8; 24 * 16 * 3];
+            let e = mjpeg_to_rgb(&whole[..cut], 24, 16, &mut out).unwrap_err();
+            prop_assert!(matches!(e, ConvertError::Truncated(_) | ConvertError::Jpeg(_)), "{}", e);
+            prop_assert!(!e.to_string().is_empty());
+        }
+
         #[test]
         fn corrupted_jpeg_never_panics(
             flips in proptest::collection::vec((any::<prop::sample::Index>(), any::<u8>()), 1..8),
