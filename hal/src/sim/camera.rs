@@ -395,17 +395,14 @@ mod tests {
 
     #[test]
     fn stall_times_out() {
-        let mut cam = SimCamera::new(
-            small_scene(),
-            Arc::new(FixedPan::new(0.0)),
-            SimCameraOptions {
-                // Frames 10 ms apart: one is always due within the timeout
-                // once the stall ends (at 30 fps the next could be 33 ms off).
-                fps: 100.0,
-                timeout_ms: 30,
-                ..SimCameraOptions::default()
-            },
-        );
+        // Frames 10 ms apart: one is always due within the timeout once the
+        // stall ends (at 30 fps the next could be 33 ms off).
+        let options = SimCameraOptions {
+            fps: 100.0,
+            timeout_ms: 30,
+            ..SimCameraOptions::default()
+        };
+        let mut cam = SimCamera::new(small_scene(), Arc::new(FixedPan::new(0.0)), options);
         cam.start().unwrap();
         cam.faults().stall(true);
         let e = cam.next_frame().unwrap_err();
