@@ -15,7 +15,7 @@ use std::collections::VecDeque;
 use std::time::Duration;
 
 /// A captured frame and where the camera was.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Captured<F> {
     pub frame: F,
     /// The commanded position the frame was taken at; `None` when the pan
@@ -38,6 +38,8 @@ pub enum Unpaired {
     Shutdown,
     /// The restoration of its pair failed.
     RestoreFailed,
+    /// Its partner frame was dropped because restoration was behind.
+    PartnerDropped,
 }
 
 impl Unpaired {
@@ -47,8 +49,42 @@ impl Unpaired {
             Unpaired::CameraLost => "camera lost before the paired frame was taken",
             Unpaired::Shutdown => "stopped before the paired frame was taken",
             Unpaired::RestoreFailed => "restoration failed",
+            Unpaired::PartnerDropped => "restoration was behind: the paired frame was dropped",
         }
     }
+}
+
+/// Why the stream of frames has a gap: the frame before the break and the
+/// one after it must not be paired.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ChainBreak {
+    /// The camera was lost (it may come back).
+    CameraLost,
+    /// The daemon is stopping (or the cycle limit was reached): no frame
+    /// follows.
+    Shutdown,
+    /// This many frames were captured but dropped before restoration
+    /// because it was behind.
+    Dropped(u64),
+}
+
+impl ChainBreak {
+    /// The reason a frame left without a partner by this break is written
+    /// unrestored.
+    pub fn unpaired(self) -> Unpaired {
+        match self {
+            ChainBreak::CameraLost => Unpaired::CameraLost,
+            ChainBreak::Shutdown => Unpaired::Shutdown,
+            ChainBreak::Dropped(_) => Unpaired::PartnerDropped,
+        }
+    }
+}
+
+/// What the capture stage hands the restore stage, in capture order.
+#[derive(Debug, Clone, PartialEq)]
+pub enum StreamItem<F> {
+    Frame(Captured<F>),
+    Break(ChainBreak),
 }
 
 /// Work the pairing hands on.
@@ -144,8 +180,18 @@ impl<F: Clone> Pairing<F> {
 
 /// The commanded pan from `a` to `b`, if both positions are known and differ.
 fn pan_between<F>(a: &Captured<F>, b: &Captured<F>) -> Option<f64> {
-    let delta = b.position_deg? - a.position_deg?;
+    commanded_pan(a.position_deg, b.position_deg)
+}
+
+fn commanded_pan(a: Option<f64>, b: Option<f64>) -> Option<f64> {
+    let delta = b? - a?;
     (delta.abs() >= MIN_PAN_DEG).then_some(delta)
+}
+
+/// True when a frame at commanded position `b` pairs with the frame before
+/// it, at `a` (both known, and apart by a pan).
+pub fn forms_pair(a: Option<f64>, b: Option<f64>) -> bool {
+    commanded_pan(a, b).is_some()
 }
 
 /// The two positions the camera alternates between.

@@ -24,6 +24,7 @@
 //! re-reads `--config`. systemd's `WatchdogSec` must exceed the longest
 //! blocking hardware call (`ptz.move_timeout_ms`, `camera.timeout_ms`).
 
+pub mod capture_core;
 pub mod config;
 pub mod cycle;
 pub mod hardware;
