@@ -362,7 +362,7 @@ impl CaptureCore {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::daemon::cycle::{Job, Pairing, Unpaired};
+    use crate::daemon::cycle::{Job, Pairing};
     use proptest::prelude::*;
 
     const MS: Duration = Duration::from_millis(1);
@@ -438,7 +438,6 @@ mod tests {
         let mut faults = faults.iter().copied();
         let mut next_frame = 0u32;
         let mut actions = core.start::<u32, &'static str>();
-        let mut pending_pan: Option<f64> = None;
         loop {
             let mut event = None;
             for action in actions.drain(..) {
@@ -472,7 +471,6 @@ mod tests {
                     Action::PanTo { deg, reopen } => {
                         trace.moves.push((now, deg, reopen));
                         now += MS * 100;
-                        pending_pan = Some(deg);
                         event = Some(match faults.next().unwrap_or(Fault::None) {
                             Fault::PanTimeout => Event::PanFailed {
                                 error: "no reply",
@@ -483,7 +481,7 @@ mod tests {
                                 disconnected: true,
                             },
                             _ => Event::PanDone {
-                                reported_deg: pending_pan,
+                                reported_deg: Some(deg),
                             },
                         });
                     }

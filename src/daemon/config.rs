@@ -23,6 +23,31 @@ pub struct Config {
     pub pipeline: PipelineConfig,
     pub output: OutputConfig,
     pub simulate: SimulateConfig,
+    pub service: ServiceConfig,
+}
+
+/// `[service]`: the daemon process itself.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ServiceConfig {
+    /// After SIGTERM or SIGINT, how long the stages may take to write what
+    /// they hold, seconds. Keep it below the unit's `TimeoutStopSec=`
+    /// (15 s), which kills the process after that long.
+    pub stop_timeout_s: f64,
+}
+
+impl Default for ServiceConfig {
+    fn default() -> Self {
+        ServiceConfig {
+            stop_timeout_s: 10.0,
+        }
+    }
+}
+
+impl ServiceConfig {
+    pub fn stop_timeout(&self) -> Duration {
+        Duration::from_secs_f64(self.stop_timeout_s)
+    }
 }
 
 /// `[camera]`: the V4L2 capture settings and the lens model.
@@ -146,6 +171,9 @@ pub struct OutputConfig {
     pub jpeg_quality: u8,
     /// Frames waiting to be written before new ones are dropped.
     pub queue_frames: usize,
+    /// Also keep each captured frame, unaltered, as `…-raw.png` beside the
+    /// restored one (named as `raw_file` in its `frames.jsonl` line).
+    pub raw: bool,
     pub retention: RetentionConfig,
 }
 
@@ -156,6 +184,7 @@ impl Default for OutputConfig {
             format: ImageFormat::Png,
             jpeg_quality: 90,
             queue_frames: 16,
+            raw: false,
             retention: RetentionConfig::default(),
         }
     }
@@ -167,6 +196,7 @@ impl OutputConfig {
             format: self.format,
             jpeg_quality: self.jpeg_quality,
             limits: self.retention.limits(),
+            raw: self.raw,
         }
     }
 }
@@ -201,9 +231,15 @@ impl RetentionConfig {
             min_free_bytes: nonzero(self.min_free_bytes),
             max_age: (self.max_age_days > 0.0)
                 .then(|| Duration::from_secs_f64(self.max_age_days * 86_400.0)),
+            // A pass deletes 1 % below a crossed limit, so that it (and the
+            // rewrite of frames.jsonl) comes once per 1 % of turnover.
+            hysteresis: RETENTION_HYSTERESIS,
         }
     }
 }
+
+/// How far below a crossed limit retention deletes, as a fraction.
+const RETENTION_HYSTERESIS: f64 = 0.01;
 
 /// `[simulate]`: the simulated rig of `--simulate`.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -238,6 +274,7 @@ struct FileRest {
     pipeline: PipelineConfig,
     output: OutputConfig,
     simulate: SimulateConfig,
+    service: ServiceConfig,
 }
 
 impl Default for FileRest {
@@ -250,6 +287,7 @@ impl Default for FileRest {
             pipeline: c.pipeline,
             output: c.output,
             simulate: c.simulate,
+            service: c.service,
         }
     }
 }
@@ -297,6 +335,7 @@ pub fn parse(text: &str) -> Result<Config, String> {
         pipeline: rest.pipeline,
         output: rest.output,
         simulate: rest.simulate,
+        service: rest.service,
     })
 }
 
@@ -439,6 +478,12 @@ impl Config {
                 r.max_age_days
             ));
         }
+        let t = self.service.stop_timeout_s;
+        if !(t.is_finite() && (0.0..=3600.0).contains(&t)) {
+            return Err(format!(
+                "service.stop_timeout_s: must be 0 to 3600 seconds (below the unit's TimeoutStopSec=), got {t}"
+            ));
+        }
         let s = &self.simulate;
         if !(s.fps.is_finite() && s.fps >= 1.0 && s.fps <= 240.0) {
             return Err(format!("simulate.fps: must be 1 to 240, got {}", s.fps));
@@ -504,6 +549,9 @@ impl Config {
         }
         if self.simulate != new.simulate {
             keys.push("simulate");
+        }
+        if self.service != new.service {
+            keys.push("service");
         }
         keys
     }
@@ -681,6 +729,7 @@ mod tests {
                     .collect(),
             ),
             ("output.retention", fields_of::<RetentionConfig>()),
+            ("service", fields_of::<ServiceConfig>()),
             (
                 "simulate",
                 fields_of::<SimulateConfig>()

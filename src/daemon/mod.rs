@@ -26,12 +26,19 @@
 
 pub mod capture_core;
 pub mod config;
+pub mod counters;
 pub mod cycle;
 pub mod hardware;
 pub mod notify;
 pub mod output;
+pub mod progress;
+pub mod rate_limit;
+pub mod records;
+pub mod restorer;
 pub mod retention;
 pub mod service;
+pub mod shutdown;
+pub mod stages;
 
 use crate::Failure;
 use crate::pipeline::Pipeline;
@@ -216,10 +223,18 @@ async fn run_async(args: DaemonArgs, config: Config) -> Result<(), Failure> {
         progress: std::io::stdout().is_terminal(),
         write_queue: config.output.queue_frames,
         notifier: notifier.clone(),
+        drain_timeout: config.service.stop_timeout(),
         ..ServiceSettings::default()
     };
-    let summary =
-        service::serve(rig, Box::new(pipeline), writer, settings, live_rx, shutdown).await;
+    let summary = service::serve(
+        rig,
+        Box::new(restorer::PairedStream::new(pipeline)),
+        writer,
+        settings,
+        live_rx,
+        shutdown,
+    )
+    .await;
     notifier.stopping();
     drop(sim_handles);
     info!(

@@ -9,15 +9,20 @@
 //! short write is cut back to the previous length, so the log only ever holds
 //! whole lines.
 
-use super::retention::{self, Limits, StoredFile};
+use super::retention::{self, FreeSpace, Limits, StatVfs, StoredFile};
 use crate::pipeline::FrameSide;
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
-use std::collections::VecDeque;
+use std::collections::{HashSet, VecDeque};
 use std::fs::{self, File, OpenOptions};
 use std::io::{self, Write};
 use std::path::{Path, PathBuf};
-use std::time::{Duration, SystemTime, UNIX_EPOCH};
+use std::sync::Arc;
+use std::time::{SystemTime, UNIX_EPOCH};
+use time::format_description::FormatItem;
+use time::macros::format_description;
+use time::{Date, OffsetDateTime, PrimitiveDateTime};
+use wiperd_hal::Frame;
 
 /// The log's file name under the output directory.
 pub const LOG_NAME: &str = "frames.jsonl";
@@ -101,6 +106,10 @@ pub struct FrameRecord {
     pub role: Role,
     /// The image file, relative to the output directory.
     pub file: String,
+    /// The frame as captured, unaltered (PNG), relative to the output
+    /// directory; written with `output.raw = true`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub raw_file: Option<String>,
     pub restored: bool,
     /// Why the frame is not restored.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -121,8 +130,11 @@ pub struct FrameRecord {
 pub struct OutFrame {
     pub image: RgbImage,
     pub wall_time: SystemTime,
-    /// The record, whose `time` and `file` the writer fills in.
+    /// The record, whose `time`, `file` and `raw_file` the writer fills in.
     pub record: FrameRecord,
+    /// The frame as captured, kept beside the written one with
+    /// `output.raw = true`.
+    pub raw: Option<Arc<Frame>>,
 }
 
 /// How frames are encoded and what is kept.
@@ -131,6 +143,8 @@ pub struct OutputSettings {
     pub format: ImageFormat,
     pub jpeg_quality: u8,
     pub limits: Limits,
+    /// Also keep each frame as captured, as `…-raw.png` (`output.raw`).
+    pub raw: bool,
 }
 
 /// Why a frame was not written.
@@ -149,6 +163,9 @@ pub struct Writer {
     settings: OutputSettings,
     /// Frame files written (and found at start), oldest first.
     stored: VecDeque<StoredFile>,
+    free_space: Box<dyn FreeSpace>,
+    /// The free-space floor was found unreachable (and that was said).
+    floor_unreachable: bool,
 }
 
 impl Writer {
@@ -156,11 +173,23 @@ impl Writer {
     /// temporaries left by a crash, cuts a torn last log line, and indexes
     /// existing frames for retention.
     pub fn open(dir: &Path, settings: OutputSettings) -> Result<Self, WriteError> {
+        Self::open_with(dir, settings, Box::new(StatVfs))
+    }
+
+    /// [`open`](Self::open), asking `free_space` for the volume's free
+    /// space (tests simulate a small volume).
+    pub fn open_with(
+        dir: &Path,
+        settings: OutputSettings,
+        free_space: Box<dyn FreeSpace>,
+    ) -> Result<Self, WriteError> {
         fs::create_dir_all(dir).map_err(|e| WriteError::Io(dir.to_path_buf(), e))?;
         let mut writer = Writer {
             dir: dir.to_path_buf(),
             settings,
             stored: VecDeque::new(),
+            free_space,
+            floor_unreachable: false,
         };
         writer
             .scan()
@@ -198,38 +227,80 @@ impl Writer {
                 let name = entry.file_name().to_string_lossy().into_owned();
                 if let Some(captured) = parse_stamp(&name) {
                     let bytes = entry.metadata()?.len();
-                    found.push((
-                        name,
-                        StoredFile {
-                            path: entry.path(),
-                            bytes,
-                            captured,
-                        },
-                    ));
+                    found.push((name, entry.path(), bytes, captured));
                 }
             }
         }
         found.sort_by(|a, b| a.0.cmp(&b.0));
-        self.stored = found.into_iter().map(|(_, f)| f).collect();
+        // A raw companion (`<stamp>-c<cycle>-raw.png`) sorts just before
+        // its frame (`-ref`, `-rot`): it joins that frame. An unrestored
+        // frame's file is its own raw one.
+        let mut stored: VecDeque<StoredFile> = VecDeque::new();
+        let mut companion: Option<(String, PathBuf, u64)> = None;
+        for (name, path, bytes, captured) in found {
+            let frame_key = name.rsplit_once('-').map(|(k, _)| k.to_string());
+            if let Some((key, raw_path, raw_bytes)) = companion.take() {
+                if frame_key.as_deref() == Some(key.as_str()) {
+                    stored.push_back(StoredFile {
+                        path,
+                        bytes: bytes + raw_bytes,
+                        captured,
+                        raw: Some(raw_path),
+                    });
+                    continue;
+                }
+                // A raw file on its own: an unrestored frame.
+                let raw_captured = parse_stamp(&key).unwrap_or(captured);
+                stored.push_back(StoredFile {
+                    path: raw_path,
+                    bytes: raw_bytes,
+                    captured: raw_captured,
+                    raw: None,
+                });
+            }
+            if name.ends_with("-raw.png") {
+                companion = frame_key.map(|k| (k, path, bytes));
+                continue;
+            }
+            stored.push_back(StoredFile {
+                path,
+                bytes,
+                captured,
+                raw: None,
+            });
+        }
+        if let Some((key, path, bytes)) = companion {
+            if let Some(captured) = parse_stamp(&key) {
+                stored.push_back(StoredFile {
+                    path,
+                    bytes,
+                    captured,
+                    raw: None,
+                });
+            }
+        }
+        self.stored = stored;
         Ok(())
     }
 
-    /// Encodes and writes one frame, then its log line, then applies
-    /// retention. On error nothing of this frame is left behind.
+    /// Encodes and writes one frame (and, with `raw`, the frame as
+    /// captured), then its log line, then applies retention. On error
+    /// nothing of this frame is left behind.
     pub fn write(&mut self, frame: OutFrame) -> Result<FrameRecord, WriteError> {
         let OutFrame {
             image,
             wall_time,
             mut record,
+            raw,
         } = frame;
         let day = day_name(wall_time);
+        let base = format!("{}-c{:06}", compact_stamp(wall_time), record.cycle);
         let name = format!(
-            "{}-c{:06}-{}.{}",
-            compact_stamp(wall_time),
-            record.cycle,
+            "{base}-{}.{}",
             record.role.tag(),
             self.settings.format.extension()
         );
+        let raw_name = format!("{base}-{}.png", Role::Raw.tag());
         record.time = rfc3339(wall_time);
         record.file = format!("{day}/{name}");
 
@@ -238,16 +309,30 @@ impl Writer {
         let day_dir = self.dir.join(&day);
         fs::create_dir_all(&day_dir).map_err(|e| WriteError::Io(day_dir.clone(), e))?;
         let path = day_dir.join(&name);
-        let mut written = write_atomically(&path, &bytes);
-        if written
-            .as_ref()
-            .is_err_and(|e| e.raw_os_error() == Some(libc::ENOSPC))
-            && self.apply_retention(SystemTime::now()) > 0
-        {
-            // Disk full, and retention made room: try once more.
-            written = write_atomically(&path, &bytes);
+        let raw = raw.filter(|_| self.settings.raw);
+        let mut raw_path = None;
+        let mut total = bytes.len() as u64;
+        if let Some(frame) = raw {
+            record.raw_file = Some(format!("{day}/{raw_name}"));
+            // An unrestored PNG frame is its own raw file.
+            if raw_name != name {
+                let raw_bytes = encode(&frame.image, ImageFormat::Png, 0)
+                    .map_err(|e| WriteError::Encode(raw_name.clone(), e))?;
+                let p = day_dir.join(&raw_name);
+                self.write_with_room(&p, &raw_bytes)?;
+                total += raw_bytes.len() as u64;
+                raw_path = Some(p);
+            }
         }
-        written.map_err(|e| WriteError::Io(path.clone(), e))?;
+        let take_back = |raw_path: &Option<PathBuf>| {
+            if let Some(p) = raw_path {
+                let _ = fs::remove_file(p);
+            }
+        };
+        if let Err(e) = self.write_with_room(&path, &bytes) {
+            take_back(&raw_path);
+            return Err(e);
+        }
 
         let mut line = serde_json::to_string(&record).expect("records serialise");
         line.push('\n');
@@ -255,20 +340,40 @@ impl Writer {
         if let Err(e) = append_to_log(&log, line.as_bytes()) {
             // An image without its log line would be an orphan: take it back.
             let _ = fs::remove_file(&path);
+            take_back(&raw_path);
             return Err(WriteError::Io(log, e));
         }
         self.stored.push_back(StoredFile {
             path,
-            bytes: bytes.len() as u64,
+            bytes: total,
             captured: wall_time,
+            raw: raw_path,
         });
         self.apply_retention(SystemTime::now());
         Ok(record)
     }
 
-    /// Deletes what the retention limits say, oldest first. Returns how many
-    /// files were deleted.
+    /// Writes a file; when the disk is full, lets retention make room for
+    /// it and tries once more.
+    fn write_with_room(&mut self, path: &Path, bytes: &[u8]) -> Result<(), WriteError> {
+        let mut written = write_atomically(path, bytes);
+        if written
+            .as_ref()
+            .is_err_and(|e| e.raw_os_error() == Some(libc::ENOSPC))
+            && self.retention_pass(SystemTime::now(), bytes.len() as u64) > 0
+        {
+            written = write_atomically(path, bytes);
+        }
+        written.map_err(|e| WriteError::Io(path.to_path_buf(), e))
+    }
+
+    /// Deletes what the retention limits say, oldest first, and the log
+    /// lines of what it deleted. Returns how many frames were deleted.
     pub fn apply_retention(&mut self, now: SystemTime) -> usize {
+        self.retention_pass(now, 0)
+    }
+
+    fn retention_pass(&mut self, now: SystemTime, need: u64) -> usize {
         let limits = self.settings.limits;
         if limits.max_bytes.is_none() && limits.min_free_bytes.is_none() && limits.max_age.is_none()
         {
@@ -276,31 +381,99 @@ impl Writer {
         }
         let free = limits
             .min_free_bytes
-            .and_then(|_| retention::free_bytes(&self.dir).ok());
+            .and_then(|_| self.free_space.free_bytes(&self.dir).ok());
         let files: Vec<StoredFile> = self.stored.iter().cloned().collect();
-        let doomed = retention::plan(&files, &limits, free, now);
-        let count = doomed.len();
-        for _ in 0..count {
+        let pass = retention::plan_pass(&files, &limits, free, need, now);
+        self.say_floor(pass.floor_unreachable, limits.min_free_bytes);
+        let mut deleted = HashSet::new();
+        for _ in 0..pass.delete {
             let Some(file) = self.stored.pop_front() else {
                 break;
             };
-            match fs::remove_file(&file.path) {
-                Ok(()) => {}
-                Err(e) if e.kind() == io::ErrorKind::NotFound => {}
-                Err(e) => {
-                    tracing::warn!(error = %e, "retention: cannot delete {}", file.path.display())
+            for path in std::iter::once(&file.path).chain(&file.raw) {
+                match fs::remove_file(path) {
+                    Ok(()) => {}
+                    Err(e) if e.kind() == io::ErrorKind::NotFound => {}
+                    Err(e) => {
+                        tracing::warn!(error = %e, "retention: cannot delete {}", path.display())
+                    }
                 }
             }
             if let Some(parent) = file.path.parent() {
                 // Fails while the day still holds frames, as intended.
                 let _ = fs::remove_dir(parent);
             }
+            if let Ok(relative) = file.path.strip_prefix(&self.dir) {
+                deleted.insert(relative.to_string_lossy().into_owned());
+            }
         }
-        if count > 0 {
-            tracing::debug!(deleted = count, "retention");
+        if !deleted.is_empty() {
+            tracing::debug!(deleted = deleted.len(), "retention");
+            let log = self.dir.join(LOG_NAME);
+            if let Err(e) = trim_log(&log, &deleted) {
+                tracing::warn!(error = %e, "retention: cannot trim {}", log.display());
+            }
         }
-        count
+        pass.delete
     }
+
+    /// Warns once when the free-space floor becomes unreachable.
+    fn say_floor(&mut self, unreachable: Option<u64>, min_free: Option<u64>) {
+        match (unreachable, self.floor_unreachable) {
+            (Some(usable), false) => {
+                self.floor_unreachable = true;
+                tracing::warn!(
+                    event = "retention_floor_unreachable",
+                    "output.retention.min_free_bytes = {} cannot be met: the volume holding {} \
+                     has {usable} bytes for frames in all; keeping the newest frames in all but a \
+                     twentieth of that. Lower output.retention.min_free_bytes (0 turns it off) \
+                     or give the output a larger volume",
+                    min_free.unwrap_or(0),
+                    self.dir.display(),
+                );
+            }
+            (None, true) => self.floor_unreachable = false,
+            _ => {}
+        }
+    }
+}
+
+/// The `file` field of a log line, all a trim needs.
+#[derive(Deserialize)]
+struct FileOnly {
+    file: String,
+}
+
+/// Rewrites the log without the lines of `deleted` files (paths relative
+/// to the output directory), atomically: a reader sees the old log or the
+/// new one. Lines it cannot read are kept.
+pub fn trim_log(log: &Path, deleted: &HashSet<String>) -> io::Result<()> {
+    use std::io::BufRead;
+    let file = match File::open(log) {
+        Ok(file) => file,
+        Err(e) if e.kind() == io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(e),
+    };
+    // Streams into the temporary: the log may be far larger than memory
+    // should hold.
+    let mut dropped = 0usize;
+    write_atomically_with(log, |out| {
+        let mut out = io::BufWriter::new(out);
+        for line in io::BufReader::new(file).split(b'\n') {
+            let line = line?;
+            let gone =
+                serde_json::from_slice::<FileOnly>(&line).is_ok_and(|r| deleted.contains(&r.file));
+            if gone {
+                dropped += 1;
+            } else {
+                out.write_all(&line)?;
+                out.write_all(b"\n")?;
+            }
+        }
+        out.flush()
+    })?;
+    tracing::debug!(lines = dropped, "trimmed {}", log.display());
+    Ok(())
 }
 
 /// Encodes an image in memory.
@@ -362,6 +535,14 @@ pub fn temp_path(path: &Path) -> PathBuf {
 /// Writes `bytes` to `path` through a temporary in the same directory:
 /// write, fsync, rename, fsync the directory.
 pub fn write_atomically(path: &Path, bytes: &[u8]) -> io::Result<()> {
+    write_atomically_with(path, |file| Write::write_all(file, bytes))
+}
+
+/// [`write_atomically`], with `fill` writing the contents.
+pub fn write_atomically_with(
+    path: &Path,
+    fill: impl FnOnce(&mut File) -> io::Result<()>,
+) -> io::Result<()> {
     let temp = temp_path(path);
     let mut guard = TempGuard {
         path: &temp,
@@ -373,7 +554,7 @@ pub fn write_atomically(path: &Path, bytes: &[u8]) -> io::Result<()> {
             .create(true)
             .truncate(true)
             .open(&temp)?;
-        Write::write_all(&mut file, bytes)?;
+        fill(&mut file)?;
         file.sync_all()?;
     }
     fs::rename(&temp, path)?;
@@ -458,126 +639,58 @@ fn remove_temporaries(dir: &Path) -> io::Result<()> {
     Ok(())
 }
 
-/// UTC civil date and time of a wall-clock instant.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-struct Civil {
-    year: i64,
-    month: u32,
-    day: u32,
-    hour: u32,
-    minute: u32,
-    second: u32,
-    millis: u32,
+/// `2026-12-13T00:15:30.123Z`.
+const RFC3339_MILLIS: &[FormatItem<'static>] =
+    format_description!("[year]-[month]-[day]T[hour]:[minute]:[second].[subsecond digits:3]Z");
+/// `20261213T001530.123Z`.
+const COMPACT: &[FormatItem<'static>] =
+    format_description!("[year][month][day]T[hour][minute][second].[subsecond digits:3]Z");
+/// `2026-12-13`.
+const DAY: &[FormatItem<'static>] = format_description!("[year]-[month]-[day]");
+
+/// A wall-clock instant in UTC. Times before 1970 do not occur on a running
+/// camera; they are clamped to the epoch.
+fn utc(t: SystemTime) -> OffsetDateTime {
+    OffsetDateTime::from(t.max(UNIX_EPOCH))
 }
 
-fn civil(t: SystemTime) -> Civil {
-    // Times before 1970 do not occur on a running camera; clamp to the epoch.
-    let since = t.duration_since(UNIX_EPOCH).unwrap_or(Duration::ZERO);
-    let secs = since.as_secs() as i64;
-    let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
-    let (year, month, day) = civil_from_days(days);
-    Civil {
-        year,
-        month,
-        day,
-        hour: (rem / 3600) as u32,
-        minute: (rem / 60 % 60) as u32,
-        second: (rem % 60) as u32,
-        millis: since.subsec_millis(),
-    }
-}
-
-/// Days since 1970-01-01 to (year, month, day), proleptic Gregorian
-/// (H. Hinnant's algorithm).
-fn civil_from_days(z: i64) -> (i64, u32, u32) {
-    let z = z + 719_468;
-    let era = z.div_euclid(146_097);
-    let doe = z.rem_euclid(146_097);
-    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
-    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
-    let mp = (5 * doy + 2) / 153;
-    let day = (doy - (153 * mp + 2) / 5 + 1) as u32;
-    let month = if mp < 10 { mp + 3 } else { mp - 9 } as u32;
-    let year = yoe + era * 400 + i64::from(month <= 2);
-    (year, month, day)
-}
-
-fn days_from_civil(year: i64, month: u32, day: u32) -> i64 {
-    let year = if month <= 2 { year - 1 } else { year };
-    let era = year.div_euclid(400);
-    let yoe = year.rem_euclid(400);
-    let m = i64::from(month);
-    let doy = (153 * (if m > 2 { m - 3 } else { m + 9 }) + 2) / 5 + i64::from(day) - 1;
-    let doe = yoe * 365 + yoe / 4 - yoe / 100 + doy;
-    era * 146_097 + doe - 719_468
+fn format(t: SystemTime, description: &[FormatItem<'static>]) -> String {
+    utc(t)
+        .format(description)
+        .expect("a 4-digit UTC year formats")
 }
 
 /// `2026-12-13T00:15:30.123Z`.
 pub fn rfc3339(t: SystemTime) -> String {
-    let c = civil(t);
-    format!(
-        "{:04}-{:02}-{:02}T{:02}:{:02}:{:02}.{:03}Z",
-        c.year, c.month, c.day, c.hour, c.minute, c.second, c.millis
-    )
+    format(t, RFC3339_MILLIS)
 }
 
 /// `20261213T001530.123Z`: sorts by time as text.
 pub fn compact_stamp(t: SystemTime) -> String {
-    let c = civil(t);
-    format!(
-        "{:04}{:02}{:02}T{:02}{:02}{:02}.{:03}Z",
-        c.year, c.month, c.day, c.hour, c.minute, c.second, c.millis
-    )
+    format(t, COMPACT)
 }
 
 /// `2026-12-13`: the folder a frame goes in.
 pub fn day_name(t: SystemTime) -> String {
-    let c = civil(t);
-    format!("{:04}-{:02}-{:02}", c.year, c.month, c.day)
+    format(t, DAY)
 }
 
 fn is_day_name(name: &str) -> bool {
-    let b = name.as_bytes();
-    b.len() == 10
-        && b[4] == b'-'
-        && b[7] == b'-'
-        && b.iter()
-            .enumerate()
-            .all(|(i, c)| i == 4 || i == 7 || c.is_ascii_digit())
+    Date::parse(name, DAY).is_ok()
 }
 
 /// The capture time at the start of a frame file name, if it is one of ours.
 pub fn parse_stamp(name: &str) -> Option<SystemTime> {
-    let s = name.get(..20)?;
-    let b = s.as_bytes();
-    if b[8] != b'T' || b[15] != b'.' || b[19] != b'Z' {
-        return None;
-    }
-    let num = |r: std::ops::Range<usize>| -> Option<u32> {
-        let part = s.get(r)?;
-        part.bytes()
-            .all(|c| c.is_ascii_digit())
-            .then(|| part.parse().ok())?
-    };
-    let (year, month, day) = (num(0..4)?, num(4..6)?, num(6..8)?);
-    let (hour, minute, second, millis) = (num(9..11)?, num(11..13)?, num(13..15)?, num(16..19)?);
-    if !(1..=12).contains(&month)
-        || !(1..=31).contains(&day)
-        || hour > 23
-        || minute > 59
-        || second > 60
-    {
-        return None;
-    }
-    let days = days_from_civil(i64::from(year), month, day);
-    let secs = u64::try_from(days * 86_400 + i64::from(hour * 3600 + minute * 60 + second)).ok()?;
-    Some(UNIX_EPOCH + Duration::from_secs(secs) + Duration::from_millis(u64::from(millis)))
+    let stamp = PrimitiveDateTime::parse(name.get(..20)?, COMPACT).ok()?;
+    let t = SystemTime::from(stamp.assume_utc());
+    (t >= UNIX_EPOCH).then_some(t)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use proptest::prelude::*;
+    use std::time::Duration;
 
     fn at(secs: u64, millis: u64) -> SystemTime {
         UNIX_EPOCH + Duration::from_secs(secs) + Duration::from_millis(millis)
@@ -671,6 +784,7 @@ mod tests {
             format: ImageFormat::Png,
             jpeg_quality: 90,
             limits,
+            raw: false,
         }
     }
 
@@ -686,6 +800,7 @@ mod tests {
                 sequence: cycle,
                 role: Role::Rotated,
                 file: String::new(),
+                raw_file: None,
                 restored: true,
                 reason: None,
                 position_deg: Some(5.0),
@@ -698,6 +813,7 @@ mod tests {
                     frame: MoverFrame::Rotated,
                 }],
             },
+            raw: None,
         }
     }
 

@@ -13,6 +13,7 @@ use tokio::sync::watch;
 use wiperd::daemon::config::Config;
 use wiperd::daemon::hardware::{self, CameraSource, DeviceError, Rig, SerialPan, SimSource};
 use wiperd::daemon::output::{FrameRecord, LOG_NAME, MoverFrame, Role, Writer};
+use wiperd::daemon::restorer::PairedStream;
 use wiperd::daemon::service::{self, Live, ServiceSettings, Summary};
 use wiperd::pipeline::Pipeline;
 use wiperd_hal::sim::camera::{SimCamera, SimCameraOptions};
@@ -198,7 +199,15 @@ async fn serve(
         ..ServiceSettings::default()
     };
     let (_tx, rx) = watch::channel(Live::from_config(config));
-    service::serve(rig, Box::new(pipeline), writer, settings, rx, shutdown).await
+    service::serve(
+        rig,
+        Box::new(PairedStream::new(pipeline)),
+        writer,
+        settings,
+        rx,
+        shutdown,
+    )
+    .await
 }
 
 /// Runs the service in the background until the returned sender fires.

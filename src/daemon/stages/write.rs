@@ -1,0 +1,89 @@
+//! The write stage: writes each batch's frames (and their log lines),
+//! counts what was written and what failed, prints the progress line.
+
+use super::super::counters::Counters;
+use super::super::notify::Notifier;
+use super::super::output::Writer;
+use super::super::progress::progress_line;
+use super::super::rate_limit::RateLimit;
+use super::super::restorer::{Batch, Outcome};
+use super::super::service::Live;
+use super::super::shutdown::Shutdown;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use tokio::sync::{mpsc, watch};
+use tracing::{info, warn};
+
+/// What the write stage works with, besides its writer.
+#[derive(Debug)]
+pub struct WriteContext {
+    pub batches: mpsc::Receiver<Batch>,
+    pub live: watch::Receiver<Live>,
+    pub counters: Arc<Counters>,
+    pub notifier: Arc<Notifier>,
+    /// Print a line per pair on stdout.
+    pub progress: bool,
+    pub shutdown: Shutdown,
+}
+
+/// Runs until the restore stage hangs up and the queue is empty.
+pub fn run(mut writer: Writer, mut ctx: WriteContext) {
+    let mut failing = false;
+    let mut failure_log = RateLimit::new(Duration::from_secs(60));
+    let mut abandoned = 0u64;
+    while let Some(batch) = ctx.batches.blocking_recv() {
+        if ctx.live.has_changed().unwrap_or(false) {
+            writer.set_settings(ctx.live.borrow_and_update().output);
+        }
+        // After a stop request, finish within the drain time; what is left
+        // is abandoned (never half-written).
+        if ctx.shutdown.past_deadline(Instant::now()) {
+            abandoned += batch.frames.len() as u64;
+            continue;
+        }
+        let mut wrote = 0;
+        for frame in batch.frames {
+            let restored = frame.record.restored;
+            match writer.write(frame) {
+                Ok(rec) => {
+                    wrote += 1;
+                    ctx.counters.bump(|s| {
+                        if restored {
+                            &mut s.written_restored
+                        } else {
+                            &mut s.written_unrestored
+                        }
+                    });
+                    if failing {
+                        failing = false;
+                        failure_log.reset();
+                        info!(event = "write_resumed", file = %rec.file, "writing frames again");
+                    }
+                }
+                Err(e) => {
+                    let n = ctx.counters.bump(|s| &mut s.write_failures);
+                    failing = true;
+                    if let Some(more) = failure_log.allow(Instant::now()) {
+                        warn!(event = "write_failed", total = n, since_last = more, error = %e, "cannot write frames (disk full or read-only?): dropping them, still capturing");
+                    }
+                }
+            }
+        }
+        if let Outcome::Restored(report) = &batch.outcome {
+            let line = progress_line(report, wrote);
+            if ctx.progress {
+                println!("{line}");
+            }
+            ctx.notifier.status(&line);
+        }
+    }
+    if abandoned > 0 {
+        warn!(
+            event = "dropped",
+            stage = "write",
+            frames = abandoned,
+            "stopping: abandoned frames not yet written"
+        );
+        ctx.counters.add(abandoned, |s| &mut s.dropped);
+    }
+}
