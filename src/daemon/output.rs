@@ -932,4 +932,262 @@ mod tests {
         assert!(!dir.path().join("2026-12-13").exists());
         assert!(dir.path().join(LOG_NAME).exists());
     }
+
+    /// A frame of `w`×`h` pixels of noise (PNG cannot shrink it), with
+    /// its raw original attached.
+    fn big_frame(cycle: u64, wall_time: SystemTime, w: u32, h: u32) -> OutFrame {
+        let mut state = 0x9e37_79b9_u32.wrapping_mul(cycle as u32 + 1);
+        let mut noise = move || {
+            state ^= state << 13;
+            state ^= state >> 17;
+            state ^= state << 5;
+            state as u8
+        };
+        let image = RgbImage::from_fn(w, h, |_, _| image::Rgb([noise(), noise(), noise()]));
+        let mut f = frame(cycle, wall_time);
+        f.record.cycle = cycle;
+        f.raw = Some(Arc::new(Frame {
+            image: image.clone(),
+            timestamp: wiperd_hal::Timestamp::now(),
+            wall_time,
+            sequence: cycle,
+        }));
+        f.image = image;
+        f
+    }
+
+    /// The log's lines, and whether each points at existing files.
+    fn log_points_at_existing_files(dir: &Path) -> Vec<FrameRecord> {
+        let log = fs::read_to_string(dir.join(LOG_NAME)).unwrap_or_default();
+        let records: Vec<FrameRecord> = log
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        for r in &records {
+            assert!(dir.join(&r.file).exists(), "{} is gone", r.file);
+            if let Some(raw) = &r.raw_file {
+                assert!(dir.join(raw).exists(), "{raw} is gone");
+            }
+        }
+        records
+    }
+
+    #[test]
+    fn raw_frames_are_kept_beside_and_deleted_with_their_frame() {
+        let dir = tempfile::tempdir().unwrap();
+        let t = at(1_797_120_930, 0);
+        let mut s = settings(Limits::default());
+        s.raw = true;
+        s.format = ImageFormat::Jpeg;
+        let mut w = Writer::open(dir.path(), s).unwrap();
+        let f = big_frame(7, t, 40, 30);
+        let raw_image = f.raw.as_ref().unwrap().image.clone();
+        let rec = w.write(f).unwrap();
+        assert_eq!(
+            rec.raw_file.as_deref(),
+            Some("2026-12-13/20261213T001530.000Z-c000007-raw.png")
+        );
+        // Unaltered: PNG, bit for bit what the camera gave.
+        let raw = image::open(dir.path().join(rec.raw_file.as_ref().unwrap())).unwrap();
+        assert_eq!(raw.to_rgb8(), raw_image);
+        let line: FrameRecord = serde_json::from_str(
+            fs::read_to_string(dir.path().join(LOG_NAME))
+                .unwrap()
+                .lines()
+                .next()
+                .unwrap(),
+        )
+        .unwrap();
+        assert_eq!(line.raw_file, rec.raw_file);
+
+        // An unrestored PNG frame is its own raw file: not written twice.
+        let mut s = settings(Limits::default());
+        s.raw = true;
+        w.set_settings(s);
+        let mut f = big_frame(8, t + Duration::from_secs(1), 40, 30);
+        f.record.role = Role::Raw;
+        let rec = w.write(f).unwrap();
+        assert_eq!(rec.raw_file.as_deref(), Some(rec.file.as_str()));
+
+        // A restart finds the pairs again, and retention deletes both.
+        drop(w);
+        let mut s = settings(Limits {
+            max_age: Some(Duration::from_secs(60)),
+            ..Limits::default()
+        });
+        s.raw = true;
+        let mut w = Writer::open(dir.path(), s).unwrap();
+        let stored: Vec<_> = w.stored().cloned().collect();
+        assert_eq!(stored.len(), 2, "{stored:?}");
+        assert!(stored[0].raw.is_some() && stored[1].raw.is_none());
+        assert_eq!(w.apply_retention(t + Duration::from_secs(61)), 1);
+        assert!(!dir.path().join(&line.file).exists());
+        assert!(!dir.path().join(line.raw_file.unwrap()).exists());
+        let left = log_points_at_existing_files(dir.path());
+        assert_eq!(left.len(), 1);
+        assert_eq!(left[0].cycle, 8);
+    }
+
+    #[test]
+    fn retention_trims_the_log_in_the_same_pass() {
+        let dir = tempfile::tempdir().unwrap();
+        let t = at(1_797_120_930, 0);
+        let size = {
+            let mut probe =
+                Writer::open(&dir.path().join("probe"), settings(Limits::default())).unwrap();
+            let rec = probe.write(frame(0, t)).unwrap();
+            fs::metadata(dir.path().join("probe").join(rec.file))
+                .unwrap()
+                .len()
+        };
+        let out = dir.path().join("out");
+        let limits = Limits {
+            max_bytes: Some(size * 3),
+            ..Limits::default()
+        };
+        let mut w = Writer::open(&out, settings(limits)).unwrap();
+        for i in 0..8 {
+            // The same picture each time: the same size.
+            w.write(frame(0, t + Duration::from_secs(i))).unwrap();
+            // After every write (and its retention pass), every line
+            // points at a file that exists.
+            let records = log_points_at_existing_files(&out);
+            assert_eq!(records.len() as u64, (i + 1).min(3));
+        }
+        // A line that is not ours stays.
+        let log = out.join(LOG_NAME);
+        let mut text = fs::read_to_string(&log).unwrap();
+        text.insert_str(0, "not json\n");
+        fs::write(&log, text).unwrap();
+        w.write(frame(8, t + Duration::from_secs(8))).unwrap();
+        assert!(fs::read_to_string(&log).unwrap().starts_with("not json\n"));
+    }
+
+    /// A volume of `capacity` bytes holding only the output directory.
+    #[derive(Debug)]
+    struct SmallVolume {
+        dir: PathBuf,
+        capacity: u64,
+    }
+
+    fn bytes_under(path: &Path) -> u64 {
+        fs::read_dir(path)
+            .map(|entries| {
+                entries
+                    .flatten()
+                    .map(|e| match e.file_type() {
+                        Ok(t) if t.is_dir() => bytes_under(&e.path()),
+                        _ => e.metadata().map_or(0, |m| m.len()),
+                    })
+                    .sum()
+            })
+            .unwrap_or(0)
+    }
+
+    impl FreeSpace for SmallVolume {
+        fn free_bytes(&self, _dir: &Path) -> io::Result<u64> {
+            Ok(self.capacity.saturating_sub(bytes_under(&self.dir)))
+        }
+    }
+
+    /// Captures what is logged while `f` runs.
+    fn logged(f: impl FnOnce()) -> String {
+        #[derive(Clone, Default)]
+        struct Buffer(Arc<std::sync::Mutex<Vec<u8>>>);
+        impl Write for Buffer {
+            fn write(&mut self, b: &[u8]) -> io::Result<usize> {
+                self.0.lock().unwrap().extend_from_slice(b);
+                Ok(b.len())
+            }
+            fn flush(&mut self) -> io::Result<()> {
+                Ok(())
+            }
+        }
+        let buffer = Buffer::default();
+        let writer = buffer.clone();
+        let subscriber = tracing_subscriber::fmt()
+            .with_writer(move || writer.clone())
+            .with_ansi(false)
+            .finish();
+        tracing::subscriber::with_default(subscriber, f);
+        let bytes = buffer.0.lock().unwrap().clone();
+        String::from_utf8(bytes).unwrap()
+    }
+
+    /// Issue 14: on a 3 MB volume the default 256 MiB floor deleted every
+    /// frame, silently. Now the newest frames stay, with one warning.
+    #[test]
+    fn small_volume_keeps_the_newest_frames_and_warns_once() {
+        let dir = tempfile::tempdir().unwrap();
+        let volume = SmallVolume {
+            dir: dir.path().to_path_buf(),
+            capacity: 3 << 20,
+        };
+        let limits = crate::daemon::config::RetentionConfig::default().limits();
+        let t = at(1_797_120_930, 0);
+        let mut files = Vec::new();
+        let log = logged(|| {
+            let mut w = Writer::open_with(dir.path(), settings(limits), Box::new(volume)).unwrap();
+            for i in 0..40 {
+                let rec = w
+                    .write(big_frame(i, t + Duration::from_secs(i), 160, 120))
+                    .unwrap();
+                files.push(rec.file);
+            }
+        });
+        let exists: Vec<bool> = files.iter().map(|f| dir.path().join(f).exists()).collect();
+        let kept = exists.iter().filter(|&&e| e).count();
+        // 160x120 noise is about 58 kB: a 3 MB volume holds about 50; the
+        // twentieth kept free leaves room for more than 30 of the 40.
+        assert!(kept > 30, "{kept} kept: {exists:?}");
+        assert!(exists[39], "the newest frame was deleted");
+        // The kept ones are the newest.
+        assert!(exists.windows(2).all(|w| w[0] <= w[1]), "{exists:?}");
+        let records = log_points_at_existing_files(dir.path());
+        assert_eq!(records.len(), kept);
+        assert_eq!(log.matches("cannot be met").count(), 1, "{log}");
+        assert!(log.contains("output.retention.min_free_bytes = 268435456 cannot be met"));
+    }
+
+    /// The same on a real 3 MB tmpfs, where the machine lets us mount one.
+    #[test]
+    fn small_tmpfs_keeps_the_newest_frames() {
+        let dir = tempfile::tempdir().unwrap();
+        let mounted = std::process::Command::new("mount")
+            .args(["-t", "tmpfs", "-o", "size=3m", "tmpfs"])
+            .arg(dir.path())
+            .stderr(std::process::Stdio::null())
+            .status()
+            .is_ok_and(|s| s.success());
+        if !mounted {
+            eprintln!("skipped: cannot mount a tmpfs here (needs root)");
+            return;
+        }
+        struct Unmount<'a>(&'a Path);
+        impl Drop for Unmount<'_> {
+            fn drop(&mut self) {
+                let _ = std::process::Command::new("umount").arg(self.0).status();
+            }
+        }
+        let _unmount = Unmount(dir.path());
+        let limits = crate::daemon::config::RetentionConfig::default().limits();
+        let mut w = Writer::open(dir.path(), settings(limits)).unwrap();
+        let t = at(1_797_120_930, 0);
+        let mut files = Vec::new();
+        for i in 0..40 {
+            // 58 kB each, 2.3 MB in all, and raw copies as much again.
+            let mut s = settings(limits);
+            s.raw = true;
+            w.set_settings(s);
+            let rec = w
+                .write(big_frame(i, t + Duration::from_secs(i), 160, 120))
+                .unwrap_or_else(|e| panic!("frame {i}: {e}"));
+            files.push(rec.file);
+        }
+        let exists: Vec<bool> = files.iter().map(|f| dir.path().join(f).exists()).collect();
+        let kept = exists.iter().filter(|&&e| e).count();
+        assert!(exists[39] && kept >= 15, "{kept} kept: {exists:?}");
+        assert!(exists.windows(2).all(|w| w[0] <= w[1]), "{exists:?}");
+        assert_eq!(log_points_at_existing_files(dir.path()).len(), kept);
+    }
 }
