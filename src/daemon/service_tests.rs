@@ -2,7 +2,6 @@
 //! the test waits.
 
 use super::*;
-use crate::daemon::hardware::{CameraSource, DeviceError, PanUnit};
 use crate::daemon::output::{FrameRecord, ImageFormat, LOG_NAME, Role, Writer};
 use crate::daemon::restorer::{PairRestorer, PairedStream};
 use crate::daemon::retention::Limits;
@@ -11,7 +10,7 @@ use image::{GrayImage, RgbImage};
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 use std::time::UNIX_EPOCH;
-use wiperd_hal::{ErrorKind, MoveDone, MoveEvidence, Timestamp};
+use wiperd_hal::{Camera, ErrorKind, MoveDone, MoveEvidence, PanAxis, Timestamp};
 
 #[derive(Default)]
 struct CameraScript {
@@ -28,6 +27,8 @@ struct CameraScript {
     /// which is then never delivered (0: never).
     stop_at: AtomicU64,
     stop: Mutex<Option<tokio::sync::oneshot::Sender<()>>>,
+    /// Says the shutdown future has resolved.
+    stopped: Mutex<Option<std::sync::mpsc::Receiver<()>>>,
 }
 
 impl CameraScript {
@@ -35,13 +36,18 @@ impl CameraScript {
     /// shutdown future it resolves.
     fn stopping_at(at: u64) -> (Arc<Self>, impl Future<Output = ()> + Send + 'static) {
         let (tx, rx) = tokio::sync::oneshot::channel();
+        let (ack_tx, ack_rx) = std::sync::mpsc::channel();
         let script = CameraScript {
             stop_at: AtomicU64::new(at),
             stop: Mutex::new(Some(tx)),
+            stopped: Mutex::new(Some(ack_rx)),
             ..CameraScript::default()
         };
+        // On a current-thread runtime the stop request follows in the same
+        // poll, before the capture task can see the frame.
         (Arc::new(script), async move {
             let _ = rx.await;
+            let _ = ack_tx.send(());
         })
     }
 }
@@ -52,15 +58,29 @@ struct FakeCamera {
     dead: bool,
 }
 
-impl CameraSource for FakeCamera {
-    fn next_frame(&mut self) -> Result<Frame, DeviceError> {
+impl Camera for FakeCamera {
+    fn start(&mut self) -> wiperd_hal::Result<()> {
+        Ok(())
+    }
+    fn stop(&mut self) -> wiperd_hal::Result<()> {
+        Ok(())
+    }
+    fn format(&self) -> wiperd_hal::FrameFormat {
+        wiperd_hal::FrameFormat {
+            width: 32,
+            height: 24,
+            pixel_format: wiperd_hal::PixelFormat::Rgb3,
+            fps: 60.0,
+        }
+    }
+    fn next_frame(&mut self) -> wiperd_hal::Result<Frame> {
         if self.dead || self.script.fail_frames.load(Ordering::SeqCst) > 0 {
             let _ = self
                 .script
                 .fail_frames
                 .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |n| n.checked_sub(1));
             self.dead = true;
-            return Err(DeviceError::new(
+            return Err(wiperd_hal::Error::new(
                 ErrorKind::Disconnected,
                 "fake camera unplugged",
             ));
@@ -72,8 +92,10 @@ impl CameraSource for FakeCamera {
             if let Some(stop) = self.script.stop.lock().unwrap().take() {
                 let _ = stop.send(());
             }
-            // Long enough for the stop to be seen before this frame is.
-            std::thread::sleep(Duration::from_millis(50));
+            // The frame comes back only once the stop is requested.
+            if let Some(stopped) = self.script.stopped.lock().unwrap().take() {
+                let _ = stopped.recv_timeout(Duration::from_secs(10));
+            }
         }
         let next_day = self.script.next_day_after.load(Ordering::SeqCst);
         let day = if next_day > 0 && self.sequence > next_day {
@@ -92,7 +114,7 @@ impl CameraSource for FakeCamera {
         })
     }
     fn discard_before(&mut self, _instant: Timestamp) {}
-    fn reopen(&mut self) -> Result<(), DeviceError> {
+    fn reopen(&mut self) -> wiperd_hal::Result<()> {
         self.script
             .reopen_times
             .lock()
@@ -100,7 +122,10 @@ impl CameraSource for FakeCamera {
             .push(tokio::time::Instant::now());
         if self.script.fail_reopens.load(Ordering::SeqCst) > 0 {
             self.script.fail_reopens.fetch_sub(1, Ordering::SeqCst);
-            return Err(DeviceError::new(ErrorKind::Disconnected, "still unplugged"));
+            return Err(wiperd_hal::Error::new(
+                ErrorKind::Disconnected,
+                "still unplugged",
+            ));
         }
         self.dead = false;
         Ok(())
@@ -118,11 +143,23 @@ struct FakePan {
     target: f64,
 }
 
-impl PanUnit for FakePan {
-    fn move_to(&mut self, deg: f64) -> Result<(), DeviceError> {
+impl PanAxis for FakePan {
+    fn move_by(&mut self, delta_deg: f64) -> wiperd_hal::Result<()> {
+        self.move_to(self.target + delta_deg)
+    }
+    fn stop(&mut self) -> wiperd_hal::Result<()> {
+        Ok(())
+    }
+    fn position(&mut self) -> wiperd_hal::Result<Option<f64>> {
+        Ok(Some(self.target))
+    }
+    fn move_wait(&self) -> Duration {
+        Duration::from_secs(1)
+    }
+    fn move_to(&mut self, deg: f64) -> wiperd_hal::Result<()> {
         let s = &self.script;
         if s.silent.load(Ordering::SeqCst) {
-            return Err(DeviceError::new(
+            return Err(wiperd_hal::Error::new(
                 ErrorKind::Timeout,
                 "fake pan unit: no reply",
             ));
@@ -130,13 +167,13 @@ impl PanUnit for FakePan {
         self.target = deg;
         Ok(())
     }
-    fn wait_done(&mut self) -> Result<MoveDone, DeviceError> {
+    fn wait_done(&mut self, _timeout: Duration) -> wiperd_hal::Result<MoveDone> {
         Ok(MoveDone {
             evidence: MoveEvidence::PositionFeedback,
             position_deg: Some(self.target),
         })
     }
-    fn reopen(&mut self) -> Result<(), DeviceError> {
+    fn reopen(&mut self) -> wiperd_hal::Result<()> {
         Ok(())
     }
 }
@@ -410,7 +447,7 @@ async fn silent_pan_unit_gives_unrestored_frames_then_recovers() {
 /// dropped frames breaks the chain, so the pair after it writes both its
 /// frames: more frames are written than restorations were run (pair
 /// Jobs, dropped whole, wrote at most one frame per restoration).
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[tokio::test]
 async fn slow_restoration_drops_frames_instead_of_stalling_capture() {
     let restorer = slow(Duration::from_millis(150));
     let restorations = restorer.restorations.clone();

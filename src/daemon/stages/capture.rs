@@ -6,7 +6,7 @@
 use super::super::capture_core::{Action, CaptureCore, CoreSettings, Event, LogEvent};
 use super::super::counters::Counters;
 use super::super::cycle::{ChainBreak, StreamItem};
-use super::super::hardware::{CameraSource, DeviceError, PanUnit, Rig};
+use super::super::hardware::Rig;
 use super::super::notify::Notifier;
 use super::super::rate_limit::RateLimit;
 use super::super::service::Live;
@@ -17,7 +17,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tokio::sync::{mpsc, watch};
 use tracing::{debug, info, warn};
-use wiperd_hal::{ErrorKind, Frame, Timestamp};
+use wiperd_hal::{Camera, Error as DeviceError, ErrorKind, Frame, PanAxis, Timestamp};
 
 type Item = StreamItem<Arc<Frame>>;
 
@@ -87,8 +87,8 @@ enum Step {
 }
 
 struct Stage {
-    camera: Arc<Mutex<Box<dyn CameraSource>>>,
-    pan: Arc<Mutex<Box<dyn PanUnit>>>,
+    camera: Arc<Mutex<Box<dyn Camera>>>,
+    pan: Arc<Mutex<Box<dyn PanAxis>>>,
     live: watch::Receiver<Live>,
     counters: Arc<Counters>,
     shutdown: Shutdown,
@@ -149,7 +149,7 @@ impl Stage {
             }
             Action::DiscardStale => {
                 let now = Timestamp::now();
-                let _ = on_device(&self.camera, move |c: &mut dyn CameraSource| {
+                let _ = on_device(&self.camera, move |c| {
                     c.discard_before(now);
                     Ok(())
                 })
@@ -162,9 +162,7 @@ impl Stage {
             }
             Action::Capture => {
                 let result = self
-                    .or_stop(on_device(&self.camera, |c: &mut dyn CameraSource| {
-                        c.next_frame()
-                    }))
+                    .or_stop(on_device(&self.camera, |c| c.next_frame()))
                     .await;
                 wait(result.map(|r| match r {
                     Ok(frame) => Event::FrameCaptured(Arc::new(frame)),
@@ -172,21 +170,18 @@ impl Stage {
                 }))
             }
             Action::ReopenCamera => {
-                let result = self
-                    .or_stop(on_device(&self.camera, |c: &mut dyn CameraSource| {
-                        c.reopen()
-                    }))
-                    .await;
+                let result = self.or_stop(on_device(&self.camera, |c| c.reopen())).await;
                 wait(result.map(Event::CameraReopened))
             }
             Action::PanTo { deg, reopen } => {
                 let result = self
-                    .or_stop(on_device(&self.pan, move |pan: &mut dyn PanUnit| {
+                    .or_stop(on_device(&self.pan, move |pan| {
                         if reopen {
                             pan.reopen()?;
                         }
                         pan.move_to(deg)?;
-                        pan.wait_done()
+                        let wait = pan.move_wait();
+                        pan.wait_done(wait)
                     }))
                     .await;
                 wait(result.map(|r| match r {
@@ -194,7 +189,7 @@ impl Stage {
                         reported_deg: done.position_deg,
                     },
                     Err(e) => Event::PanFailed {
-                        disconnected: e.kind == ErrorKind::Disconnected,
+                        disconnected: e.kind() == ErrorKind::Disconnected,
                         error: e,
                     },
                 }))
@@ -212,7 +207,7 @@ impl Stage {
         match event {
             LogEvent::CameraLost(e) => {
                 c.bump(|s| &mut s.camera_lost);
-                warn!(event = "camera_lost", kind = %e.kind, error = %e, "camera lost: reopening with backoff");
+                warn!(event = "camera_lost", kind = %e.kind(), error = %e, "camera lost: reopening with backoff");
             }
             LogEvent::CameraReopened => debug!("camera reopened"),
             LogEvent::CameraStillGone(e) => debug!(error = %e, "camera still gone"),
@@ -222,7 +217,7 @@ impl Stage {
             }
             LogEvent::PanLost(e) => {
                 c.bump(|s| &mut s.ptz_lost);
-                warn!(event = "ptz_lost", kind = %e.kind, error = %e, "pan unit not answering: capturing unrestored frames until it does");
+                warn!(event = "ptz_lost", kind = %e.kind(), error = %e, "pan unit not answering: capturing unrestored frames until it does");
             }
             LogEvent::PanStillSilent(e) => debug!(error = %e, "pan unit still not answering"),
             LogEvent::PanFound => {
