@@ -1,13 +1,15 @@
 //! How the process's allocator treats frame-sized buffers.
 //!
-//! Each restoration hands out new full-frame images (the restored frames and
-//! masks are the caller's) and frees others. glibc returns freed chunks of a
-//! few megabytes to the kernel (through `munmap`, or by trimming the heap),
-//! so every pair faults the same memory back in, a page at a time, zeroed:
-//! about 1 800 faults and 2.5 ms of a 40 ms restoration at 1280×720. A
-//! process that restores pair after pair of one size should keep them
-//! instead; its footprint is then its peak, which is bounded by the frame
-//! size and the channel depths.
+//! A restoration into a kept [`crate::pipeline::Restoration`]
+//! (`Pipeline::restore_into`) reuses its frames and masks, but frame-sized
+//! buffers still come and go around it: every captured frame is a new
+//! image, the daemon copies the restored frames it hands to the writer, and
+//! encoding a PNG or JPEG fills a new buffer. glibc returns freed chunks of
+//! a few megabytes to the kernel (through `munmap`, or by trimming the
+//! heap), so each of these would fault its memory back in, a page at a
+//! time, zeroed. A process that handles frame after frame of one size
+//! should keep them instead; its footprint is then its peak, which is
+//! bounded by the frame size and the channel depths.
 
 /// Keeps freed buffers in the process for reuse: large allocations come
 /// from the heap and the heap is not trimmed. Call once, early, in a

@@ -534,7 +534,8 @@ mod tests {
             .collect()
     }
 
-    /// The frames the pairing writes, restored or not, from the stream.
+    /// The frames the pairing writes, restored or not, from the stream,
+    /// and the pairs it formed.
     fn written_by_pairing(items: &[StreamItem<u32>]) -> (Vec<(u32, bool)>, u64) {
         let mut pairing = Pairing::new();
         let mut jobs = Vec::new();
@@ -544,29 +545,29 @@ mod tests {
                 StreamItem::Break(why) => jobs.extend(pairing.break_chain(why.unpaired())),
             }
         }
-        let mut written = Vec::new();
-        let mut pairs = 0;
-        for job in jobs {
-            match job {
-                Job::Pair {
-                    reference,
-                    rotated,
-                    write_reference,
-                    ..
-                } => {
-                    pairs += 1;
-                    if write_reference {
-                        written.push((reference.frame, true));
-                    }
-                    written.push((rotated.frame, true));
-                }
-                Job::Unrestored { frame, why } => {
-                    assert!(!why.reason().is_empty());
-                    written.push((frame.frame, false));
-                }
+        let pairs = jobs.iter().filter(|j| matches!(j, Job::Pair(_))).count() as u64;
+        for job in &jobs {
+            if let Job::Unrestored { why, .. } = job {
+                assert!(!why.reason().is_empty());
             }
         }
+        let written = jobs
+            .iter()
+            .flat_map(Job::written)
+            .map(|(c, restored)| (c.frame, restored))
+            .collect();
         (written, pairs)
+    }
+
+    /// The commanded positions of the frames in the stream.
+    fn positions_of(items: &[StreamItem<u32>]) -> Vec<Option<f64>> {
+        items
+            .iter()
+            .filter_map(|i| match i {
+                StreamItem::Frame(c) => Some(c.position_deg),
+                StreamItem::Break(_) => None,
+            })
+            .collect()
     }
 
     fn count(logs: &[LogEvent<&str>], f: impl Fn(&LogEvent<&str>) -> bool) -> usize {
@@ -581,14 +582,7 @@ mod tests {
         let moves: Vec<f64> = t.moves.iter().map(|m| m.1).collect();
         // Home first, then the two positions in turn; no move after the last pair.
         assert_eq!(moves, vec![0.0, 5.0, 0.0, 5.0, 0.0]);
-        let positions: Vec<Option<f64>> = t
-            .dispatched
-            .iter()
-            .filter_map(|i| match i {
-                StreamItem::Frame(c) => Some(c.position_deg),
-                _ => None,
-            })
-            .collect();
+        let positions = positions_of(&t.dispatched);
         assert_eq!(
             positions,
             vec![Some(0.0), Some(5.0), Some(0.0), Some(5.0), Some(0.0)]
@@ -663,14 +657,7 @@ mod tests {
             .map(|w| (w[1].0 - w[0].0 - MS * 100).as_millis())
             .collect();
         assert_eq!(gaps[..4], [500, 1000, 2000, 4000]);
-        let positions: Vec<Option<f64>> = t
-            .dispatched
-            .iter()
-            .filter_map(|i| match i {
-                StreamItem::Frame(c) => Some(c.position_deg),
-                _ => None,
-            })
-            .collect();
+        let positions = positions_of(&t.dispatched);
         assert_eq!(
             positions,
             vec![None, None, None, None, Some(5.0), Some(0.0)]

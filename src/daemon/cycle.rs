@@ -91,20 +91,40 @@ pub enum StreamItem<F> {
 #[derive(Debug, Clone)]
 pub enum Job<F> {
     /// Restore this pair.
-    Pair {
-        reference: Captured<F>,
-        rotated: Captured<F>,
-        /// Rotated position minus reference position, as commanded.
-        commanded_deg: f64,
-        /// Where the angle search starts: the difference of the device's
-        /// reported positions where it has them, else the commanded angle.
-        seed_deg: f64,
-        /// Write the reference frame's restoration too (it has not been
-        /// written by an earlier pair).
-        write_reference: bool,
-    },
+    Pair(PairJob<F>),
     /// Write this frame as it was captured, marked unrestored.
     Unrestored { frame: Captured<F>, why: Unpaired },
+}
+
+/// A pair to restore.
+#[derive(Debug, Clone)]
+pub struct PairJob<F> {
+    pub reference: Captured<F>,
+    pub rotated: Captured<F>,
+    /// Rotated position minus reference position, as commanded.
+    pub commanded_deg: f64,
+    /// Where the angle search starts: the difference of the device's
+    /// reported positions where it has them, else the commanded angle.
+    pub seed_deg: f64,
+    /// Write the reference frame's restoration too (it has not been
+    /// written by an earlier pair).
+    pub write_reference: bool,
+}
+
+impl<F> Job<F> {
+    /// The frames this job writes, in order, and whether restored.
+    pub fn written(&self) -> Vec<(&Captured<F>, bool)> {
+        match self {
+            Job::Pair(pair) => {
+                let reference = pair.write_reference.then_some((&pair.reference, true));
+                reference
+                    .into_iter()
+                    .chain([(&pair.rotated, true)])
+                    .collect()
+            }
+            Job::Unrestored { frame, .. } => vec![(frame, false)],
+        }
+    }
 }
 
 /// Smallest position difference that counts as a pan, degrees.
@@ -142,13 +162,13 @@ impl<F: Clone> Pairing<F> {
                         }
                         _ => commanded_deg,
                     };
-                    jobs.push(Job::Pair {
+                    jobs.push(Job::Pair(PairJob {
                         reference: previous,
                         rotated: captured.clone(),
                         commanded_deg,
                         seed_deg,
                         write_reference: !previous_written,
-                    });
+                    }));
                     self.held = Some((captured, true));
                     return jobs;
                 }
@@ -411,24 +431,10 @@ mod tests {
 
     /// Frames each job writes: (frame id, restored?).
     fn written(jobs: &[Job<u32>]) -> Vec<(u32, bool)> {
-        let mut out = Vec::new();
-        for job in jobs {
-            match job {
-                Job::Pair {
-                    reference,
-                    rotated,
-                    write_reference,
-                    ..
-                } => {
-                    if *write_reference {
-                        out.push((reference.frame, true));
-                    }
-                    out.push((rotated.frame, true));
-                }
-                Job::Unrestored { frame, .. } => out.push((frame.frame, false)),
-            }
-        }
-        out
+        jobs.iter()
+            .flat_map(Job::written)
+            .map(|(c, restored)| (c.frame, restored))
+            .collect()
     }
 
     #[test]
@@ -438,13 +444,13 @@ mod tests {
         let jobs = p.push(cap(1, Some(5.0)));
         match &jobs[..] {
             [
-                Job::Pair {
+                Job::Pair(PairJob {
                     reference,
                     rotated,
                     commanded_deg,
                     seed_deg,
                     write_reference,
-                },
+                }),
             ] => {
                 assert_eq!((reference.frame, rotated.frame), (0, 1));
                 assert_eq!(*commanded_deg, 5.0);
@@ -456,13 +462,13 @@ mod tests {
         let jobs = p.push(cap(2, Some(0.0)));
         match &jobs[..] {
             [
-                Job::Pair {
+                Job::Pair(PairJob {
                     reference,
                     rotated,
                     commanded_deg,
                     write_reference,
                     ..
-                },
+                }),
             ] => {
                 assert_eq!((reference.frame, rotated.frame), (1, 2));
                 assert_eq!(*commanded_deg, -5.0);
@@ -489,11 +495,11 @@ mod tests {
         });
         match &jobs[..] {
             [
-                Job::Pair {
+                Job::Pair(PairJob {
                     seed_deg,
                     commanded_deg,
                     ..
-                },
+                }),
             ] => {
                 assert!((seed_deg - 5.10).abs() < 1e-9);
                 assert_eq!(*commanded_deg, 5.0);

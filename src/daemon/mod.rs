@@ -2,9 +2,20 @@
 //! `wiperd --simulate --output ./wiperd-out` on simulated hardware.
 //!
 //! - [`config`]: the TOML file and flags;
-//! - [`cycle`]: pairing, calibration tracking, backoff (pure);
-//! - [`service`]: the capture, restoration and writing stages;
-//! - [`hardware`]: the camera and pan unit, real or simulated;
+//! - [`capture_core`]: the capture loop's decisions as a state machine with
+//!   no I/O (camera and pan unit lost and found, retries, back-off, the
+//!   cycle limit, stopping);
+//! - [`cycle`]: pairing, calibration tracking, back-off, the stream items
+//!   (pure);
+//! - [`stages`]: the capture, restore and write stages, one file each;
+//!   [`service`] wires them together (`serve`);
+//! - [`restorer`]: the [`restorer::StreamRestorer`] the restore stage runs
+//!   (the seam for a stateful restorer) and today's pairwise one;
+//! - [`records`]: the `frames.jsonl` record of each written frame;
+//! - [`counters`], [`shutdown`], [`rate_limit`], [`progress`]: the run's
+//!   counts, the shutdown token, log rate limiting, the progress line;
+//! - [`hardware`]: the camera and pan unit (the HAL's traits), real or
+//!   simulated;
 //! - [`output`] and [`retention`]: what goes to disk and what is deleted;
 //! - [`notify`]: systemd readiness, watchdog and status.
 //!
@@ -14,15 +25,25 @@
 //! pan + one capture = one pair). The first pair writes both its frames, every
 //! later pair its newer one, so each captured frame is written once:
 //! `DIR/YYYY-MM-DD/<UTC time>-c<cycle>-{ref,rot,raw}.{png,jpg}` plus a line in
-//! `DIR/frames.jsonl`. `raw` frames are written unrestored, with a `reason`
-//! (pan unit silent, camera lost before the partner frame, restoration
-//! failed). With the pan unit silent, frames keep coming at the retry pace
-//! (0.5 s doubling to 10 s). A lost or timing-out camera is reopened with the
-//! same backoff. Log events: `camera_lost`, `camera_found`, `ptz_lost`,
+//! `DIR/frames.jsonl`; with `output.raw = true` also the frame as captured,
+//! `<UTC time>-c<cycle>-raw.png`, named as `raw_file`. `raw` frames are
+//! written unrestored, with a `reason` (pan unit silent, camera lost before
+//! the partner frame, partner dropped, restoration failed, stopped). With
+//! the pan unit silent, frames keep coming at the retry pace (0.5 s
+//! doubling to 10 s). A lost or timing-out camera is reopened with the
+//! same backoff. Without a cycle limit a stage that falls behind makes the
+//! one before it drop work (counted, logged as `dropped`); with `--cycles
+//! N` the stages wait for each other and the run ends once every frame of
+//! its N pairs is written. Retention deletes oldest first and trims
+//! `frames.jsonl` of what it deleted in the same pass; on a volume too
+//! small for `output.retention.min_free_bytes` it warns once and keeps the
+//! newest frames. Log events: `camera_lost`, `camera_found`, `ptz_lost`,
 //! `ptz_found`, `calibration_warning`, `write_failed`, `write_resumed`,
-//! `dropped`. SIGTERM/SIGINT stop (exit 0) after at most a 2 s drain; SIGHUP
+//! `dropped`, `retention_floor_unreachable`. SIGTERM/SIGINT stop (exit 0)
+//! after at most `service.stop_timeout_s` (10 s) of draining; SIGHUP
 //! re-reads `--config`. systemd's `WatchdogSec` must exceed the longest
-//! blocking hardware call (`ptz.move_timeout_ms`, `camera.timeout_ms`).
+//! blocking hardware call (`ptz.move_timeout_ms`, `camera.timeout_ms`),
+//! and `TimeoutStopSec` the drain time.
 
 pub mod capture_core;
 pub mod config;

@@ -1,5 +1,11 @@
 //! systemd's notification protocol (sd_notify): `READY=1`, `WATCHDOG=1`,
 //! `STATUS=...` as datagrams to `$NOTIFY_SOCKET`. A no-op when unset.
+//!
+//! Hand-written rather than a crate on purpose: the protocol is one
+//! datagram of `KEY=VALUE` lines to a path (or an abstract name after `@`),
+//! which `std::os::unix::net::UnixDatagram` sends in a few lines with no
+//! `unsafe`; the crates for it either link libsystemd (a C dependency the
+//! target may lack) or wrap the same few lines behind a larger API.
 
 use std::os::unix::net::UnixDatagram;
 use std::time::Duration;

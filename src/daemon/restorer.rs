@@ -3,7 +3,7 @@
 //! frame with the one before it and restores the pair through a
 //! [`PairRestorer`] (the [`Pipeline`], or a fake in tests).
 
-use super::cycle::{Captured, Job, Pairing, StreamItem, Unpaired};
+use super::cycle::{Job, PairJob, Pairing, StreamItem, Unpaired};
 use super::output::{OutFrame, Role};
 use super::progress::PairReport;
 use super::records::{RestoredAs, fraction_set, movers_in, restored, unrestored};
@@ -63,16 +63,22 @@ pub trait StreamRestorer: Send + 'static {
     fn set_params(&mut self, params: Params) -> Result<(), PipelineError>;
 }
 
+/// The two frames of a pair to restore.
+#[derive(Debug, Clone, Copy)]
+pub struct PairImages<'a> {
+    pub reference: &'a RgbImage,
+    pub rotated: &'a RgbImage,
+    /// Where the angle search starts (rotated minus reference), degrees.
+    pub seed_deg: f64,
+}
+
 /// Restores one pair: the [`Pipeline`]; tests use fakes.
 pub trait PairRestorer: Send + 'static {
     /// Restores into `out`, which is kept from pair to pair so its frames
-    /// are not allocated again. `seed_deg`: where the angle search starts
-    /// (rotated minus reference).
+    /// are not allocated again.
     fn restore_into(
         &mut self,
-        reference: &RgbImage,
-        rotated: &RgbImage,
-        seed_deg: f64,
+        pair: PairImages<'_>,
         out: &mut Restoration,
     ) -> Result<(), PipelineError>;
     fn set_params(&mut self, params: Params) -> Result<(), PipelineError>;
@@ -81,12 +87,10 @@ pub trait PairRestorer: Send + 'static {
 impl PairRestorer for Pipeline {
     fn restore_into(
         &mut self,
-        reference: &RgbImage,
-        rotated: &RgbImage,
-        seed_deg: f64,
+        pair: PairImages<'_>,
         out: &mut Restoration,
     ) -> Result<(), PipelineError> {
-        Pipeline::restore_into(self, reference, rotated, seed_deg, out)
+        Pipeline::restore_into(self, pair.reference, pair.rotated, pair.seed_deg, out)
     }
 
     /// Only the thresholds change: the correction tables stay.
@@ -115,43 +119,31 @@ impl<R: PairRestorer> PairedStream<R> {
     }
 
     fn run(&mut self, job: Job<Arc<Frame>>) -> Batch {
-        match job {
-            Job::Unrestored { frame, why } => Batch {
-                frames: vec![unrestored(&frame, why)],
-                outcome: Outcome::Unrestored,
-            },
-            Job::Pair {
-                reference,
-                rotated,
-                commanded_deg,
-                seed_deg,
-                write_reference,
-            } => {
-                let result = self.restorer.restore_into(
-                    &reference.frame.image,
-                    &rotated.frame.image,
-                    seed_deg,
-                    &mut self.restoration,
-                );
-                match result {
-                    Ok(()) => pair_batch(
-                        &self.restoration,
-                        [&reference, &rotated],
-                        commanded_deg,
-                        seed_deg,
-                        write_reference,
-                    ),
-                    Err(e) => {
-                        let mut frames = Vec::new();
-                        if write_reference {
-                            frames.push(unrestored(&reference, Unpaired::RestoreFailed));
-                        }
-                        frames.push(unrestored(&rotated, Unpaired::RestoreFailed));
-                        Batch {
-                            frames,
-                            outcome: Outcome::Failed(e),
-                        }
-                    }
+        let pair = match job {
+            Job::Unrestored { frame, why } => {
+                return Batch {
+                    frames: vec![unrestored(&frame, why)],
+                    outcome: Outcome::Unrestored,
+                };
+            }
+            Job::Pair(pair) => pair,
+        };
+        let images = PairImages {
+            reference: &pair.reference.frame.image,
+            rotated: &pair.rotated.frame.image,
+            seed_deg: pair.seed_deg,
+        };
+        match self.restorer.restore_into(images, &mut self.restoration) {
+            Ok(()) => pair_batch(&self.restoration, &pair),
+            Err(e) => {
+                let mut frames = Vec::new();
+                if pair.write_reference {
+                    frames.push(unrestored(&pair.reference, Unpaired::RestoreFailed));
+                }
+                frames.push(unrestored(&pair.rotated, Unpaired::RestoreFailed));
+                Batch {
+                    frames,
+                    outcome: Outcome::Failed(e),
                 }
             }
         }
@@ -180,23 +172,17 @@ impl<R: PairRestorer> StreamRestorer for PairedStream<R> {
 
 /// The frames a restored pair writes: its newer one, and its reference
 /// when no earlier pair wrote it.
-fn pair_batch(
-    r: &Restoration,
-    [reference, rotated]: [&Captured<Arc<Frame>>; 2],
-    commanded_deg: f64,
-    seed_deg: f64,
-    write_reference: bool,
-) -> Batch {
+fn pair_batch(r: &Restoration, pair: &PairJob<Arc<Frame>>) -> Batch {
     let noise_rot = fraction_set(&r.noise_rotated);
     let what = |noise_fraction| RestoredAs {
-        commanded_pan_deg: commanded_deg,
+        commanded_pan_deg: pair.commanded_deg,
         estimated_pan_deg: r.pan_deg,
         noise_fraction,
     };
     let mut frames = Vec::new();
-    if write_reference {
+    if pair.write_reference {
         frames.push(restored(
-            reference,
+            &pair.reference,
             Role::Reference,
             &r.restored_reference,
             what(fraction_set(&r.noise_reference)),
@@ -204,7 +190,7 @@ fn pair_batch(
         ));
     }
     frames.push(restored(
-        rotated,
+        &pair.rotated,
         Role::Rotated,
         &r.restored_rotated,
         what(noise_rot),
@@ -213,9 +199,9 @@ fn pair_batch(
     Batch {
         frames,
         outcome: Outcome::Restored(PairReport {
-            cycle: rotated.cycle,
-            commanded_deg,
-            seed_deg,
+            cycle: pair.rotated.cycle,
+            commanded_deg: pair.commanded_deg,
+            seed_deg: pair.seed_deg,
             estimated_deg: r.pan_deg,
             noise_fraction: noise_rot,
             movers: r

@@ -11,7 +11,7 @@ use super::notify::Notifier;
 use super::output::{self, OutputSettings};
 use super::restorer::{Batch, StreamRestorer};
 use super::shutdown::Shutdown;
-use super::stages::{capture, restore, write};
+use super::stages::{Shared, capture, restore, write};
 use crate::pipeline::Params;
 use std::future::Future;
 use std::sync::Arc;
@@ -105,13 +105,16 @@ pub async fn serve(
     let (batch_tx, batch_rx) = mpsc::channel::<Batch>(settings.write_queue.max(1));
     let busy = Arc::new(restore::BusySince::default());
 
+    let shared = Shared {
+        live: live.clone(),
+        counters: counters.clone(),
+        shutdown: stop.clone(),
+    };
     let restore_ctx = restore::RestoreContext {
         items: item_rx,
         batches: batch_tx,
-        live: live.clone(),
-        counters: counters.clone(),
+        shared: shared.clone(),
         busy: busy.clone(),
-        shutdown: stop.clone(),
         lossless,
     };
     let restore_thread = std::thread::Builder::new()
@@ -120,11 +123,9 @@ pub async fn serve(
         .expect("spawning a thread");
     let write_ctx = write::WriteContext {
         batches: batch_rx,
-        live: live.clone(),
-        counters: counters.clone(),
+        shared,
         notifier: settings.notifier.clone(),
         progress: settings.progress,
-        shutdown: stop.clone(),
     };
     let write_thread = std::thread::Builder::new()
         .name("wiperd-write".into())

@@ -3,7 +3,7 @@
 
 use super::*;
 use crate::daemon::output::{FrameRecord, ImageFormat, LOG_NAME, Role, Writer};
-use crate::daemon::restorer::{PairRestorer, PairedStream};
+use crate::daemon::restorer::{PairImages, PairRestorer, PairedStream};
 use crate::daemon::retention::Limits;
 use crate::pipeline::{PipelineError, Restoration, StageTimings, Thresholds};
 use image::{GrayImage, RgbImage};
@@ -190,11 +190,14 @@ struct FakeRestorer {
 impl PairRestorer for FakeRestorer {
     fn restore_into(
         &mut self,
-        reference: &RgbImage,
-        rotated: &RgbImage,
-        seed_deg: f64,
+        pair: PairImages<'_>,
         out: &mut Restoration,
     ) -> Result<(), PipelineError> {
+        let PairImages {
+            reference,
+            rotated,
+            seed_deg,
+        } = pair;
         std::thread::sleep(self.delay);
         self.restorations.fetch_add(1, Ordering::SeqCst);
         let (w, h) = reference.dimensions();
@@ -532,19 +535,28 @@ async fn persistent_angle_gap_raises_one_calibration_warning() {
     assert_eq!(ok.summary.calibration_warnings, 0);
 }
 
-/// A stop request ends the run: what was captured is written (the frame
-/// in flight when the stop came is not taken), the summary says so.
-#[tokio::test]
-async fn shutdown_future_stops_the_daemon() {
-    let (camera, stop) = CameraScript::stopping_at(6);
+/// A run without a cycle limit, stopped while taking frame `at`, with the
+/// pan unit silent or not.
+async fn run_stopped_at(at: u64, pan_silent: bool) -> Run {
+    let (camera, stop) = CameraScript::stopping_at(at);
+    let pan = Arc::new(PanScript::default());
+    pan.silent.store(pan_silent, Ordering::SeqCst);
     let setup = Setup {
         camera,
+        pan,
         // Room for every frame: a busy test machine must not make this
         // run drop one.
         restore_queue: 64,
         ..Setup::new(fast(), None)
     };
-    let r = run_with(setup, |_| {}, stop).await;
+    run_with(setup, |_| {}, stop).await
+}
+
+/// A stop request ends the run: what was captured is written (the frame
+/// in flight when the stop came is not taken), the summary says so.
+#[tokio::test]
+async fn shutdown_future_stops_the_daemon() {
+    let r = run_stopped_at(6, false).await;
     let want = Summary {
         captured: 5,
         pairs: 4,
@@ -560,15 +572,7 @@ async fn shutdown_future_stops_the_daemon() {
 /// its partner, unrestored, saying why.
 #[tokio::test(start_paused = true)]
 async fn shutdown_writes_the_held_frame_unrestored() {
-    let (camera, stop) = CameraScript::stopping_at(3);
-    let pan = Arc::new(PanScript::default());
-    pan.silent.store(true, Ordering::SeqCst);
-    let setup = Setup {
-        camera,
-        pan,
-        ..Setup::new(fast(), None)
-    };
-    let r = run_with(setup, |_| {}, stop).await;
+    let r = run_stopped_at(3, true).await;
     let want = Summary {
         captured: 2,
         written_unrestored: 2,

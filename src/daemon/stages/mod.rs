@@ -16,3 +16,35 @@
 pub mod capture;
 pub mod restore;
 pub mod write;
+
+use super::counters::Counters;
+use super::service::Live;
+use super::shutdown::Shutdown;
+use std::sync::Arc;
+use tokio::sync::watch;
+
+/// What every stage thread shares: the live settings, the counts, the
+/// shutdown token.
+#[derive(Debug, Clone)]
+pub struct Shared {
+    pub live: watch::Receiver<Live>,
+    pub counters: Arc<Counters>,
+    pub shutdown: Shutdown,
+}
+
+impl Shared {
+    /// Counts and logs the frames a stage gave up on at the drain deadline
+    /// (`not_yet`: "restored", "written").
+    fn abandoned(&self, stage: &'static str, not_yet: &str, frames: u64) {
+        if frames == 0 {
+            return;
+        }
+        tracing::warn!(
+            event = "dropped",
+            stage,
+            frames,
+            "stopping: abandoned frames not yet {not_yet}; raise service.stop_timeout_s to keep them"
+        );
+        self.counters.add(frames, |s| &mut s.dropped);
+    }
+}

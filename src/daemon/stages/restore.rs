@@ -5,11 +5,10 @@ use super::super::counters::Counters;
 use super::super::cycle::{Calibration, StreamItem};
 use super::super::rate_limit::RateLimit;
 use super::super::restorer::{Batch, Outcome, StreamRestorer};
-use super::super::service::Live;
-use super::super::shutdown::Shutdown;
+use super::Shared;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
-use tokio::sync::{mpsc, watch};
+use tokio::sync::mpsc;
 use tracing::{info, warn};
 use wiperd_hal::Frame;
 
@@ -37,23 +36,21 @@ impl BusySince {
 pub struct RestoreContext {
     pub items: mpsc::Receiver<StreamItem<Arc<Frame>>>,
     pub batches: mpsc::Sender<Batch>,
-    pub live: watch::Receiver<Live>,
-    pub counters: Arc<Counters>,
+    pub shared: Shared,
     pub busy: Arc<BusySince>,
-    pub shutdown: Shutdown,
     /// Wait for the writer instead of dropping (a run with a cycle limit).
     pub lossless: bool,
 }
 
 /// Runs until the capture stage hangs up and the queue is empty.
 pub fn run(mut restorer: Box<dyn StreamRestorer>, mut ctx: RestoreContext) {
-    let mut calibration = Calibration::new(6, ctx.live.borrow().params.search_range_deg);
+    let mut calibration = Calibration::new(6, ctx.shared.live.borrow().params.search_range_deg);
     let mut dropped_log = RateLimit::new(Duration::from_secs(10));
     let mut out = Vec::new();
     let mut abandoned = 0u64;
     while let Some(item) = ctx.items.blocking_recv() {
-        if ctx.live.has_changed().unwrap_or(false) {
-            let params = ctx.live.borrow_and_update().params;
+        if ctx.shared.live.has_changed().unwrap_or(false) {
+            let params = ctx.shared.live.borrow_and_update().params;
             match restorer.set_params(params) {
                 Ok(()) => calibration.set_search_range(params.search_range_deg),
                 Err(e) => warn!(error = %e, "pipeline: keeping the old thresholds"),
@@ -61,7 +58,8 @@ pub fn run(mut restorer: Box<dyn StreamRestorer>, mut ctx: RestoreContext) {
         }
         // Past the drain deadline frames are not restored any more; breaks
         // still are, so that held frames reach the writer's count.
-        if matches!(item, StreamItem::Frame(_)) && ctx.shutdown.past_deadline(Instant::now()) {
+        if matches!(item, StreamItem::Frame(_)) && ctx.shared.shutdown.past_deadline(Instant::now())
+        {
             abandoned += 1;
             continue;
         }
@@ -69,21 +67,13 @@ pub fn run(mut restorer: Box<dyn StreamRestorer>, mut ctx: RestoreContext) {
         restorer.push(item, &mut out);
         ctx.busy.set(None);
         for batch in out.drain(..) {
-            note(&batch, &mut calibration, &ctx.counters);
+            note(&batch, &mut calibration, &ctx.shared.counters);
             if !hand_on(batch, &ctx, &mut dropped_log) {
                 return;
             }
         }
     }
-    if abandoned > 0 {
-        warn!(
-            event = "dropped",
-            stage = "restore",
-            frames = abandoned,
-            "stopping: abandoned frames not yet restored"
-        );
-        ctx.counters.add(abandoned, |s| &mut s.dropped);
-    }
+    ctx.shared.abandoned("restore", "restored", abandoned);
 }
 
 /// Logs a batch's outcome and feeds the calibration check.
@@ -122,7 +112,7 @@ fn hand_on(batch: Batch, ctx: &RestoreContext, dropped_log: &mut RateLimit) -> b
         Ok(()) => true,
         Err(mpsc::error::TrySendError::Full(batch)) => {
             let n = batch.frames.len() as u64;
-            let total = ctx.counters.add(n, |s| &mut s.dropped);
+            let total = ctx.shared.counters.add(n, |s| &mut s.dropped);
             if let Some(more) = dropped_log.allow(Instant::now()) {
                 warn!(
                     event = "dropped",

@@ -1,29 +1,25 @@
 //! The write stage: writes each batch's frames (and their log lines),
 //! counts what was written and what failed, prints the progress line.
 
-use super::super::counters::Counters;
 use super::super::notify::Notifier;
 use super::super::output::Writer;
 use super::super::progress::progress_line;
 use super::super::rate_limit::RateLimit;
 use super::super::restorer::{Batch, Outcome};
-use super::super::service::Live;
-use super::super::shutdown::Shutdown;
+use super::Shared;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
-use tokio::sync::{mpsc, watch};
+use tokio::sync::mpsc;
 use tracing::{info, warn};
 
 /// What the write stage works with, besides its writer.
 #[derive(Debug)]
 pub struct WriteContext {
     pub batches: mpsc::Receiver<Batch>,
-    pub live: watch::Receiver<Live>,
-    pub counters: Arc<Counters>,
+    pub shared: Shared,
     pub notifier: Arc<Notifier>,
     /// Print a line per pair on stdout.
     pub progress: bool,
-    pub shutdown: Shutdown,
 }
 
 /// Runs until the restore stage hangs up and the queue is empty.
@@ -32,12 +28,12 @@ pub fn run(mut writer: Writer, mut ctx: WriteContext) {
     let mut failure_log = RateLimit::new(Duration::from_secs(60));
     let mut abandoned = 0u64;
     while let Some(batch) = ctx.batches.blocking_recv() {
-        if ctx.live.has_changed().unwrap_or(false) {
-            writer.set_settings(ctx.live.borrow_and_update().output);
+        if ctx.shared.live.has_changed().unwrap_or(false) {
+            writer.set_settings(ctx.shared.live.borrow_and_update().output);
         }
         // After a stop request, finish within the drain time; what is left
         // is abandoned (never half-written).
-        if ctx.shutdown.past_deadline(Instant::now()) {
+        if ctx.shared.shutdown.past_deadline(Instant::now()) {
             abandoned += batch.frames.len() as u64;
             continue;
         }
@@ -47,7 +43,7 @@ pub fn run(mut writer: Writer, mut ctx: WriteContext) {
             match writer.write(frame) {
                 Ok(rec) => {
                     wrote += 1;
-                    ctx.counters.bump(|s| {
+                    ctx.shared.counters.bump(|s| {
                         if restored {
                             &mut s.written_restored
                         } else {
@@ -61,7 +57,7 @@ pub fn run(mut writer: Writer, mut ctx: WriteContext) {
                     }
                 }
                 Err(e) => {
-                    let n = ctx.counters.bump(|s| &mut s.write_failures);
+                    let n = ctx.shared.counters.bump(|s| &mut s.write_failures);
                     failing = true;
                     if let Some(more) = failure_log.allow(Instant::now()) {
                         warn!(event = "write_failed", total = n, since_last = more, error = %e, "cannot write frames (disk full or read-only?): dropping them, still capturing");
@@ -77,13 +73,5 @@ pub fn run(mut writer: Writer, mut ctx: WriteContext) {
             ctx.notifier.status(&line);
         }
     }
-    if abandoned > 0 {
-        warn!(
-            event = "dropped",
-            stage = "write",
-            frames = abandoned,
-            "stopping: abandoned frames not yet written"
-        );
-        ctx.counters.add(abandoned, |s| &mut s.dropped);
-    }
+    ctx.shared.abandoned("write", "written", abandoned);
 }
