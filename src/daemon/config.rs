@@ -700,6 +700,28 @@ mod tests {
 
     const SHIPPED: &str = include_str!("../../deploy/wiperd.toml");
 
+    /// The drain after SIGTERM must end before systemd kills the process.
+    #[test]
+    fn stop_timeout_is_below_the_units_timeout_stop_sec() {
+        for unit in [
+            include_str!("../../systemd/wiperd.service"),
+            include_str!("../../systemd/wiperd@.service"),
+        ] {
+            let secs: f64 = unit
+                .lines()
+                .find_map(|l| l.strip_prefix("TimeoutStopSec="))
+                .and_then(|v| v.trim().strip_suffix('s'))
+                .and_then(|v| v.parse().ok())
+                .expect("TimeoutStopSec=<n>s in the unit");
+            let drain = ServiceConfig::default().stop_timeout_s;
+            // The drain, the stages' one second of grace, and a margin.
+            assert!(
+                drain + 3.0 <= secs,
+                "stop_timeout_s {drain} vs TimeoutStopSec={secs}s"
+            );
+        }
+    }
+
     #[test]
     fn shipped_config_is_the_defaults() {
         assert_eq!(parse(SHIPPED).unwrap(), Config::default());
