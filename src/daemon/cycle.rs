@@ -15,7 +15,7 @@ use std::collections::VecDeque;
 use std::time::Duration;
 
 /// A captured frame and where the camera was.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Captured<F> {
     pub frame: F,
     /// The commanded position the frame was taken at; `None` when the pan
@@ -38,6 +38,8 @@ pub enum Unpaired {
     Shutdown,
     /// The restoration of its pair failed.
     RestoreFailed,
+    /// Its partner frame was dropped because restoration was behind.
+    PartnerDropped,
 }
 
 impl Unpaired {
@@ -47,28 +49,82 @@ impl Unpaired {
             Unpaired::CameraLost => "camera lost before the paired frame was taken",
             Unpaired::Shutdown => "stopped before the paired frame was taken",
             Unpaired::RestoreFailed => "restoration failed",
+            Unpaired::PartnerDropped => "restoration was behind: the paired frame was dropped",
         }
     }
+}
+
+/// Why the stream of frames has a gap: the frame before the break and the
+/// one after it must not be paired.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ChainBreak {
+    /// The camera was lost (it may come back).
+    CameraLost,
+    /// The daemon is stopping (or the cycle limit was reached): no frame
+    /// follows.
+    Shutdown,
+    /// This many frames were captured but dropped before restoration
+    /// because it was behind.
+    Dropped(u64),
+}
+
+impl ChainBreak {
+    /// The reason a frame left without a partner by this break is written
+    /// unrestored.
+    pub fn unpaired(self) -> Unpaired {
+        match self {
+            ChainBreak::CameraLost => Unpaired::CameraLost,
+            ChainBreak::Shutdown => Unpaired::Shutdown,
+            ChainBreak::Dropped(_) => Unpaired::PartnerDropped,
+        }
+    }
+}
+
+/// What the capture stage hands the restore stage, in capture order.
+#[derive(Debug, Clone, PartialEq)]
+pub enum StreamItem<F> {
+    Frame(Captured<F>),
+    Break(ChainBreak),
 }
 
 /// Work the pairing hands on.
 #[derive(Debug, Clone)]
 pub enum Job<F> {
     /// Restore this pair.
-    Pair {
-        reference: Captured<F>,
-        rotated: Captured<F>,
-        /// Rotated position minus reference position, as commanded.
-        commanded_deg: f64,
-        /// Where the angle search starts: the difference of the device's
-        /// reported positions where it has them, else the commanded angle.
-        seed_deg: f64,
-        /// Write the reference frame's restoration too (it has not been
-        /// written by an earlier pair).
-        write_reference: bool,
-    },
+    Pair(PairJob<F>),
     /// Write this frame as it was captured, marked unrestored.
     Unrestored { frame: Captured<F>, why: Unpaired },
+}
+
+/// A pair to restore.
+#[derive(Debug, Clone)]
+pub struct PairJob<F> {
+    pub reference: Captured<F>,
+    pub rotated: Captured<F>,
+    /// Rotated position minus reference position, as commanded.
+    pub commanded_deg: f64,
+    /// Where the angle search starts: the difference of the device's
+    /// reported positions where it has them, else the commanded angle.
+    pub seed_deg: f64,
+    /// Write the reference frame's restoration too (it has not been
+    /// written by an earlier pair).
+    pub write_reference: bool,
+}
+
+impl<F> Job<F> {
+    /// The frames this job writes, in order, and whether restored.
+    pub fn written(&self) -> Vec<(&Captured<F>, bool)> {
+        match self {
+            Job::Pair(pair) => {
+                let reference = pair.write_reference.then_some((&pair.reference, true));
+                reference
+                    .into_iter()
+                    .chain([(&pair.rotated, true)])
+                    .collect()
+            }
+            Job::Unrestored { frame, .. } => vec![(frame, false)],
+        }
+    }
 }
 
 /// Smallest position difference that counts as a pan, degrees.
@@ -106,13 +162,13 @@ impl<F: Clone> Pairing<F> {
                         }
                         _ => commanded_deg,
                     };
-                    jobs.push(Job::Pair {
+                    jobs.push(Job::Pair(PairJob {
                         reference: previous,
                         rotated: captured.clone(),
                         commanded_deg,
                         seed_deg,
                         write_reference: !previous_written,
-                    });
+                    }));
                     self.held = Some((captured, true));
                     return jobs;
                 }
@@ -144,8 +200,18 @@ impl<F: Clone> Pairing<F> {
 
 /// The commanded pan from `a` to `b`, if both positions are known and differ.
 fn pan_between<F>(a: &Captured<F>, b: &Captured<F>) -> Option<f64> {
-    let delta = b.position_deg? - a.position_deg?;
+    commanded_pan(a.position_deg, b.position_deg)
+}
+
+fn commanded_pan(a: Option<f64>, b: Option<f64>) -> Option<f64> {
+    let delta = b? - a?;
     (delta.abs() >= MIN_PAN_DEG).then_some(delta)
+}
+
+/// True when a frame at commanded position `b` pairs with the frame before
+/// it, at `a` (both known, and apart by a pan).
+pub fn forms_pair(a: Option<f64>, b: Option<f64>) -> bool {
+    commanded_pan(a, b).is_some()
 }
 
 /// The two positions the camera alternates between.
@@ -365,24 +431,10 @@ mod tests {
 
     /// Frames each job writes: (frame id, restored?).
     fn written(jobs: &[Job<u32>]) -> Vec<(u32, bool)> {
-        let mut out = Vec::new();
-        for job in jobs {
-            match job {
-                Job::Pair {
-                    reference,
-                    rotated,
-                    write_reference,
-                    ..
-                } => {
-                    if *write_reference {
-                        out.push((reference.frame, true));
-                    }
-                    out.push((rotated.frame, true));
-                }
-                Job::Unrestored { frame, .. } => out.push((frame.frame, false)),
-            }
-        }
-        out
+        jobs.iter()
+            .flat_map(Job::written)
+            .map(|(c, restored)| (c.frame, restored))
+            .collect()
     }
 
     #[test]
@@ -392,13 +444,13 @@ mod tests {
         let jobs = p.push(cap(1, Some(5.0)));
         match &jobs[..] {
             [
-                Job::Pair {
+                Job::Pair(PairJob {
                     reference,
                     rotated,
                     commanded_deg,
                     seed_deg,
                     write_reference,
-                },
+                }),
             ] => {
                 assert_eq!((reference.frame, rotated.frame), (0, 1));
                 assert_eq!(*commanded_deg, 5.0);
@@ -410,13 +462,13 @@ mod tests {
         let jobs = p.push(cap(2, Some(0.0)));
         match &jobs[..] {
             [
-                Job::Pair {
+                Job::Pair(PairJob {
                     reference,
                     rotated,
                     commanded_deg,
                     write_reference,
                     ..
-                },
+                }),
             ] => {
                 assert_eq!((reference.frame, rotated.frame), (1, 2));
                 assert_eq!(*commanded_deg, -5.0);
@@ -443,11 +495,11 @@ mod tests {
         });
         match &jobs[..] {
             [
-                Job::Pair {
+                Job::Pair(PairJob {
                     seed_deg,
                     commanded_deg,
                     ..
-                },
+                }),
             ] => {
                 assert!((seed_deg - 5.10).abs() < 1e-9);
                 assert_eq!(*commanded_deg, 5.0);
