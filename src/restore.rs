@@ -1,14 +1,16 @@
 //! `wiperd restore`: the pipeline on a recorded pair, from files to files.
 //!
-//! Everything is checked before anything is written, and the outputs are
-//! written into a temporary directory beside `--out` and moved into place only
-//! when all of them exist, so a failure leaves no partial output.
+//! Everything is checked before anything is written (file headers before
+//! decoding, see [`FrameLimits`]), and the outputs are written into a
+//! staging directory inside `--out` and moved into place only when all of
+//! them exist, so a failure leaves the old outputs, or none, never a mix.
 
 use crate::Failure;
-use crate::pipeline::{CameraModel, MAX_SIDE, Params, Pipeline, Restoration};
-use image::{ImageReader, RgbImage};
+use crate::pipeline::{CameraModel, Params, Pipeline, Restoration, params};
+use image::{DynamicImage, ImageDecoder, ImageFormat, ImageReader, RgbImage};
 use serde::Serialize;
 use std::fs;
+use std::io::{Cursor, Read};
 use std::path::{Path, PathBuf};
 
 #[derive(Debug, clap::Args)]
@@ -55,74 +57,43 @@ pub const OUTPUT_FILES: [&str; 6] = [
 ];
 
 pub fn run(args: RestoreArgs) -> Result<(), Failure> {
-    let usage = |m: String| Failure::new(Failure::USAGE, m);
-    if !(args.focal_px.is_finite() && args.focal_px > 0.0) {
-        return Err(usage(format!(
-            "--focal-px must be a positive number of pixels, got {}",
-            args.focal_px
-        )));
-    }
-    if !(args.pan_deg.is_finite() && args.pan_deg.abs() < 45.0) {
-        return Err(usage(format!(
-            "--pan-deg must be a finite angle below 45 degrees, got {}",
-            args.pan_deg
-        )));
-    }
-    if !args.k1.is_finite() {
-        return Err(usage(format!(
-            "--k1 must be a finite number, got {}",
-            args.k1
-        )));
-    }
-    if let Some(t) = args.t1
-        && !(t.is_finite() && t > 0.0)
-    {
-        return Err(usage(format!("--t1 must be a positive number, got {t}")));
-    }
-    if let Some(t) = args.t2
-        && !(t.is_finite() && t > 0.0 && t <= 1.0)
-    {
-        return Err(usage(format!("--t2 must be a number in (0, 1], got {t}")));
-    }
-    if !(args.search_range_deg.is_finite()
-        && args.search_range_deg > 0.0
-        && args.search_range_deg <= 10.0)
-    {
-        return Err(usage(format!(
-            "--search-range-deg must be in (0, 10], got {}",
-            args.search_range_deg
-        )));
-    }
-
-    let reference = read_frame(&args.reference)?;
-    let rotated = read_frame(&args.rotated)?;
-    if reference.dimensions() != rotated.dimensions() {
-        return Err(Failure::new(
-            Failure::DATA,
-            format!(
-                "{}: image is {}x{} but {} is {}x{}; a pair must have one size",
-                args.rotated.display(),
-                rotated.width(),
-                rotated.height(),
-                args.reference.display(),
-                reference.width(),
-                reference.height()
-            ),
-        ));
-    }
-
-    let model = CameraModel {
-        width: reference.width(),
-        height: reference.height(),
-        focal_px: args.focal_px,
-        k1: args.k1,
-        shading: args.shading,
-    };
+    let usage = |e: params::Invalid| Failure::new(Failure::USAGE, e.for_flag());
+    params::check_pan_deg(args.pan_deg).map_err(usage)?;
     let params = Params {
         t1: args.t1,
         t2: args.t2,
         search_range_deg: args.search_range_deg,
     };
+    params.validate().map_err(usage)?;
+
+    // Headers first: sizes are checked before anything is decoded.
+    let limits = FrameLimits::default();
+    let reference = FrameFile::read(&args.reference, &limits)?;
+    let rotated = FrameFile::read(&args.rotated, &limits)?;
+    if reference.size != rotated.size {
+        return Err(Failure::new(
+            Failure::DATA,
+            format!(
+                "{}: image is {}x{} but {} is {}x{}; a pair must have one size",
+                args.rotated.display(),
+                rotated.size.0,
+                rotated.size.1,
+                args.reference.display(),
+                reference.size.0,
+                reference.size.1
+            ),
+        ));
+    }
+    let model = CameraModel {
+        width: reference.size.0,
+        height: reference.size.1,
+        focal_px: args.focal_px,
+        k1: args.k1,
+        shading: args.shading,
+    };
+    model.validate().map_err(usage)?;
+    let (reference, rotated) = (reference.decode()?, rotated.decode()?);
+
     let mut pipeline =
         Pipeline::new(model, params).map_err(|e| Failure::new(Failure::USAGE, e.to_string()))?;
     let restoration = pipeline
@@ -131,36 +102,169 @@ pub fn run(args: RestoreArgs) -> Result<(), Failure> {
     write_outputs(&args.out, &restoration, &Report::new(&args, &restoration))
 }
 
-/// Reads an image file as RGB8, refusing anything that is not a camera frame.
-pub fn read_frame(path: &Path) -> Result<RgbImage, Failure> {
-    let data = |m: String| Failure::new(Failure::DATA, format!("{}: {m}", path.display()));
-    let open = || {
-        ImageReader::open(path)
-            .map_err(|e| data(format!("cannot open: {e}")))?
+/// The largest frame file accepted, checked from its header before decoding.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FrameLimits {
+    /// Most bytes the decoded image may take in its own pixel format (a
+    /// 16-bit RGBA PNG takes 8 a pixel).
+    pub max_decoded_bytes: u64,
+    /// Largest file read.
+    pub max_file_bytes: u64,
+}
+
+impl Default for FrameLimits {
+    /// Room for the largest frame ([`params::MAX_PIXELS`]) at 16-bit RGBA.
+    fn default() -> Self {
+        FrameLimits {
+            max_decoded_bytes: params::MAX_PIXELS * 8,
+            max_file_bytes: params::MAX_PIXELS * 8,
+        }
+    }
+}
+
+/// A frame file read into memory, its header checked, not yet decoded.
+#[derive(Debug)]
+pub struct FrameFile {
+    path: PathBuf,
+    bytes: Vec<u8>,
+    limits: FrameLimits,
+    /// Width and height from the header.
+    pub size: (u32, u32),
+}
+
+impl FrameFile {
+    /// Reads `path` and checks its header: a PNG or JPEG of a camera
+    /// frame's size within `limits`, and for a JPEG, whole.
+    pub fn read(path: &Path, limits: &FrameLimits) -> Result<FrameFile, Failure> {
+        let data = |m: String| Failure::new(Failure::DATA, format!("{}: {m}", path.display()));
+        let file = fs::File::open(path).map_err(|e| data(format!("cannot open: {e}")))?;
+        let mut bytes = Vec::new();
+        file.take(limits.max_file_bytes + 1)
+            .read_to_end(&mut bytes)
+            .map_err(|e| data(format!("cannot read: {e}")))?;
+        if bytes.len() as u64 > limits.max_file_bytes {
+            return Err(data(format!(
+                "larger than {} bytes, too large to be a camera frame's file",
+                limits.max_file_bytes
+            )));
+        }
+        let mut frame = FrameFile {
+            path: path.to_path_buf(),
+            bytes,
+            limits: *limits,
+            size: (0, 0),
+        };
+        let (w, h, decoded, colour) = {
+            let decoder = frame.decoder(image::Limits::no_limits()).map_err(data)?;
+            let (w, h) = decoder.dimensions();
+            (w, h, decoder.total_bytes(), decoder.color_type())
+        };
+        if let Err(e) = params::check_frame_size(w, h) {
+            let which = if w < params::MIN_SIDE || h < params::MIN_SIDE {
+                "too small"
+            } else {
+                "too large"
+            };
+            return Err(data(format!(
+                "image is {w}x{h}, {which} to be a camera frame ({e})"
+            )));
+        }
+        if decoded > limits.max_decoded_bytes {
+            return Err(data(format!(
+                "image is {w}x{h} of {colour:?}, {decoded} bytes decoded, more than the {} accepted",
+                limits.max_decoded_bytes
+            )));
+        }
+        frame.size = (w, h);
+        Ok(frame)
+    }
+
+    /// The decoder, its header read, with `limits` set (none to read the
+    /// header, so that the checks above give their own message).
+    fn decoder(&self, limits: image::Limits) -> Result<Box<dyn ImageDecoder + '_>, String> {
+        let mut reader = ImageReader::new(Cursor::new(&self.bytes[..]))
             .with_guessed_format()
-            .map_err(|e| data(format!("cannot read: {e}")))
-    };
-    let reader = open()?;
-    if reader.format().is_none() {
-        return Err(data("not an image (expected PNG or JPEG)".into()));
+            .map_err(|e| format!("cannot read: {e}"))?;
+        match reader.format() {
+            Some(ImageFormat::Png) => {}
+            Some(ImageFormat::Jpeg) => check_jpeg_whole(&self.bytes)?,
+            _ => return Err("not an image (expected PNG or JPEG)".into()),
+        }
+        reader.limits(limits);
+        let decoder = reader
+            .into_decoder()
+            .map_err(|e| format!("not a readable image: {e}"))?;
+        Ok(Box::new(decoder))
     }
-    let (w, h) = reader
-        .into_dimensions()
-        .map_err(|e| data(format!("not a readable image: {e}")))?;
-    if w > MAX_SIDE || h > MAX_SIDE {
-        return Err(data(format!(
-            "image is {w}x{h}, too large to be a camera frame (at most {MAX_SIDE}x{MAX_SIDE})"
-        )));
+
+    /// Decodes the frame as RGB8.
+    pub fn decode(self) -> Result<RgbImage, Failure> {
+        let data = |m: String| Failure::new(Failure::DATA, format!("{}: {m}", self.path.display()));
+        // The checked header bounds the image; the decoder's own buffers
+        // are bounded too, with room for its working rows and tables.
+        let mut limits = image::Limits::default();
+        limits.max_image_width = Some(params::MAX_SIDE);
+        limits.max_image_height = Some(params::MAX_SIDE);
+        limits.max_alloc = Some(2 * self.limits.max_decoded_bytes);
+        let decoder = self.decoder(limits).map_err(data)?;
+        let img = DynamicImage::from_decoder(decoder)
+            .map_err(|e| data(format!("not a readable image: {e}")))?;
+        Ok(img.to_rgb8())
     }
-    if w < 16 || h < 16 {
-        return Err(data(format!(
-            "image is {w}x{h}, too small to be a camera frame (at least 16x16)"
-        )));
+}
+
+/// Reads an image file as RGB8, refusing anything that is not a whole
+/// camera frame within the default [`FrameLimits`].
+pub fn read_frame(path: &Path) -> Result<RgbImage, Failure> {
+    FrameFile::read(path, &FrameLimits::default())?.decode()
+}
+
+/// Refuses a JPEG that ends before its end-of-image marker. The decoder
+/// accepts a file cut inside (or right after the header of) its scan and
+/// fills the missing blocks with grey, so the cut is found here, by walking
+/// the marker segments (ITU T.81 B.1) to the EOI that ends the last scan.
+pub fn check_jpeg_whole(bytes: &[u8]) -> Result<(), String> {
+    const TRUNCATED: &str = "truncated JPEG: the file ends before its end-of-image marker (copied or written only in part?)";
+    if !bytes.starts_with(&[0xFF, 0xD8]) {
+        return Err("not a JPEG (no start-of-image marker)".into());
     }
-    let img = open()?
-        .decode()
-        .map_err(|e| data(format!("not a readable image: {e}")))?;
-    Ok(img.to_rgb8())
+    let mut i = 2;
+    loop {
+        // Fill bytes (0xFF) may precede a marker.
+        while bytes.get(i) == Some(&0xFF) && bytes.get(i + 1) == Some(&0xFF) {
+            i += 1;
+        }
+        let marker = match bytes.get(i..i + 2) {
+            Some([0xFF, m]) => *m,
+            Some(_) => return Err("corrupt JPEG: a marker was expected between segments".into()),
+            None => return Err(TRUNCATED.into()),
+        };
+        match marker {
+            0xD9 => return Ok(()),
+            // Markers without a length: TEM, RST0–7.
+            0x01 | 0xD0..=0xD7 => i += 2,
+            _ => {
+                let length = match bytes.get(i + 2..i + 4) {
+                    Some(&[hi, lo]) => u16::from_be_bytes([hi, lo]) as usize,
+                    _ => return Err(TRUNCATED.into()),
+                };
+                if length < 2 || i + 2 + length > bytes.len() {
+                    return Err(TRUNCATED.into());
+                }
+                i += 2 + length;
+                if marker == 0xDA {
+                    // Entropy-coded data: 0xFF is followed by a stuffed 0x00
+                    // or a restart marker inside it; anything else ends it.
+                    let scan = &bytes[i..];
+                    let end = scan
+                        .windows(2)
+                        .position(|p| p[0] == 0xFF && !matches!(p[1], 0x00 | 0xFF | 0xD0..=0xD7))
+                        .ok_or(TRUNCATED)?;
+                    i += end;
+                }
+            }
+        }
+    }
 }
 
 /// `report.json`.
@@ -199,25 +303,35 @@ impl<'a> Report<'a> {
     }
 }
 
+/// Writes the outputs into `out` all or nothing: every file is first
+/// written into a staging directory inside `out` (so only `out` itself needs
+/// to be writable, and a long `out` name stays a valid name), then the old
+/// outputs are moved aside into another one and the new moved in. A failure
+/// at any step puts the old outputs back.
 fn write_outputs(out: &Path, r: &Restoration, report: &Report<'_>) -> Result<(), Failure> {
     let io = |what: &Path, e: &dyn std::fmt::Display| {
         Failure::new(Failure::IO, format!("{}: {e}", what.display()))
     };
-    let parent = match out.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
     if out.exists() && !out.is_dir() {
         return Err(io(out, &"exists and is not a directory"));
     }
-    fs::create_dir_all(&parent).map_err(|e| io(&parent, &e))?;
-    let name = out
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "out".into());
-    let staging = parent.join(format!(".{name}.wiperd-tmp-{}", std::process::id()));
+    // Something other than a file where an output goes would be replaced
+    // (a directory) or written through (a link): refuse before writing.
+    for file in OUTPUT_FILES {
+        let p = out.join(file);
+        if let Ok(meta) = fs::symlink_metadata(&p)
+            && !meta.is_file()
+        {
+            return Err(io(&p, &"exists and is not a file; move it away"));
+        }
+    }
+    let created = !out.exists();
+    fs::create_dir_all(out).map_err(|e| io(out, &e))?;
+    let pid = std::process::id();
+    let staging = out.join(format!(".wiperd-new-{pid}"));
+    let previous = out.join(format!(".wiperd-old-{pid}"));
     let result = (|| {
-        fs::create_dir_all(&staging).map_err(|e| io(&staging, &e))?;
+        fs::create_dir(&staging).map_err(|e| io(&staging, &e))?;
         let save = |file: &str, img: &dyn Fn(&Path) -> image::ImageResult<()>| {
             let p = staging.join(file);
             img(&p).map_err(|e| io(&p, &e))
@@ -230,15 +344,45 @@ fn write_outputs(out: &Path, r: &Restoration, report: &Report<'_>) -> Result<(),
         let json = serde_json::to_string_pretty(report).map_err(|e| io(out, &e))?;
         let p = staging.join(OUTPUT_FILES[5]);
         fs::write(&p, json + "\n").map_err(|e| io(&p, &e))?;
-        if !out.exists() {
-            // One rename publishes the whole set.
-            return fs::rename(&staging, out).map_err(|e| io(out, &e));
+        fs::create_dir(&previous).map_err(|e| io(&previous, &e))?;
+        swap_in(out, &staging, &previous).map_err(|(p, e)| io(&p, &e))
+    })();
+    let _ = fs::remove_dir_all(&staging);
+    let _ = fs::remove_dir_all(&previous);
+    if result.is_err() && created {
+        let _ = fs::remove_dir(out);
+    }
+    result
+}
+
+/// Moves the old outputs from `out` into `previous`, then the new ones from
+/// `staging` into `out`; on a failure, undoes what was moved so that `out`
+/// holds the old outputs again.
+fn swap_in(out: &Path, staging: &Path, previous: &Path) -> Result<(), (PathBuf, std::io::Error)> {
+    let mut moved_aside = Vec::new();
+    let mut moved_in = Vec::new();
+    let outcome = (|| {
+        for file in OUTPUT_FILES {
+            let old = out.join(file);
+            if fs::symlink_metadata(&old).is_ok() {
+                fs::rename(&old, previous.join(file)).map_err(|e| (old, e))?;
+                moved_aside.push(file);
+            }
         }
         for file in OUTPUT_FILES {
-            fs::rename(staging.join(file), out.join(file)).map_err(|e| io(&out.join(file), &e))?;
+            let new = out.join(file);
+            fs::rename(staging.join(file), &new).map_err(|e| (new, e))?;
+            moved_in.push(file);
         }
         Ok(())
     })();
-    let _ = fs::remove_dir_all(&staging);
-    result
+    if outcome.is_err() {
+        for file in moved_in {
+            let _ = fs::rename(out.join(file), staging.join(file));
+        }
+        for file in moved_aside {
+            let _ = fs::rename(previous.join(file), out.join(file));
+        }
+    }
+    outcome
 }

@@ -361,15 +361,10 @@ impl Config {
     pub fn validate(&self) -> Result<(), String> {
         let c = &self.camera;
         c.capture.validate().map_err(|m| format!("camera.{m}"))?;
-        if !(c.focal_px.is_finite() && c.focal_px > 0.0 && c.focal_px <= 100_000.0) {
-            return Err(format!(
-                "camera.focal_px: must be a focal length in pixels above 0, got {}",
-                c.focal_px
-            ));
-        }
-        if !(c.k1.is_finite() && c.k1.abs() <= 1.0) {
-            return Err(format!("camera.k1: must be between -1 and 1, got {}", c.k1));
-        }
+        // Size, focal length and k1 as every command checks them.
+        self.camera_model()
+            .validate()
+            .map_err(|e| e.named(&format!("camera.{}", e.param.key())))?;
         let p = &self.pan;
         if !(p.angle_deg.is_finite() && (0.5..=20.0).contains(&p.angle_deg.abs())) {
             return Err(format!(
@@ -390,32 +385,10 @@ impl Config {
             ));
         }
         self.ptz.validate().map_err(|m| format!("ptz.{m}"))?;
-        let q = &self.pipeline;
-        for (key, t) in [("t1", q.t1), ("t2", q.t2)] {
-            if let Some(t) = t
-                && !(t.is_finite() && t > 0.0)
-            {
-                return Err(format!(
-                    "pipeline.{key}: must be a positive number (or left out for automatic), got {t}"
-                ));
-            }
-        }
-        if let Some(t2) = q.t2
-            && t2 > 1.0
-        {
-            return Err(format!(
-                "pipeline.t2: is an existence rate, at most 1, got {t2}"
-            ));
-        }
-        if !(q.search_range_deg.is_finite()
-            && q.search_range_deg > 0.0
-            && q.search_range_deg <= 10.0)
-        {
-            return Err(format!(
-                "pipeline.search_range_deg: must be above 0 and at most 10 degrees, got {}",
-                q.search_range_deg
-            ));
-        }
+        self.pipeline
+            .params()
+            .validate()
+            .map_err(|e| e.named(&format!("pipeline.{}", e.param.key())))?;
         let o = &self.output;
         if o.dir.as_os_str().is_empty() {
             return Err("output.dir: must not be empty".to_string());
@@ -452,6 +425,11 @@ impl Config {
         s.scene
             .validate()
             .map_err(|e| format!("simulate.scene: {e}"))?;
+        // Before the scene is built, so that a focal length too short for
+        // the frame is named as such, not as the k1 it then cannot use.
+        self.simulated_camera_model()
+            .validate()
+            .map_err(|e| e.named(&format!("simulate.scene.{}", e.param.key())))?;
         if s.scene.max_pan_deg < (p.home_deg.abs() + p.angle_deg.abs()) {
             return Err(format!(
                 "simulate.scene.max_pan_deg: must cover pan.home_deg + pan.angle_deg ({}), got {}",

@@ -331,11 +331,17 @@ pub fn estimate(
     } else {
         at(best - 1)
     };
-    let mut theta = commanded_rad
-        + (best as f64 - half as f64) * step
-        + parabola_offset(left, grid[best], at(best + 1), step);
+    // The grid rounds the window up to whole steps and the walks below may
+    // wander further: θ is kept inside the window the caller asked for, so
+    // a minimum beyond it (the truth lies outside) is reported at its edge.
+    let window = commanded_rad - range_rad..=commanded_rad + range_rad;
+    let inside = |th: f64| th.clamp(*window.start(), *window.end());
+    let mut theta = inside(
+        commanded_rad
+            + (best as f64 - half as f64) * step
+            + parabola_offset(left, grid[best], at(best + 1), step),
+    );
 
-    // Refine on every level, finest last, with steps of a fraction of a pixel.
     // Refine on the finer levels, finest last, in steps of a fraction of
     // their pixel (the grid's parabola already placed θ within the coarsest
     // level's pixel).
@@ -347,14 +353,14 @@ pub fn estimate(
         for _ in 0..6 {
             let left = eval(l, theta - step, scratch);
             let right = eval(l, theta + step, scratch);
-            if left.0 < centre.0 && left.0 <= right.0 {
+            if left.0 < centre.0 && left.0 <= right.0 && window.contains(&(theta - step)) {
                 theta -= step;
                 centre = left;
-            } else if right.0 < centre.0 {
+            } else if right.0 < centre.0 && window.contains(&(theta + step)) {
                 theta += step;
                 centre = right;
             } else {
-                theta += parabola_offset(left.0, centre.0, right.0, step);
+                theta = inside(theta + parabola_offset(left.0, centre.0, right.0, step));
                 break;
             }
         }

@@ -16,6 +16,7 @@ pub mod geometry;
 pub mod judge;
 pub mod label;
 pub mod morphology;
+pub mod params;
 pub mod registration;
 pub mod removal;
 pub mod shading;
@@ -25,39 +26,7 @@ use image::{GrayImage, RgbImage};
 use serde::Serialize;
 use std::time::Instant;
 
-/// The camera's intrinsic model, as the paper's README defines it.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, serde::Deserialize)]
-pub struct CameraModel {
-    pub width: u32,
-    pub height: u32,
-    /// Image distance f, pixels.
-    pub focal_px: f64,
-    /// Radial distortion, OpenCV's normalised convention (0 = none).
-    pub k1: f64,
-    /// Correct cos⁴ shading.
-    pub shading: bool,
-}
-
-/// Tunable parameters. `None` thresholds are chosen from the image pair.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, serde::Deserialize)]
-pub struct Params {
-    /// T1: RGB distance above which a pixel differs (eq. 11). `None`: automatic.
-    pub t1: Option<f32>,
-    /// T2: existence-rate threshold of the noise judgment. `None`: automatic.
-    pub t2: Option<f32>,
-    /// Half-width of the angle search around the commanded angle, degrees.
-    pub search_range_deg: f64,
-}
-
-impl Default for Params {
-    fn default() -> Self {
-        Params {
-            t1: None,
-            t2: None,
-            search_range_deg: 1.0,
-        }
-    }
-}
+pub use params::{CameraModel, MAX_SIDE, Params};
 
 /// What a region of the difference image was judged to be.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -149,18 +118,11 @@ pub struct Restoration {
 /// Why a pipeline cannot be built or run.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum PipelineError {
-    #[error("focal length must be a positive finite number of pixels, got {0}")]
-    BadFocal(f64),
-    #[error("k1 must be a finite number, got {0}")]
-    BadK1(f64),
-    #[error("image size {0}x{1} is not a camera frame (16x16 to 8192x8192)")]
-    BadSize(u32, u32),
-    #[error("pan angle must be finite and below 45 degrees in magnitude, got {0}")]
-    BadAngle(f64),
+    /// A camera model, tunable or commanded angle out of its range.
+    #[error(transparent)]
+    Invalid(#[from] params::Invalid),
     #[error("images are {0}x{1} but the camera model is {2}x{3}")]
     SizeMismatch(u32, u32, u32, u32),
-    #[error("threshold {0} must be a finite positive number, got {1}")]
-    BadThreshold(&'static str, f32),
 }
 
 /// Iterations of the 3×3 opening that removes speckle from H. The paper used
@@ -178,8 +140,6 @@ pub const CLIP_LEVEL: u8 = 250;
 /// pairs of rows), small enough that a band of both frames stays in a
 /// core's L2 cache (16 rows of 1280 f32 RGB pixels, two frames: 1 MB).
 const CORRECTION_BAND_ROWS: usize = 16;
-/// Largest frame accepted, in pixels per side.
-pub const MAX_SIDE: u32 = 8192;
 
 /// A restoration pipeline for one camera.
 #[derive(Debug)]
@@ -228,8 +188,8 @@ impl Workspace {
 impl Pipeline {
     /// Builds the pipeline and its camera-dependent tables.
     pub fn new(model: CameraModel, params: Params) -> Result<Self, PipelineError> {
-        validate_model(&model)?;
-        validate_params(&params)?;
+        model.validate()?;
+        params.validate()?;
         let correction = correction::Correction::new(&model);
         // Coarsest level 120–240 pixels wide: enough texture for the grid
         // search, cheap enough to cover the whole range.
@@ -270,7 +230,7 @@ impl Pipeline {
 
     /// Changes the thresholds and search range (for a configuration reload).
     pub fn set_params(&mut self, params: Params) -> Result<(), PipelineError> {
-        validate_params(&params)?;
+        params.validate()?;
         self.params = params;
         Ok(())
     }
@@ -309,9 +269,7 @@ impl Pipeline {
                 ));
             }
         }
-        if !commanded_pan_deg.is_finite() || commanded_pan_deg.abs() >= 45.0 {
-            return Err(PipelineError::BadAngle(commanded_pan_deg));
-        }
+        params::check_pan_deg(commanded_pan_deg)?;
         let (w, h) = (m.width as usize, m.height as usize);
         let (cx, cy) = geometry::principal_point(m.width, m.height);
         let started = Instant::now();
@@ -601,39 +559,6 @@ impl Pipeline {
     }
 }
 
-fn validate_model(m: &CameraModel) -> Result<(), PipelineError> {
-    if !(m.focal_px.is_finite() && m.focal_px > 0.0) {
-        return Err(PipelineError::BadFocal(m.focal_px));
-    }
-    if !m.k1.is_finite() {
-        return Err(PipelineError::BadK1(m.k1));
-    }
-    if m.width < 16 || m.height < 16 || m.width > MAX_SIDE || m.height > MAX_SIDE {
-        return Err(PipelineError::BadSize(m.width, m.height));
-    }
-    Ok(())
-}
-
-fn validate_params(p: &Params) -> Result<(), PipelineError> {
-    if let Some(t) = p.t1
-        && !(t.is_finite() && t > 0.0)
-    {
-        return Err(PipelineError::BadThreshold("t1", t));
-    }
-    if let Some(t) = p.t2
-        && !(t.is_finite() && t > 0.0 && t <= 1.0)
-    {
-        return Err(PipelineError::BadThreshold("t2", t));
-    }
-    if !(p.search_range_deg.is_finite() && p.search_range_deg > 0.0 && p.search_range_deg <= 10.0) {
-        return Err(PipelineError::BadThreshold(
-            "search_range_deg",
-            p.search_range_deg as f32,
-        ));
-    }
-    Ok(())
-}
-
 /// Rounds a 0–255 sample to the nearest byte, clamping. Adding 1.5·2²³
 /// leaves the rounded integer in the low mantissa bits: plain float adds and
 /// bit operations, which vectorise, where a saturating `as u8` does not.
@@ -694,6 +619,31 @@ mod tests {
             assert!(
                 (r.pan_deg - truth).abs() < 0.01,
                 "truth {truth}, estimated {}",
+                r.pan_deg
+            );
+        }
+    }
+
+    #[test]
+    fn the_estimated_angle_stays_inside_its_search_window() {
+        // The truth outside the window: the estimate is the window's edge
+        // nearest to it, never beyond (the grid rounds up to whole steps and
+        // the refinement walks, which used to carry θ 0.5° past it).
+        let mut p = pipeline();
+        for (truth, commanded) in [(5.0, 0.0), (-3.0, 0.0), (3.5, 1.0), (-6.0, -4.0)] {
+            let a = render(W, H, F, 0.0, &[], &[]);
+            let b = render(W, H, F, f64::to_radians(truth), &[], &[]);
+            let r = p.restore(&a, &b, commanded).unwrap();
+            let range = p.params().search_range_deg;
+            assert!(
+                (r.pan_deg - commanded).abs() <= range + 1e-9,
+                "truth {truth}, window {commanded} ± {range}: {}",
+                r.pan_deg
+            );
+            let edge = commanded + range * (truth - commanded).signum();
+            assert!(
+                (r.pan_deg - edge).abs() < 0.05,
+                "{} vs edge {edge}",
                 r.pan_deg
             );
         }
@@ -864,10 +814,13 @@ mod tests {
             k1: 0.0,
             shading: false,
         };
-        assert_eq!(
-            Pipeline::new(model, Params::default()).unwrap_err(),
-            PipelineError::BadFocal(-1.0)
-        );
+        assert!(matches!(
+            Pipeline::new(model, Params::default()),
+            Err(PipelineError::Invalid(params::Invalid {
+                param: params::Param::FocalPx,
+                ..
+            }))
+        ));
         let mut p = pipeline();
         let a = RgbImage::new(W, H);
         let small = RgbImage::new(W - 2, H);
@@ -877,11 +830,17 @@ mod tests {
         ));
         assert!(matches!(
             p.restore(&a, &a, 45.0),
-            Err(PipelineError::BadAngle(_))
+            Err(PipelineError::Invalid(params::Invalid {
+                param: params::Param::PanDeg,
+                ..
+            }))
         ));
         assert!(matches!(
             p.restore(&a, &a, f64::NAN),
-            Err(PipelineError::BadAngle(_))
+            Err(PipelineError::Invalid(params::Invalid {
+                param: params::Param::PanDeg,
+                ..
+            }))
         ));
     }
 }
