@@ -258,3 +258,326 @@ fn bad_input_is_refused_with_one_line_and_no_output() {
         "--t2",
     );
 }
+
+/// The standard flags of [`write_pair`]'s pair.
+const OK: [&str; 4] = ["--pan-deg", "5", "--focal-px", "560"];
+
+fn restore_into(a: &str, b: &str, out: &Path) -> Output {
+    let mut all = vec!["restore", a, b];
+    all.extend_from_slice(&OK);
+    all.extend_from_slice(&["--out", out.to_str().unwrap()]);
+    wiperd(&all)
+}
+
+#[test]
+fn impossible_calibrations_are_refused_as_the_config_refuses_them() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (a, b) = write_pair(tmp.path());
+    let out = tmp.path().join("out");
+    for focal in ["1", "0.001", "5e-324", "1e9"] {
+        refused(
+            &[&a, &b, "--pan-deg", "5", "--focal-px", focal],
+            &out,
+            "--focal-px: must be 85.7 to 36668 pixels",
+        );
+    }
+    refused(
+        &[
+            &a,
+            &b,
+            "--pan-deg",
+            "5",
+            "--focal-px",
+            "560",
+            "--k1",
+            "1e308",
+        ],
+        &out,
+        "--k1: must be between -1 and 1, got 1e308",
+    );
+    // A lens curve that folds inside the frame (the corner at r = 0.71).
+    refused(
+        &[
+            &a,
+            &b,
+            "--pan-deg",
+            "5",
+            "--focal-px",
+            "560",
+            "--k1",
+            "-0.5",
+        ],
+        &out,
+        "--k1: must be above -0.29",
+    );
+    refused(
+        &[
+            &a,
+            &b,
+            "--pan-deg",
+            "5",
+            "--focal-px",
+            "560",
+            "--t1",
+            "1000",
+        ],
+        &out,
+        "--t1:",
+    );
+}
+
+#[test]
+fn the_reported_angle_is_inside_its_search_window() {
+    // The pair was panned 5.3°; commanded 0 ± 1 cannot reach it.
+    let tmp = tempfile::tempdir().unwrap();
+    let (a, b) = write_pair(tmp.path());
+    let out = tmp.path().join("out");
+    let o = wiperd(&[
+        "restore",
+        &a,
+        &b,
+        "--pan-deg",
+        "0",
+        "--focal-px",
+        "560",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let pan = report["pan_deg"].as_f64().unwrap();
+    assert!((-1.0..=1.0).contains(&pan), "pan {pan} outside 0 ± 1");
+}
+
+/// `bytes` cut right after the header of its first scan (SOS).
+fn cut_after_scan_header(bytes: &[u8]) -> &[u8] {
+    let sos = bytes
+        .windows(2)
+        .position(|w| w == [0xFF, 0xDA])
+        .expect("a scan");
+    let len = u16::from_be_bytes([bytes[sos + 2], bytes[sos + 3]]) as usize;
+    &bytes[..sos + 2 + len]
+}
+
+#[test]
+fn a_truncated_jpeg_is_refused_naming_the_file() {
+    let tmp = tempfile::tempdir().unwrap();
+    let spec = pair(Photo::China, 5.0, 3);
+    let (a, b) = spec.render().unwrap();
+    let (ja, jb) = (tmp.path().join("a.jpg"), tmp.path().join("b.jpg"));
+    a.image.save(&ja).unwrap();
+    b.image.save(&jb).unwrap();
+    let (ja, jb) = (ja.to_str().unwrap(), jb.to_str().unwrap());
+    // The whole files restore.
+    let whole = tmp.path().join("whole");
+    let o = restore_into(ja, jb, &whole);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+
+    let bytes = std::fs::read(jb).unwrap();
+    let out = tmp.path().join("out");
+    for (name, cut) in [
+        ("scan.jpg", cut_after_scan_header(&bytes)),
+        ("tenth.jpg", &bytes[..bytes.len() / 10]),
+        ("half.jpg", &bytes[..bytes.len() / 2]),
+        ("no-eoi.jpg", &bytes[..bytes.len() - 2]),
+    ] {
+        let p = tmp.path().join(name);
+        std::fs::write(&p, cut).unwrap();
+        let mut args = vec![ja, p.to_str().unwrap()];
+        args.extend_from_slice(&OK);
+        refused(&args, &out, name);
+        let mut args = vec![ja, p.to_str().unwrap()];
+        args.extend_from_slice(&OK);
+        refused(&args, &out, "truncated JPEG");
+    }
+}
+
+/// A PNG whose header claims `w`×`h` 16-bit RGBA and whose image data is
+/// a few bytes of a zlib stream: only a decoder that trusts the header
+/// before reading the data allocates for it.
+fn png_claiming(w: u32, h: u32) -> Vec<u8> {
+    fn chunk(out: &mut Vec<u8>, kind: &[u8; 4], data: &[u8]) {
+        out.extend_from_slice(&(data.len() as u32).to_be_bytes());
+        let start = out.len();
+        out.extend_from_slice(kind);
+        out.extend_from_slice(data);
+        // CRC-32 (ISO 3309) of the type and data.
+        let mut crc = !0u32;
+        for &byte in &out[start..] {
+            crc ^= byte as u32;
+            for _ in 0..8 {
+                crc = if crc & 1 != 0 {
+                    (crc >> 1) ^ 0xEDB8_8320
+                } else {
+                    crc >> 1
+                };
+            }
+        }
+        out.extend_from_slice(&(!crc).to_be_bytes());
+    }
+    let mut png = b"\x89PNG\r\n\x1a\n".to_vec();
+    let mut ihdr = Vec::new();
+    ihdr.extend_from_slice(&w.to_be_bytes());
+    ihdr.extend_from_slice(&h.to_be_bytes());
+    ihdr.extend_from_slice(&[16, 6, 0, 0, 0]); // 16-bit RGBA
+    chunk(&mut png, b"IHDR", &ihdr);
+    chunk(&mut png, b"IDAT", &[0x78, 0x01, 0x00, 0x00]);
+    chunk(&mut png, b"IEND", &[]);
+    png
+}
+
+/// A small JPEG whose frame header (SOF0) claims `w`×`h`.
+fn jpeg_claiming(w: u16, h: u16) -> Vec<u8> {
+    let mut bytes = Vec::new();
+    RgbImage::from_pixel(64, 64, image::Rgb([90, 120, 40]))
+        .write_to(
+            &mut std::io::Cursor::new(&mut bytes),
+            image::ImageFormat::Jpeg,
+        )
+        .unwrap();
+    let sof = bytes
+        .windows(2)
+        .position(|p| p == [0xFF, 0xC0])
+        .expect("a baseline frame header");
+    bytes[sof + 5..sof + 7].copy_from_slice(&h.to_be_bytes());
+    bytes[sof + 7..sof + 9].copy_from_slice(&w.to_be_bytes());
+    bytes
+}
+
+#[test]
+fn frames_too_large_are_refused_from_the_header_within_a_small_address_space() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (a, _) = write_pair(tmp.path());
+    let out = tmp.path().join("out");
+    let files = [
+        ("wide.png", png_claiming(8192, 8192)),
+        ("tall.jpg", jpeg_claiming(8000, 8000)),
+    ];
+    for (name, bytes) in files {
+        let p = tmp.path().join(name);
+        std::fs::write(&p, bytes).unwrap();
+        // Under a 1 GiB address space: refused from the header, no abort.
+        let o = Command::new("prlimit")
+            .arg("--as=1073741824")
+            .arg(env!("CARGO_BIN_EXE_wiperd"))
+            .args(["restore", p.to_str().unwrap(), &a])
+            .args(OK)
+            .args(["--out", out.to_str().unwrap()])
+            .output()
+            .expect("prlimit runs");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(65), "{name}: {err}");
+        assert_eq!(err.trim_end().lines().count(), 1, "not one line: {err}");
+        assert!(err.contains(name) && err.contains("too large"), "{err}");
+        assert!(!out.exists());
+    }
+}
+
+#[test]
+fn a_250_character_out_name_works() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (a, b) = write_pair(tmp.path());
+    let out = tmp.path().join("o".repeat(250));
+    let o = restore_into(&a, &b, &out);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for f in wiperd::restore::OUTPUT_FILES {
+        assert!(out.join(f).is_file(), "{f} missing");
+    }
+    assert_eq!(std::fs::read_dir(&out).unwrap().count(), 6, "leftovers");
+}
+
+/// Runs `wiperd restore` as user `nobody` when the tests run as root (who
+/// ignores permission bits), as the current user otherwise.
+fn restore_unprivileged(a: &str, b: &str, out: &Path) -> Output {
+    use std::os::unix::process::CommandExt;
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_wiperd"));
+    cmd.args(["restore", a, b]).args(OK).arg("--out").arg(out);
+    if is_root() {
+        cmd.uid(65534).gid(65534);
+    }
+    cmd.output().expect("wiperd runs")
+}
+
+fn is_root() -> bool {
+    // SAFETY: geteuid has no preconditions.
+    unsafe { libc::geteuid() == 0 }
+}
+
+fn chmod(p: &Path, mode: u32) {
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(p, std::fs::Permissions::from_mode(mode)).unwrap();
+}
+
+#[test]
+fn a_writable_out_in_an_unwritable_parent_works() {
+    let tmp = tempfile::tempdir().unwrap();
+    chmod(tmp.path(), 0o755);
+    let (a, b) = write_pair(tmp.path());
+    let parent = tmp.path().join("locked");
+    let out = parent.join("out");
+    std::fs::create_dir_all(&out).unwrap();
+    chmod(&out, 0o777);
+    chmod(&parent, 0o555);
+    let o = restore_unprivileged(&a, &b, &out);
+    chmod(&parent, 0o755);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for f in wiperd::restore::OUTPUT_FILES {
+        assert!(out.join(f).is_file(), "{f} missing");
+    }
+}
+
+/// The outputs' bytes, by file.
+fn contents(out: &Path) -> Vec<Vec<u8>> {
+    wiperd::restore::OUTPUT_FILES
+        .iter()
+        .map(|f| std::fs::read(out.join(f)).unwrap())
+        .collect()
+}
+
+#[test]
+fn a_failure_midway_leaves_the_old_outputs_intact() {
+    let tmp = tempfile::tempdir().unwrap();
+    chmod(tmp.path(), 0o755);
+    let (a, b) = write_pair(tmp.path());
+    let out = tmp.path().join("out");
+    let old: Vec<Vec<u8>> = (0..6).map(|k| format!("old {k}").into_bytes()).collect();
+    std::fs::create_dir(&out).unwrap();
+    for (f, bytes) in wiperd::restore::OUTPUT_FILES.iter().zip(&old) {
+        std::fs::write(out.join(f), bytes).unwrap();
+    }
+
+    // Something not a file where an output goes: refused, nothing touched.
+    let in_the_way = out.join(wiperd::restore::OUTPUT_FILES[4]);
+    std::fs::remove_file(&in_the_way).unwrap();
+    std::fs::create_dir(&in_the_way).unwrap();
+    let o = restore_into(&a, &b, &out);
+    assert_eq!(o.status.code(), Some(74));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("moving.png"));
+    std::fs::remove_dir(&in_the_way).unwrap();
+    std::fs::write(&in_the_way, &old[4]).unwrap();
+    assert_eq!(contents(&out), old);
+
+    if !is_root() {
+        eprintln!("skipped the sticky-directory case: it needs root to own a file");
+        return;
+    }
+    // A sticky --out that `nobody` may write in, whose second output belongs
+    // to root: `nobody` may replace the first but not the second, midway.
+    chmod(&out, 0o1777);
+    for f in wiperd::restore::OUTPUT_FILES {
+        if f != wiperd::restore::OUTPUT_FILES[1] {
+            std::os::unix::fs::chown(out.join(f), Some(65534), Some(65534)).unwrap();
+        }
+    }
+    let o = restore_unprivileged(&a, &b, &out);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(74), "{err}");
+    assert_eq!(err.trim_end().lines().count(), 1, "not one line: {err}");
+    assert_eq!(contents(&out), old, "old outputs changed: {err}");
+    let names: Vec<_> = std::fs::read_dir(&out)
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    assert_eq!(names.len(), 6, "leftovers: {names:?}");
+}
