@@ -8,8 +8,11 @@ use super::output::{ImageFormat, OutputSettings};
 use super::retention::Limits;
 use crate::pipeline::{CameraModel, Params};
 use serde::Deserialize;
+use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
+use toml::Spanned;
+use toml::de::{DeTable, DeValue, ValueDeserializer};
 use wiperd_hal::ptz::PtzSettings;
 use wiperd_hal::sim::scene::SceneConfig;
 use wiperd_hal::v4l2::V4l2Settings;
@@ -232,7 +235,6 @@ impl Default for SimulateConfig {
 #[derive(Debug, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 struct FileRest {
-    camera: toml::Table,
     pan: PanConfig,
     ptz: PtzSettings,
     pipeline: PipelineConfig,
@@ -244,7 +246,6 @@ impl Default for FileRest {
     fn default() -> Self {
         let c = Config::default();
         FileRest {
-            camera: toml::Table::new(),
             pan: c.pan,
             ptz: c.ptz,
             pipeline: c.pipeline,
@@ -254,26 +255,47 @@ impl Default for FileRest {
     }
 }
 
-/// Parses a config file's text. The error is `key: problem`.
+/// The largest config file read, bytes: the shipped one, every option
+/// commented, is under 10 KB.
+pub const MAX_CONFIG_BYTES: u64 = 1 << 20;
+
+/// Parses a config file's text. The error is `key: problem`, the key found
+/// from where toml says the problem is (its span) in the parsed document;
+/// `line N: problem` where no key holds it (a syntax error).
 pub fn parse(text: &str) -> Result<Config, String> {
-    let table: toml::Table = toml::from_str(text).map_err(|e| syntax_error(text, &e))?;
-    let rest: FileRest = toml::Value::Table(table)
-        .try_into()
-        .map_err(|e| describe(&e, ""))?;
+    let document = DeTable::parse(text).map_err(|e| locate(text, None, &e))?;
+    let whole = document.get_ref().clone();
+    let fail = |e: toml::de::Error| locate(text, Some(&whole), &e);
+    let span = document.span();
     // `[camera]` mixes the lens keys with the V4L2 driver's own settings
-    // struct; serde cannot flatten a struct that denies unknown keys, so split.
-    let mut capture_table = rest.camera;
-    let mut lens_table = toml::Table::new();
-    for key in LENS_KEYS {
-        if let Some(value) = capture_table.remove(key) {
-            lens_table.insert(key.to_string(), value);
+    // struct; serde cannot flatten a struct that denies unknown keys, so
+    // split it, keeping every value's place in the text.
+    let (mut lens, mut capture, mut rest) = (DeTable::new(), DeTable::new(), DeTable::new());
+    let mut camera_span = span.clone();
+    for (key, value) in document.into_inner() {
+        if key.get_ref() != "camera" {
+            rest.insert(key, value);
+            continue;
+        }
+        camera_span = value.span();
+        let DeValue::Table(table) = value.into_inner() else {
+            return Err(format!(
+                "camera: must be a table, on line {}",
+                line_of(text, camera_span.start)
+            ));
+        };
+        for (k, v) in table {
+            if LENS_KEYS.contains(&k.get_ref().as_ref()) {
+                lens.insert(k, v);
+            } else {
+                capture.insert(k, v);
+            }
         }
     }
-    let lens: CameraLens = toml::Value::Table(lens_table)
-        .try_into()
-        .map_err(|e| describe(&e, "camera"))?;
-    let capture: V4l2Settings = toml::Value::Table(capture_table).try_into().map_err(|e| {
-        let message = describe(&e, "camera");
+    let rest: FileRest = from_table(rest, span).map_err(fail)?;
+    let lens: CameraLens = from_table(lens, camera_span.clone()).map_err(fail)?;
+    let capture: V4l2Settings = from_table(capture, camera_span).map_err(|e| {
+        let message = fail(e);
         // The driver's struct does not know the lens keys; list them too.
         if message.contains("unknown field") {
             format!(
@@ -300,60 +322,78 @@ pub fn parse(text: &str) -> Result<Config, String> {
     })
 }
 
+fn from_table<T: serde::de::DeserializeOwned>(
+    table: DeTable<'_>,
+    span: std::ops::Range<usize>,
+) -> Result<T, toml::de::Error> {
+    T::deserialize(ValueDeserializer::from(Spanned::new(
+        span,
+        DeValue::Table(table),
+    )))
+}
+
 /// Reads, parses and validates a config file. The error is the whole
 /// one-line message, e.g. `config /etc/wiperd/wiperd.toml: pan.angle_deg: ...`.
 pub fn load(path: &Path) -> Result<Config, String> {
-    let text = std::fs::read_to_string(path).map_err(|e| {
-        format!(
-            "config {}: cannot read it: {e}; check --config",
-            path.display()
-        )
-    })?;
-    let config = parse(&text).map_err(|m| format!("config {}: {m}", path.display()))?;
-    config
-        .validate()
-        .map_err(|m| format!("config {}: {m}", path.display()))?;
+    let fail = |m: String| format!("config {}: {m}", path.display());
+    let mut text = String::new();
+    std::fs::File::open(path)
+        .and_then(|f| f.take(MAX_CONFIG_BYTES + 1).read_to_string(&mut text))
+        .map_err(|e| fail(format!("cannot read it: {e}; check --config")))?;
+    if text.len() as u64 > MAX_CONFIG_BYTES {
+        return Err(fail(format!(
+            "larger than {MAX_CONFIG_BYTES} bytes, the largest config file read; check --config"
+        )));
+    }
+    let config = parse(&text).map_err(fail)?;
+    config.validate().map_err(fail)?;
     Ok(config)
 }
 
-/// `line N: problem` for a TOML syntax error.
-fn syntax_error(text: &str, e: &toml::de::Error) -> String {
-    let line = e
-        .span()
-        .map(|s| text[..s.start.min(text.len())].matches('\n').count() + 1);
-    let message = e.message().replace('\n', " ");
-    match line {
-        Some(line) => format!("line {line}: {message}"),
-        None => message,
+/// The 1-based line of byte `offset` in `text`.
+fn line_of(text: &str, offset: usize) -> usize {
+    text.as_bytes()[..offset.min(text.len())]
+        .iter()
+        .filter(|&&b| b == b'\n')
+        .count()
+        + 1
+}
+
+/// `section.key: problem` for an error whose span lies in a key or value of
+/// `document`, else `line N: problem`.
+fn locate(text: &str, document: Option<&DeTable<'_>>, e: &toml::de::Error) -> String {
+    let message = e.message().trim().replace('\n', " ");
+    let Some(span) = e.span() else {
+        return message;
+    };
+    match document.and_then(|d| key_path(d, &span)) {
+        Some(path) => format!("{}: {message}", path.join(".")),
+        None => format!("line {}: {message}", line_of(text, span.start)),
     }
 }
 
-/// `section.key: problem` from a deserialisation error, whose text ends
-/// with "in `path`" when the problem is inside a table.
-fn describe(e: &toml::de::Error, section: &str) -> String {
-    let text = e.to_string();
-    let mut path = String::new();
-    let mut message = Vec::new();
-    for line in text.lines().map(str::trim).filter(|l| !l.is_empty()) {
-        match line.strip_prefix("in `").and_then(|l| l.strip_suffix('`')) {
-            Some(p) => path = p.to_string(),
-            None => message.push(line),
+/// The dotted path of the innermost key whose name or value covers `span`.
+fn key_path(table: &DeTable<'_>, span: &std::ops::Range<usize>) -> Option<Vec<String>> {
+    let covers = |s: std::ops::Range<usize>| s.start <= span.start && span.end <= s.end;
+    for (key, value) in table {
+        let name = key.get_ref().to_string();
+        let inner = match value.get_ref() {
+            DeValue::Table(t) => key_path(t, span),
+            DeValue::Array(items) => items.iter().find_map(|item| match item.get_ref() {
+                DeValue::Table(t) => key_path(t, span),
+                _ => None,
+            }),
+            _ => None,
+        };
+        if let Some(mut rest) = inner {
+            rest.insert(0, name);
+            return Some(rest);
+        }
+        if covers(key.span()) || covers(value.span()) {
+            return Some(vec![name]);
         }
     }
-    let message = message.join(" ");
-    let mut key: Vec<&str> = [section, path.as_str()]
-        .into_iter()
-        .filter(|s| !s.is_empty())
-        .collect();
-    let unknown = message
-        .strip_prefix("unknown field `")
-        .and_then(|m| m.split('`').next());
-    key.extend(unknown);
-    if key.is_empty() {
-        message
-    } else {
-        format!("{}: {message}", key.join("."))
-    }
+    None
 }
 
 impl Config {
@@ -568,6 +608,147 @@ mod tests {
         assert!(error("[simulat]\n").starts_with("simulat: unknown field"));
         assert!(error("[simulate.scene]\nwidth = 10\n").starts_with("simulate.scene:"));
         assert!(error("[pan\n").starts_with("line 1:"));
+    }
+
+    #[test]
+    fn key_paths_come_from_where_the_problem_is() {
+        let cases = [
+            ("[simulate.scene]\nphoto = 5\n", "simulate.scene.photo: "),
+            (
+                "[output.retention]\nmax_bytes = \"x\"\n",
+                "output.retention.max_bytes: ",
+            ),
+            ("pan = { angle_deg = \"x\" }\n", "pan.angle_deg: "),
+            ("pan = 5\n", "pan: "),
+            ("[camera]\nshading = 1\n", "camera.shading: "),
+            ("[camera]\nbuffers = \"many\"\n", "camera.buffers: "),
+            ("[ptz]\nprotocol = \"morse\"\n", "ptz.protocol: "),
+            ("camera = 3\n", "camera: must be a table"),
+            ("\n\n[pan]\nangle_deg = = 5\n", "line 4: "),
+        ];
+        for (text, want) in cases {
+            let got = error(text);
+            assert!(got.starts_with(want), "{text:?}: {got}");
+            assert_eq!(got.lines().count(), 1, "{got}");
+        }
+    }
+
+    #[test]
+    fn calibration_ranges_are_the_pipelines() {
+        let e = error("[camera]\nfocal_px = 1\n");
+        assert!(
+            e.starts_with("camera.focal_px: must be 85.7 to 36668 pixels"),
+            "{e}"
+        );
+        let e = error("[camera]\nk1 = 1e308\n");
+        assert_eq!(e, "camera.k1: must be between -1 and 1, got 1e308");
+        let e = error("[camera]\nwidth = 8192\nheight = 8192\nfocal_px = 5000\n");
+        assert!(e.starts_with("camera.height: a 8192x8192 frame has"), "{e}");
+        assert!(error("[pipeline]\nt1 = 0\n").starts_with("pipeline.t1: must be an RGB distance"));
+        // The same wording as the flags (`--t2: must be ...`).
+        let flag = crate::pipeline::Params {
+            t2: Some(3.0),
+            ..Default::default()
+        }
+        .validate()
+        .unwrap_err();
+        assert_eq!(error("[pipeline]\nt2 = 3\n"), flag.named("pipeline.t2"));
+    }
+
+    #[test]
+    fn a_scene_focal_length_too_short_is_reported_as_itself() {
+        // At 50 px the scene's default k1 (-0.06) folds inside the frame;
+        // the focal length is what is wrong, and is named.
+        let e = error("[simulate.scene]\nfocal_px = 50\n");
+        assert!(e.starts_with("simulate.scene.focal_px: must be"), "{e}");
+        assert!(!e.contains("k1"), "{e}");
+    }
+
+    #[test]
+    fn huge_and_endless_config_files_are_refused_in_one_line() {
+        let e = load(Path::new("/dev/zero")).unwrap_err();
+        assert_eq!(
+            e,
+            "config /dev/zero: larger than 1048576 bytes, the largest config file read; check --config"
+        );
+        let dir = tempfile::tempdir().unwrap();
+        let big = dir.path().join("big.toml");
+        // Valid TOML, all comments, one byte over the limit.
+        let mut text = "# wiperd\n".repeat((MAX_CONFIG_BYTES / 9) as usize + 1);
+        text.truncate(MAX_CONFIG_BYTES as usize + 1);
+        std::fs::write(&big, &text).unwrap();
+        assert!(
+            load(&big)
+                .unwrap_err()
+                .contains("larger than 1048576 bytes")
+        );
+        text.truncate(MAX_CONFIG_BYTES as usize - 9);
+        std::fs::write(&big, &text).unwrap();
+        assert_eq!(load(&big).unwrap(), Config::default());
+    }
+
+    /// The shape every parse or validation error has: `a.b.c: problem` or
+    /// `line N: problem`, on one line.
+    fn well_formed(e: &str) -> bool {
+        let Some((head, problem)) = e.split_once(": ") else {
+            return false;
+        };
+        let keyed = !head.is_empty()
+            && head
+                .split('.')
+                .all(|k| !k.is_empty() && !k.contains(char::is_whitespace));
+        let lined = head
+            .strip_prefix("line ")
+            .is_some_and(|n| n.parse::<usize>().is_ok());
+        (keyed || lined) && !problem.is_empty() && !e.contains('\n')
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(400))]
+
+        /// Any text: parsed or refused with a key or a line, never a panic.
+        #[test]
+        fn random_text_never_panics(text in "(\\PC|\n|\\[|\\]|=|\"|\\.){0,200}") {
+            if let Err(e) = parse(&text).and_then(|c| c.validate()) {
+                proptest::prop_assert!(well_formed(&e), "{e:?}");
+            }
+        }
+
+        /// The shipped file with a byte replaced, a line dropped or a value
+        /// swapped for another of a different type.
+        #[test]
+        fn mutated_configs_never_panic(
+            at in 0usize..SHIPPED.len(),
+            byte in proptest::prelude::any::<u8>(),
+            line in 0usize..200,
+            value in proptest::prop_oneof![
+                proptest::prelude::Just("-1"), proptest::prelude::Just("1e308"),
+                proptest::prelude::Just("\"x\""), proptest::prelude::Just("nan"),
+                proptest::prelude::Just("[1, 2]"), proptest::prelude::Just("{ a = 1 }"),
+                proptest::prelude::Just("true"), proptest::prelude::Just("18446744073709551615"),
+            ],
+        ) {
+            let mut bytes = SHIPPED.as_bytes().to_vec();
+            bytes[at] = byte;
+            let replaced = String::from_utf8_lossy(&bytes).into_owned();
+            // Uncomment a line and give its key a strange value.
+            let swapped: String = SHIPPED
+                .lines()
+                .enumerate()
+                .map(|(k, l)| {
+                    let l = if k == line { l.trim_start_matches(['#', ' ']) } else { l };
+                    match l.split_once('=') {
+                        Some((key, _)) if k == line => format!("{key}= {value}\n"),
+                        _ => format!("{l}\n"),
+                    }
+                })
+                .collect();
+            for text in [replaced, swapped] {
+                if let Err(e) = parse(&text).and_then(|c| c.validate()) {
+                    proptest::prop_assert!(well_formed(&e), "{e:?}");
+                }
+            }
+        }
     }
 
     #[test]

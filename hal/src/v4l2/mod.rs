@@ -59,27 +59,27 @@ impl V4l2Settings {
         let side = 1..=convert::MAX_SIDE;
         if !side.contains(&self.width) {
             return Err(format!(
-                "width must be 1..={} pixels, got {}",
+                "width: must be 1..={} pixels, got {}",
                 convert::MAX_SIDE,
                 self.width
             ));
         }
         if !side.contains(&self.height) {
             return Err(format!(
-                "height must be 1..={} pixels, got {}",
+                "height: must be 1..={} pixels, got {}",
                 convert::MAX_SIDE,
                 self.height
             ));
         }
         if !(self.fps.is_finite() && self.fps > 0.0 && self.fps <= MAX_FPS) {
             return Err(format!(
-                "fps must be above 0 and at most {MAX_FPS}, got {}",
+                "fps: must be above 0 and at most {MAX_FPS}, got {}",
                 self.fps
             ));
         }
         if !BUFFERS.contains(&self.buffers) {
             return Err(format!(
-                "buffers must be {}..={}, got {}",
+                "buffers: must be {}..={}, got {}",
                 BUFFERS.start(),
                 BUFFERS.end(),
                 self.buffers
@@ -87,7 +87,7 @@ impl V4l2Settings {
         }
         if !TIMEOUT_MS.contains(&self.timeout_ms) {
             return Err(format!(
-                "timeout_ms must be {}..={}, got {}",
+                "timeout_ms: must be {}..={}, got {}",
                 TIMEOUT_MS.start(),
                 TIMEOUT_MS.end(),
                 self.timeout_ms
