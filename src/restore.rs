@@ -148,6 +148,16 @@ impl FrameFile {
                 limits.max_file_bytes
             )));
         }
+        FrameFile::from_bytes(path, bytes, limits)
+    }
+
+    /// [`Self::read`] for a file already in memory; `path` names it.
+    pub fn from_bytes(
+        path: &Path,
+        bytes: Vec<u8>,
+        limits: &FrameLimits,
+    ) -> Result<FrameFile, Failure> {
+        let data = |m: String| Failure::new(Failure::DATA, format!("{}: {m}", path.display()));
         let mut frame = FrameFile {
             path: path.to_path_buf(),
             bytes,
@@ -385,4 +395,102 @@ fn swap_in(out: &Path, staging: &Path, previous: &Path) -> Result<(), (PathBuf, 
         }
     }
     outcome
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn frame_bytes(format: ImageFormat) -> (RgbImage, Vec<u8>) {
+        let img = RgbImage::from_fn(48, 32, |x, y| {
+            image::Rgb([(x * 5) as u8, (y * 7) as u8, ((x * y) % 251) as u8])
+        });
+        let mut bytes = Vec::new();
+        img.write_to(&mut Cursor::new(&mut bytes), format).unwrap();
+        (img, bytes)
+    }
+
+    /// Decodes in memory, as `restore` does a file.
+    fn decode(bytes: &[u8]) -> Result<RgbImage, Failure> {
+        let path = Path::new("probe.img");
+        FrameFile::from_bytes(path, bytes.to_vec(), &FrameLimits::default())?.decode()
+    }
+
+    /// A refusal is one line naming the file, with a data-error exit code.
+    fn clear(e: &Failure) -> bool {
+        e.code == Failure::DATA && e.message.starts_with("probe.img: ") && !e.message.contains('\n')
+    }
+
+    #[test]
+    fn whole_frames_decode() {
+        for format in [ImageFormat::Png, ImageFormat::Jpeg] {
+            let (img, bytes) = frame_bytes(format);
+            let got = decode(&bytes).unwrap();
+            assert_eq!(got.dimensions(), img.dimensions());
+            if format == ImageFormat::Png {
+                assert!(got == img);
+            }
+        }
+    }
+
+    #[test]
+    fn the_marker_walk_finds_the_end_of_a_jpeg_and_nothing_else() {
+        let (_, bytes) = frame_bytes(ImageFormat::Jpeg);
+        assert_eq!(check_jpeg_whole(&bytes), Ok(()));
+        // Data after the end-of-image marker is not a cut.
+        let mut padded = bytes.clone();
+        padded.extend_from_slice(b"trailing");
+        assert_eq!(check_jpeg_whole(&padded), Ok(()));
+        for cut in [2, 4, 20, bytes.len() / 2, bytes.len() - 1] {
+            let e = check_jpeg_whole(&bytes[..cut]).unwrap_err();
+            assert!(e.starts_with("truncated JPEG"), "{cut}: {e}");
+        }
+    }
+
+    proptest! {
+        /// Any bytes at all: a clear refusal or a frame, never a panic.
+        #[test]
+        fn random_bytes_are_refused_clearly(
+            head in prop_oneof![
+                Just(b"\x89PNG\r\n\x1a\n".to_vec()),
+                Just(vec![0xFF, 0xD8, 0xFF]),
+                Just(Vec::new()),
+            ],
+            tail in prop::collection::vec(any::<u8>(), 0..600),
+        ) {
+            let bytes = [head, tail].concat();
+            if let Err(e) = decode(&bytes) {
+                prop_assert!(clear(&e), "{e:?}");
+            }
+        }
+
+        /// Every cut of a JPEG before its end is refused; a cut PNG is
+        /// refused or, where the cut lost nothing of the pixels, decodes to
+        /// exactly them: never a frame with made-up pixels.
+        #[test]
+        fn truncated_frames_are_refused(cut in 0.0f64..1.0, png in any::<bool>()) {
+            let format = if png { ImageFormat::Png } else { ImageFormat::Jpeg };
+            let (img, bytes) = frame_bytes(format);
+            let end = (cut * bytes.len() as f64) as usize;
+            match decode(&bytes[..end]) {
+                Err(e) => prop_assert!(clear(&e), "{e:?}"),
+                Ok(got) => prop_assert!(png && got == img, "a cut at {end} of {} decoded", bytes.len()),
+            }
+        }
+
+        /// A byte changed anywhere: refused clearly, or decoded at the
+        /// header's size.
+        #[test]
+        fn corrupted_frames_never_panic(at in 0.0f64..1.0, byte in any::<u8>(), png in any::<bool>()) {
+            let format = if png { ImageFormat::Png } else { ImageFormat::Jpeg };
+            let (_, mut bytes) = frame_bytes(format);
+            let i = ((at * bytes.len() as f64) as usize).min(bytes.len() - 1);
+            bytes[i] = byte;
+            match decode(&bytes) {
+                Err(e) => prop_assert!(clear(&e), "{e:?}"),
+                Ok(got) => prop_assert!(got.width() >= params::MIN_SIDE && got.height() >= params::MIN_SIDE),
+            }
+        }
+    }
 }
