@@ -131,6 +131,18 @@ pub struct Extraction {
     pub blobs: Vec<Blob>,
 }
 
+/// D with the masks that say where it means something, each `width·height`.
+#[derive(Debug, Clone, Copy)]
+pub struct Difference<'a> {
+    pub d: &'a [f32],
+    /// The common view: D is 0 outside it.
+    pub common: &'a [u8],
+    /// Pixels whose difference clipping would explain.
+    pub unreliable: &'a [u8],
+    pub width: usize,
+    pub height: usize,
+}
+
 /// How far (pixels) hysteresis may grow a region beyond its seed: enough for
 /// a drop's faint rim, too little to flood an area that differs for another
 /// reason (clipped highlights, a shadow).
@@ -142,18 +154,19 @@ pub const GROW_PX: u32 = 16;
 /// against threads the growth leaves along edges, labelling, hole filling.
 /// `labels` is the buffer for the region labels: `w·h` zeros (as
 /// [`super::label::clear`] leaves it) or, of any other length, resized.
-#[allow(clippy::too_many_arguments)]
 pub fn extract(
-    d: &[f32],
-    common: &[u8],
-    unreliable: &[u8],
-    w: usize,
-    h: usize,
-    t1: f32,
-    t_low: f32,
+    difference: &Difference<'_>,
+    (t1, t_low): (f32, f32),
     opening: u32,
     mut labels: Vec<u32>,
 ) -> Extraction {
+    let Difference {
+        d,
+        common,
+        unreliable,
+        width: w,
+        height: h,
+    } = *difference;
     let mut mask: Vec<u8> = d
         .iter()
         .zip(common)
@@ -309,7 +322,14 @@ mod tests {
         }
         let c = vec![1u8; w * h];
         let none = vec![0u8; w * h];
-        let m = extract(&d, &c, &none, w, h, 30.0, 8.0, 1, Vec::new()).mask;
+        let difference = Difference {
+            d: &d,
+            common: &c,
+            unreliable: &none,
+            width: w,
+            height: h,
+        };
+        let m = extract(&difference, (30.0, 8.0), 1, Vec::new()).mask;
         let rim_in = (0..w * h)
             .filter(|&i| d[i] == 12.0 && m[i] != 0 && i % w < 25)
             .count();

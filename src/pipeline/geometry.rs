@@ -21,6 +21,25 @@ pub struct PanMap {
     pub h: [f64; 9],
 }
 
+/// The pan map both ways: where a reference pixel's twin lies on the rotated
+/// frame (`map`, M) and back (`inverse`, M⁻¹).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Twins {
+    pub map: PanMap,
+    pub inverse: PanMap,
+}
+
+impl Twins {
+    /// Both maps for pan `theta_rad`, image distance `focal_px`, principal
+    /// point `(cx, cy)`.
+    pub fn new(theta_rad: f64, focal_px: f64, cx: f64, cy: f64) -> Twins {
+        Twins {
+            map: PanMap::new(theta_rad, focal_px, cx, cy),
+            inverse: PanMap::inverse(theta_rad, focal_px, cx, cy),
+        }
+    }
+}
+
 impl PanMap {
     /// The map for pan `theta_rad`, image distance `focal_px`, principal
     /// point `(cx, cy)`.

@@ -12,24 +12,79 @@
 //! Written with M and M⁻¹ the rule needs no left/right swap for θ < 0.
 
 use super::extract::rgb_distance;
-use super::geometry::PanMap;
-use super::label::Blob;
+use super::geometry::Twins;
+use super::label::{Blob, Regions};
 use super::registration::map_row;
 use super::simd::truncate;
 use super::{FrameSide, RegionKind};
 
+/// What the judgment reads of a registered pair: full frames, in reference
+/// pixels except `rotated`.
+#[derive(Debug, Clone, Copy)]
+pub struct Evidence<'a> {
+    /// The corrected reference frame, interleaved RGB.
+    pub reference: &'a [f32],
+    /// The corrected rotated frame, in its own pixels.
+    pub rotated: &'a [f32],
+    /// Eq. 7's gain, rotated → reference brightness.
+    pub gain: f32,
+    /// The rotated frame registered onto the reference (gain applied).
+    pub transformed: &'a [f32],
+    /// D, the difference image.
+    pub d: &'a [f32],
+    /// H, 1 in a region.
+    pub h_mask: &'a [u8],
+    /// The common view.
+    pub common: &'a [u8],
+    pub twins: &'a Twins,
+}
+
+/// The judgment of every region (index `k` for label `k + 1`): its kind,
+/// its existence rates, and the frame a moving one is on, measured at most
+/// once per region ([`Judgment::side`]).
+#[derive(Debug, Clone, Default)]
+pub struct Judgment {
+    pub kinds: Vec<RegionKind>,
+    pub rates: Vec<(f32, f32)>,
+    sides: Vec<Option<FrameSide>>,
+}
+
+impl Judgment {
+    /// Regions of `kinds` with their `rates`, no side measured yet.
+    pub fn new(kinds: Vec<RegionKind>, rates: Vec<(f32, f32)>) -> Judgment {
+        let sides = vec![None; kinds.len()];
+        Judgment {
+            kinds,
+            rates,
+            sides,
+        }
+    }
+
+    /// [`moving_side`] of region `k`, measured on its first call and kept
+    /// until [`split_mixed`] changes the region.
+    pub fn side(&mut self, k: usize, regions: &Regions, evidence: &Evidence<'_>) -> FrameSide {
+        *self.sides[k].get_or_insert_with(|| {
+            moving_side(regions, Regions::id(k), &regions.blobs[k], evidence)
+        })
+    }
+
+    fn push(&mut self, kind: RegionKind, rates: (f32, f32)) {
+        self.kinds.push(kind);
+        self.rates.push(rates);
+        self.sides.push(None);
+    }
+}
+
 /// Existence rates `(E_reference, E_rotated)` of every labelled region.
-#[allow(clippy::too_many_arguments)]
-pub fn existence_rates(
-    labels: &[u32],
-    blobs: &[Blob],
-    h_mask: &[u8],
-    common: &[u8],
-    w: usize,
-    h: usize,
-    map: &PanMap,
-    inverse: &PanMap,
-) -> Vec<(f32, f32)> {
+pub fn existence_rates(regions: &Regions, evidence: &Evidence<'_>) -> Vec<(f32, f32)> {
+    let (labels, blobs, w, h) = (
+        &regions.labels[..],
+        &regions.blobs[..],
+        regions.width,
+        regions.height,
+    );
+    let (h_mask, common) = (evidence.h_mask, evidence.common);
+    let Twins { map, inverse } = evidence.twins;
     // The twin of a noise region is another region: a pan wider than the
     // drop separates the two. A twin position inside the region itself is
     // the region overlapping its own shifted copy, as a slow object whose two
@@ -133,19 +188,27 @@ pub const E_CONFIDENT: f32 = 0.7;
 /// well below 1 for mud, mostly below [`RAW_CHANGE_MAX`] for drops (their
 /// refracted view shifts a little with the pan); about 1 for an object or
 /// the scene.
-#[allow(clippy::too_many_arguments)]
 pub fn raw_change_ratio(
-    labels: &[u32],
-    id: u32,
-    blob: &Blob,
+    regions: &Regions,
+    k: usize,
     kind: RegionKind,
-    frames: (&[f32], &[f32], f32),
-    d: &[f32],
-    map: &PanMap,
-    w: usize,
-    h: usize,
+    evidence: &Evidence<'_>,
 ) -> Option<f32> {
-    let (reference, rotated, gain) = frames;
+    let (labels, blob, w, h) = (
+        &regions.labels[..],
+        &regions.blobs[k],
+        regions.width,
+        regions.height,
+    );
+    let id = Regions::id(k);
+    let Evidence {
+        reference,
+        rotated,
+        gain,
+        d,
+        ..
+    } = *evidence;
+    let map = &evidence.twins.map;
     let mut ratios = Vec::with_capacity(blob.pixels as usize);
     for y in blob.y0 as usize..=blob.y1 as usize {
         for x in blob.x0 as usize..=blob.x1 as usize {
@@ -208,25 +271,20 @@ pub const RAW_CHANGE_MAX: f32 = 0.5;
 /// anywhere in H while its raw pixel (the glass spot the hypothesis names)
 /// barely changed between the frames, as glass does and a moving object does
 /// not. Each connected set of at least [`MIN_SPLIT_PX`] such pixels becomes a
-/// region of its own. Updates `labels`, `blobs`, `kinds` and `rates` in place;
-/// a moving region left with no pixels keeps its entry with `pixels == 0`.
-#[allow(clippy::too_many_arguments)]
-pub fn split_mixed(
-    labels: &mut [u32],
-    blobs: &mut Vec<Blob>,
-    kinds: &mut Vec<RegionKind>,
-    rates: &mut Vec<(f32, f32)>,
-    frames: (&[f32], &[f32], f32),
-    transformed: &[f32],
-    d: &[f32],
-    h_mask: &[u8],
-    common: &[u8],
-    w: usize,
-    h: usize,
-    map: &PanMap,
-    inverse: &PanMap,
-) {
-    let (reference, rotated, gain) = frames;
+/// region of its own. Updates `regions` and `judgment` in place; a moving
+/// region left with no pixels keeps its entry with `pixels == 0`.
+pub fn split_mixed(regions: &mut Regions, judgment: &mut Judgment, evidence: &Evidence<'_>) {
+    let (w, h) = (regions.width, regions.height);
+    let Evidence {
+        reference,
+        rotated,
+        gain,
+        d,
+        h_mask,
+        common,
+        ..
+    } = *evidence;
+    let Twins { map, inverse } = evidence.twins;
     // The nearest pixel to a mapped position (NaN behind the camera).
     let nearest = |x: f32, y: f32| -> Option<usize> {
         let (xr, yr) = (x + 0.5, y + 0.5);
@@ -251,15 +309,16 @@ pub fn split_mixed(
             gain,
         )
     };
-    let original = blobs.len();
+    let original = regions.blobs.len();
     let mut local = Vec::new();
     let mut local_labels = Vec::new();
     for k in 0..original {
-        if kinds[k] != RegionKind::Moving {
+        if judgment.kinds[k] != RegionKind::Moving {
             continue;
         }
-        let id = k as u32 + 1;
-        let b = blobs[k];
+        let id = Regions::id(k);
+        let b = regions.blobs[k];
+        let (labels, kinds) = (&regions.labels, &judgment.kinds);
         let (bw, bh) = ((b.x1 - b.x0 + 1) as usize, (b.y1 - b.y0 + 1) as usize);
         // 1: noise on the reference, 2: noise on the rotated image.
         local.clear();
@@ -304,7 +363,7 @@ pub fn split_mixed(
                 if part.pixels < MIN_SPLIT_PX {
                     continue;
                 }
-                let new_id = blobs.len() as u32 + 1;
+                let new_id = regions.blobs.len() as u32 + 1;
                 let relabel = |labels: &mut [u32], to: u32| {
                     for ly in part.y0 as usize..=part.y1 as usize {
                         for lx in part.x0 as usize..=part.x1 as usize {
@@ -314,7 +373,7 @@ pub fn split_mixed(
                         }
                     }
                 };
-                relabel(labels, new_id);
+                relabel(&mut regions.labels, new_id);
                 let blob = Blob {
                     pixels: part.pixels,
                     x0: b.x0 + part.x0,
@@ -325,7 +384,7 @@ pub fn split_mixed(
                 // The part must show its contour on the frame it is noise on:
                 // an object that moved by about the pan matches its own shift
                 // in flat surroundings, but its contour is on the other frame.
-                let side = moving_side(labels, new_id, &blob, reference, transformed, common, w, h);
+                let side = moving_side(regions, new_id, &blob, evidence);
                 let expected = if class == 1 {
                     FrameSide::Reference
                 } else {
@@ -339,12 +398,11 @@ pub fn split_mixed(
                 let unconfirmed = side == FrameSide::Unknown && 2 * on_stillness <= part.pixels;
                 let wrong = side != expected && !unconfirmed;
                 if wrong {
-                    relabel(labels, id);
+                    relabel(&mut regions.labels, id);
                     continue;
                 }
-                blobs.push(blob);
-                kinds.push(kind);
-                rates.push(if class == 1 { (1.0, 0.0) } else { (0.0, 1.0) });
+                regions.blobs.push(blob);
+                judgment.push(kind, if class == 1 { (1.0, 0.0) } else { (0.0, 1.0) });
             }
         }
         // What is left of the moving region.
@@ -357,7 +415,7 @@ pub fn split_mixed(
         };
         for y in b.y0..=b.y1 {
             for x in b.x0..=b.x1 {
-                if labels[y as usize * w + x as usize] == id {
+                if regions.labels[y as usize * w + x as usize] == id {
                     rest.pixels += 1;
                     rest.x0 = rest.x0.min(x);
                     rest.y0 = rest.y0.min(y);
@@ -366,7 +424,7 @@ pub fn split_mixed(
                 }
             }
         }
-        blobs[k] = if rest.pixels == 0 {
+        let rest = if rest.pixels == 0 {
             Blob {
                 x0: b.x0,
                 y0: b.y0,
@@ -377,6 +435,11 @@ pub fn split_mixed(
         } else {
             rest
         };
+        // A region that lost pixels shows another border: measure again.
+        if rest != b {
+            judgment.sides[k] = None;
+        }
+        regions.blobs[k] = rest;
     }
 }
 
@@ -391,18 +454,16 @@ fn twin_raw(pos: Option<(f64, f64)>, w: usize, h: usize) -> Option<usize> {
 /// Which frame a moving region shows its object in. The frame that holds the
 /// object shows a contour along the region's border; the other frame shows
 /// background continuing across it. Compares the mean colour step across the
-/// border in both frames.
-#[allow(clippy::too_many_arguments)]
-pub fn moving_side(
-    labels: &[u32],
-    id: u32,
-    blob: &Blob,
-    reference: &[f32],
-    transformed: &[f32],
-    common: &[u8],
-    w: usize,
-    h: usize,
-) -> FrameSide {
+/// border in both frames. `blob` is the region labelled `id` in `regions`
+/// (which may not list it yet).
+pub fn moving_side(regions: &Regions, id: u32, blob: &Blob, evidence: &Evidence<'_>) -> FrameSide {
+    let (labels, w, h) = (&regions.labels[..], regions.width, regions.height);
+    let Evidence {
+        reference,
+        transformed,
+        common,
+        ..
+    } = *evidence;
     let dist = |img: &[f32], i: usize, j: usize| {
         rgb_distance(&img[3 * i..3 * i + 3], &img[3 * j..3 * j + 3], 1.0) as f64
     };
@@ -454,8 +515,8 @@ mod tests {
         // rotated noise; B the other way round. Outside the common view, ½.
         let (w, h, f) = (120usize, 80usize, 100.0);
         let (cx, cy) = ((w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0);
-        let map = PanMap::new(0.1, f, cx, cy);
-        let inverse = PanMap::inverse(0.1, f, cx, cy);
+        let map = super::super::geometry::PanMap::new(0.1, f, cx, cy);
+        let inverse = super::super::geometry::PanMap::inverse(0.1, f, cx, cy);
         let (tx, ty) = inverse.apply(60.0, 40.0).unwrap();
         let mut mask = vec![0u8; w * h];
         for y in 0..h {
@@ -470,12 +531,30 @@ mod tests {
         assert_eq!(blobs.len(), 2);
         let a = labels[40 * w + 60] as usize - 1;
         let b = labels[ty.round() as usize * w + tx.round() as usize] as usize - 1;
+        let regions = Regions {
+            labels,
+            blobs,
+            width: w,
+            height: h,
+        };
+        let twins = Twins { map, inverse };
         let common = vec![255u8; w * h];
-        let rates = existence_rates(&labels, &blobs, &mask, &common, w, h, &map, &inverse);
+        let flat = vec![0.0f32; 3 * w * h];
+        let evidence = |common| Evidence {
+            reference: &flat,
+            rotated: &flat,
+            gain: 1.0,
+            transformed: &flat,
+            d: &flat[..w * h],
+            h_mask: &mask,
+            common,
+            twins: &twins,
+        };
+        let rates = existence_rates(&regions, &evidence(&common));
         assert!(rates[a].0 > 0.9 && rates[a].1 < 0.1, "{:?}", rates[a]);
         assert!(rates[b].1 > 0.9 && rates[b].0 < 0.1, "{:?}", rates[b]);
         let none = vec![0u8; w * h];
-        let rates = existence_rates(&labels, &blobs, &mask, &none, w, h, &map, &inverse);
+        let rates = existence_rates(&regions, &evidence(&none));
         assert_eq!(rates[a], (0.5, 0.5));
     }
 

@@ -22,6 +22,23 @@ impl Blob {
     }
 }
 
+/// The labelled regions of a mask: the label image (0 = none, `k + 1` for
+/// `blobs[k]`), one [`Blob`] per label, and the frame size they cover.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Regions {
+    pub labels: Vec<u32>,
+    pub blobs: Vec<Blob>,
+    pub width: usize,
+    pub height: usize,
+}
+
+impl Regions {
+    /// The label of region `k`.
+    pub fn id(k: usize) -> u32 {
+        k as u32 + 1
+    }
+}
+
 fn find(parent: &mut [u32], mut a: u32) -> u32 {
     while parent[a as usize] != a {
         let p = parent[a as usize];

@@ -336,21 +336,25 @@ impl Pipeline {
         // the common view, on its sample grid), applied as the warp samples;
         // without an estimate, eq. 7 over every pixel of the view, after it.
         let l0 = &self.levels[0];
-        let map = geometry::PanMap::new(theta, m.focal_px, cx, cy);
-        let inverse = geometry::PanMap::inverse(theta, m.focal_px, cx, cy);
+        let twins = geometry::Twins::new(theta, m.focal_px, cx, cy);
+        let (map, inverse) = (twins.map, twins.inverse);
         let searched_gain = estimate.map(|e| e.gain);
         registration::warp_into_reference(
-            &l0.rotated,
-            &l0.rot_valid,
-            &l0.ref_valid,
-            m.width,
-            m.height,
-            &map,
-            searched_gain.unwrap_or(1.0),
-            &mut work.transformed,
-            &mut work.common,
-            &work.rot_clipped,
-            &mut work.unreliable,
+            &registration::WarpSource {
+                rotated: &l0.rotated,
+                rot_valid: &l0.rot_valid,
+                rot_flags: &work.rot_clipped,
+                ref_valid: &l0.ref_valid,
+                width: m.width,
+                height: m.height,
+                map: &map,
+                gain: searched_gain.unwrap_or(1.0),
+            },
+            registration::Warped {
+                out: &mut work.transformed,
+                common: &mut work.common,
+                flags: &mut work.unreliable,
+            },
         );
         let gain = match searched_gain {
             Some(g) => g,
@@ -385,77 +389,69 @@ impl Pipeline {
         };
         let extract::Extraction {
             mask: h_mask,
-            mut labels,
-            mut blobs,
+            labels,
+            blobs,
         } = extract::extract(
-            d,
-            common,
-            unreliable,
-            w,
-            h,
-            t1,
-            t1_low,
+            &extract::Difference {
+                d,
+                common,
+                unreliable,
+                width: w,
+                height: h,
+            },
+            (t1, t1_low),
             OPENING_ITERATIONS,
             std::mem::take(&mut work.labels),
         );
         stop(&mut timings.extraction);
 
         // 7: existence rates, Table 2.
-        let mut rates =
-            judge::existence_rates(&labels, &blobs, &h_mask, common, w, h, &map, &inverse);
-        let t2 = self.params.t2.unwrap_or_else(|| judge::auto_t2(&rates));
-        let frames = (&l0.reference[..], &l0.rotated[..], gain);
-        let mut kinds: Vec<RegionKind> = rates
-            .iter()
-            .enumerate()
-            .map(|(k, &(a, b))| {
-                let kind = judge::decide(a, b, t2);
-                if kind == RegionKind::Moving || a.max(b) >= judge::E_CONFIDENT {
-                    return kind;
-                }
-                let id = k as u32 + 1;
-                let ratio =
-                    judge::raw_change_ratio(&labels, id, &blobs[k], kind, frames, d, &map, w, h);
-                let side = judge::moving_side(
-                    &labels,
-                    id,
-                    &blobs[k],
-                    &l0.reference,
-                    transformed,
-                    common,
-                    w,
-                    h,
-                );
-                if judge::weak_noise_is_moving(kind, (a, b), ratio, side) {
-                    RegionKind::Moving
-                } else {
-                    kind
-                }
-            })
-            .collect();
-        judge::split_mixed(
-            &mut labels,
-            &mut blobs,
-            &mut kinds,
-            &mut rates,
-            frames,
+        let mut regions = label::Regions {
+            labels,
+            blobs,
+            width: w,
+            height: h,
+        };
+        let evidence = judge::Evidence {
+            reference: &l0.reference,
+            rotated: &l0.rotated,
+            gain,
             transformed,
             d,
-            &h_mask,
+            h_mask: &h_mask,
             common,
-            w,
-            h,
-            &map,
-            &inverse,
-        );
+            twins: &twins,
+        };
+        let rates = judge::existence_rates(&regions, &evidence);
+        let t2 = self.params.t2.unwrap_or_else(|| judge::auto_t2(&rates));
+        let kinds = rates
+            .iter()
+            .map(|&(a, b)| judge::decide(a, b, t2))
+            .collect();
+        let mut judgment = judge::Judgment::new(kinds, rates);
+        for k in 0..regions.blobs.len() {
+            let (kind, (a, b)) = (judgment.kinds[k], judgment.rates[k]);
+            if kind == RegionKind::Moving || a.max(b) >= judge::E_CONFIDENT {
+                continue;
+            }
+            let ratio = judge::raw_change_ratio(&regions, k, kind, &evidence);
+            let side = judgment.side(k, &regions, &evidence);
+            if judge::weak_noise_is_moving(kind, (a, b), ratio, side) {
+                judgment.kinds[k] = RegionKind::Moving;
+            }
+        }
+        judge::split_mixed(&mut regions, &mut judgment, &evidence);
         // Moving specks (unmatched slivers at drop rims, sensor outliers) are
         // neither reported nor filled: too small to be an object worth
         // reporting, and no evidence of noise either.
         let min_mover = ((w * h) as f64 * MIN_MOVER_FRACTION).ceil() as u32;
-        let speck = |k: usize| kinds[k] == RegionKind::Moving && blobs[k].pixels < min_mover;
+        let kinds = &judgment.kinds;
+        let speck: Vec<bool> = (0..kinds.len())
+            .map(|k| kinds[k] == RegionKind::Moving && regions.blobs[k].pixels < min_mover)
+            .collect();
         let is = |want: RegionKind| {
             (0..kinds.len())
-                .map(|k| kinds[k] == want && !speck(k))
+                .map(|k| kinds[k] == want && !speck[k])
                 .collect::<Vec<bool>>()
         };
         let (is_ref_noise, is_rot_noise, is_moving) = (
@@ -464,23 +460,21 @@ impl Pipeline {
             is(RegionKind::Moving),
         );
         let (moving_rot, moving_rot_boxes) =
-            removal::regions_in_rotated(&labels, &blobs, &is_moving, w, h, &map, &inverse);
-        let regions = &mut out.regions;
-        regions.clear();
-        for (k, b) in blobs.iter().enumerate() {
-            let id = k as u32 + 1;
-            if b.pixels == 0 || speck(k) {
+            removal::regions_in_rotated(&regions, &is_moving, &twins);
+        out.regions.clear();
+        for k in 0..regions.blobs.len() {
+            let b = regions.blobs[k];
+            if b.pixels == 0 || speck[k] {
                 continue;
             }
-            let frame = (kinds[k] == RegionKind::Moving).then(|| {
-                judge::moving_side(&labels, id, b, &l0.reference, transformed, common, w, h)
-            });
-            regions.push(Region {
-                kind: kinds[k],
+            let kind = judgment.kinds[k];
+            let frame = (kind == RegionKind::Moving).then(|| judgment.side(k, &regions, &evidence));
+            out.regions.push(Region {
+                kind,
                 bbox: b.bbox(),
                 pixels: b.pixels,
-                e_reference: rates[k].0,
-                e_rotated: rates[k].1,
+                e_reference: judgment.rates[k].0,
+                e_rotated: judgment.rates[k].1,
                 frame,
                 bbox_rotated: if frame == Some(FrameSide::Rotated) {
                     moving_rot_boxes[k]
@@ -492,19 +486,10 @@ impl Pipeline {
         stop(&mut timings.judgment);
 
         // 8: one glass mask for both frames, dilated, filled from the other view.
-        let glass = removal::glass_mask(
-            &labels,
-            &blobs,
-            &is_ref_noise,
-            &is_rot_noise,
-            w,
-            h,
-            &map,
-            &inverse,
-        );
+        let glass = removal::glass_mask(&regions, &is_ref_noise, &is_rot_noise, &twins);
         let mut to_fill = glass.clone();
         morphology::dilate(&mut to_fill, w, h, FILL_DILATION_PX);
-        let moving = removal::selected_mask(&labels, &blobs, &is_moving, w, h);
+        let moving = removal::selected_mask(&regions, &is_moving);
         let mut fill_labels = std::mem::take(&mut work.fill_labels);
         let fill_blobs = label::label_cleared(&to_fill, w, h, &mut fill_labels);
         out.restored_reference
@@ -549,9 +534,9 @@ impl Pipeline {
         out.pan_deg = theta.to_degrees();
         out.thresholds = Thresholds { t1, t1_low, t2 };
         out.timings = timings;
-        label::clear(&mut labels, &blobs, w);
+        label::clear(&mut regions.labels, &regions.blobs, w);
         label::clear(&mut fill_labels, &fill_blobs, w);
-        self.work.labels = labels;
+        self.work.labels = regions.labels;
         self.work.fill_labels = fill_labels;
         stop(&mut out.timings.removal);
         out.timings.total = started.elapsed().as_secs_f64() * 1e3;

@@ -27,9 +27,10 @@ pub const MIN_SIDE: u32 = 16;
 /// Largest frame side, pixels.
 pub const MAX_SIDE: u32 = 8192;
 /// Most pixels in a frame: 2²³, 4K UHD (3840×2160) and a little more. The
-/// pipeline holds about 150 bytes per pixel (two frames in float, their
-/// pyramid, correction tables, masks and labels), so a frame at this limit
-/// needs about 1.3 GB.
+/// pipeline holds about 100 bytes per pixel (two frames in float, their
+/// pyramid, correction tables, masks and labels; `restore` peaks at 36 MB
+/// for 640×480 and 94 MB for 1280×720), so a frame at this limit needs
+/// about 0.9 GB.
 pub const MAX_PIXELS: u64 = 1 << 23;
 /// Narrowest horizontal field of view, degrees.
 pub const MIN_FOV_DEG: f64 = 1.0;

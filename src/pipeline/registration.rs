@@ -31,28 +31,57 @@ pub fn sample_bilinear(data: &[f32], w: u32, h: u32, x: f32, y: f32) -> Option<[
     Some(out)
 }
 
-/// Positional registration: writes into `out` the rotated image resampled in
-/// reference coordinates through `map` (reference → rotated) and multiplied
-/// by `gain` (chromatic registration, when the gain is already known; 1
-/// otherwise), and into `common` 255 for the common field of view. `rot_valid` marks the rotated
-/// pixels that hold data; `ref_valid` the reference pixels that do.
-/// `rot_flags` (one byte per rotated pixel) is carried along to `flags_out`
-/// by nearest neighbour.
-#[allow(clippy::too_many_arguments)]
+/// The rotated frame to register onto the reference, and what is known of
+/// both frames' pixels.
+#[derive(Debug, Clone, Copy)]
+pub struct WarpSource<'a> {
+    /// The rotated frame, interleaved RGB, `width`×`height`.
+    pub rotated: &'a [f32],
+    /// The rotated pixels that hold data.
+    pub rot_valid: &'a [u8],
+    /// One byte per rotated pixel, carried along by nearest neighbour.
+    pub rot_flags: &'a [u8],
+    /// The reference pixels that hold data.
+    pub ref_valid: &'a [u8],
+    pub width: u32,
+    pub height: u32,
+    /// Reference → rotated.
+    pub map: &'a PanMap,
+    /// Chromatic registration, when the gain is already known; 1 otherwise.
+    pub gain: f32,
+}
+
+/// Where [`warp_into_reference`] writes, in reference pixels.
+#[derive(Debug)]
+pub struct Warped<'a> {
+    /// The transformed image, interleaved RGB.
+    pub out: &'a mut [f32],
+    /// 255 in the common field of view, 0 elsewhere.
+    pub common: &'a mut [u8],
+    /// The carried `rot_flags` (0 outside the common view).
+    pub flags: &'a mut [u8],
+}
+
+/// Positional registration: resamples the rotated image in reference
+/// coordinates through `src.map` and multiplies it by `src.gain`, marking
+/// the common field of view and carrying the rotated pixels' flags.
 #[multiversion(targets("x86_64+avx2+fma"))]
-pub fn warp_into_reference(
-    rotated: &[f32],
-    rot_valid: &[u8],
-    ref_valid: &[u8],
-    w: u32,
-    h: u32,
-    map: &PanMap,
-    gain: f32,
-    out: &mut [f32],
-    common: &mut [u8],
-    rot_flags: &[u8],
-    flags_out: &mut [u8],
-) {
+pub fn warp_into_reference<'a>(src: &WarpSource<'a>, dst: Warped<'a>) {
+    let WarpSource {
+        rotated,
+        rot_valid,
+        rot_flags,
+        ref_valid,
+        width: w,
+        height: h,
+        map,
+        gain,
+    } = *src;
+    let Warped {
+        out,
+        common,
+        flags: flags_out,
+    } = dst;
     let (w, h) = (w as usize, h as usize);
     let gain = F4::splat(gain);
     let row_px = 3 * w;
@@ -231,19 +260,22 @@ mod tests {
         let mut out = vec![0.0; img.len()];
         let mut common = vec![0u8; ones.len()];
         let mut flags = vec![0u8; ones.len()];
-        warp_into_reference(
-            img,
-            &ones,
-            &ones,
-            w,
-            h,
+        let src = WarpSource {
+            rotated: img,
+            rot_valid: &ones,
+            rot_flags: &ones,
+            ref_valid: &ones,
+            width: w,
+            height: h,
             map,
-            1.0,
-            &mut out,
-            &mut common,
-            &ones,
-            &mut flags,
-        );
+            gain: 1.0,
+        };
+        let dst = Warped {
+            out: &mut out,
+            common: &mut common,
+            flags: &mut flags,
+        };
+        warp_into_reference(&src, dst);
         (out, common, flags)
     }
 

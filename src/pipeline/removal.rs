@@ -9,8 +9,8 @@
 //! Pixels no other view covers (outside the common view, or whose twin is
 //! noise too) are inpainted from their surroundings.
 
-use super::geometry::PanMap;
-use super::label::Blob;
+use super::geometry::{PanMap, Twins};
+use super::label::{Blob, Regions};
 use super::registration::{bilinear4, map_row};
 use super::simd::{F4, truncate};
 use super::to_u8;
@@ -20,14 +20,17 @@ use super::to_u8;
 /// Returns the mask (0/1) and, per region, its bounding box there
 /// (`[x, y, w, h]`, `None` for unselected regions or ones that fall outside).
 pub fn regions_in_rotated(
-    labels: &[u32],
-    blobs: &[Blob],
+    regions: &Regions,
     selected: &[bool],
-    w: usize,
-    h: usize,
-    map: &PanMap,
-    inverse: &PanMap,
+    twins: &Twins,
 ) -> (Vec<u8>, Vec<Option<[u32; 4]>>) {
+    let (labels, blobs, w, h) = (
+        &regions.labels[..],
+        &regions.blobs[..],
+        regions.width,
+        regions.height,
+    );
+    let Twins { map, inverse } = twins;
     let mut out = vec![0u8; w * h];
     let mut boxes = vec![None; blobs.len()];
     let (mut px, mut py) = (vec![0.0f32; w], vec![0.0f32; w]);
@@ -54,7 +57,7 @@ pub fn regions_in_rotated(
         if xe < xs as f64 || ye < ys as f64 {
             continue;
         }
-        let id = k as u32 + 1;
+        let id = Regions::id(k);
         let mut bb = (u32::MAX, u32::MAX, 0u32, 0u32);
         let bw = xe as usize - xs + 1;
         for y in ys..=ye as usize {
@@ -87,43 +90,33 @@ pub fn regions_in_rotated(
 
 /// The glass mask (0/1): reference-noise regions, plus the raw pixels that
 /// rotated-noise regions came from.
-#[allow(clippy::too_many_arguments)]
 pub fn glass_mask(
-    labels: &[u32],
-    blobs: &[Blob],
+    regions: &Regions,
     is_reference_noise: &[bool],
     is_rotated_noise: &[bool],
-    w: usize,
-    h: usize,
-    map: &PanMap,
-    inverse: &PanMap,
+    twins: &Twins,
 ) -> Vec<u8> {
-    let (mut g, _) = regions_in_rotated(labels, blobs, is_rotated_noise, w, h, map, inverse);
-    mark_selected(&mut g, labels, blobs, is_reference_noise, w);
+    let (mut g, _) = regions_in_rotated(regions, is_rotated_noise, twins);
+    mark_selected(&mut g, regions, is_reference_noise);
     g
 }
 
 /// The selected regions as a mask (0/1).
-pub fn selected_mask(
-    labels: &[u32],
-    blobs: &[Blob],
-    selected: &[bool],
-    w: usize,
-    h: usize,
-) -> Vec<u8> {
-    let mut out = vec![0u8; w * h];
-    mark_selected(&mut out, labels, blobs, selected, w);
+pub fn selected_mask(regions: &Regions, selected: &[bool]) -> Vec<u8> {
+    let mut out = vec![0u8; regions.width * regions.height];
+    mark_selected(&mut out, regions, selected);
     out
 }
 
 /// Sets `mask` on the pixels of the selected regions, visiting their
 /// bounding boxes only.
-fn mark_selected(mask: &mut [u8], labels: &[u32], blobs: &[Blob], selected: &[bool], w: usize) {
-    for (k, b) in blobs.iter().enumerate() {
+fn mark_selected(mask: &mut [u8], regions: &Regions, selected: &[bool]) {
+    let (labels, w) = (&regions.labels[..], regions.width);
+    for (k, b) in regions.blobs.iter().enumerate() {
         if !selected[k] {
             continue;
         }
-        let id = k as u32 + 1;
+        let id = Regions::id(k);
         for y in b.y0 as usize..=b.y1 as usize {
             let row = y * w + b.x0 as usize..=y * w + b.x1 as usize;
             for (m, &l) in mask[row.clone()].iter_mut().zip(&labels[row]) {
