@@ -263,10 +263,18 @@ fn bad_input_is_refused_with_one_line_and_no_output() {
 const OK: [&str; 4] = ["--pan-deg", "5", "--focal-px", "560"];
 
 fn restore_into(a: &str, b: &str, out: &Path) -> Output {
+    restore_with(a, b, &OK, out)
+}
+
+fn restore_with(a: &str, b: &str, flags: &[&str], out: &Path) -> Output {
     let mut all = vec!["restore", a, b];
-    all.extend_from_slice(&OK);
+    all.extend_from_slice(flags);
     all.extend_from_slice(&["--out", out.to_str().unwrap()]);
     wiperd(&all)
+}
+
+fn read_report(out: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap()
 }
 
 #[test]
@@ -281,49 +289,17 @@ fn impossible_calibrations_are_refused_as_the_config_refuses_them() {
             "--focal-px: must be 85.7 to 36668 pixels",
         );
     }
-    refused(
-        &[
-            &a,
-            &b,
-            "--pan-deg",
-            "5",
-            "--focal-px",
-            "560",
-            "--k1",
-            "1e308",
-        ],
-        &out,
-        "--k1: must be between -1 and 1, got 1e308",
-    );
-    // A lens curve that folds inside the frame (the corner at r = 0.71).
-    refused(
-        &[
-            &a,
-            &b,
-            "--pan-deg",
-            "5",
-            "--focal-px",
-            "560",
-            "--k1",
-            "-0.5",
-        ],
-        &out,
-        "--k1: must be above -0.29",
-    );
-    refused(
-        &[
-            &a,
-            &b,
-            "--pan-deg",
-            "5",
-            "--focal-px",
-            "560",
-            "--t1",
-            "1000",
-        ],
-        &out,
-        "--t1:",
-    );
+    for (flag, value, needle) in [
+        ("--k1", "1e308", "--k1: must be between -1 and 1, got 1e308"),
+        // A lens curve that folds inside the frame (the corner at r = 0.71).
+        ("--k1", "-0.5", "--k1: must be above -0.29"),
+        ("--t1", "1000", "--t1:"),
+    ] {
+        let mut args = vec![a.as_str(), b.as_str()];
+        args.extend_from_slice(&OK);
+        args.extend_from_slice(&[flag, value]);
+        refused(&args, &out, needle);
+    }
 }
 
 #[test]
@@ -332,21 +308,9 @@ fn the_reported_angle_is_inside_its_search_window() {
     let tmp = tempfile::tempdir().unwrap();
     let (a, b) = write_pair(tmp.path());
     let out = tmp.path().join("out");
-    let o = wiperd(&[
-        "restore",
-        &a,
-        &b,
-        "--pan-deg",
-        "0",
-        "--focal-px",
-        "560",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let o = restore_with(&a, &b, &["--pan-deg", "0", "--focal-px", "560"], &out);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let report: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
-    let pan = report["pan_deg"].as_f64().unwrap();
+    let pan = read_report(&out)["pan_deg"].as_f64().unwrap();
     assert!((-1.0..=1.0).contains(&pan), "pan {pan} outside 0 ± 1");
 }
 
