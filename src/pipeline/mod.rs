@@ -16,6 +16,7 @@ pub mod geometry;
 pub mod judge;
 pub mod label;
 pub mod morphology;
+pub mod params;
 pub mod registration;
 pub mod removal;
 pub mod shading;
@@ -25,39 +26,7 @@ use image::{GrayImage, RgbImage};
 use serde::Serialize;
 use std::time::Instant;
 
-/// The camera's intrinsic model, as the paper's README defines it.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, serde::Deserialize)]
-pub struct CameraModel {
-    pub width: u32,
-    pub height: u32,
-    /// Image distance f, pixels.
-    pub focal_px: f64,
-    /// Radial distortion, OpenCV's normalised convention (0 = none).
-    pub k1: f64,
-    /// Correct cos⁴ shading.
-    pub shading: bool,
-}
-
-/// Tunable parameters. `None` thresholds are chosen from the image pair.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, serde::Deserialize)]
-pub struct Params {
-    /// T1: RGB distance above which a pixel differs (eq. 11). `None`: automatic.
-    pub t1: Option<f32>,
-    /// T2: existence-rate threshold of the noise judgment. `None`: automatic.
-    pub t2: Option<f32>,
-    /// Half-width of the angle search around the commanded angle, degrees.
-    pub search_range_deg: f64,
-}
-
-impl Default for Params {
-    fn default() -> Self {
-        Params {
-            t1: None,
-            t2: None,
-            search_range_deg: 1.0,
-        }
-    }
-}
+pub use params::{CameraModel, MAX_SIDE, Params};
 
 /// What a region of the difference image was judged to be.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -149,18 +118,11 @@ pub struct Restoration {
 /// Why a pipeline cannot be built or run.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum PipelineError {
-    #[error("focal length must be a positive finite number of pixels, got {0}")]
-    BadFocal(f64),
-    #[error("k1 must be a finite number, got {0}")]
-    BadK1(f64),
-    #[error("image size {0}x{1} is not a camera frame (16x16 to 8192x8192)")]
-    BadSize(u32, u32),
-    #[error("pan angle must be finite and below 45 degrees in magnitude, got {0}")]
-    BadAngle(f64),
+    /// A camera model, tunable or commanded angle out of its range.
+    #[error(transparent)]
+    Invalid(#[from] params::Invalid),
     #[error("images are {0}x{1} but the camera model is {2}x{3}")]
     SizeMismatch(u32, u32, u32, u32),
-    #[error("threshold {0} must be a finite positive number, got {1}")]
-    BadThreshold(&'static str, f32),
 }
 
 /// Iterations of the 3×3 opening that removes speckle from H. The paper used
@@ -178,8 +140,6 @@ pub const CLIP_LEVEL: u8 = 250;
 /// pairs of rows), small enough that a band of both frames stays in a
 /// core's L2 cache (16 rows of 1280 f32 RGB pixels, two frames: 1 MB).
 const CORRECTION_BAND_ROWS: usize = 16;
-/// Largest frame accepted, in pixels per side.
-pub const MAX_SIDE: u32 = 8192;
 
 /// A restoration pipeline for one camera.
 #[derive(Debug)]
@@ -228,8 +188,8 @@ impl Workspace {
 impl Pipeline {
     /// Builds the pipeline and its camera-dependent tables.
     pub fn new(model: CameraModel, params: Params) -> Result<Self, PipelineError> {
-        validate_model(&model)?;
-        validate_params(&params)?;
+        model.validate()?;
+        params.validate()?;
         let correction = correction::Correction::new(&model);
         // Coarsest level 120–240 pixels wide: enough texture for the grid
         // search, cheap enough to cover the whole range.
@@ -270,7 +230,7 @@ impl Pipeline {
 
     /// Changes the thresholds and search range (for a configuration reload).
     pub fn set_params(&mut self, params: Params) -> Result<(), PipelineError> {
-        validate_params(&params)?;
+        params.validate()?;
         self.params = params;
         Ok(())
     }
@@ -309,9 +269,7 @@ impl Pipeline {
                 ));
             }
         }
-        if !commanded_pan_deg.is_finite() || commanded_pan_deg.abs() >= 45.0 {
-            return Err(PipelineError::BadAngle(commanded_pan_deg));
-        }
+        params::check_pan_deg(commanded_pan_deg)?;
         let (w, h) = (m.width as usize, m.height as usize);
         let (cx, cy) = geometry::principal_point(m.width, m.height);
         let started = Instant::now();
@@ -378,21 +336,25 @@ impl Pipeline {
         // the common view, on its sample grid), applied as the warp samples;
         // without an estimate, eq. 7 over every pixel of the view, after it.
         let l0 = &self.levels[0];
-        let map = geometry::PanMap::new(theta, m.focal_px, cx, cy);
-        let inverse = geometry::PanMap::inverse(theta, m.focal_px, cx, cy);
+        let twins = geometry::Twins::new(theta, m.focal_px, cx, cy);
+        let (map, inverse) = (twins.map, twins.inverse);
         let searched_gain = estimate.map(|e| e.gain);
         registration::warp_into_reference(
-            &l0.rotated,
-            &l0.rot_valid,
-            &l0.ref_valid,
-            m.width,
-            m.height,
-            &map,
-            searched_gain.unwrap_or(1.0),
-            &mut work.transformed,
-            &mut work.common,
-            &work.rot_clipped,
-            &mut work.unreliable,
+            &registration::WarpSource {
+                rotated: &l0.rotated,
+                rot_valid: &l0.rot_valid,
+                rot_flags: &work.rot_clipped,
+                ref_valid: &l0.ref_valid,
+                width: m.width,
+                height: m.height,
+                map: &map,
+                gain: searched_gain.unwrap_or(1.0),
+            },
+            registration::Warped {
+                out: &mut work.transformed,
+                common: &mut work.common,
+                flags: &mut work.unreliable,
+            },
         );
         let gain = match searched_gain {
             Some(g) => g,
@@ -427,77 +389,69 @@ impl Pipeline {
         };
         let extract::Extraction {
             mask: h_mask,
-            mut labels,
-            mut blobs,
+            labels,
+            blobs,
         } = extract::extract(
-            d,
-            common,
-            unreliable,
-            w,
-            h,
-            t1,
-            t1_low,
+            &extract::Difference {
+                d,
+                common,
+                unreliable,
+                width: w,
+                height: h,
+            },
+            (t1, t1_low),
             OPENING_ITERATIONS,
             std::mem::take(&mut work.labels),
         );
         stop(&mut timings.extraction);
 
         // 7: existence rates, Table 2.
-        let mut rates =
-            judge::existence_rates(&labels, &blobs, &h_mask, common, w, h, &map, &inverse);
-        let t2 = self.params.t2.unwrap_or_else(|| judge::auto_t2(&rates));
-        let frames = (&l0.reference[..], &l0.rotated[..], gain);
-        let mut kinds: Vec<RegionKind> = rates
-            .iter()
-            .enumerate()
-            .map(|(k, &(a, b))| {
-                let kind = judge::decide(a, b, t2);
-                if kind == RegionKind::Moving || a.max(b) >= judge::E_CONFIDENT {
-                    return kind;
-                }
-                let id = k as u32 + 1;
-                let ratio =
-                    judge::raw_change_ratio(&labels, id, &blobs[k], kind, frames, d, &map, w, h);
-                let side = judge::moving_side(
-                    &labels,
-                    id,
-                    &blobs[k],
-                    &l0.reference,
-                    transformed,
-                    common,
-                    w,
-                    h,
-                );
-                if judge::weak_noise_is_moving(kind, (a, b), ratio, side) {
-                    RegionKind::Moving
-                } else {
-                    kind
-                }
-            })
-            .collect();
-        judge::split_mixed(
-            &mut labels,
-            &mut blobs,
-            &mut kinds,
-            &mut rates,
-            frames,
+        let mut regions = label::Regions {
+            labels,
+            blobs,
+            width: w,
+            height: h,
+        };
+        let evidence = judge::Evidence {
+            reference: &l0.reference,
+            rotated: &l0.rotated,
+            gain,
             transformed,
             d,
-            &h_mask,
+            h_mask: &h_mask,
             common,
-            w,
-            h,
-            &map,
-            &inverse,
-        );
+            twins: &twins,
+        };
+        let rates = judge::existence_rates(&regions, &evidence);
+        let t2 = self.params.t2.unwrap_or_else(|| judge::auto_t2(&rates));
+        let kinds = rates
+            .iter()
+            .map(|&(a, b)| judge::decide(a, b, t2))
+            .collect();
+        let mut judgment = judge::Judgment::new(kinds, rates);
+        for k in 0..regions.blobs.len() {
+            let (kind, (a, b)) = (judgment.kinds[k], judgment.rates[k]);
+            if kind == RegionKind::Moving || a.max(b) >= judge::E_CONFIDENT {
+                continue;
+            }
+            let ratio = judge::raw_change_ratio(&regions, k, kind, &evidence);
+            let side = judgment.side(k, &regions, &evidence);
+            if judge::weak_noise_is_moving(kind, (a, b), ratio, side) {
+                judgment.kinds[k] = RegionKind::Moving;
+            }
+        }
+        judge::split_mixed(&mut regions, &mut judgment, &evidence);
         // Moving specks (unmatched slivers at drop rims, sensor outliers) are
         // neither reported nor filled: too small to be an object worth
         // reporting, and no evidence of noise either.
         let min_mover = ((w * h) as f64 * MIN_MOVER_FRACTION).ceil() as u32;
-        let speck = |k: usize| kinds[k] == RegionKind::Moving && blobs[k].pixels < min_mover;
+        let kinds = &judgment.kinds;
+        let speck: Vec<bool> = (0..kinds.len())
+            .map(|k| kinds[k] == RegionKind::Moving && regions.blobs[k].pixels < min_mover)
+            .collect();
         let is = |want: RegionKind| {
             (0..kinds.len())
-                .map(|k| kinds[k] == want && !speck(k))
+                .map(|k| kinds[k] == want && !speck[k])
                 .collect::<Vec<bool>>()
         };
         let (is_ref_noise, is_rot_noise, is_moving) = (
@@ -506,23 +460,21 @@ impl Pipeline {
             is(RegionKind::Moving),
         );
         let (moving_rot, moving_rot_boxes) =
-            removal::regions_in_rotated(&labels, &blobs, &is_moving, w, h, &map, &inverse);
-        let regions = &mut out.regions;
-        regions.clear();
-        for (k, b) in blobs.iter().enumerate() {
-            let id = k as u32 + 1;
-            if b.pixels == 0 || speck(k) {
+            removal::regions_in_rotated(&regions, &is_moving, &twins);
+        out.regions.clear();
+        for k in 0..regions.blobs.len() {
+            let b = regions.blobs[k];
+            if b.pixels == 0 || speck[k] {
                 continue;
             }
-            let frame = (kinds[k] == RegionKind::Moving).then(|| {
-                judge::moving_side(&labels, id, b, &l0.reference, transformed, common, w, h)
-            });
-            regions.push(Region {
-                kind: kinds[k],
+            let kind = judgment.kinds[k];
+            let frame = (kind == RegionKind::Moving).then(|| judgment.side(k, &regions, &evidence));
+            out.regions.push(Region {
+                kind,
                 bbox: b.bbox(),
                 pixels: b.pixels,
-                e_reference: rates[k].0,
-                e_rotated: rates[k].1,
+                e_reference: judgment.rates[k].0,
+                e_rotated: judgment.rates[k].1,
                 frame,
                 bbox_rotated: if frame == Some(FrameSide::Rotated) {
                     moving_rot_boxes[k]
@@ -534,19 +486,10 @@ impl Pipeline {
         stop(&mut timings.judgment);
 
         // 8: one glass mask for both frames, dilated, filled from the other view.
-        let glass = removal::glass_mask(
-            &labels,
-            &blobs,
-            &is_ref_noise,
-            &is_rot_noise,
-            w,
-            h,
-            &map,
-            &inverse,
-        );
+        let glass = removal::glass_mask(&regions, &is_ref_noise, &is_rot_noise, &twins);
         let mut to_fill = glass.clone();
         morphology::dilate(&mut to_fill, w, h, FILL_DILATION_PX);
-        let moving = removal::selected_mask(&labels, &blobs, &is_moving, w, h);
+        let moving = removal::selected_mask(&regions, &is_moving);
         let mut fill_labels = std::mem::take(&mut work.fill_labels);
         let fill_blobs = label::label_cleared(&to_fill, w, h, &mut fill_labels);
         out.restored_reference
@@ -591,47 +534,14 @@ impl Pipeline {
         out.pan_deg = theta.to_degrees();
         out.thresholds = Thresholds { t1, t1_low, t2 };
         out.timings = timings;
-        label::clear(&mut labels, &blobs, w);
+        label::clear(&mut regions.labels, &regions.blobs, w);
         label::clear(&mut fill_labels, &fill_blobs, w);
-        self.work.labels = labels;
+        self.work.labels = regions.labels;
         self.work.fill_labels = fill_labels;
         stop(&mut out.timings.removal);
         out.timings.total = started.elapsed().as_secs_f64() * 1e3;
         Ok(())
     }
-}
-
-fn validate_model(m: &CameraModel) -> Result<(), PipelineError> {
-    if !(m.focal_px.is_finite() && m.focal_px > 0.0) {
-        return Err(PipelineError::BadFocal(m.focal_px));
-    }
-    if !m.k1.is_finite() {
-        return Err(PipelineError::BadK1(m.k1));
-    }
-    if m.width < 16 || m.height < 16 || m.width > MAX_SIDE || m.height > MAX_SIDE {
-        return Err(PipelineError::BadSize(m.width, m.height));
-    }
-    Ok(())
-}
-
-fn validate_params(p: &Params) -> Result<(), PipelineError> {
-    if let Some(t) = p.t1
-        && !(t.is_finite() && t > 0.0)
-    {
-        return Err(PipelineError::BadThreshold("t1", t));
-    }
-    if let Some(t) = p.t2
-        && !(t.is_finite() && t > 0.0 && t <= 1.0)
-    {
-        return Err(PipelineError::BadThreshold("t2", t));
-    }
-    if !(p.search_range_deg.is_finite() && p.search_range_deg > 0.0 && p.search_range_deg <= 10.0) {
-        return Err(PipelineError::BadThreshold(
-            "search_range_deg",
-            p.search_range_deg as f32,
-        ));
-    }
-    Ok(())
 }
 
 /// Rounds a 0–255 sample to the nearest byte, clamping. Adding 1.5·2²³
@@ -694,6 +604,31 @@ mod tests {
             assert!(
                 (r.pan_deg - truth).abs() < 0.01,
                 "truth {truth}, estimated {}",
+                r.pan_deg
+            );
+        }
+    }
+
+    #[test]
+    fn the_estimated_angle_stays_inside_its_search_window() {
+        // The truth outside the window: the estimate is the window's edge
+        // nearest to it, never beyond (the grid rounds up to whole steps and
+        // the refinement walks, which used to carry θ 0.5° past it).
+        let mut p = pipeline();
+        for (truth, commanded) in [(5.0, 0.0), (-3.0, 0.0), (3.5, 1.0), (-6.0, -4.0)] {
+            let a = render(W, H, F, 0.0, &[], &[]);
+            let b = render(W, H, F, f64::to_radians(truth), &[], &[]);
+            let r = p.restore(&a, &b, commanded).unwrap();
+            let range = p.params().search_range_deg;
+            assert!(
+                (r.pan_deg - commanded).abs() <= range + 1e-9,
+                "truth {truth}, window {commanded} ± {range}: {}",
+                r.pan_deg
+            );
+            let edge = commanded + range * (truth - commanded).signum();
+            assert!(
+                (r.pan_deg - edge).abs() < 0.05,
+                "{} vs edge {edge}",
                 r.pan_deg
             );
         }
@@ -864,10 +799,13 @@ mod tests {
             k1: 0.0,
             shading: false,
         };
-        assert_eq!(
-            Pipeline::new(model, Params::default()).unwrap_err(),
-            PipelineError::BadFocal(-1.0)
-        );
+        assert!(matches!(
+            Pipeline::new(model, Params::default()),
+            Err(PipelineError::Invalid(params::Invalid {
+                param: params::Param::FocalPx,
+                ..
+            }))
+        ));
         let mut p = pipeline();
         let a = RgbImage::new(W, H);
         let small = RgbImage::new(W - 2, H);
@@ -877,11 +815,17 @@ mod tests {
         ));
         assert!(matches!(
             p.restore(&a, &a, 45.0),
-            Err(PipelineError::BadAngle(_))
+            Err(PipelineError::Invalid(params::Invalid {
+                param: params::Param::PanDeg,
+                ..
+            }))
         ));
         assert!(matches!(
             p.restore(&a, &a, f64::NAN),
-            Err(PipelineError::BadAngle(_))
+            Err(PipelineError::Invalid(params::Invalid {
+                param: params::Param::PanDeg,
+                ..
+            }))
         ));
     }
 }
