@@ -6,6 +6,7 @@
 //! - [`eval`]: `wiperd eval` and `wiperd simulate-pair`, quality against the
 //!   simulator's ground truth.
 //! - [`ptz_cmd`]: `wiperd ptz` and `wiperd simulate-ptz`, for installers.
+//! - [`stream`]: the stateful restorer of a stream of frames.
 //! - [`daemon`]: the long-running service.
 //! - [`memory`]: the allocator setting for processes that restore frames.
 //!
@@ -18,5 +19,6 @@ pub mod memory;
 pub mod pipeline;
 pub mod ptz_cmd;
 pub mod restore;
+pub mod stream;
 
 pub use failure::Failure;

@@ -20,6 +20,7 @@ pub mod registration;
 pub mod removal;
 pub mod shading;
 mod simd;
+mod stream_support;
 
 use image::{GrayImage, RgbImage};
 use serde::Serialize;

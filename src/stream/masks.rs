@@ -1,0 +1,141 @@
+//! Mask operations of the stream restorer, free functions over buffers.
+
+use super::{MoverBox, min_mover_pixels};
+use crate::pipeline::geometry::PanMap;
+use crate::pipeline::label;
+use image::GrayImage;
+
+/// The moving objects of a mask (255 = moving): its 8-connected regions of
+/// at least [`crate::pipeline::MIN_MOVER_FRACTION`] of the frame, in raster
+/// order of their first pixel.
+pub fn movers_of(mask: &GrayImage) -> Vec<MoverBox> {
+    let (w, h) = mask.dimensions();
+    let mut labels = Vec::new();
+    let min = min_mover_pixels(w, h);
+    label::label(mask.as_raw(), w as usize, h as usize, &mut labels)
+        .into_iter()
+        .filter(|b| b.pixels >= min)
+        .map(|b| MoverBox {
+            bbox: b.bbox(),
+            pixels: b.pixels,
+        })
+        .collect()
+}
+
+/// `out(q) = src(to_src(q))`, nearest pixel; 0 where `to_src(q)` leaves the
+/// frame. Both masks `w`×`h`.
+pub fn warp_nearest(src: &[u8], to_src: &PanMap, w: usize, h: usize, out: &mut [u8]) {
+    assert_eq!(src.len(), w * h);
+    assert_eq!(out.len(), w * h);
+    for y in 0..h {
+        for x in 0..w {
+            out[y * w + x] = match source_pixel(to_src, x, y, w, h) {
+                Some(i) => src[i],
+                None => 0,
+            };
+        }
+    }
+}
+
+/// The index of the pixel nearest to `to_src(x, y)`, if inside the frame.
+#[inline]
+fn source_pixel(to_src: &PanMap, x: usize, y: usize, w: usize, h: usize) -> Option<usize> {
+    let (sx, sy) = to_src.apply(x as f64, y as f64)?;
+    let (sx, sy) = (sx.round(), sy.round());
+    (sx >= 0.0 && sy >= 0.0 && sx < w as f64 && sy < h as f64)
+        .then(|| sy as usize * w + sx as usize)
+}
+
+/// The noise pixels (255) that the other view cannot cover: where
+/// `to_other` leaves the frame, or lands on noise there too (the glass
+/// noise lies at the same sensor pixels in both frames). 255 = inpainted.
+pub fn uncovered(noise: &[u8], to_other: &PanMap, w: usize, h: usize, out: &mut [u8]) {
+    assert_eq!(noise.len(), w * h);
+    assert_eq!(out.len(), w * h);
+    for y in 0..h {
+        for x in 0..w {
+            let i = y * w + x;
+            out[i] = if noise[i] == 0 {
+                0
+            } else {
+                match source_pixel(to_other, x, y, w, h) {
+                    Some(j) if noise[j] == 0 => 0,
+                    _ => 255,
+                }
+            };
+        }
+    }
+}
+
+/// The fraction of a mask's pixels that are set.
+pub fn fraction_set(mask: &[u8]) -> f64 {
+    if mask.is_empty() {
+        return 0.0;
+    }
+    mask.iter().filter(|&&v| v != 0).count() as f64 / mask.len() as f64
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    #[test]
+    fn movers_are_the_regions_big_enough() {
+        let mut m = GrayImage::new(100, 100);
+        // 10x10 = 100 pixels: an object (minimum 2 pixels at 100x100).
+        for y in 20..30 {
+            for x in 40..50 {
+                m.put_pixel(x, y, image::Luma([255]));
+            }
+        }
+        m.put_pixel(90, 90, image::Luma([255]));
+        let movers = movers_of(&m);
+        assert_eq!(
+            movers,
+            vec![MoverBox {
+                bbox: [40, 20, 10, 10],
+                pixels: 100
+            }]
+        );
+    }
+
+    proptest! {
+        #[test]
+        fn warping_by_no_pan_is_the_identity(bits in proptest::collection::vec(any::<bool>(), 24 * 16)) {
+            let src: Vec<u8> = bits.iter().map(|&b| if b { 255 } else { 0 }).collect();
+            let map = PanMap::new(0.0, 30.0, 11.5, 7.5);
+            let mut out = vec![7; src.len()];
+            warp_nearest(&src, &map, 24, 16, &mut out);
+            prop_assert_eq!(out, src);
+        }
+
+        #[test]
+        fn uncovered_is_inside_the_noise(bits in proptest::collection::vec(any::<bool>(), 24 * 16), theta in -0.3f64..0.3) {
+            let noise: Vec<u8> = bits.iter().map(|&b| if b { 255 } else { 0 }).collect();
+            let map = PanMap::new(theta, 30.0, 11.5, 7.5);
+            let mut out = vec![0; noise.len()];
+            uncovered(&noise, &map, 24, 16, &mut out);
+            for (o, n) in out.iter().zip(&noise) {
+                prop_assert!(*o == 0 || *n == 255);
+            }
+        }
+    }
+
+    #[test]
+    fn noise_seen_clean_by_the_other_view_is_covered() {
+        // A pan of one pixel: noise at x = 5 maps to x = 4 (or 6), clean there.
+        let (w, h) = (24, 16);
+        let mut noise = vec![0u8; w * h];
+        noise[8 * w + 5] = 255;
+        let map = PanMap::new((1.0f64 / 30.0).atan(), 30.0, 11.5, 7.5);
+        let mut out = vec![0; w * h];
+        uncovered(&noise, &map, w, h, &mut out);
+        assert_eq!(out[8 * w + 5], 0);
+        // A pixel whose twin falls outside the frame is not covered.
+        noise[8 * w] = 255;
+        noise[8 * w + w - 1] = 255;
+        uncovered(&noise, &map, w, h, &mut out);
+        assert_eq!(out[8 * w] + out[8 * w + w - 1], 255);
+    }
+}

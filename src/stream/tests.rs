@@ -1,0 +1,279 @@
+//! The stream restorer's contract: one output per frame, in push order;
+//! determinism; chain breaks and resets.
+
+use super::*;
+use wiperd_hal::sim::scene::{Scene, SceneConfig};
+
+const W: u32 = 320;
+const H: u32 = 240;
+
+fn scene() -> Scene {
+    Scene::new(SceneConfig {
+        width: W,
+        height: H,
+        focal_px: 280.0,
+        k1: -0.04,
+        seed: 3,
+        ..SceneConfig::default()
+    })
+    .unwrap()
+}
+
+fn model() -> CameraModel {
+    CameraModel {
+        width: W,
+        height: H,
+        focal_px: 280.0,
+        k1: -0.04,
+        shading: true,
+    }
+}
+
+fn restorer() -> StreamRestorer {
+    StreamRestorer::new(model(), Params::default()).unwrap()
+}
+
+/// Frames alternating between positions 0° and 5°, one every half second.
+fn frames(scene: &Scene, n: usize) -> Vec<(RgbImage, f64)> {
+    (0..n)
+        .map(|i| {
+            let pos = if i % 2 == 0 { 0.0 } else { 5.0 };
+            (scene.render_image(pos, i as f64 * 0.5, 1.0, i as u64), pos)
+        })
+        .collect()
+}
+
+fn push_all(r: &mut StreamRestorer, frames: &[(RgbImage, f64)]) -> Vec<FrameOutput> {
+    let mut out = Vec::new();
+    for (img, pos) in frames {
+        out.extend(
+            r.push(StreamFrame {
+                image: img,
+                position_deg: Some(*pos),
+            })
+            .unwrap(),
+        );
+    }
+    out.extend(r.flush());
+    out
+}
+
+#[test]
+fn every_frame_gets_one_output_in_push_order() {
+    let s = scene();
+    let fs = frames(&s, 5);
+    let mut r = restorer();
+    let first = r.push(StreamFrame {
+        image: &fs[0].0,
+        position_deg: Some(0.0),
+    });
+    assert!(
+        first.unwrap().is_empty(),
+        "the first frame waits for its partner"
+    );
+    let second = r
+        .push(StreamFrame {
+            image: &fs[1].0,
+            position_deg: Some(5.0),
+        })
+        .unwrap();
+    assert_eq!(second.iter().map(|o| o.index).collect::<Vec<_>>(), [0, 1]);
+    for (k, (img, pos)) in fs.iter().enumerate().skip(2) {
+        let got = r
+            .push(StreamFrame {
+                image: img,
+                position_deg: Some(*pos),
+            })
+            .unwrap();
+        assert_eq!(got.len(), 1);
+        assert_eq!(got[0].index, k as u64);
+        assert_eq!(got[0].status, FrameStatus::Restored);
+        let pan = got[0].estimated_pan_deg.unwrap();
+        let want = if k % 2 == 0 { -5.0 } else { 5.0 };
+        assert!((pan - want).abs() < 0.2, "frame {k}: pan {pan}");
+    }
+    assert!(r.flush().is_empty(), "nothing held after a pair");
+}
+
+#[test]
+fn the_first_pair_is_the_pipelines_pair() {
+    let s = scene();
+    let fs = frames(&s, 2);
+    let out = push_all(&mut restorer(), &fs);
+    let want = Pipeline::new(model(), Params::default())
+        .unwrap()
+        .restore(&fs[0].0, &fs[1].0, 5.0)
+        .unwrap();
+    assert!(out[0].restored == want.restored_reference);
+    assert!(out[1].restored == want.restored_rotated);
+    assert!(out[0].noise == want.noise_reference);
+    assert!(out[0].corrected == want.corrected_reference);
+    assert!(out[1].corrected == want.corrected_rotated);
+    assert!(out[0].noise_fraction > 0.0, "the scene has drops");
+}
+
+#[test]
+fn the_same_frames_give_byte_identical_outputs() {
+    let s = scene();
+    let fs = frames(&s, 6);
+    let a = push_all(&mut restorer(), &fs);
+    // A restorer that saw another stream first, then was reset.
+    let mut used = restorer();
+    push_all(&mut used, &frames(&s, 3)[1..]);
+    used.reset(ResetReason::CameraReopened);
+    let b = push_all(&mut used, &fs);
+    assert_eq!(a.len(), b.len());
+    for (x, y) in a.iter().zip(&b) {
+        assert_eq!(x.status, y.status);
+        assert!(x.restored == y.restored, "frame {}", x.index);
+        assert!(x.noise == y.noise && x.moving == y.moving && x.inpainted == y.inpainted);
+        assert_eq!(x.movers, y.movers);
+        assert_eq!(x.estimated_pan_deg, y.estimated_pan_deg);
+        assert_eq!(x.model_age, y.model_age);
+    }
+}
+
+#[test]
+fn chain_breaks_pass_frames_through_and_say_why() {
+    let s = scene();
+    let fs = frames(&s, 4);
+    let mut r = restorer();
+    let push = |r: &mut StreamRestorer, k: usize, pos: Option<f64>| {
+        r.push(StreamFrame {
+            image: &fs[k].0,
+            position_deg: pos,
+        })
+        .unwrap()
+    };
+    assert!(push(&mut r, 0, Some(0.0)).is_empty());
+    // The pan unit did not move: the held frame goes out unrestored, the
+    // models reset, and this frame starts a new chain.
+    let out = push(&mut r, 1, Some(0.0));
+    assert_eq!(out.len(), 1);
+    assert_eq!(out[0].index, 0);
+    assert_eq!(out[0].status, FrameStatus::PassedThrough(PassReason::NoPan));
+    assert_eq!(out[0].reset, Some(ResetReason::PanDidNotMove));
+    assert!(out[0].restored == out[0].corrected);
+    assert!(out[0].noise.iter().all(|&v| v == 0));
+    // An unknown position: passed through at once.
+    let out = push(&mut r, 2, None);
+    assert_eq!(
+        out.iter().map(|o| (o.index, o.status)).collect::<Vec<_>>(),
+        [
+            (1, FrameStatus::PassedThrough(PassReason::Alone)),
+            (2, FrameStatus::PassedThrough(PassReason::UnknownPosition))
+        ]
+    );
+    assert!(push(&mut r, 3, Some(5.0)).is_empty());
+    let out = r.flush();
+    assert_eq!(out.len(), 1);
+    assert_eq!(out[0].status, FrameStatus::PassedThrough(PassReason::Alone));
+    assert_eq!(out[0].index, 3);
+}
+
+#[test]
+fn a_frame_held_over_a_reset_is_never_paired_with_the_next_stream() {
+    let s = scene();
+    let fs = frames(&s, 3);
+    let mut r = restorer();
+    assert!(
+        r.push(StreamFrame {
+            image: &fs[0].0,
+            position_deg: Some(0.0)
+        })
+        .unwrap()
+        .is_empty()
+    );
+    r.reset(ResetReason::CameraReopened);
+    let out = r
+        .push(StreamFrame {
+            image: &fs[1].0,
+            position_deg: Some(5.0),
+        })
+        .unwrap();
+    assert_eq!(out.len(), 1);
+    assert_eq!(out[0].status, FrameStatus::PassedThrough(PassReason::Alone));
+    assert_eq!(out[0].reset, Some(ResetReason::CameraReopened));
+    let out = r
+        .push(StreamFrame {
+            image: &fs[2].0,
+            position_deg: Some(0.0),
+        })
+        .unwrap();
+    assert_eq!(out.iter().map(|o| o.index).collect::<Vec<_>>(), [1, 2]);
+    assert!(
+        out.iter()
+            .all(|o| o.status == FrameStatus::Restored && o.reset.is_none())
+    );
+}
+
+#[test]
+fn refused_frames_leave_the_restorer_as_it_was() {
+    let s = scene();
+    let fs = frames(&s, 2);
+    let mut r = restorer();
+    assert!(
+        r.push(StreamFrame {
+            image: &fs[0].0,
+            position_deg: Some(0.0)
+        })
+        .unwrap()
+        .is_empty()
+    );
+    let small = RgbImage::new(W / 2, H / 2);
+    let e = r
+        .push(StreamFrame {
+            image: &small,
+            position_deg: Some(5.0),
+        })
+        .unwrap_err();
+    assert_eq!(e.kind(), StreamErrorKind::WrongFormat);
+    let e = r
+        .push(StreamFrame {
+            image: &fs[1].0,
+            position_deg: Some(f64::NAN),
+        })
+        .unwrap_err();
+    assert_eq!(e.kind(), StreamErrorKind::BadInput);
+    let out = r
+        .push(StreamFrame {
+            image: &fs[1].0,
+            position_deg: Some(5.0),
+        })
+        .unwrap();
+    // Refused frames take no index.
+    assert_eq!(out.iter().map(|o| o.index).collect::<Vec<_>>(), [0, 1]);
+}
+
+#[test]
+fn the_rotated_frames_moving_mask_is_in_its_own_pixels() {
+    // Glass without drops, one walker: the rotated frame's moving mask must
+    // cover the walker where the rotated frame shows it.
+    let s = Scene::new(SceneConfig {
+        width: W,
+        height: H,
+        focal_px: 280.0,
+        k1: -0.04,
+        drops: 0,
+        mud: 0,
+        seed: 3,
+        ..SceneConfig::default()
+    })
+    .unwrap();
+    let fs = frames(&s, 2);
+    let out = push_all(&mut restorer(), &fs);
+    let truth = s.truth(5.0, 0.5, 1.0);
+    let on_walker = truth.moving.iter().filter(|&&t| t != 0).count();
+    let hits = out[1]
+        .moving
+        .iter()
+        .zip(truth.moving.iter())
+        .filter(|(m, t)| **m != 0 && **t != 0)
+        .count();
+    assert!(on_walker > 100, "the walker is in view");
+    assert!(
+        hits * 2 >= on_walker,
+        "{hits} of the walker's {on_walker} pixels reported"
+    );
+    assert_eq!(out[1].movers.len(), 1, "{:?}", out[1].movers);
+}
