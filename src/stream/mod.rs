@@ -10,8 +10,12 @@
 //! No I/O, no clocks, no randomness: the same frames pushed in the same order
 //! give byte-identical outputs (`wiperd replay` and the daemon rely on it).
 
+pub mod buffers;
+pub mod glass;
 mod masks;
+mod models;
 mod pair;
+pub mod scene;
 
 use crate::pipeline::{
     CameraModel, MIN_MOVER_FRACTION, Params, Pipeline, PipelineError, Restoration,
@@ -224,6 +228,8 @@ pub struct StreamRestorer {
     pending_reset: Option<ResetReason>,
     next_index: u64,
     restoration: Restoration,
+    models: models::Models,
+    corrected: RgbImage,
 }
 
 impl StreamRestorer {
@@ -236,6 +242,8 @@ impl StreamRestorer {
             pending_reset: None,
             next_index: 0,
             restoration: Restoration::default(),
+            models: models::Models::new(model.width, model.height, model.focal_px),
+            corrected: RgbImage::default(),
         })
     }
 
@@ -283,6 +291,23 @@ impl StreamRestorer {
             return Ok(outputs);
         };
         let pan = position_deg - partner.position_deg;
+        if self.held.is_none() && self.models.ready_for(position_deg) {
+            self.pipeline.correct_into(&this.image, &mut self.corrected);
+            match self.models.restore(&self.corrected, position_deg, index) {
+                Ok(out) => {
+                    outputs.push(self.stamp(out));
+                    self.last = Some(this);
+                }
+                Err(models::ModelBreak::Reset(why)) => {
+                    // The models no longer describe the view: this frame
+                    // starts a new chain, restored as its first pair.
+                    self.reset_models(why);
+                    self.last = None;
+                    self.held = Some(this);
+                }
+            }
+            return Ok(outputs);
+        }
         if pan.abs() < MIN_PAN_DEG || pan.abs() >= MAX_PAN_DEG {
             // No usable partner: the chain breaks and this frame starts the next.
             let why = if pan.abs() < MIN_PAN_DEG {
@@ -301,6 +326,8 @@ impl StreamRestorer {
                 .restore_into(&partner.image, &this.image, pan, &mut self.restoration);
         match result {
             Ok(()) => {
+                self.models
+                    .start_from_pair(&self.restoration, partner.position_deg, position_deg);
                 if let Some(held) = self.held.take() {
                     let out = pair::reference_output(&self.restoration, m.focal_px, held.index);
                     outputs.push(self.stamp(out));
@@ -338,7 +365,14 @@ impl StreamRestorer {
         let _ = self.pipeline.set_params(params);
     }
 
+    /// Bytes held by the stream models (scene per position, glass, and
+    /// their scratch), not counting the pair pipeline's own buffers.
+    pub fn model_bytes(&self) -> usize {
+        self.models.bytes()
+    }
+
     fn reset_models(&mut self, why: ResetReason) {
+        self.models.clear();
         self.pending_reset = Some(why);
     }
 

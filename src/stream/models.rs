@@ -1,0 +1,354 @@
+//! The stream's models together, and one frame restored from them.
+//!
+//! Per frame, at position k after a frame at position j:
+//! 1. register the frame to k's scene model (small angle search), measure
+//!    its exposure against it;
+//! 2. glass evidence from this frame and the previous one
+//!    ([`super::glass`]), and the glass mask from it;
+//! 3. moving objects: what disagrees with k's model, outside the glass;
+//! 4. fills of the glass from j's model (the other view), at this frame's
+//!    exposure, never on or beside a moving object of this or a recent
+//!    frame; noise no view covers is inpainted;
+//! 5. the frame is learned into k's model.
+
+use super::buffers::{bilinear, box3, l1_distance, warp_rgb};
+use super::glass;
+use super::masks::{fraction_set, movers_of, warp_nearest};
+use super::scene::{self, MOVING_L1, SceneModel};
+use super::{FrameOutput, FrameStatus, ResetReason, min_mover_pixels};
+use crate::pipeline::geometry::{PanMap, principal_point};
+use crate::pipeline::{FILL_DILATION_PX, Restoration, label, morphology, removal, write_mask};
+use image::{GrayImage, RgbImage};
+
+/// Frames after a moving object was seen at a pixel during which that pixel
+/// is never replaced.
+pub const RECENT_FRAMES: u8 = 3;
+/// Margin around a moving object that is never replaced, pixels.
+pub const PROTECT_MARGIN_PX: u32 = 5;
+/// Pan positions modelled.
+pub const MAX_POSITIONS: usize = 2;
+/// An exposure change between consecutive frames beyond this factor is a
+/// jump (a light switched on), not flicker.
+pub const EXPOSURE_JUMP: f32 = 1.3;
+/// More than this fraction of the view disagreeing with its model is a
+/// scene jump (the camera was knocked).
+pub const SCENE_JUMP_FRACTION: f64 = 0.4;
+/// Two commanded positions this close are the same position, degrees.
+const SAME_POSITION_DEG: f64 = 0.25;
+
+/// The models and their scratch buffers, sized for one camera.
+#[derive(Debug)]
+pub struct Models {
+    w: usize,
+    h: usize,
+    focal_px: f64,
+    positions: Vec<SceneModel>,
+    /// Glass evidence per sensor pixel ([`glass`]).
+    evidence: Vec<u8>,
+    /// Pairs of frames the evidence has seen.
+    age: u32,
+    /// The previous frame, corrected RGB8, its angle, exposure, position.
+    prev: Vec<u8>,
+    prev_angle_rad: f64,
+    prev_gain: f32,
+    prev_position: usize,
+    /// Frames left during which each pixel is protected from replacement.
+    recent_moving: Vec<u8>,
+    /// Scratch: a model resampled into the frame (becomes the model).
+    here: Vec<f32>,
+    valid: Vec<u8>,
+    same: Vec<f32>,
+    registered: Vec<f32>,
+    tmp: Vec<f32>,
+    smooth: Vec<f32>,
+    glass: Vec<u8>,
+    moving: Vec<u8>,
+    protect: Vec<u8>,
+    labels: Vec<u32>,
+}
+
+/// Why a frame cannot be restored from the models.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ModelBreak {
+    Reset(ResetReason),
+}
+
+impl Models {
+    pub fn new(w: u32, h: u32, focal_px: f64) -> Models {
+        let n = (w * h) as usize;
+        Models {
+            w: w as usize,
+            h: h as usize,
+            focal_px,
+            positions: Vec::new(),
+            evidence: vec![0; n],
+            age: 0,
+            prev: vec![0; 3 * n],
+            prev_angle_rad: 0.0,
+            prev_gain: 1.0,
+            prev_position: 0,
+            recent_moving: vec![0; n],
+            here: vec![0.0; 3 * n],
+            valid: vec![0; n],
+            same: vec![0.0; n],
+            registered: vec![0.0; n],
+            tmp: vec![0.0; n],
+            smooth: vec![0.0; n],
+            glass: vec![0; n],
+            moving: vec![0; n],
+            protect: vec![0; n],
+            labels: vec![0; n],
+        }
+    }
+
+    /// Bytes held by the models and their scratch buffers.
+    pub fn bytes(&self) -> usize {
+        let n = self.w * self.h;
+        self.positions.iter().map(SceneModel::bytes).sum::<usize>()
+            + MAX_POSITIONS.saturating_sub(self.positions.len()) * (12 * n + n)
+            + self.evidence.len()
+            + self.prev.len()
+            + self.recent_moving.len()
+            + 4 * self.here.len()
+            + self.valid.len()
+            + 4 * (self.same.len() + self.registered.len() + self.tmp.len() + self.smooth.len())
+            + self.glass.len()
+            + self.moving.len()
+            + self.protect.len()
+            + 4 * self.labels.len()
+    }
+
+
+    /// Drops everything learned.
+    pub fn clear(&mut self) {
+        self.positions.clear();
+        self.evidence.fill(0);
+        self.recent_moving.fill(0);
+        self.age = 0;
+    }
+
+    /// Whether a frame at `position_deg` after the previous frame can be
+    /// restored from the models.
+    pub fn ready_for(&self, position_deg: f64) -> bool {
+        self.age > 0
+            && self.position_of(position_deg).is_some_and(|k| k != self.prev_position)
+    }
+
+    fn position_of(&self, position_deg: f64) -> Option<usize> {
+        self.positions
+            .iter()
+            .position(|m| (m.position_deg - position_deg).abs() < SAME_POSITION_DEG)
+    }
+
+    fn map(&self, theta_rad: f64) -> PanMap {
+        let (cx, cy) = principal_point(self.w as u32, self.h as u32);
+        PanMap::new(theta_rad, self.focal_px, cx, cy)
+    }
+
+    /// Starts the models from a chain's first pair, restored by the pair
+    /// pipeline: each frame is its position's first model, the pair's
+    /// moving objects not learned.
+    pub fn start_from_pair(&mut self, r: &Restoration, reference_deg: f64, rotated_deg: f64) {
+        self.clear();
+        let (w, h) = (self.w, self.h);
+        let theta = r.pan_deg.to_radians();
+        let reference = r.corrected_reference.as_raw();
+        let rotated = r.corrected_rotated.as_raw();
+        let mut a = SceneModel::new(reference_deg, 0.0, reference, 1.0);
+        for (f, &m) in a.foreground.iter_mut().zip(r.moving.iter()) {
+            *f = u8::from(m != 0);
+        }
+        // The reference as the rotated frame sees it: its exposure, and the
+        // first pair's glass evidence.
+        warp_rgb(reference, &self.map(-theta), 1.0, (w, h), &mut self.here, &mut self.valid);
+        self.glass.fill(0);
+        let gain = scene::exposure_gain(rotated, &self.here, &self.valid, &self.glass, w).unwrap_or(1.0);
+        let mut b = SceneModel::new(rotated_deg, theta, rotated, gain);
+        warp_nearest(&a.foreground, &self.map(-theta), w, h, &mut b.foreground);
+        self.positions = vec![a, b];
+        self.vote_glass(rotated, reference, 1.0 / gain, theta, 0.0);
+        self.prev.copy_from_slice(rotated);
+        self.prev_angle_rad = theta;
+        self.prev_gain = gain;
+        self.prev_position = 1;
+    }
+
+    /// One pair's glass votes: this frame (`frame`, at angle `angle`) against
+    /// the previous one (`prev`, at `prev_angle`, brightness times
+    /// `prev_scale` to match).
+    fn vote_glass(&mut self, frame: &[u8], prev: &[u8], prev_scale: f32, angle: f64, prev_angle: f64) {
+        let (w, h) = (self.w, self.h);
+        // Unregistered: the same sensor pixel.
+        for ((s, c), p) in self.same.iter_mut().zip(frame.chunks_exact(3)).zip(prev.chunks_exact(3)) {
+            *s = (0..3).map(|k| (c[k] as f32 - p[k] as f32 * prev_scale).abs()).sum();
+        }
+        box3(&self.same, &mut self.tmp, &mut self.smooth, w, h);
+        std::mem::swap(&mut self.same, &mut self.smooth);
+        // Registered: the same scene point.
+        warp_rgb(prev, &self.map(prev_angle - angle), prev_scale, (w, h), &mut self.here, &mut self.valid);
+        l1_distance(frame, &self.here, &mut self.registered);
+        box3(&self.registered, &mut self.tmp, &mut self.smooth, w, h);
+        std::mem::swap(&mut self.registered, &mut self.smooth);
+        glass::update_evidence(&mut self.evidence, &self.same, &self.registered, &self.valid);
+        self.age += 1;
+    }
+
+    /// Restores `frame` (corrected RGB8) taken at `position_deg`, which
+    /// [`Self::ready_for`] accepted.
+    pub fn restore(&mut self, frame: &RgbImage, position_deg: f64, index: u64) -> Result<FrameOutput, ModelBreak> {
+        let (w, h) = (self.w, self.h);
+        let cur = frame.as_raw();
+        let k = self.position_of(position_deg).expect("ready_for accepted the position");
+        let j = self.prev_position;
+
+        // 1. Registration and exposure, glass and recent movers left out.
+        for ((s, &e), &r) in self.protect.iter_mut().zip(&self.evidence).zip(&self.recent_moving) {
+            *s = u8::from(e > 0 || r > 0);
+        }
+        let model_angle = self.positions[k].angle_rad;
+        let delta = scene::register(cur, &self.positions[k].rgb, &self.protect, (w, h), self.focal_px)
+            .ok_or(ModelBreak::Reset(ResetReason::SceneJump))?;
+        let angle = model_angle + delta;
+        let prev_angle = self.prev_angle_rad;
+        let (prev_gain, prev) = (self.prev_gain, std::mem::take(&mut self.prev));
+        let gain = {
+            warp_rgb(&self.positions[k].rgb, &self.map(-delta), 1.0, (w, h), &mut self.here, &mut self.valid);
+            scene::exposure_gain(cur, &self.here, &self.valid, &self.protect, w)
+        };
+        let Some(gain) = gain.filter(|g| {
+            let ratio = g / prev_gain;
+            ratio < EXPOSURE_JUMP && ratio > 1.0 / EXPOSURE_JUMP
+        }) else {
+            self.prev = prev;
+            return Err(ModelBreak::Reset(ResetReason::ExposureJump));
+        };
+
+        // 2. Glass: this frame against the previous one.
+        self.vote_glass(cur, &prev, gain / prev_gain, angle, prev_angle);
+        self.prev = prev;
+        glass::glass_mask(&self.evidence, &mut self.glass);
+
+        // 3. Moving: disagreement with this position's model.
+        warp_rgb(&self.positions[k].rgb, &self.map(-delta), 1.0, (w, h), &mut self.here, &mut self.valid);
+        scene::disagreement(cur, &self.here, &self.valid, gain, (w, h), &mut self.tmp);
+        let disagreeing = self.tmp.iter().zip(&self.valid).filter(|&(&d, &v)| v != 0 && d > MOVING_L1).count();
+        let in_view = self.valid.iter().filter(|&&v| v != 0).count().max(1);
+        if disagreeing as f64 > SCENE_JUMP_FRACTION * in_view as f64 {
+            self.age -= 1;
+            return Err(ModelBreak::Reset(ResetReason::SceneJump));
+        }
+        // Glass, and a ring around it (the registration's residue at its rim),
+        // is never moving.
+        self.protect.copy_from_slice(&self.glass);
+        morphology::dilate(&mut self.protect, w, h, 2);
+        for ((m, &d), &g) in self.moving.iter_mut().zip(&self.tmp).zip(&self.protect) {
+            *m = u8::from(d > MOVING_L1 && g == 0);
+        }
+        // What disagrees is not learned fast, cleaned up or not.
+        let foreground = self.moving.clone();
+        objects_of(&mut self.moving, &mut self.labels, w, h);
+
+        // 4. Protection: this frame's objects with a margin, and recent ones.
+        self.protect.copy_from_slice(&self.moving);
+        morphology::dilate(&mut self.protect, w, h, PROTECT_MARGIN_PX);
+        for (r, &p) in self.recent_moving.iter_mut().zip(&self.protect) {
+            *r = if p != 0 { RECENT_FRAMES } else { r.saturating_sub(1) };
+        }
+        for (p, &r) in self.protect.iter_mut().zip(&self.recent_moving) {
+            *p = u8::from(r > 0);
+        }
+        let mut restored = frame.clone();
+        let mut to_fill = self.glass.clone();
+        morphology::dilate(&mut to_fill, w, h, FILL_DILATION_PX);
+        let other = &self.positions[j];
+        let to_other = self.map(other.angle_rad - angle);
+        let mut unknown = vec![0u8; w * h];
+        let (xmax, ymax) = ((w - 1) as f64, (h - 1) as f64);
+        for y in 0..h {
+            for x in 0..w {
+                let i = y * w + x;
+                if to_fill[i] == 0 || self.protect[i] != 0 {
+                    continue;
+                }
+                let source = to_other
+                    .apply(x as f64, y as f64)
+                    .filter(|&(sx, sy)| sx >= 0.0 && sy >= 0.0 && sx <= xmax && sy <= ymax)
+                    .filter(|&(sx, sy)| {
+                        let s = sy.round() as usize * w + sx.round() as usize;
+                        self.evidence[s] == 0 && other.foreground[s] == 0
+                    });
+                match source {
+                    Some((sx, sy)) => {
+                        let rgb = bilinear(&other.rgb, w, sx as f32, sy as f32);
+                        for c in 0..3 {
+                            restored.as_mut()[3 * i + c] = crate::pipeline::to_u8(rgb[c] * gain);
+                        }
+                    }
+                    None => unknown[i] = 1,
+                }
+            }
+        }
+        let mut inpainted = GrayImage::new(w as u32, h as u32);
+        for (o, &u) in inpainted.iter_mut().zip(&unknown) {
+            *o = if u != 0 { 255 } else { 0 };
+        }
+        removal::inpaint(restored.as_mut(), &mut unknown, w, h);
+
+        // 5. Learn the frame into its position's model.
+        scene::learn(&mut self.here, &self.valid, cur, gain, &foreground);
+        let model = &mut self.positions[k];
+        std::mem::swap(&mut model.rgb, &mut self.here);
+        model.foreground.copy_from_slice(&self.moving);
+        model.angle_rad = angle;
+        model.visits += 1;
+        self.prev.copy_from_slice(cur);
+        self.prev_angle_rad = angle;
+        self.prev_gain = gain;
+        self.prev_position = k;
+
+        let mut noise = GrayImage::new(w as u32, h as u32);
+        write_mask(&mut noise, &self.glass, w as u32, h as u32);
+        let mut moving = GrayImage::new(w as u32, h as u32);
+        write_mask(&mut moving, &self.moving, w as u32, h as u32);
+        Ok(FrameOutput {
+            index,
+            status: FrameStatus::Restored,
+            corrected: frame.clone(),
+            restored,
+            noise_fraction: fraction_set(&self.glass),
+            noise,
+            movers: movers_of(&moving),
+            moving,
+            inpainted,
+            estimated_pan_deg: Some((angle - prev_angle).to_degrees()),
+            model_age: self.age,
+            reset: None,
+        })
+    }
+}
+
+/// Keeps the objects of a disagreement mask (0/1): speckle opened away,
+/// regions too small for an object dropped, holes filled, then grown by a
+/// pixel so that the silhouette's rim goes with it.
+fn objects_of(mask: &mut [u8], labels: &mut Vec<u32>, w: usize, h: usize) {
+    morphology::open(mask, w, h, 1);
+    let mut blobs = label::label(mask, w, h, labels);
+    let min = min_mover_pixels(w as u32, h as u32);
+    for (k, b) in blobs.iter_mut().enumerate() {
+        if b.pixels < min {
+            let id = k as u32 + 1;
+            for y in b.y0 as usize..=b.y1 as usize {
+                for x in b.x0 as usize..=b.x1 as usize {
+                    if labels[y * w + x] == id {
+                        mask[y * w + x] = 0;
+                        labels[y * w + x] = 0;
+                    }
+                }
+            }
+            // Too small to hold a hole: fill_holes passes it by.
+            (b.pixels, b.x1, b.y1) = (0, b.x0, b.y0);
+        }
+    }
+    morphology::fill_holes(mask, labels, &mut blobs, w);
+    morphology::dilate(mask, w, h, 1);
+}
