@@ -6,6 +6,7 @@ pub mod camera;
 pub mod ptz;
 pub mod rng;
 pub mod scene;
+pub mod sequence;
 
 use crate::time::Timestamp;
 use std::sync::Mutex;

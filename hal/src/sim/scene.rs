@@ -217,6 +217,7 @@ pub struct Blob {
 
 /// A pan-tilt camera and the world it looks at. Immutable once built, so one
 /// scene may be shared (`Arc<Scene>`) by several cameras and threads.
+#[derive(Clone)]
 pub struct Scene {
     cfg: SceneConfig,
     /// RGB plus a pad byte: a quarter of the memory of floats, which keeps
@@ -423,6 +424,20 @@ fn hash_unit(seed: u64, x: i64, y: i64) -> f64 {
         seed ^ (x as u64).wrapping_mul(0x9e37_79b9) ^ (y as u64).wrapping_mul(0x85eb_ca6b) << 20,
     );
     (h >> 11) as f64 / (1u64 << 53) as f64
+}
+
+/// A scripted walker path (see [`Scene::with_walker_paths`]), in ideal
+/// camera pixels at pan 0 from the principal point, near the frame centre
+/// (the photo's perspective stretches it slightly toward the edges).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct WalkerPath {
+    /// The body's axis at time 0.
+    pub x_px: f64,
+    /// Where the feet are (down positive).
+    pub feet_px: f64,
+    pub height_px: f64,
+    /// Walking velocity, pixels per second (positive: to the right).
+    pub velocity_px_s: f64,
 }
 
 /// A person walking on the photo plane. Lengths in photo pixels.
@@ -686,6 +701,36 @@ fn undistort_radius(rd: f64, k1: f64) -> Option<f64> {
     ((r * (1.0 + k1 * r * r) - rd).abs() < 1e-9 && dg > 1e-6 && r >= 0.0).then_some(r)
 }
 
+/// Adds a blob's layers on observed pixels (through the lens table `lut`)
+/// and its truth on ideal pixels to `mask`.
+fn rasterise(shape: &Shape, lut: (&[f32], &[f32]), layers: &mut Vec<Layer>, mask: &mut GrayImage) {
+    let (w, h) = (mask.width() as usize, mask.height() as usize);
+    let (cx, cy) = ((w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0);
+    let (bu, bv, br) = shape.bounds();
+    for j in 0..h {
+        for i in 0..w {
+            let idx = j * w + i;
+            let (u, v) = (lut.0[idx] as f64, lut.1[idx] as f64);
+            if (u - bu).abs() <= br && (v - bv).abs() <= br {
+                if let Some((alpha, kind)) = shape.layer_at(u, v) {
+                    layers.push(Layer {
+                        pixel: idx as u32,
+                        alpha,
+                        kind,
+                    });
+                }
+            }
+            let (iu, iv) = (i as f64 - cx, j as f64 - cy);
+            if (iu - bu).abs() <= br
+                && (iv - bv).abs() <= br
+                && shape.layer_at(iu, iv).is_some_and(|(a, _)| a >= 0.5)
+            {
+                mask.put_pixel(i as u32, j as u32, image::Luma([255]));
+            }
+        }
+    }
+}
+
 /// The largest |X/Z| and |Y/Z| seen by ideal points within ±u_max, ±v_max
 /// over pans within ±pan (radians).
 fn ray_extent(u_max: f64, v_max: f64, f: f64, pan: f64) -> Option<(f64, f64)> {
@@ -898,29 +943,7 @@ impl Scene {
         let mut layers = Vec::new();
         let mut noise_mask = GrayImage::new(cfg.width, cfg.height);
         for shape in &shapes {
-            let (bu, bv, br) = shape.bounds();
-            for j in 0..h {
-                for i in 0..w {
-                    let idx = j * w + i;
-                    let (u, v) = (lut_u[idx] as f64, lut_v[idx] as f64);
-                    if (u - bu).abs() <= br && (v - bv).abs() <= br {
-                        if let Some((alpha, kind)) = shape.layer_at(u, v) {
-                            layers.push(Layer {
-                                pixel: idx as u32,
-                                alpha,
-                                kind,
-                            });
-                        }
-                    }
-                    let (iu, iv) = (i as f64 - cx, j as f64 - cy);
-                    if (iu - bu).abs() <= br
-                        && (iv - bv).abs() <= br
-                        && shape.layer_at(iu, iv).is_some_and(|(a, _)| a >= 0.5)
-                    {
-                        noise_mask.put_pixel(i as u32, j as u32, image::Luma([255]));
-                    }
-                }
-            }
+            rasterise(shape, (&lut_u, &lut_v), &mut layers, &mut noise_mask);
         }
         let blobs = shapes.iter().map(|s| s.blob(cx, cy)).collect();
 
@@ -986,6 +1009,78 @@ impl Scene {
         &self.cfg
     }
 
+    /// This scene with one more water drop on the glass, centred at ideal
+    /// pixel (x, y) (from the top-left pixel), of `radius` pixels: a drop
+    /// that lands. Its refraction strength comes from `seed`.
+    pub fn with_extra_drop(&self, x: f64, y: f64, radius: f64, seed: u64) -> Scene {
+        let mut scene = self.clone();
+        let (w, h) = (self.cfg.width as f64, self.cfg.height as f64);
+        let (cx, cy) = ((w - 1.0) / 2.0, (h - 1.0) / 2.0);
+        let mut rng = Rng::new(seed);
+        let radius = if radius.is_finite() {
+            radius.clamp(1.0, 200.0)
+        } else {
+            8.0
+        };
+        let shape = Shape::Drop(DropShape {
+            cu: x - cx,
+            cv: y - cy,
+            a: radius,
+            b: radius * rng.range(0.85, 1.0),
+            cos_t: 1.0,
+            sin_t: 0.0,
+            k: rng.range(3.0, 6.0),
+        });
+        rasterise(
+            &shape,
+            (&scene.lut_u, &scene.lut_v),
+            &mut scene.layers,
+            &mut scene.noise_mask,
+        );
+        scene.blobs.push(shape.blob(cx, cy));
+        scene
+    }
+
+    /// This scene with clearer water: each drop's darkening and highlight
+    /// scaled by `strength` (1: as built, 0: only the refraction is left), so
+    /// that drops on a dark texture are barely visible.
+    pub fn with_drop_strength(mut self, strength: f32) -> Scene {
+        let s = if strength.is_finite() {
+            strength.clamp(0.0, 1.0)
+        } else {
+            1.0
+        };
+        for layer in &mut self.layers {
+            if let LayerKind::Drop {
+                attenuation,
+                highlight,
+                ..
+            } = &mut layer.kind
+            {
+                *attenuation = 1.0 - (1.0 - *attenuation) * s;
+                *highlight *= s;
+            }
+        }
+        self
+    }
+
+    /// This scene with its walkers on scripted paths instead of their seeded
+    /// ones: walker n follows `paths[n]` (colours stay as seeded). Walkers
+    /// beyond `paths` keep their paths; paths beyond the walkers are ignored.
+    pub fn with_walker_paths(mut self, paths: &[WalkerPath]) -> Scene {
+        let to_photo = self.photo_focal / self.cfg.focal_px;
+        for (walker, path) in self.walkers.iter_mut().zip(paths) {
+            walker.x0 = path.x_px * to_photo;
+            walker.feet_y = path.feet_px * to_photo;
+            walker.height = path.height_px.clamp(4.0, 4.0 * self.cfg.height as f64) * to_photo;
+            walker.dir = if path.velocity_px_s < 0.0 { -1.0 } else { 1.0 };
+            walker.speed = path.velocity_px_s.abs() * to_photo;
+            // Far beyond the photo: a scripted walker does not turn back.
+            walker.range = 1e6;
+        }
+        self
+    }
+
     /// The photo's virtual focal length, photo pixels: a photo pixel spans
     /// `focal_px / photo_focal_px()` camera pixels near the centre.
     pub fn photo_focal_px(&self) -> f64 {
@@ -1046,6 +1141,19 @@ impl Scene {
     /// from the photo centre, and the walker coverage there.
     #[inline(always)]
     fn scene_at(&self, px: f32, py: f32, poses: &[Pose]) -> ([f32; 3], f32) {
+        self.scene_at_each(px, py, poses, |_, _| ())
+    }
+
+    /// [`Scene::scene_at`], telling `per_walker` each walker's coverage
+    /// (walker index, coverage) where it is not zero.
+    #[inline(always)]
+    fn scene_at_each(
+        &self,
+        px: f32,
+        py: f32,
+        poses: &[Pose],
+        mut per_walker: impl FnMut(usize, f32),
+    ) -> ([f32; 3], f32) {
         let mut c = self.sample_photo(px, py);
         let mut moving = 0.0f32;
         for pose in poses {
@@ -1059,6 +1167,7 @@ impl Scene {
                     c[k] += (wc[k] - c[k]) * a;
                 }
                 moving = moving.max(a);
+                per_walker(pose.w, a);
             }
         }
         (c, moving)
@@ -1179,6 +1288,29 @@ impl Scene {
 
     /// Only the truth of [`Scene::render`].
     pub fn truth(&self, pan_deg: f64, time_s: f64, gain: f32) -> Truth {
+        self.truth_impl(pan_deg, time_s, gain, None)
+    }
+
+    /// [`Scene::truth`] and one mask per walker (255 where that walker's
+    /// coverage is at least 0.5, drawn whole like `moving`), in walker order.
+    pub fn truth_with_people(
+        &self,
+        pan_deg: f64,
+        time_s: f64,
+        gain: f32,
+    ) -> (Truth, Vec<GrayImage>) {
+        let mut people = vec![GrayImage::new(self.cfg.width, self.cfg.height); self.walkers.len()];
+        let truth = self.truth_impl(pan_deg, time_s, gain, Some(&mut people));
+        (truth, people)
+    }
+
+    fn truth_impl(
+        &self,
+        pan_deg: f64,
+        time_s: f64,
+        gain: f32,
+        mut people: Option<&mut [GrayImage]>,
+    ) -> Truth {
         let (w, h) = (self.cfg.width as usize, self.cfg.height as usize);
         let (pan, _, gain, poses) = self.setup(pan_deg, time_s, gain);
         let (sin, cos) = pan.sin_cos();
@@ -1203,8 +1335,19 @@ impl Scene {
             .zip(moving.as_mut().chunks_exact_mut(w))
         {
             let v = (j as f64 - cy) as f32;
-            for ((out, m), &(x, k)) in row.chunks_exact_mut(3).zip(mrow.iter_mut()).zip(&columns) {
-                let (c, cover) = self.scene_at(x, v * k, &poses);
+            for (i, ((out, m), &(x, k))) in row
+                .chunks_exact_mut(3)
+                .zip(mrow.iter_mut())
+                .zip(&columns)
+                .enumerate()
+            {
+                let (c, cover) = self.scene_at_each(x, v * k, &poses, |n, a| {
+                    if let Some(people) = people.as_deref_mut()
+                        && a >= 0.5
+                    {
+                        people[n].as_mut()[j * w + i] = 255;
+                    }
+                });
                 for k in 0..3 {
                     out[k] = (c[k] * gain + 0.5) as u8;
                 }
