@@ -83,7 +83,9 @@ pub fn l1_distance(a: &[u8], b: &[f32], out: &mut [f32]) {
     assert_eq!(a.len(), b.len());
     assert_eq!(a.len(), 3 * out.len());
     for ((o, pa), pb) in out.iter_mut().zip(a.chunks_exact(3)).zip(b.chunks_exact(3)) {
-        *o = (pa[0] as f32 - pb[0]).abs() + (pa[1] as f32 - pb[1]).abs() + (pa[2] as f32 - pb[2]).abs();
+        *o = (pa[0] as f32 - pb[0]).abs()
+            + (pa[1] as f32 - pb[1]).abs()
+            + (pa[2] as f32 - pb[2]).abs();
     }
 }
 
@@ -108,7 +110,14 @@ mod tests {
         let src: Vec<u8> = (0..3 * w * h).map(|i| (i * 7 % 251) as u8).collect();
         let mut out = vec![0.0; 3 * w * h];
         let mut valid = vec![9; w * h];
-        warp_rgb(&src, &PanMap::new(0.0, 20.0, 3.0, 2.0), 2.0, (w, h), &mut out, &mut valid);
+        warp_rgb(
+            &src,
+            &PanMap::new(0.0, 20.0, 3.0, 2.0),
+            2.0,
+            (w, h),
+            &mut out,
+            &mut valid,
+        );
         for (o, s) in out.iter().zip(&src) {
             assert!((o - 2.0 * *s as f32).abs() < 1e-3);
         }

@@ -100,12 +100,17 @@ mod tests {
     #[test]
     fn a_new_drop_is_glass_after_two_glass_like_pairs() {
         // It lands (both comparisons change), then stays put.
-        assert_eq!(run(&[CLEAN, CHANGED, GLASS, GLASS]), [false, false, false, true]);
+        assert_eq!(
+            run(&[CLEAN, CHANGED, GLASS, GLASS]),
+            [false, false, false, true]
+        );
     }
 
     #[test]
     fn an_object_cancelling_the_pan_every_other_pair_never_becomes_glass() {
-        let alternating: Vec<_> = (0..40).map(|k| if k % 2 == 0 { GLASS } else { CHANGED }).collect();
+        let alternating: Vec<_> = (0..40)
+            .map(|k| if k % 2 == 0 { GLASS } else { CHANGED })
+            .collect();
         assert!(run(&alternating).iter().all(|&g| !g));
     }
 

@@ -416,3 +416,6 @@ fn min_mover_pixels(w: u32, h: u32) -> u32 {
 
 #[cfg(test)]
 mod tests;
+
+#[cfg(test)]
+mod harness;

@@ -118,7 +118,6 @@ impl Models {
             + 4 * self.labels.len()
     }
 
-
     /// Drops everything learned.
     pub fn clear(&mut self) {
         self.positions.clear();
@@ -131,7 +130,9 @@ impl Models {
     /// restored from the models.
     pub fn ready_for(&self, position_deg: f64) -> bool {
         self.age > 0
-            && self.position_of(position_deg).is_some_and(|k| k != self.prev_position)
+            && self
+                .position_of(position_deg)
+                .is_some_and(|k| k != self.prev_position)
     }
 
     fn position_of(&self, position_deg: f64) -> Option<usize> {
@@ -160,9 +161,17 @@ impl Models {
         }
         // The reference as the rotated frame sees it: its exposure, and the
         // first pair's glass evidence.
-        warp_rgb(reference, &self.map(-theta), 1.0, (w, h), &mut self.here, &mut self.valid);
+        warp_rgb(
+            reference,
+            &self.map(-theta),
+            1.0,
+            (w, h),
+            &mut self.here,
+            &mut self.valid,
+        );
         self.glass.fill(0);
-        let gain = scene::exposure_gain(rotated, &self.here, &self.valid, &self.glass, w).unwrap_or(1.0);
+        let gain =
+            scene::exposure_gain(rotated, &self.here, &self.valid, &self.glass, w).unwrap_or(1.0);
         let mut b = SceneModel::new(rotated_deg, theta, rotated, gain);
         warp_nearest(&a.foreground, &self.map(-theta), w, h, &mut b.foreground);
         self.positions = vec![a, b];
@@ -176,43 +185,94 @@ impl Models {
     /// One pair's glass votes: this frame (`frame`, at angle `angle`) against
     /// the previous one (`prev`, at `prev_angle`, brightness times
     /// `prev_scale` to match).
-    fn vote_glass(&mut self, frame: &[u8], prev: &[u8], prev_scale: f32, angle: f64, prev_angle: f64) {
+    fn vote_glass(
+        &mut self,
+        frame: &[u8],
+        prev: &[u8],
+        prev_scale: f32,
+        angle: f64,
+        prev_angle: f64,
+    ) {
         let (w, h) = (self.w, self.h);
         // Unregistered: the same sensor pixel.
-        for ((s, c), p) in self.same.iter_mut().zip(frame.chunks_exact(3)).zip(prev.chunks_exact(3)) {
-            *s = (0..3).map(|k| (c[k] as f32 - p[k] as f32 * prev_scale).abs()).sum();
+        for ((s, c), p) in self
+            .same
+            .iter_mut()
+            .zip(frame.chunks_exact(3))
+            .zip(prev.chunks_exact(3))
+        {
+            *s = (0..3)
+                .map(|k| (c[k] as f32 - p[k] as f32 * prev_scale).abs())
+                .sum();
         }
         box3(&self.same, &mut self.tmp, &mut self.smooth, w, h);
         std::mem::swap(&mut self.same, &mut self.smooth);
         // Registered: the same scene point.
-        warp_rgb(prev, &self.map(prev_angle - angle), prev_scale, (w, h), &mut self.here, &mut self.valid);
+        warp_rgb(
+            prev,
+            &self.map(prev_angle - angle),
+            prev_scale,
+            (w, h),
+            &mut self.here,
+            &mut self.valid,
+        );
         l1_distance(frame, &self.here, &mut self.registered);
         box3(&self.registered, &mut self.tmp, &mut self.smooth, w, h);
         std::mem::swap(&mut self.registered, &mut self.smooth);
-        glass::update_evidence(&mut self.evidence, &self.same, &self.registered, &self.valid);
+        glass::update_evidence(
+            &mut self.evidence,
+            &self.same,
+            &self.registered,
+            &self.valid,
+        );
         self.age += 1;
     }
 
     /// Restores `frame` (corrected RGB8) taken at `position_deg`, which
     /// [`Self::ready_for`] accepted.
-    pub fn restore(&mut self, frame: &RgbImage, position_deg: f64, index: u64) -> Result<FrameOutput, ModelBreak> {
+    pub fn restore(
+        &mut self,
+        frame: &RgbImage,
+        position_deg: f64,
+        index: u64,
+    ) -> Result<FrameOutput, ModelBreak> {
         let (w, h) = (self.w, self.h);
         let cur = frame.as_raw();
-        let k = self.position_of(position_deg).expect("ready_for accepted the position");
+        let k = self
+            .position_of(position_deg)
+            .expect("ready_for accepted the position");
         let j = self.prev_position;
 
         // 1. Registration and exposure, glass and recent movers left out.
-        for ((s, &e), &r) in self.protect.iter_mut().zip(&self.evidence).zip(&self.recent_moving) {
+        for ((s, &e), &r) in self
+            .protect
+            .iter_mut()
+            .zip(&self.evidence)
+            .zip(&self.recent_moving)
+        {
             *s = u8::from(e > 0 || r > 0);
         }
         let model_angle = self.positions[k].angle_rad;
-        let delta = scene::register(cur, &self.positions[k].rgb, &self.protect, (w, h), self.focal_px)
-            .ok_or(ModelBreak::Reset(ResetReason::SceneJump))?;
+        let delta = scene::register(
+            cur,
+            &self.positions[k].rgb,
+            &self.protect,
+            (w, h),
+            self.focal_px,
+        )
+        .ok_or(ModelBreak::Reset(ResetReason::SceneJump))?;
         let angle = model_angle + delta;
         let prev_angle = self.prev_angle_rad;
         let (prev_gain, prev) = (self.prev_gain, std::mem::take(&mut self.prev));
         let gain = {
-            warp_rgb(&self.positions[k].rgb, &self.map(-delta), 1.0, (w, h), &mut self.here, &mut self.valid);
+            warp_rgb(
+                &self.positions[k].rgb,
+                &self.map(-delta),
+                1.0,
+                (w, h),
+                &mut self.here,
+                &mut self.valid,
+            );
             scene::exposure_gain(cur, &self.here, &self.valid, &self.protect, w)
         };
         let Some(gain) = gain.filter(|g| {
@@ -229,9 +289,21 @@ impl Models {
         glass::glass_mask(&self.evidence, &mut self.glass);
 
         // 3. Moving: disagreement with this position's model.
-        warp_rgb(&self.positions[k].rgb, &self.map(-delta), 1.0, (w, h), &mut self.here, &mut self.valid);
+        warp_rgb(
+            &self.positions[k].rgb,
+            &self.map(-delta),
+            1.0,
+            (w, h),
+            &mut self.here,
+            &mut self.valid,
+        );
         scene::disagreement(cur, &self.here, &self.valid, gain, (w, h), &mut self.tmp);
-        let disagreeing = self.tmp.iter().zip(&self.valid).filter(|&(&d, &v)| v != 0 && d > MOVING_L1).count();
+        let disagreeing = self
+            .tmp
+            .iter()
+            .zip(&self.valid)
+            .filter(|&(&d, &v)| v != 0 && d > MOVING_L1)
+            .count();
         let in_view = self.valid.iter().filter(|&&v| v != 0).count().max(1);
         if disagreeing as f64 > SCENE_JUMP_FRACTION * in_view as f64 {
             self.age -= 1;
@@ -252,7 +324,11 @@ impl Models {
         self.protect.copy_from_slice(&self.moving);
         morphology::dilate(&mut self.protect, w, h, PROTECT_MARGIN_PX);
         for (r, &p) in self.recent_moving.iter_mut().zip(&self.protect) {
-            *r = if p != 0 { RECENT_FRAMES } else { r.saturating_sub(1) };
+            *r = if p != 0 {
+                RECENT_FRAMES
+            } else {
+                r.saturating_sub(1)
+            };
         }
         for (p, &r) in self.protect.iter_mut().zip(&self.recent_moving) {
             *p = u8::from(r > 0);

@@ -142,7 +142,13 @@ pub fn parabola_vertex(a: f64, b: f64, c: f64) -> f64 {
 /// The exposure of `frame` relative to `model_here` (the model resampled
 /// into the frame's pixels): the median ratio of their sums of RGB over
 /// samples that are inside the model and not skipped. `None` if too few.
-pub fn exposure_gain(frame: &[u8], model_here: &[f32], valid: &[u8], skip: &[u8], w: usize) -> Option<f32> {
+pub fn exposure_gain(
+    frame: &[u8],
+    model_here: &[f32],
+    valid: &[u8],
+    skip: &[u8],
+    w: usize,
+) -> Option<f32> {
     let mut ratios = Vec::with_capacity(valid.len() / 16 + 1);
     let h = valid.len() / w;
     for y in (1..h).step_by(4) {
@@ -244,7 +250,8 @@ mod tests {
             for x in 0..w {
                 let az = ((x as f64 - cx) / f).atan() + theta;
                 let el = (y as f64 - cy) / f;
-                let v = 128.0 + 60.0 * (az * 40.0).sin() * (el * 23.0).cos() + 30.0 * (az * 97.0).cos();
+                let v =
+                    128.0 + 60.0 * (az * 40.0).sin() * (el * 23.0).cos() + 30.0 * (az * 97.0).cos();
                 let i = 3 * (y * w + x);
                 out[i] = v as u8;
                 out[i + 1] = (v * 0.8) as u8;
@@ -263,7 +270,11 @@ mod tests {
             let theta = (px / f).atan();
             let frame = textured(w, h, f, theta);
             let got = register(&frame, &model, &skip, (w, h), f).unwrap();
-            assert!(((got - theta) * f).abs() < 0.1, "{px} px: got {} px", got * f);
+            assert!(
+                ((got - theta) * f).abs() < 0.1,
+                "{px} px: got {} px",
+                got * f
+            );
         }
     }
 
@@ -275,7 +286,10 @@ mod tests {
         let valid = vec![1; w * h];
         let mut out = vec![0.0; w * h];
         disagreement(&frame, &model, &valid, 2.0, (w, h), &mut out);
-        assert!(out.iter().all(|&d| d < 1.0), "an exposure of 2 is not motion");
+        assert!(
+            out.iter().all(|&d| d < 1.0),
+            "an exposure of 2 is not motion"
+        );
         for y in 20..30 {
             for x in 20..30 {
                 frame[3 * (y * w + x)..3 * (y * w + x) + 3].copy_from_slice(&[255, 0, 255]);
