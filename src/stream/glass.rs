@@ -54,15 +54,31 @@ pub fn vote(same: f32, registered: f32) -> PairVote {
 }
 
 /// One pair's votes into the evidence. `valid` 0 = outside the common view
-/// (abstains).
-pub fn update_evidence(evidence: &mut [u8], same: &[f32], registered: &[f32], valid: &[u8]) {
+/// (abstains). `twin` is the evidence, before this pair, at the previous
+/// frame's pixel that shows this pixel's scene point: where that pixel is
+/// glass, the registered difference is its drop, not this pixel's (the
+/// paper's twin), and the pixel abstains from being glass-like.
+pub fn update_evidence(
+    evidence: &mut [u8],
+    same: &[f32],
+    registered: &[f32],
+    valid: &[u8],
+    twin: &[u8],
+) {
     assert!(evidence.len() == same.len() && same.len() == registered.len());
-    assert_eq!(valid.len(), evidence.len());
-    for (((e, &s), &r), &v) in evidence.iter_mut().zip(same).zip(registered).zip(valid) {
+    assert!(valid.len() == evidence.len() && twin.len() == evidence.len());
+    for ((((e, &s), &r), &v), &t) in evidence
+        .iter_mut()
+        .zip(same)
+        .zip(registered)
+        .zip(valid)
+        .zip(twin)
+    {
         if v == 0 {
             continue;
         }
         *e = match vote(s, r) {
+            PairVote::GlassLike if t >= GLASS_AT => *e,
             PairVote::GlassLike => (*e + 1).min(GLASS_CAP),
             PairVote::NotGlass => e.saturating_sub(1),
             PairVote::Abstain => *e,
@@ -87,7 +103,7 @@ mod tests {
         votes
             .iter()
             .map(|&(s, r)| {
-                update_evidence(&mut e, &[s], &[r], &[1]);
+                update_evidence(&mut e, &[s], &[r], &[1], &[0]);
                 e[0] >= GLASS_AT
             })
             .collect()
@@ -128,7 +144,7 @@ mod tests {
         fn evidence_stays_in_its_range(votes in proptest::collection::vec((0.0f32..80.0, 0.0f32..80.0), 1..60)) {
             let mut e = [0u8];
             for (s, r) in votes {
-                update_evidence(&mut e, &[s], &[r], &[1]);
+                update_evidence(&mut e, &[s], &[r], &[1], &[0]);
                 prop_assert!(e[0] <= GLASS_CAP);
             }
         }
@@ -142,7 +158,17 @@ mod tests {
     #[test]
     fn outside_the_common_view_evidence_holds() {
         let mut e = [2u8];
-        update_evidence(&mut e, &[50.0], &[2.0], &[0]);
+        update_evidence(&mut e, &[50.0], &[2.0], &[0], &[0]);
         assert_eq!(e[0], 2);
+    }
+
+    #[test]
+    fn the_twin_of_known_glass_is_not_glass() {
+        // Sky at this pixel in both frames, the drop at its registered twin.
+        let mut e = [0u8];
+        for _ in 0..5 {
+            update_evidence(&mut e, &[GLASS.0], &[GLASS.1], &[1], &[GLASS_AT]);
+        }
+        assert_eq!(e[0], 0);
     }
 }

@@ -219,11 +219,16 @@ impl Models {
         l1_distance(frame, &self.here, &mut self.registered);
         box3(&self.registered, &mut self.tmp, &mut self.smooth, w, h);
         std::mem::swap(&mut self.registered, &mut self.smooth);
+        // The evidence at each pixel's twin in the previous frame.
+        let to_prev = self.map(prev_angle - angle);
+        let twin = &mut self.protect;
+        warp_nearest(&self.evidence, &to_prev, w, h, twin);
         glass::update_evidence(
             &mut self.evidence,
             &self.same,
             &self.registered,
             &self.valid,
+            twin,
         );
         self.age += 1;
     }
@@ -287,6 +292,7 @@ impl Models {
         self.vote_glass(cur, &prev, gain / prev_gain, angle, prev_angle);
         self.prev = prev;
         glass::glass_mask(&self.evidence, &mut self.glass);
+        fill_holes(&mut self.glass, &mut self.labels, w, h);
 
         // 3. Moving: disagreement with this position's model.
         warp_rgb(
@@ -401,6 +407,13 @@ impl Models {
             reset: None,
         })
     }
+}
+
+/// Fills the holes of a mask's regions (0/1): a drop on a texture it
+/// reproduces is found at its rim only.
+fn fill_holes(mask: &mut [u8], labels: &mut Vec<u32>, w: usize, h: usize) {
+    let mut blobs = label::label(mask, w, h, labels);
+    morphology::fill_holes(mask, labels, &mut blobs, w);
 }
 
 /// Keeps the objects of a disagreement mask (0/1): speckle opened away,
