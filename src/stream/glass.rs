@@ -24,7 +24,7 @@ pub const AGREE_L1: f32 = 9.0;
 /// Registered difference from which a pixel may be glass.
 pub const DIFFER_L1: f32 = 15.0;
 /// A glass pixel's unregistered difference is at most this fraction of its
-/// registered one.
+/// registered one (unless its twin confirms it).
 pub const SAME_FRACTION: f32 = 0.5;
 
 /// What a pair of frames says about one pixel.
@@ -38,47 +38,68 @@ pub enum PairVote {
     Abstain,
 }
 
-/// The vote of one pixel from its unregistered (`same`) and registered
-/// (`registered`) differences.
+/// What a pair of frames measured at one pixel of the later frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PixelDifferences {
+    /// Against the earlier frame's same sensor pixel.
+    pub same: f32,
+    /// Against the earlier frame's pixel that saw the same scene point.
+    pub registered: f32,
+    /// `registered` at the twin: the later frame's pixel that shows the
+    /// scene point the earlier frame saw at this sensor pixel. Glass here
+    /// differs there too (the paper's existence test, eq. 12–13).
+    pub twin_registered: f32,
+}
+
+/// The vote of one pixel. Glass-like: the registered views differ, and
+/// either the unregistered ones agree (a drop over a plain background) or
+/// the twin differs too (a drop over texture, whose refracted view changes
+/// with the pan).
 #[inline]
-pub fn vote(same: f32, registered: f32) -> PairVote {
-    if registered < AGREE_L1 {
+pub fn vote(d: PixelDifferences) -> PairVote {
+    let r = d.registered;
+    if r < AGREE_L1 {
         PairVote::NotGlass
-    } else if same > SAME_FRACTION * registered {
-        PairVote::NotGlass
-    } else if registered >= DIFFER_L1 {
+    } else if r >= DIFFER_L1 && (d.same <= SAME_FRACTION * r || d.twin_registered >= DIFFER_L1) {
         PairVote::GlassLike
+    } else if d.same > SAME_FRACTION * r {
+        PairVote::NotGlass
     } else {
         PairVote::Abstain
     }
 }
 
-/// One pair's votes into the evidence. `valid` 0 = outside the common view
-/// (abstains). `twin` is the evidence, before this pair, at the previous
-/// frame's pixel that shows this pixel's scene point: where that pixel is
-/// glass, the registered difference is its drop, not this pixel's (the
-/// paper's twin), and the pixel abstains from being glass-like.
-pub fn update_evidence(
-    evidence: &mut [u8],
-    same: &[f32],
-    registered: &[f32],
-    valid: &[u8],
-    twin: &[u8],
-) {
-    assert!(evidence.len() == same.len() && same.len() == registered.len());
-    assert!(valid.len() == evidence.len() && twin.len() == evidence.len());
-    for ((((e, &s), &r), &v), &t) in evidence
-        .iter_mut()
-        .zip(same)
-        .zip(registered)
-        .zip(valid)
-        .zip(twin)
-    {
-        if v == 0 {
+/// One pair's measurements over a frame, per pixel.
+#[derive(Debug, Clone, Copy)]
+pub struct PairMeasurements<'a> {
+    pub same: &'a [f32],
+    pub registered: &'a [f32],
+    pub twin_registered: &'a [f32],
+    /// 0 = outside the common view (abstains).
+    pub valid: &'a [u8],
+    /// The evidence, before this pair, at the earlier frame's pixel that
+    /// saw this pixel's scene point: where that pixel is glass, the
+    /// registered difference is its drop, not this pixel's, and this pixel
+    /// abstains from being glass-like.
+    pub twin_evidence: &'a [u8],
+}
+
+/// One pair's votes into the evidence.
+pub fn update_evidence(evidence: &mut [u8], m: PairMeasurements<'_>) {
+    let n = evidence.len();
+    assert!(m.same.len() == n && m.registered.len() == n && m.twin_registered.len() == n);
+    assert!(m.valid.len() == n && m.twin_evidence.len() == n);
+    for (i, e) in evidence.iter_mut().enumerate() {
+        if m.valid[i] == 0 {
             continue;
         }
-        *e = match vote(s, r) {
-            PairVote::GlassLike if t >= GLASS_AT => *e,
+        let d = PixelDifferences {
+            same: m.same[i],
+            registered: m.registered[i],
+            twin_registered: m.twin_registered[i],
+        };
+        *e = match vote(d) {
+            PairVote::GlassLike if m.twin_evidence[i] >= GLASS_AT => *e,
             PairVote::GlassLike => (*e + 1).min(GLASS_CAP),
             PairVote::NotGlass => e.saturating_sub(1),
             PairVote::Abstain => *e,
@@ -98,20 +119,33 @@ mod tests {
     use super::*;
     use proptest::prelude::*;
 
-    fn run(votes: &[(f32, f32)]) -> Vec<bool> {
+    fn one(e: &mut [u8; 1], (s, r, t): (f32, f32, f32), twin_evidence: u8) {
+        let m = PairMeasurements {
+            same: &[s],
+            registered: &[r],
+            twin_registered: &[t],
+            valid: &[1],
+            twin_evidence: &[twin_evidence],
+        };
+        update_evidence(e, m);
+    }
+
+    fn run(votes: &[(f32, f32, f32)]) -> Vec<bool> {
         let mut e = [0u8];
         votes
             .iter()
-            .map(|&(s, r)| {
-                update_evidence(&mut e, &[s], &[r], &[1], &[0]);
+            .map(|&v| {
+                one(&mut e, v, 0);
                 e[0] >= GLASS_AT
             })
             .collect()
     }
 
-    const GLASS: (f32, f32) = (4.0, 40.0);
-    const CHANGED: (f32, f32) = (40.0, 40.0);
-    const CLEAN: (f32, f32) = (30.0, 3.0);
+    /// (same, registered, twin_registered)
+    const GLASS: (f32, f32, f32) = (4.0, 40.0, 3.0);
+    const GLASS_ON_TEXTURE: (f32, f32, f32) = (35.0, 40.0, 30.0);
+    const CHANGED: (f32, f32, f32) = (40.0, 40.0, 3.0);
+    const CLEAN: (f32, f32, f32) = (30.0, 3.0, 40.0);
 
     #[test]
     fn a_new_drop_is_glass_after_two_glass_like_pairs() {
@@ -120,6 +154,11 @@ mod tests {
             run(&[CLEAN, CHANGED, GLASS, GLASS]),
             [false, false, false, true]
         );
+    }
+
+    #[test]
+    fn a_drop_over_texture_is_glass_when_its_twin_differs_too() {
+        assert_eq!(run(&[GLASS_ON_TEXTURE, GLASS_ON_TEXTURE]), [false, true]);
     }
 
     #[test]
@@ -141,24 +180,40 @@ mod tests {
 
     proptest! {
         #[test]
-        fn evidence_stays_in_its_range(votes in proptest::collection::vec((0.0f32..80.0, 0.0f32..80.0), 1..60)) {
+        fn evidence_stays_in_its_range(votes in proptest::collection::vec((0.0f32..80.0, 0.0f32..80.0, 0.0f32..80.0), 1..60)) {
             let mut e = [0u8];
-            for (s, r) in votes {
-                update_evidence(&mut e, &[s], &[r], &[1], &[0]);
+            for v in votes {
+                one(&mut e, v, 0);
                 prop_assert!(e[0] <= GLASS_CAP);
             }
         }
 
         #[test]
-        fn a_pixel_that_looks_different_unregistered_is_never_glass_like(r in 0.0f32..255.0, k in 0.51f32..5.0) {
-            prop_assert_ne!(vote(k * r, r), PairVote::GlassLike);
+        fn a_pixel_that_differs_unregistered_and_not_at_its_twin_is_never_glass_like(
+            r in 0.0f32..255.0, k in 0.51f32..5.0, t in 0.0f32..DIFFER_L1,
+        ) {
+            let d = PixelDifferences { same: k * r, registered: r, twin_registered: t };
+            prop_assert_ne!(vote(d), PairVote::GlassLike);
+        }
+
+        #[test]
+        fn a_pixel_whose_views_agree_registered_is_never_glass_like(r in 0.0f32..AGREE_L1, s in 0.0f32..255.0, t in 0.0f32..255.0) {
+            let d = PixelDifferences { same: s, registered: r, twin_registered: t };
+            prop_assert_eq!(vote(d), PairVote::NotGlass);
         }
     }
 
     #[test]
     fn outside_the_common_view_evidence_holds() {
         let mut e = [2u8];
-        update_evidence(&mut e, &[50.0], &[2.0], &[0], &[0]);
+        let m = PairMeasurements {
+            same: &[50.0],
+            registered: &[2.0],
+            twin_registered: &[0.0],
+            valid: &[0],
+            twin_evidence: &[0],
+        };
+        update_evidence(&mut e, m);
         assert_eq!(e[0], 2);
     }
 
@@ -167,7 +222,7 @@ mod tests {
         // Sky at this pixel in both frames, the drop at its registered twin.
         let mut e = [0u8];
         for _ in 0..5 {
-            update_evidence(&mut e, &[GLASS.0], &[GLASS.1], &[1], &[GLASS_AT]);
+            one(&mut e, GLASS, GLASS_AT);
         }
         assert_eq!(e[0], 0);
     }

@@ -205,6 +205,8 @@ pub struct Summary {
     pub psnr_noise: f64,
     pub harm: f64,
     pub person_erased_max: f64,
+    /// The same from the third frame on (the models' frames).
+    pub person_erased_later: f64,
     pub drop_found_after: Option<u32>,
 }
 
@@ -227,18 +229,19 @@ pub fn summarise(spec: &SequenceSpec, frames: &[(FrameOutput, SequenceFrame)]) -
         psnr_noise: late(|x| x.psnr_noise),
         harm: late(|x| x.harm),
         person_erased_max: m.iter().map(|x| x.person_erased).fold(0.0, f64::max),
+        person_erased_later: m.iter().skip(2).map(|x| x.person_erased).fold(0.0, f64::max),
         drop_found_after,
     }
 }
 
 pub fn table(rows: &[Summary]) -> String {
     let mut s = format!(
-        "{:<18} {:>6} {:>7} {:>7} {:>7} {:>9} {:>7} {:>5}\n",
-        "sequence", "iou", "recall", "n→mov", "psnr", "harm", "erased", "drop"
+        "{:<18} {:>6} {:>7} {:>7} {:>7} {:>9} {:>7} {:>7} {:>5}\n",
+        "sequence", "iou", "recall", "n→mov", "psnr", "harm", "erased", "er.≥2", "drop"
     );
     for r in rows {
         s += &format!(
-            "{:<18} {:>6.3} {:>7.3} {:>7.3} {:>7.2} {:>9.2e} {:>7.3} {:>5}\n",
+            "{:<18} {:>6.3} {:>7.3} {:>7.3} {:>7.2} {:>9.2e} {:>7.3} {:>7.3} {:>5}\n",
             r.name,
             r.noise_iou,
             r.moving_recall,
@@ -246,6 +249,7 @@ pub fn table(rows: &[Summary]) -> String {
             r.psnr_noise,
             r.harm,
             r.person_erased_max,
+            r.person_erased_later,
             r.drop_found_after
                 .map(|d| d.to_string())
                 .unwrap_or("-".into())

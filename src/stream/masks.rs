@@ -25,13 +25,28 @@ pub fn movers_of(mask: &GrayImage) -> Vec<MoverBox> {
 /// `out(q) = src(to_src(q))`, nearest pixel; 0 where `to_src(q)` leaves the
 /// frame. Both masks `w`×`h`.
 pub fn warp_nearest(src: &[u8], to_src: &PanMap, w: usize, h: usize, out: &mut [u8]) {
+    warp_nearest_any(src, to_src, w, h, out);
+}
+
+/// [`warp_nearest`] for a plane of floats.
+pub fn warp_nearest_f32(src: &[f32], to_src: &PanMap, w: usize, h: usize, out: &mut [f32]) {
+    warp_nearest_any(src, to_src, w, h, out);
+}
+
+fn warp_nearest_any<T: Copy + Default>(
+    src: &[T],
+    to_src: &PanMap,
+    w: usize,
+    h: usize,
+    out: &mut [T],
+) {
     assert_eq!(src.len(), w * h);
     assert_eq!(out.len(), w * h);
     for y in 0..h {
         for x in 0..w {
             out[y * w + x] = match source_pixel(to_src, x, y, w, h) {
                 Some(i) => src[i],
-                None => 0,
+                None => T::default(),
             };
         }
     }

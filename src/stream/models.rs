@@ -11,9 +11,9 @@
 //!    frame; noise no view covers is inpainted;
 //! 5. the frame is learned into k's model.
 
-use super::buffers::{bilinear, box3, l1_distance, warp_rgb};
+use super::buffers::{bilinear, box3, warp_rgb};
 use super::glass;
-use super::masks::{fraction_set, movers_of, warp_nearest};
+use super::masks::{fraction_set, movers_of, warp_nearest, warp_nearest_f32};
 use super::scene::{self, MOVING_L1, SceneModel};
 use super::{FrameOutput, FrameStatus, ResetReason, min_mover_pixels};
 use crate::pipeline::geometry::{PanMap, principal_point};
@@ -216,19 +216,33 @@ impl Models {
             &mut self.here,
             &mut self.valid,
         );
-        l1_distance(frame, &self.here, &mut self.registered);
+        // Tolerant of the registration's sub-pixel error at the texture's
+        // edges, as the moving objects' test is.
+        scene::disagreement(
+            frame,
+            &self.here,
+            &self.valid,
+            1.0,
+            (w, h),
+            &mut self.registered,
+        );
         box3(&self.registered, &mut self.tmp, &mut self.smooth, w, h);
         std::mem::swap(&mut self.registered, &mut self.smooth);
-        // The evidence at each pixel's twin in the previous frame.
-        let to_prev = self.map(prev_angle - angle);
-        let twin = &mut self.protect;
-        warp_nearest(&self.evidence, &to_prev, w, h, twin);
+        // At each pixel's twins: the evidence at the earlier frame's pixel
+        // that saw its scene point, and the registered difference at the
+        // later frame's pixel that sees what the earlier frame saw here.
+        let (to_prev, from_prev) = (self.map(prev_angle - angle), self.map(angle - prev_angle));
+        warp_nearest(&self.evidence, &to_prev, w, h, &mut self.protect);
+        warp_nearest_f32(&self.registered, &from_prev, w, h, &mut self.smooth);
         glass::update_evidence(
             &mut self.evidence,
-            &self.same,
-            &self.registered,
-            &self.valid,
-            twin,
+            glass::PairMeasurements {
+                same: &self.same,
+                registered: &self.registered,
+                twin_registered: &self.smooth,
+                valid: &self.valid,
+                twin_evidence: &self.protect,
+            },
         );
         self.age += 1;
     }
@@ -322,8 +336,25 @@ impl Models {
         for ((m, &d), &g) in self.moving.iter_mut().zip(&self.tmp).zip(&self.protect) {
             *m = u8::from(d > MOVING_L1 && g == 0);
         }
-        // What disagrees is not learned fast, cleaned up or not.
-        let foreground = self.moving.clone();
+        // What disagrees is not learned fast, cleaned up or not; glass is
+        // learned as it is, so that the glass a position sees agrees with
+        // its model from the next visit on.
+        let mut learn_as = self.moving.clone();
+        for (l, &g) in learn_as.iter_mut().zip(&self.glass) {
+            if g != 0 {
+                *l = scene::LEARN_AS_GLASS;
+            }
+        }
+        // Glass that disagrees with the model may hide a moving object
+        // (or be a drop too new for the model): never replaced.
+        let mut doubtful: Vec<u8> = self
+            .tmp
+            .iter()
+            .zip(&self.protect)
+            .map(|(&d, &g)| u8::from(d > MOVING_L1 && g != 0))
+            .collect();
+        morphology::open(&mut doubtful, w, h, 1);
+        morphology::dilate(&mut doubtful, w, h, 2);
         objects_of(&mut self.moving, &mut self.labels, w, h);
 
         // 4. Protection: this frame's objects with a margin, and recent ones.
@@ -336,8 +367,13 @@ impl Models {
                 r.saturating_sub(1)
             };
         }
-        for (p, &r) in self.protect.iter_mut().zip(&self.recent_moving) {
-            *p = u8::from(r > 0);
+        for ((p, &r), &d) in self
+            .protect
+            .iter_mut()
+            .zip(&self.recent_moving)
+            .zip(&doubtful)
+        {
+            *p = u8::from(r > 0 || d != 0);
         }
         let mut restored = frame.clone();
         let mut to_fill = self.glass.clone();
@@ -377,7 +413,7 @@ impl Models {
         removal::inpaint(restored.as_mut(), &mut unknown, w, h);
 
         // 5. Learn the frame into its position's model.
-        scene::learn(&mut self.here, &self.valid, cur, gain, &foreground);
+        scene::learn(&mut self.here, &self.valid, cur, gain, &learn_as);
         let model = &mut self.positions[k];
         std::mem::swap(&mut model.rgb, &mut self.here);
         model.foreground.copy_from_slice(&self.moving);

@@ -216,18 +216,20 @@ pub fn disagreement(
     }
 }
 
+/// [`learn`]'s class of a pixel that is glass: learned as it is.
+pub const LEARN_AS_GLASS: u8 = 2;
+
 /// Learns `frame / gain` into the model resampled into the frame's pixels
-/// (`model_here`, updated in place): fast where it agrees (`foreground` 0),
-/// slowly where not, and taken as it is where the model had no data.
-pub fn learn(model_here: &mut [f32], valid: &[u8], frame: &[u8], gain: f32, foreground: &[u8]) {
+/// (`model_here`, updated in place), per pixel by `learn_as`: 0 agrees with
+/// the model (fast), 1 disagrees (slowly), [`LEARN_AS_GLASS`] taken as it
+/// is; and taken as it is where the model had no data.
+pub fn learn(model_here: &mut [f32], valid: &[u8], frame: &[u8], gain: f32, learn_as: &[u8]) {
     let inv = 1.0 / gain;
-    for (i, (&v, &fg)) in valid.iter().zip(foreground).enumerate() {
-        let rate = if v == 0 {
-            1.0
-        } else if fg != 0 {
-            LEARN_RATE_FOREGROUND
-        } else {
-            LEARN_RATE
+    for (i, (&v, &class)) in valid.iter().zip(learn_as).enumerate() {
+        let rate = match (v, class) {
+            (0, _) | (_, LEARN_AS_GLASS) => 1.0,
+            (_, 0) => LEARN_RATE,
+            _ => LEARN_RATE_FOREGROUND,
         };
         for c in 0..3 {
             let m = &mut model_here[3 * i + c];
@@ -248,7 +250,7 @@ mod tests {
         let mut out = vec![0u8; 3 * w * h];
         for y in 0..h {
             for x in 0..w {
-                let az = ((x as f64 - cx) / f).atan() + theta;
+                let az = ((x as f64 - cx) / f).atan() - theta;
                 let el = (y as f64 - cy) / f;
                 let v =
                     128.0 + 60.0 * (az * 40.0).sin() * (el * 23.0).cos() + 30.0 * (az * 97.0).cos();
@@ -263,10 +265,11 @@ mod tests {
 
     #[test]
     fn registration_finds_a_small_pan_to_a_tenth_of_a_pixel() {
-        let (w, h, f) = (160, 120, 140.0);
+        let (w, h, f) = (160, 120, 400.0);
         let model: Vec<f32> = textured(w, h, f, 0.0).iter().map(|&v| v as f32).collect();
         let skip = vec![0; w * h];
-        for px in [-2.6f64, 0.0, 0.7, 3.3] {
+        // ±0.4° is ±2.8 px at this focal length.
+        for px in [-2.6f64, 0.0, 0.7, 2.3] {
             let theta = (px / f).atan();
             let frame = textured(w, h, f, theta);
             let got = register(&frame, &model, &skip, (w, h), f).unwrap();
