@@ -25,7 +25,7 @@ pub const AGREE_L1: f32 = 9.0;
 pub const DIFFER_L1: f32 = 15.0;
 /// A glass pixel's unregistered difference is at most this fraction of its
 /// registered one (unless its twin confirms it).
-pub const SAME_FRACTION: f32 = 0.5;
+pub const SAME_FRACTION: f32 = 0.75;
 
 /// What a pair of frames says about one pixel.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -229,7 +229,11 @@ pub fn summarise(spec: &SequenceSpec, frames: &[(FrameOutput, SequenceFrame)]) -
         psnr_noise: late(|x| x.psnr_noise),
         harm: late(|x| x.harm),
         person_erased_max: m.iter().map(|x| x.person_erased).fold(0.0, f64::max),
-        person_erased_later: m.iter().skip(2).map(|x| x.person_erased).fold(0.0, f64::max),
+        person_erased_later: m
+            .iter()
+            .skip(2)
+            .map(|x| x.person_erased)
+            .fold(0.0, f64::max),
         drop_found_after,
     }
 }

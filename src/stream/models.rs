@@ -65,6 +65,8 @@ pub struct Models {
     moving: Vec<u8>,
     protect: Vec<u8>,
     labels: Vec<u32>,
+    /// All ones: every pixel of a frame holds data.
+    ones: Vec<u8>,
 }
 
 /// Why a frame cannot be restored from the models.
@@ -98,6 +100,7 @@ impl Models {
             moving: vec![0; n],
             protect: vec![0; n],
             labels: vec![0; n],
+            ones: vec![1; n],
         }
     }
 
@@ -105,7 +108,7 @@ impl Models {
     pub fn bytes(&self) -> usize {
         let n = self.w * self.h;
         self.positions.iter().map(SceneModel::bytes).sum::<usize>()
-            + MAX_POSITIONS.saturating_sub(self.positions.len()) * (12 * n + n)
+            + MAX_POSITIONS.saturating_sub(self.positions.len()) * (12 * n + n + 3 * n)
             + self.evidence.len()
             + self.prev.len()
             + self.recent_moving.len()
@@ -116,6 +119,7 @@ impl Models {
             + self.moving.len()
             + self.protect.len()
             + 4 * self.labels.len()
+            + self.ones.len()
     }
 
     /// Drops everything learned.
@@ -347,13 +351,25 @@ impl Models {
         }
         // Glass that disagrees with the model may hide a moving object
         // (or be a drop too new for the model): never replaced.
-        let mut doubtful: Vec<u8> = self
-            .tmp
-            .iter()
-            .zip(&self.protect)
-            .map(|(&d, &g)| u8::from(d > MOVING_L1 && g != 0))
-            .collect();
-        morphology::open(&mut doubtful, w, h, 1);
+        // So is any pixel to be filled that disagrees: an object's sliver
+        // beside the glass is too thin to be found as an object.
+        // The glass is compared with the last frame taken here, sensor pixel
+        // to sensor pixel: the scene model holds it where the scene was,
+        // blurred by the pan unit's jitter.
+        let mut doubtful = self.glass.clone();
+        morphology::dilate(&mut doubtful, w, h, FILL_DILATION_PX + 1);
+        let here = &self.positions[k];
+        scene::disagreement(
+            cur,
+            &here.last,
+            &self.ones,
+            gain / here.last_gain,
+            (w, h),
+            &mut self.same,
+        );
+        for (d, &v) in doubtful.iter_mut().zip(&self.same) {
+            *d = u8::from(*d != 0 && v > MOVING_L1);
+        }
         morphology::dilate(&mut doubtful, w, h, 2);
         objects_of(&mut self.moving, &mut self.labels, w, h);
 
@@ -419,6 +435,8 @@ impl Models {
         model.foreground.copy_from_slice(&self.moving);
         model.angle_rad = angle;
         model.visits += 1;
+        model.last.copy_from_slice(cur);
+        model.last_gain = gain;
         self.prev.copy_from_slice(cur);
         self.prev_angle_rad = angle;
         self.prev_gain = gain;

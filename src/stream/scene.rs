@@ -35,6 +35,10 @@ pub struct SceneModel {
     pub foreground: Vec<u8>,
     /// Frames learned.
     pub visits: u32,
+    /// The last frame taken here, corrected RGB8, and its exposure: the
+    /// glass as this position sees it, in sensor pixels.
+    pub last: Vec<u8>,
+    pub last_gain: f32,
 }
 
 impl SceneModel {
@@ -46,11 +50,13 @@ impl SceneModel {
             rgb: frame.iter().map(|&v| v as f32 / gain).collect(),
             foreground: vec![0; frame.len() / 3],
             visits: 1,
+            last: frame.to_vec(),
+            last_gain: gain,
         }
     }
 
     pub fn bytes(&self) -> usize {
-        self.rgb.len() * 4 + self.foreground.len()
+        self.rgb.len() * 4 + self.foreground.len() + self.last.len()
     }
 }
 
@@ -173,9 +179,9 @@ pub fn exposure_gain(
 /// the 3×3 neighbourhood (per channel, summed): tolerant of the
 /// registration's sub-pixel error at edges, blind to nothing else. 0 where
 /// the model has no data.
-pub fn disagreement(
+pub fn disagreement<T: Copy + Into<f32>>(
     frame: &[u8],
-    model_here: &[f32],
+    model_here: &[T],
     valid: &[u8],
     gain: f32,
     (w, h): (usize, usize),
@@ -200,7 +206,7 @@ pub fn disagreement(
                         continue;
                     }
                     for c in 0..3 {
-                        let m = model_here[3 * j + c];
+                        let m: f32 = model_here[3 * j + c].into();
                         lo[c] = lo[c].min(m);
                         hi[c] = hi[c].max(m);
                     }
