@@ -190,7 +190,7 @@ mod tests {
 
         #[test]
         fn a_pixel_that_differs_unregistered_and_not_at_its_twin_is_never_glass_like(
-            r in 0.0f32..255.0, k in 0.51f32..5.0, t in 0.0f32..DIFFER_L1,
+            r in 0.0f32..255.0, k in (SAME_FRACTION + 0.01)..5.0, t in 0.0f32..DIFFER_L1,
         ) {
             let d = PixelDifferences { same: k * r, registered: r, twin_registered: t };
             prop_assert_ne!(vote(d), PairVote::GlassLike);

@@ -82,6 +82,29 @@ pub fn uncovered(noise: &[u8], to_other: &PanMap, w: usize, h: usize, out: &mut 
     }
 }
 
+/// Clears the regions (8-connected) of `mask` that touch a set pixel of
+/// `touch`; `labels` is scratch.
+pub fn drop_touched_regions(
+    mask: &mut [u8],
+    touch: &[u8],
+    labels: &mut Vec<u32>,
+    w: usize,
+    h: usize,
+) {
+    let blobs = label::label(mask, w, h, labels);
+    let mut touched = vec![false; blobs.len() + 1];
+    for (&l, &t) in labels.iter().zip(touch) {
+        if l != 0 && t != 0 {
+            touched[l as usize] = true;
+        }
+    }
+    for (m, &l) in mask.iter_mut().zip(labels.iter()) {
+        if touched[l as usize] {
+            *m = 0;
+        }
+    }
+}
+
 /// The fraction of a mask's pixels that are set.
 pub fn fraction_set(mask: &[u8]) -> f64 {
     if mask.is_empty() {
@@ -134,6 +157,27 @@ mod tests {
             for (o, n) in out.iter().zip(&noise) {
                 prop_assert!(*o == 0 || *n == 255);
             }
+        }
+    }
+
+    #[test]
+    fn touched_regions_go_whole_and_the_others_stay() {
+        let (w, h) = (10, 4);
+        let mut mask = vec![0u8; w * h];
+        // Two regions: columns 0-2 and 6-8 of rows 1-2.
+        for y in 1..3 {
+            for x in (0..3).chain(6..9) {
+                mask[y * w + x] = 1;
+            }
+        }
+        let mut touch = vec![0u8; w * h];
+        touch[2 * w + 8] = 1;
+        let mut labels = Vec::new();
+        let before = mask.clone();
+        drop_touched_regions(&mut mask, &touch, &mut labels, w, h);
+        for i in 0..w * h {
+            let right = i % w >= 5;
+            assert_eq!(mask[i], if right { 0 } else { before[i] }, "pixel {i}");
         }
     }
 

@@ -13,7 +13,7 @@
 
 use super::buffers::{bilinear, box3, warp_rgb};
 use super::glass;
-use super::masks::{fraction_set, movers_of, warp_nearest, warp_nearest_f32};
+use super::masks::{drop_touched_regions, fraction_set, movers_of, warp_nearest, warp_nearest_f32};
 use super::scene::{self, MOVING_L1, SceneModel};
 use super::{FrameOutput, FrameStatus, ResetReason, min_mover_pixels};
 use crate::pipeline::geometry::{PanMap, principal_point};
@@ -394,6 +394,9 @@ impl Models {
         let mut restored = frame.clone();
         let mut to_fill = self.glass.clone();
         morphology::dilate(&mut to_fill, w, h, FILL_DILATION_PX);
+        // A noise region that a moving object (or a doubt) touches is kept
+        // whole: its untouched part may still be the object's.
+        drop_touched_regions(&mut to_fill, &self.recent_moving, &mut self.labels, w, h);
         let other = &self.positions[j];
         let to_other = self.map(other.angle_rad - angle);
         let mut unknown = vec![0u8; w * h];
