@@ -59,8 +59,14 @@ pub fn bilinear<T: Copy + Into<f32>>(src: &[T], w: usize, x: f32, y: f32) -> [f3
 /// The 3×3 box mean of `src` into `dst`, `tmp` as scratch (all `w·h`).
 /// Border pixels average the neighbours that exist.
 pub fn box3(src: &[f32], tmp: &mut [f32], dst: &mut [f32], w: usize, h: usize) {
-    assert!(src.len() == w * h && tmp.len() == w * h && dst.len() == w * h);
-    for (r, t) in src.chunks_exact(w).zip(tmp.chunks_exact_mut(w)) {
+    dst.copy_from_slice(src);
+    box3_in_place(dst, tmp, w, h);
+}
+
+/// [`box3`] in place: `buf` becomes its own 3×3 box mean.
+pub fn box3_in_place(buf: &mut [f32], tmp: &mut [f32], w: usize, h: usize) {
+    assert!(buf.len() == w * h && tmp.len() == w * h);
+    for (r, t) in buf.chunks_exact(w).zip(tmp.chunks_exact_mut(w)) {
         for x in 0..w {
             let (a, b) = (x.saturating_sub(1), (x + 1).min(w - 1));
             t[x] = (r[a..=b].iter().sum::<f32>()) / (b - a + 1) as f32;
@@ -73,19 +79,8 @@ pub fn box3(src: &[f32], tmp: &mut [f32], dst: &mut [f32], w: usize, h: usize) {
             for yy in a..=b {
                 s += tmp[yy * w + x];
             }
-            dst[y * w + x] = s / (b - a + 1) as f32;
+            buf[y * w + x] = s / (b - a + 1) as f32;
         }
-    }
-}
-
-/// Per pixel, the L1 RGB distance between `a` (RGB8) and `b` (RGB f32).
-pub fn l1_distance(a: &[u8], b: &[f32], out: &mut [f32]) {
-    assert_eq!(a.len(), b.len());
-    assert_eq!(a.len(), 3 * out.len());
-    for ((o, pa), pb) in out.iter_mut().zip(a.chunks_exact(3)).zip(b.chunks_exact(3)) {
-        *o = (pa[0] as f32 - pb[0]).abs()
-            + (pa[1] as f32 - pb[1]).abs()
-            + (pa[2] as f32 - pb[2]).abs();
     }
 }
 

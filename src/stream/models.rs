@@ -11,7 +11,7 @@
 //!    frame; noise no view covers is inpainted;
 //! 5. the frame is learned into k's model.
 
-use super::buffers::{bilinear, box3, warp_rgb};
+use super::buffers::{bilinear, box3_in_place, warp_rgb};
 use super::glass;
 use super::masks::{drop_touched_regions, fraction_set, movers_of, warp_nearest, warp_nearest_f32};
 use super::scene::{self, MOVING_L1, SceneModel};
@@ -60,13 +60,10 @@ pub struct Models {
     same: Vec<f32>,
     registered: Vec<f32>,
     tmp: Vec<f32>,
-    smooth: Vec<f32>,
     glass: Vec<u8>,
     moving: Vec<u8>,
     protect: Vec<u8>,
     labels: Vec<u32>,
-    /// All ones: every pixel of a frame holds data.
-    ones: Vec<u8>,
 }
 
 /// Why a frame cannot be restored from the models.
@@ -95,12 +92,10 @@ impl Models {
             same: vec![0.0; n],
             registered: vec![0.0; n],
             tmp: vec![0.0; n],
-            smooth: vec![0.0; n],
             glass: vec![0; n],
             moving: vec![0; n],
             protect: vec![0; n],
             labels: vec![0; n],
-            ones: vec![1; n],
         }
     }
 
@@ -114,12 +109,11 @@ impl Models {
             + self.recent_moving.len()
             + 4 * self.here.len()
             + self.valid.len()
-            + 4 * (self.same.len() + self.registered.len() + self.tmp.len() + self.smooth.len())
+            + 4 * (self.same.len() + self.registered.len() + self.tmp.len())
             + self.glass.len()
             + self.moving.len()
             + self.protect.len()
             + 4 * self.labels.len()
-            + self.ones.len()
     }
 
     /// Drops everything learned.
@@ -209,8 +203,7 @@ impl Models {
                 .map(|k| (c[k] as f32 - p[k] as f32 * prev_scale).abs())
                 .sum();
         }
-        box3(&self.same, &mut self.tmp, &mut self.smooth, w, h);
-        std::mem::swap(&mut self.same, &mut self.smooth);
+        box3_in_place(&mut self.same, &mut self.tmp, w, h);
         // Registered: the same scene point.
         warp_rgb(
             prev,
@@ -225,25 +218,24 @@ impl Models {
         scene::disagreement(
             frame,
             &self.here,
-            &self.valid,
+            Some(&self.valid),
             1.0,
             (w, h),
             &mut self.registered,
         );
-        box3(&self.registered, &mut self.tmp, &mut self.smooth, w, h);
-        std::mem::swap(&mut self.registered, &mut self.smooth);
+        box3_in_place(&mut self.registered, &mut self.tmp, w, h);
         // At each pixel's twins: the evidence at the earlier frame's pixel
         // that saw its scene point, and the registered difference at the
         // later frame's pixel that sees what the earlier frame saw here.
         let (to_prev, from_prev) = (self.map(prev_angle - angle), self.map(angle - prev_angle));
         warp_nearest(&self.evidence, &to_prev, w, h, &mut self.protect);
-        warp_nearest_f32(&self.registered, &from_prev, w, h, &mut self.smooth);
+        warp_nearest_f32(&self.registered, &from_prev, w, h, &mut self.tmp);
         glass::update_evidence(
             &mut self.evidence,
             glass::PairMeasurements {
                 same: &self.same,
                 registered: &self.registered,
-                twin_registered: &self.smooth,
+                twin_registered: &self.tmp,
                 valid: &self.valid,
                 twin_evidence: &self.protect,
             },
@@ -321,7 +313,14 @@ impl Models {
             &mut self.here,
             &mut self.valid,
         );
-        scene::disagreement(cur, &self.here, &self.valid, gain, (w, h), &mut self.tmp);
+        scene::disagreement(
+            cur,
+            &self.here,
+            Some(&self.valid),
+            gain,
+            (w, h),
+            &mut self.tmp,
+        );
         let disagreeing = self
             .tmp
             .iter()
@@ -362,7 +361,7 @@ impl Models {
         scene::disagreement(
             cur,
             &here.last,
-            &self.ones,
+            None,
             gain / here.last_gain,
             (w, h),
             &mut self.same,

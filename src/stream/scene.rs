@@ -182,7 +182,7 @@ pub fn exposure_gain(
 pub fn disagreement<T: Copy + Into<f32>>(
     frame: &[u8],
     model_here: &[T],
-    valid: &[u8],
+    valid: Option<&[u8]>,
     gain: f32,
     (w, h): (usize, usize),
     out: &mut [f32],
@@ -192,7 +192,8 @@ pub fn disagreement<T: Copy + Into<f32>>(
         let (y0, y1) = (y.saturating_sub(1), (y + 1).min(h - 1));
         for x in 0..w {
             let i = y * w + x;
-            if valid[i] == 0 {
+            let holds = |j: usize| valid.is_none_or(|v| v[j] != 0);
+            if !holds(i) {
                 out[i] = 0.0;
                 continue;
             }
@@ -202,7 +203,7 @@ pub fn disagreement<T: Copy + Into<f32>>(
             for yy in y0..=y1 {
                 for xx in x0..=x1 {
                     let j = yy * w + xx;
-                    if valid[j] == 0 {
+                    if !holds(j) {
                         continue;
                     }
                     for c in 0..3 {
@@ -294,7 +295,7 @@ mod tests {
         let model: Vec<f32> = frame.iter().map(|&v| v as f32 * 0.5).collect();
         let valid = vec![1; w * h];
         let mut out = vec![0.0; w * h];
-        disagreement(&frame, &model, &valid, 2.0, (w, h), &mut out);
+        disagreement(&frame, &model, Some(&valid), 2.0, (w, h), &mut out);
         assert!(
             out.iter().all(|&d| d < 1.0),
             "an exposure of 2 is not motion"
@@ -304,7 +305,7 @@ mod tests {
                 frame[3 * (y * w + x)..3 * (y * w + x) + 3].copy_from_slice(&[255, 0, 255]);
             }
         }
-        disagreement(&frame, &model, &valid, 2.0, (w, h), &mut out);
+        disagreement(&frame, &model, Some(&valid), 2.0, (w, h), &mut out);
         assert!(out[25 * w + 25] > MOVING_L1);
         assert_eq!(out[5 * w + 5], 0.0);
     }

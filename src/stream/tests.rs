@@ -277,3 +277,24 @@ fn the_rotated_frames_moving_mask_is_in_its_own_pixels() {
     );
     assert_eq!(out[1].movers.len(), 1, "{:?}", out[1].movers);
 }
+
+#[test]
+fn the_models_fit_in_64_mb_at_1280x720() {
+    let model = CameraModel {
+        width: 1280,
+        height: 720,
+        focal_px: 1120.0,
+        k1: 0.0,
+        shading: false,
+    };
+    let r = StreamRestorer::new(model, Params::default()).unwrap();
+    let mb = r.model_bytes() as f64 / 1e6;
+    eprintln!("stream model memory at 1280x720: {mb:.1} MB");
+    // 2 positions × (12 B model + 1 B foreground + 3 B last frame) per
+    // pixel, plus the glass model and scratch: about 69 B a pixel.
+    assert!(mb <= 64.0, "{mb:.1} MB");
+    assert!(
+        mb >= 16.0 * 2.0 * 0.92,
+        "the two scene models alone are bigger: {mb:.1} MB"
+    );
+}
