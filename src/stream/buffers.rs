@@ -67,9 +67,9 @@ pub fn box3(src: &[f32], tmp: &mut [f32], dst: &mut [f32], w: usize, h: usize) {
 pub fn box3_in_place(buf: &mut [f32], tmp: &mut [f32], w: usize, h: usize) {
     assert!(buf.len() == w * h && tmp.len() == w * h);
     for (r, t) in buf.chunks_exact(w).zip(tmp.chunks_exact_mut(w)) {
-        for x in 0..w {
+        for (x, o) in t.iter_mut().enumerate() {
             let (a, b) = (x.saturating_sub(1), (x + 1).min(w - 1));
-            t[x] = (r[a..=b].iter().sum::<f32>()) / (b - a + 1) as f32;
+            *o = (r[a..=b].iter().sum::<f32>()) / (b - a + 1) as f32;
         }
     }
     for y in 0..h {

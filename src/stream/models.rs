@@ -416,8 +416,8 @@ impl Models {
                 match source {
                     Some((sx, sy)) => {
                         let rgb = bilinear(&other.rgb, w, sx as f32, sy as f32);
-                        for c in 0..3 {
-                            restored.as_mut()[3 * i + c] = crate::pipeline::to_u8(rgb[c] * gain);
+                        for (o, v) in restored.as_mut()[3 * i..3 * i + 3].iter_mut().zip(rgb) {
+                            *o = crate::pipeline::to_u8(v * gain);
                         }
                     }
                     None => unknown[i] = 1,
