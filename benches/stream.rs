@@ -9,23 +9,15 @@
 //! Times are this thread's CPU time (`CLOCK_THREAD_CPUTIME_ID`), as in
 //! benches/pipeline.rs.
 
+mod common;
+
+use common::thread_cpu_time;
 use criterion::Criterion;
 use std::hint::black_box;
-use std::time::Duration;
 use wiperd::pipeline::{CameraModel, Params, Pipeline, Restoration};
 use wiperd::stream::{StreamFrame, StreamRestorer};
 use wiperd_hal::sim::scene::{Photo, SceneConfig};
 use wiperd_hal::sim::sequence::{Sequence, SequenceSpec};
-
-fn thread_cpu_time() -> Duration {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: `ts` is a valid, writable timespec; the clock exists on Linux.
-    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
-    Duration::new(ts.tv_sec as u64, ts.tv_nsec as u32)
-}
 
 fn main() {
     wiperd::memory::keep_freed_buffers();

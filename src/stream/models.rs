@@ -144,6 +144,21 @@ impl Models {
         PanMap::new(theta_rad, self.focal_px, cx, cy)
     }
 
+    /// Position `k`'s model as a frame `delta` further sees it, into `here`
+    /// (and where it has data into `valid`).
+    fn model_into_here(&mut self, k: usize, delta: f64) {
+        let to_model = self.map(-delta);
+        let size = (self.w, self.h);
+        warp_rgb(
+            &self.positions[k].rgb,
+            &to_model,
+            1.0,
+            size,
+            &mut self.here,
+            &mut self.valid,
+        );
+    }
+
     /// Starts the models from a chain's first pair, restored by the pair
     /// pipeline: each frame is its position's first model, the pair's
     /// moving objects not learned.
@@ -280,14 +295,7 @@ impl Models {
         let prev_angle = self.prev_angle_rad;
         let (prev_gain, prev) = (self.prev_gain, std::mem::take(&mut self.prev));
         let gain = {
-            warp_rgb(
-                &self.positions[k].rgb,
-                &self.map(-delta),
-                1.0,
-                (w, h),
-                &mut self.here,
-                &mut self.valid,
-            );
+            self.model_into_here(k, delta);
             scene::exposure_gain(cur, &self.here, &self.valid, &self.protect, w)
         };
         let Some(gain) = gain.filter(|g| {
@@ -305,14 +313,7 @@ impl Models {
         fill_holes(&mut self.glass, &mut self.labels, w, h);
 
         // 3. Moving: disagreement with this position's model.
-        warp_rgb(
-            &self.positions[k].rgb,
-            &self.map(-delta),
-            1.0,
-            (w, h),
-            &mut self.here,
-            &mut self.valid,
-        );
+        self.model_into_here(k, delta);
         scene::disagreement(
             cur,
             &self.here,

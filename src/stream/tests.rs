@@ -43,6 +43,14 @@ fn frames(scene: &Scene, n: usize) -> Vec<(RgbImage, f64)> {
         .collect()
 }
 
+fn push_one(r: &mut StreamRestorer, image: &RgbImage, position: f64) -> Vec<FrameOutput> {
+    r.push(StreamFrame {
+        image,
+        position_deg: Some(position),
+    })
+    .unwrap()
+}
+
 fn push_all(r: &mut StreamRestorer, frames: &[(RgbImage, f64)]) -> Vec<FrameOutput> {
     let mut out = Vec::new();
     for (img, pos) in frames {
@@ -71,12 +79,7 @@ fn every_frame_gets_one_output_in_push_order() {
         first.unwrap().is_empty(),
         "the first frame waits for its partner"
     );
-    let second = r
-        .push(StreamFrame {
-            image: &fs[1].0,
-            position_deg: Some(5.0),
-        })
-        .unwrap();
+    let second = push_one(&mut r, &fs[1].0, 5.0);
     assert_eq!(second.iter().map(|o| o.index).collect::<Vec<_>>(), [0, 1]);
     for (k, (img, pos)) in fs.iter().enumerate().skip(2) {
         let got = r
@@ -176,30 +179,13 @@ fn a_frame_held_over_a_reset_is_never_paired_with_the_next_stream() {
     let s = scene();
     let fs = frames(&s, 3);
     let mut r = restorer();
-    assert!(
-        r.push(StreamFrame {
-            image: &fs[0].0,
-            position_deg: Some(0.0)
-        })
-        .unwrap()
-        .is_empty()
-    );
+    assert!(push_one(&mut r, &fs[0].0, 0.0).is_empty());
     r.reset(ResetReason::CameraReopened);
-    let out = r
-        .push(StreamFrame {
-            image: &fs[1].0,
-            position_deg: Some(5.0),
-        })
-        .unwrap();
+    let out = push_one(&mut r, &fs[1].0, 5.0);
     assert_eq!(out.len(), 1);
     assert_eq!(out[0].status, FrameStatus::PassedThrough(PassReason::Alone));
     assert_eq!(out[0].reset, Some(ResetReason::CameraReopened));
-    let out = r
-        .push(StreamFrame {
-            image: &fs[2].0,
-            position_deg: Some(0.0),
-        })
-        .unwrap();
+    let out = push_one(&mut r, &fs[2].0, 0.0);
     assert_eq!(out.iter().map(|o| o.index).collect::<Vec<_>>(), [1, 2]);
     assert!(
         out.iter()
@@ -212,14 +198,7 @@ fn refused_frames_leave_the_restorer_as_it_was() {
     let s = scene();
     let fs = frames(&s, 2);
     let mut r = restorer();
-    assert!(
-        r.push(StreamFrame {
-            image: &fs[0].0,
-            position_deg: Some(0.0)
-        })
-        .unwrap()
-        .is_empty()
-    );
+    assert!(push_one(&mut r, &fs[0].0, 0.0).is_empty());
     let small = RgbImage::new(W / 2, H / 2);
     let e = r
         .push(StreamFrame {
@@ -235,12 +214,7 @@ fn refused_frames_leave_the_restorer_as_it_was() {
         })
         .unwrap_err();
     assert_eq!(e.kind(), StreamErrorKind::BadInput);
-    let out = r
-        .push(StreamFrame {
-            image: &fs[1].0,
-            position_deg: Some(5.0),
-        })
-        .unwrap();
+    let out = push_one(&mut r, &fs[1].0, 5.0);
     // Refused frames take no index.
     assert_eq!(out.iter().map(|o| o.index).collect::<Vec<_>>(), [0, 1]);
 }
