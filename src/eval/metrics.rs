@@ -143,6 +143,75 @@ pub fn psnr_masked(image: &RgbImage, truth: &RgbImage, mask: &GrayImage) -> Opti
     SquaredError::over_mask(image, truth, mask).psnr()
 }
 
+/// A pixel is wrong where a channel is off the truth by more than this many
+/// levels: far beyond sensor noise and resampling, a visibly different thing.
+pub const WRONG_LEVELS: i16 = 40;
+
+/// People smaller than this in a frame (pixels) are not scored for erasure:
+/// a sliver at the frame's edge would make a fraction of a few pixels.
+pub const MIN_PERSON_PIXELS: u64 = 50;
+
+/// What a restoration did to some pixels that the input (`before`) showed
+/// right: how many of them the output (`after`) shows wrong.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct MadeWrong {
+    /// Pixels considered.
+    pub pixels: u64,
+    /// Of those, the ones `before` showed within [`WRONG_LEVELS`] of the truth.
+    pub shown_right: u64,
+    /// Of those, the ones `after` shows more than [`WRONG_LEVELS`] off.
+    pub made_wrong: u64,
+}
+
+impl MadeWrong {
+    /// Counts over the pixels where `within` is set.
+    pub fn count(
+        before: &RgbImage,
+        after: &RgbImage,
+        truth: &RgbImage,
+        within: &GrayImage,
+    ) -> MadeWrong {
+        let wrong = |a: &image::Rgb<u8>, b: &image::Rgb<u8>| {
+            (0..3).any(|k| (a[k] as i16 - b[k] as i16).abs() > WRONG_LEVELS)
+        };
+        let mut c = MadeWrong::default();
+        for (((b, a), t), m) in before
+            .pixels()
+            .zip(after.pixels())
+            .zip(truth.pixels())
+            .zip(within.pixels())
+        {
+            if m[0] != 255 {
+                continue;
+            }
+            c.pixels += 1;
+            if !wrong(b, t) {
+                c.shown_right += 1;
+                if wrong(a, t) {
+                    c.made_wrong += 1;
+                }
+            }
+        }
+        c
+    }
+
+    /// Harm: of the pixels shown right, the fraction made wrong.
+    pub fn rate(&self) -> Option<f64> {
+        ratio(self.made_wrong, self.shown_right)
+    }
+
+    /// Erasure: of all the pixels, the fraction made wrong; `None` below
+    /// [`MIN_PERSON_PIXELS`].
+    pub fn fraction_erased(&self) -> Option<f64> {
+        (self.pixels >= MIN_PERSON_PIXELS).then(|| self.made_wrong as f64 / self.pixels as f64)
+    }
+}
+
+/// The complement of a mask.
+pub fn not(a: &GrayImage) -> GrayImage {
+    zip(a, a, |x, _| !x)
+}
+
 /// Number of set pixels.
 pub fn count(mask: &GrayImage) -> u64 {
     mask.as_raw().iter().filter(|&&p| p == 255).count() as u64
@@ -358,6 +427,49 @@ mod tests {
         let seen = rotated_mask_in_reference(&dot, th, f);
         assert_eq!(seen.get_pixel(x1, y1)[0], 255);
         assert!(count(&seen) >= 1 && count(&seen) <= 3);
+    }
+
+    #[test]
+    fn made_wrong_counts_only_what_the_input_showed_right() {
+        // Truth grey 100. Before: right (+10) on x < 6, wrong (+60) on x >= 6.
+        // After: wrong (+41 on one channel) on x = 2..8; rows 0..2 only.
+        let truth = RgbImage::from_pixel(10, 4, image::Rgb([100, 100, 100]));
+        let before = RgbImage::from_fn(10, 4, |x, _| {
+            let v = if x < 6 { 110 } else { 160 };
+            image::Rgb([v, v, v])
+        });
+        let after = RgbImage::from_fn(10, 4, |x, _| {
+            if (2..8).contains(&x) {
+                image::Rgb([100, 141, 100])
+            } else {
+                image::Rgb([100, 100, 100])
+            }
+        });
+        let within = mask(10, 4, |_, y| y < 2);
+        let c = MadeWrong::count(&before, &after, &truth, &within);
+        // 20 pixels; 12 shown right (x < 6); of those x = 2..6 made wrong: 8.
+        assert_eq!(
+            c,
+            MadeWrong {
+                pixels: 20,
+                shown_right: 12,
+                made_wrong: 8
+            }
+        );
+        assert_eq!(c.rate(), Some(8.0 / 12.0));
+        // Below MIN_PERSON_PIXELS there is no erasure figure.
+        assert_eq!(c.fraction_erased(), None);
+        let big = RgbImage::from_pixel(10, 10, image::Rgb([100, 100, 100]));
+        let off = RgbImage::from_fn(10, 10, |x, _| {
+            let v = if x < 3 { 141 } else { 140 };
+            image::Rgb([v, 100, 100])
+        });
+        let all = mask(10, 10, |_, _| true);
+        let c = MadeWrong::count(&big, &off, &big, &all);
+        // 40 levels is still right; 41 is wrong: the 3 left columns.
+        assert_eq!(c.fraction_erased(), Some(0.3));
+        assert_eq!(c.rate(), Some(0.3));
+        assert_eq!(MadeWrong::count(&big, &big, &big, &not(&all)).rate(), None);
     }
 
     proptest! {

@@ -3,9 +3,11 @@
 //!
 //! - [`metrics`]: IoU, precision/recall, PSNR over a mask, eq. 5–6 masks.
 //! - [`suite`]: the simulated pairs and how a restoration is scored.
-//! - [`sheet`]: one pair's inputs, truth and outputs as one PNG.
+//! - [`sequences`]: the simulated streams of `eval --sequences` and their scores.
+//! - [`sheet`]: one pair's (or sequence's) inputs, truth and outputs as one PNG.
 
 pub mod metrics;
+pub mod sequences;
 pub mod sheet;
 pub mod suite;
 
@@ -25,10 +27,16 @@ pub struct EvalArgs {
     /// Print machine-readable results (JSON) instead of the table.
     #[arg(long)]
     pub json: bool,
+    /// Run the sequence suite instead: streams of frames alternating
+    /// between two positions, restored frame by frame (issue 13).
+    #[arg(long)]
+    pub sequences: bool,
     /// Write a contact sheet of this pair (index in the suite, from 0):
     /// raw reference, raw rotated, truth noise, found noise, found moving,
-    /// restored reference, restored rotated, truth clean reference.
-    #[arg(long, value_name = "PAIR_INDEX", requires = "sheet_out")]
+    /// restored reference, restored rotated, truth clean reference. With
+    /// --sequences, of this sequence: four frames from the fifth, each raw,
+    /// restored, glass noise and moving objects.
+    #[arg(long, value_name = "INDEX", requires = "sheet_out")]
     pub sheet: Option<usize>,
     /// Where to write the contact sheet (PNG).
     #[arg(long, value_name = "FILE.png", requires = "sheet")]
@@ -89,6 +97,9 @@ struct EvalReport<'a> {
 }
 
 pub fn run_eval(args: EvalArgs) -> Result<(), Failure> {
+    if args.sequences {
+        return run_sequence_eval(args);
+    }
     let specs = suite::suite(args.quick);
     if let Some(i) = args.sheet
         && i >= specs.len()
@@ -436,5 +447,137 @@ pub fn run_simulate_pair(args: SimulatePairArgs) -> Result<(), Failure> {
         spec.true_deg,
         spec.commanded_deg
     );
+    Ok(())
+}
+
+/// One restorer on one sequence, as `eval --sequences --json` prints it.
+#[derive(Debug, Serialize)]
+struct SequenceRun {
+    sequence: String,
+    restorer: &'static str,
+    summary: sequences::SeqSummary,
+    frames: Vec<sequences::FrameScore>,
+}
+
+/// Everything `wiperd eval --sequences --json` prints.
+#[derive(Debug, Serialize)]
+struct SequenceReport<'a> {
+    runs: &'a [SequenceRun],
+    /// Per restorer, over the scored frames of every sequence.
+    overall: Vec<(&'static str, sequences::SeqSummary)>,
+    failures: &'a [(String, String)],
+    seconds: f64,
+}
+
+fn run_sequence_eval(args: EvalArgs) -> Result<(), Failure> {
+    let specs = sequences::suite(args.quick);
+    if let Some(i) = args.sheet
+        && i >= specs.len()
+    {
+        return Err(Failure::new(
+            Failure::USAGE,
+            format!(
+                "--sheet {i} is not a sequence: the suite has sequences 0 to {}",
+                specs.len() - 1
+            ),
+        ));
+    }
+    let started = Instant::now();
+    let progress = std::io::stderr().is_terminal();
+    let kinds = sequences::RestorerKind::ALL;
+    let total = specs.len() * kinds.len();
+    let mut runs = Vec::with_capacity(total);
+    let mut failures = Vec::new();
+    let mut sheet = None;
+    for (i, spec) in specs.iter().enumerate() {
+        let filmed = match sequences::film(spec) {
+            Ok(f) => f,
+            Err(e) => {
+                failures.push((spec.name.clone(), e.to_string()));
+                continue;
+            }
+        };
+        for (j, &kind) in kinds.iter().enumerate() {
+            if progress {
+                draw_progress(i * kinds.len() + j, total, &spec.name);
+            }
+            let outcome = kind
+                .build(sequences::camera_model(spec))
+                .and_then(|mut r| sequences::run(&filmed, r.as_mut()));
+            match outcome {
+                Ok((results, ms)) => {
+                    let frames = sequences::score(&filmed, &results);
+                    let mut summary = sequences::SeqSummary::new([frames.as_slice()]);
+                    summary.ms_per_frame = Some(ms);
+                    if args.sheet == Some(i) && j == 0 {
+                        let rows: Vec<_> = (sequences::FIRST_SCORED_FRAME as usize..)
+                            .take(4)
+                            .filter_map(|k| Some((&filmed.frames.get(k)?.frame.image, &results[k])))
+                            .collect();
+                        sheet = Some(sheet::sequence_sheet(&rows));
+                    }
+                    runs.push(SequenceRun {
+                        sequence: spec.name.clone(),
+                        restorer: kind.name(),
+                        summary,
+                        frames,
+                    });
+                }
+                Err(e) => {
+                    failures.push((format!("{} ({})", spec.name, kind.name()), e.to_string()))
+                }
+            }
+        }
+    }
+    if progress {
+        draw_progress(total, total, "");
+        eprintln!();
+    }
+    let seconds = started.elapsed().as_secs_f64();
+    let overall: Vec<_> = kinds
+        .iter()
+        .map(|k| {
+            let mine: Vec<&[sequences::FrameScore]> = runs
+                .iter()
+                .filter(|r| r.restorer == k.name())
+                .map(|r| r.frames.as_slice())
+                .collect();
+            (k.name(), sequences::SeqSummary::new(mine))
+        })
+        .collect();
+    if args.json {
+        let report = SequenceReport {
+            runs: &runs,
+            overall,
+            failures: &failures,
+            seconds,
+        };
+        let text =
+            serde_json::to_string_pretty(&report).map_err(|e| Failure::generic(e.to_string()))?;
+        println!("{text}");
+    } else {
+        let rows: Vec<_> = runs
+            .iter()
+            .map(|r| (r.sequence.as_str(), r.restorer, &r.summary))
+            .collect();
+        print!("{}", sequences::table(&rows, &overall, &failures, seconds));
+    }
+    if let (Some(img), Some(path)) = (sheet, &args.sheet_out) {
+        write_png_atomically(&img, path)?;
+        eprintln!(
+            "wiperd: sequence sheet written to {} (rows: frames {} to {}; columns: {})",
+            path.display(),
+            sequences::FIRST_SCORED_FRAME + 1,
+            sequences::FIRST_SCORED_FRAME + 4,
+            sheet::SEQUENCE_COLUMNS.join(", ")
+        );
+    }
+    if !failures.is_empty() {
+        return Err(Failure::generic(format!(
+            "{} of {} sequence runs failed (see above)",
+            failures.len(),
+            total
+        )));
+    }
     Ok(())
 }

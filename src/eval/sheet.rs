@@ -39,17 +39,51 @@ pub fn contact_sheet(e: &Evaluated) -> RgbImage {
         r.restored_rotated.clone(),
         e.reference.truth.clean.clone(),
     ];
-    let (w, h) = (panels[0].width(), panels[0].height());
-    let rows = (panels.len() as u32).div_ceil(COLUMNS);
+    let grid: Vec<Vec<RgbImage>> = panels
+        .chunks(COLUMNS as usize)
+        .map(|row| row.to_vec())
+        .collect();
+    tile(&grid)
+}
+
+/// The columns of a sequence sheet, left to right.
+pub const SEQUENCE_COLUMNS: [&str; 4] = ["raw", "restored", "glass noise", "moving objects"];
+
+/// A sequence sheet: one row per frame, [`SEQUENCE_COLUMNS`] across, on a
+/// dark background.
+pub fn sequence_sheet(rows: &[(&RgbImage, &super::sequences::FrameResult)]) -> RgbImage {
+    let grid: Vec<Vec<RgbImage>> = rows
+        .iter()
+        .map(|(raw, r)| {
+            vec![
+                (*raw).clone(),
+                r.restored.clone(),
+                grey_to_rgb(&r.noise),
+                grey_to_rgb(&r.moving),
+            ]
+        })
+        .collect();
+    tile(&grid)
+}
+
+/// Panels of one size in rows, `GAP` apart.
+fn tile(grid: &[Vec<RgbImage>]) -> RgbImage {
+    let Some(first) = grid.first().and_then(|r| r.first()) else {
+        return RgbImage::new(1, 1);
+    };
+    let (w, h) = first.dimensions();
+    let columns = grid.iter().map(Vec::len).max().unwrap_or(0) as u32;
+    let rows = grid.len() as u32;
     let mut sheet = RgbImage::from_pixel(
-        COLUMNS * w + (COLUMNS + 1) * GAP,
+        columns * w + (columns + 1) * GAP,
         rows * h + (rows + 1) * GAP,
         Rgb([40, 40, 40]),
     );
-    for (i, p) in panels.iter().enumerate() {
-        let (col, row) = (i as u32 % COLUMNS, i as u32 / COLUMNS);
-        let (x0, y0) = (GAP + col * (w + GAP), GAP + row * (h + GAP));
-        image::imageops::replace(&mut sheet, p, x0 as i64, y0 as i64);
+    for (row, panels) in grid.iter().enumerate() {
+        for (col, p) in panels.iter().enumerate() {
+            let (x0, y0) = (GAP + col as u32 * (w + GAP), GAP + row as u32 * (h + GAP));
+            image::imageops::replace(&mut sheet, p, x0 as i64, y0 as i64);
+        }
     }
     sheet
 }
