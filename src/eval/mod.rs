@@ -255,6 +255,19 @@ pub fn table(
             if t.met { "met" } else { "MISSED" }
         );
     }
+    s += &format!(
+        "\nperson erased (issue 13: the largest fraction of a person's pixels made wrong, either frame): {}{}  goal <= 0.02 {}\n",
+        opt(summary.person_erased_max, 3),
+        summary
+            .person_erased_worst_pair
+            .as_ref()
+            .map_or(String::new(), |p| format!(" ({p})")),
+        if summary.person_erased_max.is_none_or(|v| v <= 0.02) {
+            "met"
+        } else {
+            "MISSED"
+        }
+    );
     s
 }
 

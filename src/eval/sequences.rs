@@ -21,6 +21,7 @@
 
 use super::metrics::{self, MadeWrong, MaskCounts, SquaredError};
 use crate::pipeline::{CameraModel, Params, Pipeline, PipelineError};
+use crate::stream::{FrameOutput, StreamFrame, StreamRestorer};
 use image::{GrayImage, RgbImage};
 use serde::Serialize;
 use std::time::Instant;
@@ -453,25 +454,60 @@ pub fn score(filmed: &Filmed, results: &[FrameResult]) -> Vec<FrameScore> {
         .collect()
 }
 
+impl From<FrameOutput> for FrameResult {
+    fn from(o: FrameOutput) -> FrameResult {
+        FrameResult {
+            index: o.index,
+            corrected: o.corrected,
+            restored: o.restored,
+            noise: o.noise,
+            moving: o.moving,
+        }
+    }
+}
+
+impl SequenceRestorer for StreamRestorer {
+    fn push(&mut self, image: &RgbImage, position_deg: f64) -> Result<Vec<FrameResult>, EvalError> {
+        let frame = StreamFrame {
+            image,
+            position_deg: Some(position_deg),
+        };
+        let out =
+            StreamRestorer::push(self, frame).map_err(|e| EvalError::Restorer(e.to_string()))?;
+        Ok(out.into_iter().map(FrameResult::from).collect())
+    }
+
+    fn flush(&mut self) -> Result<Vec<FrameResult>, EvalError> {
+        Ok(StreamRestorer::flush(self)
+            .into_iter()
+            .map(FrameResult::from)
+            .collect())
+    }
+}
+
 /// The restorers the suite compares.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum RestorerKind {
+    /// The stateful stream restorer (src/stream).
+    Stream,
     /// Each frame restored as a pair with its neighbour (today's method).
     Pair,
 }
 
 impl RestorerKind {
     /// In the order the table shows them; the first one makes the sheet.
-    pub const ALL: [RestorerKind; 1] = [RestorerKind::Pair];
+    pub const ALL: [RestorerKind; 2] = [RestorerKind::Stream, RestorerKind::Pair];
 
     pub fn name(self) -> &'static str {
         match self {
+            RestorerKind::Stream => "stream",
             RestorerKind::Pair => "pair",
         }
     }
 
     pub fn build(self, model: CameraModel) -> Result<Box<dyn SequenceRestorer>, EvalError> {
         Ok(match self {
+            RestorerKind::Stream => Box::new(StreamRestorer::new(model, Params::default())?),
             RestorerKind::Pair => Box::new(PairRestorer::new(model, Params::default())?),
         })
     }

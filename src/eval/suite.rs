@@ -62,18 +62,30 @@ impl PairSpec {
     /// Renders the pair: the reference at pan 0 and time 0, the rotated frame
     /// at the true angle, later, with its gain.
     pub fn render(&self) -> Result<(SimFrame, SimFrame), SceneError> {
+        let (reference, rotated, _) = self.render_with_people()?;
+        Ok((reference, rotated))
+    }
+
+    /// [`PairSpec::render`] and each frame's per-person masks (reference's,
+    /// rotated's).
+    pub fn render_with_people(&self) -> Result<(SimFrame, SimFrame, People), SceneError> {
         let mut scene = self.scene.clone();
         scene.max_pan_deg = scene.max_pan_deg.max(self.true_deg.abs() + 0.5);
         let scene = Scene::new(scene)?;
         let seed = self.scene.seed;
-        let reference = scene.render(0.0, 0.0, 1.0, derive_seed(seed, 200));
-        let rotated = scene.render(
+        let frame = |pan, time, gain, noise_seed| {
+            let image = scene.render_image(pan, time, gain, noise_seed);
+            let (truth, people) = scene.truth_with_people(pan, time, gain);
+            (SimFrame { image, truth }, people)
+        };
+        let (reference, ref_people) = frame(0.0, 0.0, 1.0, derive_seed(seed, 200));
+        let (rotated, rot_people) = frame(
             self.true_deg,
             self.rotated_time_s,
             self.rotated_gain,
             derive_seed(seed, 201),
         );
-        Ok((reference, rotated))
+        Ok((reference, rotated, (ref_people, rot_people)))
     }
 }
 
@@ -125,6 +137,9 @@ pub fn suite(quick: bool) -> Vec<PairSpec> {
     pairs
 }
 
+/// Per-person truth masks of a pair: the reference's, the rotated frame's.
+pub type People = (Vec<GrayImage>, Vec<GrayImage>);
+
 /// Scores of one restored pair. `None` where a score is undefined (for
 /// example precision with nothing found).
 #[derive(Debug, Clone, Serialize)]
@@ -148,6 +163,9 @@ pub struct PairResult {
     pub noise_psnr_rotated_restored_db: Option<f64>,
     pub common_psnr_input_db: Option<f64>,
     pub common_psnr_restored_db: Option<f64>,
+    /// The largest fraction of one person's pixels the restoration made
+    /// wrong, over both frames (issue 13; see [`person_erased`]).
+    pub person_erased: Option<f64>,
     pub ms: f64,
 }
 
@@ -163,12 +181,13 @@ impl PairResult {
 
 /// Renders, restores and scores one pair.
 pub fn evaluate(spec: &PairSpec) -> Result<(PairResult, Evaluated), EvalError> {
-    let (reference, rotated) = spec.render()?;
+    let (reference, rotated, people) = spec.render_with_people()?;
     let mut pipeline = Pipeline::new(spec.camera_model(), Default::default())?;
     let started = Instant::now();
     let restoration = pipeline.restore(&reference.image, &rotated.image, spec.commanded_deg)?;
     let ms = started.elapsed().as_secs_f64() * 1e3;
-    let result = score(spec, &reference, &rotated, &restoration, ms);
+    let mut result = score(spec, &reference, &rotated, &restoration, ms);
+    result.person_erased = person_erased(&reference, &rotated, &restoration, &people);
     Ok((
         result,
         Evaluated {
@@ -194,6 +213,40 @@ pub enum EvalError {
     Scene(#[from] SceneError),
     #[error("the pipeline failed: {0}")]
     Pipeline(#[from] PipelineError),
+}
+
+/// The largest fraction of one person's pixels made wrong (shown right by
+/// the corrected frame, more than [`metrics::WRONG_LEVELS`] off after
+/// restoration), over the people of both frames, each in its own pixels.
+pub fn person_erased(
+    reference: &SimFrame,
+    rotated: &SimFrame,
+    r: &Restoration,
+    people: &People,
+) -> Option<f64> {
+    let side = |corrected, restored, frame: &SimFrame, masks: &[GrayImage]| {
+        masks
+            .iter()
+            .filter_map(|m| {
+                metrics::MadeWrong::count(corrected, restored, &frame.truth.clean, m)
+                    .fraction_erased()
+            })
+            .collect::<Vec<_>>()
+    };
+    side(
+        &r.corrected_reference,
+        &r.restored_reference,
+        reference,
+        &people.0,
+    )
+    .into_iter()
+    .chain(side(
+        &r.corrected_rotated,
+        &r.restored_rotated,
+        rotated,
+        &people.1,
+    ))
+    .reduce(f64::max)
 }
 
 /// Scores a restoration against the truth.
@@ -272,6 +325,7 @@ pub fn score(
         noise_psnr_rotated_restored_db: rotated_restored.psnr(),
         common_psnr_input_db: metrics::psnr_masked(&r.corrected_reference, clean_ref, common),
         common_psnr_restored_db: metrics::psnr_masked(&r.restored_reference, clean_ref, common),
+        person_erased: None,
         ms,
     }
 }
@@ -292,6 +346,9 @@ pub struct Summary {
     pub common_psnr_gain_db_median: Option<f64>,
     pub ms_median: Option<f64>,
     pub targets: Vec<Target>,
+    /// The largest person-erased figure over the pairs, and its pair.
+    pub person_erased_max: Option<f64>,
+    pub person_erased_worst_pair: Option<String>,
 }
 
 /// One of issue 4's targets and whether the medians meet it.
@@ -321,7 +378,21 @@ impl Summary {
             common_psnr_gain_db_median: med(PairResult::common_psnr_gain_db),
             ms_median: med(|r| Some(r.ms)),
             targets: Vec::new(),
+            person_erased_max: None,
+            person_erased_worst_pair: None,
         };
+        if let Some(worst) = results
+            .iter()
+            .filter(|r| r.person_erased.is_some())
+            .max_by(|a, b| {
+                a.person_erased
+                    .unwrap_or(0.0)
+                    .total_cmp(&b.person_erased.unwrap_or(0.0))
+            })
+        {
+            s.person_erased_max = worst.person_erased;
+            s.person_erased_worst_pair = Some(worst.name.clone());
+        }
         let at_most = |v: Option<f64>, goal: f64| v.is_some_and(|v| v <= goal);
         let at_least = |v: Option<f64>, goal: f64| v.is_some_and(|v| v >= goal);
         s.targets = vec![
@@ -546,12 +617,14 @@ mod tests {
             noise_psnr_rotated_restored_db: None,
             common_psnr_input_db: Some(30.0),
             common_psnr_restored_db: Some(29.0),
+            person_erased: Some(e),
             ms: 10.0,
         };
         let s = Summary::new(&[mk(0.01, Some(0.9)), mk(0.03, None), mk(0.06, Some(0.6))]);
         assert_eq!(s.angle_error_deg_median, Some(0.03));
         assert_eq!(s.angle_error_deg_max, Some(0.06));
         assert_eq!(s.noise_iou_median, Some(0.5 * (0.9 + 0.6)));
+        assert_eq!(s.person_erased_max, Some(0.06));
         let met: Vec<bool> = s.targets.iter().map(|t| t.met).collect();
         // angle median 0.03 > 0.02 missed; max missed; PSNR gain 15 met; common −1 missed;
         // IoU 0.75 met; moving 0.9 met; noise-moving 0 met.
