@@ -18,6 +18,7 @@ pub mod failure;
 pub mod memory;
 pub mod pipeline;
 pub mod ptz_cmd;
+pub mod replay;
 pub mod restore;
 pub mod stream;
 

@@ -1,6 +1,6 @@
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
-use wiperd::{daemon, eval, ptz_cmd, restore};
+use wiperd::{daemon, eval, ptz_cmd, replay, restore};
 
 /// Removes rain drops and mud on a pan-tilt camera's glass (Virtual Wiper).
 ///
@@ -20,10 +20,16 @@ struct Cli {
 enum Command {
     /// Restore a recorded pair: reference frame and frame after panning.
     Restore(restore::RestoreArgs),
+    /// Restore a recorded stream (frames.jsonl and its frames) with the
+    /// stream restorer, as the daemon does.
+    Replay(replay::ReplayArgs),
     /// Measure restoration quality on simulated pairs against ground truth.
     Eval(eval::EvalArgs),
     /// Write one simulated pair with its ground truth.
     SimulatePair(eval::SimulatePairArgs),
+    /// Write a simulated stream (a sequence of the eval suite) that
+    /// `wiperd replay` can replay, with its ground truth.
+    SimulateSequence(eval::simulate_sequence::SimulateSequenceArgs),
     /// Run a simulated Pelco-D or VISCA pan unit on a pseudo-terminal.
     SimulatePtz(ptz_cmd::SimulatePtzArgs),
     /// Talk to a pan unit over its serial port, to check the wiring.
@@ -35,6 +41,8 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Some(Command::Restore(args)) => restore::run(args),
+        Some(Command::Replay(args)) => replay::run(args),
+        Some(Command::SimulateSequence(args)) => eval::simulate_sequence::run(args),
         Some(Command::Eval(args)) => eval::run_eval(args),
         Some(Command::SimulatePair(args)) => eval::run_simulate_pair(args),
         Some(Command::SimulatePtz(args)) => ptz_cmd::run_simulate_ptz(args),

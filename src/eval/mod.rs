@@ -9,6 +9,7 @@
 pub mod metrics;
 pub mod sequences;
 pub mod sheet;
+pub mod simulate_sequence;
 pub mod suite;
 
 use crate::Failure;
@@ -168,7 +169,8 @@ pub fn run_eval(args: EvalArgs) -> Result<(), Failure> {
     Ok(())
 }
 
-fn draw_progress(done: usize, total: usize, name: &str) {
+/// A one-line progress bar on stderr (call only when it is a terminal).
+pub(crate) fn draw_progress(done: usize, total: usize, name: &str) {
     const WIDTH: usize = 30;
     let filled = WIDTH * done / total.max(1);
     let mut err = std::io::stderr().lock();
