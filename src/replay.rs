@@ -119,8 +119,12 @@ pub fn parse_manifest(dir: &Path, text: &str) -> Result<Vec<ManifestFrame>, Mani
                 format!("more than {MAX_FRAMES} frames: replay the recording in parts"),
             ));
         }
-        let record: Line = serde_json::from_str(raw_line)
-            .map_err(|e| fail(line, format!("not a JSON object with a \"file\": {e}")))?;
+        let record: Line = serde_json::from_str(raw_line).map_err(|e| {
+            fail(
+                line,
+                format!("not a frame record (one JSON object with a \"file\"): {e}"),
+            )
+        })?;
         let path_field =
             |name: &str, v: Option<serde_json::Value>| -> Result<Option<String>, ManifestError> {
                 match v {
@@ -541,7 +545,7 @@ mod tests {
                 "cannot open",
             ),
             ("{\"position_deg\": 0}", 1, "no \"file\""),
-            ("not json", 1, "not a JSON object"),
+            ("not json", 1, "not a frame record"),
             ("{\"file\": 7}", 1, "must be a file name"),
             (
                 "{\"file\": \"000.png\", \"position_deg\": \"5\"}",
@@ -551,7 +555,7 @@ mod tests {
             (
                 "{\"file\": \"000.png\", \"position_deg\": 1e400}",
                 1,
-                "not a JSON object",
+                "not a frame record",
             ),
             (
                 "{\"file\": \"000.png\", \"position_deg\": 400}",

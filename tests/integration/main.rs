@@ -3,5 +3,6 @@
 mod camera;
 mod daemon;
 mod ptz;
+mod replay;
 mod restore;
 mod sim;
