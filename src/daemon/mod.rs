@@ -39,9 +39,9 @@ pub mod retention;
 pub mod service;
 pub mod shutdown;
 pub mod stages;
+pub mod stream_stage;
 
 use crate::Failure;
-use crate::pipeline::Pipeline;
 use config::Config;
 use notify::Notifier;
 use service::{Live, ServiceSettings};
@@ -173,12 +173,16 @@ async fn run_async(args: DaemonArgs, config: Config) -> Result<(), Failure> {
         _ = term.recv() => return Ok(()),
         _ = interrupt.recv() => return Ok(()),
     };
-    let pipeline = Pipeline::new(model, config.pipeline.params()).map_err(|e| {
-        Failure::new(
-            Failure::CONFIG,
-            format!("camera model: {e}; check [camera] width, height, focal_px and k1"),
-        )
-    })?;
+    // The stream restorer (issue 13); its warm-up is today's pair restoration.
+    let restorer: Box<dyn restorer::StreamRestorer> = Box::new(
+        stream_stage::StreamStage::new(model, config.pipeline.params(), config.pan.home_deg)
+            .map_err(|e| {
+                Failure::new(
+                    Failure::CONFIG,
+                    format!("camera model: {e}; check [camera] width, height, focal_px and k1"),
+                )
+            })?,
+    );
     let writer =
         output::Writer::open(&config.output.dir, config.output.settings()).map_err(|e| {
             Failure::new(
@@ -228,7 +232,7 @@ async fn run_async(args: DaemonArgs, config: Config) -> Result<(), Failure> {
     };
     let summary = service::serve(
         rig,
-        Box::new(restorer::PairedStream::new(pipeline)),
+        restorer,
         writer,
         settings,
         live_rx,

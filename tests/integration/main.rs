@@ -5,4 +5,5 @@ mod daemon;
 mod ptz;
 mod replay;
 mod restore;
+mod sequences;
 mod sim;
