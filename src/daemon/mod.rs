@@ -230,15 +230,7 @@ async fn run_async(args: DaemonArgs, config: Config) -> Result<(), Failure> {
         drain_timeout: config.service.stop_timeout(),
         ..ServiceSettings::default()
     };
-    let summary = service::serve(
-        rig,
-        restorer,
-        writer,
-        settings,
-        live_rx,
-        shutdown,
-    )
-    .await;
+    let summary = service::serve(rig, restorer, writer, settings, live_rx, shutdown).await;
     notifier.stopping();
     drop(sim_handles);
     info!(

@@ -108,7 +108,10 @@ impl StreamStage {
         let ms = started.elapsed().as_secs_f64() * 1e3;
         for o in outputs {
             let Some(captured) = self.pending.pop_front() else {
-                warn!(index = o.index, "stream restorer gave an output for no pending frame");
+                warn!(
+                    index = o.index,
+                    "stream restorer gave an output for no pending frame"
+                );
                 continue;
             };
             if let Some(why) = o.reset {

@@ -255,3 +255,75 @@ fn a_symbolic_link_out_of_the_recording_is_refused() {
     );
     assert!(!out.exists() || fs::read_dir(&out).unwrap().count() == 0);
 }
+
+/// The daemon's own recording (`--simulate --cycles N`, `output.raw = true`)
+/// replays to the frames the daemon wrote, pixel for pixel.
+#[test]
+fn replaying_the_daemons_recording_gives_what_the_daemon_wrote() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (rec, out) = (tmp.path().join("rec"), tmp.path().join("replayed"));
+    let config = tmp.path().join("wiperd.toml");
+    fs::write(
+        &config,
+        "[output]\nraw = true\n\n[simulate.scene]\nwidth = 320\nheight = 240\nfocal_px = 280.0\nk1 = -0.06\nshading = true\n",
+    )
+    .unwrap();
+    let o = wiperd(&[
+        "--simulate",
+        "--cycles",
+        "4",
+        "--config",
+        s(&config),
+        "--output",
+        s(&rec),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = wiperd(&[
+        "replay",
+        s(&rec),
+        "--focal-px",
+        "280",
+        "--k1",
+        "-0.06",
+        "--shading",
+        "--out",
+        s(&out),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let daemon: Vec<serde_json::Value> = fs::read_to_string(rec.join("frames.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let replayed = report(&out);
+    assert_eq!(daemon.len(), 5, "4 cycles: home, then a frame per cycle");
+    assert_eq!(replayed.len(), daemon.len());
+    for (d, r) in daemon.iter().zip(&replayed) {
+        let file = d["file"].as_str().unwrap();
+        assert_eq!(r.file, file);
+        assert!(d["raw_file"].is_string(), "{d}");
+        assert_eq!(d["restored"], true, "the daemon dropped nothing: {d}");
+        assert_eq!(r.status, "restored");
+        let written = image::open(rec.join(file)).unwrap().to_rgb8();
+        let again = image::open(out.join(&r.restored_file)).unwrap().to_rgb8();
+        assert!(
+            written == again,
+            "{file}: the replay differs from the daemon"
+        );
+        assert_eq!(
+            d["noise_fraction"].as_f64(),
+            Some(r.noise_fraction),
+            "{file}"
+        );
+        assert_eq!(
+            d["movers"].as_array().unwrap().len(),
+            r.movers.len(),
+            "{file}"
+        );
+        assert_eq!(
+            d["estimated_pan_deg"].as_f64(),
+            r.estimated_pan_deg,
+            "{file}"
+        );
+    }
+}
