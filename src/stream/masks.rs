@@ -25,13 +25,28 @@ pub fn movers_of(mask: &GrayImage) -> Vec<MoverBox> {
 /// `out(q) = src(to_src(q))`, nearest pixel; 0 where `to_src(q)` leaves the
 /// frame. Both masks `w`×`h`.
 pub fn warp_nearest(src: &[u8], to_src: &PanMap, w: usize, h: usize, out: &mut [u8]) {
+    warp_nearest_any(src, to_src, w, h, out);
+}
+
+/// [`warp_nearest`] for a plane of floats.
+pub fn warp_nearest_f32(src: &[f32], to_src: &PanMap, w: usize, h: usize, out: &mut [f32]) {
+    warp_nearest_any(src, to_src, w, h, out);
+}
+
+fn warp_nearest_any<T: Copy + Default>(
+    src: &[T],
+    to_src: &PanMap,
+    w: usize,
+    h: usize,
+    out: &mut [T],
+) {
     assert_eq!(src.len(), w * h);
     assert_eq!(out.len(), w * h);
     for y in 0..h {
         for x in 0..w {
             out[y * w + x] = match source_pixel(to_src, x, y, w, h) {
                 Some(i) => src[i],
-                None => 0,
+                None => T::default(),
             };
         }
     }
@@ -63,6 +78,29 @@ pub fn uncovered(noise: &[u8], to_other: &PanMap, w: usize, h: usize, out: &mut 
                     _ => 255,
                 }
             };
+        }
+    }
+}
+
+/// Clears the regions (8-connected) of `mask` that touch a set pixel of
+/// `touch`; `labels` is scratch.
+pub fn drop_touched_regions(
+    mask: &mut [u8],
+    touch: &[u8],
+    labels: &mut Vec<u32>,
+    w: usize,
+    h: usize,
+) {
+    let blobs = label::label(mask, w, h, labels);
+    let mut touched = vec![false; blobs.len() + 1];
+    for (&l, &t) in labels.iter().zip(touch) {
+        if l != 0 && t != 0 {
+            touched[l as usize] = true;
+        }
+    }
+    for (m, &l) in mask.iter_mut().zip(labels.iter()) {
+        if touched[l as usize] {
+            *m = 0;
         }
     }
 }
@@ -119,6 +157,27 @@ mod tests {
             for (o, n) in out.iter().zip(&noise) {
                 prop_assert!(*o == 0 || *n == 255);
             }
+        }
+    }
+
+    #[test]
+    fn touched_regions_go_whole_and_the_others_stay() {
+        let (w, h) = (10, 4);
+        let mut mask = vec![0u8; w * h];
+        // Two regions: columns 0-2 and 6-8 of rows 1-2.
+        for y in 1..3 {
+            for x in (0..3).chain(6..9) {
+                mask[y * w + x] = 1;
+            }
+        }
+        let mut touch = vec![0u8; w * h];
+        touch[2 * w + 8] = 1;
+        let mut labels = Vec::new();
+        let before = mask.clone();
+        drop_touched_regions(&mut mask, &touch, &mut labels, w, h);
+        for i in 0..w * h {
+            let right = i % w >= 5;
+            assert_eq!(mask[i], if right { 0 } else { before[i] }, "pixel {i}");
         }
     }
 

@@ -11,9 +11,9 @@
 //!    frame; noise no view covers is inpainted;
 //! 5. the frame is learned into k's model.
 
-use super::buffers::{bilinear, box3, l1_distance, warp_rgb};
+use super::buffers::{bilinear, box3_in_place, warp_rgb};
 use super::glass;
-use super::masks::{fraction_set, movers_of, warp_nearest};
+use super::masks::{drop_touched_regions, fraction_set, movers_of, warp_nearest, warp_nearest_f32};
 use super::scene::{self, MOVING_L1, SceneModel};
 use super::{FrameOutput, FrameStatus, ResetReason, min_mover_pixels};
 use crate::pipeline::geometry::{PanMap, principal_point};
@@ -60,7 +60,6 @@ pub struct Models {
     same: Vec<f32>,
     registered: Vec<f32>,
     tmp: Vec<f32>,
-    smooth: Vec<f32>,
     glass: Vec<u8>,
     moving: Vec<u8>,
     protect: Vec<u8>,
@@ -93,7 +92,6 @@ impl Models {
             same: vec![0.0; n],
             registered: vec![0.0; n],
             tmp: vec![0.0; n],
-            smooth: vec![0.0; n],
             glass: vec![0; n],
             moving: vec![0; n],
             protect: vec![0; n],
@@ -105,13 +103,13 @@ impl Models {
     pub fn bytes(&self) -> usize {
         let n = self.w * self.h;
         self.positions.iter().map(SceneModel::bytes).sum::<usize>()
-            + MAX_POSITIONS.saturating_sub(self.positions.len()) * (12 * n + n)
+            + MAX_POSITIONS.saturating_sub(self.positions.len()) * (12 * n + n + 3 * n)
             + self.evidence.len()
             + self.prev.len()
             + self.recent_moving.len()
             + 4 * self.here.len()
             + self.valid.len()
-            + 4 * (self.same.len() + self.registered.len() + self.tmp.len() + self.smooth.len())
+            + 4 * (self.same.len() + self.registered.len() + self.tmp.len())
             + self.glass.len()
             + self.moving.len()
             + self.protect.len()
@@ -205,8 +203,7 @@ impl Models {
                 .map(|k| (c[k] as f32 - p[k] as f32 * prev_scale).abs())
                 .sum();
         }
-        box3(&self.same, &mut self.tmp, &mut self.smooth, w, h);
-        std::mem::swap(&mut self.same, &mut self.smooth);
+        box3_in_place(&mut self.same, &mut self.tmp, w, h);
         // Registered: the same scene point.
         warp_rgb(
             prev,
@@ -216,19 +213,32 @@ impl Models {
             &mut self.here,
             &mut self.valid,
         );
-        l1_distance(frame, &self.here, &mut self.registered);
-        box3(&self.registered, &mut self.tmp, &mut self.smooth, w, h);
-        std::mem::swap(&mut self.registered, &mut self.smooth);
-        // The evidence at each pixel's twin in the previous frame.
-        let to_prev = self.map(prev_angle - angle);
-        let twin = &mut self.protect;
-        warp_nearest(&self.evidence, &to_prev, w, h, twin);
+        // Tolerant of the registration's sub-pixel error at the texture's
+        // edges, as the moving objects' test is.
+        scene::disagreement(
+            frame,
+            &self.here,
+            Some(&self.valid),
+            1.0,
+            (w, h),
+            &mut self.registered,
+        );
+        box3_in_place(&mut self.registered, &mut self.tmp, w, h);
+        // At each pixel's twins: the evidence at the earlier frame's pixel
+        // that saw its scene point, and the registered difference at the
+        // later frame's pixel that sees what the earlier frame saw here.
+        let (to_prev, from_prev) = (self.map(prev_angle - angle), self.map(angle - prev_angle));
+        warp_nearest(&self.evidence, &to_prev, w, h, &mut self.protect);
+        warp_nearest_f32(&self.registered, &from_prev, w, h, &mut self.tmp);
         glass::update_evidence(
             &mut self.evidence,
-            &self.same,
-            &self.registered,
-            &self.valid,
-            twin,
+            glass::PairMeasurements {
+                same: &self.same,
+                registered: &self.registered,
+                twin_registered: &self.tmp,
+                valid: &self.valid,
+                twin_evidence: &self.protect,
+            },
         );
         self.age += 1;
     }
@@ -303,7 +313,14 @@ impl Models {
             &mut self.here,
             &mut self.valid,
         );
-        scene::disagreement(cur, &self.here, &self.valid, gain, (w, h), &mut self.tmp);
+        scene::disagreement(
+            cur,
+            &self.here,
+            Some(&self.valid),
+            gain,
+            (w, h),
+            &mut self.tmp,
+        );
         let disagreeing = self
             .tmp
             .iter()
@@ -322,8 +339,37 @@ impl Models {
         for ((m, &d), &g) in self.moving.iter_mut().zip(&self.tmp).zip(&self.protect) {
             *m = u8::from(d > MOVING_L1 && g == 0);
         }
-        // What disagrees is not learned fast, cleaned up or not.
-        let foreground = self.moving.clone();
+        // What disagrees is not learned fast, cleaned up or not; glass is
+        // learned as it is, so that the glass a position sees agrees with
+        // its model from the next visit on.
+        let mut learn_as = self.moving.clone();
+        for (l, &g) in learn_as.iter_mut().zip(&self.glass) {
+            if g != 0 {
+                *l = scene::LEARN_AS_GLASS;
+            }
+        }
+        // Glass that disagrees with the model may hide a moving object
+        // (or be a drop too new for the model): never replaced.
+        // So is any pixel to be filled that disagrees: an object's sliver
+        // beside the glass is too thin to be found as an object.
+        // The glass is compared with the last frame taken here, sensor pixel
+        // to sensor pixel: the scene model holds it where the scene was,
+        // blurred by the pan unit's jitter.
+        let mut doubtful = self.glass.clone();
+        morphology::dilate(&mut doubtful, w, h, FILL_DILATION_PX + 1);
+        let here = &self.positions[k];
+        scene::disagreement(
+            cur,
+            &here.last,
+            None,
+            gain / here.last_gain,
+            (w, h),
+            &mut self.same,
+        );
+        for (d, &v) in doubtful.iter_mut().zip(&self.same) {
+            *d = u8::from(*d != 0 && v > MOVING_L1);
+        }
+        morphology::dilate(&mut doubtful, w, h, 2);
         objects_of(&mut self.moving, &mut self.labels, w, h);
 
         // 4. Protection: this frame's objects with a margin, and recent ones.
@@ -336,12 +382,20 @@ impl Models {
                 r.saturating_sub(1)
             };
         }
-        for (p, &r) in self.protect.iter_mut().zip(&self.recent_moving) {
-            *p = u8::from(r > 0);
+        for ((p, &r), &d) in self
+            .protect
+            .iter_mut()
+            .zip(&self.recent_moving)
+            .zip(&doubtful)
+        {
+            *p = u8::from(r > 0 || d != 0);
         }
         let mut restored = frame.clone();
         let mut to_fill = self.glass.clone();
         morphology::dilate(&mut to_fill, w, h, FILL_DILATION_PX);
+        // A noise region that a moving object (or a doubt) touches is kept
+        // whole: its untouched part may still be the object's.
+        drop_touched_regions(&mut to_fill, &self.recent_moving, &mut self.labels, w, h);
         let other = &self.positions[j];
         let to_other = self.map(other.angle_rad - angle);
         let mut unknown = vec![0u8; w * h];
@@ -362,8 +416,8 @@ impl Models {
                 match source {
                     Some((sx, sy)) => {
                         let rgb = bilinear(&other.rgb, w, sx as f32, sy as f32);
-                        for c in 0..3 {
-                            restored.as_mut()[3 * i + c] = crate::pipeline::to_u8(rgb[c] * gain);
+                        for (o, v) in restored.as_mut()[3 * i..3 * i + 3].iter_mut().zip(rgb) {
+                            *o = crate::pipeline::to_u8(v * gain);
                         }
                     }
                     None => unknown[i] = 1,
@@ -377,12 +431,14 @@ impl Models {
         removal::inpaint(restored.as_mut(), &mut unknown, w, h);
 
         // 5. Learn the frame into its position's model.
-        scene::learn(&mut self.here, &self.valid, cur, gain, &foreground);
+        scene::learn(&mut self.here, &self.valid, cur, gain, &learn_as);
         let model = &mut self.positions[k];
         std::mem::swap(&mut model.rgb, &mut self.here);
         model.foreground.copy_from_slice(&self.moving);
         model.angle_rad = angle;
         model.visits += 1;
+        model.last.copy_from_slice(cur);
+        model.last_gain = gain;
         self.prev.copy_from_slice(cur);
         self.prev_angle_rad = angle;
         self.prev_gain = gain;

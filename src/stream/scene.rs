@@ -35,6 +35,10 @@ pub struct SceneModel {
     pub foreground: Vec<u8>,
     /// Frames learned.
     pub visits: u32,
+    /// The last frame taken here, corrected RGB8, and its exposure: the
+    /// glass as this position sees it, in sensor pixels.
+    pub last: Vec<u8>,
+    pub last_gain: f32,
 }
 
 impl SceneModel {
@@ -46,11 +50,13 @@ impl SceneModel {
             rgb: frame.iter().map(|&v| v as f32 / gain).collect(),
             foreground: vec![0; frame.len() / 3],
             visits: 1,
+            last: frame.to_vec(),
+            last_gain: gain,
         }
     }
 
     pub fn bytes(&self) -> usize {
-        self.rgb.len() * 4 + self.foreground.len()
+        self.rgb.len() * 4 + self.foreground.len() + self.last.len()
     }
 }
 
@@ -173,10 +179,10 @@ pub fn exposure_gain(
 /// the 3×3 neighbourhood (per channel, summed): tolerant of the
 /// registration's sub-pixel error at edges, blind to nothing else. 0 where
 /// the model has no data.
-pub fn disagreement(
+pub fn disagreement<T: Copy + Into<f32>>(
     frame: &[u8],
-    model_here: &[f32],
-    valid: &[u8],
+    model_here: &[T],
+    valid: Option<&[u8]>,
     gain: f32,
     (w, h): (usize, usize),
     out: &mut [f32],
@@ -186,7 +192,8 @@ pub fn disagreement(
         let (y0, y1) = (y.saturating_sub(1), (y + 1).min(h - 1));
         for x in 0..w {
             let i = y * w + x;
-            if valid[i] == 0 {
+            let holds = |j: usize| valid.is_none_or(|v| v[j] != 0);
+            if !holds(i) {
                 out[i] = 0.0;
                 continue;
             }
@@ -196,11 +203,11 @@ pub fn disagreement(
             for yy in y0..=y1 {
                 for xx in x0..=x1 {
                     let j = yy * w + xx;
-                    if valid[j] == 0 {
+                    if !holds(j) {
                         continue;
                     }
                     for c in 0..3 {
-                        let m = model_here[3 * j + c];
+                        let m: f32 = model_here[3 * j + c].into();
                         lo[c] = lo[c].min(m);
                         hi[c] = hi[c].max(m);
                     }
@@ -216,18 +223,20 @@ pub fn disagreement(
     }
 }
 
+/// [`learn`]'s class of a pixel that is glass: learned as it is.
+pub const LEARN_AS_GLASS: u8 = 2;
+
 /// Learns `frame / gain` into the model resampled into the frame's pixels
-/// (`model_here`, updated in place): fast where it agrees (`foreground` 0),
-/// slowly where not, and taken as it is where the model had no data.
-pub fn learn(model_here: &mut [f32], valid: &[u8], frame: &[u8], gain: f32, foreground: &[u8]) {
+/// (`model_here`, updated in place), per pixel by `learn_as`: 0 agrees with
+/// the model (fast), 1 disagrees (slowly), [`LEARN_AS_GLASS`] taken as it
+/// is; and taken as it is where the model had no data.
+pub fn learn(model_here: &mut [f32], valid: &[u8], frame: &[u8], gain: f32, learn_as: &[u8]) {
     let inv = 1.0 / gain;
-    for (i, (&v, &fg)) in valid.iter().zip(foreground).enumerate() {
-        let rate = if v == 0 {
-            1.0
-        } else if fg != 0 {
-            LEARN_RATE_FOREGROUND
-        } else {
-            LEARN_RATE
+    for (i, (&v, &class)) in valid.iter().zip(learn_as).enumerate() {
+        let rate = match (v, class) {
+            (0, _) | (_, LEARN_AS_GLASS) => 1.0,
+            (_, 0) => LEARN_RATE,
+            _ => LEARN_RATE_FOREGROUND,
         };
         for c in 0..3 {
             let m = &mut model_here[3 * i + c];
@@ -248,7 +257,7 @@ mod tests {
         let mut out = vec![0u8; 3 * w * h];
         for y in 0..h {
             for x in 0..w {
-                let az = ((x as f64 - cx) / f).atan() + theta;
+                let az = ((x as f64 - cx) / f).atan() - theta;
                 let el = (y as f64 - cy) / f;
                 let v =
                     128.0 + 60.0 * (az * 40.0).sin() * (el * 23.0).cos() + 30.0 * (az * 97.0).cos();
@@ -263,10 +272,11 @@ mod tests {
 
     #[test]
     fn registration_finds_a_small_pan_to_a_tenth_of_a_pixel() {
-        let (w, h, f) = (160, 120, 140.0);
+        let (w, h, f) = (160, 120, 400.0);
         let model: Vec<f32> = textured(w, h, f, 0.0).iter().map(|&v| v as f32).collect();
         let skip = vec![0; w * h];
-        for px in [-2.6f64, 0.0, 0.7, 3.3] {
+        // ±0.4° is ±2.8 px at this focal length.
+        for px in [-2.6f64, 0.0, 0.7, 2.3] {
             let theta = (px / f).atan();
             let frame = textured(w, h, f, theta);
             let got = register(&frame, &model, &skip, (w, h), f).unwrap();
@@ -285,7 +295,7 @@ mod tests {
         let model: Vec<f32> = frame.iter().map(|&v| v as f32 * 0.5).collect();
         let valid = vec![1; w * h];
         let mut out = vec![0.0; w * h];
-        disagreement(&frame, &model, &valid, 2.0, (w, h), &mut out);
+        disagreement(&frame, &model, Some(&valid), 2.0, (w, h), &mut out);
         assert!(
             out.iter().all(|&d| d < 1.0),
             "an exposure of 2 is not motion"
@@ -295,7 +305,7 @@ mod tests {
                 frame[3 * (y * w + x)..3 * (y * w + x) + 3].copy_from_slice(&[255, 0, 255]);
             }
         }
-        disagreement(&frame, &model, &valid, 2.0, (w, h), &mut out);
+        disagreement(&frame, &model, Some(&valid), 2.0, (w, h), &mut out);
         assert!(out[25 * w + 25] > MOVING_L1);
         assert_eq!(out[5 * w + 5], 0.0);
     }
