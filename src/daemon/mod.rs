@@ -24,16 +24,24 @@
 //! re-reads `--config`. systemd's `WatchdogSec` must exceed the longest
 //! blocking hardware call (`ptz.move_timeout_ms`, `camera.timeout_ms`).
 
+pub mod capture_core;
 pub mod config;
+pub mod counters;
 pub mod cycle;
 pub mod hardware;
 pub mod notify;
 pub mod output;
+pub mod progress;
+pub mod rate_limit;
+pub mod records;
+pub mod restorer;
 pub mod retention;
 pub mod service;
+pub mod shutdown;
+pub mod stages;
+pub mod stream_stage;
 
 use crate::Failure;
-use crate::pipeline::Pipeline;
 use config::Config;
 use notify::Notifier;
 use service::{Live, ServiceSettings};
@@ -165,12 +173,16 @@ async fn run_async(args: DaemonArgs, config: Config) -> Result<(), Failure> {
         _ = term.recv() => return Ok(()),
         _ = interrupt.recv() => return Ok(()),
     };
-    let pipeline = Pipeline::new(model, config.pipeline.params()).map_err(|e| {
-        Failure::new(
-            Failure::CONFIG,
-            format!("camera model: {e}; check [camera] width, height, focal_px and k1"),
-        )
-    })?;
+    // The stream restorer (issue 13); its warm-up is today's pair restoration.
+    let restorer: Box<dyn restorer::StreamRestorer> = Box::new(
+        stream_stage::StreamStage::new(model, config.pipeline.params(), config.pan.home_deg)
+            .map_err(|e| {
+                Failure::new(
+                    Failure::CONFIG,
+                    format!("camera model: {e}; check [camera] width, height, focal_px and k1"),
+                )
+            })?,
+    );
     let writer =
         output::Writer::open(&config.output.dir, config.output.settings()).map_err(|e| {
             Failure::new(
@@ -215,10 +227,10 @@ async fn run_async(args: DaemonArgs, config: Config) -> Result<(), Failure> {
         progress: std::io::stdout().is_terminal(),
         write_queue: config.output.queue_frames,
         notifier: notifier.clone(),
+        drain_timeout: config.service.stop_timeout(),
         ..ServiceSettings::default()
     };
-    let summary =
-        service::serve(rig, Box::new(pipeline), writer, settings, live_rx, shutdown).await;
+    let summary = service::serve(rig, restorer, writer, settings, live_rx, shutdown).await;
     notifier.stopping();
     drop(sim_handles);
     info!(

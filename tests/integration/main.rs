@@ -3,5 +3,7 @@
 mod camera;
 mod daemon;
 mod ptz;
+mod replay;
 mod restore;
+mod sequences;
 mod sim;
