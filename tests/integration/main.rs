@@ -2,5 +2,7 @@
 
 mod daemon;
 mod ptz;
+mod replay;
 mod restore;
+mod sequences;
 mod sim;

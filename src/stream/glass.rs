@@ -1,0 +1,229 @@
+//! The glass model: per sensor pixel, evidence that it looks through
+//! something stuck on the glass.
+//!
+//! Between two frames taken at different pan angles, glass noise stays at
+//! the same sensor pixel while the scene moves by the pan. So at a glass
+//! pixel the two frames agree *unregistered* ("same" small) and disagree
+//! *registered* ("registered" large); at a scene pixel it is the other way
+//! round, and where both disagree something changed (a moving object, a
+//! drop landing or running). Each pair of frames moves a pixel's evidence
+//! one step up (glass-like) or down (clean or changed); the pixel is glass
+//! from [`GLASS_AT`] steps. Two glass-like pairs in a row are needed: an
+//! object whose own motion cancels the pan looks glass-like in one pair,
+//! and changed in the next (the pan reverses, it does not), so it never
+//! reaches the mark.
+
+/// Evidence at or above which a pixel is glass noise.
+pub const GLASS_AT: u8 = 2;
+/// Most evidence a pixel keeps: a drop that runs or dries leaves the model
+/// after `GLASS_CAP − GLASS_AT + 1` pairs.
+pub const GLASS_CAP: u8 = 3;
+/// Registered difference (L1 over RGB, 3×3 mean) below which the two views
+/// agree: no visible glass there.
+pub const AGREE_L1: f32 = 9.0;
+/// Registered difference from which a pixel may be glass.
+pub const DIFFER_L1: f32 = 15.0;
+/// A glass pixel's unregistered difference is at most this fraction of its
+/// registered one (unless its twin confirms it).
+pub const SAME_FRACTION: f32 = 0.75;
+
+/// What a pair of frames says about one pixel.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PairVote {
+    /// Stays put across the pan, unlike the scene.
+    GlassLike,
+    /// The registered views agree, or both comparisons differ.
+    NotGlass,
+    /// Too weak to tell, or outside the common view.
+    Abstain,
+}
+
+/// What a pair of frames measured at one pixel of the later frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PixelDifferences {
+    /// Against the earlier frame's same sensor pixel.
+    pub same: f32,
+    /// Against the earlier frame's pixel that saw the same scene point.
+    pub registered: f32,
+    /// `registered` at the twin: the later frame's pixel that shows the
+    /// scene point the earlier frame saw at this sensor pixel. Glass here
+    /// differs there too (the paper's existence test, eq. 12–13).
+    pub twin_registered: f32,
+}
+
+/// The vote of one pixel. Glass-like: the registered views differ, and
+/// either the unregistered ones agree (a drop over a plain background) or
+/// the twin differs too (a drop over texture, whose refracted view changes
+/// with the pan).
+#[inline]
+pub fn vote(d: PixelDifferences) -> PairVote {
+    let r = d.registered;
+    if r < AGREE_L1 {
+        PairVote::NotGlass
+    } else if r >= DIFFER_L1 && (d.same <= SAME_FRACTION * r || d.twin_registered >= DIFFER_L1) {
+        PairVote::GlassLike
+    } else if d.same > SAME_FRACTION * r {
+        PairVote::NotGlass
+    } else {
+        PairVote::Abstain
+    }
+}
+
+/// One pair's measurements over a frame, per pixel.
+#[derive(Debug, Clone, Copy)]
+pub struct PairMeasurements<'a> {
+    pub same: &'a [f32],
+    pub registered: &'a [f32],
+    pub twin_registered: &'a [f32],
+    /// 0 = outside the common view (abstains).
+    pub valid: &'a [u8],
+    /// The evidence, before this pair, at the earlier frame's pixel that
+    /// saw this pixel's scene point: where that pixel is glass, the
+    /// registered difference is its drop, not this pixel's, and this pixel
+    /// abstains from being glass-like.
+    pub twin_evidence: &'a [u8],
+}
+
+/// One pair's votes into the evidence.
+pub fn update_evidence(evidence: &mut [u8], m: PairMeasurements<'_>) {
+    let n = evidence.len();
+    assert!(m.same.len() == n && m.registered.len() == n && m.twin_registered.len() == n);
+    assert!(m.valid.len() == n && m.twin_evidence.len() == n);
+    for (i, e) in evidence.iter_mut().enumerate() {
+        if m.valid[i] == 0 {
+            continue;
+        }
+        let d = PixelDifferences {
+            same: m.same[i],
+            registered: m.registered[i],
+            twin_registered: m.twin_registered[i],
+        };
+        *e = match vote(d) {
+            PairVote::GlassLike if m.twin_evidence[i] >= GLASS_AT => *e,
+            PairVote::GlassLike => (*e + 1).min(GLASS_CAP),
+            PairVote::NotGlass => e.saturating_sub(1),
+            PairVote::Abstain => *e,
+        };
+    }
+}
+
+/// The glass mask (1 = glass) from the evidence.
+pub fn glass_mask(evidence: &[u8], mask: &mut [u8]) {
+    for (m, &e) in mask.iter_mut().zip(evidence) {
+        *m = u8::from(e >= GLASS_AT);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn one(e: &mut [u8; 1], (s, r, t): (f32, f32, f32), twin_evidence: u8) {
+        let m = PairMeasurements {
+            same: &[s],
+            registered: &[r],
+            twin_registered: &[t],
+            valid: &[1],
+            twin_evidence: &[twin_evidence],
+        };
+        update_evidence(e, m);
+    }
+
+    fn run(votes: &[(f32, f32, f32)]) -> Vec<bool> {
+        let mut e = [0u8];
+        votes
+            .iter()
+            .map(|&v| {
+                one(&mut e, v, 0);
+                e[0] >= GLASS_AT
+            })
+            .collect()
+    }
+
+    /// (same, registered, twin_registered)
+    const GLASS: (f32, f32, f32) = (4.0, 40.0, 3.0);
+    const GLASS_ON_TEXTURE: (f32, f32, f32) = (35.0, 40.0, 30.0);
+    const CHANGED: (f32, f32, f32) = (40.0, 40.0, 3.0);
+    const CLEAN: (f32, f32, f32) = (30.0, 3.0, 40.0);
+
+    #[test]
+    fn a_new_drop_is_glass_after_two_glass_like_pairs() {
+        // It lands (both comparisons change), then stays put.
+        assert_eq!(
+            run(&[CLEAN, CHANGED, GLASS, GLASS]),
+            [false, false, false, true]
+        );
+    }
+
+    #[test]
+    fn a_drop_over_texture_is_glass_when_its_twin_differs_too() {
+        assert_eq!(run(&[GLASS_ON_TEXTURE, GLASS_ON_TEXTURE]), [false, true]);
+    }
+
+    #[test]
+    fn an_object_cancelling_the_pan_every_other_pair_never_becomes_glass() {
+        let alternating: Vec<_> = (0..40)
+            .map(|k| if k % 2 == 0 { GLASS } else { CHANGED })
+            .collect();
+        assert!(run(&alternating).iter().all(|&g| !g));
+    }
+
+    #[test]
+    fn a_drop_that_dries_leaves_within_two_pairs() {
+        let mut seq = vec![GLASS; 10];
+        seq.extend([CLEAN, CLEAN, CLEAN]);
+        let got = run(&seq);
+        assert!(got[9]);
+        assert!(!got[11], "{got:?}");
+    }
+
+    proptest! {
+        #[test]
+        fn evidence_stays_in_its_range(votes in proptest::collection::vec((0.0f32..80.0, 0.0f32..80.0, 0.0f32..80.0), 1..60)) {
+            let mut e = [0u8];
+            for v in votes {
+                one(&mut e, v, 0);
+                prop_assert!(e[0] <= GLASS_CAP);
+            }
+        }
+
+        #[test]
+        fn a_pixel_that_differs_unregistered_and_not_at_its_twin_is_never_glass_like(
+            r in 0.0f32..255.0, k in (SAME_FRACTION + 0.01)..5.0, t in 0.0f32..DIFFER_L1,
+        ) {
+            let d = PixelDifferences { same: k * r, registered: r, twin_registered: t };
+            prop_assert_ne!(vote(d), PairVote::GlassLike);
+        }
+
+        #[test]
+        fn a_pixel_whose_views_agree_registered_is_never_glass_like(r in 0.0f32..AGREE_L1, s in 0.0f32..255.0, t in 0.0f32..255.0) {
+            let d = PixelDifferences { same: s, registered: r, twin_registered: t };
+            prop_assert_eq!(vote(d), PairVote::NotGlass);
+        }
+    }
+
+    #[test]
+    fn outside_the_common_view_evidence_holds() {
+        let mut e = [2u8];
+        let m = PairMeasurements {
+            same: &[50.0],
+            registered: &[2.0],
+            twin_registered: &[0.0],
+            valid: &[0],
+            twin_evidence: &[0],
+        };
+        update_evidence(&mut e, m);
+        assert_eq!(e[0], 2);
+    }
+
+    #[test]
+    fn the_twin_of_known_glass_is_not_glass() {
+        // Sky at this pixel in both frames, the drop at its registered twin.
+        let mut e = [0u8];
+        for _ in 0..5 {
+            one(&mut e, GLASS, GLASS_AT);
+        }
+        assert_eq!(e[0], 0);
+    }
+}
