@@ -2,10 +2,22 @@
 # Installs the system packages wiperd's build needs, when they are missing.
 # `v4l` generates its bindings with bindgen, which needs libclang. Runs as root
 # or through sudo; does nothing when everything is there already.
+#
+#   deploy/build-deps.sh        the build and `cargo test`
+#   deploy/build-deps.sh --vm   also what the VM suite (tests/vm/run) needs:
+#                               QEMU, mmdebstrap (the guest's root file
+#                               system), cpio, e2fsprogs and kmod (its images)
 set -eu
 
+packages="libclang-dev pkg-config"
+case "${1:-}" in
+    "") ;;
+    --vm) packages="$packages qemu-system-x86 mmdebstrap cpio e2fsprogs kmod" ;;
+    *) echo "build-deps: unknown option '$1' (try --vm)" >&2; exit 2 ;;
+esac
+
 missing=""
-for pkg in libclang-dev pkg-config; do
+for pkg in $packages; do
     dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" \
         || missing="$missing $pkg"
 done

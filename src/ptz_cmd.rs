@@ -104,6 +104,10 @@ pub struct SimulatePtzArgs {
     /// Pan angle at start, degrees.
     #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
     pub start: f64,
+    /// Serve this existing tty instead of a new pseudo-terminal, e.g. the
+    /// host side of a virtual machine's UART (QEMU's /dev/pts/N).
+    #[arg(long, value_name = "PATH")]
+    pub tty: Option<std::path::PathBuf>,
 }
 
 impl PtzArgs {
@@ -238,8 +242,11 @@ pub fn run_simulate_ptz(args: SimulatePtzArgs) -> Result<(), Failure> {
     });
     let (mut interrupt, mut terminate) =
         signals.map_err(|e| Failure::generic(format!("cannot install signal handlers: {e}")))?;
-    let sim = SimPtz::spawn(opts)
-        .map_err(|e| Failure::new(Failure::USAGE, format!("simulate-ptz: {e}")))?;
+    let sim = match &args.tty {
+        Some(path) => SimPtz::serve_tty(opts, path),
+        None => SimPtz::spawn(opts),
+    }
+    .map_err(|e| Failure::new(Failure::USAGE, format!("simulate-ptz: {e}")))?;
     sim.set_fault(args.fault);
     let mut stdout = std::io::stdout().lock();
     writeln!(stdout, "{}", sim.tty_path().display())

@@ -221,8 +221,9 @@ pub struct SimPtz {
     shared: Arc<Shared>,
     stop: Arc<AtomicBool>,
     thread: Option<JoinHandle<()>>,
-    // Held open so the master side never sees a hang-up between clients.
-    _slave: TTYPort,
+    // Held open so the master side never sees a hang-up between clients
+    // (none when serving an existing tty).
+    _slave: Option<TTYPort>,
 }
 
 impl fmt::Debug for SimPtz {
@@ -241,8 +242,8 @@ const PELCO_GARBAGE: [u8; 5] = [0x13, 0xFF, 0x00, 0x42, 0x99];
 const VISCA_GARBAGE: [u8; 6] = [0x13, 0x37, 0xFF, 0x9A, 0x00, 0x42];
 
 impl SimPtz {
-    /// Opens a pty pair and starts serving the protocol on it.
-    pub fn spawn(opts: SimPtzOptions) -> std::io::Result<SimPtz> {
+    /// Refuses options no unit could have.
+    fn check(opts: &SimPtzOptions) -> std::io::Result<()> {
         let invalid = |m: String| std::io::Error::new(std::io::ErrorKind::InvalidInput, m);
         if !(opts.speed_deg_s.is_finite() && opts.speed_deg_s > 0.0) {
             return Err(invalid(format!(
@@ -271,12 +272,41 @@ impl SimPtz {
                 opts.units_per_degree
             )));
         }
-        let (mut master, slave) = TTYPort::pair().map_err(std::io::Error::from)?;
+        Ok(())
+    }
+
+    /// Opens a pty pair and starts serving the protocol on it.
+    pub fn spawn(opts: SimPtzOptions) -> std::io::Result<SimPtz> {
+        SimPtz::check(&opts)?;
+        let (master, slave) = TTYPort::pair().map_err(std::io::Error::from)?;
         let path = PathBuf::from(
             slave
                 .name()
                 .ok_or_else(|| std::io::Error::other("the pty has no slave path"))?,
         );
+        SimPtz::serve(opts, master, path, Some(slave))
+    }
+
+    /// Serves the protocol on a tty that already exists, e.g. the host side
+    /// of a virtual machine's UART (QEMU's `-serial pty`). The line is put in
+    /// raw mode; its speed does not matter to a pty.
+    pub fn serve_tty(opts: SimPtzOptions, path: &Path) -> std::io::Result<SimPtz> {
+        SimPtz::check(&opts)?;
+        let port = serialport::new(path.to_string_lossy(), 9600)
+            .open_native()
+            .map_err(|e| {
+                let e = std::io::Error::from(e);
+                std::io::Error::new(e.kind(), format!("cannot open {}: {e}", path.display()))
+            })?;
+        SimPtz::serve(opts, port, path.to_path_buf(), None)
+    }
+
+    fn serve(
+        opts: SimPtzOptions,
+        mut master: TTYPort,
+        path: PathBuf,
+        slave: Option<TTYPort>,
+    ) -> std::io::Result<SimPtz> {
         master
             .set_timeout(Duration::from_millis(5))
             .map_err(std::io::Error::from)?;
@@ -731,5 +761,31 @@ mod tests {
         assert_eq!(reply, pelco::pan_position_response(1, 35500).encode());
         assert_eq!(sim.commands_received(), 1);
         assert_eq!(sim.command_log(), vec!["QueryPanPosition".to_string()]);
+    }
+
+    #[test]
+    fn serves_an_existing_tty() {
+        // The pair's master stands for QEMU's side of a guest UART; the
+        // simulator serves the slave, as it would the host pty of ttyS1.
+        let (mut guest, host) = TTYPort::pair().unwrap();
+        let sim = SimPtz::serve_tty(
+            SimPtzOptions {
+                start_deg: 10.0,
+                ..Default::default()
+            },
+            Path::new(host.name().as_deref().unwrap()),
+        )
+        .unwrap();
+        guest.set_timeout(Duration::from_millis(500)).unwrap();
+        guest
+            .write_all(&pelco::query_pan_position(1).encode())
+            .unwrap();
+        let mut reply = [0u8; 7];
+        guest.read_exact(&mut reply).unwrap();
+        assert_eq!(reply, pelco::pan_position_response(1, 1000).encode());
+        assert_eq!(sim.tty_path(), Path::new(host.name().as_deref().unwrap()));
+        assert!(
+            SimPtz::serve_tty(SimPtzOptions::default(), Path::new("/nonexistent/tty")).is_err()
+        );
     }
 }
