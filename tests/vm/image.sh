@@ -6,10 +6,12 @@
 #                (virtio disk, ext4, 9p), with tests/vm/initramfs-init as /init
 #   rootfs.ext4  Debian bookworm from mmdebstrap: systemd, udev, v4l-utils,
 #                with the kernel's modules (vivid among them)
-# into $WIPERD_VM_CACHE/<hash>/ (default /var/cache/wiperd-vm), where <hash>
-# covers this script, the initramfs init and the kernel's version: an
-# unchanged recipe is reused, a new kernel or recipe builds afresh. Prints
-# the directory. Needs root and the packages of `deploy/build-deps.sh --vm`.
+# under $WIPERD_VM_CACHE (default /var/cache/wiperd-vm): the kernel and
+# initrd in boot-<hash> (this script, the init and the kernel's version),
+# the root in rootfs-<hash> (its recipe below and the kernel's version), so
+# that an unchanged recipe is reused and a new kernel builds afresh. Prints
+# the boot directory, which links to its root. Needs root and the packages
+# of `deploy/build-deps.sh --vm`.
 set -eu
 
 here=$(cd "$(dirname "$0")" && pwd)
@@ -17,84 +19,89 @@ cache_root=${WIPERD_VM_CACHE:-/var/cache/wiperd-vm}
 say() { echo "vm-image: $*" >&2; }
 die() { echo "vm-image: error: $*" >&2; exit 1; }
 
-# The guest's packages. systemd-analyze comes with systemd; kmod gives
-# modprobe, v4l-utils v4l2-ctl (vivid's controls), procps pgrep/kill.
-guest_packages="systemd,systemd-sysv,udev,kmod,procps,v4l-utils,util-linux,e2fsprogs,passwd"
+# The guest's root. systemd-analyze comes with systemd; kmod gives
+# modprobe, v4l-utils v4l2-ctl (vivid's controls), procps pgrep and kill.
+# Change rootfs_recipe with anything that changes the root's contents.
+guest_packages="systemd,systemd-sysv,udev,kmod,procps,v4l-utils,util-linux,passwd"
+rootfs_recipe="1 bookworm minbase $guest_packages 3G"
 
 # linux-image-amd64 is a metapackage: the kernel is the package it depends on.
-kernel_pkg=$(apt-cache depends linux-image-amd64 2>/dev/null | sed -n 's/^ *Depends: \(linux-image-[0-9].*\)$/\1/p' | head -n 1)
-[ -n "$kernel_pkg" ] || {
-    apt-get update -qq >&2
-    kernel_pkg=$(apt-cache depends linux-image-amd64 | sed -n 's/^ *Depends: \(linux-image-[0-9].*\)$/\1/p' | head -n 1)
-}
+kernel_of() { apt-cache depends linux-image-amd64 2>/dev/null | sed -n 's/^ *Depends: \(linux-image-[0-9].*\)$/\1/p' | head -n 1; }
+kernel_pkg=$(kernel_of)
+[ -n "$kernel_pkg" ] || { apt-get update -qq >&2; kernel_pkg=$(kernel_of); }
 [ -n "$kernel_pkg" ] || die "apt knows no linux-image-amd64; check the apt sources"
 kernel_version=$(apt-cache policy "$kernel_pkg" | sed -n 's/^ *Candidate: //p')
 
-key=$( (cat "$0" "$here/initramfs-init"; echo "$kernel_pkg $kernel_version $guest_packages") | sha256sum | cut -c1-16)
-out="$cache_root/$key"
-if [ -f "$out/complete" ]; then
-    say "cached: $out"
-    echo "$out"
+hash() { sha256sum | cut -c1-16; }
+boot_key=$( (cat "$0" "$here/initramfs-init"; echo "$kernel_pkg $kernel_version") | hash)
+root_key=$(echo "$rootfs_recipe $kernel_pkg $kernel_version" | hash)
+boot="$cache_root/boot-$boot_key"
+root="$cache_root/rootfs-$root_key"
+if [ -f "$boot/complete" ] && [ -f "$root/complete" ]; then
+    say "cached: $boot, $root"
+    echo "$boot"
     exit 0
 fi
 
-say "building into $out ($kernel_pkg $kernel_version)"
 mkdir -p "$cache_root"
 work=$(mktemp -d "$cache_root/build.XXXXXX")
 trap 'rm -rf "$work"' EXIT INT TERM
 
-# --- kernel and modules
-(cd "$work" && apt-get download -q "$kernel_pkg" busybox-static >&2 2>/dev/null) \
-    || (cd "$work" && apt-get update -qq >&2 && apt-get download -q "$kernel_pkg" busybox-static >&2) \
+# --- kernel and modules (both images need them)
+say "fetching $kernel_pkg $kernel_version"
+download() { (cd "$work" && apt-get download -q "$@" >&2 2>/dev/null); }
+download "$kernel_pkg" busybox-static || { apt-get update -qq >&2; download "$kernel_pkg" busybox-static; } \
     || die "apt-get download $kernel_pkg busybox-static failed"
 dpkg-deb -x "$work"/linux-image-*.deb "$work/kernel"
-dpkg-deb -x "$work"/busybox-static_*.deb "$work/busybox"
 kver=$(ls "$work/kernel/lib/modules")
 moddir="$work/kernel/lib/modules/$kver"
 depmod -b "$work/kernel" "$kver"
 
-# --- initramfs: busybox and the modules to reach the root, in load order
-init="$work/initramfs"
-mkdir -p "$init/bin" "$init/proc" "$init/sys" "$init/dev" "$init/newroot" "$init/lib/modules"
-cp "$work/busybox/bin/busybox" "$init/bin/busybox"
-cp "$here/initramfs-init" "$init/init"
-chmod 0755 "$init/init"
-# modules.dep lists "path: dep dep ..."; a module's dependencies load first.
-resolve() { # module name -> its .ko and its dependencies', dependencies first
-    path=$(sed -n "s#^\(.*/$1\.ko\):.*#\1#p" "$moddir/modules.dep" | head -n 1)
-    [ -n "$path" ] || die "module $1 is not in $kernel_pkg"
-    for dep in $(sed -n "s#^$path: *##p" "$moddir/modules.dep"); do
-        resolve "$(basename "$dep" .ko)"
-    done
-    echo "$path"
-}
-for m in virtio_pci virtio_blk crc32c_generic ext4 9pnet_virtio 9p; do
-    resolve "$m"
-done | awk '!seen[$0]++' >"$work/load-order"
-while read -r path; do
-    cp "$moddir/$path" "$init/lib/modules/"
-    basename "$path" >>"$init/lib/modules/load-order"
-done <"$work/load-order"
-(cd "$init" && find . | cpio -o -H newc --quiet) | gzip -1 >"$work/initrd"
+if [ ! -f "$boot/complete" ]; then
+    # --- initramfs: busybox and the modules that reach the root, in load order
+    dpkg-deb -x "$work"/busybox-static_*.deb "$work/busybox"
+    init="$work/initramfs"
+    mkdir -p "$init/bin" "$init/proc" "$init/sys" "$init/dev" "$init/newroot" "$init/lib/modules"
+    cp "$work/busybox/bin/busybox" "$init/bin/busybox"
+    cp "$here/initramfs-init" "$init/init"
+    chmod 0755 "$init/init"
+    # modprobe lists each module's dependencies before it.
+    for m in virtio_pci virtio_blk crc32c_generic ext4 9pnet_virtio 9p; do
+        modprobe -d "$work/kernel" -S "$kver" --show-depends "$m"
+    done | sed -n 's/^insmod \([^ ]*\).*/\1/p' | awk '!seen[$0]++' >"$work/load-order"
+    while read -r path; do
+        cp "$path" "$init/lib/modules/"
+        basename "$path" >>"$init/lib/modules/load-order"
+    done <"$work/load-order"
+    mkdir -p "$work/boot"
+    (cd "$init" && find . | cpio -o -H newc --quiet) | gzip -1 >"$work/boot/initrd"
+    cp "$work/kernel/boot/vmlinuz-$kver" "$work/boot/vmlinuz"
+    rm -rf "$boot"
+    mv "$work/boot" "$boot"
+    echo "$kernel_pkg $kernel_version" >"$boot/complete"
+    say "built $boot"
+fi
 
-# --- root file system
-say "mmdebstrap bookworm ($guest_packages)"
-mmdebstrap --variant=minbase --include="$guest_packages" \
-    --customize-hook='echo wiperd-vm >"$1/etc/hostname"' \
-    --customize-hook='mkdir -p "$1/mnt/host"' \
-    --customize-hook='passwd -R "$1" -d root >/dev/null' \
-    --customize-hook='printf "/dev/vda / ext4 rw 0 1\n" >"$1/etc/fstab"' \
-    --customize-hook='rm -f "$1"/etc/systemd/system/timers.target.wants/*' \
-    bookworm "$work/root" >&2
-mkdir -p "$work/root/lib/modules"
-cp -a "$moddir" "$work/root/lib/modules/"
-# Room for frames: retention keeps 256 MiB free by default, so the volume
-# has well over that (the file is sparse; QEMU runs it with snapshot=on).
-mke2fs -q -t ext4 -L wiperd-vm -d "$work/root" "$work/rootfs.ext4" 3G
-
-cp "$work/kernel/boot/vmlinuz-$kver" "$work/vmlinuz"
-mkdir -p "$out"
-mv "$work/vmlinuz" "$work/initrd" "$work/rootfs.ext4" "$out/"
-echo "$kernel_pkg $kernel_version" >"$out/complete"
-say "built $out"
-echo "$out"
+if [ ! -f "$root/complete" ]; then
+    say "mmdebstrap bookworm ($guest_packages)"
+    mmdebstrap --variant=minbase --include="$guest_packages" \
+        --customize-hook='echo wiperd-vm >"$1/etc/hostname"' \
+        --customize-hook='mkdir -p "$1/mnt/host"' \
+        --customize-hook='passwd -R "$1" -d root >/dev/null' \
+        --customize-hook='printf "/dev/vda / ext4 rw 0 1\n" >"$1/etc/fstab"' \
+        --customize-hook='rm -f "$1"/etc/systemd/system/timers.target.wants/*' \
+        bookworm "$work/root" >&2
+    mkdir -p "$work/root/lib/modules"
+    cp -a "$moddir" "$work/root/lib/modules/"
+    # Room for frames: retention keeps 256 MiB free by default, so the
+    # volume has well over that (the file is sparse; QEMU opens it with
+    # snapshot=on, so runs never change it).
+    mkdir -p "$work/rootfs"
+    mke2fs -q -t ext4 -L wiperd-vm -d "$work/root" "$work/rootfs/rootfs.ext4" 3G
+    rm -rf "$root"
+    mv "$work/rootfs" "$root"
+    echo "$rootfs_recipe $kernel_pkg $kernel_version" >"$root/complete"
+    say "built $root"
+fi
+ln -sfn "$root/rootfs.ext4" "$boot/rootfs.ext4"
+echo "$boot"

@@ -77,9 +77,10 @@ check_format() { # fourcc width height
     v4l2-ctl -d /dev/video0 --list-formats | grep -q "'${fmt^^}'" \
         || skip "vivid does not offer ${fmt^^}"
     write_config "$dir.toml" /dev/video0 "$w" "$h" "$fmt"
-    rm -rf "$dir"; mkdir -p "$dir"
-    timeout 150 "$WIPERD" --config "$dir.toml" --output "$dir" --cycles 4 >"$dir.log" 2>&1 \
-        || fail "wiperd --cycles 4 exited $?: $(tail -n 3 "$dir.log")"
+    # Frames as they come, then a stop (--cycles is the stop test's).
+    start_daemon "$dir.toml" "$dir"
+    wait_until 150 frames_beyond "$dir" 2 || fail "fewer than 3 frames within 150 s: $(tail -n 3 "$dir.log")"
+    stop_daemon
     cat "$dir.log"
     grep -q "camera opened.*pixel_format: ${fmt^}" "$dir.log" \
         || fail "wiperd did not negotiate ${fmt^^}: $(grep 'camera opened' "$dir.log")"
@@ -88,7 +89,7 @@ check_format() { # fourcc width height
     local fps n
     fps=$(sed -n 's/.*camera opened.*fps: \([0-9.]*\).*/\1/p' "$dir.log" | head -n 1)
     n=$(frame_count "$dir")
-    [ "$n" -ge 4 ] || fail "only $n frames in frames.jsonl after 4 cycles"
+    [ "$n" -ge 3 ] || fail "only $n frames in frames.jsonl"
     [ "$(grep -c '"restored":true' "$dir/frames.jsonl")" -eq "$n" ] \
         || fail "not every frame was restored: $(grep -v '"restored":true' "$dir/frames.jsonl" | head -n 1)"
     local f size
