@@ -23,7 +23,7 @@ die() { echo "vm-image: error: $*" >&2; exit 1; }
 # modprobe, v4l-utils v4l2-ctl (vivid's controls), procps pgrep and kill.
 # Change rootfs_recipe with anything that changes the root's contents.
 guest_packages="systemd,systemd-sysv,udev,kmod,procps,v4l-utils,util-linux,passwd"
-rootfs_recipe="1 bookworm minbase $guest_packages 3G"
+rootfs_recipe="2 bookworm minbase $guest_packages 3G"
 
 # linux-image-amd64 is a metapackage: the kernel is the package it depends on.
 kernel_of() { apt-cache depends linux-image-amd64 2>/dev/null | sed -n 's/^ *Depends: \(linux-image-[0-9].*\)$/\1/p' | head -n 1; }
@@ -91,8 +91,16 @@ if [ ! -f "$root/complete" ]; then
         --customize-hook='printf "/dev/vda / ext4 rw 0 1\n" >"$1/etc/fstab"' \
         --customize-hook='rm -f "$1"/etc/systemd/system/timers.target.wants/*' \
         bookworm "$work/root" >&2
-    mkdir -p "$work/root/lib/modules"
-    cp -a "$moddir" "$work/root/lib/modules/"
+    # The modules the guest loads itself: vivid and its dependencies (the
+    # initramfs loaded the disk's and the share's).
+    for m in vivid; do
+        modprobe -d "$work/kernel" -S "$kver" --show-depends "$m"
+    done | sed -n 's/^insmod \([^ ]*\).*/\1/p' | while read -r path; do
+        mkdir -p "$work/root/$(dirname "${path#"$work/kernel/"}")"
+        cp "$path" "$work/root/${path#"$work/kernel/"}"
+    done
+    cp "$moddir"/modules.builtin* "$moddir"/modules.order "$work/root/lib/modules/$kver/"
+    depmod -b "$work/root" "$kver"
     # Room for frames: retention keeps 256 MiB free by default, so the
     # volume has well over that (the file is sparse; QEMU opens it with
     # snapshot=on, so runs never change it).

@@ -7,7 +7,14 @@ WIPERD=/usr/local/bin/wiperd
 ONLY=$(cat "$HOST/only" 2>/dev/null || true)
 
 note() { echo "vmtest: $*" >/dev/console; }
-record() { echo "$*" >>"$RESULTS/results.txt"; sync; note "$*"; }
+# One line a result, whatever the message holds.
+record() {
+    local line
+    line=$(printf '%s' "$*" | tr '\n' '|')
+    echo "$line" >>"$RESULTS/results.txt"
+    sync
+    note "$line"
+}
 
 # Inside a test: report and leave it (the test runs in a subshell).
 fail() { echo "$*" >"$T_OUT/why"; exit 1; }

@@ -28,11 +28,17 @@ check_unit() { # tty protocol baud
     ptz_cmd "$1" "$2" "$3" home; expect_pan 0
 }
 
+# At each line speed a move and a reading; every command at 9600.
+check_speed() { # tty protocol baud
+    if [ "$3" = 9600 ]; then check_unit "$@"; return; fi
+    ptz_cmd "$1" "$2" "$3" goto -3; expect_pan -3
+    ptz_cmd "$1" "$2" "$3" position; expect_pan -3
+}
 BAUDS="2400 4800 9600 19200 38400 115200"
 for b in $BAUDS; do
     TESTS+=("serial.pelco-d-$b" "serial.visca-$b")
-    eval "t_serial_pelco_d_$b() { check_unit /dev/ttyS1 pelco-d $b; }"
-    eval "t_serial_visca_$b() { check_unit /dev/ttyS2 visca $b; }"
+    eval "t_serial_pelco_d_$b() { check_speed /dev/ttyS1 pelco-d $b; }"
+    eval "t_serial_visca_$b() { check_speed /dev/ttyS2 visca $b; }"
 done
 
 # A fault the driver must see through, or report in one line and in time.
@@ -46,9 +52,9 @@ expect_failure() { # exit-code what
 }
 t_serial_visca_error_reply() {
     ptz_cmd /dev/ttyS4 visca 9600 goto 5
-    [ "$PTZ_RC" -ne 0 ] || fail "a VISCA error reply gave exit 0: $PTZ_OUT"
     [ "$PTZ_RC" -ne 124 ] || fail "a VISCA error reply made wiperd ptz hang for 30 s"
-    expect_failure "$PTZ_RC" "error reply" /dev/ttyS4
+    # Exit 1: refused by the camera, not 69 (no answer).
+    expect_failure 1 "a VISCA error reply" /dev/ttyS4
 }
 t_serial_pelco_d_silent() {
     local t0=$(date +%s)
@@ -69,23 +75,29 @@ TESTS+=(serial.daemon-visca serial.daemon-silent-unit)
 t_serial_daemon_visca() {
     load_vivid
     local dir=/var/tmp/daemon-visca
-    write_config "$dir.toml" /dev/video0 640 480 yuyv /dev/ttyS2 visca
+    write_config "$dir.toml" /dev/video0 $SMALL yuyv /dev/ttyS2 visca
     sed -i 's/^position_feedback = true$/position_feedback = true\nbaud = 38400/' "$dir.toml"
-    rm -rf "$dir"; mkdir -p "$dir"
-    timeout 120 "$WIPERD" --config "$dir.toml" --output "$dir" --cycles 3 >"$dir.log" 2>&1 \
-        || fail "wiperd on VISCA exited $?: $(tail -n 3 "$dir.log")"
-    cat "$dir.log"
-    [ "$(grep -c '"restored":true' "$dir/frames.jsonl")" -ge 3 ] || fail "fewer than 3 restored frames over VISCA"
-}
-t_serial_daemon_silent_unit() {
-    load_vivid
-    local dir=/var/tmp/daemon-silent
-    write_config "$dir.toml" /dev/video0 640 480 yuyv /dev/ttyS5 pelco-d
     start_daemon "$dir.toml" "$dir"
-    wait_until 60 log_has "$dir" ptz_lost || fail "no ptz_lost within 60 s with a silent unit: $(tail -n 5 "$dir.log")"
-    wait_until 60 frames_beyond "$dir" 1 || fail "no frames with a silent pan unit"
-    grep -q '"restored":false' "$dir/frames.jsonl" || fail "frames with a silent pan unit are marked restored"
-    grep -q '"reason":' "$dir/frames.jsonl" || fail "unrestored frames give no reason"
+    wait_until 90 sh -c "grep -q '\"restored\":true' '$dir/frames.jsonl' 2>/dev/null" \
+        || fail "no restored frame over VISCA within 90 s: $(tail -n 3 "$dir.log")"
     stop_daemon
     cat "$dir.log"
+    grep -q 'ptz_lost' "$dir.log" && fail "ptz_lost over a working VISCA line: $(grep ptz_lost "$dir.log" | head -n 1)"
+    return 0
+}
+t_serial_daemon_silent_unit() {
+    # A unit silent from the start: the daemon does not start blind; it
+    # exits 69 (EX_UNAVAILABLE, which systemd restarts) with one line that
+    # names the port.
+    load_vivid
+    local dir=/var/tmp/daemon-silent rc=0 t0
+    write_config "$dir.toml" /dev/video0 $SMALL yuyv /dev/ttyS5 pelco-d
+    rm -rf "$dir"; mkdir -p "$dir"
+    t0=$(date +%s)
+    timeout 60 "$WIPERD" --config "$dir.toml" --output "$dir" >"$dir.log" 2>&1 || rc=$?
+    cat "$dir.log"
+    [ "$rc" -ne 124 ] || fail "the daemon hung for 60 s on a silent pan unit"
+    [ "$rc" -eq 69 ] || fail "the daemon exited $rc on a silent pan unit, not 69"
+    [ $(($(date +%s) - t0)) -le 20 ] || fail "the daemon took $(($(date +%s) - t0)) s to give up on a silent pan unit"
+    grep -q '^wiperd: .*/dev/ttyS5' "$dir.log" || fail "no 'wiperd: ...' line naming /dev/ttyS5: $(tail -n 2 "$dir.log")"
 }

@@ -20,6 +20,7 @@ vm_config() { # file camera tty protocol
         -e "s|^# device = \"/dev/ttyUSB0\"|device = \"$3\"|" \
         -e "s|^protocol = \"pelco-d\"|protocol = \"$4\"|" \
         -e "s|^position_feedback = false|position_feedback = true|" \
+        -e "s|^width = 640$|width = ${SMALL% *}|" -e "s|^height = 480$|height = ${SMALL#* }|" \
         /mnt/host/repo/deploy/wiperd.toml >"$1"
 }
 
@@ -41,7 +42,7 @@ t_systemd_start_ready() {
     timeout 120 systemctl start wiperd.service || fail "systemctl start wiperd failed: $(journalctl -q -o cat -u wiperd -n 5)"
     is_active wiperd.service || fail "wiperd is $(systemctl is-active wiperd) after start"
     journalctl -q -o cat -u wiperd | grep -q "wiperd ready" || fail "no 'wiperd ready' in the journal"
-    [ "$(unit_prop wiperd.service StatusText)" != "" ] || fail "wiperd sent no STATUS="
+    wait_until 90 sh -c '[ -n "$(systemctl show -P StatusText wiperd)" ]' || fail "wiperd sent no STATUS= within 90 s"
 }
 
 t_systemd_frames_on_disk() {
@@ -96,7 +97,7 @@ t_systemd_security() {
 
 # WatchdogSec is 30 s in the unit; a drop-in shortens it so the test takes
 # less time (the mechanism is the same).
-WATCHDOG=10
+WATCHDOG=6
 t_systemd_watchdog() {
     mkdir -p /run/systemd/system/wiperd.service.d
     printf '[Service]\nWatchdogSec=%ss\n' "$WATCHDOG" >/run/systemd/system/wiperd.service.d/watchdog.conf
@@ -186,5 +187,41 @@ t_systemd_template_two_instances() {
     timeout 60 systemctl stop wiperd@left.service wiperd@right.service || fail "stopping the instances failed"
     for i in left right; do
         [ "$(unit_prop "wiperd@$i.service" Result)" = success ] || fail "wiperd@$i stopped with $(unit_prop "wiperd@$i.service" Result)"
+    done
+}
+
+# Stopping keeps the work (issue 19 item 4): a stop drains what was
+# captured within the time systemd allows (TimeoutStopSec=15s), and
+# --cycles N writes every frame of its N pairs.
+TESTS+=(stop.systemctl-stop-drains stop.cycles-write-every-frame)
+DRAIN_LOST="did not finish in time|abandoned|dropped the pair"
+t_stop_systemctl_stop_drains() {
+    local cursor=/tmp/drain.cursor t0 took
+    timeout 120 systemctl start wiperd.service || fail "wiperd did not start"
+    wait_until 150 sh -c "journalctl -q -o cat -u wiperd -n 100 | grep -q 'pair restored'" || fail "no pair restored within 150 s"
+    mark_journal "$cursor"
+    t0=$(date +%s)
+    timeout 60 systemctl stop wiperd.service || fail "systemctl stop failed"
+    took=$(($(date +%s) - t0))
+    journal_since "$cursor" wiperd.service
+    [ "$(unit_prop wiperd.service Result)" = success ] || fail "stop result $(unit_prop wiperd.service Result) after $took s (TimeoutStopSec=15s)"
+    local lost
+    lost=$(journal_since "$cursor" wiperd.service | grep -E "$DRAIN_LOST" | head -n 2 | tr '\n' ' ')
+    [ -z "$lost" ] || fail "the stop (after $took s of the 15 s systemd allows) lost work: $lost"
+}
+t_stop_cycles_write_every_frame() {
+    load_vivid
+    local dir=/var/tmp/cycles n=3 lines
+    write_config "$dir.toml" /dev/video0 640 480 yuyv
+    rm -rf "$dir"; mkdir -p "$dir"
+    timeout 240 "$WIPERD" --config "$dir.toml" --output "$dir" --cycles "$n" >"$dir.log" 2>&1 \
+        || fail "wiperd --cycles $n exited $?: $(tail -n 3 "$dir.log")"
+    cat "$dir.log"
+    lines=$(frame_count "$dir")
+    # The first pair writes both its frames, every later pair its newer one.
+    [ "$lines" -eq $((n + 1)) ] || fail "--cycles $n wrote $lines frames, not $((n + 1)): $(grep -E "$DRAIN_LOST|stopped:" "$dir.log" | tr '\n' ' ')"
+    local f
+    for f in $(json_strings "$dir" file); do
+        [ -f "$dir/$f" ] || fail "frames.jsonl lists $f, which is not on disk"
     done
 }

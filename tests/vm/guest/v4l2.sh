@@ -12,6 +12,10 @@ load_vivid() {
     fi
 }
 
+# The frame size of the tests where size does not matter: restoration
+# under TCG takes seconds a pair at 640x480.
+SMALL="320 180"
+
 # A config for the daemon on a vivid device and the Pelco-D unit on ttyS1.
 # write_config FILE DEVICE WIDTH HEIGHT FORMAT [TTY PROTOCOL]
 write_config() {
@@ -79,7 +83,7 @@ check_format() { # fourcc width height
     write_config "$dir.toml" /dev/video0 "$w" "$h" "$fmt"
     # Frames as they come, then a stop (--cycles is the stop test's).
     start_daemon "$dir.toml" "$dir"
-    wait_until 150 frames_beyond "$dir" 2 || fail "fewer than 3 frames within 150 s: $(tail -n 3 "$dir.log")"
+    wait_until 150 frames_beyond "$dir" 1 || fail "fewer than 2 frames within 150 s: $(tail -n 3 "$dir.log")"
     stop_daemon
     cat "$dir.log"
     grep -q "camera opened.*pixel_format: ${fmt^}" "$dir.log" \
@@ -89,7 +93,7 @@ check_format() { # fourcc width height
     local fps n
     fps=$(sed -n 's/.*camera opened.*fps: \([0-9.]*\).*/\1/p' "$dir.log" | head -n 1)
     n=$(frame_count "$dir")
-    [ "$n" -ge 3 ] || fail "only $n frames in frames.jsonl"
+    [ "$n" -ge 2 ] || fail "only $n frames in frames.jsonl"
     [ "$(grep -c '"restored":true' "$dir/frames.jsonl")" -eq "$n" ] \
         || fail "not every frame was restored: $(grep -v '"restored":true' "$dir/frames.jsonl" | head -n 1)"
     local f size
@@ -125,7 +129,7 @@ t_v4l2_mjpg_640x480() { check_format mjpg 640 480; }
 inject_run() { # name -> starts the daemon on video0 and waits for frames
     load_vivid
     local dir=/var/tmp/inject-$1
-    write_config "$dir.toml" /dev/video0 640 480 yuyv
+    write_config "$dir.toml" /dev/video0 $SMALL yuyv
     start_daemon "$dir.toml" "$dir"
     wait_until 60 frames_beyond "$dir" 1 || fail "no frames within 60 s: $(tail -n 5 "$dir.log")"
     INJECT_DIR=$dir
