@@ -112,4 +112,8 @@ if [ ! -f "$root/complete" ]; then
     say "built $root"
 fi
 ln -sfn "$root/rootfs.ext4" "$boot/rootfs.ext4"
+# Older recipes' images go: the cache holds one set.
+for old in "$cache_root"/boot-* "$cache_root"/rootfs-*; do
+    [ "$old" = "$boot" ] || [ "$old" = "$root" ] || rm -rf "$old"
+done
 echo "$boot"

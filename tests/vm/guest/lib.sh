@@ -46,6 +46,7 @@ run_test() { # name
         sleep 0.2
     done
     wait "$pid" 2>/dev/null && rc=0 || rc=$?
+    reap_daemons
     local took=$(($(date +%s) - started))
     if [ -f "$T_OUT/skip" ]; then
         record "skip $name: $(cat "$T_OUT/skip")"
@@ -67,4 +68,21 @@ wait_until() {
         [ "$(date +%s)" -lt "$deadline" ] || return 1
         sleep 0.2
     done
+}
+
+# Daemons a test started and left behind (it failed midway): stopped, so
+# that the next test finds the camera and the ports free; their logs' tails
+# go to the test's log.
+reap_daemons() {
+    [ -f "$T_OUT/daemons" ] || return 0
+    local pid log n
+    while read -r pid log; do
+        if kill -0 "$pid" 2>/dev/null; then
+            kill -TERM "$pid" 2>/dev/null
+            n=0
+            while kill -0 "$pid" 2>/dev/null && [ "$n" -lt 50 ]; do sleep 0.2; n=$((n + 1)); done
+            kill -KILL "$pid" 2>/dev/null || true
+        fi
+        { echo "---- $log (last 40 lines)"; tail -n 40 "$log"; } >>"$T_OUT/log"
+    done <"$T_OUT/daemons"
 }

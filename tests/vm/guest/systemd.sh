@@ -214,7 +214,7 @@ t_stop_cycles_write_every_frame() {
     local dir=/var/tmp/cycles n=3 lines
     write_config "$dir.toml" /dev/video0 640 480 yuyv
     rm -rf "$dir"; mkdir -p "$dir"
-    timeout 240 "$WIPERD" --config "$dir.toml" --output "$dir" --cycles "$n" >"$dir.log" 2>&1 \
+    timeout 150 "$WIPERD" --config "$dir.toml" --output "$dir" --cycles "$n" >"$dir.log" 2>&1 \
         || fail "wiperd --cycles $n exited $?: $(tail -n 3 "$dir.log")"
     cat "$dir.log"
     lines=$(frame_count "$dir")

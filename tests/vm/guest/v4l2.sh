@@ -55,6 +55,7 @@ start_daemon() {
     rm -rf "$out"; mkdir -p "$out"
     "$WIPERD" --config "$config" --output "$out" "$@" >"$out.log" 2>&1 &
     DAEMON_PID=$!
+    echo "$DAEMON_PID $out.log" >>"$T_OUT/daemons"
 }
 stop_daemon() { # -> fails unless the daemon exits 0 within 20 s of SIGTERM
     kill -TERM "$DAEMON_PID" 2>/dev/null || true
@@ -174,11 +175,11 @@ t_v4l2_stalled_stream() {
     v4l2-ctl -d /dev/video0 -c percentage_of_dropped_buffers=100 || fail "v4l2-ctl could not set percentage_of_dropped_buffers"
     wait_until 20 log_has "$dir" camera_lost || fail "no camera_lost within 20 s of a stalled stream (camera.timeout_ms is 2 s)"
     daemon_alive "$dir"
-    before=$(frame_count "$dir")
     sleep 3
     v4l2-ctl -d /dev/video0 -c percentage_of_dropped_buffers=0
-    wait_until 60 frames_beyond "$dir" "$before" || fail "no frames within 60 s after the stream resumed: $(tail -n 5 "$dir.log")"
-    log_has "$dir" camera_found || fail "frames resumed without camera_found"
+    wait_until 60 log_has "$dir" camera_found || fail "no camera_found within 60 s after the stream resumed"
+    before=$(frame_count "$dir")
+    wait_until 60 frames_beyond "$dir" "$before" || fail "no new frames within 60 s of camera_found"
     stop_daemon
     cat "$dir.log"
 }
