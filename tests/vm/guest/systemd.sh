@@ -103,7 +103,6 @@ t_systemd_watchdog() {
     printf '[Service]\nWatchdogSec=%ss\n' "$WATCHDOG" >/run/systemd/system/wiperd.service.d/watchdog.conf
     systemctl daemon-reload
     timeout 60 systemctl restart wiperd.service || fail "restart with WatchdogSec=$WATCHDOG failed"
-    wait_until 60 sh -c "journalctl -q -o cat -u wiperd -n 50 | grep -q 'pair restored'" || true
     local pid t0 t1 cursor=/tmp/watchdog.cursor
     pid=$(main_pid)
     mark_journal "$cursor"
