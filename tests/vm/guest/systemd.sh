@@ -26,7 +26,7 @@ vm_config() { # file camera tty protocol
 
 TESTS+=(systemd.install systemd.start-ready systemd.frames-on-disk systemd.reload systemd.security
     systemd.watchdog systemd.restart-after-sigkill systemd.bad-config-no-restart systemd.clean-stop
-    systemd.template-two-instances)
+    systemd.template-two-instances systemd.small-volume)
 
 t_systemd_install() {
     load_vivid
@@ -187,6 +187,27 @@ t_systemd_template_two_instances() {
     for i in left right; do
         [ "$(unit_prop "wiperd@$i.service" Result)" = success ] || fail "wiperd@$i stopped with $(unit_prop "wiperd@$i.service" Result)"
     done
+}
+
+# A volume smaller than the default free-space floor (256 MiB): retention
+# must keep the newest frames it can, and say which setting to lower
+# (issue 14 #3), not delete every frame silently.
+t_systemd_small_volume() {
+    vm_config /etc/wiperd/small.toml /dev/video0 /dev/ttyS1 pelco-d
+    mkdir -p "$STATE/small"
+    mount -t tmpfs -o size=8m tmpfs "$STATE/small" || fail "cannot mount an 8 MiB tmpfs"
+    timeout 120 systemctl start wiperd@small.service || fail "wiperd@small did not start: $(journalctl -q -o cat -u wiperd@small -n 4)"
+    wait_until 150 sh -c "journalctl -q -o cat -u wiperd@small | grep -c 'wrote [1-9]' | grep -qv '^[0-3]$'" \
+        || fail "wiperd@small wrote fewer than 4 batches in 150 s: $(journalctl -q -o cat -u wiperd@small -n 3)"
+    local n
+    n=$(pngs_under "$STATE/small")
+    journalctl -q -o cat -u wiperd@small | grep -E "retention|min_free" | head -n 3
+    df -h "$STATE/small"
+    timeout 60 systemctl stop wiperd@small.service
+    umount "$STATE/small"
+    [ "$n" -gt 0 ] || fail "no frame left on an 8 MiB volume: retention deleted every frame it wrote"
+    journalctl -q -o cat -u wiperd@small | grep -q "min_free_bytes" \
+        || fail "no warning naming output.retention.min_free_bytes on an 8 MiB volume"
 }
 
 # Stopping keeps the work (issue 19 item 4): a stop drains what was
