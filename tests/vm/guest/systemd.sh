@@ -197,8 +197,9 @@ t_systemd_small_volume() {
     mkdir -p "$STATE/small"
     mount -t tmpfs -o size=8m tmpfs "$STATE/small" || fail "cannot mount an 8 MiB tmpfs"
     timeout 120 systemctl start wiperd@small.service || fail "wiperd@small did not start: $(journalctl -q -o cat -u wiperd@small -n 4)"
-    wait_until 150 sh -c "journalctl -q -o cat -u wiperd@small | grep -c 'wrote [1-9]' | grep -qv '^[0-3]$'" \
-        || fail "wiperd@small wrote fewer than 4 batches in 150 s: $(journalctl -q -o cat -u wiperd@small -n 3)"
+    wait_until 150 sh -c "[ \$(journalctl -q -o cat -u wiperd@small | grep -c 'pair restored') -ge 4 ]" \
+        || fail "wiperd@small restored fewer than 4 pairs in 150 s: $(journalctl -q -o cat -u wiperd@small -n 3)"
+    sleep 2
     local n
     n=$(pngs_under "$STATE/small")
     journalctl -q -o cat -u wiperd@small | grep -E "retention|min_free" | head -n 3
