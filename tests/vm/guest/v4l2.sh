@@ -137,19 +137,27 @@ inject_run() { # name -> starts the daemon on video0 and waits for frames
 }
 
 TESTS+=(v4l2.disconnect v4l2.buffer-error v4l2.stalled-stream)
-t_v4l2_disconnect() {
-    inject_run disconnect
-    local dir=$INJECT_DIR before
-    v4l2-ctl -d /dev/video0 -c disconnect=1 || fail "v4l2-ctl could not press vivid's disconnect"
-    wait_until 15 log_has "$dir" camera_lost || fail "no camera_lost within 15 s of the disconnect"
+# After an injection at $1's daemon: camera_lost within $2 s, the daemon
+# alive, then (after $3, a command that lets the driver deliver again)
+# camera_found and new frames.
+expect_lost_then_found() { # dir seconds what [command...]
+    local dir=$1 within=$2 what=$3 before; shift 3
+    wait_until "$within" log_has "$dir" camera_lost || fail "no camera_lost within $within s of $what"
     daemon_alive "$dir"
-    # vivid reconnects once every handle is closed: the daemon's reopen
-    # must then find it again.
+    [ "$#" -gt 0 ] && "$@"
+    wait_until 60 log_has "$dir" camera_found || fail "no camera_found within 60 s after $what"
     before=$(frame_count "$dir")
-    wait_until 60 log_has "$dir" camera_found || fail "no camera_found within 60 s: vivid reconnects once the daemon closes its handle"
-    wait_until 60 frames_beyond "$dir" "$before" || fail "no frames after the reconnect"
+    wait_until 60 frames_beyond "$dir" "$before" || fail "no new frames within 60 s of camera_found after $what"
     stop_daemon
     cat "$dir.log"
+}
+
+t_v4l2_disconnect() {
+    inject_run disconnect
+    v4l2-ctl -d /dev/video0 -c disconnect=1 || fail "v4l2-ctl could not press vivid's disconnect"
+    # vivid reconnects once every handle is closed: the daemon's reopen
+    # must then find it again.
+    expect_lost_then_found "$INJECT_DIR" 15 "vivid's disconnect"
 }
 
 t_v4l2_buffer_error() {
@@ -170,16 +178,9 @@ t_v4l2_buffer_error() {
 
 t_v4l2_stalled_stream() {
     inject_run stalled
-    local dir=$INJECT_DIR before
-    # vivid drops every buffer: the stream stalls with the device open.
+    # vivid drops every buffer: the stream stalls with the device open
+    # (camera.timeout_ms is 2 s); then it flows again.
     v4l2-ctl -d /dev/video0 -c percentage_of_dropped_buffers=100 || fail "v4l2-ctl could not set percentage_of_dropped_buffers"
-    wait_until 20 log_has "$dir" camera_lost || fail "no camera_lost within 20 s of a stalled stream (camera.timeout_ms is 2 s)"
-    daemon_alive "$dir"
-    sleep 3
-    v4l2-ctl -d /dev/video0 -c percentage_of_dropped_buffers=0
-    wait_until 60 log_has "$dir" camera_found || fail "no camera_found within 60 s after the stream resumed"
-    before=$(frame_count "$dir")
-    wait_until 60 frames_beyond "$dir" "$before" || fail "no new frames within 60 s of camera_found"
-    stop_daemon
-    cat "$dir.log"
+    expect_lost_then_found "$INJECT_DIR" 20 "a stalled stream" \
+        sh -c 'sleep 3; v4l2-ctl -d /dev/video0 -c percentage_of_dropped_buffers=0'
 }
