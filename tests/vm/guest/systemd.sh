@@ -215,7 +215,7 @@ t_systemd_small_volume() {
 # captured within the time systemd allows (TimeoutStopSec=15s), and
 # --cycles N writes every frame of its N pairs.
 TESTS+=(stop.systemctl-stop-drains stop.cycles-write-every-frame)
-DRAIN_LOST="did not finish in time|abandoned|dropped the pair"
+DRAIN_LOST="did not finish in time|abandoned|dropped the"
 t_stop_systemctl_stop_drains() {
     local cursor=/tmp/drain.cursor t0 took
     timeout 120 systemctl start wiperd.service || fail "wiperd did not start"
