@@ -227,20 +227,36 @@ t_stop_systemctl_stop_drains() {
     journal_since "$cursor" wiperd.service
     [ "$(unit_prop wiperd.service Result)" = success ] || fail "stop result $(unit_prop wiperd.service Result) after $took s (TimeoutStopSec=15s)"
     local lost
-    lost=$(journal_since "$cursor" wiperd.service | grep -E "$DRAIN_LOST" | head -n 2 | tr '\n' ' ')
+    # What the stop itself lost: from the SIGTERM on (a pair dropped while
+    # running, because restoration under TCG is slow, is not the stop's).
+    lost=$(journal_since "$cursor" wiperd.service | sed -n '/SIGTERM/,$p' | grep -E "$DRAIN_LOST" | head -n 2 | tr '\n' ' ')
     [ -z "$lost" ] || fail "the stop (after $took s of the 15 s systemd allows) lost work: $lost"
 }
 t_stop_cycles_write_every_frame() {
     load_vivid
-    local dir=/var/tmp/cycles n=3 lines
+    local dir=/var/tmp/cycles n=3 lines lost
     write_config "$dir.toml" /dev/video0 640 480 yuyv
     rm -rf "$dir"; mkdir -p "$dir"
     timeout 150 "$WIPERD" --config "$dir.toml" --output "$dir" --cycles "$n" >"$dir.log" 2>&1 \
         || fail "wiperd --cycles $n exited $?: $(tail -n 3 "$dir.log")"
     cat "$dir.log"
     lines=$(frame_count "$dir")
-    # The first pair writes both its frames, every later pair its newer one.
-    [ "$lines" -eq $((n + 1)) ] || fail "--cycles $n wrote $lines frames, not $((n + 1)): $(grep -E "$DRAIN_LOST|stopped:" "$dir.log" | tr '\n' ' ')"
+    # Every frame of the N pairs is written: the first pair's two, then one
+    # a pair, plus any unrestored frame where the chain broke (a pan unit
+    # slow to answer under TCG); and what the summary says was written is
+    # what frames.jsonl lists.
+    local summary restored unrestored
+    summary=$(grep "stopped: wrote" "$dir.log")
+    [ -n "$summary" ] || fail "no 'stopped: wrote' summary"
+    case "$summary" in *" pairs=$n "*) ;; *) fail "--cycles $n ended after other than $n pairs: $summary" ;; esac
+    lost=$(grep -E "$DRAIN_LOST" "$dir.log" | head -n 2 | tr '\n' ' ')
+    [ -z "$lost" ] || fail "--cycles $n lost work: $lost"
+    [ "$lines" -ge $((n + 1)) ] || fail "--cycles $n wrote $lines frames, fewer than $((n + 1)): $summary"
+    restored=$(grep -c '"restored":true' "$dir/frames.jsonl")
+    unrestored=$(grep -c '"restored":false' "$dir/frames.jsonl")
+    case "$summary" in *" restored=$restored unrestored=$unrestored "*) ;;
+        *) fail "frames.jsonl lists $restored restored and $unrestored unrestored frames; the summary says: $summary" ;;
+    esac
     local f
     for f in $(json_strings "$dir" file); do
         [ -f "$dir/$f" ] || fail "frames.jsonl lists $f, which is not on disk"
