@@ -49,18 +49,25 @@ pub fn contact_sheet(e: &Evaluated) -> RgbImage {
 /// The columns of a sequence sheet, left to right.
 pub const SEQUENCE_COLUMNS: [&str; 4] = ["raw", "restored", "glass noise", "moving objects"];
 
-/// A sequence sheet: one row per frame, [`SEQUENCE_COLUMNS`] across, on a
-/// dark background.
+/// A sequence sheet: one row per frame, [`SEQUENCE_COLUMNS`] across, each
+/// panel at half size (a page-sized picture), on a dark background.
 pub fn sequence_sheet(rows: &[(&RgbImage, &super::sequences::FrameResult)]) -> RgbImage {
+    let half = |img: RgbImage| {
+        let (w, h) = ((img.width() / 2).max(1), (img.height() / 2).max(1));
+        image::imageops::resize(&img, w, h, image::imageops::FilterType::Triangle)
+    };
     let grid: Vec<Vec<RgbImage>> = rows
         .iter()
         .map(|(raw, r)| {
-            vec![
+            [
                 (*raw).clone(),
                 r.restored.clone(),
                 grey_to_rgb(&r.noise),
                 grey_to_rgb(&r.moving),
             ]
+            .into_iter()
+            .map(half)
+            .collect()
         })
         .collect();
     tile(&grid)
