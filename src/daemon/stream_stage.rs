@@ -122,8 +122,12 @@ impl StreamStage {
     }
 
     fn batch(&mut self, captured: &Captured<Arc<Frame>>, o: FrameOutput, ms: f64) -> Batch {
-        let commanded = match (captured.position_deg, self.previous_deg) {
-            (Some(p), Some(q)) => Some(p - q),
+        // Rotated minus reference, as for pairs: from the chain's previous
+        // frame, or for a chain's first frame to its partner (still pending).
+        let partner = self.pending.front().and_then(|c| c.position_deg);
+        let commanded = match (captured.position_deg, self.previous_deg, partner) {
+            (Some(p), Some(q), _) => Some(p - q),
+            (Some(p), None, Some(next)) => Some(next - p),
             _ => None,
         };
         self.previous_deg = captured.position_deg;

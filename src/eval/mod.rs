@@ -337,6 +337,26 @@ pub const PAIR_FILES: [&str; 8] = [
     "truth.json",
 ];
 
+/// A `--out` that a simulate command may fill: missing or an empty directory.
+fn require_new_or_empty(out: &Path) -> Result<(), Failure> {
+    if out.exists() {
+        let empty = std::fs::read_dir(out)
+            .map_err(|e| io_failure("read", out, e))?
+            .next()
+            .is_none();
+        if !empty {
+            return Err(Failure::new(
+                Failure::USAGE,
+                format!(
+                    "{} exists and is not empty: choose a new --out or remove it",
+                    out.display()
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
 fn shell_quote(p: &Path) -> String {
     let s = p.display().to_string();
     if s.chars()
@@ -385,18 +405,7 @@ pub fn run_simulate_pair(args: SimulatePairArgs) -> Result<(), Failure> {
         args.gain,
     );
     let out = &args.out;
-    if out.exists() {
-        let empty = std::fs::read_dir(out)
-            .map_err(|e| io_failure("read", out, e))?
-            .next()
-            .is_none();
-        if !empty {
-            return Err(usage(format!(
-                "{} exists and is not empty: choose a new --out or remove it",
-                out.display()
-            )));
-        }
-    }
+    require_new_or_empty(out)?;
     let (reference, rotated) = spec.render().map_err(|e| usage(e.to_string()))?;
     let restore_command = format!(
         "wiperd restore {} {} --pan-deg {} --focal-px {} --k1 {}{} --out {}",

@@ -86,18 +86,7 @@ pub fn run(args: SimulateSequenceArgs) -> Result<(), Failure> {
     }
     let seq = Sequence::new(spec.clone()).map_err(|e| usage(e.to_string()))?;
     let out = &args.out;
-    if out.exists() {
-        let empty = fs::read_dir(out)
-            .map_err(|e| io_failure("read", out, e))?
-            .next()
-            .is_none();
-        if !empty {
-            return Err(usage(format!(
-                "{} exists and is not empty: choose a new --out or remove it",
-                out.display()
-            )));
-        }
-    }
+    super::require_new_or_empty(out)?;
     let replay_command = format!(
         "wiperd replay {} --focal-px {} --k1 {}{} --out {}",
         shell_quote(out),
