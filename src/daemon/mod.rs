@@ -9,7 +9,7 @@
 //!   (pure);
 //! - [`stages`]: the capture, restore and write stages, one file each;
 //!   [`service`] wires them together (`serve`);
-//! - [`restorer`]: the [`restorer::StreamRestorer`] the restore stage runs
+//! - [`restorer`]: the [`restorer::FrameRestorer`] the restore stage runs
 //!   (the seam for a stateful restorer) and today's pairwise one;
 //! - [`records`]: the `frames.jsonl` record of each written frame;
 //! - [`counters`], [`shutdown`], [`rate_limit`], [`progress`]: the run's
@@ -195,7 +195,7 @@ async fn run_async(args: DaemonArgs, config: Config) -> Result<(), Failure> {
         _ = interrupt.recv() => return Ok(()),
     };
     // The stream restorer (issue 13); its warm-up is today's pair restoration.
-    let restorer: Box<dyn restorer::StreamRestorer> = Box::new(
+    let restorer: Box<dyn restorer::FrameRestorer> = Box::new(
         stream_stage::StreamStage::new(model, config.pipeline.params(), config.pan.home_deg)
             .map_err(|e| {
                 Failure::new(

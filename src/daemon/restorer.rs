@@ -1,4 +1,4 @@
-//! What the restore stage runs: a [`StreamRestorer`], fed the captured
+//! What the restore stage runs: a [`FrameRestorer`], fed the captured
 //! stream, and today's implementation, [`PairedStream`], which pairs each
 //! frame with the one before it and restores the pair through a
 //! [`PairRestorer`] (the [`Pipeline`], or a fake in tests).
@@ -56,7 +56,7 @@ pub enum Outcome {
 ///   one call takes longer than twice its interval).
 /// - [`set_params`](Self::set_params) comes between pushes, from a config
 ///   reload; on error the old parameters stay.
-pub trait StreamRestorer: Send + 'static {
+pub trait FrameRestorer: Send + 'static {
     /// One item of the stream; appends what it gives out to `out`.
     fn push(&mut self, item: StreamItem<Arc<Frame>>, out: &mut Vec<Batch>);
     /// New thresholds from a config reload.
@@ -150,7 +150,7 @@ impl<R: PairRestorer> PairedStream<R> {
     }
 }
 
-impl<R: PairRestorer> StreamRestorer for PairedStream<R> {
+impl<R: PairRestorer> FrameRestorer for PairedStream<R> {
     fn push(&mut self, item: StreamItem<Arc<Frame>>, out: &mut Vec<Batch>) {
         let jobs = match item {
             StreamItem::Frame(captured) => self.pairing.push(captured),

@@ -9,7 +9,7 @@ use super::cycle::StreamItem;
 use super::hardware::Rig;
 use super::notify::Notifier;
 use super::output::{self, OutputSettings};
-use super::restorer::{Batch, StreamRestorer};
+use super::restorer::{Batch, FrameRestorer};
 use super::shutdown::Shutdown;
 use super::stages::{Shared, capture, restore, write};
 use crate::pipeline::Params;
@@ -84,7 +84,7 @@ impl Default for ServiceSettings {
 /// what they hold; after the cycle limit they finish whatever it takes.
 pub async fn serve(
     rig: Rig,
-    restorer: Box<dyn StreamRestorer>,
+    restorer: Box<dyn FrameRestorer>,
     writer: output::Writer,
     settings: ServiceSettings,
     live: watch::Receiver<Live>,

@@ -18,7 +18,7 @@ use super::cycle::{Captured, ChainBreak, StreamItem};
 use super::output::{Mover, MoverFrame, OutFrame, Role};
 use super::progress::PairReport;
 use super::records::record;
-use super::restorer::{Batch, Outcome, StreamRestorer as DaemonRestorer};
+use super::restorer::{Batch, FrameRestorer, Outcome};
 use crate::pipeline::{CameraModel, Params, PipelineError};
 use crate::stream::{
     FrameOutput, FrameStatus, ResetReason, StreamErrorKind, StreamFrame, StreamRestorer,
@@ -197,7 +197,7 @@ fn passed_through(captured: &Captured<Arc<Frame>>, why: &str) -> Batch {
     }
 }
 
-impl DaemonRestorer for StreamStage {
+impl FrameRestorer for StreamStage {
     fn push(&mut self, item: StreamItem<Arc<Frame>>, out: &mut Vec<Batch>) {
         match item {
             StreamItem::Frame(captured) => self.frame(captured, out),

@@ -4,7 +4,7 @@
 //! - [`capture`]: an async task carrying out the [`super::capture_core`]'s
 //!   actions, every hardware call on a blocking thread;
 //! - [`restore`]: a thread of its own (CPU work) running a
-//!   [`super::restorer::StreamRestorer`];
+//!   [`super::restorer::FrameRestorer`];
 //! - [`write`]: a thread of its own writing through an
 //!   [`super::output::Writer`].
 //!

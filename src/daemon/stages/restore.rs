@@ -4,7 +4,7 @@
 use super::super::counters::Counters;
 use super::super::cycle::{Calibration, StreamItem};
 use super::super::rate_limit::RateLimit;
-use super::super::restorer::{Batch, Outcome, StreamRestorer};
+use super::super::restorer::{Batch, FrameRestorer, Outcome};
 use super::Shared;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -43,7 +43,7 @@ pub struct RestoreContext {
 }
 
 /// Runs until the capture stage hangs up and the queue is empty.
-pub fn run(mut restorer: Box<dyn StreamRestorer>, mut ctx: RestoreContext) {
+pub fn run(mut restorer: Box<dyn FrameRestorer>, mut ctx: RestoreContext) {
     let mut calibration = Calibration::new(6, ctx.shared.live.borrow().params.search_range_deg);
     let mut dropped_log = RateLimit::new(Duration::from_secs(10));
     let mut out = Vec::new();
