@@ -51,6 +51,7 @@ pub mod counters;
 pub mod cycle;
 pub mod hardware;
 pub mod notify;
+pub mod observe;
 pub mod output;
 pub mod progress;
 pub mod rate_limit;

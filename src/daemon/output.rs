@@ -11,7 +11,7 @@
 
 use super::retention::{self, FreeSpace, Limits, StatVfs, StoredFile};
 use crate::pipeline::FrameSide;
-use image::RgbImage;
+use image::{GrayImage, RgbImage};
 use serde::{Deserialize, Serialize};
 use std::collections::{HashSet, VecDeque};
 use std::fs::{self, File, OpenOptions};
@@ -135,6 +135,9 @@ pub struct OutFrame {
     /// The frame as captured, kept beside the written one with
     /// `output.raw = true`.
     pub raw: Option<Arc<Frame>>,
+    /// Glass noise in `image`'s pixels (255 = noise), for the watchers;
+    /// `None` when the frame was not restored. Not written.
+    pub noise: Option<Arc<GrayImage>>,
 }
 
 /// How frames are encoded and what is kept.
@@ -292,6 +295,7 @@ impl Writer {
             wall_time,
             mut record,
             raw,
+            noise: _,
         } = frame;
         let day = day_name(wall_time);
         let base = format!("{}-c{:06}", compact_stamp(wall_time), record.cycle);
@@ -814,6 +818,7 @@ mod tests {
                 }],
             },
             raw: None,
+            noise: None,
         }
     }
 
@@ -1109,7 +1114,12 @@ mod tests {
             .with_writer(move || writer.clone())
             .with_ansi(false)
             .finish();
-        tracing::subscriber::with_default(subscriber, f);
+        // Another test thread may have cached "nobody listens" for these
+        // callsites while no subscriber was set: ask them again.
+        tracing::subscriber::with_default(subscriber, || {
+            tracing::callsite::rebuild_interest_cache();
+            f()
+        });
         let bytes = buffer.0.lock().unwrap().clone();
         String::from_utf8(bytes).unwrap()
     }

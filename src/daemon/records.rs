@@ -65,6 +65,7 @@ pub fn unrestored(captured: &Captured<Arc<Frame>>, why: Unpaired) -> OutFrame {
         wall_time: captured.frame.wall_time,
         record: rec,
         raw: Some(captured.frame.clone()),
+        noise: None,
     }
 }
 
@@ -76,11 +77,13 @@ pub struct RestoredAs {
     pub noise_fraction: f64,
 }
 
-/// A restored frame: `image` is its restoration.
+/// A restored frame: `image` is its restoration, `noise` the glass noise
+/// found in it.
 pub fn restored(
     captured: &Captured<Arc<Frame>>,
     role: Role,
     image: &RgbImage,
+    noise: &GrayImage,
     what: RestoredAs,
     movers: Vec<Mover>,
 ) -> OutFrame {
@@ -95,6 +98,7 @@ pub fn restored(
         wall_time: captured.frame.wall_time,
         record: rec,
         raw: Some(captured.frame.clone()),
+        noise: Some(Arc::new(noise.clone())),
     }
 }
 

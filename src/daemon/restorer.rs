@@ -185,6 +185,7 @@ fn pair_batch(r: &Restoration, pair: &PairJob<Arc<Frame>>) -> Batch {
             &pair.reference,
             Role::Reference,
             &r.restored_reference,
+            &r.noise_reference,
             what(fraction_set(&r.noise_reference)),
             movers_in(r, FrameSide::Reference),
         ));
@@ -193,6 +194,7 @@ fn pair_batch(r: &Restoration, pair: &PairJob<Arc<Frame>>) -> Batch {
         &pair.rotated,
         Role::Rotated,
         &r.restored_rotated,
+        &r.noise_rotated,
         what(noise_rot),
         movers_in(r, FrameSide::Rotated),
     ));

@@ -8,6 +8,7 @@ pub use super::counters::Summary;
 use super::cycle::StreamItem;
 use super::hardware::Rig;
 use super::notify::Notifier;
+use super::observe::Watchers;
 use super::output::{self, OutputSettings};
 use super::restorer::{Batch, FrameRestorer};
 use super::shutdown::Shutdown;
@@ -60,6 +61,8 @@ pub struct ServiceSettings {
     /// How long the stages may take to finish after a stop request
     /// (`service.stop_timeout_s`).
     pub drain_timeout: Duration,
+    /// Shown every frame written (events, the web view).
+    pub watchers: Watchers,
 }
 
 impl Default for ServiceSettings {
@@ -75,6 +78,7 @@ impl Default for ServiceSettings {
             notifier: Arc::new(Notifier::disabled()),
             backoff: (Duration::from_millis(500), Duration::from_secs(10)),
             drain_timeout: Duration::from_secs(2),
+            watchers: Watchers::default(),
         }
     }
 }
@@ -126,6 +130,7 @@ pub async fn serve(
         shared,
         notifier: settings.notifier.clone(),
         progress: settings.progress,
+        watchers: settings.watchers.clone(),
     };
     let write_thread = std::thread::Builder::new()
         .name("wiperd-write".into())

@@ -264,6 +264,7 @@ struct Setup {
     cycles: Option<u64>,
     live: Live,
     restore_queue: usize,
+    watchers: Watchers,
 }
 
 impl Setup {
@@ -275,6 +276,7 @@ impl Setup {
             cycles,
             live: live(),
             restore_queue: ServiceSettings::default().restore_queue,
+            watchers: Watchers::default(),
         }
     }
 }
@@ -316,6 +318,7 @@ async fn run_with(
     let settings = ServiceSettings {
         cycles: setup.cycles,
         restore_queue: setup.restore_queue,
+        watchers: setup.watchers,
         ..ServiceSettings::default()
     };
     let (_live_tx, live_rx) = watch::channel(setup.live);
@@ -341,6 +344,8 @@ async fn run_with(
 }
 
 use std::path::Path;
+
+use super::super::observe::Watchers;
 
 fn fast() -> FakeRestorer {
     FakeRestorer {
@@ -608,4 +613,37 @@ async fn raw_output_keeps_each_captured_frame_beside_its_restoration() {
         assert_eq!(raw.get_pixel(0, 0).0, [rec.sequence as u8, 0, 0]);
         assert_eq!(written, inverted(&raw));
     }
+}
+
+#[tokio::test]
+async fn watchers_see_every_written_frame_with_its_noise_mask() {
+    let watchers = Watchers::new(16);
+    let mut frames = watchers.frames();
+    let latest = watchers.latest();
+    let setup = Setup {
+        watchers,
+        ..Setup::new(fast(), Some(3))
+    };
+    let r = run_with(setup, |_| {}, std::future::pending()).await;
+    let mut seen = Vec::new();
+    while let Ok(f) = frames.try_recv() {
+        seen.push(f);
+    }
+    let records: Vec<FrameRecord> = seen.iter().map(|f| f.record.clone()).collect();
+    assert_eq!(
+        records, r.records,
+        "the watchers see what frames.jsonl says"
+    );
+    for f in &seen {
+        let noise = f.noise.as_ref().expect("restored frames carry their mask");
+        assert_eq!(noise.get_pixel(0, 0).0, [255]);
+        let raw = f.raw.as_ref().unwrap();
+        assert_eq!(
+            *f.image,
+            inverted(&raw.image),
+            "the image is the one written"
+        );
+    }
+    let newest = latest.borrow().as_ref().map(|f| f.record.cycle);
+    assert_eq!(newest, r.records.last().map(|x| x.cycle));
 }

@@ -176,6 +176,7 @@ impl StreamStage {
                 wall_time: captured.frame.wall_time,
                 record: rec,
                 raw: Some(captured.frame.clone()),
+                noise: Some(Arc::new(o.noise)),
             }],
             outcome,
         }
@@ -192,6 +193,7 @@ fn passed_through(captured: &Captured<Arc<Frame>>, why: &str) -> Batch {
             wall_time: captured.frame.wall_time,
             record: rec,
             raw: Some(captured.frame.clone()),
+            noise: None,
         }],
         outcome: Outcome::Unrestored,
     }

@@ -2,6 +2,7 @@
 //! counts what was written and what failed, prints the progress line.
 
 use super::super::notify::Notifier;
+use super::super::observe::{Observed, Watchers};
 use super::super::output::Writer;
 use super::super::progress::progress_line;
 use super::super::rate_limit::RateLimit;
@@ -20,6 +21,8 @@ pub struct WriteContext {
     pub notifier: Arc<Notifier>,
     /// Print a line per pair on stdout.
     pub progress: bool,
+    /// Shown every frame written.
+    pub watchers: Watchers,
 }
 
 /// Runs until the restore stage hangs up and the queue is empty.
@@ -40,9 +43,28 @@ pub fn run(mut writer: Writer, mut ctx: WriteContext) {
         let mut wrote = 0;
         for frame in batch.frames {
             let restored = frame.record.restored;
+            // Copied before the writer takes the frame, and only if
+            // somebody watches.
+            let shown = ctx.watchers.watching().then(|| {
+                (
+                    frame.wall_time,
+                    Arc::new(frame.image.clone()),
+                    frame.raw.clone(),
+                    frame.noise.clone(),
+                )
+            });
             match writer.write(frame) {
                 Ok(rec) => {
                     wrote += 1;
+                    if let Some((wall_time, image, raw, noise)) = shown {
+                        ctx.watchers.publish(Observed {
+                            record: rec.clone(),
+                            wall_time,
+                            image,
+                            raw,
+                            noise,
+                        });
+                    }
                     ctx.shared.counters.bump(|s| {
                         if restored {
                             &mut s.written_restored
