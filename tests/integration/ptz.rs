@@ -194,7 +194,8 @@ fn wiperd_ptz_slow_speed_without_feedback_is_refused_not_waited_out() {
     // to wait 180 s (a half turn at 1°/s from an unknown start).
     let sim = SimProcess::start(&["--protocol", "pelco-d", "--no-position-feedback"]);
     let (code, stdout, stderr) = wiperd_ptz_as_given(&sim, &["--speed", "1", "goto", "5"]);
-    assert_eq!(code, 69, "{stdout}{stderr}");
+    // EX_USAGE: the settings ask for the impossible; waiting cannot help.
+    assert_eq!(code, 64, "{stdout}{stderr}");
     assert!(
         stderr.contains("needs 180.10 s to settle, more than the 60000 ms allowed"),
         "{stderr}"

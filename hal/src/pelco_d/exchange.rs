@@ -314,8 +314,10 @@ impl Exchange for MoveWait {
                 Evidence::Feedback => self.ask(now),
                 Evidence::SettleAt(done_at) if done_at > self.plan.deadline => {
                     let settle = done_at.as_secs_f64();
+                    // Not a silent unit: a move that cannot fit the wait
+                    // allowed, which no retry will change.
                     let e = Error::new(
-                        ErrorKind::Timeout,
+                        ErrorKind::InvalidInput,
                         format!(
                             "a {:.1}° move at {} °/s needs {settle:.2} s to settle, more than the {} ms allowed; raise move_timeout_ms or speed_deg_s",
                             self.plan.distance_deg,
@@ -489,6 +491,7 @@ mod tests {
                 .contains("needs 1.50 s to settle, more than the 1000 ms allowed"),
             "{e}"
         );
+        assert_eq!(e.kind(), ErrorKind::InvalidInput, "a retry cannot help");
         assert_eq!(written.len(), 1);
         assert!(is_stop(&written[0]));
     }

@@ -16,7 +16,7 @@ use std::future::Future;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tokio::sync::{mpsc, watch};
-use tracing::{debug, info, warn};
+use tracing::{debug, error, info, warn};
 use wiperd_hal::{Camera, Error as DeviceError, ErrorKind, Frame, PanAxis, Timestamp};
 
 type Item = StreamItem<Arc<Frame>>;
@@ -214,6 +214,13 @@ impl Stage {
             LogEvent::CameraFound => {
                 c.bump(|s| &mut s.camera_found);
                 info!(event = "camera_found", "camera is back");
+            }
+            LogEvent::PanLost(e) if e.kind() == ErrorKind::InvalidInput => {
+                // The unit may answer; the settings ask it for a move it
+                // cannot make in the wait allowed (a slow dome's first
+                // move home, say).
+                c.bump(|s| &mut s.ptz_lost);
+                error!(event = "ptz_lost", kind = %e.kind(), error = %e, "the pan unit cannot make its move with these settings: raise ptz.move_timeout_ms (or ptz.speed_deg_s); capturing unrestored frames meanwhile");
             }
             LogEvent::PanLost(e) => {
                 c.bump(|s| &mut s.ptz_lost);
