@@ -8,12 +8,14 @@
 //! - [`ptz_cmd`]: `wiperd ptz` and `wiperd simulate-ptz`, for installers.
 //! - [`stream`]: the stateful restorer of a stream of frames.
 //! - [`daemon`]: the long-running service.
+//! - [`events`]: movers tracked into events, lens health (no I/O).
 //! - [`memory`]: the allocator setting for processes that restore frames.
 //!
 //! Hardware lives in the `wiperd-hal` crate.
 
 pub mod daemon;
 pub mod eval;
+pub mod events;
 pub mod failure;
 pub mod memory;
 pub mod pipeline;

@@ -5,6 +5,7 @@
 //! bounded [`broadcast`] whose slow receivers skip ahead (`Lagged`).
 
 use super::output::FrameRecord;
+use crate::events::{EventMessage, LensHealth};
 use image::{GrayImage, RgbImage};
 use std::sync::Arc;
 use std::time::SystemTime;
@@ -32,7 +33,15 @@ pub struct Observed {
 pub struct Watchers {
     latest: Arc<watch::Sender<Option<Arc<Observed>>>>,
     frames: broadcast::Sender<Arc<Observed>>,
+    /// What the events stage says: events as they begin, change and end,
+    /// and the latest lens health.
+    events: broadcast::Sender<Arc<EventMessage>>,
+    lens: Arc<watch::Sender<Option<LensHealth>>>,
 }
+
+/// Events a slow watcher of [`Watchers::events`] may be behind before it
+/// skips ahead (they are small).
+const EVENT_BACKLOG: usize = 64;
 
 impl Watchers {
     /// `backlog`: frames a slow watcher of [`frames`](Self::frames) may be
@@ -41,6 +50,8 @@ impl Watchers {
         Watchers {
             latest: Arc::new(watch::Sender::new(None)),
             frames: broadcast::Sender::new(backlog.max(1)),
+            events: broadcast::Sender::new(EVENT_BACKLOG),
+            lens: Arc::new(watch::Sender::new(None)),
         }
     }
 
@@ -66,6 +77,28 @@ impl Watchers {
     /// more than the backlog behind gets `Lagged(n)` and skips ahead.
     pub fn frames(&self) -> broadcast::Receiver<Arc<Observed>> {
         self.frames.subscribe()
+    }
+
+    /// Hands an event's news to every watcher of [`events`](Self::events).
+    pub fn publish_event(&self, message: EventMessage) {
+        // An error only says that nobody subscribes.
+        let _ = self.events.send(Arc::new(message));
+    }
+
+    /// Every event message from now on, in order; a receiver that falls
+    /// behind gets `Lagged(n)` and skips ahead.
+    pub fn events(&self) -> broadcast::Receiver<Arc<EventMessage>> {
+        self.events.subscribe()
+    }
+
+    /// Replaces the lens health watchers see.
+    pub fn publish_lens(&self, health: LensHealth) {
+        self.lens.send_replace(Some(health));
+    }
+
+    /// The latest lens health (`None` before the first judged frame).
+    pub fn lens(&self) -> watch::Receiver<Option<LensHealth>> {
+        self.lens.subscribe()
     }
 }
 
@@ -119,5 +152,53 @@ mod tests {
         ));
         assert_eq!(frames.try_recv().unwrap().record.cycle, 3);
         assert_eq!(frames.try_recv().unwrap().record.cycle, 4);
+    }
+
+    #[test]
+    fn events_and_lens_reach_their_watchers_without_waiting() {
+        use crate::events::{Event, EventKind, LABEL};
+        let w = Watchers::new(2);
+        // Nobody listens: publishing neither blocks nor fails.
+        let event = Event {
+            id: "1.000-0".into(),
+            camera: "cam".into(),
+            label: LABEL.into(),
+            bbox: [1, 2, 3, 4],
+            area: 4,
+            start_time: 1.0,
+            end_time: None,
+            frame_time: 1.0,
+            cycle: 1,
+            frame_file: "f".into(),
+            frames: 2,
+            has_snapshot: false,
+            snapshot: None,
+            lens_coverage: None,
+        };
+        let message = EventMessage {
+            kind: EventKind::New,
+            before: None,
+            after: event,
+        };
+        w.publish_event(message.clone());
+        let mut events = w.events();
+        let lens = w.lens();
+        assert!(lens.borrow().is_none());
+        w.publish_event(message.clone());
+        assert_eq!(*events.try_recv().unwrap(), message);
+        let json = serde_json::to_value(&message).unwrap();
+        assert_eq!(json["type"], "new");
+        assert_eq!(json["after"]["box"], serde_json::json!([1, 2, 3, 4]));
+        w.publish_lens(LensHealth {
+            camera: "cam".into(),
+            time: 2.0,
+            coverage: 0.1,
+            drops: 3,
+            mud: 1,
+            needs_cleaning: false,
+            since: 2.0,
+            source: "mask".into(),
+        });
+        assert_eq!(lens.borrow().as_ref().unwrap().drops, 3);
     }
 }

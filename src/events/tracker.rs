@@ -1,0 +1,478 @@
+//! Movers tracked across frames into events.
+//!
+//! A frame's boxes are in its own pixels, and the camera pans between
+//! frames: a pan of θ from home moves the scene by about f·tan θ pixels
+//! horizontally (a point at reference x shows at x + f·tan θ in the
+//! rotated frame, see [`crate::pipeline::geometry::pan_eq56`]). So every
+//! box is first taken back to home pixels ("world" boxes), then matched to
+//! the tracks by overlap, the boxes grown by a margin because a mover walks
+//! between frames and the track predicted on by its velocity.
+
+use super::{Event, EventKind, EventMessage, LABEL, Snapshot};
+
+/// How movers become events.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrackerSettings {
+    /// Image distance f, pixels (the camera model's).
+    pub focal_px: f64,
+    /// An event ends once unseen this long, seconds.
+    pub end_after_s: f64,
+    /// Frames a mover must be seen in before it is an event: a blob seen
+    /// once (a drop the restorer misjudged) is not.
+    pub confirm_frames: u32,
+    /// Boxes are grown by this fraction of their size on each side before
+    /// their overlap is measured.
+    pub grow: f64,
+    /// Intersection over union (of the grown boxes) that matches a box to
+    /// a track.
+    pub min_overlap: f64,
+    /// An update is sent once the centre moved this far since the last
+    /// report, as a fraction of the box's larger side...
+    pub update_move: f64,
+    /// ...or its area changed by this factor.
+    pub update_area: f64,
+    /// Movers of fewer pixels are ignored.
+    pub min_pixels: u32,
+}
+
+impl Default for TrackerSettings {
+    fn default() -> Self {
+        TrackerSettings {
+            focal_px: 560.0,
+            end_after_s: 10.0,
+            confirm_frames: 2,
+            grow: 0.5,
+            min_overlap: 0.05,
+            update_move: 0.5,
+            update_area: 1.5,
+            min_pixels: 16,
+        }
+    }
+}
+
+/// A written frame, as the tracker needs it.
+#[derive(Debug, Clone, Copy)]
+pub struct FrameMovers<'a> {
+    /// Unix seconds.
+    pub time: f64,
+    pub cycle: u64,
+    /// The frame's file, relative to the output directory.
+    pub file: &'a str,
+    pub width: u32,
+    pub height: u32,
+    /// The frame's pan from home, degrees (positive: left).
+    pub pan_deg: f64,
+    /// The movers' `[x, y, w, h]` boxes and pixel counts, in its pixels.
+    pub movers: &'a [([u32; 4], u32)],
+    pub lens_coverage: Option<f64>,
+}
+
+/// A frame's pan from home: the commanded position's, scaled by what the
+/// images said the pair's pan was (the pan unit may miss its angle).
+pub fn frame_pan_deg(
+    position_deg: Option<f64>,
+    home_deg: f64,
+    commanded_pan_deg: Option<f64>,
+    estimated_pan_deg: Option<f64>,
+) -> f64 {
+    let from_home = position_deg.map_or(0.0, |p| p - home_deg);
+    match (commanded_pan_deg, estimated_pan_deg) {
+        (Some(c), Some(e)) if c.abs() > 1e-6 && e.is_finite() && (e / c) > 0.0 => {
+            from_home * (e / c)
+        }
+        _ => from_home,
+    }
+}
+
+/// How far a frame's pixels are shifted from home pixels: `f·tan θ`.
+pub fn pan_shift_px(focal_px: f64, pan_deg: f64) -> f64 {
+    focal_px * pan_deg.to_radians().tan()
+}
+
+/// A box in floating pixels: `x0, y0, x1, y1`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Rect {
+    pub x0: f64,
+    pub y0: f64,
+    pub x1: f64,
+    pub y1: f64,
+}
+
+impl Rect {
+    /// From `[x, y, w, h]`.
+    pub fn from_xywh(b: [u32; 4]) -> Rect {
+        Rect {
+            x0: b[0] as f64,
+            y0: b[1] as f64,
+            x1: b[0] as f64 + b[2] as f64,
+            y1: b[1] as f64 + b[3] as f64,
+        }
+    }
+
+    pub fn shifted(self, dx: f64, dy: f64) -> Rect {
+        Rect {
+            x0: self.x0 + dx,
+            y0: self.y0 + dy,
+            x1: self.x1 + dx,
+            y1: self.y1 + dy,
+        }
+    }
+
+    /// Grown by `fraction` of its width and height on each side.
+    pub fn grown(self, fraction: f64) -> Rect {
+        let (gx, gy) = (self.width() * fraction, self.height() * fraction);
+        Rect {
+            x0: self.x0 - gx,
+            y0: self.y0 - gy,
+            x1: self.x1 + gx,
+            y1: self.y1 + gy,
+        }
+    }
+
+    pub fn width(&self) -> f64 {
+        (self.x1 - self.x0).max(0.0)
+    }
+
+    pub fn height(&self) -> f64 {
+        (self.y1 - self.y0).max(0.0)
+    }
+
+    pub fn area(&self) -> f64 {
+        self.width() * self.height()
+    }
+
+    pub fn centre(&self) -> (f64, f64) {
+        ((self.x0 + self.x1) / 2.0, (self.y0 + self.y1) / 2.0)
+    }
+
+    /// Intersection over union; 0 for two empty boxes.
+    pub fn iou(&self, other: &Rect) -> f64 {
+        let w = (self.x1.min(other.x1) - self.x0.max(other.x0)).max(0.0);
+        let h = (self.y1.min(other.y1) - self.y0.max(other.y0)).max(0.0);
+        let inter = w * h;
+        let union = self.area() + other.area() - inter;
+        if union <= 0.0 { 0.0 } else { inter / union }
+    }
+}
+
+/// How good a view of a mover a box is: its share of the frame, weighed
+/// down the further its centre is from the frame's (1 at the centre, 0 in
+/// a corner). Larger and more central is better.
+pub fn snapshot_score(b: [u32; 4], width: u32, height: u32) -> f64 {
+    let r = Rect::from_xywh(b);
+    let (w, h) = (width.max(1) as f64, height.max(1) as f64);
+    let (cx, cy) = r.centre();
+    let d = ((cx - w / 2.0).powi(2) + (cy - h / 2.0).powi(2)).sqrt();
+    let half_diagonal = (w * w + h * h).sqrt() / 2.0;
+    let centrality = (1.0 - d / half_diagonal).clamp(0.0, 1.0);
+    r.area() / (w * h) * centrality
+}
+
+/// `[x, y, w, h]` to Frigate's `[x1, y1, x2, y2]`.
+pub fn corners(b: [u32; 4]) -> [u32; 4] {
+    [
+        b[0],
+        b[1],
+        b[0].saturating_add(b[2]),
+        b[1].saturating_add(b[3]),
+    ]
+}
+
+/// Where an event's snapshot files go, relative to the output directory.
+pub fn snapshot_paths(id: &str) -> (String, String) {
+    (
+        format!("{SNAPSHOT_DIR}/{id}-crop.jpg"),
+        format!("{SNAPSHOT_DIR}/{id}-frame.jpg"),
+    )
+}
+
+/// The snapshots' directory under the output directory.
+pub const SNAPSHOT_DIR: &str = "events";
+
+/// A snapshot to write: the event's best view improved in this frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SnapshotWanted {
+    pub event_id: String,
+    /// `[x, y, w, h]` in the frame's pixels.
+    pub bbox: [u32; 4],
+    pub snapshot: Snapshot,
+}
+
+/// What one frame changed.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Step {
+    /// In order: ends, then news and updates.
+    pub messages: Vec<EventMessage>,
+    /// Snapshots to write before the messages go out.
+    pub snapshots: Vec<SnapshotWanted>,
+}
+
+#[derive(Debug, Clone)]
+struct Track {
+    world: Rect,
+    /// World pixels per second.
+    velocity: (f64, f64),
+    last_seen: f64,
+    seen: u32,
+    /// The world box and the event at the last report (`None` until the
+    /// track is confirmed).
+    reported: Option<(Rect, Event)>,
+    /// The event as it stands.
+    event: Event,
+    best_score: f64,
+}
+
+/// Associates movers across frames into events.
+#[derive(Debug, Clone)]
+pub struct Tracker {
+    settings: TrackerSettings,
+    camera: String,
+    tracks: Vec<Track>,
+    next_serial: u64,
+}
+
+impl Tracker {
+    pub fn new(camera: &str, settings: TrackerSettings) -> Self {
+        Tracker {
+            settings,
+            camera: camera.to_string(),
+            tracks: Vec::new(),
+            next_serial: 0,
+        }
+    }
+
+    /// Tracks under way (confirmed or not).
+    pub fn active(&self) -> usize {
+        self.tracks.len()
+    }
+
+    /// Takes one frame's movers; says which events began, changed or ended.
+    pub fn step(&mut self, frame: FrameMovers<'_>) -> Step {
+        let s = self.settings;
+        let mut step = Step::default();
+        // Ends first: an event unseen for long enough is over, whatever
+        // this frame shows.
+        step.messages.extend(self.end_unseen(frame.time));
+
+        let shift = pan_shift_px(s.focal_px, frame.pan_deg);
+        let boxes: Vec<([u32; 4], Rect)> = frame
+            .movers
+            .iter()
+            .filter(|(b, pixels)| *pixels >= s.min_pixels && b[2] > 0 && b[3] > 0)
+            .map(|(b, _)| (*b, Rect::from_xywh(*b).shifted(-shift, 0.0)))
+            .collect();
+
+        // Every (track, box) pair that overlaps enough, best first; greedy.
+        let mut pairs = Vec::new();
+        for (t, track) in self.tracks.iter().enumerate() {
+            let dt = (frame.time - track.last_seen).max(0.0);
+            let predicted = track
+                .world
+                .shifted(track.velocity.0 * dt, track.velocity.1 * dt)
+                .grown(s.grow);
+            for (b, (_, world)) in boxes.iter().enumerate() {
+                let iou = predicted.iou(&world.grown(s.grow));
+                if iou >= s.min_overlap {
+                    pairs.push((iou, t, b));
+                }
+            }
+        }
+        pairs.sort_by(|a, b| b.0.total_cmp(&a.0));
+        let mut track_taken = vec![false; self.tracks.len()];
+        let mut box_taken = vec![false; boxes.len()];
+        for (_, t, b) in pairs {
+            if track_taken[t] || box_taken[b] {
+                continue;
+            }
+            track_taken[t] = true;
+            box_taken[b] = true;
+            let (pixels, world) = boxes[b];
+            if let Some(m) = self.see(t, pixels, world, &frame, &mut step.snapshots) {
+                step.messages.push(m);
+            }
+        }
+        for (b, (pixels, world)) in boxes.iter().enumerate() {
+            if box_taken[b] {
+                continue;
+            }
+            self.start(*pixels, *world, &frame);
+            let t = self.tracks.len() - 1;
+            if let Some(m) = self.confirm_or_update(t, &frame, &mut step.snapshots) {
+                step.messages.push(m);
+            }
+        }
+        step
+    }
+
+    /// Ends every event (at shutdown).
+    pub fn finish(&mut self) -> Vec<EventMessage> {
+        self.end_unseen(f64::INFINITY)
+    }
+
+    /// A snapshot that could not be written: the event has none from it.
+    pub fn snapshot_failed(&mut self, event_id: &str) {
+        if let Some(track) = self.tracks.iter_mut().find(|t| t.event.id == event_id) {
+            track.event.snapshot = None;
+            track.event.has_snapshot = false;
+            track.best_score = 0.0;
+        }
+    }
+
+    fn end_unseen(&mut self, now: f64) -> Vec<EventMessage> {
+        let end_after = self.settings.end_after_s;
+        let mut ended = Vec::new();
+        self.tracks.retain(|track| {
+            if now - track.last_seen <= end_after {
+                return true;
+            }
+            // A track never confirmed was never an event.
+            if let Some((_, before)) = &track.reported {
+                let before = before.clone();
+                let mut after = track.event.clone();
+                after.end_time = Some(track.last_seen);
+                ended.push(EventMessage {
+                    kind: EventKind::End,
+                    before: Some(before),
+                    after,
+                });
+            }
+            false
+        });
+        ended
+    }
+
+    fn start(&mut self, pixels: [u32; 4], world: Rect, frame: &FrameMovers<'_>) {
+        let serial = self.next_serial;
+        self.next_serial += 1;
+        let id = format!("{:.3}-{serial}", frame.time);
+        let event = Event {
+            id,
+            camera: self.camera.clone(),
+            label: LABEL.to_string(),
+            bbox: corners(pixels),
+            area: pixels[2] as u64 * pixels[3] as u64,
+            start_time: frame.time,
+            end_time: None,
+            frame_time: frame.time,
+            cycle: frame.cycle,
+            frame_file: frame.file.to_string(),
+            frames: 1,
+            has_snapshot: false,
+            snapshot: None,
+            lens_coverage: frame.lens_coverage,
+        };
+        self.tracks.push(Track {
+            world,
+            velocity: (0.0, 0.0),
+            last_seen: frame.time,
+            seen: 1,
+            reported: None,
+            event,
+            best_score: 0.0,
+        });
+    }
+
+    /// Track `t` seen again at `world` (`pixels` in the frame).
+    fn see(
+        &mut self,
+        t: usize,
+        pixels: [u32; 4],
+        world: Rect,
+        frame: &FrameMovers<'_>,
+        snapshots: &mut Vec<SnapshotWanted>,
+    ) -> Option<EventMessage> {
+        let track = &mut self.tracks[t];
+        let dt = frame.time - track.last_seen;
+        if dt > 1e-6 {
+            let (c0, c1) = (track.world.centre(), world.centre());
+            let v = ((c1.0 - c0.0) / dt, (c1.1 - c0.1) / dt);
+            // Smoothed: one box that grew on one side is not a sprint.
+            track.velocity = if track.seen == 1 {
+                v
+            } else {
+                (
+                    0.5 * track.velocity.0 + 0.5 * v.0,
+                    0.5 * track.velocity.1 + 0.5 * v.1,
+                )
+            };
+        }
+        track.world = world;
+        track.last_seen = frame.time;
+        track.seen += 1;
+        track.event.bbox = corners(pixels);
+        track.event.area = pixels[2] as u64 * pixels[3] as u64;
+        track.event.frame_time = frame.time;
+        track.event.cycle = frame.cycle;
+        track.event.frame_file = frame.file.to_string();
+        track.event.frames = track.seen;
+        track.event.lens_coverage = frame.lens_coverage;
+        self.confirm_or_update(t, frame, snapshots)
+    }
+
+    /// After track `t` took this frame's box: its snapshot, and the message
+    /// it is worth (new once confirmed, update once changed enough).
+    fn confirm_or_update(
+        &mut self,
+        t: usize,
+        frame: &FrameMovers<'_>,
+        snapshots: &mut Vec<SnapshotWanted>,
+    ) -> Option<EventMessage> {
+        let s = self.settings;
+        let track = &mut self.tracks[t];
+        let [x1, y1, x2, y2] = track.event.bbox;
+        let pixels = [x1, y1, x2 - x1, y2 - y1];
+        let score = snapshot_score(pixels, frame.width, frame.height);
+        let confirmed = track.seen >= s.confirm_frames.max(1);
+        if confirmed && score > track.best_score {
+            track.best_score = score;
+            let (crop, whole) = snapshot_paths(&track.event.id);
+            let snapshot = Snapshot {
+                crop,
+                frame: whole,
+                frame_time: frame.time,
+                bbox: track.event.bbox,
+                score,
+            };
+            track.event.snapshot = Some(snapshot.clone());
+            track.event.has_snapshot = true;
+            snapshots.push(SnapshotWanted {
+                event_id: track.event.id.clone(),
+                bbox: pixels,
+                snapshot,
+            });
+        }
+        let Some((reported_world, _)) = &track.reported else {
+            if !confirmed {
+                return None;
+            }
+            track.reported = Some((track.world, track.event.clone()));
+            return Some(EventMessage {
+                kind: EventKind::New,
+                before: None,
+                after: track.event.clone(),
+            });
+        };
+        if !changed_enough(reported_world, &track.world, &s) {
+            return None;
+        }
+        let after = track.event.clone();
+        let (_, before) = track
+            .reported
+            .replace((track.world, after.clone()))
+            .expect("reported above");
+        Some(EventMessage {
+            kind: EventKind::Update,
+            before: Some(before),
+            after,
+        })
+    }
+}
+
+/// Whether a box moved or changed size enough since it was last reported.
+pub fn changed_enough(reported: &Rect, now: &Rect, s: &TrackerSettings) -> bool {
+    let (a, b) = (reported.centre(), now.centre());
+    let moved = ((a.0 - b.0).powi(2) + (a.1 - b.1).powi(2)).sqrt();
+    let side = reported.width().max(reported.height()).max(1.0);
+    let ratio = (now.area().max(1.0) / reported.area().max(1.0)).max(1e-9);
+    moved >= s.update_move * side || ratio >= s.update_area || 1.0 / ratio >= s.update_area
+}
