@@ -9,7 +9,7 @@
 #                               system), cpio, e2fsprogs and kmod (its images)
 set -eu
 
-packages="libclang-dev pkg-config"
+packages="libclang-dev pkg-config mosquitto mosquitto-clients"
 case "${1:-}" in
     "") ;;
     --vm) packages="$packages qemu-system-x86 mmdebstrap cpio e2fsprogs kmod" ;;

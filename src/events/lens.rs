@@ -167,3 +167,115 @@ impl LensJudge {
         (health, flipped)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn disc(mask: &mut [u8], width: usize, cx: usize, cy: usize, r: usize) {
+        let height = mask.len() / width;
+        for y in cy.saturating_sub(r)..(cy + r + 1).min(height) {
+            for x in cx.saturating_sub(r)..(cx + r + 1).min(width) {
+                let (dx, dy) = (x as f64 - cx as f64, y as f64 - cy as f64);
+                if dx * dx + dy * dy <= (r * r) as f64 {
+                    mask[y * width + x] = 255;
+                }
+            }
+        }
+    }
+
+    fn sample(time: f64, coverage: f64) -> LensSample {
+        LensSample {
+            time,
+            coverage,
+            drops: 0,
+            mud: 0,
+            from_mask: true,
+        }
+    }
+
+    #[test]
+    fn blobs_split_into_drops_and_mud_by_size() {
+        let (w, h) = (640, 480);
+        let mut mask = vec![0u8; w * h];
+        disc(&mut mask, w, 50, 50, 6); // ~113 px: a drop
+        disc(&mut mask, w, 200, 50, 8); // ~200 px: a drop
+        disc(&mut mask, w, 400, 300, 20); // ~1250 px: mud (>= 461 px)
+        mask[470 * w + 600] = 255; // one pixel: speckle
+        let b = count_blobs(&mask, w, &LensSettings::default());
+        assert_eq!((b.drops, b.mud), (2, 1));
+        assert_eq!(b.pixels, mask.iter().filter(|&&v| v > 0).count() as u64);
+    }
+
+    #[test]
+    fn diagonal_neighbours_are_one_blob() {
+        let w = 10;
+        let mut mask = vec![0u8; w * 10];
+        for i in 0..6 {
+            mask[i * w + i] = 255;
+        }
+        let b = count_blobs(&mask, w, &LensSettings::default());
+        assert_eq!(b.drops + b.mud, 1);
+    }
+
+    #[test]
+    fn needs_cleaning_waits_for_the_coverage_to_last_and_clears_with_hysteresis() {
+        let s = LensSettings {
+            dirty_after_s: 10.0,
+            ..LensSettings::default()
+        };
+        let mut j = LensJudge::new("cam", s);
+        // Dirty, but a clean frame in between restarts the wait.
+        for t in 0..8 {
+            assert!(!j.observe(sample(t as f64, 0.08)).1);
+        }
+        j.observe(sample(8.0, 0.01));
+        for t in 9..19 {
+            assert!(!j.observe(sample(t as f64, 0.08)).1, "at {t}");
+        }
+        let (health, flipped) = j.observe(sample(19.0, 0.08));
+        assert!(flipped && health.needs_cleaning);
+        assert_eq!(health.since, 19.0);
+        // Between the marks (0.03 .. 0.05) it stays dirty however long.
+        for t in 20..60 {
+            let (h, f) = j.observe(sample(t as f64, 0.04));
+            assert!(h.needs_cleaning && !f);
+            assert_eq!(h.since, 19.0);
+        }
+        // Below the clean mark for the hold time: clean.
+        for t in 60..70 {
+            assert!(!j.observe(sample(t as f64, 0.01)).1);
+        }
+        let (health, flipped) = j.observe(sample(70.0, 0.01));
+        assert!(flipped && !health.needs_cleaning);
+    }
+
+    proptest! {
+        #[test]
+        fn separate_discs_are_counted_one_each(
+            n in 0usize..8,
+            r in 2usize..9,
+        ) {
+            let w = 400;
+            let mut mask = vec![0u8; w * 60];
+            for i in 0..n {
+                disc(&mut mask, w, 25 + 48 * i, 30, r);
+            }
+            let s = LensSettings { mud_min_fraction: 1.0, ..LensSettings::default() };
+            let b = count_blobs(&mask, w, &s);
+            prop_assert_eq!(b.drops as usize, n);
+            prop_assert_eq!(b.mud, 0);
+        }
+
+        #[test]
+        fn coverage_always_below_the_mark_never_needs_cleaning(
+            coverages in proptest::collection::vec(0.0f64..0.05, 1..200),
+        ) {
+            let mut j = LensJudge::new("cam", LensSettings { dirty_after_s: 1.0, ..LensSettings::default() });
+            for (t, c) in coverages.iter().enumerate() {
+                prop_assert!(!j.observe(sample(t as f64, *c)).0.needs_cleaning);
+            }
+        }
+    }
+}

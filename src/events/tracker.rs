@@ -476,3 +476,232 @@ pub fn changed_enough(reported: &Rect, now: &Rect, s: &TrackerSettings) -> bool 
     let ratio = (now.area().max(1.0) / reported.area().max(1.0)).max(1e-9);
     moved >= s.update_move * side || ratio >= s.update_area || 1.0 / ratio >= s.update_area
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    const F: f64 = 560.0;
+
+    fn settings() -> TrackerSettings {
+        TrackerSettings {
+            focal_px: F,
+            end_after_s: 3.0,
+            ..TrackerSettings::default()
+        }
+    }
+
+    /// A frame showing `boxes` (home pixels) from pan `pan_deg`.
+    fn frame(time: f64, pan_deg: f64, movers: &[([u32; 4], u32)]) -> FrameMovers<'_> {
+        FrameMovers {
+            time,
+            cycle: time as u64,
+            file: "f.png",
+            width: 640,
+            height: 480,
+            pan_deg,
+            movers,
+            lens_coverage: Some(0.01),
+        }
+    }
+
+    /// `[x, y, w, h]` of a home-pixel box seen from `pan_deg`.
+    fn seen_from(home: [f64; 4], pan_deg: f64) -> [u32; 4] {
+        let x = home[0] + pan_shift_px(F, pan_deg);
+        [
+            x.round() as u32,
+            home[1] as u32,
+            home[2] as u32,
+            home[3] as u32,
+        ]
+    }
+
+    fn kinds(messages: &[EventMessage]) -> Vec<EventKind> {
+        messages.iter().map(|m| m.kind).collect()
+    }
+
+    #[test]
+    fn the_pan_shift_is_f_tan_theta() {
+        assert!((pan_shift_px(F, 5.0) - F * 5f64.to_radians().tan()).abs() < 1e-9);
+        assert!(pan_shift_px(F, 5.0) > 48.0 && pan_shift_px(F, 5.0) < 49.5);
+        assert_eq!(pan_shift_px(F, 0.0), 0.0);
+        assert!(pan_shift_px(F, -5.0) < 0.0);
+    }
+
+    #[test]
+    fn the_frame_pan_follows_the_estimate() {
+        // Commanded 5, the images say 4: a frame at +5 is really at +4.
+        assert!((frame_pan_deg(Some(5.0), 0.0, Some(5.0), Some(4.0)) - 4.0).abs() < 1e-12);
+        assert_eq!(frame_pan_deg(Some(0.0), 0.0, Some(5.0), Some(4.0)), 0.0);
+        assert_eq!(frame_pan_deg(Some(7.0), 2.0, None, None), 5.0);
+        // An estimate of the other sign is not believed.
+        assert_eq!(frame_pan_deg(Some(5.0), 0.0, Some(5.0), Some(-4.0)), 5.0);
+        assert_eq!(frame_pan_deg(None, 0.0, Some(5.0), Some(5.0)), 0.0);
+    }
+
+    #[test]
+    fn a_still_mover_seen_across_a_pan_is_one_event() {
+        // A 20-px-wide person standing still: the 49-px pan shift moves the
+        // box right off itself, so without compensation it would be a
+        // second event.
+        let mut t = Tracker::new("cam", settings());
+        let home = [300.0, 200.0, 20.0, 60.0];
+        let mut all = Vec::new();
+        for i in 0..6 {
+            let pan = if i % 2 == 0 { 0.0 } else { 5.0 };
+            let movers = [(seen_from(home, pan), 1000)];
+            all.extend(t.step(frame(i as f64 * 0.5, pan, &movers)).messages);
+        }
+        assert_eq!(kinds(&all), vec![EventKind::New]);
+        assert_eq!(t.active(), 1);
+        let end = t.step(frame(10.0, 0.0, &[])).messages;
+        assert_eq!(kinds(&end), vec![EventKind::End]);
+        assert_eq!(end[0].after.id, all[0].after.id);
+        assert_eq!(end[0].after.end_time, Some(2.5));
+        assert_eq!(end[0].after.frames, 6);
+    }
+
+    #[test]
+    fn without_compensation_the_same_mover_would_split() {
+        // The check above would be vacuous if the boxes overlapped anyway.
+        let home = [300.0, 200.0, 20.0, 60.0];
+        let a = Rect::from_xywh(seen_from(home, 0.0)).grown(0.5);
+        let b = Rect::from_xywh(seen_from(home, 5.0)).grown(0.5);
+        assert!(a.iou(&b) < settings().min_overlap);
+    }
+
+    #[test]
+    fn a_walker_gives_new_then_updates_then_end() {
+        let mut t = Tracker::new("cam", settings());
+        let mut all = Vec::new();
+        // 60 px/s, a frame every half second, alternating pans.
+        for i in 0..20 {
+            let time = i as f64 * 0.5;
+            let pan = if i % 2 == 0 { 0.0 } else { 5.0 };
+            let home = [100.0 + 60.0 * time, 200.0, 24.0, 70.0];
+            let movers = [(seen_from(home, pan), 1200)];
+            all.extend(t.step(frame(time, pan, &movers)).messages);
+        }
+        all.extend(t.step(frame(20.0, 0.0, &[])).messages);
+        let k = kinds(&all);
+        assert_eq!(k.first(), Some(&EventKind::New));
+        assert_eq!(k.last(), Some(&EventKind::End));
+        assert!(k.iter().filter(|&&k| k == EventKind::Update).count() >= 3);
+        assert_eq!(k.iter().filter(|&&k| k == EventKind::New).count(), 1);
+        let id = &all[0].after.id;
+        assert!(all.iter().all(|m| &m.after.id == id));
+        // An update's `before` is the event as last reported.
+        for pair in all.windows(2) {
+            if pair[1].kind == EventKind::Update {
+                assert_eq!(pair[1].before.as_ref(), Some(&pair[0].after));
+            }
+        }
+    }
+
+    #[test]
+    fn a_blob_seen_once_is_no_event() {
+        let mut t = Tracker::new("cam", settings());
+        let mut all = t.step(frame(0.0, 0.0, &[([50, 50, 10, 10], 80)])).messages;
+        all.extend(t.step(frame(1.0, 5.0, &[([400, 300, 12, 9], 80)])).messages);
+        all.extend(t.step(frame(10.0, 0.0, &[])).messages);
+        assert!(all.is_empty(), "{all:?}");
+        assert_eq!(t.active(), 0);
+    }
+
+    #[test]
+    fn tiny_movers_are_ignored() {
+        let mut t = Tracker::new("cam", settings());
+        for i in 0..5 {
+            let step = t.step(frame(i as f64, 0.0, &[([50, 50, 3, 3], 9)]));
+            assert!(step.messages.is_empty());
+        }
+        assert_eq!(t.active(), 0);
+    }
+
+    #[test]
+    fn two_movers_apart_are_two_events() {
+        let mut t = Tracker::new("cam", settings());
+        let mut all = Vec::new();
+        for i in 0..4 {
+            let movers = [([50, 100, 20, 50], 800), ([500, 100, 20, 50], 800)];
+            all.extend(t.step(frame(i as f64, 0.0, &movers)).messages);
+        }
+        assert_eq!(kinds(&all), vec![EventKind::New, EventKind::New]);
+        assert_ne!(all[0].after.id, all[1].after.id);
+    }
+
+    #[test]
+    fn the_snapshot_is_the_largest_most_central_view() {
+        let edge = snapshot_score([0, 0, 40, 80], 640, 480);
+        let centre = snapshot_score([300, 200, 40, 80], 640, 480);
+        let small = snapshot_score([310, 230, 10, 20], 640, 480);
+        assert!(centre > edge && centre > small);
+        // Walking from the left edge across the middle to the right edge.
+        let mut t = Tracker::new("cam", settings());
+        let mut wanted = Vec::new();
+        for i in 0..20u32 {
+            let b = [20 + 30 * i, 200, 40, 80];
+            wanted.extend(t.step(frame(i as f64 * 0.2, 0.0, &[(b, 3200)])).snapshots);
+        }
+        let best = wanted.last().unwrap();
+        // Centre x 310 is the nearest of the path to the frame's 320.
+        assert_eq!(best.bbox, [290, 200, 40, 80]);
+        assert_eq!(best.snapshot.crop, snapshot_paths(&best.event_id).0);
+        assert!(
+            wanted
+                .windows(2)
+                .all(|w| w[1].snapshot.score > w[0].snapshot.score)
+        );
+    }
+
+    #[test]
+    fn finish_ends_every_event() {
+        let mut t = Tracker::new("cam", settings());
+        for i in 0..3 {
+            t.step(frame(i as f64, 0.0, &[([50, 100, 20, 50], 800)]));
+        }
+        let end = t.finish();
+        assert_eq!(kinds(&end), vec![EventKind::End]);
+        assert_eq!(t.active(), 0);
+    }
+
+    proptest! {
+        #[test]
+        fn iou_is_symmetric_and_bounded(
+            a in (0u32..500, 0u32..500, 1u32..200, 1u32..200),
+            b in (0u32..500, 0u32..500, 1u32..200, 1u32..200),
+        ) {
+            let ra = Rect::from_xywh([a.0, a.1, a.2, a.3]);
+            let rb = Rect::from_xywh([b.0, b.1, b.2, b.3]);
+            let (x, y) = (ra.iou(&rb), rb.iou(&ra));
+            prop_assert!((x - y).abs() < 1e-12);
+            prop_assert!((0.0..=1.0).contains(&x));
+            prop_assert!((ra.iou(&ra) - 1.0).abs() < 1e-12);
+        }
+
+        #[test]
+        fn one_walker_at_any_speed_and_pan_is_one_event(
+            // Up to 20 px a frame, staying in the frame.
+            step_px in -20.0f64..20.0,
+            pan_deg in -8.0f64..8.0,
+            x0 in 230.0f64..380.0,
+            interval in 0.2f64..0.6,
+        ) {
+            let mut t = Tracker::new("cam", settings());
+            let mut all = Vec::new();
+            for i in 0..12 {
+                let time = i as f64 * interval;
+                let pan = if i % 2 == 0 { 0.0 } else { pan_deg };
+                let home = [x0 + step_px * i as f64, 200.0, 24.0, 70.0];
+                let movers = [(seen_from(home, pan), 1200)];
+                all.extend(t.step(frame(time, pan, &movers)).messages);
+            }
+            all.extend(t.finish());
+            let news = all.iter().filter(|m| m.kind == EventKind::New).count();
+            let ends = all.iter().filter(|m| m.kind == EventKind::End).count();
+            prop_assert_eq!(news, 1);
+            prop_assert_eq!(ends, 1);
+        }
+    }
+}
