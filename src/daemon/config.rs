@@ -4,6 +4,7 @@
 //!
 //! `deploy/wiperd.toml` lists every option with its default; a test loads it.
 
+use super::events_stage::config::{EventsConfig, HooksConfig, LensConfig, MqttConfig};
 use super::output::{ImageFormat, OutputSettings};
 use super::retention::Limits;
 use crate::pipeline::{CameraModel, Params};
@@ -27,6 +28,11 @@ pub struct Config {
     pub output: OutputConfig,
     pub simulate: SimulateConfig,
     pub service: ServiceConfig,
+    // Issue 15: events, lens health, MQTT, hooks.
+    pub events: EventsConfig,
+    pub lens: LensConfig,
+    pub mqtt: MqttConfig,
+    pub hooks: HooksConfig,
 }
 
 /// `[service]`: the daemon process itself.
@@ -277,6 +283,10 @@ struct FileRest {
     output: OutputConfig,
     simulate: SimulateConfig,
     service: ServiceConfig,
+    events: EventsConfig,
+    lens: LensConfig,
+    mqtt: MqttConfig,
+    hooks: HooksConfig,
 }
 
 impl Default for FileRest {
@@ -289,6 +299,10 @@ impl Default for FileRest {
             output: c.output,
             simulate: c.simulate,
             service: c.service,
+            events: c.events,
+            lens: c.lens,
+            mqtt: c.mqtt,
+            hooks: c.hooks,
         }
     }
 }
@@ -358,6 +372,10 @@ pub fn parse(text: &str) -> Result<Config, String> {
         output: rest.output,
         simulate: rest.simulate,
         service: rest.service,
+        events: rest.events,
+        lens: rest.lens,
+        mqtt: rest.mqtt,
+        hooks: rest.hooks,
     })
 }
 
@@ -522,6 +540,7 @@ impl Config {
                 s.scene.max_pan_deg
             ));
         }
+        super::events_stage::config::validate(&self.events, &self.lens, &self.mqtt, &self.hooks)?;
         Ok(())
     }
 
@@ -570,6 +589,13 @@ impl Config {
         }
         if self.service != new.service {
             keys.push("service");
+        }
+        if self.events != new.events
+            || self.lens != new.lens
+            || self.mqtt != new.mqtt
+            || self.hooks != new.hooks
+        {
+            keys.push("events/lens/mqtt/hooks");
         }
         keys
     }
@@ -919,6 +945,10 @@ mod tests {
                     .collect(),
             ),
             ("simulate.scene", fields_of::<SceneConfig>()),
+            ("events", fields_of::<EventsConfig>()),
+            ("lens", fields_of::<LensConfig>()),
+            ("mqtt", fields_of::<MqttConfig>()),
+            ("hooks", fields_of::<HooksConfig>()),
         ];
         for (section, fields) in sections {
             expected.extend(fields.into_iter().map(|f| format!("{section}.{f}")));

@@ -49,6 +49,7 @@ pub mod capture_core;
 pub mod config;
 pub mod counters;
 pub mod cycle;
+pub mod events_stage;
 pub mod hardware;
 pub mod notify;
 pub mod observe;
@@ -243,6 +244,13 @@ async fn run_async(args: DaemonArgs, config: Config) -> Result<(), Failure> {
             _ = interrupt.recv() => info!("SIGINT: stopping"),
         }
     };
+    // Issue 15: the events stage watches the written frames.
+    let watchers = observe::Watchers::default();
+    let events = events_stage::start(
+        events_stage::EventsSettings::from_config(&config, model.focal_px),
+        &watchers,
+    )
+    .map_err(|m| Failure::new(Failure::CONFIG, m))?;
     let settings = ServiceSettings {
         home_deg: config.pan.home_deg,
         cycles: args.cycles,
@@ -250,9 +258,11 @@ async fn run_async(args: DaemonArgs, config: Config) -> Result<(), Failure> {
         write_queue: config.output.queue_frames,
         notifier: notifier.clone(),
         drain_timeout: config.service.stop_timeout(),
+        watchers,
         ..ServiceSettings::default()
     };
     let summary = service::serve(rig, restorer, writer, settings, live_rx, shutdown).await;
+    events.finish(Duration::from_secs(3)).await;
     notifier.stopping();
     drop(sim_handles);
     info!(

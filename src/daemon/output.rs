@@ -604,7 +604,7 @@ pub fn append_line(target: &mut impl LogTarget, line: &[u8]) -> io::Result<()> {
     Ok(())
 }
 
-fn append_to_log(log: &Path, line: &[u8]) -> io::Result<()> {
+pub fn append_to_log(log: &Path, line: &[u8]) -> io::Result<()> {
     let mut file = OpenOptions::new().append(true).create(true).open(log)?;
     append_line(&mut file, line)
 }

@@ -318,6 +318,17 @@ impl Tracker {
         }
     }
 
+    /// Events reported and not ended.
+    pub fn reported(&self) -> usize {
+        self.tracks.iter().filter(|t| t.reported.is_some()).count()
+    }
+
+    /// Ends the events unseen for `end_after_s` at `now` (Unix seconds),
+    /// for when no frame comes.
+    pub fn expire(&mut self, now: f64) -> Vec<EventMessage> {
+        self.end_unseen(now)
+    }
+
     fn end_unseen(&mut self, now: f64) -> Vec<EventMessage> {
         let end_after = self.settings.end_after_s;
         let mut ended = Vec::new();
