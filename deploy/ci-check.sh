@@ -69,6 +69,7 @@ expect_file /lib/systemd/system/wiperd.service 644
 expect_file /lib/systemd/system/wiperd@.service 644
 expect_file /usr/share/doc/wiperd/README.md 644
 expect_file /usr/share/doc/wiperd/examples/99-wiperd.rules 644
+expect_file /usr/share/doc/wiperd/examples/wiperd-mqtt.conf 644
 if [ -f deploy/wiperd.toml ]; then
     expect_file /etc/wiperd/wiperd.toml 644
     cmp -s deploy/wiperd.toml "$root/etc/wiperd/wiperd.toml" || fail "installed config differs from deploy/wiperd.toml"
@@ -117,6 +118,33 @@ for unit in "$units/wiperd.service" "$units/wiperd@ci.service"; do
         ok "$name exposure $exposure (at most $MAX_EXPOSURE)"
     fi
 done
+
+# With MQTT on: each unit with the drop-in systemd/wiperd-mqtt.conf (as
+# shipped, and with a LAN broker's address) still scores at most the limit,
+# and keeps IP traffic denied but for the broker.
+for unit in "$units/wiperd.service" "$units/wiperd@ci.service"; do
+    for broker in 127.0.0.1 192.0.2.10; do
+        name="$(basename "$unit" .service)+mqtt($broker)"
+        combined="$units/mqtt-$broker-$(basename "$unit")"
+        { cat "$unit"; sed "s/^IPAddressAllow=127.0.0.1$/IPAddressAllow=$broker/" "$UNIT_DIR/wiperd-mqtt.conf"; } >"$combined"
+        if ! out=$(systemd-analyze verify "$combined" 2>&1) || [ -n "$out" ]; then
+            fail "systemd-analyze verify $name: $out"
+        fi
+        exposure=$(systemd-analyze security --offline=true "$combined" 2>&1 \
+            | sed -n 's/.*Overall exposure level for [^:]*: \([0-9][0-9.]*\).*/\1/p')
+        if [ -z "$exposure" ]; then
+            fail "systemd-analyze security $name gave no exposure level"
+        elif awk -v e="$exposure" -v max="$MAX_EXPOSURE" 'BEGIN { exit !(e > max) }'; then
+            fail "$name exposure $exposure is above $MAX_EXPOSURE"
+        else
+            ok "$name exposure $exposure (at most $MAX_EXPOSURE)"
+        fi
+    done
+done
+for line in "PrivateNetwork=no" "IPAddressAllow=127.0.0.1" "RestrictAddressFamilies=AF_UNIX AF_INET AF_INET6"; do
+    grep -qxF "$line" "$UNIT_DIR/wiperd-mqtt.conf" || fail "wiperd-mqtt.conf lacks '$line'"
+done
+grep -q '^IPAddressDeny=' "$UNIT_DIR/wiperd-mqtt.conf" && fail "wiperd-mqtt.conf must not reset IPAddressDeny="
 
 # The gate itself must be able to fail: the unit without its capability and
 # system-call lines scores well above the limit.

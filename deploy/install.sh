@@ -47,6 +47,7 @@ install -D -m 0755 "$bin" "$DESTDIR$PREFIX/bin/wiperd"
 install -D -m 0644 systemd/wiperd.service "$DESTDIR$UNITDIR/wiperd.service"
 install -D -m 0644 systemd/wiperd@.service "$DESTDIR$UNITDIR/wiperd@.service"
 install -D -m 0644 deploy/99-wiperd.rules "$DESTDIR$DOCDIR/examples/99-wiperd.rules"
+install -D -m 0644 systemd/wiperd-mqtt.conf "$DESTDIR$DOCDIR/examples/wiperd-mqtt.conf"
 install -D -m 0644 deploy/README.md "$DESTDIR$DOCDIR/README.md"
 
 # The config is the admin's once installed: never overwrite it; put the new
