@@ -9,7 +9,9 @@
 #                               system), cpio, e2fsprogs and kmod (its images)
 set -eu
 
-packages="libclang-dev pkg-config"
+# chromium: the web view's test drives it headless (tests/integration/web.rs);
+# fonts-dejavu-core gives its screenshot legible text.
+packages="libclang-dev pkg-config chromium fonts-dejavu-core"
 case "${1:-}" in
     "") ;;
     --vm) packages="$packages qemu-system-x86 mmdebstrap cpio e2fsprogs kmod" ;;

@@ -21,5 +21,6 @@ pub mod ptz_cmd;
 pub mod replay;
 pub mod restore;
 pub mod stream;
+pub mod web;
 
 pub use failure::Failure;

@@ -27,6 +27,32 @@ pub struct Config {
     pub output: OutputConfig,
     pub simulate: SimulateConfig,
     pub service: ServiceConfig,
+    pub http: HttpConfig,
+}
+
+/// `[http]`: the read-only web view and Prometheus metrics (off unless
+/// `listen` is set, or `--http`).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct HttpConfig {
+    /// Address to serve on, e.g. `127.0.0.1:8780`; unset: no server.
+    pub listen: Option<std::net::SocketAddr>,
+    /// A file holding the token every request must carry (`Authorization:
+    /// Bearer TOKEN` or `?token=TOKEN`); required to listen on anything
+    /// but loopback.
+    pub token_file: Option<PathBuf>,
+    /// Connections served at once; more are closed on arrival.
+    pub max_connections: usize,
+}
+
+impl Default for HttpConfig {
+    fn default() -> Self {
+        HttpConfig {
+            listen: None,
+            token_file: None,
+            max_connections: 64,
+        }
+    }
 }
 
 /// `[service]`: the daemon process itself.
@@ -277,6 +303,7 @@ struct FileRest {
     output: OutputConfig,
     simulate: SimulateConfig,
     service: ServiceConfig,
+    http: HttpConfig,
 }
 
 impl Default for FileRest {
@@ -289,6 +316,7 @@ impl Default for FileRest {
             output: c.output,
             simulate: c.simulate,
             service: c.service,
+            http: c.http,
         }
     }
 }
@@ -358,6 +386,7 @@ pub fn parse(text: &str) -> Result<Config, String> {
         output: rest.output,
         simulate: rest.simulate,
         service: rest.service,
+        http: rest.http,
     })
 }
 
@@ -497,6 +526,21 @@ impl Config {
                 "service.stop_timeout_s: must be 0 to 3600 seconds (below the unit's TimeoutStopSec=), got {t}"
             ));
         }
+        let h = &self.http;
+        if let Some(addr) = h.listen
+            && !addr.ip().is_loopback()
+            && h.token_file.is_none()
+        {
+            return Err(format!(
+                "http.token_file: required to listen on {addr}, which is not loopback; set [http] token_file or listen on 127.0.0.1"
+            ));
+        }
+        if !(1..=4096).contains(&h.max_connections) {
+            return Err(format!(
+                "http.max_connections: must be 1..=4096, got {}",
+                h.max_connections
+            ));
+        }
         let s = &self.simulate;
         if !(s.fps.is_finite() && s.fps >= 1.0 && s.fps <= 240.0) {
             return Err(format!("simulate.fps: must be 1 to 240, got {}", s.fps));
@@ -571,6 +615,9 @@ impl Config {
         if self.service != new.service {
             keys.push("service");
         }
+        if self.http != new.http {
+            keys.push("http");
+        }
         keys
     }
 }
@@ -578,6 +625,21 @@ impl Config {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn http_is_off_by_default_and_a_non_loopback_listen_needs_a_token_file() {
+        assert_eq!(Config::default().http.listen, None);
+        let local = parse("[http]\nlisten = \"127.0.0.1:8780\"").unwrap();
+        local.validate().unwrap();
+        let open = parse("[http]\nlisten = \"0.0.0.0:8780\"").unwrap();
+        let err = open.validate().unwrap_err();
+        assert!(err.starts_with("http.token_file: required"), "{err}");
+        let with_token =
+            parse("[http]\nlisten = \"0.0.0.0:8780\"\ntoken_file = \"/etc/wiperd/token\"").unwrap();
+        with_token.validate().unwrap();
+        let err = parse("[http]\nlisten = \"nowhere\"").unwrap_err();
+        assert!(err.starts_with("http.listen:"), "{err}");
+    }
 
     #[test]
     fn empty_file_is_the_defaults() {

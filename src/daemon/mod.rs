@@ -98,6 +98,10 @@ pub struct DaemonArgs {
     /// Stop after N pairs (cycles) and exit 0.
     #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..))]
     pub cycles: Option<u64>,
+    /// Serve the live view and /metrics on ADDR, e.g. 127.0.0.1:8780
+    /// (config: http.listen).
+    #[arg(long, value_name = "ADDR")]
+    pub http: Option<std::net::SocketAddr>,
 }
 
 /// Reads the config file (if any), applies the flags over it and validates.
@@ -118,6 +122,9 @@ pub fn load_config(args: &DaemonArgs) -> Result<Config, Failure> {
     }
     if let Some(dir) = &args.output {
         config.output.dir = dir.clone();
+    }
+    if let Some(addr) = args.http {
+        config.http.listen = Some(addr);
     }
     config.validate().map_err(|m| match &args.config {
         Some(path) => config_failure(format!(
@@ -171,6 +178,10 @@ async fn run_async(args: DaemonArgs, config: Config) -> Result<(), Failure> {
     let mut term = signal(SignalKind::terminate()).map_err(signal_failure)?;
     let mut interrupt = signal(SignalKind::interrupt()).map_err(signal_failure)?;
     let mut hangup = signal(SignalKind::hangup()).map_err(signal_failure)?;
+
+    let counters = Arc::new(counters::Counters::default());
+    let watchers = observe::Watchers::default();
+    crate::web::start_from_config(&config, args.simulate, &watchers, &counters).await?;
 
     let opened = {
         let config = config.clone();
@@ -250,6 +261,8 @@ async fn run_async(args: DaemonArgs, config: Config) -> Result<(), Failure> {
         write_queue: config.output.queue_frames,
         notifier: notifier.clone(),
         drain_timeout: config.service.stop_timeout(),
+        watchers,
+        counters,
         ..ServiceSettings::default()
     };
     let summary = service::serve(rig, restorer, writer, settings, live_rx, shutdown).await;

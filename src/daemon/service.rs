@@ -63,6 +63,8 @@ pub struct ServiceSettings {
     pub drain_timeout: Duration,
     /// Shown every frame written (events, the web view).
     pub watchers: Watchers,
+    /// The run's counts; created here so that the web view reads them too.
+    pub counters: Arc<Counters>,
 }
 
 impl Default for ServiceSettings {
@@ -79,6 +81,7 @@ impl Default for ServiceSettings {
             backoff: (Duration::from_millis(500), Duration::from_secs(10)),
             drain_timeout: Duration::from_secs(2),
             watchers: Watchers::default(),
+            counters: Arc::new(Counters::default()),
         }
     }
 }
@@ -94,7 +97,7 @@ pub async fn serve(
     live: watch::Receiver<Live>,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Summary {
-    let counters = Arc::new(Counters::default());
+    let counters = settings.counters.clone();
     let stop = Shutdown::new();
     {
         let stop = stop.clone();

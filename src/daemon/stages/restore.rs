@@ -89,6 +89,7 @@ fn note(batch: &Batch, calibration: &mut Calibration, counters: &Counters) {
                 ms = r.ms,
                 "pair restored"
             );
+            counters.observe_pair(r.ms / 1000.0, r.commanded_deg, r.estimated_deg);
             if let Some(issue) = calibration.observe(r.commanded_deg, r.seed_deg, r.estimated_deg) {
                 counters.bump(|s| &mut s.calibration_warnings);
                 warn!(event = "calibration_warning", "{}", issue.message());
