@@ -6,3 +6,4 @@ mod replay;
 mod restore;
 mod sequences;
 mod sim;
+mod web;
