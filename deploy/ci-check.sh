@@ -129,6 +129,29 @@ else
     fail "a unit without CapabilityBoundingSet= and SystemCallFilter= scored '$weak'; is the exposure parsed right?"
 fi
 
+# The web view's drop-ins (systemd/http*.conf): each unit with each drop-in
+# appended (as systemd applies it) verifies cleanly and stays within the
+# exposure limit; the default units above stay without network.
+for dropin in "$UNIT_DIR"/http*.conf; do
+    [ -e "$dropin" ] || continue
+    for unit in "$units/wiperd.service" "$units/wiperd@ci.service"; do
+        name="$(basename "$dropin" .conf)-$(basename "$unit")"
+        cat "$unit" "$dropin" >"$units/$name"
+        if ! out=$(systemd-analyze verify "$units/$name" 2>&1) || [ -n "$out" ]; then
+            fail "systemd-analyze verify $name: $out"
+        fi
+        exposure=$(systemd-analyze security --offline=true "$units/$name" 2>&1 \
+            | sed -n 's/.*Overall exposure level for [^:]*: \([0-9][0-9.]*\).*/\1/p')
+        if [ -n "$exposure" ] && ! awk -v e="$exposure" -v max="$MAX_EXPOSURE" 'BEGIN { exit !(e > max) }'; then
+            ok "$name exposure $exposure (at most $MAX_EXPOSURE)"
+        else
+            fail "$name exposure '$exposure' is above $MAX_EXPOSURE"
+        fi
+        rm -f "$units/$name"
+    done
+    grep -qx 'IPAddressAllow=localhost' "$dropin" || fail "$(basename "$dropin") must allow localhost"
+done
+
 # --- 4. hardening lines, one by one
 required="NoNewPrivileges=yes
 CapabilityBoundingSet=

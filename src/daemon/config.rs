@@ -973,6 +973,7 @@ mod tests {
             ),
             ("output.retention", fields_of::<RetentionConfig>()),
             ("service", fields_of::<ServiceConfig>()),
+            ("http", fields_of::<HttpConfig>()),
             (
                 "simulate",
                 fields_of::<SimulateConfig>()

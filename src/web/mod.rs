@@ -26,6 +26,7 @@ pub mod frames;
 pub mod guard;
 pub mod history;
 pub mod metrics;
+pub mod recent;
 pub mod routes;
 
 use crate::daemon::counters::Counters;
@@ -67,6 +68,10 @@ pub struct Tracked {
     /// The latest lens coverage, fraction.
     pub lens_coverage: Option<f64>,
     pub needs_cleaning: Option<bool>,
+    /// The events stage's lens health, once it said any (then the frames'
+    /// own noise fractions are no longer used).
+    pub lens: Option<crate::events::LensHealth>,
+    pub events: recent::RecentEvents,
 }
 
 /// Shared by every request.
@@ -127,21 +132,45 @@ impl Server {
     }
 }
 
-/// Follows every written frame: the frame rate and the coverage history.
+/// Follows every written frame (the frame rate), the events and the lens
+/// health (the coverage history).
 async fn track(state: Arc<WebState>) {
-    let mut frames = state.settings.watchers.frames();
+    let watchers = &state.settings.watchers;
+    let (mut frames, mut events, mut lens) = (watchers.frames(), watchers.events(), watchers.lens());
     loop {
-        let frame = match frames.recv().await {
-            Ok(frame) => frame,
-            Err(RecvError::Lagged(_)) => continue,
-            Err(RecvError::Closed) => return,
-        };
-        let mut t = state.tracked();
-        t.fps.frame(state.started.elapsed());
-        // The frame's own noise fraction until the lens tracker says more.
-        if let Some(coverage) = frame.record.noise_fraction {
-            t.lens_coverage = Some(coverage);
-            t.coverage.record(unix_seconds(frame.wall_time), coverage);
+        tokio::select! {
+            frame = frames.recv() => match frame {
+                Ok(frame) => {
+                    let mut t = state.tracked();
+                    t.fps.frame(state.started.elapsed());
+                    // The frame's own noise fraction until the lens
+                    // tracker says more.
+                    if let (None, Some(coverage)) = (&t.lens, frame.record.noise_fraction) {
+                        t.lens_coverage = Some(coverage);
+                        t.coverage.record(unix_seconds(frame.wall_time), coverage);
+                    }
+                }
+                Err(RecvError::Lagged(_)) => {}
+                Err(RecvError::Closed) => return,
+            },
+            message = events.recv() => match message {
+                Ok(message) => state.tracked().events.record(&message),
+                Err(RecvError::Lagged(_)) => {}
+                Err(RecvError::Closed) => return,
+            },
+            changed = lens.changed() => {
+                if changed.is_err() {
+                    return;
+                }
+                let health = lens.borrow_and_update().clone();
+                if let Some(health) = health {
+                    let mut t = state.tracked();
+                    t.lens_coverage = Some(health.coverage);
+                    t.needs_cleaning = Some(health.needs_cleaning);
+                    t.coverage.record(health.time.max(0.0) as u64, health.coverage);
+                    t.lens = Some(health);
+                }
+            }
         }
     }
 }

@@ -42,6 +42,8 @@ pub fn router(state: Arc<WebState>) -> Router {
         .route("/api/status", get(status))
         .route("/api/live", get(live))
         .route("/api/frame/latest.jpg", get(latest_jpeg))
+        .route("/api/events", get(events))
+        .route("/api/events/{id}/snapshot.jpg", get(snapshot))
         .route("/metrics", get(metrics_text))
         .fallback(|| async { (StatusCode::NOT_FOUND, "not found\n") })
         .layer(middleware::from_fn_with_state(state.clone(), guard))
@@ -124,7 +126,12 @@ fn live_status(state: &WebState) -> Value {
             "dropped": s.dropped,
             "write_failures": s.write_failures,
         },
-        "lens": { "coverage": t.lens_coverage, "needs_cleaning": t.needs_cleaning },
+        "lens": { "coverage": t.lens_coverage, "needs_cleaning": t.needs_cleaning, "health": t.lens },
+        "events": {
+            "total": t.events.total(),
+            // Changes whenever an event begins, moves or ends.
+            "latest": t.events.newest(1).first().map(|e| format!("{}:{}:{}", e.id, e.frames, e.end_time.is_some())),
+        },
         "frame": frame,
     })
 }
@@ -197,7 +204,7 @@ async fn metrics_text(State(state): State<Arc<WebState>>) -> Response {
         distributions: state.settings.counters.distributions(),
         lens_coverage,
         needs_cleaning,
-        events_total: 0,
+        events_total: state.tracked().events.total(),
         jpeg_encodes: state.cache.encodes(),
     };
     (
@@ -205,4 +212,87 @@ async fn metrics_text(State(state): State<Arc<WebState>>) -> Response {
         metrics::render(&snapshot),
     )
         .into_response()
+}
+
+#[derive(Debug, serde::Deserialize)]
+struct EventsQuery {
+    limit: Option<usize>,
+}
+
+/// `/api/events?limit=N` (default 10, at most [`super::recent::KEPT`]):
+/// the newest events, each with `snapshot_url` when it has a snapshot.
+async fn events(State(state): State<Arc<WebState>>, Query(q): Query<EventsQuery>) -> Response {
+    let limit = q.limit.unwrap_or(10).min(super::recent::KEPT);
+    let events = state.tracked().events.newest(limit);
+    let listed: Vec<Value> = events
+        .into_iter()
+        .map(|e| {
+            let url = e
+                .snapshot
+                .is_some()
+                .then(|| format!("api/events/{}/snapshot.jpg", e.id));
+            let mut v = json!(e);
+            v["snapshot_url"] = json!(url);
+            v
+        })
+        .collect();
+    axum::Json(json!({ "events": listed })).into_response()
+}
+
+/// The largest snapshot served, bytes (a crop is a few kilobytes).
+const MAX_SNAPSHOT_BYTES: u64 = 8 << 20;
+
+/// `/api/events/{id}/snapshot.jpg`: the crop of a known event. The id is
+/// looked up, never used as a path; the event's own path must stay inside
+/// the output directory.
+async fn snapshot(
+    State(state): State<Arc<WebState>>,
+    axum::extract::Path(id): axum::extract::Path<String>,
+) -> Response {
+    let not_found = || (StatusCode::NOT_FOUND, "not found\n").into_response();
+    let crop = state
+        .tracked()
+        .events
+        .find(&id)
+        .and_then(|e| e.snapshot.as_ref())
+        .map(|s| s.crop.clone());
+    let Some(path) = crop.as_deref().and_then(inside_output) else {
+        return not_found();
+    };
+    let file = state.settings.output_dir.join(path);
+    let read = tokio::task::spawn_blocking(move || {
+        use std::io::Read;
+        let mut bytes = Vec::new();
+        std::fs::File::open(file)?
+            .take(MAX_SNAPSHOT_BYTES)
+            .read_to_end(&mut bytes)?;
+        Ok::<_, std::io::Error>(bytes)
+    })
+    .await;
+    match read {
+        Ok(Ok(bytes)) => ([(header::CONTENT_TYPE, "image/jpeg")], bytes).into_response(),
+        _ => not_found(),
+    }
+}
+
+/// `relative` if it names a file below the output directory: relative,
+/// with no `..`, root or prefix component.
+fn inside_output(relative: &str) -> Option<&std::path::Path> {
+    use std::path::Component;
+    let path = std::path::Path::new(relative);
+    let plain = path.components().all(|c| matches!(c, Component::Normal(_)));
+    (plain && !relative.is_empty()).then_some(path)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::inside_output;
+
+    #[test]
+    fn snapshot_paths_stay_inside_the_output_directory() {
+        assert!(inside_output("events/2026-12-15/1.0-0-crop.jpg").is_some());
+        for bad in ["", "/etc/passwd", "../x.jpg", "events/../../x", "a/./../b"] {
+            assert!(inside_output(bad).is_none(), "{bad}");
+        }
+    }
 }

@@ -16,6 +16,7 @@ const body = document.body;
 const toggle = $("overlay-toggle");
 let shown = "";
 let lastStatus = null;
+let eventsShown = null;
 
 function text(id, value) { $(id).textContent = value; }
 function upDown(id, part) {
@@ -77,6 +78,10 @@ function update(s) {
   text("captured", s.counts.captured);
   text("dropped", s.counts.dropped);
   body.dataset.dropped = String(s.counts.dropped);
+  if (s.events && s.events.latest !== eventsShown) {
+    eventsShown = s.events.latest;
+    refreshEvents();
+  }
   const f = s.frame;
   if (!f) return;
   text("frame-id", f.id + (f.restored ? "" : " (unrestored: " + (f.reason || "?") + ")"));
@@ -113,6 +118,40 @@ function drawCoverage(history) {
   }
   svg.replaceChildren(...children);
   svg.dataset.points = String(points.length);
+}
+
+function clock(unix) {
+  return new Date(unix * 1000).toLocaleTimeString([], { hour12: false });
+}
+
+async function refreshEvents() {
+  let list;
+  try {
+    const r = await fetch(url("api/events", { limit: 10 }));
+    if (!r.ok) return;
+    list = (await r.json()).events;
+  } catch (e) { return; }
+  const ol = $("events");
+  ol.replaceChildren(...list.map((e) => {
+    const li = document.createElement("li");
+    li.dataset.id = e.id;
+    if (e.snapshot_url) {
+      const img = document.createElement("img");
+      img.alt = "snapshot of event " + e.id;
+      img.src = url(e.snapshot_url);
+      li.append(img);
+    }
+    const what = document.createElement("div");
+    const label = document.createElement("div");
+    label.textContent = e.label + " — " + e.frames + " frames" + (e.end_time ? "" : " (ongoing)");
+    const when = document.createElement("div");
+    when.className = "when";
+    when.textContent = clock(e.start_time) + (e.end_time ? " – " + clock(e.end_time) : "");
+    what.append(label, when);
+    li.append(what);
+    return li;
+  }));
+  ol.dataset.count = String(list.length);
 }
 
 async function refreshHistory() {
