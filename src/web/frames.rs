@@ -165,7 +165,7 @@ pub(crate) mod tests {
 
     pub(crate) fn observed(cycle: u64, shade: u8, noise: bool) -> Arc<Observed> {
         let record: FrameRecord = serde_json::from_str(&format!(
-            r#"{{"time":"2026-12-15T05:00:00.000Z","cycle":{cycle},"sequence":{},"role":"rot","file":"f","restored":{noise},"movers":[{{"bbox":[1,2,3,4],"pixels":9,"frame":"rotated"}}]}}"#,
+            r#"{{"time":"2026-12-15T05:00:00.000Z","cycle":{cycle},"sequence":{},"role":"rotated","file":"f","restored":{noise},"movers":[{{"bbox":[1,2,3,4],"pixels":9,"frame":"rotated"}}]}}"#,
             cycle * 2
         ))
         .unwrap();

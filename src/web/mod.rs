@@ -136,7 +136,8 @@ impl Server {
 /// health (the coverage history).
 async fn track(state: Arc<WebState>) {
     let watchers = &state.settings.watchers;
-    let (mut frames, mut events, mut lens) = (watchers.frames(), watchers.events(), watchers.lens());
+    let (mut frames, mut events, mut lens) =
+        (watchers.frames(), watchers.events(), watchers.lens());
     loop {
         tokio::select! {
             frame = frames.recv() => match frame {

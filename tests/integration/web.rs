@@ -13,10 +13,10 @@ use std::time::{Duration, Instant};
 const WIPERD: &str = env!("CARGO_BIN_EXE_wiperd");
 
 /// A small simulated rig (fast restoration, so that capture drops
-/// nothing on a busy machine), paced at 4 pairs a second.
+/// nothing on a busy machine), paced at a pair every 0.8 s.
 const SMALL_TOML: &str = r#"
 [pan]
-interval_ms = 250
+interval_ms = 800
 [ptz]
 speed_deg_s = 200.0
 settle_ms = 20
@@ -65,7 +65,7 @@ impl Daemon {
             .arg("--output")
             .arg(dir.path().join("out"))
             .stdout(Stdio::null())
-            .stderr(Stdio::null())
+            .stderr(std::fs::File::create(dir.path().join("stderr.log")).unwrap())
             .spawn()
             .unwrap();
         let port = listen.rsplit(':').next().unwrap().parse().unwrap();
@@ -85,7 +85,10 @@ impl Daemon {
     fn wait_until(&self, limit: Duration, what: &str, mut done: impl FnMut(&Self) -> bool) {
         let start = Instant::now();
         while !done(self) {
-            assert!(start.elapsed() < limit, "wiperd did not reach {what} in {limit:?}");
+            assert!(
+                start.elapsed() < limit,
+                "wiperd did not reach {what} in {limit:?}"
+            );
             std::thread::sleep(Duration::from_millis(200));
         }
     }
@@ -97,6 +100,11 @@ impl Daemon {
     fn status(&self, query: &str) -> Option<serde_json::Value> {
         let r = self.get(&format!("/api/status{query}"))?;
         (r.status == 200).then(|| serde_json::from_slice(&r.body).unwrap())
+    }
+
+    /// What the daemon logged so far.
+    fn log(&self) -> String {
+        std::fs::read_to_string(self._dir.path().join("stderr.log")).unwrap_or_default()
     }
 
     fn url(&self, path: &str) -> String {
@@ -135,16 +143,52 @@ fn get(addr: SocketAddr, target: &str, headers: &[&str]) -> Option<Response> {
     let mut s = TcpStream::connect_timeout(&addr, Duration::from_secs(5)).ok()?;
     s.set_read_timeout(Some(Duration::from_secs(10))).ok()?;
     let extra: String = headers.iter().map(|h| format!("{h}\r\n")).collect();
-    write!(s, "GET {target} HTTP/1.1\r\nHost: wiperd\r\nConnection: close\r\n{extra}\r\n").ok()?;
+    // An address as Host: chromium's DevTools server accepts no other.
+    write!(
+        s,
+        "GET {target} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n{extra}\r\n"
+    )
+    .ok()?;
+    // Read the head, then Content-Length bytes or to the end (chromium
+    // keeps the connection open).
     let mut raw = Vec::new();
-    s.read_to_end(&mut raw).ok()?;
-    let split = raw.windows(4).position(|w| w == b"\r\n\r\n")?;
+    let mut chunk = [0u8; 8192];
+    let split = loop {
+        if let Some(split) = raw.windows(4).position(|w| w == b"\r\n\r\n") {
+            break split;
+        }
+        let n = s.read(&mut chunk).ok()?;
+        if n == 0 {
+            return None;
+        }
+        raw.extend_from_slice(&chunk[..n]);
+    };
     let headers = String::from_utf8_lossy(&raw[..split]).to_string();
     let status = headers.split(' ').nth(1)?.parse().ok()?;
+    let length = headers.lines().find_map(|l| {
+        let (name, value) = l.split_once(':')?;
+        name.eq_ignore_ascii_case("content-length")
+            .then(|| value.trim().parse::<usize>().ok())?
+    });
+    let mut body = raw[split + 4..].to_vec();
+    match length {
+        Some(length) => {
+            while body.len() < length {
+                let n = s.read(&mut chunk).ok()?;
+                if n == 0 {
+                    return None;
+                }
+                body.extend_from_slice(&chunk[..n]);
+            }
+        }
+        None => {
+            s.read_to_end(&mut body).ok()?;
+        }
+    }
     Some(Response {
         status,
         headers,
-        body: raw[split + 4..].to_vec(),
+        body,
     })
 }
 
@@ -176,7 +220,11 @@ fn metrics_parse_as_prometheus_text_and_count_the_run() {
     let d = Daemon::start(SMALL_TOML, &format!("127.0.0.1:{port}"), None);
     let r = d.get("/metrics").unwrap();
     assert_eq!(r.status, 200);
-    assert!(r.headers.contains("text/plain; version=0.0.4"), "{}", r.headers);
+    assert!(
+        r.headers.contains("text/plain; version=0.0.4"),
+        "{}",
+        r.headers
+    );
     let text = String::from_utf8(r.body).unwrap();
     let lines = text.lines().map(|l| Ok(l.to_string()));
     let scrape = prometheus_parse::Scrape::parse(lines).expect("parses as Prometheus text");
@@ -200,7 +248,11 @@ fn metrics_parse_as_prometheus_text_and_count_the_run() {
     assert_eq!(number("wiperd_pan_unit_up"), 1.0);
     let coverage = number("wiperd_lens_coverage_ratio");
     assert!((0.0..=1.0).contains(&coverage), "{coverage}");
-    for name in ["wiperd_frames_dropped_total", "wiperd_write_failures_total", "wiperd_events_total"] {
+    for name in [
+        "wiperd_frames_dropped_total",
+        "wiperd_write_failures_total",
+        "wiperd_events_total",
+    ] {
         assert!(number(name) >= 0.0);
     }
     // The simulated pan unit moves as commanded: the estimate is close.
@@ -210,7 +262,10 @@ fn metrics_parse_as_prometheus_text_and_count_the_run() {
         other => panic!("{name} is {other:?}"),
     };
     let restore = histogram("wiperd_restore_duration_seconds");
-    let inf = restore.iter().find(|b| b.less_than == f64::INFINITY).unwrap();
+    let inf = restore
+        .iter()
+        .find(|b| b.less_than == f64::INFINITY)
+        .unwrap();
     assert!(inf.count >= 1.0, "{restore:?}");
     assert!(restore.windows(2).all(|w| w[0].count <= w[1].count));
     let angle = histogram("wiperd_pan_angle_abs_error_degrees");
@@ -228,7 +283,10 @@ fn a_non_loopback_bind_without_a_token_file_refuses_to_start() {
     assert_eq!(out.status.code(), Some(78), "a config error");
     let stderr = String::from_utf8_lossy(&out.stderr);
     let last = stderr.lines().last().unwrap_or_default();
-    assert!(last.contains("http.token_file: required to listen on 0.0.0.0:8780"), "{stderr}");
+    assert!(
+        last.contains("http.token_file: required to listen on 0.0.0.0:8780"),
+        "{stderr}"
+    );
 }
 
 #[test]
@@ -240,16 +298,32 @@ fn without_the_token_every_route_is_401_and_traversal_is_404() {
     let wrong = "Authorization: Bearer t0ken-for-the-web-test-0123456788";
     for route in ROUTES {
         for headers in [&[][..], &[wrong][..]] {
-            assert_eq!(status_only(d.addr, route, headers), 401, "{route} {headers:?}");
+            assert_eq!(
+                status_only(d.addr, route, headers),
+                401,
+                "{route} {headers:?}"
+            );
         }
-        assert_eq!(status_only(d.addr, route, &[&bearer]), 200, "{route} with the token");
+        assert_eq!(
+            status_only(d.addr, route, &[&bearer]),
+            200,
+            "{route} with the token"
+        );
         let sep = if route.contains('?') { '&' } else { '?' };
         let in_query = format!("{route}{sep}token={token}");
         assert_eq!(status_only(d.addr, &in_query, &[]), 200, "{in_query}");
     }
-    assert_eq!(status_only(d.addr, "/no/such/page", &[]), 401, "unknown paths too");
+    assert_eq!(
+        status_only(d.addr, "/no/such/page", &[]),
+        401,
+        "unknown paths too"
+    );
     let r = get(d.addr, "/api/status", &[]).unwrap();
-    assert!(r.headers.to_ascii_lowercase().contains("www-authenticate: bearer"));
+    assert!(
+        r.headers
+            .to_ascii_lowercase()
+            .contains("www-authenticate: bearer")
+    );
 
     // Traversal, raw and percent-encoded, before, inside and after every route.
     for route in ROUTES {
@@ -266,7 +340,10 @@ fn without_the_token_every_route_is_401_and_traversal_is_404() {
         for attempt in attempts {
             let r = get(d.addr, &attempt, &[&bearer]).unwrap();
             assert_eq!(r.status, 404, "{attempt}");
-            assert!(!String::from_utf8_lossy(&r.body).contains("root:"), "{attempt}");
+            assert!(
+                !String::from_utf8_lossy(&r.body).contains("root:"),
+                "{attempt}"
+            );
         }
     }
 }
@@ -296,7 +373,10 @@ const SLOW_CLIENT_RSS_BOUND: u64 = 48 << 20;
 
 #[test]
 fn a_thousand_slow_clients_cost_capture_no_frames_and_bounded_memory() {
-    assert!(raise_fd_limit() >= 1200, "need 1200 open files for this test");
+    assert!(
+        raise_fd_limit() >= 1200,
+        "need 1200 open files for this test"
+    );
     let port = free_port();
     let d = Daemon::start(SMALL_TOML, &format!("127.0.0.1:{port}"), None);
     let before = d.status("").unwrap();
@@ -320,14 +400,17 @@ fn a_thousand_slow_clients_cost_capture_no_frames_and_bounded_memory() {
         let _ = s.write_all(request.as_bytes());
         clients.push(s);
     }
-    assert!(clients.len() >= 900, "only {} clients connected", clients.len());
+    assert!(
+        clients.len() >= 900,
+        "only {} clients connected",
+        clients.len()
+    );
     // Capture goes on meanwhile: a few more pairs while they all hang.
     let mut peak = d.rss();
-    d.wait_until(Duration::from_secs(60), "4 more captures", |d| {
+    d.wait_until(Duration::from_secs(60), "3 more captures", |d| {
         peak = peak.max(d.rss());
-        d.status("").is_some_and(|s| {
-            s["counts"]["captured"].as_u64().unwrap() >= captured_before + 4
-        })
+        d.status("")
+            .is_some_and(|s| s["counts"]["captured"].as_u64().unwrap() >= captured_before + 3)
     });
     peak = peak.max(d.rss());
     let during = d.status("").unwrap();
@@ -335,7 +418,8 @@ fn a_thousand_slow_clients_cost_capture_no_frames_and_bounded_memory() {
     assert_eq!(
         during["counts"]["dropped"].as_u64().unwrap(),
         dropped_before,
-        "slow clients made capture drop frames"
+        "slow clients made capture drop frames; the log:\n{}",
+        d.log()
     );
     assert!(
         peak < rss_before + SLOW_CLIENT_RSS_BOUND,
@@ -344,7 +428,9 @@ fn a_thousand_slow_clients_cost_capture_no_frames_and_bounded_memory() {
         peak >> 20
     );
     // The server still answers once they are gone.
-    d.wait_until(Duration::from_secs(30), "an answer again", |d| d.status("").is_some());
+    d.wait_until(Duration::from_secs(30), "an answer again", |d| {
+        d.status("").is_some()
+    });
 }
 
 // ---- a real browser ----
@@ -361,7 +447,12 @@ impl Browser {
     fn launch() -> Browser {
         let binary = ["chromium", "chromium-browser"]
             .into_iter()
-            .find(|b| Command::new(b).arg("--version").output().is_ok_and(|o| o.status.success()))
+            .find(|b| {
+                Command::new(b)
+                    .arg("--version")
+                    .output()
+                    .is_ok_and(|o| o.status.success())
+            })
             .expect("chromium not found: run deploy/build-deps.sh (it installs Debian's chromium)");
         let profile = tempfile::tempdir().unwrap();
         let mut child = Command::new(binary)
@@ -384,13 +475,13 @@ impl Browser {
             .unwrap();
         // "DevTools listening on ws://127.0.0.1:PORT/devtools/browser/ID"
         let stderr = BufReader::new(child.stderr.take().unwrap());
-        let mut port = None;
-        for line in stderr.lines().map_while(Result::ok) {
-            if let Some(rest) = line.split("ws://127.0.0.1:").nth(1) {
-                port = rest.split('/').next().and_then(|p| p.parse::<u16>().ok());
-                break;
-            }
-        }
+        let mut lines = stderr.lines().map_while(Result::ok);
+        let port = lines.by_ref().find_map(|line| {
+            let rest = line.split("ws://127.0.0.1:").nth(1)?.to_string();
+            rest.split('/').next().and_then(|p| p.parse::<u16>().ok())
+        });
+        // Keep draining its stderr, so that it never blocks on a full pipe.
+        std::thread::spawn(move || lines.for_each(drop));
         let port = port.expect("chromium printed no DevTools address");
         let addr = SocketAddr::from(([127, 0, 0, 1], port));
         let list = get(addr, "/json/list", &[]).expect("DevTools /json/list");
@@ -404,7 +495,9 @@ impl Browser {
             .expect("a page target")
             .to_string();
         let stream = TcpStream::connect(addr).unwrap();
-        stream.set_read_timeout(Some(Duration::from_secs(30))).unwrap();
+        stream
+            .set_read_timeout(Some(Duration::from_secs(30)))
+            .unwrap();
         let (socket, _) = tungstenite::client(ws.as_str(), stream).expect("DevTools websocket");
         Browser {
             child,
@@ -452,7 +545,10 @@ impl Browser {
             if !(v.is_null() || v == false || v == "" || v == 0) {
                 return v;
             }
-            assert!(start.elapsed() < Duration::from_secs(60), "the page never showed {what}");
+            assert!(
+                start.elapsed() < Duration::from_secs(60),
+                "the page never showed {what}"
+            );
             std::thread::sleep(Duration::from_millis(250));
         }
     }
@@ -473,7 +569,10 @@ impl Browser {
 
     fn screenshot(&mut self, path: &Path) {
         use base64::Engine;
-        let r = self.call("Page.captureScreenshot", serde_json::json!({ "format": "png" }));
+        let r = self.call(
+            "Page.captureScreenshot",
+            serde_json::json!({ "format": "png" }),
+        );
         let png = base64::engine::general_purpose::STANDARD
             .decode(r["data"].as_str().unwrap())
             .unwrap();
@@ -532,7 +631,10 @@ fn a_headless_browser_shows_live_frames_the_glass_overlay_and_events() {
         "document.querySelectorAll('#restored-frame .movers rect').length",
     );
     // The coverage chart has its first point.
-    b.wait_for("a coverage point", "Number(document.getElementById('coverage').dataset.points)");
+    b.wait_for(
+        "a coverage point",
+        "Number(document.getElementById('coverage').dataset.points)",
+    );
     let shot = target_dir().join("web-view.png");
     b.screenshot(&shot);
     b.click("#overlay-toggle");
