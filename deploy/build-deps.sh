@@ -11,7 +11,7 @@ set -eu
 
 # chromium: the web view's test drives it headless (tests/integration/web.rs);
 # fonts-dejavu-core gives its screenshot legible text.
-packages="libclang-dev pkg-config chromium fonts-dejavu-core"
+packages="libclang-dev pkg-config mosquitto mosquitto-clients chromium fonts-dejavu-core"
 case "${1:-}" in
     "") ;;
     --vm) packages="$packages qemu-system-x86 mmdebstrap cpio e2fsprogs kmod" ;;
