@@ -7,3 +7,4 @@ mod replay;
 mod restore;
 mod sequences;
 mod sim;
+mod web;
