@@ -4,13 +4,13 @@
 //!
 //! A machine never reads a clock or a port: time is given to it as the time
 //! since the exchange began, bytes as they arrived. The drivers carry the
-//! actions out over a [`SerialLink`] ([`drive`]); tests feed them scripted
+//! actions out over a [`Link`] ([`drive`]); tests feed them scripted
 //! events, split at any point, with no pty and no sleep.
 
 #![warn(missing_docs)]
 
 use crate::error::Result;
-use crate::serial::SerialLink;
+use crate::transport::Link;
 use std::time::{Duration, Instant};
 
 /// What happened since the last action.
@@ -126,7 +126,7 @@ impl<E: std::fmt::Display> Unanswered<E> {
 
 /// Carries out `exchange` over `link`: writes wait at most `write_timeout`.
 pub(crate) fn drive<X: Exchange>(
-    link: &mut SerialLink,
+    link: &mut dyn Link,
     write_timeout: Duration,
     exchange: &mut X,
 ) -> Result<X::Output> {

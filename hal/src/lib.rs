@@ -14,6 +14,7 @@ pub mod ptz;
 pub mod serial;
 pub mod sim;
 pub mod time;
+pub mod transport;
 pub mod v4l2;
 pub mod visca;
 

@@ -216,6 +216,18 @@ impl PtzSettings {
     }
 }
 
+/// The protocol for the unit at `path`: the URL scheme's, or `given` for a
+/// tty (Pelco-D where none is given). A `given` protocol that contradicts
+/// the scheme is refused with one line saying so.
+pub fn resolve_protocol(path: &str, given: Option<Protocol>) -> Result<Protocol, String> {
+    let endpoint = crate::transport::Endpoint::parse(path)?;
+    match (endpoint.protocol(), given) {
+        (Some(scheme), Some(given)) => endpoint.check_protocol(given).map(|()| scheme),
+        (Some(scheme), None) => Ok(scheme),
+        (None, given) => Ok(given.unwrap_or(Protocol::PelcoD)),
+    }
+}
+
 /// Either driver, chosen by [`PtzSettings::protocol`].
 #[derive(Debug)]
 pub enum PanDriver {
@@ -251,13 +263,19 @@ impl PanDriver {
     }
 }
 
-/// Opens the serial port at `path` and the driver for `settings.protocol`.
+/// Opens the link at `path` (a tty path, or a URL such as
+/// `visca-ip://camera`, see [`crate::transport::Endpoint`]) and the driver
+/// for `settings.protocol`, which must agree with a URL's scheme
+/// ([`resolve_protocol`] picks it from the scheme).
 ///
 /// VISCA assigns addresses, clears the interface and reads the position
 /// here, so a silent or miswired camera fails now; Pelco-D with position
 /// feedback queries the position once for the same reason.
 pub fn open_pan(path: &str, settings: &PtzSettings) -> Result<PanDriver> {
     settings.check()?;
+    crate::transport::Endpoint::parse(path)
+        .and_then(|endpoint| endpoint.check_protocol(settings.protocol))
+        .map_err(|m| Error::new(ErrorKind::InvalidInput, m))?;
     match settings.protocol {
         Protocol::PelcoD => pelco_d::PelcoD::open_checked(path, settings).map(PanDriver::PelcoD),
         Protocol::Visca => visca::Visca::open_checked(path, settings).map(PanDriver::Visca),

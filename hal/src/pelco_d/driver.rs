@@ -1,4 +1,4 @@
-//! The Pelco-D pan driver: the codec over a [`SerialLink`].
+//! The Pelco-D pan driver: the codec over a [`Link`] (serial or network).
 
 #![warn(missing_docs)]
 
@@ -8,7 +8,7 @@ use crate::error::{Error, ErrorKind, Result};
 use crate::exchange::drive;
 use crate::pan::{MoveDone, MoveEvidence, PanAxis};
 use crate::ptz::{MAX_WAIT, PtzSettings, check_angle, move_wait, normalize_deg, not_open};
-use crate::serial::SerialLink;
+use crate::transport::{self, Link};
 use std::time::{Duration, Instant};
 
 /// Distance assumed for the settle time when the start of a move is unknown.
@@ -18,7 +18,7 @@ const UNKNOWN_DISTANCE_DEG: f64 = 180.0;
 #[derive(Debug)]
 pub struct PelcoD {
     /// The open port; `None` after a reopen failed.
-    link: Option<SerialLink>,
+    link: Option<Box<dyn Link>>,
     path: String,
     settings: PtzSettings,
     decoder: Decoder,
@@ -50,7 +50,7 @@ impl PelcoD {
 
     /// [`PelcoD::open`] with settings already validated.
     pub(crate) fn open_checked(path: &str, settings: &PtzSettings) -> Result<PelcoD> {
-        let link = SerialLink::open(path, settings.baud)?;
+        let link = transport::open(path, settings.baud, settings.reply_timeout())?;
         let mut dome = PelcoD {
             link: Some(link),
             path: path.to_string(),
@@ -82,9 +82,9 @@ impl PelcoD {
         self.commanded_deg
     }
 
-    fn link(&mut self) -> Result<&mut SerialLink> {
+    fn link(&mut self) -> Result<&mut dyn Link> {
         match &mut self.link {
-            Some(link) => Ok(link),
+            Some(link) => Ok(link.as_mut()),
             None => Err(not_open("Pelco-D dome", &self.path)),
         }
     }

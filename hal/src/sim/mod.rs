@@ -4,6 +4,7 @@
 
 pub mod camera;
 pub mod ptz;
+mod ptz_net;
 pub mod rng;
 pub mod scene;
 pub mod sequence;

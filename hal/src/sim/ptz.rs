@@ -10,11 +10,13 @@
 use crate::pelco_d::codec::{self as pelco, Command as PelcoCommand};
 use crate::ptz::{Protocol, normalize_deg};
 use crate::sim::PanSource;
+use crate::sim::ptz_net::{self, NetFaults, Wire};
 use crate::time::Timestamp;
+use crate::transport::{Endpoint, Scheme};
 use crate::visca::codec::{self as visca, Request};
 use serialport::{SerialPort, TTYPort};
 use std::fmt;
-use std::io::{Read, Write};
+use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use std::sync::atomic::{AtomicBool, AtomicU8, AtomicUsize, Ordering};
@@ -182,6 +184,7 @@ struct Shared {
     error_code: AtomicU8,
     commands: AtomicUsize,
     log: Mutex<Vec<String>>,
+    net: Arc<NetFaults>,
 }
 
 /// Most entries kept in the command log.
@@ -310,6 +313,39 @@ impl SimPtz {
         master
             .set_timeout(Duration::from_millis(5))
             .map_err(std::io::Error::from)?;
+        SimPtz::serve_wire(opts, Box::new(master), path, slave, Arc::default())
+    }
+
+    /// Serves the protocol of `scheme` on a socket at `listen`, a loopback
+    /// address (port 0: any free one); [`SimPtz::address`] is then its URL.
+    /// Lost and doubled datagrams are set with [`SimPtz::set_datagram_faults`].
+    pub fn serve_net(
+        opts: SimPtzOptions,
+        scheme: Scheme,
+        listen: SocketAddr,
+    ) -> std::io::Result<SimPtz> {
+        let opts = SimPtzOptions {
+            protocol: scheme.protocol(),
+            ..opts
+        };
+        SimPtz::check(&opts)?;
+        let net = Arc::new(NetFaults::default());
+        let (wire, local) = ptz_net::listen(scheme, listen, net.clone())?;
+        let url = Endpoint::Net {
+            scheme,
+            host: local.ip().to_string(),
+            port: local.port(),
+        };
+        SimPtz::serve_wire(opts, wire, PathBuf::from(url.to_string()), None, net)
+    }
+
+    fn serve_wire(
+        opts: SimPtzOptions,
+        wire: Box<dyn Wire>,
+        path: PathBuf,
+        slave: Option<TTYPort>,
+        net: Arc<NetFaults>,
+    ) -> std::io::Result<SimPtz> {
         let now = Timestamp::now();
         let start = normalize_deg(opts.start_deg);
         let shared = Arc::new(Shared {
@@ -323,6 +359,7 @@ impl SimPtz {
             error_code: AtomicU8::new(opts.error_code),
             commands: AtomicUsize::new(0),
             log: Mutex::new(Vec::new()),
+            net,
         });
         let stop = Arc::new(AtomicBool::new(false));
         let thread = {
@@ -330,7 +367,7 @@ impl SimPtz {
             let stop = stop.clone();
             std::thread::Builder::new()
                 .name(format!("sim-{}", opts.protocol))
-                .spawn(move || Server::new(opts, master, shared).run(&stop))?
+                .spawn(move || Server::new(opts, wire, shared).run(&stop))?
         };
         Ok(SimPtz {
             path,
@@ -341,9 +378,40 @@ impl SimPtz {
         })
     }
 
-    /// The slave side of the pty: what a driver opens.
+    /// The slave side of the pty: what a driver opens (for a unit on the
+    /// network, its URL).
     pub fn tty_path(&self) -> &Path {
         &self.path
+    }
+
+    /// What to give a driver (`--ptz`, `pan.device`): the tty path or the
+    /// URL.
+    pub fn address(&self) -> String {
+        self.path.to_string_lossy().into_owned()
+    }
+
+    /// Loses and doubles datagrams (on UDP) with these probabilities, 0..=1.
+    pub fn set_datagram_faults(&self, loss: f64, duplicate: f64) {
+        let ppm = |p: f64| (p.clamp(0.0, 1.0) * 1e6).round() as u32;
+        self.shared.net.loss_ppm.store(ppm(loss), Ordering::Relaxed);
+        self.shared
+            .net
+            .duplicate_ppm
+            .store(ppm(duplicate), Ordering::Relaxed);
+    }
+
+    /// Datagrams lost and doubled so far.
+    pub fn datagrams_lost_and_doubled(&self) -> (usize, usize) {
+        (
+            self.shared.net.lost.load(Ordering::Relaxed),
+            self.shared.net.doubled.load(Ordering::Relaxed),
+        )
+    }
+
+    /// As a power cycle: a TCP client's connection drops, and a VISCA-over-IP
+    /// camera forgets its sequence count. Moves in flight are abandoned.
+    pub fn reboot(&self) {
+        self.shared.net.reboot.store(true, Ordering::Relaxed);
     }
 
     pub fn set_fault(&self, fault: Fault) {
@@ -392,7 +460,10 @@ impl Drop for SimPtz {
 /// The serving thread's state.
 struct Server {
     opts: SimPtzOptions,
-    master: TTYPort,
+    wire: Box<dyn Wire>,
+    /// The tag of the request being answered (its VISCA-over-IP sequence
+    /// number).
+    tag: u32,
     shared: Arc<Shared>,
     sign: f64,
     pelco: pelco::Decoder,
@@ -401,17 +472,19 @@ struct Server {
     visca_address: u8,
     tilt: i16,
     next_socket: u8,
-    /// VISCA moves in flight: socket and when their Completion is due.
-    in_flight: Vec<(u8, Timestamp)>,
+    /// VISCA moves in flight: socket, when their Completion is due, and the
+    /// tag of the command.
+    in_flight: Vec<(u8, Timestamp, u32)>,
 }
 
 impl Server {
-    fn new(opts: SimPtzOptions, master: TTYPort, shared: Arc<Shared>) -> Server {
+    fn new(opts: SimPtzOptions, wire: Box<dyn Wire>, shared: Arc<Shared>) -> Server {
         Server {
             sign: if opts.direction_sign < 0 { -1.0 } else { 1.0 },
             visca_address: opts.address,
             opts,
-            master,
+            wire,
+            tag: 0,
             shared,
             pelco: pelco::Decoder::new(),
             visca: visca::Decoder::new(),
@@ -424,15 +497,12 @@ impl Server {
     fn run(mut self, stop: &AtomicBool) {
         let mut buf = [0u8; 256];
         while !stop.load(Ordering::Relaxed) {
-            match self.master.read(&mut buf) {
-                Ok(0) => std::thread::sleep(Duration::from_millis(5)),
-                Ok(n) => match self.opts.protocol {
+            if let Some((n, tag)) = self.wire.recv(&mut buf) {
+                self.tag = tag;
+                match self.opts.protocol {
                     Protocol::PelcoD => self.serve_pelco(&buf[..n]),
                     Protocol::Visca => self.serve_visca(&buf[..n]),
-                },
-                Err(e) if e.kind() == std::io::ErrorKind::TimedOut => {}
-                // EIO and the like while no client holds the port: wait.
-                Err(_) => std::thread::sleep(Duration::from_millis(5)),
+                }
             }
             self.send_due_completions();
         }
@@ -446,8 +516,7 @@ impl Server {
         };
         let mut out = garbage.to_vec();
         out.extend_from_slice(bytes);
-        // A client that went away is not the simulator's problem.
-        let _ = self.master.write_all(&out);
+        self.wire.send(&out, self.tag);
     }
 
     fn now_deg(&self) -> f64 {
@@ -558,10 +627,7 @@ impl Server {
     fn start_visca_move(&mut self, counts: i32) {
         let now = Timestamp::now();
         // A new move supersedes one in flight: that one is over now.
-        for (socket, _) in std::mem::take(&mut self.in_flight) {
-            let a = self.reply_address();
-            self.send_reply(visca::completion(a, socket).to_vec());
-        }
+        self.complete_in_flight(|_| true);
         let target = self.sign * f64::from(counts) / self.opts.units_per_degree;
         let ends_at = {
             let speed = self.move_speed();
@@ -576,7 +642,25 @@ impl Server {
         if self.shared.fault() == Fault::SlowCompletion {
             due = due + Duration::from_millis(self.opts.slow_completion_ms);
         }
-        self.in_flight.push((socket, due));
+        self.in_flight.push((socket, due, self.tag));
+    }
+
+    /// Sends the Completions of the moves in flight that `due` picks, each
+    /// tagged as its command was.
+    fn complete_in_flight(&mut self, due: impl Fn(Timestamp) -> bool) {
+        let (done, waiting): (Vec<_>, Vec<_>) =
+            self.in_flight.iter().partition(|(_, at, _)| due(*at));
+        self.in_flight = waiting;
+        let tag = self.tag;
+        for (socket, _, command_tag) in done {
+            if self.shared.fault() == Fault::Silent {
+                continue;
+            }
+            self.tag = command_tag;
+            let a = self.reply_address();
+            self.send_reply(visca::completion(a, socket).to_vec());
+        }
+        self.tag = tag;
     }
 
     fn send_due_completions(&mut self) {
@@ -584,16 +668,7 @@ impl Server {
             return;
         }
         let now = Timestamp::now();
-        let (due, waiting): (Vec<_>, Vec<_>) =
-            self.in_flight.iter().partition(|(_, at)| *at <= now);
-        self.in_flight = waiting;
-        for (socket, _) in due {
-            if self.shared.fault() == Fault::Silent {
-                continue;
-            }
-            let a = self.reply_address();
-            self.send_reply(visca::completion(a, socket).to_vec());
-        }
+        self.complete_in_flight(|at| at <= now);
     }
 
     fn serve_visca(&mut self, bytes: &[u8]) {
@@ -657,9 +732,7 @@ impl Server {
                 }
                 Request::Stop { .. } => {
                     self.shared.motion.lock().unwrap().halt(Timestamp::now());
-                    for (socket, _) in std::mem::take(&mut self.in_flight) {
-                        self.send_reply(visca::completion(a, socket).to_vec());
-                    }
+                    self.complete_in_flight(|_| true);
                     let socket = self.take_socket();
                     self.send_reply(visca::ack(a, socket).to_vec());
                     self.send_reply(visca::completion(a, socket).to_vec());
@@ -679,6 +752,7 @@ impl Server {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::io::{Read, Write};
 
     #[test]
     fn motion_ramps_at_speed_and_stops_at_target() {

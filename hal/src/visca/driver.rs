@@ -1,4 +1,4 @@
-//! The VISCA pan driver: the codec over a [`SerialLink`].
+//! The VISCA pan driver: the codec over a [`Link`] (serial or network).
 
 #![warn(missing_docs)]
 
@@ -8,7 +8,7 @@ use crate::error::{Error, ErrorKind, Result};
 use crate::exchange::drive;
 use crate::pan::{MoveDone, MoveEvidence, PanAxis};
 use crate::ptz::{MAX_WAIT, PtzSettings, check_angle, move_wait, normalize_deg, not_open};
-use crate::serial::SerialLink;
+use crate::transport::{self, Link};
 use std::time::{Duration, Instant};
 
 /// Fastest pan of the EVI-D70 at speed code 0x18, degrees per second (its
@@ -23,7 +23,7 @@ const SOCKETS: usize = 16;
 #[derive(Debug)]
 pub struct Visca {
     /// The open port; `None` after a reopen failed.
-    link: Option<SerialLink>,
+    link: Option<Box<dyn Link>>,
     path: String,
     settings: PtzSettings,
     decoder: Decoder,
@@ -50,7 +50,8 @@ pub struct Visca {
 impl Visca {
     /// Opens the port, assigns addresses (Address Set), clears the
     /// interface (IF_Clear) and reads the position, so a silent or miswired
-    /// camera fails here.
+    /// camera fails here. Over VISCA over IP, which has no daisy chain, it
+    /// clears the camera's interface and reads the position.
     pub fn open(path: &str, settings: &PtzSettings) -> Result<Visca> {
         settings.check()?;
         Visca::open_checked(path, settings)
@@ -58,7 +59,7 @@ impl Visca {
 
     /// [`Visca::open`] with settings already validated.
     pub(crate) fn open_checked(path: &str, settings: &PtzSettings) -> Result<Visca> {
-        let link = SerialLink::open(path, settings.baud)?;
+        let link = transport::open(path, settings.baud, settings.reply_timeout())?;
         let speed_code =
             (settings.speed_deg_s / FASTEST_PAN_DEG_S * f64::from(codec::MAX_PAN_SPEED)).ceil();
         let mut cam = Visca {
@@ -80,6 +81,20 @@ impl Visca {
             completed: [false; SOCKETS],
             failed: [None; SOCKETS],
         };
+        let chained = cam.link.as_ref().is_some_and(|link| link.chained());
+        if !chained {
+            // VISCA over IP: one camera an address, nothing to number and
+            // no chain to broadcast to; clear the camera's own interface.
+            let address = cam.address;
+            cam.write(&[0x80 | address, 0x01, 0x00, 0x01, codec::TERMINATOR])?;
+            let deadline = Instant::now() + cam.reply_timeout;
+            cam.wait_for(deadline, "IF_Clear", |r| {
+                matches!(r, Reply::Completion { socket: 0, .. }).then_some(Ok(()))
+            })?;
+            let deg = cam.position_deg()?;
+            cam.commanded_deg = Some(deg);
+            return Ok(cam);
+        }
         cam.write(&codec::address_set_broadcast())?;
         let deadline = Instant::now() + cam.reply_timeout;
         let next = cam.wait_for(deadline, "Address Set", |r| match r {
@@ -368,7 +383,7 @@ impl PanAxis for Visca {
         let mut wait = MoveWait::new(plan, std::mem::take(&mut self.decoder));
         let write_timeout = self.reply_timeout;
         let result = match self.link.as_mut() {
-            Some(link) => drive(link, write_timeout, &mut wait),
+            Some(link) => drive(link.as_mut(), write_timeout, &mut wait),
             None => Err(not_open("VISCA camera", &self.path)),
         };
         if wait.is_over() {
