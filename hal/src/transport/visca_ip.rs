@@ -430,27 +430,36 @@ impl Session {
         if self.seen.iter().any(|(s, p)| *s == seq && *p == payload) {
             return Outcome::note(Note::Duplicate { seq });
         }
-        if self.seen.len() >= SEEN_REPLIES {
-            self.seen.pop_front();
-        }
-        self.seen.push_back((seq, payload.clone()));
+        self.remember(seq, payload.clone());
         let mut outcome = Outcome::default();
+        // A command's first reply is its ACK; a Completion first means the
+        // ACK was lost (or the camera said it performed the command).
+        let mut ack_missing = self.awaiting_completion == Some(seq);
         if let Some(o) = self.outstanding.as_mut().filter(|o| o.seq == seq) {
+            ack_missing |= !o.answered && o.kind == PayloadType::Command;
             o.answered = true;
         }
-        if self.awaiting_completion == Some(seq) {
-            if is_ack(&payload) {
-                self.awaiting_completion = None;
-            } else if let Some(socket) = completion_socket(&payload) {
-                // The driver waits for the ACK to learn the socket; the
-                // Completion names it.
-                self.awaiting_completion = None;
-                outcome.deliver.extend([payload[0], 0x40 | socket, 0xFF]);
-                outcome.note = Some(Note::AckFromCompletion { seq });
-            }
+        if is_ack(&payload) && self.awaiting_completion == Some(seq) {
+            self.awaiting_completion = None;
+        }
+        if let Some(socket) = completion_socket(&payload).filter(|_| ack_missing) {
+            // The driver waits for the ACK to learn the socket; the
+            // Completion names it. An ACK arriving after it is a duplicate.
+            self.awaiting_completion = None;
+            let ack = vec![payload[0], 0x40 | socket, 0xFF];
+            outcome.deliver.extend(&ack);
+            self.remember(seq, ack);
+            outcome.note = Some(Note::AckFromCompletion { seq });
         }
         outcome.deliver.extend(payload);
         outcome
+    }
+
+    fn remember(&mut self, seq: u32, reply: Vec<u8>) {
+        if self.seen.len() >= SEEN_REPLIES {
+            self.seen.pop_front();
+        }
+        self.seen.push_back((seq, reply));
     }
 
     fn reset_answered(&mut self, now: Duration) -> Outcome {
@@ -690,6 +699,24 @@ mod tests {
         let done = s.receive(&encode(PayloadType::Reply, seq, &DONE), 150 * MS);
         assert_eq!(done.deliver, [0x90, 0x41, 0xFF, 0x90, 0x51, 0xFF]);
         assert_eq!(done.note, Some(Note::AckFromCompletion { seq }));
+    }
+
+    #[test]
+    fn a_completion_before_any_ack_brings_the_ack_and_a_late_ack_is_dropped() {
+        let mut s = started();
+        let seq = decode(&s.send(&MOVE, Duration::ZERO)[0]).unwrap().seq;
+        let done = s.receive(&encode(PayloadType::Reply, seq, &DONE), MS);
+        assert_eq!(done.deliver, [0x90, 0x41, 0xFF, 0x90, 0x51, 0xFF]);
+        let late = s.receive(&encode(PayloadType::Reply, seq, &ACK), 2 * MS);
+        assert!(late.deliver.is_empty(), "{late:?}");
+        // An inquiry reply is never taken for a Completion.
+        let seq = decode(&s.send(&INQUIRY, 3 * MS)[0]).unwrap().seq;
+        let reply = [0x90, 0x50, 0, 0, 0, 0, 0, 0, 0, 0, 0xFF];
+        assert_eq!(
+            s.receive(&encode(PayloadType::Reply, seq, &reply), 4 * MS)
+                .deliver,
+            reply
+        );
     }
 
     #[test]

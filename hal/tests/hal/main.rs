@@ -3,4 +3,5 @@
 
 mod camera;
 mod ptz;
+mod ptz_net;
 mod sim;
