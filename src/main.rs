@@ -30,9 +30,11 @@ enum Command {
     /// Write a simulated stream (a sequence of the eval suite) that
     /// `wiperd replay` can replay, with its ground truth.
     SimulateSequence(eval::simulate_sequence::SimulateSequenceArgs),
-    /// Run a simulated Pelco-D or VISCA pan unit on a pseudo-terminal.
+    /// Run a simulated Pelco-D or VISCA pan unit on a pseudo-terminal or a
+    /// loopback socket (VISCA over IP, raw VISCA over TCP/UDP, Pelco-D over TCP).
     SimulatePtz(ptz_cmd::SimulatePtzArgs),
-    /// Talk to a pan unit over its serial port, to check the wiring.
+    /// Talk to a pan unit over its serial port or the network, to check the
+    /// wiring.
     Ptz(ptz_cmd::PtzArgs),
 }
 

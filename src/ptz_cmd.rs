@@ -12,18 +12,21 @@ use crate::Failure;
 use std::io::Write;
 use wiperd_hal::ErrorKind;
 use wiperd_hal::PanAxis;
-use wiperd_hal::ptz::{Protocol, PtzSettings, open_pan};
-use wiperd_hal::sim::ptz::{Fault, SimPtz, SimPtzOptions};
+use wiperd_hal::ptz::{Protocol, PtzSettings, open_pan, resolve_protocol};
+use wiperd_hal::sim::ptz::{Fault, SimPtz, SimPtzOptions, SimWire};
 use wiperd_hal::visca::exchange::POSITION_TOLERANCE_DEG;
 
 #[derive(Debug, clap::Args)]
 pub struct PtzArgs {
-    /// Serial port of the pan unit, e.g. /dev/ttyUSB0.
-    #[arg(long, value_name = "PATH")]
+    /// The pan unit: a serial port (/dev/ttyUSB0) or a URL:
+    /// visca-ip://HOST[:52381], visca-tcp://HOST:PORT,
+    /// visca-udp://HOST:PORT, pelco-d-tcp://HOST:PORT.
+    #[arg(long, value_name = "PATH|URL")]
     pub ptz: String,
-    /// Protocol the unit speaks: pelco-d or visca.
-    #[arg(long, default_value = "pelco-d")]
-    pub protocol: Protocol,
+    /// Protocol the unit speaks: pelco-d (the default on a serial port) or
+    /// visca. A URL's scheme sets it; a contradicting one is refused.
+    #[arg(long)]
+    pub protocol: Option<Protocol>,
     /// Baud rate: 2400, 4800, 9600, 19200, 38400 or 115200.
     #[arg(long, default_value_t = 9600)]
     pub baud: u32,
@@ -78,9 +81,21 @@ pub enum PtzCommand {
 
 #[derive(Debug, clap::Args)]
 pub struct SimulatePtzArgs {
-    /// Protocol to speak: pelco-d or visca.
+    /// What to speak: pelco-d or visca on a pseudo-terminal, or on a
+    /// loopback socket visca-ip (Sony's framing, UDP), visca-tcp,
+    /// visca-udp (raw VISCA) or pelco-d-tcp.
     #[arg(long, default_value = "pelco-d")]
-    pub protocol: Protocol,
+    pub protocol: SimWire,
+    /// Network units: the loopback address to serve on (default
+    /// 127.0.0.2:52381 for visca-ip, a free port on 127.0.0.1 otherwise).
+    #[arg(long, value_name = "ADDR:PORT")]
+    pub listen: Option<std::net::SocketAddr>,
+    /// UDP units: the share of datagrams lost, each way (0 to 1).
+    #[arg(long, default_value_t = 0.0, value_name = "P")]
+    pub loss: f64,
+    /// UDP units: the share of datagrams doubled (0 to 1).
+    #[arg(long, default_value_t = 0.0, value_name = "P")]
+    pub duplicate: f64,
     /// Device address (Pelco-D 1..=255, VISCA 1..=7).
     #[arg(long, default_value_t = 1)]
     pub address: u8,
@@ -112,7 +127,7 @@ pub struct SimulatePtzArgs {
 impl PtzArgs {
     pub fn settings(&self) -> PtzSettings {
         PtzSettings {
-            protocol: self.protocol,
+            protocol: self.protocol.unwrap_or(Protocol::PelcoD),
             baud: self.baud,
             address: self.address,
             units_per_degree: self.units_per_degree,
@@ -163,6 +178,8 @@ fn off_target_warning(reported: Option<f64>, commanded: Option<f64>) -> Option<S
 pub fn run_ptz(args: PtzArgs) -> Result<(), Failure> {
     let mut settings = args.settings();
     let path = args.ptz.as_str();
+    settings.protocol = resolve_protocol(path, args.protocol)
+        .map_err(|m| Failure::new(Failure::USAGE, format!("ptz: {m}")))?;
     let fail = |e| device_failure(path, e);
     // A wiring check asks even a dome said not to report: it may.
     let ask_anyway = args.command == PtzCommand::Position
@@ -232,10 +249,37 @@ pub fn run_ptz(args: PtzArgs) -> Result<(), Failure> {
     Ok(())
 }
 
+/// Refuses network options that do not fit the protocol.
+fn check_network_options(args: &SimulatePtzArgs) -> Result<(), Failure> {
+    let usage = |m: &str| Err(Failure::new(Failure::USAGE, format!("simulate-ptz: {m}")));
+    for (name, p) in [("--loss", args.loss), ("--duplicate", args.duplicate)] {
+        if !(0.0..=1.0).contains(&p) {
+            return usage(&format!("{name} must be a share from 0 to 1, got {p}"));
+        }
+    }
+    match args.protocol {
+        SimWire::Pty(_) if args.listen.is_some() => usage(
+            "--listen is for network units: use --protocol visca-ip, visca-tcp, visca-udp or pelco-d-tcp",
+        ),
+        SimWire::Net(_) if args.tty.is_some() => {
+            usage("--tty serves pelco-d or visca on a tty; drop it for a network unit")
+        }
+        SimWire::Net(scheme) if !scheme.is_udp() && (args.loss > 0.0 || args.duplicate > 0.0) => {
+            usage(
+                "--loss and --duplicate are for UDP units (visca-ip, visca-udp); TCP does not lose bytes",
+            )
+        }
+        SimWire::Pty(_) if args.loss > 0.0 || args.duplicate > 0.0 => {
+            usage("--loss and --duplicate are for UDP units (visca-ip, visca-udp)")
+        }
+        _ => Ok(()),
+    }
+}
+
 pub fn run_simulate_ptz(args: SimulatePtzArgs) -> Result<(), Failure> {
     let defaults = SimPtzOptions::default();
     let opts = SimPtzOptions {
-        protocol: args.protocol,
+        protocol: args.protocol.protocol(),
         address: args.address,
         speed_deg_s: args.speed,
         position_feedback: !args.no_position_feedback,
@@ -250,6 +294,7 @@ pub fn run_simulate_ptz(args: SimulatePtzArgs) -> Result<(), Failure> {
             "--direction-sign must be 1 or -1",
         ));
     }
+    check_network_options(&args)?;
     let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
@@ -265,22 +310,27 @@ pub fn run_simulate_ptz(args: SimulatePtzArgs) -> Result<(), Failure> {
     });
     let (mut interrupt, mut terminate) =
         signals.map_err(|e| Failure::generic(format!("cannot install signal handlers: {e}")))?;
-    let sim = match &args.tty {
-        Some(path) => SimPtz::serve_tty(opts, path),
-        None => SimPtz::spawn(opts),
+    let sim = match (&args.tty, args.protocol) {
+        (Some(path), _) => SimPtz::serve_tty(opts, path),
+        (None, SimWire::Pty(_)) => SimPtz::spawn(opts),
+        (None, SimWire::Net(scheme)) => {
+            let listen = args.listen.or(args.protocol.default_listen());
+            SimPtz::serve_net(opts, scheme, listen.unwrap_or(([127, 0, 0, 1], 0).into()))
+        }
     }
     .map_err(|e| Failure::new(Failure::USAGE, format!("simulate-ptz: {e}")))?;
     sim.set_fault(args.fault);
+    sim.set_datagram_faults(args.loss, args.duplicate);
     let mut stdout = std::io::stdout().lock();
-    writeln!(stdout, "{}", sim.tty_path().display())
+    writeln!(stdout, "{}", sim.address())
         .and_then(|()| stdout.flush())
-        .map_err(|e| Failure::new(Failure::IO, format!("cannot write the tty path: {e}")))?;
+        .map_err(|e| Failure::new(Failure::IO, format!("cannot write the unit's address: {e}")))?;
     drop(stdout);
     eprintln!(
         "wiperd: simulated {} unit at address {} on {} (fault: {}); stop with Ctrl-C",
         args.protocol,
         args.address,
-        sim.tty_path().display(),
+        sim.address(),
         args.fault
     );
     runtime.block_on(async {

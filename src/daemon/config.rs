@@ -108,7 +108,10 @@ const LENS_KEYS: [&str; 4] = ["device", "focal_px", "k1", "shading"];
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PanConfig {
-    /// The pan unit's serial port, e.g. `/dev/ttyUSB0` (`--ptz`).
+    /// The pan unit: its serial port, e.g. `/dev/ttyUSB0`, or a URL
+    /// (`visca-ip://HOST[:PORT]`, `visca-tcp://HOST:PORT`,
+    /// `visca-udp://HOST:PORT`, `pelco-d-tcp://HOST:PORT`) whose scheme sets
+    /// `ptz.protocol` (`--ptz`).
     pub device: Option<String>,
     /// The pan between the two frames of a pair, degrees (positive: left).
     pub angle_deg: f64,
@@ -344,6 +347,18 @@ pub fn parse(text: &str) -> Result<Config, String> {
             message
         }
     })?;
+    let mut ptz = rest.ptz;
+    if !has_key(&whole, "ptz", "protocol")
+        && let Some(scheme) = rest
+            .pan
+            .device
+            .as_deref()
+            .and_then(|device| wiperd_hal::transport::Endpoint::parse(device).ok())
+            .and_then(|endpoint| endpoint.protocol())
+    {
+        // No protocol written: the URL's scheme says it.
+        ptz.protocol = scheme;
+    }
     Ok(Config {
         camera: CameraConfig {
             device: lens.device,
@@ -353,12 +368,20 @@ pub fn parse(text: &str) -> Result<Config, String> {
             capture,
         },
         pan: rest.pan,
-        ptz: rest.ptz,
+        ptz,
         pipeline: rest.pipeline,
         output: rest.output,
         simulate: rest.simulate,
         service: rest.service,
     })
+}
+
+/// Whether the document sets `section.key`.
+fn has_key(document: &DeTable<'_>, section: &str, key: &str) -> bool {
+    match document.get(section).map(|v| v.get_ref()) {
+        Some(DeValue::Table(table)) => table.contains_key(key),
+        _ => false,
+    }
 }
 
 fn from_table<T: serde::de::DeserializeOwned>(
@@ -464,6 +487,11 @@ impl Config {
             ));
         }
         self.ptz.validate().map_err(|m| format!("ptz.{m}"))?;
+        if let Some(device) = &self.pan.device {
+            wiperd_hal::transport::Endpoint::parse(device)
+                .and_then(|endpoint| endpoint.check_protocol(self.ptz.protocol))
+                .map_err(|m| format!("pan.device: {m}"))?;
+        }
         self.pipeline
             .params()
             .validate()
@@ -633,6 +661,28 @@ mod tests {
             Ok(c) => c.validate().unwrap_err(),
             Err(e) => e,
         }
+    }
+
+    #[test]
+    fn a_pan_unit_url_sets_the_protocol_unless_it_is_written() {
+        use wiperd_hal::ptz::Protocol;
+        let c = parse("[pan]\ndevice = \"visca-ip://cam.local\"\n").unwrap();
+        c.validate().unwrap();
+        assert_eq!(c.ptz.protocol, Protocol::Visca);
+        let c = parse("[pan]\ndevice = \"pelco-d-tcp://10.0.0.9:4001\"\n").unwrap();
+        assert_eq!(c.ptz.protocol, Protocol::PelcoD);
+        let agreeing = "[pan]\ndevice = \"visca-tcp://cam:5678\"\n[ptz]\nprotocol = \"visca\"\n";
+        parse(agreeing).unwrap().validate().unwrap();
+        let contradicting =
+            error("[pan]\ndevice = \"visca-ip://cam\"\n[ptz]\nprotocol = \"pelco-d\"\n");
+        assert!(
+            contradicting.starts_with("pan.device: visca-ip://cam:52381 speaks visca"),
+            "{contradicting}"
+        );
+        assert!(error("[pan]\ndevice = \"visca-tcp://cam\"\n").starts_with("pan.device: "));
+        // A tty path leaves the protocol as written, or the default.
+        let c = parse("[pan]\ndevice = \"/dev/ttyUSB0\"\n").unwrap();
+        assert_eq!(c.ptz.protocol, Protocol::PelcoD);
     }
 
     #[test]

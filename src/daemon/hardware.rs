@@ -4,11 +4,13 @@
 
 use super::config::Config;
 use crate::Failure;
+use std::net::SocketAddr;
 use std::sync::Arc;
 use wiperd_hal::ptz::open_pan;
 use wiperd_hal::sim::camera::{CameraFaults, SimCamera, SimCameraOptions};
-use wiperd_hal::sim::ptz::{SimPtz, SimPtzOptions};
+use wiperd_hal::sim::ptz::{SimPtz, SimPtzOptions, SimWire};
 use wiperd_hal::sim::scene::Scene;
+use wiperd_hal::transport::Scheme;
 use wiperd_hal::v4l2::V4l2Camera;
 use wiperd_hal::{Camera, PanAxis};
 
@@ -51,6 +53,7 @@ pub fn open_real(config: &Config) -> Result<(Rig, (u32, u32)), Failure> {
     };
     let device = config.camera.device.as_deref().ok_or_else(usage)?;
     let ptz = config.pan.device.as_deref().ok_or_else(usage)?;
+    // A URL's host is resolved and connected to here.
     let mut camera = V4l2Camera::open(device, &config.camera.capture)
         .map_err(|e| unavailable(&e, "check --device"))?;
     camera
@@ -76,6 +79,16 @@ fn unavailable(e: &wiperd_hal::Error, hint: &str) -> Failure {
 /// Builds the simulated rig of `--simulate`: the scene's camera, and a
 /// simulated pan unit on a pseudo-terminal driven by the real serial driver.
 pub fn open_simulated(config: &Config) -> Result<(Rig, SimHandles), Failure> {
+    open_simulated_on(config, None)
+}
+
+/// [`open_simulated`] with the pan unit on `wire` (`--ptz-protocol`): a pty
+/// for `ptz.protocol` where `None`, else that protocol on a pty, or a
+/// network unit on a loopback socket, driven over the real transport.
+pub fn open_simulated_on(
+    config: &Config,
+    wire: Option<SimWire>,
+) -> Result<(Rig, SimHandles), Failure> {
     let sim = &config.simulate;
     let scene = Arc::new(
         Scene::new(sim.scene.clone())
@@ -96,14 +109,25 @@ pub fn open_simulated(config: &Config) -> Result<(Rig, SimHandles), Failure> {
         start_deg: config.pan.home_deg,
         ..SimPtzOptions::default()
     };
-    let sim_ptz = Arc::new(SimPtz::spawn(options).map_err(|e| {
+    let served = match wire {
+        // Any free port: several simulated daemons may run at once.
+        Some(SimWire::Net(scheme)) => {
+            let listen = match scheme {
+                Scheme::ViscaIp => SocketAddr::from(([127, 0, 0, 2], 0)),
+                _ => SocketAddr::from(([127, 0, 0, 1], 0)),
+            };
+            SimPtz::serve_net(options, scheme, listen)
+        }
+        Some(SimWire::Pty(_)) | None => SimPtz::spawn(options),
+    };
+    let sim_ptz = Arc::new(served.map_err(|e| {
         Failure::new(
             Failure::UNAVAILABLE,
             format!("cannot start the simulated pan unit: {e}"),
         )
     })?);
-    let tty = sim_ptz.tty_path().to_string_lossy().into_owned();
-    let pan = open_pan(&tty, ptz).map_err(|e| unavailable(&e, "simulated pan unit"))?;
+    let pan =
+        open_pan(&sim_ptz.address(), ptz).map_err(|e| unavailable(&e, "simulated pan unit"))?;
     let camera_options = SimCameraOptions {
         fps: sim.fps,
         pan_error_deg: sim.pan_error_deg,

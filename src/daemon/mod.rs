@@ -72,6 +72,7 @@ use std::sync::Arc;
 use std::time::Duration;
 use tracing::{info, warn};
 use wiperd_hal::ptz::Protocol;
+use wiperd_hal::sim::ptz::SimWire;
 
 /// The daemon's command line (the top level of `wiperd`).
 #[derive(Debug, Clone, Default, clap::Args)]
@@ -79,12 +80,19 @@ pub struct DaemonArgs {
     /// V4L2 camera device, e.g. /dev/video0 (config: camera.device).
     #[arg(long, value_name = "PATH")]
     pub device: Option<String>,
-    /// Serial port of the pan unit, e.g. /dev/ttyUSB0 (config: pan.device).
-    #[arg(long, value_name = "PATH")]
+    /// The pan unit: a serial port, e.g. /dev/ttyUSB0, or a URL such as
+    /// visca-ip://camera (config: pan.device).
+    #[arg(long, value_name = "PATH|URL")]
     pub ptz: Option<String>,
-    /// Pan unit protocol: pelco-d or visca (config: ptz.protocol).
+    /// Pan unit protocol: pelco-d or visca (config: ptz.protocol); a URL's
+    /// scheme sets it.
     #[arg(long, value_name = "PROTOCOL")]
     pub protocol: Option<Protocol>,
+    /// With --simulate: the simulated pan unit's protocol and transport,
+    /// pelco-d or visca on a pty, or visca-ip, visca-tcp, visca-udp or
+    /// pelco-d-tcp on a loopback socket.
+    #[arg(long, value_name = "PROTOCOL")]
+    pub ptz_protocol: Option<SimWire>,
     /// Configuration file (TOML; see deploy/wiperd.toml for every option).
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
@@ -114,6 +122,23 @@ pub fn load_config(args: &DaemonArgs) -> Result<Config, Failure> {
     }
     if let Some(protocol) = args.protocol {
         config.ptz.protocol = protocol;
+    } else if let Some(scheme) = args
+        .ptz
+        .as_deref()
+        .and_then(|ptz| wiperd_hal::transport::Endpoint::parse(ptz).ok())
+        .and_then(|endpoint| endpoint.protocol())
+    {
+        // The URL given on the command line sets the protocol.
+        config.ptz.protocol = scheme;
+    }
+    if let Some(wire) = args.ptz_protocol {
+        if !args.simulate {
+            return Err(Failure::new(
+                Failure::USAGE,
+                "--ptz-protocol chooses the simulated pan unit: add --simulate, or give the real unit with --ptz and --protocol",
+            ));
+        }
+        config.ptz.protocol = wire.protocol();
     }
     if let Some(dir) = &args.output {
         config.output.dir = dir.clone();
@@ -176,7 +201,7 @@ async fn run_async(args: DaemonArgs, config: Config) -> Result<(), Failure> {
         let simulate = args.simulate;
         tokio::task::spawn_blocking(move || {
             if simulate {
-                hardware::open_simulated(&config)
+                hardware::open_simulated_on(&config, args.ptz_protocol)
                     .map(|(rig, handles)| (rig, Some(handles), config.simulated_camera_model()))
             } else {
                 hardware::open_real(&config).map(|(rig, (width, height))| {

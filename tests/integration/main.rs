@@ -2,6 +2,7 @@
 
 mod daemon;
 mod ptz;
+mod ptz_net;
 mod replay;
 mod restore;
 mod sequences;

@@ -5,12 +5,14 @@ use std::io::{BufRead, BufReader};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-struct SimProcess {
+pub(crate) struct SimProcess {
     child: Child,
-    path: String,
+    pub(crate) path: String,
 }
 impl SimProcess {
-    fn start(args: &[&str]) -> SimProcess {
+    /// `wiperd simulate-ptz ARGS`, once it printed the unit's tty path or
+    /// URL.
+    pub(crate) fn start(args: &[&str]) -> SimProcess {
         let mut child = Command::new(env!("CARGO_BIN_EXE_wiperd"))
             .arg("simulate-ptz")
             .args(args)
@@ -24,12 +26,15 @@ impl SimProcess {
             .read_line(&mut line)
             .unwrap();
         let path = line.trim().to_string();
-        assert!(path.starts_with("/dev/"), "simulate-ptz printed {line:?}");
+        assert!(
+            path.starts_with("/dev/") || path.contains("://"),
+            "simulate-ptz printed {line:?}"
+        );
         SimProcess { child, path }
     }
 
     /// SIGTERM, and the exit status it led to.
-    fn terminate(mut self) -> std::process::ExitStatus {
+    pub(crate) fn terminate(mut self) -> std::process::ExitStatus {
         // SAFETY: kill(2) on our own child's pid; no memory is touched.
         let rc = unsafe { libc::kill(self.child.id() as libc::pid_t, libc::SIGTERM) };
         assert_eq!(rc, 0);

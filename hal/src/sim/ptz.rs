@@ -64,6 +64,65 @@ impl Default for SimPtzOptions {
     }
 }
 
+/// What a simulated unit speaks, and on what: a serial protocol on a pty,
+/// or a network transport on a loopback socket.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SimWire {
+    /// Pelco-D or VISCA on a pseudo-terminal.
+    Pty(Protocol),
+    /// A network transport; its scheme sets the protocol.
+    Net(Scheme),
+}
+
+/// Where a simulated VISCA-over-IP camera listens by default: not
+/// 127.0.0.1, since the `visca-over-ip` Python client binds its inquiry
+/// socket to the camera's port on every local address.
+pub const DEFAULT_VISCA_IP_LISTEN: &str = "127.0.0.2:52381";
+
+impl SimWire {
+    /// The protocol spoken.
+    pub fn protocol(self) -> Protocol {
+        match self {
+            SimWire::Pty(protocol) => protocol,
+            SimWire::Net(scheme) => scheme.protocol(),
+        }
+    }
+
+    /// Where a network unit listens unless told: Sony's port on 127.0.0.2
+    /// for VISCA over IP, any free port on 127.0.0.1 for the others.
+    pub fn default_listen(self) -> Option<SocketAddr> {
+        match self {
+            SimWire::Pty(_) => None,
+            SimWire::Net(Scheme::ViscaIp) => DEFAULT_VISCA_IP_LISTEN.parse().ok(),
+            SimWire::Net(_) => Some(SocketAddr::from(([127, 0, 0, 1], 0))),
+        }
+    }
+}
+
+impl fmt::Display for SimWire {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            SimWire::Pty(protocol) => protocol.fmt(f),
+            SimWire::Net(scheme) => scheme.fmt(f),
+        }
+    }
+}
+
+impl FromStr for SimWire {
+    type Err = String;
+    fn from_str(s: &str) -> Result<SimWire, String> {
+        s.parse::<Scheme>()
+            .map(SimWire::Net)
+            .or_else(|_| s.parse::<Protocol>().map(SimWire::Pty))
+            .map_err(|_| {
+                format!(
+                    "unknown protocol {s:?}: use pelco-d or visca (on a pty), or {}",
+                    crate::transport::SCHEMES.map(|s| s.as_str()).join(", ")
+                )
+            })
+    }
+}
+
 /// Misbehaviour on demand.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Fault {
@@ -798,6 +857,47 @@ mod tests {
             assert_eq!(Fault::from_u8(f.to_u8()), f);
         }
         assert!("loud".parse::<Fault>().unwrap_err().contains("silent"));
+    }
+
+    #[test]
+    fn sim_wires_parse_and_print() {
+        for text in [
+            "pelco-d",
+            "visca",
+            "visca-ip",
+            "visca-tcp",
+            "visca-udp",
+            "pelco-d-tcp",
+        ] {
+            let wire: SimWire = text.parse().unwrap();
+            assert_eq!(wire.to_string(), text);
+        }
+        assert_eq!(
+            "visca-ip".parse::<SimWire>().unwrap().protocol(),
+            Protocol::Visca
+        );
+        assert_eq!(
+            "pelco-d-tcp".parse::<SimWire>().unwrap().protocol(),
+            Protocol::PelcoD
+        );
+        let e = "morse".parse::<SimWire>().unwrap_err();
+        assert!(e.contains("visca-ip") && e.contains("pelco-d"), "{e}");
+        assert_eq!(
+            SimWire::Net(Scheme::ViscaIp).default_listen(),
+            Some("127.0.0.2:52381".parse().unwrap())
+        );
+        assert_eq!(SimWire::Pty(Protocol::Visca).default_listen(), None);
+    }
+
+    #[test]
+    fn network_units_serve_loopback_only() {
+        let e = SimPtz::serve_net(
+            SimPtzOptions::default(),
+            Scheme::ViscaTcp,
+            "0.0.0.0:0".parse().unwrap(),
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("loopback"), "{e}");
     }
 
     #[test]
