@@ -1,7 +1,9 @@
 #!/bin/sh
 # Installs the system packages wiperd's build needs, when they are missing.
-# `v4l` generates its bindings with bindgen, which needs libclang. Runs as root
-# or through sudo; does nothing when everything is there already.
+# `v4l` generates its bindings with bindgen, which needs libclang. The tests
+# run the `visca-over-ip` Python client (from PyPI, in a virtual environment
+# under target/) against the simulated camera: python3 and python3-venv. Runs
+# as root or through sudo; does nothing when everything is there already.
 #
 #   deploy/build-deps.sh        the build and `cargo test`
 #   deploy/build-deps.sh --vm   also what the VM suite (tests/vm/run) needs:
@@ -9,7 +11,7 @@
 #                               system), cpio, e2fsprogs and kmod (its images)
 set -eu
 
-packages="libclang-dev pkg-config"
+packages="libclang-dev pkg-config python3 python3-venv"
 case "${1:-}" in
     "") ;;
     --vm) packages="$packages qemu-system-x86 mmdebstrap cpio e2fsprogs kmod" ;;

@@ -8,7 +8,10 @@
 #  4. every hardening line is present in both units (some lines move the
 #     score by less than 0.1, so the score alone would not notice one going),
 #     and the lines that would cut wiperd off its devices are absent;
-#  5. the cargo-deb assets in Cargo.toml exist.
+#  5. the cargo-deb assets in Cargo.toml exist;
+#  6. the network pan unit drop-in (systemd/wiperd@.service.d/
+#     network-ptz.conf.example) opens IP to one address only, and both units
+#     with it applied pass 2. and 3. too.
 #
 # Environment:
 #   WIPERD_BIN    binary to install; unset: `cargo build --locked --bin wiperd`
@@ -95,7 +98,20 @@ units="$stage/units"
 mkdir -p "$units"
 sed "s#/usr/bin/wiperd#$root/usr/bin/wiperd#g" "$UNIT_DIR/wiperd.service" >"$units/wiperd.service"
 sed "s#/usr/bin/wiperd#$root/usr/bin/wiperd#g" "$UNIT_DIR/wiperd@.service" >"$units/wiperd@ci.service"
-for unit in "$units/wiperd.service" "$units/wiperd@ci.service"; do
+# A drop-in's lines after the unit's, in one file, mean what the drop-in
+# does: a later PrivateNetwork= wins, an empty RestrictAddressFamilies=
+# resets the list.
+network_dropin="$UNIT_DIR/wiperd@.service.d/network-ptz.conf.example"
+scored="$units/wiperd.service $units/wiperd@ci.service"
+if [ -f "$network_dropin" ]; then
+    for base in wiperd wiperd@ci; do
+        { cat "$units/$base.service"; echo; cat "$network_dropin"; } >"$units/$base-network.service"
+        scored="$scored $units/$base-network.service"
+    done
+else
+    fail "$network_dropin is missing"
+fi
+for unit in $scored; do
     name=$(basename "$unit")
     if ! out=$(systemd-analyze verify "$unit" 2>&1); then
         fail "systemd-analyze verify $name: $out"
@@ -196,6 +212,23 @@ fi
 grep -qxF "StateDirectory=wiperd/%i" "$UNIT_DIR/wiperd@.service" || fail "wiperd@.service must use StateDirectory=wiperd/%i"
 grep -q -- "--config /etc/wiperd/%i.toml --output /var/lib/wiperd/%i" "$UNIT_DIR/wiperd@.service" \
     || fail "wiperd@.service must read /etc/wiperd/%i.toml and write /var/lib/wiperd/%i"
+
+# --- 6. the network drop-in: IP to one address, never to any.
+if [ -f "$network_dropin" ]; then
+    for line in "PrivateNetwork=no" "RestrictAddressFamilies=" "RestrictAddressFamilies=AF_UNIX AF_INET AF_INET6"; do
+        grep -qxF "$line" "$network_dropin" || fail "$network_dropin lacks the line '$line'"
+    done
+    allows=$(grep -c '^IPAddressAllow=' "$network_dropin" || true)
+    if [ "$allows" -ne 1 ]; then
+        fail "$network_dropin must have exactly one IPAddressAllow= line (the camera), has $allows"
+    elif grep -qE '^IPAddressAllow=.*(any|0\.0\.0\.0/0|::/0)' "$network_dropin"; then
+        fail "$network_dropin allows any address"
+    elif grep -qE '^IPAddressDeny=' "$network_dropin"; then
+        fail "$network_dropin must keep the unit's IPAddressDeny=any"
+    else
+        ok "$(basename "$network_dropin") opens IP to one address"
+    fi
+fi
 
 # --- 5. cargo-deb assets: every source but the release binary must exist.
 assets=$(sed -n '/^\[package\.metadata\.deb\]/,/^\[/p' Cargo.toml | sed -n 's/^ *\["\([^"]*\)", *"[^"]*", *"[0-7]*"\],*$/\1/p')
