@@ -427,6 +427,29 @@ mod tests {
     }
 
     #[test]
+    fn the_url_scheme_sets_the_protocol() {
+        assert_eq!(
+            resolve_protocol("visca-ip://cam", None),
+            Ok(Protocol::Visca)
+        );
+        assert_eq!(
+            resolve_protocol("pelco-d-tcp://cam:4001", Some(Protocol::PelcoD)),
+            Ok(Protocol::PelcoD)
+        );
+        let e = resolve_protocol("visca-tcp://cam:5678", Some(Protocol::PelcoD)).unwrap_err();
+        assert!(
+            e.contains("speaks visca, but the protocol is set to pelco-d"),
+            "{e}"
+        );
+        assert_eq!(resolve_protocol("/dev/ttyUSB0", None), Ok(Protocol::PelcoD));
+        assert_eq!(
+            resolve_protocol("/dev/ttyUSB0", Some(Protocol::Visca)),
+            Ok(Protocol::Visca)
+        );
+        assert!(resolve_protocol("visca-tcp://cam", None).is_err());
+    }
+
+    #[test]
     fn defaults_are_valid() {
         PtzSettings::default().validate().unwrap();
     }

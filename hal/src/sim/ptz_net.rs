@@ -118,7 +118,7 @@ pub(crate) fn listen(
             socket,
             peer: None,
             faults,
-            rng: Rng::new(0x5eed_17),
+            rng: Rng::new(17),
             framing,
             replay: VecDeque::new(),
         };
