@@ -24,6 +24,22 @@ fn ptz(url: &str, args: &[&str]) -> (i32, String, String) {
     )
 }
 
+/// A fast simulated unit with exact readings on a free loopback port.
+fn fast_network_unit(protocol: &str, extra: &[&str]) -> SimProcess {
+    let mut args = vec![
+        "--protocol",
+        protocol,
+        "--listen",
+        "127.0.0.1:0",
+        "--speed",
+        "400",
+        "--units-per-degree",
+        "100",
+    ];
+    args.extend(extra);
+    SimProcess::start(&args)
+}
+
 #[test]
 fn the_issues_demo_visca_ip_goto_5_prints_pan_5() {
     // As in the issue: `simulate-ptz --protocol visca-ip`, then `wiperd ptz`
@@ -48,16 +64,7 @@ fn the_issues_demo_visca_ip_goto_5_prints_pan_5() {
 #[test]
 fn wiperd_ptz_drives_every_network_transport() {
     for protocol in ["visca-tcp", "visca-udp", "pelco-d-tcp", "visca-ip"] {
-        let sim = SimProcess::start(&[
-            "--protocol",
-            protocol,
-            "--listen",
-            "127.0.0.1:0",
-            "--speed",
-            "400",
-            "--units-per-degree",
-            "100",
-        ]);
+        let sim = fast_network_unit(protocol, &[]);
         assert!(
             sim.path.starts_with(&format!("{protocol}://127.0.0.1:")),
             "{}",
@@ -152,20 +159,7 @@ fn simulate_ptz_refuses_options_that_do_not_fit() {
 
 #[test]
 fn wiperd_ptz_rides_out_lost_and_doubled_datagrams() {
-    let sim = SimProcess::start(&[
-        "--protocol",
-        "visca-ip",
-        "--listen",
-        "127.0.0.1:0",
-        "--speed",
-        "400",
-        "--units-per-degree",
-        "100",
-        "--loss",
-        "0.1",
-        "--duplicate",
-        "0.1",
-    ]);
+    let sim = fast_network_unit("visca-ip", &["--loss", "0.1", "--duplicate", "0.1"]);
     let mut ok = 0;
     for target in 1..=10 {
         let target = target.to_string();

@@ -185,16 +185,7 @@ impl Wire for TcpWire {
                 None
             }
             Ok(n) => Some((n, 0)),
-            Err(e)
-                if matches!(
-                    e.kind(),
-                    std::io::ErrorKind::WouldBlock
-                        | std::io::ErrorKind::TimedOut
-                        | std::io::ErrorKind::Interrupted
-                ) =>
-            {
-                None
-            }
+            Err(e) if crate::transport::net::is_no_data(&e) => None,
             Err(_) => {
                 self.stream = None;
                 None

@@ -25,6 +25,16 @@ pub fn retransmit_after(reply_timeout: Duration) -> Duration {
     (reply_timeout / MAX_SENDS).max(Duration::from_millis(5))
 }
 
+/// Whether a socket error only means that nothing came (or went) in time.
+pub(crate) fn is_no_data(e: &std::io::Error) -> bool {
+    matches!(
+        e.kind(),
+        std::io::ErrorKind::WouldBlock
+            | std::io::ErrorKind::TimedOut
+            | std::io::ErrorKind::Interrupted
+    )
+}
+
 /// A shortest socket timeout: zero would mean "block forever".
 const MIN_WAIT: Duration = Duration::from_millis(1);
 
@@ -48,24 +58,14 @@ pub fn open(
         }
         Scheme::ViscaUdp => {
             let socket = udp_to(&name, &addrs)?;
-            Ok(Box::new(RawUdpLink {
-                socket,
-                name,
-                core: RawDatagrams::new(retransmit_after(reply_timeout), MAX_SENDS),
-                epoch: Instant::now(),
-                pending: VecDeque::new(),
-            }))
+            let core = RawDatagrams::new(retransmit_after(reply_timeout), MAX_SENDS);
+            Ok(Box::new(DatagramLink::new(socket, name, core)))
         }
         Scheme::ViscaIp => {
             let socket = udp_to(&name, &addrs)?;
-            let mut link = ViscaIpLink {
-                socket,
-                name,
-                session: Session::new(retransmit_after(reply_timeout), MAX_SENDS),
-                epoch: Instant::now(),
-                pending: VecDeque::new(),
-            };
-            let reset = link.session.start(Duration::ZERO);
+            let mut session = Session::new(retransmit_after(reply_timeout), MAX_SENDS);
+            let reset = session.start(Duration::ZERO);
+            let link = DatagramLink::new(socket, name, session);
             link.send_datagram(&reset)?;
             Ok(Box::new(link))
         }
@@ -163,16 +163,7 @@ fn recv_until(
         .map_err(|e| net_error(name, "setting a timeout on", e))?;
     match socket.recv(buf) {
         Ok(n) => Ok(Some(n)),
-        Err(e)
-            if matches!(
-                e.kind(),
-                std::io::ErrorKind::WouldBlock
-                    | std::io::ErrorKind::TimedOut
-                    | std::io::ErrorKind::Interrupted
-            ) =>
-        {
-            Ok(None)
-        }
+        Err(e) if is_no_data(&e) => Ok(None),
         Err(e) => Err(net_error(name, "reading from", e)),
     }
 }
@@ -231,13 +222,7 @@ impl Link for TcpLink {
             match self.stream.write(rest) {
                 Ok(0) => return Err(self.closed()),
                 Ok(n) => rest = &rest[n..],
-                Err(e)
-                    if matches!(
-                        e.kind(),
-                        std::io::ErrorKind::Interrupted
-                            | std::io::ErrorKind::WouldBlock
-                            | std::io::ErrorKind::TimedOut
-                    ) => {}
+                Err(e) if is_no_data(&e) => {}
                 Err(e) => return Err(net_error(&self.name, "writing to", e)),
             }
         }
@@ -278,64 +263,97 @@ fn send_on(socket: &UdpSocket, name: &str, datagram: &[u8]) -> Result<()> {
     }
 }
 
-/// Raw VISCA packets in UDP datagrams.
-#[derive(Debug)]
-pub struct RawUdpLink {
-    socket: UdpSocket,
-    name: String,
-    core: RawDatagrams,
-    epoch: Instant,
-    pending: VecDeque<u8>,
+/// The sans-I/O side of a datagram link: what to send for a packet, when
+/// to resend, what a received datagram means.
+pub trait DatagramCore: Send + std::fmt::Debug {
+    /// The datagrams that carry `packet`, written at `now`.
+    fn write(&mut self, packet: &[u8], now: Duration) -> Vec<Vec<u8>>;
+    /// What is due at `now` (a retransmission).
+    fn poll(&mut self, now: Duration) -> Outcome;
+    /// When [`DatagramCore::poll`] next has something to do.
+    fn next_deadline(&self) -> Option<Duration>;
+    /// What a received datagram means.
+    fn receive(&mut self, datagram: &[u8], now: Duration) -> Outcome;
+    /// See [`Link::chained`].
+    fn chained(&self) -> bool;
 }
 
-impl Link for RawUdpLink {
-    fn write_all(&mut self, bytes: &[u8], _timeout: Duration) -> Result<()> {
-        // A datagram goes whole or not at all; the kernel does not block.
-        send_on(&self.socket, &self.name, bytes)?;
-        self.core.sent(bytes, self.epoch.elapsed());
-        Ok(())
+impl DatagramCore for Session {
+    fn write(&mut self, packet: &[u8], now: Duration) -> Vec<Vec<u8>> {
+        self.send(packet, now)
     }
+    fn poll(&mut self, now: Duration) -> Outcome {
+        Session::poll(self, now)
+    }
+    fn next_deadline(&self) -> Option<Duration> {
+        Session::next_deadline(self)
+    }
+    fn receive(&mut self, datagram: &[u8], now: Duration) -> Outcome {
+        Session::receive(self, datagram, now)
+    }
+    fn chained(&self) -> bool {
+        false
+    }
+}
 
-    fn read_until(&mut self, buf: &mut [u8], deadline: Instant) -> Result<usize> {
-        let mut datagram = [0u8; 64];
-        loop {
-            if !self.pending.is_empty() {
-                return Ok(take_pending(&mut self.pending, buf));
-            }
-            if let Some(again) = self.core.poll(self.epoch.elapsed()) {
-                tracing::debug!(link = %self.name, "no reply to the inquiry yet: asking again");
-                send_on(&self.socket, &self.name, &again)?;
-            }
-            if Instant::now() >= deadline {
-                return Ok(0);
-            }
-            let until = match self.core.next_deadline() {
-                Some(at) => deadline.min(self.epoch + at),
-                None => deadline,
-            };
-            if let Some(n) = recv_until(&self.socket, &self.name, &mut datagram, until)? {
-                match self.core.receive(&datagram[..n]) {
-                    Received::Deliver => self.pending.extend(&datagram[..n]),
-                    Received::Duplicate => {
-                        tracing::debug!(link = %self.name, "dropped a doubled datagram");
-                    }
-                }
-            }
+impl DatagramCore for RawDatagrams {
+    fn write(&mut self, packet: &[u8], now: Duration) -> Vec<Vec<u8>> {
+        self.sent(packet, now);
+        vec![packet.to_vec()]
+    }
+    fn poll(&mut self, now: Duration) -> Outcome {
+        match RawDatagrams::poll(self, now) {
+            Some(again) => Outcome {
+                send: vec![again],
+                deliver: Vec::new(),
+                note: Some(Note::Retransmitted { seq: 0, sends: 0 }),
+            },
+            None => Outcome::default(),
         }
     }
+    fn next_deadline(&self) -> Option<Duration> {
+        RawDatagrams::next_deadline(self)
+    }
+    fn receive(&mut self, datagram: &[u8], _now: Duration) -> Outcome {
+        match RawDatagrams::receive(self, datagram) {
+            Received::Deliver => Outcome {
+                deliver: datagram.to_vec(),
+                ..Outcome::default()
+            },
+            Received::Duplicate => Outcome {
+                note: Some(Note::Duplicate { seq: 0 }),
+                ..Outcome::default()
+            },
+        }
+    }
+    fn chained(&self) -> bool {
+        // Raw VISCA may reach a serial server with a chain behind it.
+        true
+    }
 }
 
-/// Sony VISCA over IP.
+/// A UDP link: raw VISCA ([`RawDatagrams`]) or Sony VISCA over IP
+/// ([`Session`]).
 #[derive(Debug)]
-pub struct ViscaIpLink {
+pub struct DatagramLink<C> {
     socket: UdpSocket,
     name: String,
-    session: Session,
+    core: C,
     epoch: Instant,
     pending: VecDeque<u8>,
 }
 
-impl ViscaIpLink {
+impl<C: DatagramCore> DatagramLink<C> {
+    fn new(socket: UdpSocket, name: String, core: C) -> DatagramLink<C> {
+        DatagramLink {
+            socket,
+            name,
+            core,
+            epoch: Instant::now(),
+            pending: VecDeque::new(),
+        }
+    }
+
     fn send_datagram(&self, datagram: &[u8]) -> Result<()> {
         send_on(&self.socket, &self.name, datagram)
     }
@@ -356,7 +374,7 @@ impl ViscaIpLink {
 fn log_note(name: &str, note: &Note) {
     match note {
         Note::Retransmitted { seq, sends } => {
-            tracing::debug!(link = %name, seq, sends, "no reply yet: sent again with the same sequence number");
+            tracing::debug!(link = %name, seq, sends, "no reply yet: sent again (same sequence number)");
         }
         Note::Duplicate { seq } => {
             tracing::debug!(link = %name, seq, "dropped a reply seen before");
@@ -389,9 +407,10 @@ fn log_note(name: &str, note: &Note) {
     }
 }
 
-impl Link for ViscaIpLink {
+impl<C: DatagramCore> Link for DatagramLink<C> {
     fn write_all(&mut self, bytes: &[u8], _timeout: Duration) -> Result<()> {
-        for datagram in self.session.send(bytes, self.epoch.elapsed()) {
+        // A datagram goes whole or not at all; the kernel does not block.
+        for datagram in self.core.write(bytes, self.epoch.elapsed()) {
             self.send_datagram(&datagram)?;
         }
         Ok(())
@@ -403,7 +422,7 @@ impl Link for ViscaIpLink {
             if !self.pending.is_empty() {
                 return Ok(take_pending(&mut self.pending, buf));
             }
-            let polled = self.session.poll(self.epoch.elapsed());
+            let polled = self.core.poll(self.epoch.elapsed());
             self.carry_out(polled)?;
             if !self.pending.is_empty() {
                 continue;
@@ -411,18 +430,18 @@ impl Link for ViscaIpLink {
             if Instant::now() >= deadline {
                 return Ok(0);
             }
-            let until = match self.session.next_deadline() {
+            let until = match self.core.next_deadline() {
                 Some(at) => deadline.min(self.epoch + at),
                 None => deadline,
             };
             if let Some(n) = recv_until(&self.socket, &self.name, &mut datagram, until)? {
-                let outcome = self.session.receive(&datagram[..n], self.epoch.elapsed());
+                let outcome = self.core.receive(&datagram[..n], self.epoch.elapsed());
                 self.carry_out(outcome)?;
             }
         }
     }
 
     fn chained(&self) -> bool {
-        false
+        self.core.chained()
     }
 }
