@@ -98,6 +98,9 @@ pub fn open_simulated_on(
     // knows where it is from the start instead of waiting out a half turn.
     let mut ptz = config.ptz.clone();
     ptz.position_feedback = true;
+    if let Some(wire) = wire {
+        ptz.protocol = wire.protocol();
+    }
     let ptz = &ptz;
     let options = SimPtzOptions {
         protocol: ptz.protocol,

@@ -734,3 +734,34 @@ fn systemd_hears_ready_watchdog_status_and_stopping() {
     );
     assert_eq!(messages.last().map(String::as_str), Some("STOPPING=1"));
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_network_pan_unit_that_drops_its_connection_is_lost_then_found() {
+    use wiperd_hal::sim::ptz::SimWire;
+    use wiperd_hal::transport::Scheme;
+    let dir = tempfile::tempdir().unwrap();
+    let config = sim_config(dir.path());
+    let wire = SimWire::Net(Scheme::ViscaTcp);
+    let (rig, handles) = hardware::open_simulated_on(&config, Some(wire)).unwrap();
+    assert!(handles.ptz.address().starts_with("visca-tcp://127.0.0.1:"));
+    let (stop_tx, run) = serve_until_stopped(&config, rig);
+    wait_for_records(dir.path(), 2, Duration::from_secs(10)).await;
+    // A power cycle: the connection drops; the camera is back at once.
+    handles.ptz.reboot();
+    let n = read_log(dir.path()).len();
+    wait_until(Duration::from_secs(10), || {
+        read_log(dir.path())[n..]
+            .iter()
+            .filter(|r| r.restored)
+            .count()
+            >= 2
+    })
+    .await;
+    let _ = stop_tx.send(());
+    let summary = run.await.unwrap();
+    assert!(
+        summary.ptz_lost >= 1 && summary.ptz_found >= 1,
+        "{summary:?}"
+    );
+    check_output_consistent(dir.path());
+}
