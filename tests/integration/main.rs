@@ -3,6 +3,7 @@
 mod daemon;
 mod events;
 mod ptz;
+mod ptz_net;
 mod replay;
 mod restore;
 mod sequences;
