@@ -12,6 +12,7 @@
 //!
 //! Hardware lives in the `wiperd-hal` crate.
 
+pub mod calibrate;
 pub mod daemon;
 pub mod eval;
 pub mod failure;
