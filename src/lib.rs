@@ -1,6 +1,8 @@
 //! wiperd: adherent-noise removal for pan-tilt surveillance cameras, after the
 //! "Virtual Wiper" method of Yamashita et al.
 //!
+//! - [`calibrate`]: f, k1 and the pans from the pan itself (no I/O), and
+//!   [`calibrate_cmd`], `wiperd calibrate` around it.
 //! - [`pipeline`]: the restoration algorithm, image in, image out, no I/O.
 //! - [`restore`]: the offline `wiperd restore` command around it.
 //! - [`eval`]: `wiperd eval` and `wiperd simulate-pair`, quality against the
@@ -13,6 +15,7 @@
 //! Hardware lives in the `wiperd-hal` crate.
 
 pub mod calibrate;
+pub mod calibrate_cmd;
 pub mod daemon;
 pub mod eval;
 pub mod failure;

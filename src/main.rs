@@ -1,6 +1,6 @@
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
-use wiperd::{daemon, eval, ptz_cmd, replay, restore};
+use wiperd::{calibrate_cmd, daemon, eval, ptz_cmd, replay, restore};
 
 /// Removes rain drops and mud on a pan-tilt camera's glass (Virtual Wiper).
 ///
@@ -23,6 +23,9 @@ enum Command {
     /// Restore a recorded stream (frames.jsonl and its frames) with the
     /// stream restorer, as the daemon does.
     Replay(replay::ReplayArgs),
+    /// Estimate the lens (focal_px, k1) of a recording from its pans, and
+    /// print the [camera] config section.
+    Calibrate(calibrate_cmd::CalibrateArgs),
     /// Measure restoration quality on simulated pairs against ground truth.
     Eval(eval::EvalArgs),
     /// Write one simulated pair with its ground truth.
@@ -42,6 +45,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Some(Command::Restore(args)) => restore::run(args),
         Some(Command::Replay(args)) => replay::run(args),
+        Some(Command::Calibrate(args)) => calibrate_cmd::run(args),
         Some(Command::SimulateSequence(args)) => eval::simulate_sequence::run(args),
         Some(Command::Eval(args)) => eval::run_eval(args),
         Some(Command::SimulatePair(args)) => eval::run_simulate_pair(args),

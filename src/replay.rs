@@ -404,7 +404,8 @@ pub fn run(args: ReplayArgs) -> Result<(), Failure> {
     Ok(())
 }
 
-fn read_manifest(path: &Path) -> Result<String, Failure> {
+/// Reads `frames.jsonl`, refusing what is too large or not text.
+pub fn read_manifest(path: &Path) -> Result<String, Failure> {
     let data = |m: String| Failure::new(Failure::DATA, format!("{}: {m}", path.display()));
     let meta = fs::metadata(path).map_err(|e| data(format!("cannot read the manifest: {e}")))?;
     // 64 KiB a line at most, for at most MAX_FRAMES lines.

@@ -9,7 +9,7 @@
 //! their patches either fail to match or become outliers of the fit.
 
 use super::gray::Gray;
-use super::lens::{Lens, from_level, to_level};
+use super::lens::{Lens, from_level};
 
 /// How patches are matched.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -134,7 +134,7 @@ pub fn match_patch(
     let at = |x: i32, y: i32| scores[y as usize * shifts + x as usize];
     let vertex = |minus: f32, plus: f32| -> Option<f64> {
         let curvature = minus + plus - 2.0 * peak;
-        if !(curvature < 0.0) {
+        if curvature.is_nan() || curvature >= 0.0 {
             return None;
         }
         Some((0.5 * (minus - plus) / curvature).clamp(-0.5, 0.5) as f64)
@@ -203,11 +203,6 @@ fn one(
         0.5 * (yp.1 - ym.1),
     ];
     match_patch(a, b, (x, y), predicted, jacobian, search)
-}
-
-/// Full-size pixel to the pixel of a level (for callers placing a grid).
-pub fn level_pixel(p: (f64, f64), scale: f64) -> (f64, f64) {
-    (to_level(p.0, scale), to_level(p.1, scale))
 }
 
 /// The horizontal and vertical shift of `b` against `a` that best aligns

@@ -131,16 +131,16 @@ fn refuse(kind: CalibErrorKind, message: impl Into<String>) -> CalibError {
     CalibError::new(kind, message)
 }
 
-/// The positions of the frames, grouped (frame indices per position).
-fn group_positions(frames: &[CalibFrame]) -> Vec<(f64, Vec<usize>)> {
+/// The positions, grouped (indices per position), in order of position.
+fn group_positions(positions: &[f64]) -> Vec<(f64, Vec<usize>)> {
     let mut groups: Vec<(f64, Vec<usize>)> = Vec::new();
-    for (i, f) in frames.iter().enumerate() {
+    for (i, &position) in positions.iter().enumerate() {
         match groups
             .iter_mut()
-            .find(|(p, _)| (p - f.position_deg).abs() < SAME_POSITION_DEG)
+            .find(|(p, _)| (p - position).abs() < SAME_POSITION_DEG)
         {
             Some((_, members)) => members.push(i),
-            None => groups.push((f.position_deg, vec![i])),
+            None => groups.push((position, vec![i])),
         }
     }
     groups.sort_by(|a, b| a.0.total_cmp(&b.0));
@@ -158,18 +158,11 @@ fn spread(members: &[usize], count: usize) -> Vec<usize> {
         .collect()
 }
 
-/// Checks what the frames can say before any image work, and picks the
-/// frames to use: `(chosen frame indices, the anchor's place among them)`.
+/// Checks the frames' sizes, then picks the frames to use
+/// ([`plan`]): `(chosen frame indices, the anchor's place among them)`.
 fn choose_frames(frames: &[CalibFrame]) -> Result<(Vec<usize>, usize), CalibError> {
-    if frames.len() < 2 {
-        return Err(refuse(
-            CalibErrorKind::OnePosition,
-            format!(
-                "{} frame(s) with a known position: calibration needs frames at several pan positions (record with wiperd --calibrate)",
-                frames.len()
-            ),
-        ));
-    }
+    let positions: Vec<f64> = frames.iter().map(|f| f.position_deg).collect();
+    let planned = plan(&positions)?;
     let (w, h) = frames[0].image.dimensions();
     if let Some(f) = frames.iter().find(|f| f.image.dimensions() != (w, h)) {
         let (fw, fh) = f.image.dimensions();
@@ -180,13 +173,24 @@ fn choose_frames(frames: &[CalibFrame]) -> Result<(Vec<usize>, usize), CalibErro
     }
     crate::pipeline::params::check_frame_size(w, h)
         .map_err(|e| refuse(CalibErrorKind::BadInput, format!("frame size: {e}")))?;
-    let groups = group_positions(frames);
+    Ok(planned)
+}
+
+/// Which frames, by their commanded positions, the estimate uses (at most
+/// a dozen, spread over the recording, sorted by position), and which of
+/// them is the anchor; or why the positions cannot determine the lens.
+/// Callers holding many frames on disk decode only these.
+pub fn plan(positions: &[f64]) -> Result<(Vec<usize>, usize), CalibError> {
+    let groups = group_positions(positions);
     if groups.len() < 2 {
+        let why = match groups.first() {
+            Some((p, _)) => format!("every frame was taken at {p}°"),
+            None => "no frame has a known position".to_string(),
+        };
         return Err(refuse(
             CalibErrorKind::OnePosition,
             format!(
-                "every frame was taken at {}°: calibration needs frames at several pan positions (record with wiperd --calibrate)",
-                groups[0].0
+                "{why}: calibration needs frames at several pan positions (record with wiperd --calibrate)"
             ),
         ));
     }
@@ -286,6 +290,12 @@ pub fn estimate(
     frames: &[CalibFrame],
     progress: &mut dyn FnMut(Progress),
 ) -> Result<Estimate, CalibError> {
+    if frames.is_empty() {
+        return Err(refuse(
+            CalibErrorKind::OnePosition,
+            "no frame has a known position: calibration needs frames at several pan positions (record with wiperd --calibrate)",
+        ));
+    }
     let (chosen, anchor) = choose_frames(frames)?;
     let (width, height) = frames[0].image.dimensions();
     let centre = principal_point(width, height);
@@ -330,10 +340,7 @@ pub fn estimate(
         let positions = group_positions(
             &(0..chosen.len())
                 .filter(|&i| active[i])
-                .map(|i| CalibFrame {
-                    image: frames[chosen[i]].image,
-                    position_deg: commanded[i],
-                })
+                .map(|i| commanded[i])
                 .collect::<Vec<_>>(),
         )
         .len();

@@ -29,6 +29,17 @@ pub struct SimulateSequenceArgs {
     pub height: Option<u32>,
     #[arg(long)]
     pub focal_px: Option<f64>,
+    /// Lens distortion k1 other than the sequence's (OpenCV's convention).
+    #[arg(long, allow_negative_numbers = true)]
+    pub k1: Option<f64>,
+    /// Positions to cycle through instead of the alternation, degrees,
+    /// e.g. `0,3,-3,6,-6,10,-10` (a calibration recording).
+    #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
+    pub positions: Vec<f64>,
+    /// The pan unit's repeatability, degrees: each true pan is the
+    /// commanded one within ± this (0 to 2).
+    #[arg(long)]
+    pub pan_error_deg: Option<f64>,
 }
 
 /// One line of the written `frames.jsonl`.
@@ -79,6 +90,9 @@ pub fn run(args: SimulateSequenceArgs) -> Result<(), Failure> {
     spec.scene.width = args.width.unwrap_or(spec.scene.width);
     spec.scene.height = args.height.unwrap_or(spec.scene.height);
     spec.scene.focal_px = args.focal_px.unwrap_or(spec.scene.focal_px);
+    spec.scene.k1 = args.k1.unwrap_or(spec.scene.k1);
+    spec.positions = args.positions.clone();
+    spec.pan_error_deg = args.pan_error_deg.unwrap_or(spec.pan_error_deg);
     if let Some(d) = &mut spec.late_drop {
         d.frame = d.frame.min(args.frames / 2);
         d.x = d.x.min(spec.scene.width as f64 - 20.0);
@@ -160,12 +174,17 @@ pub fn run(args: SimulateSequenceArgs) -> Result<(), Failure> {
     write_all().and_then(finish).inspect_err(|_| {
         let _ = fs::remove_dir_all(&tmp);
     })?;
+    let positions = if spec.positions.is_empty() {
+        format!("alternating 0° and {}°", spec.pan_deg)
+    } else {
+        let list: Vec<String> = spec.positions.iter().map(|p| format!("{p}°")).collect();
+        format!("at {} in turn", list.join(", "))
+    };
     println!(
-        "wrote {} ({} frames of {}, alternating 0° and {}°)\ntry: {replay_command}",
+        "wrote {} ({} frames of {}, {positions})\ntry: {replay_command}",
         out.display(),
         seq.len(),
         spec.name,
-        spec.pan_deg
     );
     Ok(())
 }

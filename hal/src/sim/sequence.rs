@@ -2,7 +2,8 @@
 //! home, pan, …, one frame interval apart, each with its ground truth.
 //!
 //! Frame k is taken at scene time `k · interval_s`, commanded to the home
-//! position (0°) when k is even and to `pan_deg` when it is odd. The pan unit
+//! position (0°) when k is even and to `pan_deg` when it is odd (or, given a
+//! position set, to its positions in turn). The pan unit
 //! lands within ±`pan_error_deg` of the commanded position (drawn per frame);
 //! the exposure varies by ±`flicker` around `gain` (drawn per frame). A drop
 //! may land on the glass at a given frame: the truth noise of that frame and
@@ -46,6 +47,10 @@ pub struct SequenceSpec {
     /// Scripted walker paths (the scene's seeded paths where empty).
     pub walkers: Vec<WalkerPath>,
     pub late_drop: Option<LateDrop>,
+    /// Positions to cycle through instead of the alternation (frame k at
+    /// `positions[k % len]`), degrees; empty: home and `pan_deg`. For
+    /// calibration recordings, which want several angles.
+    pub positions: Vec<f64>,
 }
 
 impl SequenceSpec {
@@ -69,12 +74,23 @@ impl SequenceSpec {
             drop_strength: 1.0,
             walkers: Vec::new(),
             late_drop: None,
+            positions: Vec::new(),
         }
     }
 
     /// The commanded position of frame `k`, degrees.
     pub fn commanded_deg(&self, k: u32) -> f64 {
+        if !self.positions.is_empty() {
+            return self.positions[k as usize % self.positions.len()];
+        }
         if k % 2 == 0 { 0.0 } else { self.pan_deg }
+    }
+
+    /// The largest commanded position either side, degrees.
+    pub fn widest_deg(&self) -> f64 {
+        self.positions
+            .iter()
+            .fold(self.pan_deg.abs(), |m, p| m.max(p.abs()))
     }
 }
 
@@ -130,6 +146,9 @@ impl Sequence {
             }
         };
         check("pan_deg magnitude", spec.pan_deg.abs(), 30.0)?;
+        for p in &spec.positions {
+            check("position magnitude", p.abs(), 30.0)?;
+        }
         check("interval_s", spec.interval_s, 3600.0)?;
         check("pan_error_deg", spec.pan_error_deg, 2.0)?;
         check("gain", spec.gain as f64, 4.0)?;
@@ -138,7 +157,7 @@ impl Sequence {
         let mut cfg = spec.scene.clone();
         cfg.max_pan_deg = cfg
             .max_pan_deg
-            .max(spec.pan_deg.abs() + spec.pan_error_deg + 0.5);
+            .max(spec.widest_deg() + spec.pan_error_deg + 0.5);
         cfg.walkers = cfg.walkers.max(spec.walkers.len() as u32);
         let before = Scene::new(cfg)?
             .with_walker_paths(&spec.walkers)
@@ -377,6 +396,23 @@ mod tests {
             error(&faint),
             error(&full)
         );
+    }
+
+    #[test]
+    fn a_position_set_is_cycled_through() {
+        let mut spec = small(5);
+        spec.positions = vec![0.0, -3.0, 6.0];
+        let seq = Sequence::new(spec).unwrap();
+        let commanded: Vec<f64> = (0..5).map(|k| seq.frame(k).commanded_deg).collect();
+        assert_eq!(commanded, vec![0.0, -3.0, 6.0, 0.0, -3.0]);
+        assert_eq!(seq.spec().widest_deg(), 6.0);
+        assert_eq!(seq.frame(2).frame.truth.pan_deg, 6.0);
+        let mut bad = small(4);
+        bad.positions = vec![0.0, 31.0];
+        assert!(matches!(
+            Sequence::new(bad),
+            Err(SequenceError::BadValue("position magnitude", ..))
+        ));
     }
 
     #[test]
