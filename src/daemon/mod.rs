@@ -14,6 +14,7 @@
 //! - [`records`]: the `frames.jsonl` record of each written frame;
 //! - [`counters`], [`shutdown`], [`rate_limit`], [`progress`]: the run's
 //!   counts, the shutdown token, log rate limiting, the progress line;
+//! - [`calibrate`]: `wiperd --calibrate`, the lens from a pan sweep;
 //! - [`hardware`]: the camera and pan unit (the HAL's traits), real or
 //!   simulated;
 //! - [`output`] and [`retention`]: what goes to disk and what is deleted;
@@ -45,6 +46,7 @@
 //! blocking hardware call (`ptz.move_timeout_ms`, `camera.timeout_ms`),
 //! and `TimeoutStopSec` the drain time.
 
+pub mod calibrate;
 pub mod capture_core;
 pub mod config;
 pub mod counters;
@@ -97,6 +99,14 @@ pub struct DaemonArgs {
     /// Stop after N pairs (cycles) and exit 0.
     #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..))]
     pub cycles: Option<u64>,
+    /// Calibrate instead: pan through 0, ±3, ±6, ±10° around pan.home_deg,
+    /// capture, estimate camera.focal_px and camera.k1, print the [camera]
+    /// section and exit (the frames stay in OUTPUT/calibration).
+    #[arg(long)]
+    pub calibrate: bool,
+    /// With --calibrate: also write the [camera] section to FILE.
+    #[arg(long, value_name = "FILE", requires = "calibrate")]
+    pub calibration_file: Option<PathBuf>,
 }
 
 /// Reads the config file (if any), applies the flags over it and validates.
@@ -151,6 +161,9 @@ fn init_logging() {
 pub fn run(args: DaemonArgs) -> Result<(), Failure> {
     init_logging();
     let config = load_config(&args)?;
+    if args.calibrate {
+        return calibrate::run(args.simulate, config, args.calibration_file);
+    }
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .thread_name("wiperd")
