@@ -38,6 +38,7 @@ pub struct Report {
     pub focal_px_sigma: f64,
     pub k1: f64,
     pub k1_sigma: f64,
+    pub k1_fitted: f64,
     pub residual: f64,
     pub width: u32,
     pub height: u32,
@@ -57,6 +58,7 @@ impl Report {
             focal_px_sigma: e.focal_px_sigma,
             k1: e.k1,
             k1_sigma: e.k1_sigma,
+            k1_fitted: e.k1_fitted,
             residual: e.residual,
             width: e.width,
             height: e.height,
@@ -91,6 +93,16 @@ impl Report {
             self.inliers,
             self.correspondences
         );
+        if self.k1 != self.k1_fitted {
+            s = s.replacen(
+                "\nresidual",
+                &format!(
+                    " (fitted {:.5}: moves no pixel by 0.1 px, so none)\nresidual",
+                    self.k1_fitted
+                ),
+                1,
+            );
+        }
         for p in &self.pans {
             let detail = if p.anchor {
                 "  (reference)".to_string()

@@ -50,6 +50,10 @@ const COARSEST_WIDTH: u32 = 150;
 const MAX_FOCAL_SIGMA: f64 = 0.004;
 /// Refuse when k1 is known worse than this (one sigma).
 const MAX_K1_SIGMA: f64 = 0.004;
+/// A k1 that moves no pixel of the frame by more than this, pixels, is no
+/// distortion: the pipeline then skips resampling, which would blur every
+/// frame for nothing.
+const NEGLIGIBLE_DISTORTION_PX: f64 = 0.1;
 /// At least this fraction of the matches must fit a turning camera.
 const MIN_INLIER_FRACTION: f64 = 0.5;
 
@@ -78,8 +82,12 @@ pub struct Estimate {
     pub height: u32,
     pub focal_px: f64,
     pub focal_px_sigma: f64,
+    /// The distortion to configure: the fitted one, or 0 where that moves
+    /// no pixel by a tenth of a pixel.
     pub k1: f64,
     pub k1_sigma: f64,
+    /// The distortion as fitted.
+    pub k1_fitted: f64,
     /// RMS distance, pixels, between where the model puts each matched
     /// patch and where it was found (inliers).
     pub residual: f64,
@@ -438,6 +446,10 @@ fn judge(
             ),
         ));
     }
+    // The corner moves by |k1|·r³·f pixels, r its ideal radius over f.
+    let (cx, cy) = principal_point(width, height);
+    let corner = cx.hypot(cy) / m.focal_px;
+    let negligible = m.k1.abs() * corner.powi(3) * m.focal_px < NEGLIGIBLE_DISTORTION_PX;
     let pans = (0..chosen.len())
         .filter(|&i| active[i])
         .map(|i| FramePan {
@@ -452,8 +464,9 @@ fn judge(
         height,
         focal_px: m.focal_px,
         focal_px_sigma: fitted.focal_sigma,
-        k1: m.k1,
+        k1: if negligible { 0.0 } else { m.k1 },
         k1_sigma: fitted.k1_sigma,
+        k1_fitted: m.k1,
         residual: fitted.rms_px,
         correspondences: used,
         inliers: fitted.inliers,

@@ -1,5 +1,6 @@
 //! wiperd's integration tests: one binary, a module per area.
 
+mod calibrate;
 mod daemon;
 mod ptz;
 mod replay;
