@@ -271,6 +271,8 @@ pub enum CalibrationIssue {
     Scale { ratio: f64 },
     /// The estimate keeps landing on the edge of the angle search range.
     SearchEdge,
+    /// The frames' own lens estimate puts f this far from camera.focal_px.
+    Focal { configured: f64, measured: f64 },
 }
 
 impl CalibrationIssue {
@@ -287,6 +289,10 @@ impl CalibrationIssue {
             CalibrationIssue::SearchEdge => "the estimated pan angle keeps hitting the edge of the search range: \
                  check ptz.direction_sign and ptz.units_per_degree, or widen pipeline.search_range_deg"
                 .to_string(),
+            CalibrationIssue::Focal { configured, measured } => format!(
+                "camera.focal_px is {configured} but the frames say {measured:.1} ({:+.1} %): run wiperd --calibrate, or set camera.focal_px = {measured:.1}",
+                100.0 * (measured / configured - 1.0)
+            ),
         }
     }
 
@@ -384,6 +390,20 @@ impl Calibration {
         }
         None
     }
+}
+
+/// Relative gap between the configured f and the frames' own estimate that
+/// counts as a wrong focal length.
+pub const FOCAL_TOLERANCE: f64 = 0.03;
+
+/// The issue when the frames' estimate of f (with its sigma) lies more than
+/// [`FOCAL_TOLERANCE`] from the configured f, beyond its own uncertainty.
+pub fn focal_issue(configured: f64, measured: f64, sigma: f64) -> Option<CalibrationIssue> {
+    let gap = (measured - configured).abs();
+    (gap > FOCAL_TOLERANCE * configured && gap > 3.0 * sigma).then_some(CalibrationIssue::Focal {
+        configured,
+        measured,
+    })
 }
 
 /// Exponential reconnect backoff.
@@ -615,6 +635,30 @@ mod tests {
         let mut c = Calibration::new(4, 3.0);
         let estimates = [5.0 * 1.5, 5.0 * 1.5, 5.02, 5.0 * 1.5, 5.0 * 1.5, 5.01];
         assert!(estimates.iter().all(|&e| c.observe(5.0, 5.0, e).is_none()));
+    }
+
+    #[test]
+    fn a_focal_length_a_few_percent_off_is_an_issue() {
+        assert_eq!(focal_issue(560.0, 570.0, 0.5), None);
+        assert_eq!(
+            focal_issue(560.0, 600.0, 20.0),
+            None,
+            "within its own doubt"
+        );
+        let issue = focal_issue(560.0, 600.0, 0.5).unwrap();
+        assert_eq!(
+            issue,
+            CalibrationIssue::Focal {
+                configured: 560.0,
+                measured: 600.0
+            }
+        );
+        let m = issue.message();
+        assert!(
+            m.contains("camera.focal_px = 600.0") && m.contains("+7.1 %"),
+            "{m}"
+        );
+        assert!(focal_issue(560.0, 520.0, 0.5).is_some());
     }
 
     #[test]

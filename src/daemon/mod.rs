@@ -52,6 +52,7 @@ pub mod config;
 pub mod counters;
 pub mod cycle;
 pub mod hardware;
+pub mod lens_check;
 pub mod notify;
 pub mod output;
 pub mod progress;
@@ -262,6 +263,8 @@ async fn run_async(args: DaemonArgs, config: Config) -> Result<(), Failure> {
         write_queue: config.output.queue_frames,
         notifier: notifier.clone(),
         drain_timeout: config.service.stop_timeout(),
+        // The simulator's model is its truth: nothing to check there.
+        lens_check_focal_px: (!args.simulate).then_some(model.focal_px),
         ..ServiceSettings::default()
     };
     let summary = service::serve(rig, restorer, writer, settings, live_rx, shutdown).await;

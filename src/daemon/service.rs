@@ -60,6 +60,8 @@ pub struct ServiceSettings {
     /// How long the stages may take to finish after a stop request
     /// (`service.stop_timeout_s`).
     pub drain_timeout: Duration,
+    /// Check this configured f against the frames' own estimate, once.
+    pub lens_check_focal_px: Option<f64>,
 }
 
 impl Default for ServiceSettings {
@@ -75,6 +77,7 @@ impl Default for ServiceSettings {
             notifier: Arc::new(Notifier::disabled()),
             backoff: (Duration::from_millis(500), Duration::from_secs(10)),
             drain_timeout: Duration::from_secs(2),
+            lens_check_focal_px: None,
         }
     }
 }
@@ -116,6 +119,7 @@ pub async fn serve(
         shared: shared.clone(),
         busy: busy.clone(),
         lossless,
+        lens_check_focal_px: settings.lens_check_focal_px,
     };
     let restore_thread = std::thread::Builder::new()
         .name("wiperd-restore".into())

@@ -282,7 +282,17 @@ fn measure(focal_px: f64, k1: f64, photo: Photo, seed: u64, frames: u32) -> Row 
 fn table(rows: &[Row]) -> String {
     let mut t = format!(
         "{:>6} {:>6} | {:>8} {:>5} {:>6} | {:>8} {:>6} | {:>5} | {:>14} {:>14} {:>5} | targets\n",
-        "f", "k1", "f est", "±", "f err", "k1 est", "k1 err", "res", "dB true n/v", "dB calib n/v", "gap"
+        "f",
+        "k1",
+        "f est",
+        "±",
+        "f err",
+        "k1 est",
+        "k1 err",
+        "res",
+        "dB true n/v",
+        "dB calib n/v",
+        "gap"
     );
     for r in rows {
         t += &format!(
@@ -342,4 +352,3 @@ fn lens_table() {
     println!("{t}");
     assert!(rows.iter().all(Row::met), "{t}");
 }
-

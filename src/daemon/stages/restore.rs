@@ -3,6 +3,7 @@
 
 use super::super::counters::Counters;
 use super::super::cycle::{Calibration, StreamItem};
+use super::super::lens_check::LensCheck;
 use super::super::rate_limit::RateLimit;
 use super::super::restorer::{Batch, FrameRestorer, Outcome};
 use super::Shared;
@@ -40,6 +41,8 @@ pub struct RestoreContext {
     pub busy: Arc<BusySince>,
     /// Wait for the writer instead of dropping (a run with a cycle limit).
     pub lossless: bool,
+    /// The configured f to check against the frames, once.
+    pub lens_check_focal_px: Option<f64>,
 }
 
 /// Runs until the capture stage hangs up and the queue is empty.
@@ -48,7 +51,14 @@ pub fn run(mut restorer: Box<dyn FrameRestorer>, mut ctx: RestoreContext) {
     let mut dropped_log = RateLimit::new(Duration::from_secs(10));
     let mut out = Vec::new();
     let mut abandoned = 0u64;
+    let mut lens = ctx.lens_check_focal_px.map(LensCheck::new);
     while let Some(item) = ctx.items.blocking_recv() {
+        if let (Some(lens), StreamItem::Frame(c)) = (&mut lens, &item)
+            && let Some(issue) = lens.offer(&c.frame, c.position_deg)
+        {
+            ctx.shared.counters.bump(|s| &mut s.calibration_warnings);
+            warn!(event = "calibration_warning", "{}", issue.message());
+        }
         if ctx.shared.live.has_changed().unwrap_or(false) {
             let params = ctx.shared.live.borrow_and_update().params;
             match restorer.set_params(params) {
