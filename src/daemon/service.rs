@@ -65,6 +65,8 @@ pub struct ServiceSettings {
     pub watchers: Watchers,
     /// The run's counts; created here so that the web view reads them too.
     pub counters: Arc<Counters>,
+    /// Check this configured f against the frames' own estimate, once.
+    pub lens_check_focal_px: Option<f64>,
 }
 
 impl Default for ServiceSettings {
@@ -82,6 +84,7 @@ impl Default for ServiceSettings {
             drain_timeout: Duration::from_secs(2),
             watchers: Watchers::default(),
             counters: Arc::new(Counters::default()),
+            lens_check_focal_px: None,
         }
     }
 }
@@ -123,6 +126,7 @@ pub async fn serve(
         shared: shared.clone(),
         busy: busy.clone(),
         lossless,
+        lens_check_focal_px: settings.lens_check_focal_px,
     };
     let restore_thread = std::thread::Builder::new()
         .name("wiperd-restore".into())
