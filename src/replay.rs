@@ -13,7 +13,6 @@
 //! failure leaves no partial output.
 
 use crate::Failure;
-use crate::pipeline::{CameraModel, Params};
 use crate::stream::{FrameOutput, FrameStatus, MoverBox, StreamFrame, StreamRestorer};
 use serde::Serialize;
 use std::fs;
@@ -33,24 +32,8 @@ const MAX_FRAMES: usize = 100_000;
 pub struct ReplayArgs {
     /// The recording: a directory holding frames.jsonl and the frames.
     pub dir: PathBuf,
-    /// Image distance f in pixels (from the camera calibration).
-    #[arg(long, allow_negative_numbers = true)]
-    pub focal_px: f64,
-    /// Radial distortion k1, OpenCV's normalised convention.
-    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
-    pub k1: f64,
-    /// Correct cos⁴ shading (vignetting).
-    #[arg(long)]
-    pub shading: bool,
-    /// Difference threshold T1 (RGB distance); automatic when not given.
-    #[arg(long, allow_negative_numbers = true)]
-    pub t1: Option<f32>,
-    /// Existence-rate threshold T2 (0–1); automatic when not given.
-    #[arg(long, allow_negative_numbers = true)]
-    pub t2: Option<f32>,
-    /// Half-width of the angle search around the commanded pan, degrees.
-    #[arg(long, default_value_t = 1.0)]
-    pub search_range_deg: f64,
+    #[command(flatten)]
+    pub calibration: crate::restore::CalibrationArgs,
     /// Output directory (created if missing): STEM.restored.png,
     /// STEM.noise.png, STEM.moving.png per frame and report.jsonl.
     #[arg(long)]
@@ -236,6 +219,9 @@ pub struct ReportLine {
     /// Why it passed through (a snake_case code), if it did.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub reason: Option<String>,
+    /// Noise found but nothing replaced, and why (a snake_case code).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fills_withheld: Option<String>,
     pub restored_file: String,
     pub noise_file: String,
     pub moving_file: String,
@@ -286,6 +272,7 @@ fn report_line(frame: &ManifestFrame, out: &FrameOutput) -> ReportLine {
         line: frame.line,
         status: status.into(),
         reason,
+        fills_withheld: out.fills_withheld.map(|w| w.code().to_string()),
         restored_file,
         noise_file,
         moving_file,
@@ -334,18 +321,8 @@ pub fn run(args: ReplayArgs) -> Result<(), Failure> {
         }
     }
     let (width, height) = size.unwrap_or_default();
-    let model = CameraModel {
-        width,
-        height,
-        focal_px: args.focal_px,
-        k1: args.k1,
-        shading: args.shading,
-    };
-    let params = Params {
-        t1: args.t1,
-        t2: args.t2,
-        search_range_deg: args.search_range_deg,
-    };
+    let model = args.calibration.camera_model(width, height);
+    let params = args.calibration.params();
     let mut restorer = StreamRestorer::new(model, params)
         .map_err(|e| Failure::new(Failure::USAGE, e.to_string()))?;
 

@@ -23,6 +23,17 @@ pub struct RestoreArgs {
     /// (counter-clockwise seen from above). Seeds the angle search.
     #[arg(long, allow_negative_numbers = true)]
     pub pan_deg: f64,
+    #[command(flatten)]
+    pub calibration: CalibrationArgs,
+    /// Output directory (created if missing).
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+/// The camera's calibration and the thresholds: the flags `restore` and
+/// `replay` share.
+#[derive(Debug, Clone, clap::Args)]
+pub struct CalibrationArgs {
     /// Image distance f in pixels (from the camera calibration).
     #[arg(long, allow_negative_numbers = true)]
     pub focal_px: f64,
@@ -38,12 +49,31 @@ pub struct RestoreArgs {
     /// Existence-rate threshold T2 (0–1); automatic when not given.
     #[arg(long, allow_negative_numbers = true)]
     pub t2: Option<f32>,
-    /// Half-width of the angle search around --pan-deg, degrees.
+    /// Half-width of the angle search around the commanded pan, degrees.
     #[arg(long, default_value_t = 1.0)]
     pub search_range_deg: f64,
-    /// Output directory (created if missing).
-    #[arg(long)]
-    pub out: PathBuf,
+}
+
+impl CalibrationArgs {
+    /// The thresholds and search range, not yet validated.
+    pub fn params(&self) -> Params {
+        Params {
+            t1: self.t1,
+            t2: self.t2,
+            search_range_deg: self.search_range_deg,
+        }
+    }
+
+    /// The camera model of frames `width`×`height`, not yet validated.
+    pub fn camera_model(&self, width: u32, height: u32) -> CameraModel {
+        CameraModel {
+            width,
+            height,
+            focal_px: self.focal_px,
+            k1: self.k1,
+            shading: self.shading,
+        }
+    }
 }
 
 /// The files `restore` writes.
@@ -59,11 +89,7 @@ pub const OUTPUT_FILES: [&str; 6] = [
 pub fn run(args: RestoreArgs) -> Result<(), Failure> {
     let usage = |e: params::Invalid| Failure::new(Failure::USAGE, e.for_flag());
     params::check_pan_deg(args.pan_deg).map_err(usage)?;
-    let params = Params {
-        t1: args.t1,
-        t2: args.t2,
-        search_range_deg: args.search_range_deg,
-    };
+    let params = args.calibration.params();
     params.validate().map_err(usage)?;
 
     // Headers first: sizes are checked before anything is decoded.
@@ -84,13 +110,9 @@ pub fn run(args: RestoreArgs) -> Result<(), Failure> {
             ),
         ));
     }
-    let model = CameraModel {
-        width: reference.size.0,
-        height: reference.size.1,
-        focal_px: args.focal_px,
-        k1: args.k1,
-        shading: args.shading,
-    };
+    let model = args
+        .calibration
+        .camera_model(reference.size.0, reference.size.1);
     model.validate().map_err(usage)?;
     let (reference, rotated) = (reference.decode()?, rotated.decode()?);
 
@@ -302,9 +324,9 @@ impl<'a> Report<'a> {
         Report {
             pan_deg: r.pan_deg,
             commanded_pan_deg: args.pan_deg,
-            focal_px: args.focal_px,
-            k1: args.k1,
-            shading: args.shading,
+            focal_px: args.calibration.focal_px,
+            k1: args.calibration.k1,
+            shading: args.calibration.shading,
             thresholds: r.thresholds,
             noise_fraction: noisy as f64 / r.noise_reference.as_raw().len() as f64,
             regions: &r.regions,

@@ -214,18 +214,9 @@ impl FrameRestorer for StreamStage {
     }
 
     fn set_params(&mut self, params: Params) -> Result<(), PipelineError> {
-        // Checked by a pipeline of the same camera, so a bad value is an error
-        // here rather than silently ignored by the stream restorer.
-        crate::pipeline::Pipeline::new(
-            CameraModel {
-                width: 16,
-                height: 16,
-                ..self.model
-            },
-            params,
-        )?;
+        // The restorer refuses bad values and keeps its old ones.
+        self.restorer.set_params(params)?;
         self.params = params;
-        self.restorer.set_params(params);
         Ok(())
     }
 }

@@ -61,27 +61,6 @@ fn source_pixel(to_src: &PanMap, x: usize, y: usize, w: usize, h: usize) -> Opti
         .then(|| sy as usize * w + sx as usize)
 }
 
-/// The noise pixels (255) that the other view cannot cover: where
-/// `to_other` leaves the frame, or lands on noise there too (the glass
-/// noise lies at the same sensor pixels in both frames). 255 = inpainted.
-pub fn uncovered(noise: &[u8], to_other: &PanMap, w: usize, h: usize, out: &mut [u8]) {
-    assert_eq!(noise.len(), w * h);
-    assert_eq!(out.len(), w * h);
-    for y in 0..h {
-        for x in 0..w {
-            let i = y * w + x;
-            out[i] = if noise[i] == 0 {
-                0
-            } else {
-                match source_pixel(to_other, x, y, w, h) {
-                    Some(j) if noise[j] == 0 => 0,
-                    _ => 255,
-                }
-            };
-        }
-    }
-}
-
 /// Clears the regions (8-connected) of `mask` that touch a set pixel of
 /// `touch`; `labels` is scratch.
 pub fn drop_touched_regions(
@@ -147,17 +126,6 @@ mod tests {
             warp_nearest(&src, &map, 24, 16, &mut out);
             prop_assert_eq!(out, src);
         }
-
-        #[test]
-        fn uncovered_is_inside_the_noise(bits in proptest::collection::vec(any::<bool>(), 24 * 16), theta in -0.3f64..0.3) {
-            let noise: Vec<u8> = bits.iter().map(|&b| if b { 255 } else { 0 }).collect();
-            let map = PanMap::new(theta, 30.0, 11.5, 7.5);
-            let mut out = vec![0; noise.len()];
-            uncovered(&noise, &map, 24, 16, &mut out);
-            for (o, n) in out.iter().zip(&noise) {
-                prop_assert!(*o == 0 || *n == 255);
-            }
-        }
     }
 
     #[test]
@@ -179,22 +147,5 @@ mod tests {
             let right = i % w >= 5;
             assert_eq!(mask[i], if right { 0 } else { before[i] }, "pixel {i}");
         }
-    }
-
-    #[test]
-    fn noise_seen_clean_by_the_other_view_is_covered() {
-        // A pan of one pixel: noise at x = 5 maps to x = 4 (or 6), clean there.
-        let (w, h) = (24, 16);
-        let mut noise = vec![0u8; w * h];
-        noise[8 * w + 5] = 255;
-        let map = PanMap::new((1.0f64 / 30.0).atan(), 30.0, 11.5, 7.5);
-        let mut out = vec![0; w * h];
-        uncovered(&noise, &map, w, h, &mut out);
-        assert_eq!(out[8 * w + 5], 0);
-        // A pixel whose twin falls outside the frame is not covered.
-        noise[8 * w] = 255;
-        noise[8 * w + w - 1] = 255;
-        uncovered(&noise, &map, w, h, &mut out);
-        assert_eq!(out[8 * w] + out[8 * w + w - 1], 255);
     }
 }

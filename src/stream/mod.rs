@@ -83,6 +83,35 @@ impl fmt::Display for PassReason {
     }
 }
 
+/// Why a restored frame's noise was found and reported but not replaced.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum WithheldReason {
+    /// The first pair of a chain: two frames cannot tell a drop from a
+    /// person whose motion cancels the pan, so nothing is replaced until
+    /// the glass model has seen more frames.
+    ModelsYoung,
+}
+
+impl WithheldReason {
+    /// A stable snake_case code, for logs and reports.
+    pub fn code(self) -> &'static str {
+        match self {
+            WithheldReason::ModelsYoung => "models_young",
+        }
+    }
+}
+
+impl fmt::Display for WithheldReason {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            WithheldReason::ModelsYoung => {
+                "first pair of a chain: noise reported, nothing replaced until the glass model has the evidence"
+            }
+        })
+    }
+}
+
 /// What became of a frame.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "snake_case")]
@@ -156,6 +185,9 @@ pub struct FrameOutput {
     pub corrected: RgbImage,
     /// The restoration; equal to `corrected` where nothing was replaced.
     pub restored: RgbImage,
+    /// Noise found and reported but nothing replaced, and why (`restored`
+    /// is `corrected`).
+    pub fills_withheld: Option<WithheldReason>,
     /// 255 = glass noise.
     pub noise: GrayImage,
     /// 255 = moving objects.
@@ -329,7 +361,7 @@ impl StreamRestorer {
                 self.models
                     .start_from_pair(&self.restoration, partner.position_deg, position_deg);
                 if let Some(held) = self.held.take() {
-                    let out = pair::reference_output(&self.restoration, m.focal_px, held.index);
+                    let out = pair::reference_output(&self.restoration, held.index);
                     outputs.push(self.stamp(out));
                 }
                 let out = pair::rotated_output(&self.restoration, m.focal_px, index);
@@ -360,9 +392,9 @@ impl StreamRestorer {
     }
 
     /// New thresholds and search range (a configuration reload). Invalid
-    /// parameters are ignored, the old ones kept.
-    pub fn set_params(&mut self, params: Params) {
-        let _ = self.pipeline.set_params(params);
+    /// parameters are refused, and the old ones kept.
+    pub fn set_params(&mut self, params: Params) -> Result<(), PipelineError> {
+        self.pipeline.set_params(params)
     }
 
     /// Bytes held by the stream models (scene per position, glass, and
@@ -395,6 +427,7 @@ impl StreamRestorer {
             index,
             status: FrameStatus::PassedThrough(why),
             restored: corrected.clone(),
+            fills_withheld: None,
             corrected,
             noise: GrayImage::new(w, h),
             moving: GrayImage::new(w, h),
@@ -416,6 +449,3 @@ fn min_mover_pixels(w: u32, h: u32) -> u32 {
 
 #[cfg(test)]
 mod tests;
-
-#[cfg(test)]
-mod harness;

@@ -454,6 +454,7 @@ impl Models {
             status: FrameStatus::Restored,
             corrected: frame.clone(),
             restored,
+            fills_withheld: None,
             noise_fraction: fraction_set(&self.glass),
             noise,
             movers: movers_of(&moving),

@@ -99,7 +99,7 @@ fn every_frame_gets_one_output_in_push_order() {
 }
 
 #[test]
-fn the_first_pair_is_the_pipelines_pair() {
+fn the_first_pair_reports_the_pipelines_noise_and_replaces_nothing() {
     let s = scene();
     let fs = frames(&s, 2);
     let out = push_all(&mut restorer(), &fs);
@@ -107,9 +107,18 @@ fn the_first_pair_is_the_pipelines_pair() {
         .unwrap()
         .restore(&fs[0].0, &fs[1].0, 5.0)
         .unwrap();
-    assert!(out[0].restored == want.restored_reference);
-    assert!(out[1].restored == want.restored_rotated);
+    for o in &out {
+        assert_eq!(o.status, FrameStatus::Restored);
+        assert_eq!(o.fills_withheld, Some(WithheldReason::ModelsYoung));
+        assert!(o.restored == o.corrected, "frame {}: a fill", o.index);
+        assert!(o.inpainted.iter().all(|&v| v == 0));
+    }
     assert!(out[0].noise == want.noise_reference);
+    assert!(out[1].noise == want.noise_rotated);
+    assert!(
+        want.restored_reference != want.corrected_reference,
+        "the pair would fill"
+    );
     assert!(out[0].corrected == want.corrected_reference);
     assert!(out[1].corrected == want.corrected_rotated);
     assert!(out[0].noise_fraction > 0.0, "the scene has drops");
