@@ -25,6 +25,15 @@ use image::{GrayImage, RgbImage};
 pub const RECENT_FRAMES: u8 = 3;
 /// Margin around a moving object that is never replaced, pixels.
 pub const PROTECT_MARGIN_PX: u32 = 5;
+/// A frame agrees with the other position's last frame (L1 over RGB
+/// beyond its 3×3 range) below this: the same scene, no object.
+pub const GHOST_AGREE_L1: f32 = 12.0;
+/// A ghost is this far, pixels, from any moving object the other
+/// position's last frame saw: the inside of a slow walker that overlaps
+/// itself from frame to frame is not a ghost.
+pub const GHOST_OBJECT_MARGIN_PX: u32 = 10;
+/// Radius of the closing of the glass mask, pixels.
+pub const GLASS_CLOSING_PX: u32 = 2;
 /// Pan positions modelled.
 pub const MAX_POSITIONS: usize = 2;
 /// An exposure change between consecutive frames beyond this factor is a
@@ -310,6 +319,10 @@ impl Models {
         self.vote_glass(cur, &prev, gain / prev_gain, angle, prev_angle);
         self.prev = prev;
         glass::glass_mask(&self.evidence, &mut self.glass);
+        // A drop's evidence is speckled inside (its refracted view changes
+        // with the pan): closed, then its holes filled.
+        morphology::dilate(&mut self.glass, w, h, GLASS_CLOSING_PX);
+        morphology::erode(&mut self.glass, w, h, GLASS_CLOSING_PX);
         fill_holes(&mut self.glass, &mut self.labels, w, h);
 
         // 3. Moving: disagreement with this position's model.
@@ -333,19 +346,44 @@ impl Models {
             self.age -= 1;
             return Err(ModelBreak::Reset(ResetReason::SceneJump));
         }
+        // Ghosts: the model holds an object that has left (the first
+        // frames', or one learned while it stood): the frame agrees there
+        // with the other position's last frame, which saw no object there.
+        let mut ghost = vec![0u8; w * h];
+        let other = &self.positions[j];
+        self.protect.copy_from_slice(&other.foreground);
+        morphology::dilate(&mut self.protect, w, h, GHOST_OBJECT_MARGIN_PX);
+        mark_ghosts(
+            GhostInputs {
+                frame: cur,
+                gain,
+                other,
+                other_moving: &self.protect,
+                to_other: &self.map(other.angle_rad - angle),
+                size: (w, h),
+            },
+            &self.tmp,
+            &mut ghost,
+        );
         // Glass, and a ring around it (the registration's residue at its rim),
         // is never moving.
         self.protect.copy_from_slice(&self.glass);
         morphology::dilate(&mut self.protect, w, h, 2);
-        for ((m, &d), &g) in self.moving.iter_mut().zip(&self.tmp).zip(&self.protect) {
-            *m = u8::from(d > MOVING_L1 && g == 0);
+        for (((m, &d), &g), &o) in self
+            .moving
+            .iter_mut()
+            .zip(&self.tmp)
+            .zip(&self.protect)
+            .zip(&ghost)
+        {
+            *m = u8::from(d > MOVING_L1 && g == 0 && o == 0);
         }
-        // What disagrees is not learned fast, cleaned up or not; glass is
-        // learned as it is, so that the glass a position sees agrees with
-        // its model from the next visit on.
+        // What disagrees is not learned fast, cleaned up or not; glass and
+        // ghosts are learned as they are, so that what a position sees
+        // agrees with its model from the next visit on.
         let mut learn_as = self.moving.clone();
-        for (l, &g) in learn_as.iter_mut().zip(&self.glass) {
-            if g != 0 {
+        for ((l, &g), &o) in learn_as.iter_mut().zip(&self.glass).zip(&ghost) {
+            if g != 0 || o != 0 {
                 *l = scene::LEARN_AS_GLASS;
             }
         }
@@ -394,6 +432,10 @@ impl Models {
         let mut restored = frame.clone();
         let mut to_fill = self.glass.clone();
         morphology::dilate(&mut to_fill, w, h, FILL_DILATION_PX);
+        // Fill sources: the other position's last frame (one resampling,
+        // sharp; the model is blurred by every registration), away from its
+        // glass and its moving objects.
+        let near_glass = to_fill.clone();
         // A noise region that a moving object (or a doubt) touches is kept
         // whole: its untouched part may still be the object's.
         drop_touched_regions(&mut to_fill, &self.recent_moving, &mut self.labels, w, h);
@@ -412,13 +454,14 @@ impl Models {
                     .filter(|&(sx, sy)| sx >= 0.0 && sy >= 0.0 && sx <= xmax && sy <= ymax)
                     .filter(|&(sx, sy)| {
                         let s = sy.round() as usize * w + sx.round() as usize;
-                        self.evidence[s] == 0 && other.foreground[s] == 0
+                        near_glass[s] == 0 && self.evidence[s] == 0 && other.foreground[s] == 0
                     });
                 match source {
                     Some((sx, sy)) => {
-                        let rgb = bilinear(&other.rgb, w, sx as f32, sy as f32);
+                        let rgb = bilinear(&other.last, w, sx as f32, sy as f32);
+                        let scale = gain / other.last_gain;
                         for (o, v) in restored.as_mut()[3 * i..3 * i + 3].iter_mut().zip(rgb) {
-                            *o = crate::pipeline::to_u8(v * gain);
+                            *o = crate::pipeline::to_u8(v * scale);
                         }
                     }
                     None => unknown[i] = 1,
@@ -464,6 +507,67 @@ impl Models {
             model_age: self.age,
             reset: None,
         })
+    }
+}
+
+/// What [`mark_ghosts`] compares.
+struct GhostInputs<'a> {
+    /// The frame, corrected RGB8, and its exposure.
+    frame: &'a [u8],
+    gain: f32,
+    /// The other position's model, whose last frame is the witness.
+    other: &'a SceneModel,
+    /// The other last frame's moving objects, with a margin (its pixels).
+    other_moving: &'a [u8],
+    /// The frame's pixels to the other model's pixels.
+    to_other: &'a PanMap,
+    size: (usize, usize),
+}
+
+/// Marks (1) the pixels that disagree with their own model (`disagreement`
+/// above [`MOVING_L1`]) but agree, within the 3×3 range, with the other
+/// position's last frame at the same scene point, where that frame saw no
+/// moving object nearby: the model is wrong there, not the frame.
+fn mark_ghosts(g: GhostInputs<'_>, disagreement: &[f32], ghost: &mut [u8]) {
+    let (w, h) = g.size;
+    let scale = g.gain / g.other.last_gain;
+    for (i, (o, &d)) in ghost.iter_mut().zip(disagreement).enumerate() {
+        *o = 0;
+        if d <= MOVING_L1 {
+            continue;
+        }
+        let Some((sx, sy)) = g.to_other.apply((i % w) as f64, (i / w) as f64) else {
+            continue;
+        };
+        let (sx, sy) = (sx.round(), sy.round());
+        if !(sx >= 1.0 && sy >= 1.0 && sx < (w - 1) as f64 && sy < (h - 1) as f64) {
+            continue;
+        }
+        let s = sy as usize * w + sx as usize;
+        let around = [
+            s - w - 1,
+            s - w,
+            s - w + 1,
+            s - 1,
+            s,
+            s + 1,
+            s + w - 1,
+            s + w,
+            s + w + 1,
+        ];
+        if g.other_moving[s] != 0 {
+            continue;
+        }
+        let mut excess = 0.0;
+        for c in 0..3 {
+            let (lo, hi) = around.iter().fold((f32::MAX, f32::MIN), |(lo, hi), &t| {
+                let v = g.other.last[3 * t + c] as f32 * scale;
+                (lo.min(v), hi.max(v))
+            });
+            let v = g.frame[3 * i + c] as f32;
+            excess += (v - hi).max(lo - v).max(0.0);
+        }
+        *o = u8::from(excess <= GHOST_AGREE_L1);
     }
 }
 
