@@ -187,12 +187,13 @@ fn pelco_d_without_feedback_waits_a_settle_time() {
     );
     assert_near(unit.pan_deg(), -20.0, 0.011);
 
-    // A settle time longer than allowed is reported, not slept through.
+    // A settle time longer than allowed is reported, not slept through,
+    // as a setting to change: waiting again would not help.
     pan.move_to(160.0).unwrap();
     let start = Instant::now();
     let e = expect_err(
         pan.wait_done(Duration::from_millis(100)),
-        ErrorKind::Timeout,
+        ErrorKind::InvalidInput,
     );
     assert!(start.elapsed() < Duration::from_millis(50));
     assert!(e.to_string().contains("move_timeout_ms"), "{e}");
