@@ -33,6 +33,10 @@ pub struct TrackerSettings {
     pub update_area: f64,
     /// Movers of fewer pixels are ignored.
     pub min_pixels: u32,
+    /// A mover becomes an event once it travelled this far from where it
+    /// was first seen, as a fraction of its box's larger side: what the
+    /// restorer misjudges as moving (a flickering drop edge) stays put.
+    pub min_travel: f64,
 }
 
 impl Default for TrackerSettings {
@@ -46,6 +50,7 @@ impl Default for TrackerSettings {
             update_move: 0.5,
             update_area: 1.5,
             min_pixels: 16,
+            min_travel: 0.75,
         }
     }
 }
@@ -209,6 +214,10 @@ pub struct Step {
 
 #[derive(Debug, Clone)]
 struct Track {
+    /// Where it was first seen, world pixels.
+    origin: (f64, f64),
+    /// Its largest box side so far.
+    largest_side: f64,
     world: Rect,
     /// World pixels per second.
     velocity: (f64, f64),
@@ -373,6 +382,8 @@ impl Tracker {
             lens_coverage: frame.lens_coverage,
         };
         self.tracks.push(Track {
+            origin: world.centre(),
+            largest_side: world.width().max(world.height()),
             world,
             velocity: (0.0, 0.0),
             last_seen: frame.time,
@@ -408,6 +419,7 @@ impl Tracker {
             };
         }
         track.world = world;
+        track.largest_side = track.largest_side.max(world.width().max(world.height()));
         track.last_seen = frame.time;
         track.seen += 1;
         track.event.bbox = corners(pixels);
@@ -433,7 +445,11 @@ impl Tracker {
         let [x1, y1, x2, y2] = track.event.bbox;
         let pixels = [x1, y1, x2 - x1, y2 - y1];
         let score = snapshot_score(pixels, frame.width, frame.height);
-        let confirmed = track.seen >= s.confirm_frames.max(1);
+        let (c, o) = (track.world.centre(), track.origin);
+        let travelled = ((c.0 - o.0).powi(2) + (c.1 - o.1).powi(2)).sqrt();
+        let confirmed = track.reported.is_some()
+            || (track.seen >= s.confirm_frames.max(1)
+                && travelled >= s.min_travel * track.largest_side);
         if confirmed && score > track.best_score {
             track.best_score = score;
             let (crop, whole) = snapshot_paths(&track.event.id);
@@ -552,25 +568,42 @@ mod tests {
     }
 
     #[test]
-    fn a_still_mover_seen_across_a_pan_is_one_event() {
-        // A 20-px-wide person standing still: the 49-px pan shift moves the
-        // box right off itself, so without compensation it would be a
-        // second event.
+    fn a_slow_mover_seen_across_pans_is_one_event() {
+        // A 20-px-wide person walking 12 px a frame: the 49-px pan shift
+        // moves the box right off itself, so without compensation every
+        // pan would start a new event.
         let mut t = Tracker::new("cam", settings());
-        let home = [300.0, 200.0, 20.0, 60.0];
         let mut all = Vec::new();
-        for i in 0..6 {
+        for i in 0..10 {
             let pan = if i % 2 == 0 { 0.0 } else { 5.0 };
+            let home = [300.0 + 12.0 * i as f64, 200.0, 20.0, 60.0];
             let movers = [(seen_from(home, pan), 1000)];
             all.extend(t.step(frame(i as f64 * 0.5, pan, &movers)).messages);
         }
-        assert_eq!(kinds(&all), vec![EventKind::New]);
+        assert_eq!(all.first().map(|m| m.kind), Some(EventKind::New));
+        assert_eq!(all.iter().filter(|m| m.kind == EventKind::New).count(), 1);
         assert_eq!(t.active(), 1);
         let end = t.step(frame(10.0, 0.0, &[])).messages;
         assert_eq!(kinds(&end), vec![EventKind::End]);
         assert_eq!(end[0].after.id, all[0].after.id);
-        assert_eq!(end[0].after.end_time, Some(2.5));
-        assert_eq!(end[0].after.frames, 6);
+        assert_eq!(end[0].after.end_time, Some(4.5));
+        assert_eq!(end[0].after.frames, 10);
+    }
+
+    #[test]
+    fn a_blob_that_flickers_in_place_is_no_event() {
+        // Seen in every frame, but jittering about one place.
+        let mut t = Tracker::new("cam", settings());
+        let mut all = Vec::new();
+        for i in 0..30 {
+            let x = if i % 2 == 0 { 436 } else { 452 };
+            all.extend(
+                t.step(frame(i as f64 * 0.3, 0.0, &[([x, 314, 24, 84], 1200)]))
+                    .messages,
+            );
+        }
+        assert!(all.is_empty(), "{all:?}");
+        assert_eq!(t.active(), 1);
     }
 
     #[test]
@@ -634,12 +667,16 @@ mod tests {
     fn two_movers_apart_are_two_events() {
         let mut t = Tracker::new("cam", settings());
         let mut all = Vec::new();
-        for i in 0..4 {
-            let movers = [([50, 100, 20, 50], 800), ([500, 100, 20, 50], 800)];
+        for i in 0..5 {
+            let movers = [
+                ([50 + 20 * i, 100, 20, 50], 800),
+                ([500 - 20 * i, 100, 20, 50], 800),
+            ];
             all.extend(t.step(frame(i as f64, 0.0, &movers)).messages);
         }
-        assert_eq!(kinds(&all), vec![EventKind::New, EventKind::New]);
+        assert_eq!(kinds(&all[..2]), vec![EventKind::New, EventKind::New]);
         assert_ne!(all[0].after.id, all[1].after.id);
+        assert!(all[2..].iter().all(|m| m.kind == EventKind::Update));
     }
 
     #[test]
@@ -669,9 +706,10 @@ mod tests {
     #[test]
     fn finish_ends_every_event() {
         let mut t = Tracker::new("cam", settings());
-        for i in 0..3 {
-            t.step(frame(i as f64, 0.0, &[([50, 100, 20, 50], 800)]));
+        for i in 0..5 {
+            t.step(frame(i as f64, 0.0, &[([50 + 20 * i, 100, 20, 50], 800)]));
         }
+        assert_eq!(t.reported(), 1);
         let end = t.finish();
         assert_eq!(kinds(&end), vec![EventKind::End]);
         assert_eq!(t.active(), 0);
@@ -693,8 +731,9 @@ mod tests {
 
         #[test]
         fn one_walker_at_any_speed_and_pan_is_one_event(
-            // Up to 20 px a frame, staying in the frame.
-            step_px in -20.0f64..20.0,
+            // 6 to 20 px a frame either way, staying in the frame.
+            speed_px in 6.0f64..20.0,
+            leftward in proptest::bool::ANY,
             pan_deg in -8.0f64..8.0,
             x0 in 230.0f64..380.0,
             interval in 0.2f64..0.6,
@@ -704,6 +743,7 @@ mod tests {
             for i in 0..12 {
                 let time = i as f64 * interval;
                 let pan = if i % 2 == 0 { 0.0 } else { pan_deg };
+                let step_px = if leftward { -speed_px } else { speed_px };
                 let home = [x0 + step_px * i as f64, 200.0, 24.0, 70.0];
                 let movers = [(seen_from(home, pan), 1200)];
                 all.extend(t.step(frame(time, pan, &movers)).messages);

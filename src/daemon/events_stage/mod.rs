@@ -209,11 +209,11 @@ impl LensSent {
         match &self.last {
             None => true,
             Some((last, at)) => {
+                // Blob counts flicker frame to frame; the coverage and the
+                // state are what matter, and a refresh now and then.
                 last.needs_cleaning != h.needs_cleaning
-                    || last.drops != h.drops
-                    || last.mud != h.mud
                     || (last.coverage - h.coverage).abs() >= 0.005
-                    || now.duration_since(*at) >= Duration::from_secs(60)
+                    || now.duration_since(*at) >= Duration::from_secs(30)
             }
         }
     }
