@@ -48,7 +48,7 @@ fn sim_config(output: &Path) -> Config {
 }
 
 /// The same settings as a config file for the binary.
-const SIM_TOML: &str = r#"
+pub(crate) const SIM_TOML: &str = r#"
 [camera]
 timeout_ms = 300
 [ptz]
@@ -83,7 +83,8 @@ fn read_log(dir: &Path) -> Vec<FrameRecord> {
 fn image_files(dir: &Path) -> Vec<String> {
     let mut files = Vec::new();
     for day in std::fs::read_dir(dir).unwrap().flatten() {
-        if day.file_type().unwrap().is_dir() {
+        // Day folders; `events/` holds the event snapshots (issue 15).
+        if day.file_type().unwrap().is_dir() && day.file_name() != "events" {
             for f in std::fs::read_dir(day.path()).unwrap().flatten() {
                 files.push(format!(
                     "{}/{}",

@@ -2,6 +2,8 @@
 //! mosquitto broker on a free loopback port with its own config, read by
 //! mosquitto_sub, and `wiperd --simulate` as a process.
 
+// The daemon tests' fast simulated rig, with one walker.
+use super::daemon::SIM_TOML;
 use std::io::Read;
 use std::net::TcpListener;
 use std::path::{Path, PathBuf};
@@ -9,27 +11,6 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 const WIPERD: &str = env!("CARGO_BIN_EXE_wiperd");
-
-/// A fast simulated rig (as the daemon tests use) with one walker.
-const SIM_TOML: &str = r#"
-[camera]
-timeout_ms = 300
-[ptz]
-speed_deg_s = 200.0
-settle_ms = 20
-reply_timeout_ms = 400
-move_timeout_ms = 1000
-[output.retention]
-min_free_bytes = 0
-[simulate.scene]
-width = 320
-height = 240
-focal_px = 280.0
-k1 = 0.0
-shading = false
-radius_px = [4.0, 10.0]
-walker_speed_px_s = 40.0
-"#;
 
 fn tool(name: &str) -> PathBuf {
     for dir in ["/usr/sbin", "/usr/bin", "/usr/local/sbin", "/usr/local/bin"] {
