@@ -603,3 +603,66 @@ fn objects_of(mask: &mut [u8], labels: &mut Vec<u32>, w: usize, h: usize) {
     morphology::fill_holes(mask, labels, &mut blobs, w);
     morphology::dilate(mask, w, h, 1);
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The ghosts of `frame` (40×30) where every pixel disagrees with its
+    /// own model, the other position's last frame a smooth ramp seen from
+    /// the same angle.
+    fn ghosts_of(frame: &[u8], other_moving: &[u8]) -> Vec<u8> {
+        let (w, h, f) = (40usize, 30usize, 50.0);
+        let ramp: Vec<u8> = (0..w * h)
+            .flat_map(|i| {
+                let v = (60 + 3 * (i % w) + (i / w)) as u8;
+                [v, v, v]
+            })
+            .collect();
+        let mut other = SceneModel::new(5.0, 0.0, &ramp, 1.0);
+        other.last_gain = 1.0;
+        let (cx, cy) = principal_point(w as u32, h as u32);
+        let to_other = PanMap::new(0.0, f, cx, cy);
+        let mut ghost = vec![9u8; w * h];
+        mark_ghosts(
+            GhostInputs {
+                frame,
+                gain: 1.0,
+                other: &other,
+                other_moving,
+                to_other: &to_other,
+                size: (w, h),
+            },
+            &vec![MOVING_L1 + 1.0; w * h],
+            &mut ghost,
+        );
+        ghost
+    }
+
+    #[test]
+    fn a_ghost_is_what_the_other_view_sees_with_no_object_near() {
+        let (w, h) = (40usize, 30usize);
+        let frame: Vec<u8> = (0..w * h)
+            .flat_map(|i| {
+                let v = (60 + 3 * (i % w) + (i / w)) as u8;
+                [v, v, v]
+            })
+            .collect();
+        let clear = vec![0u8; w * h];
+        let g = ghosts_of(&frame, &clear);
+        // Inside (the border has no 3×3 range): every pixel is a ghost.
+        assert!((1..h - 1).all(|y| (1..w - 1).all(|x| g[y * w + x] == 1)));
+        assert_eq!(g[0], 0);
+        // An object the other view saw there: not a ghost.
+        let mut near = clear.clone();
+        near[15 * w + 20] = 1;
+        assert_eq!(ghosts_of(&frame, &near)[15 * w + 20], 0);
+        assert_eq!(ghosts_of(&frame, &near)[15 * w + 10], 1);
+        // The frame shows something the other view does not: not a ghost.
+        let mut person = frame.clone();
+        person[3 * (15 * w + 20)..3 * (15 * w + 20) + 3].copy_from_slice(&[255, 0, 255]);
+        let g = ghosts_of(&person, &clear);
+        assert_eq!(g[15 * w + 20], 0);
+        assert_eq!(g[15 * w + 10], 1);
+    }
+}
