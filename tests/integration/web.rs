@@ -620,7 +620,7 @@ fn a_headless_browser_shows_live_frames_the_glass_overlay_and_events() {
     // The glass overlay: hidden, shown on a click, hidden on another.
     let overlay_shown = "(() => { const g = document.querySelector('#restored-frame .glass'); \
         return !g.hidden && getComputedStyle(g).display !== 'none' && g.naturalWidth > 0 \
-        && !document.querySelector('#restored-frame .movers').hidden; })()";
+        && getComputedStyle(document.querySelector('#restored-frame .movers')).display !== 'none'; })()";
     assert_eq!(b.eval(overlay_shown), false);
     b.click("#overlay-toggle");
     b.wait_for("the glass overlay", overlay_shown);
@@ -634,6 +634,24 @@ fn a_headless_browser_shows_live_frames_the_glass_overlay_and_events() {
     b.wait_for(
         "a coverage point",
         "Number(document.getElementById('coverage').dataset.points)",
+    );
+    // Events: the simulated walker becomes one, listed with its snapshot.
+    let events_shown = "(() => { const imgs = [...document.querySelectorAll('#events li img')]; \
+        return imgs.length > 0 && imgs.every((i) => i.complete && i.naturalWidth > 0) \
+        && Number(document.getElementById('events').dataset.count); })()";
+    b.wait_for("an event with its snapshot", events_shown);
+    let api: serde_json::Value =
+        serde_json::from_slice(&d.get("/api/events?limit=1").unwrap().body).unwrap();
+    let id = api["events"][0]["id"].as_str().unwrap().to_string();
+    let listed = b.eval("[...document.querySelectorAll('#events li')].map((li) => li.dataset.id)");
+    assert!(
+        listed.as_array().unwrap().contains(&serde_json::json!(id)),
+        "the page lists the newest event {id}: {listed}"
+    );
+    // The screenshot for the README: with boxes on it where there are any.
+    b.wait_for(
+        "a mover's box",
+        "document.querySelectorAll('#restored-frame .movers rect').length",
     );
     let shot = target_dir().join("web-view.png");
     b.screenshot(&shot);

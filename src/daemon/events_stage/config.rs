@@ -177,11 +177,17 @@ pub fn validate(
         if v.is_finite() && v > 0.0 && v <= max {
             Ok(())
         } else {
-            Err(format!("{key}: must be above 0 and at most {max} seconds, got {v}"))
+            Err(format!(
+                "{key}: must be above 0 and at most {max} seconds, got {v}"
+            ))
         }
     };
     seconds("events.end_after_s", events.end_after_s, 3600.0)?;
-    seconds("events.camera_lost_after_s", events.camera_lost_after_s, 3600.0)?;
+    seconds(
+        "events.camera_lost_after_s",
+        events.camera_lost_after_s,
+        3600.0,
+    )?;
     if !(1..=100).contains(&events.confirm_frames) {
         return Err(format!(
             "events.confirm_frames: must be 1..=100, got {}",
@@ -229,7 +235,10 @@ pub fn validate(
     }
     seconds("hooks.timeout_s", hooks.timeout_s, 3600.0)?;
     if !(1..=1000).contains(&hooks.queue) {
-        return Err(format!("hooks.queue: must be 1..=1000, got {}", hooks.queue));
+        return Err(format!(
+            "hooks.queue: must be 1..=1000, got {}",
+            hooks.queue
+        ));
     }
     Ok(())
 }

@@ -56,8 +56,14 @@ pub fn event_env(e: &Event) -> Vec<(String, String)> {
             "WIPERD_BOX".to_string(),
             e.bbox.map(|v| v.to_string()).join(","),
         ),
-        ("WIPERD_START_TIME".to_string(), format!("{:.3}", e.start_time)),
-        ("WIPERD_FRAME_TIME".to_string(), format!("{:.3}", e.frame_time)),
+        (
+            "WIPERD_START_TIME".to_string(),
+            format!("{:.3}", e.start_time),
+        ),
+        (
+            "WIPERD_FRAME_TIME".to_string(),
+            format!("{:.3}", e.frame_time),
+        ),
         ("WIPERD_FRAME_FILE".to_string(), e.frame_file.clone()),
         ("WIPERD_FRAMES".to_string(), e.frames.to_string()),
     ];
@@ -75,7 +81,10 @@ pub fn event_env(e: &Event) -> Vec<(String, String)> {
 pub fn lens_env(h: &LensHealth) -> Vec<(String, String)> {
     vec![
         ("WIPERD_CAMERA".to_string(), h.camera.clone()),
-        ("WIPERD_LENS_COVERAGE".to_string(), format!("{:.4}", h.coverage)),
+        (
+            "WIPERD_LENS_COVERAGE".to_string(),
+            format!("{:.4}", h.coverage),
+        ),
         ("WIPERD_LENS_DROPS".to_string(), h.drops.to_string()),
         ("WIPERD_LENS_MUD".to_string(), h.mud.to_string()),
         (
@@ -142,7 +151,12 @@ impl Hooks {
             Err(TrySendError::Full(_)) | Err(TrySendError::Disconnected(_)) => {
                 self.dropped += 1;
                 if self.dropped.is_power_of_two() {
-                    warn!(event = "hook_dropped", hook = kind.key(), total = self.dropped, "hooks are behind: not running this one");
+                    warn!(
+                        event = "hook_dropped",
+                        hook = kind.key(),
+                        total = self.dropped,
+                        "hooks are behind: not running this one"
+                    );
                 }
             }
         }

@@ -92,9 +92,8 @@ const QUEUE: usize = 4;
 pub fn start(settings: EventsSettings, watchers: &Watchers) -> Result<EventsStage, String> {
     let (mqtt, mqtt_task) = match &settings.mqtt {
         Some(cfg) => {
-            let (m, task) = Mqtt::start(cfg, &settings.camera).map_err(|e| {
-                format!("{e}; check [mqtt] in the config file")
-            })?;
+            let (m, task) = Mqtt::start(cfg, &settings.camera)
+                .map_err(|e| format!("{e}; check [mqtt] in the config file"))?;
             info!(broker = %format!("{}:{}", cfg.host, cfg.port), prefix = %cfg.prefix, "MQTT on");
             (Some(m), Some(task))
         }
@@ -150,7 +149,10 @@ fn note_skipped(said: &mut Option<Instant>, total: u64) {
     let now = Instant::now();
     if said.is_none_or(|t| now.duration_since(t) >= Duration::from_secs(60)) {
         *said = Some(now);
-        warn!(event = "events_lagged", total, "the events stage is behind: skipping frames (capture goes on)");
+        warn!(
+            event = "events_lagged",
+            total, "the events stage is behind: skipping frames (capture goes on)"
+        );
     }
 }
 
@@ -174,7 +176,8 @@ impl EventsStage {
 }
 
 fn unix_seconds(t: SystemTime) -> f64 {
-    t.duration_since(UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64())
+    t.duration_since(UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64())
 }
 
 /// The camera's state, as `<prefix>/<camera>/state` says it.
@@ -272,7 +275,12 @@ impl Worker {
         if let Some(m) = &self.mqtt {
             m.motion(false);
             if m.dropped() > 0 {
-                info!(event = "mqtt_summary", dropped = m.dropped(), "MQTT messages dropped in this run: {}", m.dropped());
+                info!(
+                    event = "mqtt_summary",
+                    dropped = m.dropped(),
+                    "MQTT messages dropped in this run: {}",
+                    m.dropped()
+                );
             }
             m.close();
         }
@@ -287,7 +295,10 @@ impl Worker {
         {
             self.set_state(CameraState::CameraLost);
         }
-        if self.trimmed_at.is_none_or(|t| t.elapsed() >= Duration::from_secs(3600)) {
+        if self
+            .trimmed_at
+            .is_none_or(|t| t.elapsed() >= Duration::from_secs(3600))
+        {
             self.trim(now);
         }
     }
@@ -298,7 +309,12 @@ impl Worker {
         }
         let was = self.state;
         self.state = state;
-        warn!(event = "camera_state", state = state.as_str(), "camera state: {}", state.as_str());
+        warn!(
+            event = "camera_state",
+            state = state.as_str(),
+            "camera state: {}",
+            state.as_str()
+        );
         if let Some(m) = &self.mqtt {
             m.state(state.as_str());
         }
@@ -316,7 +332,8 @@ impl Worker {
     fn frame(&mut self, frame: &Observed) {
         self.last_frame = Instant::now();
         let record = &frame.record;
-        let pan_unit_silent = record.reason.as_deref() == Some(super::cycle::Unpaired::PanSilent.reason());
+        let pan_unit_silent =
+            record.reason.as_deref() == Some(super::cycle::Unpaired::PanSilent.reason());
         self.set_state(if pan_unit_silent {
             CameraState::PanUnitLost
         } else {
@@ -333,7 +350,8 @@ impl Worker {
             record.commanded_pan_deg,
             record.estimated_pan_deg,
         );
-        let movers: Vec<([u32; 4], u32)> = record.movers.iter().map(|m| (m.bbox, m.pixels)).collect();
+        let movers: Vec<([u32; 4], u32)> =
+            record.movers.iter().map(|m| (m.bbox, m.pixels)).collect();
         let step = self.tracker.step(FrameMovers {
             time,
             cycle: record.cycle,
@@ -366,7 +384,9 @@ impl Worker {
                 .is_none_or(|t| t.elapsed() >= self.settings.frame_every)
         {
             self.last_frame_sent = Some(Instant::now());
-            if let Ok(jpeg) = output::encode(&frame.image, ImageFormat::Jpeg, self.settings.jpeg_quality) {
+            if let Ok(jpeg) =
+                output::encode(&frame.image, ImageFormat::Jpeg, self.settings.jpeg_quality)
+            {
                 m.frame(jpeg);
             }
         }
@@ -397,10 +417,21 @@ impl Worker {
         let (health, flipped) = self.lens.observe(sample);
         if flipped {
             let kind = if health.needs_cleaning {
-                warn!(event = "lens_dirty", coverage = health.coverage, drops = health.drops, mud = health.mud, "the lens needs cleaning: {:.1} % of the view is covered", health.coverage * 100.0);
+                warn!(
+                    event = "lens_dirty",
+                    coverage = health.coverage,
+                    drops = health.drops,
+                    mud = health.mud,
+                    "the lens needs cleaning: {:.1} % of the view is covered",
+                    health.coverage * 100.0
+                );
                 HookKind::LensDirty
             } else {
-                info!(event = "lens_clean", coverage = health.coverage, "the lens is clean again");
+                info!(
+                    event = "lens_clean",
+                    coverage = health.coverage,
+                    "the lens is clean again"
+                );
                 HookKind::LensClean
             };
             self.hooks.fire(kind, hooks::lens_env(&health));
@@ -417,7 +448,11 @@ impl Worker {
     }
 
     /// Writes an event's crop and whole frame; the crop's JPEG.
-    fn write_snapshot(&self, image: &RgbImage, wanted: &tracker::SnapshotWanted) -> io::Result<Vec<u8>> {
+    fn write_snapshot(
+        &self,
+        image: &RgbImage,
+        wanted: &tracker::SnapshotWanted,
+    ) -> io::Result<Vec<u8>> {
         let dir = self.settings.dir.join(SNAPSHOT_DIR);
         std::fs::create_dir_all(&dir)?;
         let crop = crop_with_margin(image, wanted.bbox, 0.25);
@@ -431,9 +466,15 @@ impl Worker {
 
     fn write_failure(&mut self, what: &str) {
         let now = Instant::now();
-        if self.write_failed.is_none_or(|t| now.duration_since(t) >= Duration::from_secs(60)) {
+        if self
+            .write_failed
+            .is_none_or(|t| now.duration_since(t) >= Duration::from_secs(60))
+        {
             self.write_failed = Some(now);
-            warn!(event = "events_write_failed", "cannot write {what} (disk full or read-only?); events go on");
+            warn!(
+                event = "events_write_failed",
+                "cannot write {what} (disk full or read-only?); events go on"
+            );
         }
     }
 
@@ -454,8 +495,12 @@ impl Worker {
                 m.event(&message);
             }
             match message.kind {
-                EventKind::New => self.hooks.fire(HookKind::EventStart, hooks::event_env(&message.after)),
-                EventKind::End => self.hooks.fire(HookKind::EventEnd, hooks::event_env(&message.after)),
+                EventKind::New => self
+                    .hooks
+                    .fire(HookKind::EventStart, hooks::event_env(&message.after)),
+                EventKind::End => self
+                    .hooks
+                    .fire(HookKind::EventEnd, hooks::event_env(&message.after)),
                 EventKind::Update => {}
             }
             self.watchers.publish_event(message);

@@ -50,7 +50,11 @@ impl Topics {
 /// per camera. HA requires `state_topic` of a sensor and a binary sensor
 /// and `topic` of a camera; `unique_id` and `device.identifiers` group
 /// them into one device.
-pub fn discovery(discovery_prefix: &str, camera: &str, topics: &Topics) -> Vec<(String, serde_json::Value)> {
+pub fn discovery(
+    discovery_prefix: &str,
+    camera: &str,
+    topics: &Topics,
+) -> Vec<(String, serde_json::Value)> {
     let node = format!("wiperd_{camera}");
     let device = json!({
         "identifiers": [node.clone()],
@@ -211,10 +215,10 @@ fn tls_config(ca_file: &std::path::Path) -> Result<TlsConfiguration, MqttError> 
     #[allow(deprecated)]
     let provider = rustls::crypto::ring::default_provider();
     let config = rustls::ClientConfig::builder_with_provider(Arc::new(provider))
-    .with_safe_default_protocol_versions()
-    .map_err(|e| fail(e.to_string()))?
-    .with_root_certificates(roots)
-    .with_no_client_auth();
+        .with_safe_default_protocol_versions()
+        .map_err(|e| fail(e.to_string()))?
+        .with_root_certificates(roots)
+        .with_no_client_auth();
     Ok(TlsConfiguration::Rustls(Arc::new(config)))
 }
 
@@ -223,7 +227,10 @@ const MAX_PACKET_BYTES: usize = 8 << 20;
 
 impl Mqtt {
     /// Connects in the background (on the current tokio runtime).
-    pub fn start(cfg: &MqttConfig, camera: &str) -> Result<(Mqtt, tokio::task::JoinHandle<()>), MqttError> {
+    pub fn start(
+        cfg: &MqttConfig,
+        camera: &str,
+    ) -> Result<(Mqtt, tokio::task::JoinHandle<()>), MqttError> {
         let topics = Topics::new(&cfg.prefix, camera);
         let qos = qos_of(cfg.qos);
         let mut options = MqttOptions::new(&cfg.client_id, &cfg.host, cfg.port);
@@ -295,17 +302,29 @@ impl Mqtt {
             let now = Instant::now();
             if last.is_none_or(|t| now.duration_since(t) >= Duration::from_secs(30)) {
                 *last = Some(now);
-                warn!(event = "mqtt_dropped", total = n, "MQTT queue full (broker unreachable?): dropping messages, still capturing");
+                warn!(
+                    event = "mqtt_dropped",
+                    total = n,
+                    "MQTT queue full (broker unreachable?): dropping messages, still capturing"
+                );
             }
         }
     }
 
     pub fn event(&self, message: &EventMessage) {
-        self.publish(&self.topics.events, false, serde_json::to_vec(message).unwrap_or_default());
+        self.publish(
+            &self.topics.events,
+            false,
+            serde_json::to_vec(message).unwrap_or_default(),
+        );
     }
 
     pub fn lens(&self, health: &LensHealth) {
-        self.publish(&self.topics.lens, true, serde_json::to_vec(health).unwrap_or_default());
+        self.publish(
+            &self.topics.lens,
+            true,
+            serde_json::to_vec(health).unwrap_or_default(),
+        );
     }
 
     /// `running`, `camera_lost` or `pan_unit_lost`.
@@ -314,7 +333,11 @@ impl Mqtt {
     }
 
     pub fn motion(&self, on: bool) {
-        self.publish(&self.topics.motion, true, if on { "ON" } else { "OFF" }.into());
+        self.publish(
+            &self.topics.motion,
+            true,
+            if on { "ON" } else { "OFF" }.into(),
+        );
     }
 
     /// The latest event snapshot (JPEG crop).
@@ -360,7 +383,8 @@ impl Driver {
                 Ok(Event::Incoming(Packet::ConnAck(ack))) => {
                     // A new session drops what was pending from the last.
                     if !ack.session_present && pending_before > 0 {
-                        self.dropped.fetch_add(pending_before as u64, Ordering::Relaxed);
+                        self.dropped
+                            .fetch_add(pending_before as u64, Ordering::Relaxed);
                     }
                     let hello = self.retained.lock().unwrap().messages.clone();
                     for (topic, payload) in hello.into_iter().rev() {
@@ -380,13 +404,16 @@ impl Driver {
                     if !refused_said {
                         refused_said = true;
                         match code {
-                            ConnectReturnCode::BadUserNamePassword | ConnectReturnCode::NotAuthorized => error!(
+                            ConnectReturnCode::BadUserNamePassword
+                            | ConnectReturnCode::NotAuthorized => error!(
                                 event = "mqtt_login_refused",
                                 broker = %self.broker,
                                 "MQTT broker {} refused the login ({code:?}): check mqtt.username and the password in mqtt.password_file",
                                 self.broker
                             ),
-                            _ => error!(event = "mqtt_refused", broker = %self.broker, "MQTT broker {} refused the connection ({code:?}): check mqtt.client_id and the broker's settings", self.broker),
+                            _ => {
+                                error!(event = "mqtt_refused", broker = %self.broker, "MQTT broker {} refused the connection ({code:?}): check mqtt.client_id and the broker's settings", self.broker)
+                            }
                         }
                     }
                     connected = false;
@@ -418,16 +445,30 @@ mod tests {
         let configs = discovery("homeassistant", "porch", &topics);
         assert_eq!(configs.len(), 4);
         for (topic, payload) in &configs {
-            assert!(topic.starts_with("homeassistant/") && topic.ends_with("/config"), "{topic}");
+            assert!(
+                topic.starts_with("homeassistant/") && topic.ends_with("/config"),
+                "{topic}"
+            );
             let component = topic.split('/').nth(1).unwrap();
-            let required = if component == "camera" { "topic" } else { "state_topic" };
+            let required = if component == "camera" {
+                "topic"
+            } else {
+                "state_topic"
+            };
             assert!(payload[required].is_string(), "{topic} lacks {required}");
             assert_eq!(payload["availability_topic"], "wiperd/available");
             assert_eq!(payload["device"]["identifiers"][0], "wiperd_porch");
-            assert!(payload["unique_id"].as_str().unwrap().starts_with("wiperd_porch_"));
+            assert!(
+                payload["unique_id"]
+                    .as_str()
+                    .unwrap()
+                    .starts_with("wiperd_porch_")
+            );
         }
-        let ids: std::collections::HashSet<_> =
-            configs.iter().map(|(_, p)| p["unique_id"].to_string()).collect();
+        let ids: std::collections::HashSet<_> = configs
+            .iter()
+            .map(|(_, p)| p["unique_id"].to_string())
+            .collect();
         assert_eq!(ids.len(), 4);
         assert_eq!(configs[3].1["topic"], "wiperd/porch/frame");
     }
@@ -446,6 +487,9 @@ mod tests {
         r.set("a", b"1".to_vec());
         r.set("b", b"2".to_vec());
         r.set("a", b"3".to_vec());
-        assert_eq!(r.messages, vec![("a".into(), b"3".to_vec()), ("b".into(), b"2".to_vec())]);
+        assert_eq!(
+            r.messages,
+            vec![("a".into(), b"3".to_vec()), ("b".into(), b"2".to_vec())]
+        );
     }
 }

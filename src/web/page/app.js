@@ -55,8 +55,9 @@ function showOverlay() {
   const on = overlayOn();
   body.dataset.overlay = on ? "on" : "off";
   for (const frame of document.querySelectorAll(".frame")) {
-    frame.querySelector(".glass").hidden = !on;
-    frame.querySelector(".movers").hidden = !on;
+    // The attribute, not the property: an <svg> has no `hidden` property.
+    frame.querySelector(".glass").toggleAttribute("hidden", !on);
+    frame.querySelector(".movers").toggleAttribute("hidden", !on);
   }
   if (on && lastStatus && lastStatus.frame) showFrameOverlay(lastStatus.frame);
 }
@@ -113,7 +114,7 @@ function drawCoverage(history) {
   if (points.length) {
     const [x, y] = xy(points[points.length - 1]);
     const dot = document.createElementNS(ns, "circle");
-    dot.setAttribute("cx", x); dot.setAttribute("cy", y); dot.setAttribute("r", 2.5);
+    dot.setAttribute("cx", x); dot.setAttribute("cy", y); dot.setAttribute("r", 3.5);
     children.push(dot);
   }
   svg.replaceChildren(...children);
