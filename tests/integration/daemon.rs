@@ -48,7 +48,7 @@ fn sim_config(output: &Path) -> Config {
 }
 
 /// The same settings as a config file for the binary.
-const SIM_TOML: &str = r#"
+pub(crate) const SIM_TOML: &str = r#"
 [camera]
 timeout_ms = 300
 [ptz]

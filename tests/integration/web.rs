@@ -12,23 +12,11 @@ use std::time::{Duration, Instant};
 
 const WIPERD: &str = env!("CARGO_BIN_EXE_wiperd");
 
-/// A small simulated rig (fast restoration, so that capture drops
-/// nothing on a busy machine), paced at a pair every 0.8 s.
-const SMALL_TOML: &str = r#"
-[pan]
-interval_ms = 800
-[ptz]
-speed_deg_s = 200.0
-settle_ms = 20
-[output.retention]
-min_free_bytes = 0
-[simulate.scene]
-width = 320
-height = 240
-focal_px = 280.0
-k1 = 0.0
-shading = false
-"#;
+/// The daemon tests' small simulated rig (fast restoration, so that
+/// capture drops nothing on a busy machine), paced at a pair every 0.8 s.
+fn small_toml() -> String {
+    format!("[pan]\ninterval_ms = 800\n{}", super::daemon::SIM_TOML)
+}
 
 /// A port nobody listens on now.
 fn free_port() -> u16 {
@@ -217,7 +205,7 @@ const ROUTES: [&str; 8] = [
 #[test]
 fn metrics_parse_as_prometheus_text_and_count_the_run() {
     let port = free_port();
-    let d = Daemon::start(SMALL_TOML, &format!("127.0.0.1:{port}"), None);
+    let d = Daemon::start(&small_toml(), &format!("127.0.0.1:{port}"), None);
     let r = d.get("/metrics").unwrap();
     assert_eq!(r.status, 200);
     assert!(
@@ -293,7 +281,7 @@ fn a_non_loopback_bind_without_a_token_file_refuses_to_start() {
 fn without_the_token_every_route_is_401_and_traversal_is_404() {
     let token = "t0ken-for-the-web-test-0123456789";
     let port = free_port();
-    let d = Daemon::start(SMALL_TOML, &format!("0.0.0.0:{port}"), Some(token));
+    let d = Daemon::start(&small_toml(), &format!("0.0.0.0:{port}"), Some(token));
     let bearer = format!("Authorization: Bearer {token}");
     let wrong = "Authorization: Bearer t0ken-for-the-web-test-0123456788";
     for route in ROUTES {
@@ -378,7 +366,7 @@ fn a_thousand_slow_clients_cost_capture_no_frames_and_bounded_memory() {
         "need 1200 open files for this test"
     );
     let port = free_port();
-    let d = Daemon::start(SMALL_TOML, &format!("127.0.0.1:{port}"), None);
+    let d = Daemon::start(&small_toml(), &format!("127.0.0.1:{port}"), None);
     let before = d.status("").unwrap();
     let rss_before = d.rss();
     let dropped_before = before["counts"]["dropped"].as_u64().unwrap();
