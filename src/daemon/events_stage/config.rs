@@ -26,7 +26,9 @@ impl Default for EventsConfig {
         EventsConfig {
             camera: "camera".to_string(),
             end_after_s: 10.0,
-            confirm_frames: 2,
+            // Three: the first pair's two frames alone never make an event
+            // (the restorer's first judgment has no history to go on).
+            confirm_frames: 3,
             camera_lost_after_s: 15.0,
         }
     }
