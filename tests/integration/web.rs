@@ -12,23 +12,11 @@ use std::time::{Duration, Instant};
 
 const WIPERD: &str = env!("CARGO_BIN_EXE_wiperd");
 
-/// A small simulated rig (fast restoration, so that capture drops
-/// nothing on a busy machine), paced at a pair every 0.8 s.
-const SMALL_TOML: &str = r#"
-[pan]
-interval_ms = 800
-[ptz]
-speed_deg_s = 200.0
-settle_ms = 20
-[output.retention]
-min_free_bytes = 0
-[simulate.scene]
-width = 320
-height = 240
-focal_px = 280.0
-k1 = 0.0
-shading = false
-"#;
+/// The daemon tests' small simulated rig (fast restoration, so that
+/// capture drops nothing on a busy machine), paced at a pair every 0.8 s.
+fn small_toml() -> String {
+    format!("[pan]\ninterval_ms = 800\n{}", super::daemon::SIM_TOML)
+}
 
 /// A port nobody listens on now.
 fn free_port() -> u16 {
@@ -217,7 +205,7 @@ const ROUTES: [&str; 8] = [
 #[test]
 fn metrics_parse_as_prometheus_text_and_count_the_run() {
     let port = free_port();
-    let d = Daemon::start(SMALL_TOML, &format!("127.0.0.1:{port}"), None);
+    let d = Daemon::start(&small_toml(), &format!("127.0.0.1:{port}"), None);
     let r = d.get("/metrics").unwrap();
     assert_eq!(r.status, 200);
     assert!(
@@ -293,7 +281,7 @@ fn a_non_loopback_bind_without_a_token_file_refuses_to_start() {
 fn without_the_token_every_route_is_401_and_traversal_is_404() {
     let token = "t0ken-for-the-web-test-0123456789";
     let port = free_port();
-    let d = Daemon::start(SMALL_TOML, &format!("0.0.0.0:{port}"), Some(token));
+    let d = Daemon::start(&small_toml(), &format!("0.0.0.0:{port}"), Some(token));
     let bearer = format!("Authorization: Bearer {token}");
     let wrong = "Authorization: Bearer t0ken-for-the-web-test-0123456788";
     for route in ROUTES {
@@ -362,7 +350,7 @@ fn raise_fd_limit() -> u64 {
         libc::setrlimit(libc::RLIMIT_NOFILE, &limit);
         libc::getrlimit(libc::RLIMIT_NOFILE, &mut limit);
     }
-    limit.rlim_cur as u64
+    limit.rlim_cur
 }
 
 /// The bound the slow clients may add to the daemon's resident memory:
@@ -378,7 +366,7 @@ fn a_thousand_slow_clients_cost_capture_no_frames_and_bounded_memory() {
         "need 1200 open files for this test"
     );
     let port = free_port();
-    let d = Daemon::start(SMALL_TOML, &format!("127.0.0.1:{port}"), None);
+    let d = Daemon::start(&small_toml(), &format!("127.0.0.1:{port}"), None);
     let before = d.status("").unwrap();
     let rss_before = d.rss();
     let dropped_before = before["counts"]["dropped"].as_u64().unwrap();
@@ -620,7 +608,7 @@ fn a_headless_browser_shows_live_frames_the_glass_overlay_and_events() {
     // The glass overlay: hidden, shown on a click, hidden on another.
     let overlay_shown = "(() => { const g = document.querySelector('#restored-frame .glass'); \
         return !g.hidden && getComputedStyle(g).display !== 'none' && g.naturalWidth > 0 \
-        && !document.querySelector('#restored-frame .movers').hidden; })()";
+        && getComputedStyle(document.querySelector('#restored-frame .movers')).display !== 'none'; })()";
     assert_eq!(b.eval(overlay_shown), false);
     b.click("#overlay-toggle");
     b.wait_for("the glass overlay", overlay_shown);
@@ -634,6 +622,24 @@ fn a_headless_browser_shows_live_frames_the_glass_overlay_and_events() {
     b.wait_for(
         "a coverage point",
         "Number(document.getElementById('coverage').dataset.points)",
+    );
+    // Events: the simulated walker becomes one, listed with its snapshot.
+    let events_shown = "(() => { const imgs = [...document.querySelectorAll('#events li img')]; \
+        return imgs.length > 0 && imgs.every((i) => i.complete && i.naturalWidth > 0) \
+        && Number(document.getElementById('events').dataset.count); })()";
+    b.wait_for("an event with its snapshot", events_shown);
+    let api: serde_json::Value =
+        serde_json::from_slice(&d.get("/api/events?limit=1").unwrap().body).unwrap();
+    let id = api["events"][0]["id"].as_str().unwrap().to_string();
+    let listed = b.eval("[...document.querySelectorAll('#events li')].map((li) => li.dataset.id)");
+    assert!(
+        listed.as_array().unwrap().contains(&serde_json::json!(id)),
+        "the page lists the newest event {id}: {listed}"
+    );
+    // The screenshot for the README: with boxes on it where there are any.
+    b.wait_for(
+        "a mover's box",
+        "document.querySelectorAll('#restored-frame .movers rect').length",
     );
     let shot = target_dir().join("web-view.png");
     b.screenshot(&shot);
