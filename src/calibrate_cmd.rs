@@ -3,7 +3,7 @@
 //! with a ready `[camera]` section.
 
 use crate::Failure;
-use crate::calibrate::{self, CalibError, CalibFrame, Estimate, Progress};
+use crate::calibrate::{self, CalibError, CalibFrame, Estimate, LensFit, Progress};
 use crate::replay::{self, MANIFEST, ManifestFrame};
 use image::RgbImage;
 use serde::Serialize;
@@ -31,19 +31,11 @@ pub struct ReportPan {
     pub anchor: bool,
 }
 
-/// What `--json` prints.
+/// What `--json` prints: the lens's figures at the top level.
 #[derive(Debug, Serialize)]
 pub struct Report {
-    pub focal_px: f64,
-    pub focal_px_sigma: f64,
-    pub k1: f64,
-    pub k1_sigma: f64,
-    pub k1_fitted: f64,
-    pub residual: f64,
-    pub width: u32,
-    pub height: u32,
-    pub correspondences: usize,
-    pub inliers: usize,
+    #[serde(flatten)]
+    pub lens: LensFit,
     pub pans: Vec<ReportPan>,
     /// The `[camera]` section to paste into the config.
     pub config: String,
@@ -54,16 +46,7 @@ impl Report {
     /// the estimate).
     pub fn new(e: &Estimate, names: &[String]) -> Report {
         Report {
-            focal_px: e.focal_px,
-            focal_px_sigma: e.focal_px_sigma,
-            k1: e.k1,
-            k1_sigma: e.k1_sigma,
-            k1_fitted: e.k1_fitted,
-            residual: e.residual,
-            width: e.width,
-            height: e.height,
-            correspondences: e.correspondences,
-            inliers: e.inliers,
+            lens: e.lens.clone(),
             pans: e
                 .pans
                 .iter()
@@ -81,24 +64,25 @@ impl Report {
 
     /// The report as a person reads it.
     pub fn text(&self) -> String {
+        let l = &self.lens;
         let mut s = format!(
             "focal_px  {:.1} ± {:.1} px at {}x{}\nk1        {:.4} ± {:.4}\nresidual  {:.2} px RMS over {} of {} matched patches\n\npans, degrees (commanded → estimated):\n",
-            self.focal_px,
-            self.focal_px_sigma,
-            self.width,
-            self.height,
-            self.k1,
-            self.k1_sigma,
-            self.residual,
-            self.inliers,
-            self.correspondences
+            l.focal_px,
+            l.focal_px_sigma,
+            l.width,
+            l.height,
+            l.k1,
+            l.k1_sigma,
+            l.residual,
+            l.inliers,
+            l.correspondences
         );
-        if self.k1 != self.k1_fitted {
+        if l.k1 != l.k1_fitted {
             s = s.replacen(
                 "\nresidual",
                 &format!(
                     " (fitted {:.5}: moves no pixel by 0.1 px, so none)\nresidual",
-                    self.k1_fitted
+                    l.k1_fitted
                 ),
                 1,
             );

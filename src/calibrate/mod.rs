@@ -75,9 +75,9 @@ pub struct FramePan {
     pub sigma_deg: f64,
 }
 
-/// What the frames say about the lens.
+/// The lens as fitted, with its uncertainty and residual.
 #[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct Estimate {
+pub struct LensFit {
     pub width: u32,
     pub height: u32,
     pub focal_px: f64,
@@ -94,6 +94,12 @@ pub struct Estimate {
     /// Matched patches used, and how many fit the model.
     pub correspondences: usize,
     pub inliers: usize,
+}
+
+/// What the frames say about the lens and the pans.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Estimate {
+    pub lens: LensFit,
     /// The frame whose pan the others are measured from.
     pub anchor: usize,
     /// The frames that entered the fit.
@@ -104,25 +110,20 @@ impl Estimate {
     /// The camera model with these values (shading as given).
     pub fn camera_model(&self, shading: bool) -> CameraModel {
         CameraModel {
-            width: self.width,
-            height: self.height,
-            focal_px: self.focal_px,
-            k1: self.k1,
+            width: self.lens.width,
+            height: self.lens.height,
+            focal_px: self.lens.focal_px,
+            k1: self.lens.k1,
             shading,
         }
     }
 
     /// The `[camera]` section for the daemon's config file.
     pub fn config_snippet(&self) -> String {
+        let l = &self.lens;
         format!(
             "[camera]\n# wiperd calibrate: f ±{:.1} px, k1 ±{:.4}, residual {:.2} px\nwidth = {}\nheight = {}\nfocal_px = {:.1}\nk1 = {:.4}\n",
-            self.focal_px_sigma,
-            self.k1_sigma,
-            self.residual,
-            self.width,
-            self.height,
-            self.focal_px,
-            self.k1
+            l.focal_px_sigma, l.k1_sigma, l.residual, l.width, l.height, l.focal_px, l.k1
         )
     }
 }
@@ -460,16 +461,18 @@ fn judge(
         })
         .collect();
     Ok(Estimate {
-        width,
-        height,
-        focal_px: m.focal_px,
-        focal_px_sigma: fitted.focal_sigma,
-        k1: if negligible { 0.0 } else { m.k1 },
-        k1_sigma: fitted.k1_sigma,
-        k1_fitted: m.k1,
-        residual: fitted.rms_px,
-        correspondences: used,
-        inliers: fitted.inliers,
+        lens: LensFit {
+            width,
+            height,
+            focal_px: m.focal_px,
+            focal_px_sigma: fitted.focal_sigma,
+            k1: if negligible { 0.0 } else { m.k1 },
+            k1_sigma: fitted.k1_sigma,
+            k1_fitted: m.k1,
+            residual: fitted.rms_px,
+            correspondences: used,
+            inliers: fitted.inliers,
+        },
         anchor: chosen[anchor],
         pans,
     })
@@ -616,10 +619,11 @@ mod tests {
         let miss = [0.0, 0.2, -0.15, 0.1, -0.25, 0.3, 0.05];
         let images = filmed(450.0, -0.12, &pans, &miss, 8);
         let e = run(&images, &pans).unwrap();
-        assert!((e.focal_px - 450.0).abs() < 0.01 * 450.0, "{e:?}");
-        assert!((e.k1 + 0.12).abs() < 0.01, "{e:?}");
-        assert!(e.focal_px_sigma > 0.0 && e.focal_px_sigma < 4.5, "{e:?}");
-        assert!(e.residual < 0.5, "{e:?}");
+        let l = &e.lens;
+        assert!((l.focal_px - 450.0).abs() < 0.01 * 450.0, "{e:?}");
+        assert!((l.k1 + 0.12).abs() < 0.01, "{e:?}");
+        assert!(l.focal_px_sigma > 0.0 && l.focal_px_sigma < 4.5, "{e:?}");
+        assert!(l.residual < 0.5, "{e:?}");
         assert_eq!(e.pans.len(), pans.len());
         // The anchor is the middle position; every other pan is found to a
         // few hundredths of a degree, the miss included.
@@ -630,7 +634,7 @@ mod tests {
         }
         let snippet = e.config_snippet();
         assert!(snippet.starts_with("[camera]\n"), "{snippet}");
-        assert!(snippet.contains(&format!("focal_px = {:.1}", e.focal_px)));
+        assert!(snippet.contains(&format!("focal_px = {:.1}", l.focal_px)));
     }
 
     #[test]
@@ -640,7 +644,7 @@ mod tests {
         let pans = [0.0, 5.0, 0.0, 5.0, 0.0, 5.0];
         let miss = [0.0, 0.2, -0.1, 0.15, 0.05, -0.1];
         let images = filmed(560.0, -0.06, &pans, &miss, 6);
-        let e = run(&images, &pans).unwrap();
+        let e = run(&images, &pans).unwrap().lens;
         assert!((e.focal_px - 560.0).abs() < 0.01 * 560.0, "{e:?}");
         assert!((e.k1 + 0.06).abs() < 0.01, "{e:?}");
     }

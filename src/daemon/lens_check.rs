@@ -49,7 +49,11 @@ impl LensCheck {
             self.finished = true;
             let result = self.running.take()?.join().ok()?;
             return match result {
-                Ok(e) => focal_issue(self.configured_focal_px, e.focal_px, e.focal_px_sigma),
+                Ok(e) => focal_issue(
+                    self.configured_focal_px,
+                    e.lens.focal_px,
+                    e.lens.focal_px_sigma,
+                ),
                 Err(e) => {
                     debug!(error = %e, "lens check: no estimate from the frames");
                     None

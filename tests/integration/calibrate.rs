@@ -8,23 +8,14 @@
 use image::RgbImage;
 use std::fs;
 use std::path::Path;
-use std::process::{Command, Output};
+use std::process::Output;
 use wiperd::calibrate::{self, CalibFrame};
 use wiperd::eval::sequences::{self, RestorerKind, SeqSummary};
 use wiperd::pipeline::CameraModel;
 use wiperd_hal::sim::scene::{Photo, SceneConfig};
 use wiperd_hal::sim::sequence::{Sequence, SequenceSpec};
 
-fn wiperd(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_wiperd"))
-        .args(args)
-        .output()
-        .expect("wiperd runs")
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
+use super::replay::{s, wiperd};
 
 fn ok(o: &Output) -> String {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -256,7 +247,7 @@ fn measure(focal_px: f64, k1: f64, photo: Photo, seed: u64, frames: u32) -> Row 
             position_deg: seq.spec().commanded_deg(k as u32),
         })
         .collect();
-    let e = calibrate::estimate(&frames_in, &mut |_| {}).unwrap();
+    let e = calibrate::estimate(&frames_in, &mut |_| {}).unwrap().lens;
     // The daemon's alternation on the same lens, restored both ways.
     let mut daily = SequenceSpec::new("daily", scene(focal_px, k1, photo, seed + 1), frames, 5.0);
     daily.pan_error_deg = 0.15;

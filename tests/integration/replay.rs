@@ -13,14 +13,14 @@ use wiperd::stream::{StreamFrame, StreamRestorer};
 
 const FRAMES: usize = 6;
 
-fn wiperd(args: &[&str]) -> Output {
+pub(crate) fn wiperd(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_wiperd"))
         .args(args)
         .output()
         .expect("wiperd runs")
 }
 
-fn s(p: &Path) -> &str {
+pub(crate) fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
 
