@@ -2,7 +2,8 @@
 //!
 //! This crate is the one place that touches hardware. The daemon sees the
 //! [`Camera`] and [`PanAxis`] traits; drivers ([`v4l2`], [`pelco_d`], [`visca`])
-//! and the simulated hardware ([`sim`]) implement them. Protocol codecs are pure
+//! and the simulated hardware ([`sim`]) implement them; the pan drivers reach
+//! their unit over a [`transport`] (serial, or the network). Protocol codecs are pure
 //! (bytes in, bytes out) and live beside their drivers.
 
 pub mod camera;

@@ -1,6 +1,6 @@
 //! Simulated hardware: a pan-tilt rig that renders a real photograph with
 //! ground truth ([`scene`], [`camera`]), and Pelco-D / VISCA pan units that
-//! speak their protocol over a pseudo-terminal ([`ptz`]).
+//! speak their protocol over a pseudo-terminal or a loopback socket ([`ptz`]).
 
 pub mod camera;
 pub mod ptz;

@@ -1,6 +1,8 @@
 //! Simulated pan units over a pty: a Pelco-D dome or a VISCA camera, served
 //! by a thread on the master side of a real pseudo-terminal pair, so the
-//! real serial driver code runs against them.
+//! real serial driver code runs against them; or on a loopback socket
+//! ([`SimPtz::serve_net`]: VISCA over IP, raw VISCA over TCP or UDP, Pelco-D
+//! over TCP), so the network transports do.
 //!
 //! Motion is modelled in time: the physical angle ramps from where it was to
 //! the target at the configured speed, and [`SimPtz::pan_source`] reports it
