@@ -18,10 +18,13 @@ new_main_pid() { local p; p=$(main_pid); [ "$p" != 0 ] && [ "$p" != "$1" ] && is
 vm_config() { # file camera tty protocol
     sed -e "s|^# device = \"/dev/video0\"|device = \"$2\"|" \
         -e "s|^# device = \"/dev/ttyUSB0\"|device = \"$3\"|" \
-        -e "s|^protocol = \"pelco-d\"|protocol = \"$4\"|" \
+        -e "s|^#\{0,1\} \{0,1\}protocol = \"pelco-d\"|protocol = \"$4\"|" \
         -e "s|^position_feedback = false|position_feedback = true|" \
         -e "s|^width = 640$|width = ${SMALL% *}|" -e "s|^height = 480$|height = ${SMALL#* }|" \
         /mnt/host/repo/deploy/wiperd.toml >"$1"
+    # The shipped config may leave the protocol commented out (a pan.device
+    # URL sets it): make sure the substitution took.
+    grep -q "^protocol = \"$4\"" "$1" || fail "could not set ptz.protocol = $4 in $1"
 }
 
 TESTS+=(systemd.install systemd.start-ready systemd.frames-on-disk systemd.reload systemd.security
@@ -167,6 +170,8 @@ t_systemd_clean_stop() {
 }
 
 t_systemd_template_two_instances() {
+    # Whatever happens, free the cameras for the tests that follow.
+    trap 'systemctl stop wiperd@left.service wiperd@right.service 2>/dev/null' EXIT
     vm_config /etc/wiperd/left.toml /dev/video0 /dev/ttyS1 pelco-d
     vm_config /etc/wiperd/right.toml /dev/video1 /dev/ttyS2 visca
     systemctl stop wiperd.service
