@@ -6,7 +6,8 @@
 //! without position feedback) it prints the commanded angle and says so on
 //! stderr, or `pan unknown` where not even that is known (`position`,
 //! `stop`). A VISCA reading is whole position counts, so `goto 5` on a camera
-//! with 13.3 counts per degree reads back `pan 5.02`.
+//! with 13.3 counts per degree (the EVI-D70, the serial default) reads back
+//! `pan 5.02`; at the network default's 14.4, 5° is a whole 72 counts.
 
 use crate::Failure;
 use std::io::Write;
@@ -283,7 +284,9 @@ pub fn run_simulate_ptz(args: SimulatePtzArgs) -> Result<(), Failure> {
         address: args.address,
         speed_deg_s: args.speed,
         position_feedback: !args.no_position_feedback,
-        units_per_degree: args.units_per_degree.unwrap_or(defaults.units_per_degree),
+        units_per_degree: args
+            .units_per_degree
+            .unwrap_or(args.protocol.default_units_per_degree()),
         direction_sign: args.direction_sign,
         start_deg: args.start,
         ..defaults

@@ -184,15 +184,21 @@ impl PtzSettings {
     }
 
     /// The VISCA counts per degree these settings mean: the explicit value,
-    /// else the model's, else the default model's.
-    pub fn visca_units_per_degree(&self) -> f64 {
+    /// else the model's, else the default of the link: Sony's EVI-D70 on a
+    /// serial line, the common network cameras' table over the network
+    /// (`over_network`, a URL endpoint).
+    pub fn visca_units_per_degree(&self, over_network: bool) -> f64 {
         self.units_per_degree
             .or_else(|| {
                 self.model
                     .as_deref()
                     .and_then(visca::units_per_degree_for_model)
             })
-            .unwrap_or(visca::DEFAULT_UNITS_PER_DEGREE)
+            .unwrap_or(if over_network {
+                visca::NETWORK_DEFAULT_UNITS_PER_DEGREE
+            } else {
+                visca::DEFAULT_UNITS_PER_DEGREE
+            })
     }
 
     /// `reply_timeout_ms` as a duration.
@@ -527,16 +533,27 @@ mod tests {
             model: Some("evi-d70".into()),
             ..Default::default()
         };
-        assert_eq!(explicit.visca_units_per_degree(), 10.0);
+        for over_network in [false, true] {
+            assert_eq!(explicit.visca_units_per_degree(over_network), 10.0);
+        }
         let by_model = PtzSettings {
             model: Some("EVI-D30".into()),
             ..Default::default()
         };
-        assert_eq!(by_model.visca_units_per_degree(), 8.8);
+        for over_network in [false, true] {
+            assert_eq!(by_model.visca_units_per_degree(over_network), 8.8);
+        }
+        // Nothing set: the serial default is Sony's EVI-D70, the network
+        // default the common network cameras' table, where 5° is a whole
+        // 72 counts.
         assert_eq!(
-            PtzSettings::default().visca_units_per_degree(),
+            PtzSettings::default().visca_units_per_degree(false),
             visca::DEFAULT_UNITS_PER_DEGREE
         );
+        let network = PtzSettings::default().visca_units_per_degree(true);
+        assert_eq!(network, visca::NETWORK_DEFAULT_UNITS_PER_DEGREE);
+        assert!((network * 5.0 - 72.0).abs() < 1e-9);
+        assert!((network * 170.0 - f64::from(0x0990)).abs() < 1e-9);
     }
 
     #[test]

@@ -107,7 +107,7 @@ pub fn open_simulated_on(
         address: ptz.address,
         speed_deg_s: ptz.speed_deg_s,
         position_feedback: ptz.position_feedback,
-        units_per_degree: ptz.visca_units_per_degree(),
+        units_per_degree: ptz.visca_units_per_degree(wire.is_some_and(SimWire::is_network)),
         direction_sign: ptz.direction_sign,
         start_deg: config.pan.home_deg,
         ..SimPtzOptions::default()

@@ -44,18 +44,24 @@ fn fast_network_unit(protocol: &str, extra: &[&str]) -> SimProcess {
 fn the_issues_demo_visca_ip_goto_5_prints_pan_5() {
     // As in the issue: `simulate-ptz --protocol visca-ip`, then `wiperd ptz`
     // at the URL it printed (Sony's port, on 127.0.0.2).
-    let sim = SimProcess::start(&["--protocol", "visca-ip", "--units-per-degree", "100"]);
+    // With nothing given, both sides take the network cameras' 14.4
+    // counts per degree, where 5° is a whole 72 counts.
+    let sim = SimProcess::start(&["--protocol", "visca-ip"]);
     assert_eq!(sim.path, "visca-ip://127.0.0.2:52381");
     assert_eq!(
-        ptz(&sim.path, &["--units-per-degree", "100", "goto", "5"]),
+        ptz(&sim.path, &["goto", "5"]),
+        (0, "pan 5.00\n".into(), String::new())
+    );
+    assert_eq!(
+        ptz(&sim.path, &["position"]),
         (0, "pan 5.00\n".into(), String::new())
     );
     assert!(sim.terminate().success());
-    // With nothing given, both sides take the EVI-D70's 13.3 counts per
-    // degree, whose whole counts put 5° at 5.02°.
-    let sim = SimProcess::start(&["--protocol", "visca-ip"]);
+    // A camera of another table, told on both sides: the EVI-D70's 13.3
+    // counts per degree, whose whole counts put 5° at 5.02°.
+    let sim = SimProcess::start(&["--protocol", "visca-ip", "--units-per-degree", "13.335"]);
     assert_eq!(
-        ptz(&sim.path, &["goto", "5"]),
+        ptz(&sim.path, &["--model", "evi-d70", "goto", "5"]),
         (0, "pan 5.02\n".into(), String::new())
     );
     assert!(sim.terminate().success());

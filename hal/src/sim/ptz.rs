@@ -90,6 +90,21 @@ impl SimWire {
         }
     }
 
+    /// Whether it serves a network transport (not a tty).
+    pub fn is_network(self) -> bool {
+        matches!(self, SimWire::Net(_))
+    }
+
+    /// VISCA counts per degree unless told: what the driver assumes on the
+    /// same link ([`crate::ptz::PtzSettings::visca_units_per_degree`]).
+    pub fn default_units_per_degree(self) -> f64 {
+        if self.is_network() {
+            crate::visca::NETWORK_DEFAULT_UNITS_PER_DEGREE
+        } else {
+            crate::visca::DEFAULT_UNITS_PER_DEGREE
+        }
+    }
+
     /// Where a network unit listens unless told: Sony's port on 127.0.0.2
     /// for VISCA over IP, any free port on 127.0.0.1 for the others.
     pub fn default_listen(self) -> Option<SocketAddr> {

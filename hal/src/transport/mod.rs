@@ -179,6 +179,11 @@ impl Endpoint {
         })
     }
 
+    /// A URL, not a tty path.
+    pub fn is_network(&self) -> bool {
+        matches!(self, Endpoint::Net { .. })
+    }
+
     /// The protocol the URL's scheme sets; `None` for a tty path.
     pub fn protocol(&self) -> Option<Protocol> {
         match self {

@@ -60,6 +60,7 @@ impl Visca {
     /// [`Visca::open`] with settings already validated.
     pub(crate) fn open_checked(path: &str, settings: &PtzSettings) -> Result<Visca> {
         let link = transport::open(path, settings.baud, settings.reply_timeout())?;
+        let over_network = transport::Endpoint::parse(path).is_ok_and(|e| e.is_network());
         let speed_code =
             (settings.speed_deg_s / FASTEST_PAN_DEG_S * f64::from(codec::MAX_PAN_SPEED)).ceil();
         let mut cam = Visca {
@@ -69,7 +70,7 @@ impl Visca {
             decoder: Decoder::new(),
             address: settings.address,
             sign: settings.sign(),
-            units_per_degree: settings.visca_units_per_degree(),
+            units_per_degree: settings.visca_units_per_degree(over_network),
             pan_speed: (speed_code as u8).clamp(1, codec::MAX_PAN_SPEED),
             reply_timeout: settings.reply_timeout(),
             settle: settings.settle(),

@@ -19,17 +19,26 @@ pub use driver::Visca;
 ///   (EVI-D80/D90 manual, "D70 mode" table).
 /// - EVI-D80/D90: E1E5h (-170°) to 1E1Bh (+170°), 7707 counts per 170°
 ///   (same table).
-const MODELS: [(&str, f64); 5] = [
+/// - TLC-700: F670h (-170°) to 0990h (+170°), 2448 counts per 170°, 14.4 a
+///   degree (Telycam TLC-700 manual, "VISCA pan tilt absolute position
+///   value"; the Clevermic 4035UHS manual prints the same table).
+const MODELS: [(&str, f64); 6] = [
     ("evi-d30", 880.0 / 100.0),
     ("evi-d31", 880.0 / 100.0),
     ("evi-d70", 2267.0 / 170.0),
     ("evi-d80", 7707.0 / 170.0),
     ("evi-d90", 7707.0 / 170.0),
+    ("tlc-700", 2448.0 / 170.0),
 ];
 
-/// Counts per degree used when neither a model nor a value is configured:
-/// the EVI-D70's.
+/// Counts per degree used on a serial line when neither a model nor a
+/// value is configured: the EVI-D70's (Sony's RS-232 cameras).
 pub const DEFAULT_UNITS_PER_DEGREE: f64 = 2267.0 / 170.0;
+
+/// Counts per degree used over the network when neither a model nor a
+/// value is configured: the TLC-700's table, which the network PTZ cameras
+/// sold under many names share (raw VISCA over TCP/UDP and VISCA over IP).
+pub const NETWORK_DEFAULT_UNITS_PER_DEGREE: f64 = 2448.0 / 170.0;
 
 /// The model names [`units_per_degree_for_model`] knows.
 pub fn known_models() -> Vec<&'static str> {
@@ -77,5 +86,22 @@ mod tests {
         assert_eq!((-100.0 * d30).round() as i16, 0xFC90u16 as i16);
         let d90 = units_per_degree_for_model("evi-d90").unwrap();
         assert_eq!((170.0 * d90).round() as i16, 0x1E1B);
+        // The TLC-700's table, which is also the network default: every
+        // row of the manual's table, -170° to +170°.
+        let tlc = units_per_degree_for_model("TLC-700").unwrap();
+        assert_eq!(tlc, NETWORK_DEFAULT_UNITS_PER_DEGREE);
+        for (deg, counts) in [
+            (-170.0, 0xF670u16),
+            (-135.0, 0xF868),
+            (-90.0, 0xFAF0),
+            (-45.0, 0xFD78),
+            (0.0, 0x0000),
+            (45.0, 0x0288),
+            (90.0, 0x0510),
+            (135.0, 0x0798),
+            (170.0, 0x0990),
+        ] {
+            assert_eq!((deg * tlc).round() as i16, counts as i16, "{deg}°");
+        }
     }
 }

@@ -489,7 +489,7 @@ fn settings_read_from_toml_with_defaults_and_named_errors() {
     assert_eq!(s.protocol, Protocol::Visca);
     assert_eq!(s.address, 2);
     assert_eq!(s.baud, 9600);
-    assert_eq!(s.visca_units_per_degree(), 8.8);
+    assert_eq!(s.visca_units_per_degree(false), 8.8);
     s.validate().unwrap();
     let e = toml::from_str::<PtzSettings>("protocol = \"pelco-p\"").unwrap_err();
     assert!(e.to_string().contains("pelco-p"), "{e}");
