@@ -1,7 +1,5 @@
 //! The camera capability.
 
-#![warn(missing_docs)]
-
 use crate::error::Result;
 use crate::time::Timestamp;
 use std::time::SystemTime;

@@ -4,8 +4,6 @@
 //! (reopen, retry, give up), a one-line context for the user, and where a
 //! lower layer failed, that failure as [`std::error::Error::source`].
 
-#![warn(missing_docs)]
-
 use std::fmt;
 
 /// What went wrong, in terms a caller can act on.

@@ -4,10 +4,8 @@
 //!
 //! A machine never reads a clock or a port: time is given to it as the time
 //! since the exchange began, bytes as they arrived. The drivers carry the
-//! actions out over a [`Link`] ([`drive`]); tests feed them scripted
-//! events, split at any point, with no pty and no sleep.
-
-#![warn(missing_docs)]
+//! actions out over a [`Link`] (the crate's `drive` loop); tests feed them
+//! scripted events, split at any point, with no pty and no sleep.
 
 use crate::error::Result;
 use crate::transport::Link;

@@ -6,6 +6,8 @@
 //! their unit over a [`transport`] (serial, or the network). Protocol codecs are pure
 //! (bytes in, bytes out) and live beside their drivers.
 
+#![warn(missing_docs)]
+
 pub mod camera;
 pub mod error;
 pub mod exchange;

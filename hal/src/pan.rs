@@ -4,8 +4,6 @@
 //! counter-clockwise seen from above (the camera turns left). Drivers whose
 //! device turns the other way apply their configured direction sign.
 
-#![warn(missing_docs)]
-
 use crate::error::Result;
 use std::time::Duration;
 

@@ -3,8 +3,6 @@
 //! The daemon and `wiperd ptz` configure a pan unit with [`PtzSettings`] and
 //! get a [`PanDriver`] from [`open_pan`]; both drivers report [`crate::Error`].
 
-#![warn(missing_docs)]
-
 use crate::error::{Error, ErrorKind, Result};
 use crate::pan::{MoveDone, PanAxis};
 use crate::{pelco_d, visca};

@@ -1,8 +1,6 @@
 //! Serial transport shared by the Pelco-D and VISCA drivers: open a port at a
 //! baud rate, write, read with a deadline, and map failures to [`ErrorKind`].
 
-#![warn(missing_docs)]
-
 use crate::error::{Error, ErrorKind, Result, io_error_kind};
 use serialport::SerialPort;
 use std::io::{Read, Write};

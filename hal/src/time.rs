@@ -3,8 +3,6 @@
 //! V4L2 stamps buffers with `CLOCK_MONOTONIC`; `std::time::Instant` cannot be
 //! built from such a stamp, so frames carry a [`Timestamp`] on that clock.
 
-#![warn(missing_docs)]
-
 use std::time::Duration;
 
 /// A point on `CLOCK_MONOTONIC`, as the time since the clock's origin.

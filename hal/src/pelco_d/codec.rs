@@ -10,7 +10,7 @@
 //! Position 0x4B (data = hundredths of a degree, 0..=35999, MSB in data1),
 //! Query Pan Position 0x51, answered by Query Pan Position Response 0x59.
 
-/// Every Pelco-D message starts with this byte.
+/// Pelco-D's sync byte: every message starts with it.
 pub const SYNC: u8 = 0xFF;
 /// Bytes in a message, sync and checksum included.
 pub const FRAME_LEN: usize = 7;
@@ -21,20 +21,30 @@ pub const HUNDREDTHS_PER_TURN: u16 = 36000;
 
 /// cmd2 bits and extended opcodes used here.
 pub mod op {
+    /// cmd2 bit 1: pan right, at the speed in data1.
     pub const PAN_RIGHT: u8 = 0x02;
+    /// cmd2 bit 2: pan left, at the speed in data1.
     pub const PAN_LEFT: u8 = 0x04;
+    /// Extended Set Pan Position; data1:data2 = hundredths of a degree.
     pub const SET_PAN_POSITION: u8 = 0x4B;
+    /// Extended Query Pan Position; the dome answers with [`PAN_POSITION_RESPONSE`].
     pub const QUERY_PAN_POSITION: u8 = 0x51;
+    /// Extended Query Pan Position Response; data1:data2 = hundredths of a degree.
     pub const PAN_POSITION_RESPONSE: u8 = 0x59;
 }
 
 /// One Pelco-D message without its sync byte and checksum.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct Message {
+    /// Receiver (or, in a response, sender) address, 1..=255 on most domes.
     pub address: u8,
+    /// Byte 3: sense, auto/manual scan, camera on/off, iris and focus bits.
     pub command1: u8,
+    /// Byte 4: direction, zoom and focus bits, or an extended opcode ([`op`]).
     pub command2: u8,
+    /// Byte 5: pan speed 0x00..=0x3F, or the data word's high byte.
     pub data1: u8,
+    /// Byte 6: tilt speed, or the data word's low byte.
     pub data2: u8,
 }
 
@@ -127,18 +137,28 @@ impl Message {
 /// The messages a pan axis sends or answers.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Command {
+    /// All command bytes zero: stop all motion.
     Stop,
+    /// Pan right (clockwise seen from above).
     PanRight {
+        /// 0..=[`MAX_PAN_SPEED`].
         speed: u8,
     },
+    /// Pan left (anticlockwise seen from above).
     PanLeft {
+        /// 0..=[`MAX_PAN_SPEED`].
         speed: u8,
     },
+    /// Go to an absolute pan position.
     SetPanPosition {
+        /// Hundredths of a degree, 0..=35999.
         hundredths: u16,
     },
+    /// Ask the dome where it is pointing.
     QueryPanPosition,
+    /// The dome's answer to [`Command::QueryPanPosition`].
     PanPositionResponse {
+        /// Hundredths of a degree, as sent (not range-checked).
         hundredths: u16,
     },
     /// Anything else (tilt, zoom, presets, auxiliaries, ...).
@@ -232,10 +252,20 @@ pub fn hundredths_to_deg(hundredths: u16) -> Option<f64> {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum DecodeError {
     /// Bytes before a sync byte were dropped.
-    Garbage { skipped: usize },
+    Garbage {
+        /// Number of bytes dropped.
+        skipped: usize,
+    },
     /// A frame whose checksum does not match; its sync byte was dropped and
     /// decoding resumes at the next sync byte.
-    BadChecksum { address: u8, expected: u8, got: u8 },
+    BadChecksum {
+        /// The frame's address byte, as received.
+        address: u8,
+        /// Checksum computed from the frame's bytes 2..=6.
+        expected: u8,
+        /// Checksum byte the frame carried.
+        got: u8,
+    },
 }
 
 impl std::fmt::Display for DecodeError {
@@ -270,10 +300,13 @@ pub struct Decoder {
 }
 
 impl Decoder {
+    /// An empty decoder.
     pub fn new() -> Self {
         Decoder::default()
     }
 
+    /// Appends received bytes; past 256 buffered, the oldest are dropped and
+    /// reported as [`DecodeError::Garbage`] by the next [`Decoder::next_event`].
     pub fn push(&mut self, bytes: &[u8]) {
         self.buf.extend_from_slice(bytes);
         if self.buf.len() > MAX_BUFFERED {

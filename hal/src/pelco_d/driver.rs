@@ -1,7 +1,5 @@
 //! The Pelco-D pan driver: the codec over a [`Link`] (serial or network).
 
-#![warn(missing_docs)]
-
 use super::codec::{self, Decoder, Message};
 use super::exchange::{Dome, Evidence, MovePlan, MoveWait, PositionQuery};
 use crate::error::{Error, ErrorKind, Result};

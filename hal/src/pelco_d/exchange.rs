@@ -3,8 +3,6 @@
 //! settle time from speed and distance), which sends a stop when the move
 //! overruns its time.
 
-#![warn(missing_docs)]
-
 use super::codec::{self, Command, DecodeError, Decoder};
 use crate::error::{Error, ErrorKind};
 use crate::exchange::{Action, Event, Exchange, Unanswered, Wording};

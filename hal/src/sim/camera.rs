@@ -104,10 +104,12 @@ impl CameraFaults {
         self.0.stalled.store(stalled, Ordering::SeqCst);
     }
 
+    /// Whether [`CameraFaults::unplug`] is in force.
     pub fn is_unplugged(&self) -> bool {
         self.0.unplugged.load(Ordering::SeqCst)
     }
 
+    /// Whether [`CameraFaults::stall`] is on.
     pub fn is_stalled(&self) -> bool {
         self.0.stalled.load(Ordering::SeqCst)
     }
@@ -195,10 +197,12 @@ impl SimCamera {
             .map(|(pan, time_s, gain)| self.scene.truth(pan, time_s, gain))
     }
 
+    /// The scene this camera renders.
     pub fn scene(&self) -> &Arc<Scene> {
         &self.scene
     }
 
+    /// The options it was opened with.
     pub fn options(&self) -> &SimCameraOptions {
         &self.opts
     }

@@ -24,10 +24,12 @@ pub trait PanSource: Send + Sync {
 pub struct FixedPan(Mutex<f64>);
 
 impl FixedPan {
+    /// Starts at `deg` degrees (paper convention).
     pub fn new(deg: f64) -> Self {
         FixedPan(Mutex::new(deg))
     }
 
+    /// Moves to `deg` degrees at once; later frames see the new angle.
     pub fn set(&self, deg: f64) {
         *self.0.lock().unwrap() = deg;
     }

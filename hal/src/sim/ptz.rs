@@ -29,6 +29,7 @@ use std::time::Duration;
 /// How a simulated unit behaves.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SimPtzOptions {
+    /// Message set spoken (on a network link, the scheme's protocol wins).
     pub protocol: Protocol,
     /// Pelco-D 1..=255; VISCA 1..=7 (the unit is last on a chain of that
     /// many cameras, so Address Set reports `address` cameras).
@@ -143,6 +144,7 @@ impl FromStr for SimWire {
 /// Misbehaviour on demand.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Fault {
+    /// Behaves as a healthy unit.
     None,
     /// Reads commands, does nothing, answers nothing.
     Silent,
@@ -162,6 +164,7 @@ pub enum Fault {
 }
 
 impl Fault {
+    /// Every fault, [`Fault::None`] first.
     pub const ALL: [Fault; 7] = [
         Fault::None,
         Fault::Silent,
@@ -172,6 +175,7 @@ impl Fault {
         Fault::WrongAddress,
     ];
 
+    /// The kebab-case name, as parsed by `FromStr` (`"bad-checksum"`).
     pub fn as_str(self) -> &'static str {
         match self {
             Fault::None => "none",
@@ -490,10 +494,12 @@ impl SimPtz {
         self.shared.net.reboot.store(true, Ordering::Relaxed);
     }
 
+    /// Switches misbehaviour on, or off with [`Fault::None`].
     pub fn set_fault(&self, fault: Fault) {
         self.shared.fault.store(fault.to_u8(), Ordering::Relaxed);
     }
 
+    /// The misbehaviour in force.
     pub fn fault(&self) -> Fault {
         self.shared.fault()
     }

@@ -30,10 +30,12 @@ pub fn derive_seed(seed: u64, stream: u64) -> u64 {
 }
 
 impl Rng {
+    /// A generator whose stream is fixed by `seed` alone.
     pub fn new(seed: u64) -> Self {
         Rng { state: seed }
     }
 
+    /// The next 64 uniformly distributed bits.
     #[inline]
     pub fn next_u64(&mut self) -> u64 {
         self.state = self.state.wrapping_add(GOLDEN_GAMMA);

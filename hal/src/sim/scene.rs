@@ -41,6 +41,7 @@ pub enum Photo {
 }
 
 impl Photo {
+    /// Every embedded photo.
     pub const ALL: [Photo; 3] = [Photo::China, Photo::Rocket, Photo::FallenLeaf];
 
     /// The name used on the command line and in configuration files.
@@ -96,8 +97,11 @@ impl FromStr for Photo {
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct SceneConfig {
+    /// The world the camera looks at.
     pub photo: Photo,
+    /// Frame width, pixels, 64..=4096.
     pub width: u32,
+    /// Frame height, pixels, 48..=4096.
     pub height: u32,
     /// Image distance f, pixels.
     pub focal_px: f64,
@@ -119,6 +123,7 @@ pub struct SceneConfig {
     pub noise_sigma: f32,
     /// The largest pan angle (either side) the photo must cover, degrees.
     pub max_pan_deg: f64,
+    /// Seeds every random draw: drops, mud, walkers and noise.
     pub seed: u64,
 }
 
@@ -146,31 +151,44 @@ impl Default for SceneConfig {
 /// Why a scene cannot be built.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum SceneError {
+    /// Width and height asked for, pixels.
     #[error("frame size {0}x{1} is not supported: use 64x48 to 4096x4096")]
     BadSize(u32, u32),
+    /// Focal length asked for, pixels (valid: above 1, up to 1e5).
     #[error("focal length must be a positive finite number of pixels, got {0}")]
     BadFocal(f64),
+    /// k1 asked for: not finite, beyond ±10, or folding the frame corners.
     #[error(
         "k1 = {0} is not a usable distortion for this frame (must be finite and keep the frame corners on the monotonic part of the lens curve)"
     )]
     BadK1(f64),
+    /// Max pan asked for, degrees (valid: 0..=60).
     #[error("max pan must be a finite number of degrees from 0 to 60, got {0}")]
     BadPan(f64),
+    /// The photo is too narrow for the asked pan at this focal length.
     #[error(
         "photo {photo} cannot cover a pan of ±{asked_deg}° at focal {focal_px} px: it covers at most ±{limit_deg:.1}°; ask for a smaller max pan or a longer focal length"
     )]
     PanBeyondPhoto {
+        /// The photo asked for.
         photo: Photo,
+        /// [`SceneConfig::max_pan_deg`], degrees.
         asked_deg: f64,
+        /// Largest pan the photo covers, degrees.
         limit_deg: f64,
+        /// [`SceneConfig::focal_px`], pixels.
         focal_px: f64,
     },
+    /// Radius range asked for, pixels (valid: 1 <= min <= max <= 200).
     #[error("radius range must be positive and ordered, from 1 to 200 px, got {0}..{1}")]
     BadRadius(f32, f32),
+    /// More than 200 drops, 200 mud blobs or 16 walkers.
     #[error("too many blobs or walkers: at most 200 drops, 200 mud blobs and 16 walkers")]
     TooMany,
+    /// Setting name, its maximum, and the value asked for.
     #[error("{0} must be a finite number from 0 to {1}, got {2}")]
     BadValue(&'static str, f32, f32),
+    /// The photo and the decoder's message (a build defect, not user input).
     #[error("cannot decode the embedded photo {0}: {1}")]
     Photo(Photo, String),
 }
@@ -195,13 +213,16 @@ pub struct Truth {
 pub struct SimFrame {
     /// What the camera delivers: distorted, shaded, noisy, drops and mud on it.
     pub image: RgbImage,
+    /// The ground truth of that frame.
     pub truth: Truth,
 }
 
 /// Kind of an adherent-noise blob.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum BlobKind {
+    /// A water drop: refracts the scene behind it.
     Drop,
+    /// A mud blob: nearly opaque (alpha up to 0.97).
     Mud,
 }
 
@@ -209,9 +230,13 @@ pub enum BlobKind {
 /// pixel coordinates (x right, y down, from the top-left pixel) and radius.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Blob {
+    /// Drop or mud.
     pub kind: BlobKind,
+    /// Centre, ideal pixels from the left.
     pub x: f64,
+    /// Centre, ideal pixels from the top.
     pub y: f64,
+    /// Ideal pixels.
     pub radius: f64,
 }
 
@@ -435,6 +460,7 @@ pub struct WalkerPath {
     pub x_px: f64,
     /// Where the feet are (down positive).
     pub feet_px: f64,
+    /// Feet to head, pixels.
     pub height_px: f64,
     /// Walking velocity, pixels per second (positive: to the right).
     pub velocity_px_s: f64,
@@ -1005,6 +1031,7 @@ impl Scene {
         })
     }
 
+    /// The configuration the scene was built from.
     pub fn config(&self) -> &SceneConfig {
         &self.cfg
     }

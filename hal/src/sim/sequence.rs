@@ -20,16 +20,20 @@ pub struct LateDrop {
     pub frame: u32,
     /// Centre, ideal pixels from the top-left pixel.
     pub x: f64,
+    /// Centre, ideal pixels, down from the top.
     pub y: f64,
+    /// Ideal pixels.
     pub radius: f64,
 }
 
 /// What to film.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SequenceSpec {
+    /// Label for reports and file names.
     pub name: String,
     /// The scene (its `max_pan_deg` is widened to cover the pans if needed).
     pub scene: SceneConfig,
+    /// Length, 2..=1000 frames.
     pub frames: u32,
     /// The second position, degrees (the first, home, is 0).
     pub pan_deg: f64,
@@ -46,6 +50,7 @@ pub struct SequenceSpec {
     pub drop_strength: f32,
     /// Scripted walker paths (the scene's seeded paths where empty).
     pub walkers: Vec<WalkerPath>,
+    /// A drop that lands mid-sequence, if any.
     pub late_drop: Option<LateDrop>,
     /// Positions to cycle through instead of the alternation (frame k at
     /// `positions[k % len]`), degrees; empty: home and `pan_deg`. For
@@ -97,10 +102,13 @@ impl SequenceSpec {
 /// Why a sequence cannot be filmed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum SequenceError {
+    /// The scene itself cannot be built.
     #[error(transparent)]
     Scene(#[from] SceneError),
+    /// Frames asked for (valid: 2..=1000).
     #[error("a sequence needs 2 to 1000 frames, got {0}")]
     BadLength(u32),
+    /// Setting name, its maximum, and the value asked for.
     #[error("{0} must be a finite number from 0 to {1}, got {2}")]
     BadValue(&'static str, f64, f64),
 }
@@ -108,10 +116,13 @@ pub enum SequenceError {
 /// One frame of a sequence and everything known about it.
 #[derive(Debug, Clone)]
 pub struct SequenceFrame {
+    /// Frame number k, from 0.
     pub index: u32,
     /// The position the daemon asked for, degrees.
     pub commanded_deg: f64,
+    /// Scene time, seconds: k · `interval_s`.
     pub time_s: f64,
+    /// Exposure gain of this frame, flicker included.
     pub gain: f32,
     /// The camera's frame and its truth (`truth.pan_deg`: where the pan
     /// unit really was).
@@ -134,6 +145,8 @@ pub struct Sequence {
 }
 
 impl Sequence {
+    /// Checks `spec` and builds its scenes; the per-frame pan errors and
+    /// gains are drawn here, from the scene's seed.
     pub fn new(spec: SequenceSpec) -> Result<Sequence, SequenceError> {
         if !(2..=1000).contains(&spec.frames) {
             return Err(SequenceError::BadLength(spec.frames));
@@ -189,14 +202,17 @@ impl Sequence {
         })
     }
 
+    /// What is filmed.
     pub fn spec(&self) -> &SequenceSpec {
         &self.spec
     }
 
+    /// Number of frames.
     pub fn len(&self) -> u32 {
         self.spec.frames
     }
 
+    /// Never true for a built sequence (it has 2 frames at least).
     pub fn is_empty(&self) -> bool {
         self.spec.frames == 0
     }

@@ -6,8 +6,6 @@
 //! path or one of the URLs of [`Endpoint`]. The VISCA-over-IP framing is a
 //! sans-I/O core ([`visca_ip`]); sockets live in [`net`].
 
-#![warn(missing_docs)]
-
 pub mod net;
 pub mod raw_udp;
 pub mod visca_ip;

@@ -5,8 +5,6 @@
 //! unreachable" on UDP (the camera rebooting), reads as `Disconnected`, which
 //! makes the daemon reopen the unit, handshake included.
 
-#![warn(missing_docs)]
-
 use super::raw_udp::{RawDatagrams, Received};
 use super::visca_ip::{Note, Outcome, Session};
 use super::{Link, Scheme};

@@ -7,8 +7,6 @@
 //! before, with nothing sent between, is the network doubling it: no camera
 //! sends the same reply twice unasked (each Completion names its socket).
 
-#![warn(missing_docs)]
-
 use super::visca_ip::is_inquiry;
 use std::time::Duration;
 

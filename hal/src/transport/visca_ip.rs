@@ -16,8 +16,6 @@
 //! answers `0F 01` instead (an inquiry must then be asked again under a new
 //! number; a command's Completion still comes).
 
-#![warn(missing_docs)]
-
 use std::collections::VecDeque;
 use std::fmt;
 use std::time::Duration;

@@ -11,27 +11,56 @@ use image::{ColorType, ImageDecoder, codecs::jpeg::JpegDecoder};
 /// Why a frame could not be converted.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum ConvertError {
+    /// A side is zero or above [`MAX_SIDE`].
     #[error("frame size {width}x{height} is empty or too large")]
-    BadSize { width: u32, height: u32 },
+    BadSize {
+        /// Pixels.
+        width: u32,
+        /// Pixels.
+        height: u32,
+    },
+    /// The driver's bytes-per-line is less than one row of pixels needs.
     #[error("row stride {stride} is shorter than a {width}-pixel row ({row_bytes} bytes)")]
     BadStride {
+        /// Pixels.
         width: u32,
+        /// Bytes per line, as the driver reported it.
         stride: usize,
+        /// Bytes one row of `width` pixels takes in the source format.
         row_bytes: usize,
     },
+    /// The source buffer holds fewer bytes than its size and stride imply.
     #[error("frame has {got} bytes, {needed} needed")]
-    ShortInput { needed: usize, got: usize },
+    ShortInput {
+        /// Bytes.
+        needed: usize,
+        /// Bytes.
+        got: usize,
+    },
+    /// The RGB8 output buffer is not exactly `width * height * 3` bytes.
     #[error("output buffer has {got} bytes, {needed} expected (width * height * 3)")]
-    OutputSize { needed: usize, got: usize },
+    OutputSize {
+        /// Bytes.
+        needed: usize,
+        /// Bytes.
+        got: usize,
+    },
+    /// The JPEG decoder refused the frame; its message.
     #[error("corrupt JPEG frame: {0}")]
     Jpeg(String),
+    /// The frame ends early; what is missing.
     #[error("MJPEG frame is cut short: {0}")]
     Truncated(&'static str),
+    /// The JPEG header's size is not the negotiated one.
     #[error("JPEG frame is {got_width}x{got_height}, {width}x{height} expected")]
     JpegSize {
+        /// Negotiated width, pixels.
         width: u32,
+        /// Negotiated height, pixels.
         height: u32,
+        /// Width in the JPEG header, pixels.
         got_width: u32,
+        /// Height in the JPEG header, pixels.
         got_height: u32,
     },
 }
@@ -65,8 +94,8 @@ fn check_out(out: &[u8], width: u32, height: u32) -> Result<usize, ConvertError>
     Ok(needed)
 }
 
-/// Checks a strided source and returns the bytes it must hold: every row but
-/// the last is padded to `stride`.
+/// Checks that a strided source holds the whole frame: every row but the
+/// last is padded to `stride`.
 fn check_strided(
     src: &[u8],
     width: u32,

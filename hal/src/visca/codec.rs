@@ -17,7 +17,7 @@
 //! `z0 50 0p 0p 0p 0p 0t 0t 0t 0t FF`. Positions are signed 16-bit values
 //! sent one nibble per byte, most significant first.
 
-/// Ends every packet.
+/// VISCA's packet terminator: ends every packet.
 pub const TERMINATOR: u8 = 0xFF;
 /// Longest packet, header and terminator included.
 pub const MAX_PACKET_LEN: usize = 16;
@@ -176,16 +176,24 @@ pub fn address_set_reply(next: u8) -> [u8; 4] {
 /// A VISCA error code, from an error reply.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ErrorCode {
+    /// 01: the packet was too long or cut short.
     MessageLength,
+    /// 02: a command the camera does not know.
     Syntax,
+    /// 03: both command sockets are busy.
     CommandBufferFull,
+    /// 04: the command was cancelled by a Cancel command.
     CommandCancelled,
+    /// 05: a Cancel named a socket with no command in it.
     NoSocket,
+    /// 41: the camera cannot run the command in its present state.
     CommandNotExecutable,
+    /// A code not in the manuals, kept as received.
     Unknown(u8),
 }
 
 impl ErrorCode {
+    /// The code byte `ee` of an error reply `z0 6y ee FF`.
     pub fn from_byte(code: u8) -> ErrorCode {
         match code {
             0x01 => ErrorCode::MessageLength,
@@ -198,6 +206,7 @@ impl ErrorCode {
         }
     }
 
+    /// The inverse of [`ErrorCode::from_byte`].
     pub fn byte(self) -> u8 {
         match self {
             ErrorCode::MessageLength => 0x01,
@@ -231,33 +240,48 @@ impl ErrorCode {
 /// A decoded reply from a camera to the controller.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Reply {
+    /// `z0 4y FF`: the command was accepted into socket y and has started.
     Ack {
+        /// Camera address, 1..=7.
         from: u8,
+        /// Command socket, 1 or 2.
         socket: u8,
     },
     /// Completion of a command; `socket` 0 for inquiry answers.
     Completion {
+        /// Camera address, 1..=7.
         from: u8,
+        /// Command socket; 0 for an inquiry.
         socket: u8,
     },
     /// The answer to a pan-tilt position inquiry.
     Position {
+        /// Camera address, 1..=7.
         from: u8,
+        /// Pan in the camera's position counts (model-specific counts a degree).
         pan: i16,
+        /// Tilt in the camera's position counts.
         tilt: i16,
     },
     /// Some other inquiry answer (payload ignored).
     InquiryReply {
+        /// Camera address, 1..=7.
         from: u8,
+        /// Packet length in bytes, terminator included.
         len: usize,
     },
+    /// `z0 6y ee FF`: the command in socket y failed.
     Error {
+        /// Camera address, 1..=7.
         from: u8,
+        /// Command socket; 0 when the command never got one.
         socket: u8,
+        /// Why it failed.
         code: ErrorCode,
     },
     /// `88 30 0n FF`: Address Set came back; `next` = cameras + 1.
     AddressSet {
+        /// The address the next camera on the chain would have taken.
         next: u8,
     },
     /// `88 01 00 01 FF`: IF_Clear came back.
@@ -268,11 +292,24 @@ pub enum Reply {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum PacketError {
     /// Bytes outside a packet (before a header byte) were dropped.
-    Garbage { skipped: usize },
+    Garbage {
+        /// Number of bytes dropped.
+        skipped: usize,
+    },
     /// A packet longer than 16 bytes, or cut off by a new header.
-    BadLength { len: usize },
+    BadLength {
+        /// Bytes seen before the packet was given up (17 if too long).
+        len: usize,
+    },
     /// A well-framed packet that is not a reply this decoder knows.
-    Unrecognised { header: u8, kind: u8, len: usize },
+    Unrecognised {
+        /// First byte.
+        header: u8,
+        /// Second byte (reply type and socket, or command category).
+        kind: u8,
+        /// Packet length in bytes, terminator included.
+        len: usize,
+    },
 }
 
 impl std::fmt::Display for PacketError {
@@ -350,37 +387,60 @@ impl Reply {
 /// camera needs to understand).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Request {
+    /// `8x 01 00 01 FF`: clear the command buffers.
     IfClear {
+        /// Camera address 1..=7, or [`BROADCAST`].
         to: u8,
     },
+    /// `88 30 0n FF`: number the cameras on the chain.
     AddressSet {
+        /// The address the receiving camera takes, 1 from the controller.
         first: u8,
     },
+    /// `8x 01 06 02 ...`: drive to an absolute position.
     Absolute {
+        /// Camera address 1..=7, or [`BROADCAST`].
         to: u8,
+        /// Speed code as sent, not clamped (valid 0x01..=[`MAX_PAN_SPEED`]).
         pan_speed: u8,
+        /// Speed code as sent, not clamped (valid 0x01..=[`MAX_TILT_SPEED`]).
         tilt_speed: u8,
+        /// Target pan in the camera's position counts.
         pan: i16,
+        /// Target tilt in the camera's position counts.
         tilt: i16,
     },
+    /// `8x 01 06 03 ...`: drive by an offset from where the camera is.
     Relative {
+        /// Camera address 1..=7, or [`BROADCAST`].
         to: u8,
+        /// Speed code as sent, not clamped (valid 0x01..=[`MAX_PAN_SPEED`]).
         pan_speed: u8,
+        /// Speed code as sent, not clamped (valid 0x01..=[`MAX_TILT_SPEED`]).
         tilt_speed: u8,
+        /// Pan offset in position counts, signed.
         pan: i16,
+        /// Tilt offset in position counts, signed.
         tilt: i16,
     },
+    /// `8x 01 06 01 VV WW 03 03 FF`: stop pan and tilt.
     Stop {
+        /// Camera address 1..=7, or [`BROADCAST`].
         to: u8,
     },
+    /// `8x 01 06 04 FF`: drive to the home position (pan 0, tilt 0).
     Home {
+        /// Camera address 1..=7, or [`BROADCAST`].
         to: u8,
     },
+    /// `8x 09 06 12 FF`: ask for the pan-tilt position.
     PositionInquiry {
+        /// Camera address 1..=7, or [`BROADCAST`].
         to: u8,
     },
     /// Well framed but unknown here: a camera answers a syntax error.
     Other {
+        /// Camera address 1..=7, or [`BROADCAST`].
         to: u8,
     },
 }
@@ -438,6 +498,7 @@ pub struct Packet {
 }
 
 impl Packet {
+    /// The packet's bytes, header to terminator.
     pub fn as_bytes(&self) -> &[u8] {
         &self.bytes[..self.len]
     }
@@ -459,10 +520,13 @@ pub struct Decoder {
 const MAX_READY: usize = 64;
 
 impl Decoder {
+    /// An empty decoder.
     pub fn new() -> Self {
         Decoder::default()
     }
 
+    /// Feeds received bytes; take the results with [`Decoder::next_packet`] or
+    /// [`Decoder::next_reply`]. Past 64 waiting results, the oldest are dropped.
     pub fn push(&mut self, bytes: &[u8]) {
         for &b in bytes {
             self.push_byte(b);

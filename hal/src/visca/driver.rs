@@ -1,7 +1,5 @@
 //! The VISCA pan driver: the codec over a [`Link`] (serial or network).
 
-#![warn(missing_docs)]
-
 use super::codec::{self, Decoder, ErrorCode, Reply};
 use super::exchange::{self, MovePlan, MoveWait, ReplyWatch};
 use crate::error::{Error, ErrorKind, Result};

@@ -3,8 +3,6 @@
 //! stopped. [`ReplyWatch`] keeps what the driver's other waits report when
 //! nothing useful came.
 
-#![warn(missing_docs)]
-
 use super::codec::{self, Decoder, ErrorCode, PacketError, Reply};
 use crate::error::{Error, ErrorKind};
 use crate::exchange::{Action, Event, Exchange, Unanswered, Wording};
