@@ -123,7 +123,7 @@ pub struct SceneConfig {
     pub noise_sigma: f32,
     /// The largest pan angle (either side) the photo must cover, degrees.
     pub max_pan_deg: f64,
-    /// Seeds every random draw: drops, mud, walkers and noise.
+    /// Seeds the drops, mud and walkers (sensor noise is seeded per frame).
     pub seed: u64,
 }
 

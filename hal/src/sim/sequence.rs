@@ -29,7 +29,7 @@ pub struct LateDrop {
 /// What to film.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SequenceSpec {
-    /// Label for reports and file names.
+    /// Label in reports and progress lines.
     pub name: String,
     /// The scene (its `max_pan_deg` is widened to cover the pans if needed).
     pub scene: SceneConfig,

@@ -298,14 +298,14 @@ pub enum PacketError {
     },
     /// A packet longer than 16 bytes, or cut off by a new header.
     BadLength {
-        /// Bytes seen before the packet was given up (17 if too long).
+        /// Fragment length, bytes (17: longer than any packet).
         len: usize,
     },
     /// A well-framed packet that is not a reply this decoder knows.
     Unrecognised {
         /// First byte.
         header: u8,
-        /// Second byte (reply type and socket, or command category).
+        /// Second byte: reply type and socket, or 01 (command) / 09 (inquiry).
         kind: u8,
         /// Packet length in bytes, terminator included.
         len: usize,
