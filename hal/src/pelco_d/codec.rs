@@ -6,7 +6,7 @@
 //! `FF addr cmd1 cmd2 data1 data2 checksum`, the checksum is the sum of
 //! bytes 2..=6 modulo 256; cmd2 bit 1 (0x02) pans right, bit 2 (0x04) pans
 //! left, data1 is the pan speed 0x00..=0x3F; all-zero command bytes stop.
-//! Extended commands (cmd2 odd or >= 0x03 with bit 0 set) include Set Pan
+//! Extended commands (cmd2 bit 0 set, cmd1 zero) include Set Pan
 //! Position 0x4B (data = hundredths of a degree, 0..=35999, MSB in data1),
 //! Query Pan Position 0x51, answered by Query Pan Position Response 0x59.
 

@@ -155,7 +155,7 @@ pub enum SceneError {
     #[error("frame size {0}x{1} is not supported: use 64x48 to 4096x4096")]
     BadSize(u32, u32),
     /// Focal length asked for, pixels (valid: above 1, up to 1e5).
-    #[error("focal length must be a positive finite number of pixels, got {0}")]
+    #[error("focal length must be above 1 and at most 100000 pixels, got {0}")]
     BadFocal(f64),
     /// k1 asked for: not finite, beyond ±10, or folding the frame corners.
     #[error(
