@@ -595,7 +595,6 @@ impl Decoder {
                     self.emit(Err(PacketError::BadLength {
                         len: MAX_PACKET_LEN + 1,
                     }));
-                    self.garbage = 0;
                 }
             }
         }
