@@ -128,7 +128,8 @@ pub struct FrameRecord {
 /// A frame to write.
 #[derive(Debug, Clone)]
 pub struct OutFrame {
-    pub image: RgbImage,
+    /// Shared with the watchers, which see it without a copy.
+    pub image: Arc<RgbImage>,
     pub wall_time: SystemTime,
     /// The record, whose `time`, `file` and `raw_file` the writer fills in.
     pub record: FrameRecord,
@@ -794,9 +795,9 @@ mod tests {
 
     fn frame(cycle: u64, wall_time: SystemTime) -> OutFrame {
         OutFrame {
-            image: RgbImage::from_fn(32, 24, |x, y| {
+            image: Arc::new(RgbImage::from_fn(32, 24, |x, y| {
                 image::Rgb([x as u8 * 8, y as u8 * 10, cycle as u8])
-            }),
+            })),
             wall_time,
             record: FrameRecord {
                 time: String::new(),
@@ -830,7 +831,7 @@ mod tests {
         let rec = w.write(frame(42, t)).unwrap();
         assert_eq!(rec.file, "2026-12-13/20261213T001530.123Z-c000042-rot.png");
         let img = image::open(dir.path().join(&rec.file)).unwrap().to_rgb8();
-        assert_eq!(img, frame(42, t).image);
+        assert_eq!(img, *frame(42, t).image);
         let log = fs::read_to_string(dir.path().join(LOG_NAME)).unwrap();
         let parsed: FrameRecord = serde_json::from_str(log.lines().next().unwrap()).unwrap();
         assert_eq!(parsed, rec);
@@ -957,7 +958,7 @@ mod tests {
             wall_time,
             sequence: cycle,
         }));
-        f.image = image;
+        f.image = Arc::new(image);
         f
     }
 

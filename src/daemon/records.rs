@@ -61,7 +61,7 @@ pub fn unrestored(captured: &Captured<Arc<Frame>>, why: Unpaired) -> OutFrame {
     let mut rec = record(captured, Role::Raw);
     rec.reason = Some(why.reason().to_string());
     OutFrame {
-        image: captured.frame.image.clone(),
+        image: Arc::new(captured.frame.image.clone()),
         wall_time: captured.frame.wall_time,
         record: rec,
         raw: Some(captured.frame.clone()),
@@ -94,7 +94,7 @@ pub fn restored(
     rec.noise_fraction = Some(what.noise_fraction);
     rec.movers = movers;
     OutFrame {
-        image: image.clone(),
+        image: Arc::new(image.clone()),
         wall_time: captured.frame.wall_time,
         record: rec,
         raw: Some(captured.frame.clone()),

@@ -172,7 +172,7 @@ impl StreamStage {
         };
         Batch {
             frames: vec![OutFrame {
-                image: o.restored,
+                image: Arc::new(o.restored),
                 wall_time: captured.frame.wall_time,
                 record: rec,
                 raw: Some(captured.frame.clone()),
@@ -189,7 +189,7 @@ fn passed_through(captured: &Captured<Arc<Frame>>, why: &str) -> Batch {
     rec.reason = Some(why.to_string());
     Batch {
         frames: vec![OutFrame {
-            image: captured.frame.image.clone(),
+            image: Arc::new(captured.frame.image.clone()),
             wall_time: captured.frame.wall_time,
             record: rec,
             raw: Some(captured.frame.clone()),

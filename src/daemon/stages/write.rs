@@ -43,12 +43,11 @@ pub fn run(mut writer: Writer, mut ctx: WriteContext) {
         let mut wrote = 0;
         for frame in batch.frames {
             let restored = frame.record.restored;
-            // Copied before the writer takes the frame, and only if
-            // somebody watches.
+            // Shared, not copied, and only if somebody watches.
             let shown = ctx.watchers.watching().then(|| {
                 (
                     frame.wall_time,
-                    Arc::new(frame.image.clone()),
+                    frame.image.clone(),
                     frame.raw.clone(),
                     frame.noise.clone(),
                 )
