@@ -5,7 +5,7 @@
 //! `deploy/wiperd.toml` lists every option with its default; a test loads it.
 
 use super::events_stage::config::{EventsConfig, HooksConfig, LensConfig, MqttConfig};
-use super::output::{ImageFormat, OutputSettings};
+use super::output::{ImageFormat, OutputSettings, SaveMode};
 use super::retention::Limits;
 use crate::pipeline::{CameraModel, Params};
 use serde::Deserialize;
@@ -212,6 +212,13 @@ pub struct OutputConfig {
     /// Also keep each captured frame, unaltered, as `…-raw.png` beside the
     /// restored one (named as `raw_file` in its `frames.jsonl` line).
     pub raw: bool,
+    /// Which frames' images are saved: `all`, or `events` (the frames of
+    /// events, with a pre-roll, and keyframes). Every frame keeps its
+    /// `frames.jsonl` line.
+    pub save: SaveMode,
+    /// With `save = "events"`: one frame saved every this many seconds,
+    /// events or not.
+    pub keyframe_interval_s: f64,
     pub retention: RetentionConfig,
 }
 
@@ -223,6 +230,8 @@ impl Default for OutputConfig {
             jpeg_quality: 90,
             queue_frames: 16,
             raw: false,
+            save: SaveMode::Events,
+            keyframe_interval_s: 60.0,
             retention: RetentionConfig::default(),
         }
     }
@@ -235,6 +244,8 @@ impl OutputConfig {
             jpeg_quality: self.jpeg_quality,
             limits: self.retention.limits(),
             raw: self.raw,
+            save: self.save,
+            keyframe_interval: Duration::from_secs_f64(self.keyframe_interval_s),
         }
     }
 }
@@ -551,6 +562,13 @@ impl Config {
             return Err(format!(
                 "output.jpeg_quality: must be 1..=100, got {}",
                 o.jpeg_quality
+            ));
+        }
+        if !(o.keyframe_interval_s.is_finite() && (0.1..=86_400.0).contains(&o.keyframe_interval_s))
+        {
+            return Err(format!(
+                "output.keyframe_interval_s: must be between 0.1 and 86400 seconds, got {}",
+                o.keyframe_interval_s
             ));
         }
         if !(1..=1024).contains(&o.queue_frames) {

@@ -62,6 +62,7 @@ pub mod rate_limit;
 pub mod records;
 pub mod restorer;
 pub mod retention;
+pub mod saving;
 pub mod service;
 pub mod shutdown;
 pub mod stages;
@@ -312,6 +313,7 @@ async fn run_async(args: DaemonArgs, config: Config) -> Result<(), Failure> {
         counters,
         // The simulator's model is its truth: nothing to check there.
         lens_check_focal_px: (!args.simulate).then_some(model.focal_px),
+        events: Some(events.feed()),
         ..ServiceSettings::default()
     };
     let summary = service::serve(rig, restorer, writer, settings, live_rx, shutdown).await;

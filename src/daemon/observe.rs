@@ -62,7 +62,11 @@ impl Watchers {
 
     /// Hands a written frame to every watcher.
     pub fn publish(&self, frame: Observed) {
-        let frame = Arc::new(frame);
+        self.publish_arc(Arc::new(frame));
+    }
+
+    /// [`publish`](Self::publish), for a frame shared with others.
+    pub fn publish_arc(&self, frame: Arc<Observed>) {
         self.latest.send_replace(Some(frame.clone()));
         // An error only says that nobody subscribes to the stream.
         let _ = self.frames.send(frame);

@@ -44,6 +44,28 @@ impl ImageFormat {
     }
 }
 
+/// Which frames' images are saved (`output.save`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SaveMode {
+    /// Every frame.
+    All,
+    /// The frames of events (with a pre-roll) and keyframes.
+    Events,
+}
+
+/// Why a frame's image was saved with `output.save = "events"` (its
+/// line's `saved`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Saved {
+    /// An event was followed in it, or it came after an event's first
+    /// sighting and before the event was confirmed (the pre-roll).
+    Event,
+    /// The one frame of its `output.keyframe_interval_s`.
+    Keyframe,
+}
+
 /// Which image of its pair a written frame is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -104,8 +126,14 @@ pub struct FrameRecord {
     /// The camera driver's frame sequence number.
     pub sequence: u64,
     pub role: Role,
-    /// The image file, relative to the output directory.
-    pub file: String,
+    /// The image file, relative to the output directory; absent when the
+    /// image was not saved (`output.save = "events"`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub file: Option<String>,
+    /// With `output.save = "events"`, why the image was saved; absent
+    /// with `save = "all"` and for a frame whose image was not saved.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub saved: Option<Saved>,
     /// The frame as captured, unaltered (PNG), relative to the output
     /// directory; written with `output.raw = true`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -147,8 +175,11 @@ pub struct OutputSettings {
     pub format: ImageFormat,
     pub jpeg_quality: u8,
     pub limits: Limits,
-    /// Also keep each frame as captured, as `…-raw.png` (`output.raw`).
+    /// Also keep each frame as captured, as `…-raw.png` (`output.raw`),
+    /// for the frames whose image is saved.
     pub raw: bool,
+    pub save: SaveMode,
+    pub keyframe_interval: std::time::Duration,
 }
 
 /// Why a frame was not written.
@@ -170,7 +201,15 @@ pub struct Writer {
     free_space: Box<dyn FreeSpace>,
     /// The free-space floor was found unreachable (and that was said).
     floor_unreachable: bool,
+    /// Event snapshots under `events/`, oldest first, and when they were
+    /// last indexed.
+    event_files: VecDeque<StoredFile>,
+    events_scanned: Option<std::time::Instant>,
 }
+
+/// How often the writer lists `events/` again for retention: the events
+/// stage adds snapshots there, a few per event.
+const EVENTS_RESCAN: std::time::Duration = std::time::Duration::from_secs(30);
 
 impl Writer {
     /// Opens (creating it if needed) the output directory: removes
@@ -194,6 +233,8 @@ impl Writer {
             stored: VecDeque::new(),
             free_space,
             floor_unreachable: false,
+            event_files: VecDeque::new(),
+            events_scanned: None,
         };
         writer
             .scan()
@@ -205,6 +246,10 @@ impl Writer {
 
     pub fn dir(&self) -> &Path {
         &self.dir
+    }
+
+    pub fn settings(&self) -> OutputSettings {
+        self.settings
     }
 
     /// Applies changed settings (config reload).
@@ -300,17 +345,14 @@ impl Writer {
         } = frame;
         let day = day_name(wall_time);
         let base = format!("{}-c{:06}", compact_stamp(wall_time), record.cycle);
-        let name = format!(
-            "{base}-{}.{}",
-            record.role.tag(),
-            self.settings.format.extension()
-        );
+        let name = self.file_name(&record, wall_time);
         let raw_name = format!("{base}-{}.png", Role::Raw.tag());
         record.time = rfc3339(wall_time);
-        record.file = format!("{day}/{name}");
+        let file = format!("{day}/{name}");
+        record.file = Some(file.clone());
 
         let bytes = encode(&image, self.settings.format, self.settings.jpeg_quality)
-            .map_err(|e| WriteError::Encode(record.file.clone(), e))?;
+            .map_err(|e| WriteError::Encode(file.clone(), e))?;
         let day_dir = self.dir.join(&day);
         fs::create_dir_all(&day_dir).map_err(|e| WriteError::Io(day_dir.clone(), e))?;
         let path = day_dir.join(&name);
@@ -358,6 +400,46 @@ impl Writer {
         Ok(record)
     }
 
+    /// The file name (no directory) a frame's image gets.
+    fn file_name(&self, record: &FrameRecord, wall_time: SystemTime) -> String {
+        format!(
+            "{}-c{:06}-{}.{}",
+            compact_stamp(wall_time),
+            record.cycle,
+            record.role.tag(),
+            self.settings.format.extension()
+        )
+    }
+
+    /// Where [`write`](Self::write) puts a frame's image, relative to the
+    /// output directory: known before it is written, so that an event
+    /// can name the frame it was seen in.
+    pub fn planned_file(&self, record: &FrameRecord, wall_time: SystemTime) -> String {
+        format!(
+            "{}/{}",
+            day_name(wall_time),
+            self.file_name(record, wall_time)
+        )
+    }
+
+    /// Writes the log line of a frame whose image is not saved (no `file`,
+    /// no `raw_file`, no `saved`).
+    pub fn log_unsaved(
+        &mut self,
+        mut record: FrameRecord,
+        wall_time: SystemTime,
+    ) -> Result<FrameRecord, WriteError> {
+        record.time = rfc3339(wall_time);
+        record.file = None;
+        record.raw_file = None;
+        record.saved = None;
+        let mut line = serde_json::to_string(&record).expect("records serialise");
+        line.push('\n');
+        let log = self.dir.join(LOG_NAME);
+        append_to_log(&log, line.as_bytes()).map_err(|e| WriteError::Io(log, e))?;
+        Ok(record)
+    }
+
     /// Writes a file; when the disk is full, lets retention make room for
     /// it and tries once more.
     fn write_with_room(&mut self, path: &Path, bytes: &[u8]) -> Result<(), WriteError> {
@@ -373,28 +455,93 @@ impl Writer {
     }
 
     /// Deletes what the retention limits say, oldest first, and the log
-    /// lines of what it deleted. Returns how many frames were deleted.
+    /// lines of what it deleted. Returns how many files were deleted
+    /// (frames and event snapshots).
     pub fn apply_retention(&mut self, now: SystemTime) -> usize {
+        self.events_scanned = None;
         self.retention_pass(now, 0)
     }
 
+    /// Indexes the event snapshots (written by the events stage) again if
+    /// the index is older than [`EVENTS_RESCAN`]: they count toward the
+    /// limits like the frames.
+    fn refresh_event_files(&mut self) {
+        if self
+            .events_scanned
+            .is_some_and(|t| t.elapsed() < EVENTS_RESCAN)
+        {
+            return;
+        }
+        self.events_scanned = Some(std::time::Instant::now());
+        let dir = self.dir.join(crate::events::tracker::SNAPSHOT_DIR);
+        let mut found: Vec<StoredFile> = fs::read_dir(&dir)
+            .into_iter()
+            .flatten()
+            .flatten()
+            .filter(|e| !e.file_name().to_string_lossy().starts_with('.'))
+            .filter_map(|e| {
+                let meta = e.metadata().ok()?;
+                meta.is_file().then(|| StoredFile {
+                    path: e.path(),
+                    bytes: meta.len(),
+                    captured: meta.modified().unwrap_or(UNIX_EPOCH),
+                    raw: None,
+                })
+            })
+            .collect();
+        found.sort_by_key(|f| f.captured);
+        self.event_files = found.into();
+    }
+
+    /// Bytes of the two logs, which count toward `max_bytes`.
+    fn log_bytes(&self) -> u64 {
+        [LOG_NAME, crate::daemon::events_stage::EVENTS_LOG]
+            .iter()
+            .filter_map(|name| fs::metadata(self.dir.join(name)).ok())
+            .map(|m| m.len())
+            .sum()
+    }
+
     fn retention_pass(&mut self, now: SystemTime, need: u64) -> usize {
-        let limits = self.settings.limits;
+        let mut limits = self.settings.limits;
         if limits.max_bytes.is_none() && limits.min_free_bytes.is_none() && limits.max_age.is_none()
         {
             return 0;
         }
+        self.refresh_event_files();
+        // The logs take their share of the byte budget first (they shrink
+        // as the files they name go).
+        let logs = self.log_bytes();
+        limits.max_bytes = limits
+            .max_bytes
+            .filter(|&b| b > 0)
+            .map(|b| b.saturating_sub(logs).max(1));
         let free = limits
             .min_free_bytes
             .and_then(|_| self.free_space.free_bytes(&self.dir).ok());
-        let files: Vec<StoredFile> = self.stored.iter().cloned().collect();
+        // Frames and event snapshots, oldest first (each list is).
+        let mut files: Vec<(bool, StoredFile)> = self
+            .stored
+            .iter()
+            .map(|f| (true, f.clone()))
+            .chain(self.event_files.iter().map(|f| (false, f.clone())))
+            .collect();
+        files.sort_by_key(|(_, f)| f.captured);
+        let (kinds, files): (Vec<bool>, Vec<StoredFile>) = files.into_iter().unzip();
         let pass = retention::plan_pass(&files, &limits, free, need, now);
         self.say_floor(pass.floor_unreachable, limits.min_free_bytes);
         let mut deleted = HashSet::new();
-        for _ in 0..pass.delete {
-            let Some(file) = self.stored.pop_front() else {
+        let mut newest_deleted = None;
+        for &is_frame in &kinds[..pass.delete] {
+            let queue = if is_frame {
+                &mut self.stored
+            } else {
+                &mut self.event_files
+            };
+            let Some(file) = queue.pop_front() else {
                 break;
             };
+            newest_deleted = newest_deleted.max(Some(file.captured));
             for path in std::iter::once(&file.path).chain(&file.raw) {
                 match fs::remove_file(path) {
                     Ok(()) => {}
@@ -404,6 +551,9 @@ impl Writer {
                     }
                 }
             }
+            if !is_frame {
+                continue;
+            }
             if let Some(parent) = file.path.parent() {
                 // Fails while the day still holds frames, as intended.
                 let _ = fs::remove_dir(parent);
@@ -412,11 +562,16 @@ impl Writer {
                 deleted.insert(relative.to_string_lossy().into_owned());
             }
         }
-        if !deleted.is_empty() {
-            tracing::debug!(deleted = deleted.len(), "retention");
+        if let Some(until) = newest_deleted {
+            tracing::debug!(deleted = pass.delete, "retention");
             let log = self.dir.join(LOG_NAME);
-            if let Err(e) = trim_log(&log, &deleted) {
+            if let Err(e) = trim_log(&log, &deleted, Some(&rfc3339(until))) {
                 tracing::warn!(error = %e, "retention: cannot trim {}", log.display());
+            }
+            // Events last seen before what went are trimmed with it.
+            let oldest = until.duration_since(UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64());
+            if let Err(e) = crate::daemon::events_stage::trim_events(&self.dir, oldest) {
+                tracing::warn!(error = %e, "retention: cannot trim the events log");
             }
         }
         pass.delete
@@ -443,16 +598,24 @@ impl Writer {
     }
 }
 
-/// The `file` field of a log line, all a trim needs.
+/// The fields of a log line a trim needs.
 #[derive(Deserialize)]
-struct FileOnly {
-    file: String,
+struct TrimKey {
+    file: Option<String>,
+    time: Option<String>,
 }
 
 /// Rewrites the log without the lines of `deleted` files (paths relative
-/// to the output directory), atomically: a reader sees the old log or the
-/// new one. Lines it cannot read are kept.
-pub fn trim_log(log: &Path, deleted: &HashSet<String>) -> io::Result<()> {
+/// to the output directory) and, when `unsaved_until` is given, without
+/// the lines of unsaved frames (no `file`) captured at or before it (an
+/// RFC 3339 time as the lines have it: such strings sort by time). The
+/// rewrite is atomic: a reader sees the old log or the new one. Lines it
+/// cannot read are kept.
+pub fn trim_log(
+    log: &Path,
+    deleted: &HashSet<String>,
+    unsaved_until: Option<&str>,
+) -> io::Result<()> {
     use std::io::BufRead;
     let file = match File::open(log) {
         Ok(file) => file,
@@ -466,8 +629,13 @@ pub fn trim_log(log: &Path, deleted: &HashSet<String>) -> io::Result<()> {
         let mut out = io::BufWriter::new(out);
         for line in io::BufReader::new(file).split(b'\n') {
             let line = line?;
-            let gone =
-                serde_json::from_slice::<FileOnly>(&line).is_ok_and(|r| deleted.contains(&r.file));
+            let gone = serde_json::from_slice::<TrimKey>(&line).is_ok_and(|r| match r.file {
+                Some(file) => deleted.contains(&file),
+                None => r
+                    .time
+                    .zip(unsaved_until)
+                    .is_some_and(|(time, until)| time.as_str() <= until),
+            });
             if gone {
                 dropped += 1;
             } else {
@@ -790,6 +958,8 @@ mod tests {
             jpeg_quality: 90,
             limits,
             raw: false,
+            save: SaveMode::All,
+            keyframe_interval: Duration::from_secs(60),
         }
     }
 
@@ -804,7 +974,8 @@ mod tests {
                 cycle,
                 sequence: cycle,
                 role: Role::Rotated,
-                file: String::new(),
+                file: None,
+                saved: None,
                 raw_file: None,
                 restored: true,
                 reason: None,
@@ -829,8 +1000,8 @@ mod tests {
         let mut w = Writer::open(dir.path(), settings(Limits::default())).unwrap();
         let t = at(1_797_120_930, 123);
         let rec = w.write(frame(42, t)).unwrap();
-        assert_eq!(rec.file, "2026-12-13/20261213T001530.123Z-c000042-rot.png");
-        let img = image::open(dir.path().join(&rec.file)).unwrap().to_rgb8();
+        assert_eq!(rec.file.as_deref().unwrap(), "2026-12-13/20261213T001530.123Z-c000042-rot.png");
+        let img = image::open(dir.path().join(rec.file.as_deref().unwrap())).unwrap().to_rgb8();
         assert_eq!(img, *frame(42, t).image);
         let log = fs::read_to_string(dir.path().join(LOG_NAME)).unwrap();
         let parsed: FrameRecord = serde_json::from_str(log.lines().next().unwrap()).unwrap();
@@ -845,8 +1016,8 @@ mod tests {
         s.format = ImageFormat::Jpeg;
         let mut w = Writer::open(dir.path(), s).unwrap();
         let rec = w.write(frame(1, at(1_797_120_930, 0))).unwrap();
-        assert!(rec.file.ends_with(".jpg"));
-        assert_eq!(image::open(dir.path().join(&rec.file)).unwrap().width(), 32);
+        assert!(rec.file.as_deref().unwrap().ends_with(".jpg"));
+        assert_eq!(image::open(dir.path().join(rec.file.as_deref().unwrap())).unwrap().width(), 32);
     }
 
     #[test]
@@ -855,14 +1026,14 @@ mod tests {
         let mut w = Writer::open(dir.path(), settings(Limits::default())).unwrap();
         let t = at(1_797_120_930, 0);
         let first = w.write(frame(1, t)).unwrap();
-        let before = fs::read(dir.path().join(&first.file)).unwrap();
+        let before = fs::read(dir.path().join(first.file.as_deref().unwrap())).unwrap();
         // The day folder turned into a file: every write under it fails, even as root.
         let day = dir.path().join("2026-12-14");
         fs::write(&day, b"not a directory").unwrap();
         assert!(w.write(frame(2, t + Duration::from_secs(86_400))).is_err());
         let log = fs::read_to_string(dir.path().join(LOG_NAME)).unwrap();
         assert_eq!(log.lines().count(), 1);
-        assert_eq!(fs::read(dir.path().join(&first.file)).unwrap(), before);
+        assert_eq!(fs::read(dir.path().join(first.file.as_deref().unwrap())).unwrap(), before);
         fs::remove_file(&day).unwrap();
         w.write(frame(2, t + Duration::from_secs(86_400))).unwrap();
         assert_eq!(
@@ -901,18 +1072,22 @@ mod tests {
             Writer::open(&dir.path().join("probe"), settings(Limits::default())).unwrap();
         let size = {
             let rec = probe.write(frame(0, t)).unwrap();
-            fs::metadata(dir.path().join("probe").join(rec.file))
+            fs::metadata(dir.path().join("probe").join(rec.file.unwrap()))
                 .unwrap()
                 .len()
         };
+        let line = fs::metadata(dir.path().join("probe").join(LOG_NAME))
+            .unwrap()
+            .len();
+        // The log counts too: a pass sees the lines of four frames.
         let limits = Limits {
-            max_bytes: Some(size * 3),
+            max_bytes: Some(size * 3 + line * 4),
             ..Limits::default()
         };
         let mut w = Writer::open(&dir.path().join("out"), settings(limits)).unwrap();
         let mut files = Vec::new();
         for i in 0..6 {
-            files.push(w.write(frame(0, t + Duration::from_secs(i))).unwrap().file);
+            files.push(w.write(frame(0, t + Duration::from_secs(i))).unwrap().file.unwrap());
         }
         let exists: Vec<bool> = files
             .iter()
@@ -970,7 +1145,7 @@ mod tests {
             .map(|l| serde_json::from_str(l).unwrap())
             .collect();
         for r in &records {
-            assert!(dir.join(&r.file).exists(), "{} is gone", r.file);
+            assert!(dir.join(r.file.as_deref().unwrap()).exists(), "{:?} is gone", r.file);
             if let Some(raw) = &r.raw_file {
                 assert!(dir.join(raw).exists(), "{raw} is gone");
             }
@@ -1013,7 +1188,7 @@ mod tests {
         let mut f = big_frame(8, t + Duration::from_secs(1), 40, 30);
         f.record.role = Role::Raw;
         let rec = w.write(f).unwrap();
-        assert_eq!(rec.raw_file.as_deref(), Some(rec.file.as_str()));
+        assert_eq!(rec.raw_file.as_deref(), rec.file.as_deref());
 
         // A restart finds the pairs again, and retention deletes both.
         drop(w);
@@ -1027,7 +1202,7 @@ mod tests {
         assert_eq!(stored.len(), 2, "{stored:?}");
         assert!(stored[0].raw.is_some() && stored[1].raw.is_none());
         assert_eq!(w.apply_retention(t + Duration::from_secs(61)), 1);
-        assert!(!dir.path().join(&line.file).exists());
+        assert!(!dir.path().join(line.file.as_deref().unwrap()).exists());
         assert!(!dir.path().join(line.raw_file.unwrap()).exists());
         let left = log_points_at_existing_files(dir.path());
         assert_eq!(left.len(), 1);
@@ -1042,13 +1217,17 @@ mod tests {
             let mut probe =
                 Writer::open(&dir.path().join("probe"), settings(Limits::default())).unwrap();
             let rec = probe.write(frame(0, t)).unwrap();
-            fs::metadata(dir.path().join("probe").join(rec.file))
+            fs::metadata(dir.path().join("probe").join(rec.file.unwrap()))
                 .unwrap()
                 .len()
         };
+        let line = fs::metadata(dir.path().join("probe").join(LOG_NAME))
+            .unwrap()
+            .len();
         let out = dir.path().join("out");
+        // The log counts too: a pass sees the lines of four frames.
         let limits = Limits {
-            max_bytes: Some(size * 3),
+            max_bytes: Some(size * 3 + line * 4),
             ..Limits::default()
         };
         let mut w = Writer::open(&out, settings(limits)).unwrap();
@@ -1143,7 +1322,7 @@ mod tests {
                 let rec = w
                     .write(big_frame(i, t + Duration::from_secs(i), 160, 120))
                     .unwrap();
-                files.push(rec.file);
+                files.push(rec.file.unwrap());
             }
         });
         let exists: Vec<bool> = files.iter().map(|f| dir.path().join(f).exists()).collect();
@@ -1193,7 +1372,7 @@ mod tests {
             let rec = w
                 .write(big_frame(i, t + Duration::from_secs(i), 160, 120))
                 .unwrap_or_else(|e| panic!("frame {i}: {e}"));
-            files.push(rec.file);
+            files.push(rec.file.unwrap());
         }
         let exists: Vec<bool> = files.iter().map(|f| dir.path().join(f).exists()).collect();
         let kept = exists.iter().filter(|&&e| e).count();

@@ -67,6 +67,8 @@ pub struct ServiceSettings {
     pub counters: Arc<Counters>,
     /// Check this configured f against the frames' own estimate, once.
     pub lens_check_focal_px: Option<f64>,
+    /// The tracker and the events stage, for the write stage.
+    pub events: Option<super::events_stage::EventsFeed>,
 }
 
 impl Default for ServiceSettings {
@@ -85,6 +87,7 @@ impl Default for ServiceSettings {
             watchers: Watchers::default(),
             counters: Arc::new(Counters::default()),
             lens_check_focal_px: None,
+            events: None,
         }
     }
 }
@@ -138,6 +141,8 @@ pub async fn serve(
         notifier: settings.notifier.clone(),
         progress: settings.progress,
         watchers: settings.watchers.clone(),
+        events: settings.events,
+        home_deg: settings.home_deg,
     };
     let write_thread = std::thread::Builder::new()
         .name("wiperd-write".into())

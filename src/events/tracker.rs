@@ -210,6 +210,10 @@ pub struct Step {
     pub messages: Vec<EventMessage>,
     /// Snapshots to write before the messages go out.
     pub snapshots: Vec<SnapshotWanted>,
+    /// The start times (Unix seconds) of the events followed in this
+    /// frame: confirmed, and seen in it. With `output.save = "events"`
+    /// these are the frames saved, from each event's start on.
+    pub followed: Vec<f64>,
 }
 
 #[derive(Debug, Clone)]
@@ -299,6 +303,7 @@ impl Tracker {
             if let Some(m) = self.see(t, pixels, world, &frame, &mut step.snapshots) {
                 step.messages.push(m);
             }
+            self.note_followed(t, &mut step.followed);
         }
         for (b, (pixels, world)) in boxes.iter().enumerate() {
             if box_taken[b] {
@@ -309,8 +314,16 @@ impl Tracker {
             if let Some(m) = self.confirm_or_update(t, &frame, &mut step.snapshots) {
                 step.messages.push(m);
             }
+            self.note_followed(t, &mut step.followed);
         }
         step
+    }
+
+    fn note_followed(&self, t: usize, followed: &mut Vec<f64>) {
+        let track = &self.tracks[t];
+        if track.reported.is_some() {
+            followed.push(track.event.start_time);
+        }
     }
 
     /// Ends every event (at shutdown).
@@ -641,6 +654,24 @@ mod tests {
                 assert_eq!(pair[1].before.as_ref(), Some(&pair[0].after));
             }
         }
+    }
+
+    #[test]
+    fn a_followed_event_names_its_start_in_every_frame_it_is_seen_in() {
+        let mut t = Tracker::new("cam", settings());
+        let mut followed = Vec::new();
+        for i in 0..6u32 {
+            let movers = [([50 + 20 * i, 100, 20, 50], 800)];
+            followed.push(t.step(frame(1.0 + i as f64, 0.0, &movers)).followed);
+        }
+        // Unconfirmed until it travelled 0.75 of its 50-px side (two
+        // steps of 20 px), then followed, named by its first sighting's
+        // time: the two frames before are the pre-roll to save.
+        assert!(followed[..2].iter().all(Vec::is_empty), "{followed:?}");
+        assert!(followed[2..].iter().all(|f| f == &vec![1.0]), "{followed:?}");
+        // Unseen: not followed, though the event is not over yet.
+        assert!(t.step(frame(7.0, 0.0, &[])).followed.is_empty());
+        assert_eq!(t.reported(), 1);
     }
 
     #[test]

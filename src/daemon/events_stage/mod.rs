@@ -12,25 +12,34 @@ pub mod hooks;
 pub mod mqtt;
 
 use super::observe::{Observed, Watchers};
-use super::output::{self, ImageFormat};
+use super::output::{self, ImageFormat, OutFrame};
 use super::records::fraction_set;
 use crate::events::lens::{LensJudge, LensSample, LensSettings, count_blobs};
-use crate::events::tracker::{self, FrameMovers, SNAPSHOT_DIR, Tracker, TrackerSettings};
+use crate::events::tracker::{self, FrameMovers, SNAPSHOT_DIR, Step, Tracker, TrackerSettings};
 use crate::events::{EventKind, EventMessage, LensHealth};
 use config::{HooksConfig, MqttConfig};
 use hooks::{HookKind, Hooks};
-use image::RgbImage;
+use image::{GrayImage, RgbImage};
 use mqtt::Mqtt;
 use std::io::{self, BufRead, Write};
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
-use std::sync::mpsc::{Receiver, TrySendError, sync_channel};
+use std::sync::mpsc::{Receiver, SyncSender, TrySendError, sync_channel};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
-use tokio::sync::broadcast::error::RecvError;
 use tracing::{info, warn};
 
 /// The events log's file name under the output directory.
 pub const EVENTS_LOG: &str = "events.jsonl";
+
+/// Held while `events.jsonl` is appended to or rewritten: the events stage
+/// appends, and the writer's retention trims it from another thread.
+pub static EVENTS_LOG_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn lock_events_log() -> std::sync::MutexGuard<'static, ()> {
+    EVENTS_LOG_LOCK
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+}
 
 /// What the events stage needs.
 #[derive(Debug, Clone)]
@@ -72,13 +81,117 @@ impl EventsSettings {
 }
 
 enum Input {
-    Frame(Arc<Observed>),
+    /// A frame as the write stage took it, with what the tracker made of
+    /// it there.
+    Frame(Arc<Observed>, Step),
     Tick(SystemTime),
+}
+
+/// The write stage's end of the events: the tracker, and the queue to the
+/// events stage's thread.
+///
+/// The tracker runs in the write stage, synchronously (it is arithmetic
+/// on a few boxes, no I/O), so that what `output.save = "events"` saves
+/// and what the events say come from one tracking of every frame: the
+/// events stage, which may skip frames under load, only says and writes
+/// what the tracker decided. A frame with news (messages, snapshots) is
+/// handed over waiting if the queue is full (the news is never lost; the
+/// write stage's own queue absorbs the wait); one without is dropped
+/// instead, counted.
+#[derive(Debug)]
+pub struct EventsFeed {
+    tracker: Arc<Mutex<Tracker>>,
+    home_deg: f64,
+    tx: Option<SyncSender<Input>>,
+    skipped: u64,
+    said: Option<Instant>,
+}
+
+impl EventsFeed {
+    /// A tracker for a run without an events stage (the saving still
+    /// follows events).
+    pub fn standalone(camera: &str, settings: TrackerSettings, home_deg: f64) -> Self {
+        EventsFeed {
+            tracker: Arc::new(Mutex::new(Tracker::new(camera, settings))),
+            home_deg,
+            tx: None,
+            skipped: 0,
+            said: None,
+        }
+    }
+
+    /// Whether an events stage takes the frames.
+    pub fn connected(&self) -> bool {
+        self.tx.is_some()
+    }
+
+    /// Tracks a restored frame's movers; `file` is where its image is (or
+    /// would be) saved.
+    pub fn track(&self, frame: &OutFrame, file: &str) -> Step {
+        let record = &frame.record;
+        if !record.restored {
+            return Step::default();
+        }
+        let pan_deg = tracker::frame_pan_deg(
+            record.position_deg,
+            self.home_deg,
+            record.commanded_pan_deg,
+            record.estimated_pan_deg,
+        );
+        let movers: Vec<([u32; 4], u32)> =
+            record.movers.iter().map(|m| (m.bbox, m.pixels)).collect();
+        lock(&self.tracker).step(FrameMovers {
+            time: unix_seconds(frame.wall_time),
+            cycle: record.cycle,
+            file,
+            width: frame.image.width(),
+            height: frame.image.height(),
+            pan_deg,
+            movers: &movers,
+            lens_coverage: frame_coverage(frame.noise.as_deref(), record.noise_fraction),
+        })
+    }
+
+    /// Hands a frame and its step to the events stage.
+    pub fn send(&mut self, frame: Arc<Observed>, step: Step) {
+        let Some(tx) = &self.tx else {
+            return;
+        };
+        let news = !step.messages.is_empty() || !step.snapshots.is_empty();
+        let input = Input::Frame(frame, step);
+        let sent = if news {
+            tx.send(input).map_err(|_| ())
+        } else {
+            match tx.try_send(input) {
+                Err(TrySendError::Full(_)) => {
+                    self.skipped += 1;
+                    note_skipped(&mut self.said, self.skipped);
+                    Ok(())
+                }
+                other => other.map_err(|_| ()),
+            }
+        };
+        if sent.is_err() {
+            // The events stage is gone (stopping): nobody to tell.
+            self.tx = None;
+        }
+    }
+}
+
+fn lock(tracker: &Mutex<Tracker>) -> std::sync::MutexGuard<'_, Tracker> {
+    tracker.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+/// A frame's glass-noise coverage: from its mask where it has one, its
+/// record's fraction otherwise.
+pub fn frame_coverage(noise: Option<&GrayImage>, noise_fraction: Option<f64>) -> Option<f64> {
+    noise.map(fraction_set).or(noise_fraction)
 }
 
 /// The running stage; [`finish`](Self::finish) ends it.
 #[derive(Debug)]
 pub struct EventsStage {
+    feed: EventsFeed,
     stop: tokio::sync::oneshot::Sender<()>,
     feeder: tokio::task::JoinHandle<()>,
     worker: std::thread::JoinHandle<()>,
@@ -99,45 +212,39 @@ pub fn start(settings: EventsSettings, watchers: &Watchers) -> Result<EventsStag
         }
         None => (None, None),
     };
-    let mut frames = watchers.frames();
     let (tx, rx) = sync_channel::<Input>(QUEUE);
+    let tracker = Arc::new(Mutex::new(Tracker::new(&settings.camera, settings.tracker)));
+    let feed = EventsFeed {
+        tracker: tracker.clone(),
+        home_deg: settings.home_deg,
+        tx: Some(tx.clone()),
+        skipped: 0,
+        said: None,
+    };
     let (stop, mut stopped) = tokio::sync::oneshot::channel::<()>();
+    // Ticks end events when no frame comes (the camera is lost).
     let feeder = tokio::spawn(async move {
         let mut tick = tokio::time::interval(Duration::from_secs(1));
-        let mut skipped = 0u64;
-        let mut said = None::<Instant>;
         loop {
-            let input = tokio::select! {
-                frame = frames.recv() => match frame {
-                    Ok(frame) => Input::Frame(frame),
-                    Err(RecvError::Lagged(n)) => {
-                        skipped += n;
-                        note_skipped(&mut said, skipped);
-                        continue;
-                    }
-                    Err(RecvError::Closed) => break,
-                },
-                _ = tick.tick() => Input::Tick(SystemTime::now()),
+            tokio::select! {
+                _ = tick.tick() => {}
                 _ = &mut stopped => break,
-            };
-            match tx.try_send(input) {
-                Ok(()) => {}
-                Err(TrySendError::Full(Input::Frame(_))) => {
-                    skipped += 1;
-                    note_skipped(&mut said, skipped);
-                }
-                Err(TrySendError::Full(Input::Tick(_))) => {}
+            }
+            match tx.try_send(Input::Tick(SystemTime::now())) {
+                Ok(()) | Err(TrySendError::Full(_)) => {}
                 Err(TrySendError::Disconnected(_)) => break,
             }
         }
-        // The sender goes: the worker ends its events and stops.
+        // The sender goes: once the write stage's goes too, the worker
+        // ends its events and stops.
     });
     let watchers = watchers.clone();
     let worker = std::thread::Builder::new()
         .name("wiperd-events".into())
-        .spawn(move || Worker::new(settings, watchers, mqtt).run(rx))
+        .spawn(move || Worker::new(settings, watchers, mqtt, tracker).run(rx))
         .map_err(|e| format!("cannot start the events thread: {e}"))?;
     Ok(EventsStage {
+        feed,
         stop,
         feeder,
         worker,
@@ -157,8 +264,21 @@ fn note_skipped(said: &mut Option<Instant>, total: u64) {
 }
 
 impl EventsStage {
+    /// The write stage's end (once per run: the stage ends after the
+    /// write stage drops it).
+    pub fn feed(&self) -> EventsFeed {
+        EventsFeed {
+            tracker: self.feed.tracker.clone(),
+            home_deg: self.feed.home_deg,
+            tx: self.feed.tx.clone(),
+            skipped: 0,
+            said: None,
+        }
+    }
+
     /// Ends open events, says `offline`, and waits (at most `timeout`).
     pub async fn finish(self, timeout: Duration) {
+        drop(self.feed);
         let _ = self.stop.send(());
         let worker = self.worker;
         let mqtt_task = self.mqtt_task;
@@ -224,7 +344,7 @@ struct Worker {
     watchers: Watchers,
     mqtt: Option<Mqtt>,
     hooks: Hooks,
-    tracker: Tracker,
+    tracker: Arc<Mutex<Tracker>>,
     lens: LensJudge,
     lens_sent: LensSent,
     state: CameraState,
@@ -236,8 +356,12 @@ struct Worker {
 }
 
 impl Worker {
-    fn new(settings: EventsSettings, watchers: Watchers, mqtt: Option<Mqtt>) -> Worker {
-        let tracker = Tracker::new(&settings.camera, settings.tracker);
+    fn new(
+        settings: EventsSettings,
+        watchers: Watchers,
+        mqtt: Option<Mqtt>,
+        tracker: Arc<Mutex<Tracker>>,
+    ) -> Worker {
         let lens = LensJudge::new(&settings.camera, settings.lens);
         let hooks = Hooks::start(settings.hooks.clone());
         let _ = output::repair_log(&settings.dir.join(EVENTS_LOG));
@@ -266,11 +390,11 @@ impl Worker {
         self.trim(SystemTime::now());
         while let Ok(input) = inputs.recv() {
             match input {
-                Input::Frame(frame) => self.frame(&frame),
+                Input::Frame(frame, step) => self.frame(&frame, step),
                 Input::Tick(now) => self.tick(now),
             }
         }
-        let ended = self.tracker.finish();
+        let ended = lock(&self.tracker).finish();
         self.say(ended, &[]);
         if let Some(m) = &self.mqtt {
             m.motion(false);
@@ -288,7 +412,7 @@ impl Worker {
     }
 
     fn tick(&mut self, now: SystemTime) {
-        let ended = self.tracker.expire(unix_seconds(now));
+        let ended = lock(&self.tracker).expire(unix_seconds(now));
         self.say(ended, &[]);
         if self.state != CameraState::CameraLost
             && self.last_frame.elapsed() >= self.settings.camera_lost_after
@@ -329,7 +453,7 @@ impl Worker {
         }
     }
 
-    fn frame(&mut self, frame: &Observed) {
+    fn frame(&mut self, frame: &Observed, step: Step) {
         self.last_frame = Instant::now();
         let record = &frame.record;
         let pan_unit_silent =
@@ -340,28 +464,10 @@ impl Worker {
             CameraState::Running
         });
         let time = unix_seconds(frame.wall_time);
-        let coverage = self.judge_lens(frame, time);
+        self.judge_lens(frame, time);
         if !record.restored {
             return;
         }
-        let pan_deg = tracker::frame_pan_deg(
-            record.position_deg,
-            self.settings.home_deg,
-            record.commanded_pan_deg,
-            record.estimated_pan_deg,
-        );
-        let movers: Vec<([u32; 4], u32)> =
-            record.movers.iter().map(|m| (m.bbox, m.pixels)).collect();
-        let step = self.tracker.step(FrameMovers {
-            time,
-            cycle: record.cycle,
-            file: &record.file,
-            width: frame.image.width(),
-            height: frame.image.height(),
-            pan_deg,
-            movers: &movers,
-            lens_coverage: coverage,
-        });
         let mut failed = Vec::new();
         for wanted in &step.snapshots {
             match self.write_snapshot(&frame.image, wanted) {
@@ -371,7 +477,7 @@ impl Worker {
                     }
                 }
                 Err(e) => {
-                    self.tracker.snapshot_failed(&wanted.event_id);
+                    lock(&self.tracker).snapshot_failed(&wanted.event_id);
                     failed.push(wanted.event_id.clone());
                     self.write_failure(&format!("snapshot of event {}: {e}", wanted.event_id));
                 }
@@ -393,7 +499,7 @@ impl Worker {
     }
 
     /// The lens from this frame's mask (or fraction); its coverage.
-    fn judge_lens(&mut self, frame: &Observed, time: f64) -> Option<f64> {
+    fn judge_lens(&mut self, frame: &Observed, time: f64) {
         let sample = match (&frame.noise, frame.record.noise_fraction) {
             (Some(mask), _) => {
                 let blobs = count_blobs(mask.as_raw(), mask.width() as usize, &self.settings.lens);
@@ -412,7 +518,7 @@ impl Worker {
                 mud: 0,
                 from_mask: false,
             },
-            (None, None) => return None,
+            (None, None) => return,
         };
         let (health, flipped) = self.lens.observe(sample);
         if flipped {
@@ -444,7 +550,6 @@ impl Worker {
             self.lens_sent.last = Some((health.clone(), now));
         }
         self.watchers.publish_lens(health);
-        Some(sample.coverage)
     }
 
     /// Writes an event's crop and whole frame; the crop's JPEG.
@@ -487,7 +592,11 @@ impl Worker {
             }
             let mut line = serde_json::to_vec(&message).unwrap_or_default();
             line.push(b'\n');
-            if let Err(e) = output::append_to_log(&self.settings.dir.join(EVENTS_LOG), &line) {
+            let appended = {
+                let _log = lock_events_log();
+                output::append_to_log(&self.settings.dir.join(EVENTS_LOG), &line)
+            };
+            if let Err(e) = appended {
                 self.write_failure(&format!("{EVENTS_LOG}: {e}"));
             }
             info!(event = "mover", kind = message.kind.as_str(), id = %message.after.id, r#box = ?message.after.bbox, "event {} {}", message.after.id, message.kind.as_str());
@@ -505,7 +614,7 @@ impl Worker {
             }
             self.watchers.publish_event(message);
         }
-        let motion = self.tracker.reported() > 0;
+        let motion = lock(&self.tracker).reported() > 0;
         if motion != self.motion {
             self.motion = motion;
             if let Some(m) = &self.mqtt {
@@ -554,6 +663,7 @@ pub fn trim_events(dir: &Path, oldest: f64) -> io::Result<()> {
         snapshot: Option<crate::events::Snapshot>,
     }
     let log = dir.join(EVENTS_LOG);
+    let _log = lock_events_log();
     let file = match std::fs::File::open(&log) {
         Ok(file) => file,
         Err(e) if e.kind() == io::ErrorKind::NotFound => return Ok(()),
