@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 use tokio::sync::watch;
 use wiperd::daemon::config::Config;
 use wiperd::daemon::hardware::{self, Rig};
-use wiperd::daemon::output::{FrameRecord, LOG_NAME, MoverFrame, Role, Writer};
+use wiperd::daemon::output::{FrameRecord, LOG_NAME, MoverFrame, Role, SaveMode, Saved, Writer};
 use wiperd::daemon::restorer::PairedStream;
 use wiperd::daemon::service::{self, Live, ServiceSettings, Summary};
 use wiperd::pipeline::Pipeline;
@@ -30,6 +30,8 @@ fn sim_config(output: &Path) -> Config {
     let mut c = Config::default();
     c.output.dir = output.to_path_buf();
     c.output.retention.min_free_bytes = 0;
+    // These tests look at every frame.
+    c.output.save = SaveMode::All;
     let s = &mut c.simulate.scene;
     s.width = 320;
     s.height = 240;
@@ -56,6 +58,8 @@ speed_deg_s = 200.0
 settle_ms = 20
 reply_timeout_ms = 400
 move_timeout_ms = 1000
+[output]
+save = "all"
 [output.retention]
 min_free_bytes = 0
 [simulate.scene]
@@ -106,7 +110,12 @@ fn check_output_consistent(dir: &Path) -> Vec<FrameRecord> {
         files.iter().all(|f| !f.ends_with(".tmp")),
         "temporary files left: {files:?}"
     );
-    let mut logged: Vec<String> = records.iter().map(|r| r.file.clone()).collect();
+    // Saved images, and raw frames kept beside them (`output.raw`).
+    let mut logged: Vec<String> = records
+        .iter()
+        .flat_map(|r| [r.file.clone(), r.raw_file.clone().filter(|f| r.file.as_ref() != Some(f))])
+        .flatten()
+        .collect();
     logged.sort();
     assert_eq!(logged, files, "log and files differ");
     let mut sorted = files.clone();
@@ -289,7 +298,7 @@ async fn restored_frames_match_the_simulators_truth() {
     let (mut movers, mut movers_on_truth) = (0, 0);
     for rec in &records {
         let (raw, truth) = &seen[&rec.sequence];
-        let restored = image::open(dir.path().join(&rec.file)).unwrap().to_rgb8();
+        let restored = image::open(dir.path().join(rec.file.as_deref().unwrap())).unwrap().to_rgb8();
         assert_eq!(restored.dimensions(), (320, 240));
         // Where drops and mud are, away from the walker (whose pixels the
         // other frame cannot supply either).
@@ -518,7 +527,7 @@ fn simulate_cycles_10_writes_restored_frames_and_exits_0() {
             "time {}",
             r.time
         );
-        let img = image::open(out.join(&r.file)).unwrap();
+        let img = image::open(out.join(r.file.as_deref().unwrap())).unwrap();
         assert_eq!((img.width(), img.height()), (320, 240));
     }
     assert!(stderr.contains("pair restored"), "{stderr}");
@@ -765,4 +774,146 @@ async fn a_network_pan_unit_that_drops_its_connection_is_lost_then_found() {
         "{summary:?}"
     );
     check_output_consistent(dir.path());
+}
+
+/// Unix seconds of a log line's RFC 3339 time (`2026-12-13T00:15:30.123Z`).
+fn unix_of(time: &str) -> f64 {
+    let format = time::format_description::well_known::Rfc3339;
+    time::OffsetDateTime::parse(time, &format)
+        .map(|t| t.unix_timestamp_nanos() as f64 / 1e9)
+        .unwrap_or_else(|e| panic!("{time}: {e}"))
+}
+
+/// Runs the simulator for `cycles` pairs with `scene` and `output`
+/// settings; the output directory's log lines and events.
+fn run_events_mode(
+    dir: &Path,
+    output: &str,
+    scene: &str,
+    cycles: u32,
+) -> (PathBuf, Vec<FrameRecord>, Vec<serde_json::Value>) {
+    let out = dir.join("out");
+    let toml = SIM_TOML
+        .replace("[output]\nsave = \"all\"\n", &format!("[output]\n{output}\n"))
+        .replace("[simulate.scene]\n", &format!("[simulate.scene]\n{scene}\n"));
+    let config = dir.join("wiperd.toml");
+    std::fs::write(&config, toml).unwrap();
+    let result = Command::new(WIPERD)
+        .args(["--simulate", "--cycles", &cycles.to_string(), "--output"])
+        .arg(&out)
+        .arg("--config")
+        .arg(&config)
+        .stdout(Stdio::null())
+        .output()
+        .unwrap();
+    assert!(
+        result.status.success(),
+        "{}",
+        String::from_utf8_lossy(&result.stderr)
+    );
+    let records = check_output_consistent(&out);
+    let events = std::fs::read_to_string(out.join("events.jsonl"))
+        .unwrap_or_default()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    (out, records, events)
+}
+
+#[test]
+fn save_events_keeps_a_walkers_frames_from_its_first_sighting_and_keyframes() {
+    let dir = tempfile::tempdir().unwrap();
+    let (out, records, events) = run_events_mode(
+        dir.path(),
+        "save = \"events\"\nkeyframe_interval_s = 3600.0\nraw = true",
+        "walkers = 1",
+        40,
+    );
+    assert!(records.len() >= 40, "{} lines", records.len());
+    // Every frame has its line; only some have an image.
+    // (The walker is in view for most of the run: the rain-only test
+    // below shows the frames not saved.)
+    let saved: Vec<&FrameRecord> = records.iter().filter(|r| r.file.is_some()).collect();
+    // One keyframe in the run (an hour apart); the rest are event frames.
+    let keyframes = saved
+        .iter()
+        .filter(|r| r.saved == Some(Saved::Keyframe))
+        .count();
+    assert_eq!(keyframes, 1);
+    assert!(saved.iter().all(|r| r.saved.is_some()));
+    // Raw frames follow the same decision.
+    for r in &records {
+        assert_eq!(r.raw_file.is_some(), r.file.is_some(), "{r:?}");
+        if let Some(raw) = &r.raw_file {
+            assert!(out.join(raw).exists(), "{raw}");
+        }
+    }
+    let news: Vec<&serde_json::Value> = events.iter().filter(|e| e["type"] == "new").collect();
+    assert!(!news.is_empty(), "no event in {} frames", records.len());
+    let mut pre_rolled = 0;
+    for new in news {
+        let start = new["after"]["start_time"].as_f64().unwrap();
+        let confirmed = new["after"]["frame_time"].as_f64().unwrap();
+        // The frame the mover was first seen in is saved, as an event's.
+        let first = records
+            .iter()
+            .find(|r| (unix_of(&r.time) - start).abs() < 0.0015)
+            .expect("the first sighting's line");
+        assert_eq!(first.saved, Some(Saved::Event), "{first:?}");
+        // The frames between the first sighting and the confirmation were
+        // held in the pre-roll and saved with the event.
+        for r in records.iter().filter(|r| {
+            let t = unix_of(&r.time);
+            t >= start - 0.0015 && t <= confirmed + 0.0015
+        }) {
+            assert!(r.file.is_some(), "{r:?}");
+            pre_rolled += usize::from(unix_of(&r.time) < confirmed - 0.0015);
+        }
+        // The frame an event names is saved.
+        let named = new["after"]["frame_file"].as_str().unwrap();
+        assert!(out.join(named).exists(), "{named}");
+    }
+    assert!(pre_rolled > 0, "no frame saved from before a confirmation");
+    for e in &events {
+        let named = e["after"]["frame_file"].as_str().unwrap();
+        assert!(
+            saved.iter().any(|r| r.file.as_deref() == Some(named)),
+            "{named} not saved"
+        );
+    }
+}
+
+#[test]
+fn save_events_without_movers_saves_only_keyframes_spaced_as_set() {
+    let dir = tempfile::tempdir().unwrap();
+    let (_, records, events) = run_events_mode(
+        dir.path(),
+        "save = \"events\"\nkeyframe_interval_s = 1.0",
+        "walkers = 0\ndrops = 12\nmud = 6",
+        40,
+    );
+    assert!(events.is_empty(), "{events:?}");
+    let keyframes: Vec<f64> = records
+        .iter()
+        .filter(|r| r.file.is_some())
+        .map(|r| {
+            assert_eq!(r.saved, Some(Saved::Keyframe), "{r:?}");
+            unix_of(&r.time)
+        })
+        .collect();
+    let span = unix_of(&records.last().unwrap().time) - unix_of(&records[0].time);
+    assert!(span > 2.0, "the run took {span} s");
+    // By the frames' own times: never closer than the interval, and one in
+    // every interval the run lasted.
+    assert!(keyframes.windows(2).all(|w| w[1] - w[0] >= 1.0 - 0.0015));
+    assert!(keyframes.len() >= span.floor() as usize, "{keyframes:?} in {span} s");
+    assert!(keyframes.len() < records.len() / 2);
+    // The lines of unsaved frames keep what the frames said.
+    assert!(
+        records
+            .iter()
+            .filter(|r| r.file.is_none())
+            .all(|r| r.saved.is_none() && r.raw_file.is_none())
+    );
+    assert!(records.iter().any(|r| r.file.is_none() && r.restored));
 }
