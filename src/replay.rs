@@ -68,7 +68,13 @@ struct Line {
     file: Option<serde_json::Value>,
     raw_file: Option<serde_json::Value>,
     position_deg: Option<serde_json::Value>,
+    /// Written by `output.save = "events"`, which saves only some frames.
+    saved: Option<serde_json::Value>,
 }
+
+/// Why a recording made with `output.save = "events"` is refused: the
+/// restoration pairs consecutive frames, and most of them were not kept.
+const EVERY_FRAME: &str = "replay needs every frame: record with output.save = \"all\"";
 
 /// Parses and checks `frames.jsonl` text of the recording in `dir`: every
 /// path relative and inside `dir` (symbolic links resolved), every file
@@ -108,6 +114,14 @@ pub fn parse_manifest(dir: &Path, text: &str) -> Result<Vec<ManifestFrame>, Mani
                 format!("not a frame record (one JSON object with a \"file\"): {e}"),
             )
         })?;
+        if record.saved.is_some() {
+            return Err(fail(
+                line,
+                format!(
+                    "recorded with output.save = \"events\" (only some frames kept); {EVERY_FRAME}"
+                ),
+            ));
+        }
         let path_field =
             |name: &str, v: Option<serde_json::Value>| -> Result<Option<String>, ManifestError> {
                 match v {
@@ -119,8 +133,15 @@ pub fn parse_manifest(dir: &Path, text: &str) -> Result<Vec<ManifestFrame>, Mani
                     )),
                 }
             };
-        let file = path_field("file", record.file)?
-            .ok_or_else(|| fail(line, "no \"file\": every line names its frame".into()))?;
+        let file = path_field("file", record.file)?.ok_or_else(|| {
+            fail(
+                line,
+                format!(
+                    "no \"file\": every line names its frame (output.save = \"events\" leaves \
+                     it out of frames not saved; {EVERY_FRAME})"
+                ),
+            )
+        })?;
         let raw_file = path_field("raw_file", record.raw_file)?;
         let position_deg = match record.position_deg {
             None | Some(serde_json::Value::Null) => None,
@@ -523,6 +544,18 @@ mod tests {
                 "cannot open",
             ),
             ("{\"position_deg\": 0}", 1, "no \"file\""),
+            // A recording made with save = "events": a saved frame's line,
+            // and an unsaved one's.
+            (
+                "{\"file\": \"000.png\", \"saved\": \"keyframe\"}",
+                1,
+                "recorded with output.save = \"events\" (only some frames kept); replay needs every frame",
+            ),
+            (
+                "{\"cycle\": 3, \"position_deg\": 0}",
+                1,
+                "record with output.save = \"all\"",
+            ),
             ("not json", 1, "not a frame record"),
             ("{\"file\": 7}", 1, "must be a file name"),
             (

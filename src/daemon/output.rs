@@ -1248,6 +1248,62 @@ mod tests {
         assert!(fs::read_to_string(&log).unwrap().starts_with("not json\n"));
     }
 
+    /// Issue 15: the event snapshots and events.jsonl count toward
+    /// max_bytes and go oldest first with the frames.
+    #[test]
+    fn retention_bounds_event_snapshots_and_the_events_log_too() {
+        use crate::daemon::events_stage::EVENTS_LOG;
+        let dir = tempfile::tempdir().unwrap();
+        let t = at(1_797_120_930, 0);
+        let snapshots = dir.path().join("events");
+        fs::create_dir_all(&snapshots).unwrap();
+        // Two events, an hour before the frames and just after the first.
+        let mut lines = String::new();
+        for (id, when) in [("old", t - Duration::from_secs(3600)), ("new", t + Duration::from_millis(1500))] {
+            for part in ["crop", "frame"] {
+                let path = snapshots.join(format!("{id}-{part}.jpg"));
+                fs::write(&path, vec![0u8; 20_000]).unwrap();
+                File::options()
+                    .write(true)
+                    .open(&path)
+                    .unwrap()
+                    .set_modified(when)
+                    .unwrap();
+            }
+            let secs = when.duration_since(UNIX_EPOCH).unwrap().as_secs_f64();
+            lines.push_str(&format!(
+                "{{\"type\":\"end\",\"before\":null,\"after\":{{\"id\":\"{id}\",\"frame_time\":{secs},\
+                 \"snapshot\":{{\"crop\":\"events/{id}-crop.jpg\",\"frame\":\"events/{id}-frame.jpg\",\
+                 \"frame_time\":{secs},\"box\":[0,0,1,1],\"score\":1.0}}}}}}\n"
+            ));
+        }
+        fs::write(dir.path().join(EVENTS_LOG), &lines).unwrap();
+        let mut w = Writer::open(dir.path(), settings(Limits::default())).unwrap();
+        let mut files = Vec::new();
+        for i in 0..3 {
+            let rec = w.write(frame(i, t + Duration::from_secs(i))).unwrap();
+            files.push(rec.file.unwrap());
+        }
+        // Room for the newer event's snapshots, the logs and two frames at
+        // most: the old event's snapshots go first, then the oldest frame.
+        let frame_bytes = fs::metadata(dir.path().join(&files[0])).unwrap().len();
+        w.set_settings(settings(Limits {
+            max_bytes: Some(40_000 + 2 * frame_bytes + w.log_bytes()),
+            ..Limits::default()
+        }));
+        assert_eq!(w.apply_retention(t + Duration::from_secs(3)), 3);
+        assert!(!snapshots.join("old-crop.jpg").exists());
+        assert!(!snapshots.join("old-frame.jpg").exists());
+        assert!(snapshots.join("new-crop.jpg").exists());
+        assert!(!dir.path().join(&files[0]).exists());
+        assert!(dir.path().join(&files[1]).exists() && dir.path().join(&files[2]).exists());
+        // The old event's line went with its snapshots; the new one stays.
+        let log = fs::read_to_string(dir.path().join(EVENTS_LOG)).unwrap();
+        assert_eq!(log.lines().count(), 1, "{log}");
+        assert!(log.contains("\"id\":\"new\""));
+        assert_eq!(log_points_at_existing_files(dir.path()).len(), 2);
+    }
+
     /// A volume of `capacity` bytes holding only the output directory.
     #[derive(Debug)]
     struct SmallVolume {
