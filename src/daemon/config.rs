@@ -226,8 +226,10 @@ impl Default for OutputConfig {
     fn default() -> Self {
         OutputConfig {
             dir: PathBuf::from("/var/lib/wiperd"),
-            format: ImageFormat::Png,
-            jpeg_quality: 90,
+            // With save = "events", what keeps a week on a 32 GB card at
+            // 1280x720 (deploy/README.md, "How much disk it takes").
+            format: ImageFormat::Jpeg,
+            jpeg_quality: 75,
             queue_frames: 16,
             raw: false,
             save: SaveMode::Events,

@@ -12,7 +12,9 @@ use std::time::{Duration, Instant};
 use tokio::sync::watch;
 use wiperd::daemon::config::Config;
 use wiperd::daemon::hardware::{self, Rig};
-use wiperd::daemon::output::{FrameRecord, LOG_NAME, MoverFrame, Role, SaveMode, Saved, Writer};
+use wiperd::daemon::output::{
+    FrameRecord, ImageFormat, LOG_NAME, MoverFrame, Role, SaveMode, Saved, Writer,
+};
 use wiperd::daemon::restorer::PairedStream;
 use wiperd::daemon::service::{self, Live, ServiceSettings, Summary};
 use wiperd::pipeline::Pipeline;
@@ -30,8 +32,9 @@ fn sim_config(output: &Path) -> Config {
     let mut c = Config::default();
     c.output.dir = output.to_path_buf();
     c.output.retention.min_free_bytes = 0;
-    // These tests look at every frame.
+    // These tests look at every frame, losslessly.
     c.output.save = SaveMode::All;
+    c.output.format = ImageFormat::Png;
     let s = &mut c.simulate.scene;
     s.width = 320;
     s.height = 240;
@@ -60,6 +63,7 @@ reply_timeout_ms = 400
 move_timeout_ms = 1000
 [output]
 save = "all"
+format = "png"
 [output.retention]
 min_free_bytes = 0
 [simulate.scene]

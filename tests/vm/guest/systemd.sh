@@ -21,7 +21,11 @@ vm_config() { # file camera tty protocol
         -e "s|^#\{0,1\} \{0,1\}protocol = \"pelco-d\"|protocol = \"$4\"|" \
         -e "s|^position_feedback = false|position_feedback = true|" \
         -e "s|^width = 640$|width = ${SMALL% *}|" -e "s|^height = 480$|height = ${SMALL#* }|" \
+        -e 's|^save = "events"|save = "all"|' -e 's|^format = "jpeg"|format = "png"|' \
         /mnt/host/repo/deploy/wiperd.toml >"$1"
+    # These tests count the PNGs of every frame.
+    grep -q '^save = "all"' "$1" && grep -q '^format = "png"' "$1" \
+        || fail "could not set output.save = \"all\" and output.format = \"png\" in $1"
     # The shipped config may leave the protocol commented out (a pan.device
     # URL sets it): make sure the substitution took.
     grep -q "^protocol = \"$4\"" "$1" || fail "could not set ptz.protocol = $4 in $1"

@@ -35,6 +35,9 @@ protocol = "${7:-pelco-d}"
 position_feedback = true
 [output]
 dir = "/var/tmp/unused"
+# Every frame, as PNG: the checks count and measure them.
+save = "all"
+format = "png"
 EOT
 }
 
