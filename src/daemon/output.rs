@@ -569,7 +569,9 @@ impl Writer {
                 tracing::warn!(error = %e, "retention: cannot trim {}", log.display());
             }
             // Events last seen before what went are trimmed with it.
-            let oldest = until.duration_since(UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64());
+            let oldest = until
+                .duration_since(UNIX_EPOCH)
+                .map_or(0.0, |d| d.as_secs_f64());
             if let Err(e) = crate::daemon::events_stage::trim_events(&self.dir, oldest) {
                 tracing::warn!(error = %e, "retention: cannot trim the events log");
             }
@@ -1000,8 +1002,13 @@ mod tests {
         let mut w = Writer::open(dir.path(), settings(Limits::default())).unwrap();
         let t = at(1_797_120_930, 123);
         let rec = w.write(frame(42, t)).unwrap();
-        assert_eq!(rec.file.as_deref().unwrap(), "2026-12-13/20261213T001530.123Z-c000042-rot.png");
-        let img = image::open(dir.path().join(rec.file.as_deref().unwrap())).unwrap().to_rgb8();
+        assert_eq!(
+            rec.file.as_deref().unwrap(),
+            "2026-12-13/20261213T001530.123Z-c000042-rot.png"
+        );
+        let img = image::open(dir.path().join(rec.file.as_deref().unwrap()))
+            .unwrap()
+            .to_rgb8();
         assert_eq!(img, *frame(42, t).image);
         let log = fs::read_to_string(dir.path().join(LOG_NAME)).unwrap();
         let parsed: FrameRecord = serde_json::from_str(log.lines().next().unwrap()).unwrap();
@@ -1017,7 +1024,12 @@ mod tests {
         let mut w = Writer::open(dir.path(), s).unwrap();
         let rec = w.write(frame(1, at(1_797_120_930, 0))).unwrap();
         assert!(rec.file.as_deref().unwrap().ends_with(".jpg"));
-        assert_eq!(image::open(dir.path().join(rec.file.as_deref().unwrap())).unwrap().width(), 32);
+        assert_eq!(
+            image::open(dir.path().join(rec.file.as_deref().unwrap()))
+                .unwrap()
+                .width(),
+            32
+        );
     }
 
     #[test]
@@ -1033,7 +1045,10 @@ mod tests {
         assert!(w.write(frame(2, t + Duration::from_secs(86_400))).is_err());
         let log = fs::read_to_string(dir.path().join(LOG_NAME)).unwrap();
         assert_eq!(log.lines().count(), 1);
-        assert_eq!(fs::read(dir.path().join(first.file.as_deref().unwrap())).unwrap(), before);
+        assert_eq!(
+            fs::read(dir.path().join(first.file.as_deref().unwrap())).unwrap(),
+            before
+        );
         fs::remove_file(&day).unwrap();
         w.write(frame(2, t + Duration::from_secs(86_400))).unwrap();
         assert_eq!(
@@ -1087,7 +1102,12 @@ mod tests {
         let mut w = Writer::open(&dir.path().join("out"), settings(limits)).unwrap();
         let mut files = Vec::new();
         for i in 0..6 {
-            files.push(w.write(frame(0, t + Duration::from_secs(i))).unwrap().file.unwrap());
+            files.push(
+                w.write(frame(0, t + Duration::from_secs(i)))
+                    .unwrap()
+                    .file
+                    .unwrap(),
+            );
         }
         let exists: Vec<bool> = files
             .iter()
@@ -1145,7 +1165,11 @@ mod tests {
             .map(|l| serde_json::from_str(l).unwrap())
             .collect();
         for r in &records {
-            assert!(dir.join(r.file.as_deref().unwrap()).exists(), "{:?} is gone", r.file);
+            assert!(
+                dir.join(r.file.as_deref().unwrap()).exists(),
+                "{:?} is gone",
+                r.file
+            );
             if let Some(raw) = &r.raw_file {
                 assert!(dir.join(raw).exists(), "{raw} is gone");
             }
@@ -1259,7 +1283,10 @@ mod tests {
         fs::create_dir_all(&snapshots).unwrap();
         // Two events, an hour before the frames and just after the first.
         let mut lines = String::new();
-        for (id, when) in [("old", t - Duration::from_secs(3600)), ("new", t + Duration::from_millis(1500))] {
+        for (id, when) in [
+            ("old", t - Duration::from_secs(3600)),
+            ("new", t + Duration::from_millis(1500)),
+        ] {
             for part in ["crop", "frame"] {
                 let path = snapshots.join(format!("{id}-{part}.jpg"));
                 fs::write(&path, vec![0u8; 20_000]).unwrap();

@@ -125,17 +125,15 @@ mod tests {
         let mut d = SaveDecider::new(capacity);
         let mut out = Vec::new();
         for i in 0..n {
-            out.extend(d.offer(
-                SaveMode::Events,
-                interval,
-                i as f64 * dt,
-                &followed(i),
-                i,
-            ));
+            out.extend(d.offer(SaveMode::Events, interval, i as f64 * dt, &followed(i), i));
         }
         out.extend(d.flush());
         let order: Vec<usize> = out.iter().map(|(i, _)| *i).collect();
-        assert_eq!(order, (0..n).collect::<Vec<_>>(), "frames left out of order");
+        assert_eq!(
+            order,
+            (0..n).collect::<Vec<_>>(),
+            "frames left out of order"
+        );
         out.into_iter().map(|(_, fate)| fate).collect()
     }
 
@@ -180,7 +178,13 @@ mod tests {
     fn the_pre_roll_is_bounded() {
         // First seen 20 frames before it is confirmed: only the last
         // `capacity` of those are still there to save.
-        let fates = run(40, 0.5, 1000.0, 4, |i| if i == 30 { vec![5.0] } else { vec![] });
+        let fates = run(
+            40,
+            0.5,
+            1000.0,
+            4,
+            |i| if i == 30 { vec![5.0] } else { vec![] },
+        );
         assert_eq!(saved(&fates), vec![0, 26, 27, 28, 29, 30]);
     }
 

@@ -526,7 +526,11 @@ async fn write_failures_are_counted_and_writing_resumes() {
     .await;
     assert_eq!(r.summary.write_failures, 4, "{:?}", r.summary);
     assert_eq!(r.summary.written_restored, 7, "{:?}", r.summary);
-    assert!(r.records.iter().all(|x| x.file.as_deref().unwrap().starts_with("2030-01-02/")));
+    assert!(
+        r.records
+            .iter()
+            .all(|x| x.file.as_deref().unwrap().starts_with("2030-01-02/"))
+    );
     assert_eq!(r.records.len() as u64, r.summary.written_restored);
 }
 
@@ -608,9 +612,14 @@ async fn raw_output_keeps_each_captured_frame_beside_its_restoration() {
     for rec in &r.records {
         let raw_file = rec.raw_file.as_deref().expect("a raw_file");
         assert!(raw_file.ends_with("-raw.png"), "{raw_file}");
-        assert_eq!(raw_file.split('/').next(), rec.file.as_deref().unwrap().split('/').next());
+        assert_eq!(
+            raw_file.split('/').next(),
+            rec.file.as_deref().unwrap().split('/').next()
+        );
         let raw = image::open(dir.join(raw_file)).unwrap().to_rgb8();
-        let written = image::open(dir.join(rec.file.as_deref().unwrap())).unwrap().to_rgb8();
+        let written = image::open(dir.join(rec.file.as_deref().unwrap()))
+            .unwrap()
+            .to_rgb8();
         // The fake camera paints frame n with red n; the fake restorer inverts.
         assert_eq!(raw.get_pixel(0, 0).0, [rec.sequence as u8, 0, 0]);
         assert_eq!(written, inverted(&raw));

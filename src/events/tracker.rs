@@ -668,7 +668,10 @@ mod tests {
         // steps of 20 px), then followed, named by its first sighting's
         // time: the two frames before are the pre-roll to save.
         assert!(followed[..2].iter().all(Vec::is_empty), "{followed:?}");
-        assert!(followed[2..].iter().all(|f| f == &vec![1.0]), "{followed:?}");
+        assert!(
+            followed[2..].iter().all(|f| f == &vec![1.0]),
+            "{followed:?}"
+        );
         // Unseen: not followed, though the event is not over yet.
         assert!(t.step(frame(7.0, 0.0, &[])).followed.is_empty());
         assert_eq!(t.reported(), 1);

@@ -117,7 +117,12 @@ fn check_output_consistent(dir: &Path) -> Vec<FrameRecord> {
     // Saved images, and raw frames kept beside them (`output.raw`).
     let mut logged: Vec<String> = records
         .iter()
-        .flat_map(|r| [r.file.clone(), r.raw_file.clone().filter(|f| r.file.as_ref() != Some(f))])
+        .flat_map(|r| {
+            [
+                r.file.clone(),
+                r.raw_file.clone().filter(|f| r.file.as_ref() != Some(f)),
+            ]
+        })
         .flatten()
         .collect();
     logged.sort();
@@ -302,7 +307,9 @@ async fn restored_frames_match_the_simulators_truth() {
     let (mut movers, mut movers_on_truth) = (0, 0);
     for rec in &records {
         let (raw, truth) = &seen[&rec.sequence];
-        let restored = image::open(dir.path().join(rec.file.as_deref().unwrap())).unwrap().to_rgb8();
+        let restored = image::open(dir.path().join(rec.file.as_deref().unwrap()))
+            .unwrap()
+            .to_rgb8();
         assert_eq!(restored.dimensions(), (320, 240));
         // Where drops and mud are, away from the walker (whose pixels the
         // other frame cannot supply either).
@@ -798,8 +805,14 @@ fn run_events_mode(
 ) -> (PathBuf, Vec<FrameRecord>, Vec<serde_json::Value>) {
     let out = dir.join("out");
     let toml = SIM_TOML
-        .replace("[output]\nsave = \"all\"\n", &format!("[output]\n{output}\n"))
-        .replace("[simulate.scene]\n", &format!("[simulate.scene]\n{scene}\n"));
+        .replace(
+            "[output]\nsave = \"all\"\n",
+            &format!("[output]\n{output}\n"),
+        )
+        .replace(
+            "[simulate.scene]\n",
+            &format!("[simulate.scene]\n{scene}\n"),
+        );
     let config = dir.join("wiperd.toml");
     std::fs::write(&config, toml).unwrap();
     let result = Command::new(WIPERD)
@@ -910,7 +923,10 @@ fn save_events_without_movers_saves_only_keyframes_spaced_as_set() {
     // By the frames' own times: never closer than the interval, and one in
     // every interval the run lasted.
     assert!(keyframes.windows(2).all(|w| w[1] - w[0] >= 1.0 - 0.0015));
-    assert!(keyframes.len() >= span.floor() as usize, "{keyframes:?} in {span} s");
+    assert!(
+        keyframes.len() >= span.floor() as usize,
+        "{keyframes:?} in {span} s"
+    );
     assert!(keyframes.len() < records.len() / 2);
     // The lines of unsaved frames keep what the frames said.
     assert!(

@@ -179,7 +179,9 @@ impl EventsFeed {
 }
 
 fn lock(tracker: &Mutex<Tracker>) -> std::sync::MutexGuard<'_, Tracker> {
-    tracker.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+    tracker
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
 }
 
 /// A frame's glass-noise coverage: from its mask where it has one, its
