@@ -806,6 +806,14 @@ mod tests {
         assert!(error("[camera]\nwidth = 0\n").starts_with("camera.width"));
         assert!(error("[ptz]\nbaud = 1234\n").starts_with("ptz.baud:"));
         assert!(error("[output]\njpeg_quality = 300\n").starts_with("output.jpeg_quality:"));
+        for bad in ["0.0", "-5.0", "nan", "100000.0"] {
+            let e = error(&format!("[output]\nkeyframe_interval_s = {bad}\n"));
+            assert!(e.starts_with("output.keyframe_interval_s:"), "{e}");
+            assert!(!e.contains('\n'), "{e}");
+        }
+        let e = error("[output]\nsave = \"some\"\n");
+        assert!(e.contains("output.save"), "{e}");
+        assert!(e.contains("events"), "{e}");
         assert!(
             error("[output.retention]\nmax_age_days = -1\n")
                 .starts_with("output.retention.max_age_days:")

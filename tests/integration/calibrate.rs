@@ -98,7 +98,7 @@ fn the_daemons_raw_recording_of_two_positions_calibrates() {
     // 5°: one pan angle pins f by the bending and k1 by what it leaves.
     let tmp = tempfile::tempdir().unwrap();
     let config = tmp.path().join("wiperd.toml");
-    fs::write(&config, "[output]\nraw = true\n").unwrap();
+    fs::write(&config, "[output]\nraw = true\nsave = \"all\"\n").unwrap();
     let out = tmp.path().join("out");
     ok(&wiperd(&[
         "--simulate",

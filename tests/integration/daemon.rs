@@ -851,12 +851,14 @@ fn save_events_keeps_a_walkers_frames_from_its_first_sighting_and_keyframes() {
     // (The walker is in view for most of the run: the rain-only test
     // below shows the frames not saved.)
     let saved: Vec<&FrameRecord> = records.iter().filter(|r| r.file.is_some()).collect();
-    // One keyframe in the run (an hour apart); the rest are event frames.
+    // The first frame is saved, a keyframe (an hour apart: the only one)
+    // or an event's; every other saved frame is an event's.
+    assert!(records[0].file.is_some(), "{:?}", records[0]);
     let keyframes = saved
         .iter()
         .filter(|r| r.saved == Some(Saved::Keyframe))
         .count();
-    assert_eq!(keyframes, 1);
+    assert!(keyframes <= 1, "{keyframes} keyframes");
     assert!(saved.iter().all(|r| r.saved.is_some()));
     // Raw frames follow the same decision.
     for r in &records {

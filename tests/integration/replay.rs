@@ -265,7 +265,7 @@ fn replaying_the_daemons_recording_gives_what_the_daemon_wrote() {
     let config = tmp.path().join("wiperd.toml");
     fs::write(
         &config,
-        "[output]\nraw = true\n\n[simulate.scene]\nwidth = 320\nheight = 240\nfocal_px = 280.0\nk1 = -0.06\nshading = true\n",
+        "[output]\nraw = true\nsave = \"all\"\nformat = \"png\"\n\n[simulate.scene]\nwidth = 320\nheight = 240\nfocal_px = 280.0\nk1 = -0.06\nshading = true\n",
     )
     .unwrap();
     let o = wiperd(&[
