@@ -396,7 +396,8 @@ impl Writer {
             captured: wall_time,
             raw: raw_path,
         });
-        self.apply_retention(SystemTime::now());
+        // Not apply_retention: that lists events/ again every time.
+        self.retention_pass(SystemTime::now(), 0);
         Ok(record)
     }
 
