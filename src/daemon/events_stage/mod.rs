@@ -1,11 +1,13 @@
-//! The events stage (issue 15): watches the written frames
-//! ([`Watchers::frames`]), tracks movers into events, judges the lens, and
-//! says so: `events.jsonl` and snapshot JPEGs under the output directory,
-//! [`Watchers::publish_event`] / [`Watchers::publish_lens`], MQTT and hooks.
+//! The events stage (issue 15): takes the frames from the write stage
+//! with what the tracker (run there, see [`EventsFeed`]) made of them,
+//! judges the lens, and says so: `events.jsonl` and snapshot JPEGs under
+//! the output directory, [`Watchers::publish_event`] /
+//! [`Watchers::publish_lens`], MQTT and hooks.
 //!
-//! It never holds capture up: the frames reach it through the watchers'
-//! broadcast (a slow stage skips frames, counted as `lagged`), then a
-//! bounded queue to its thread; MQTT and hooks have bounded queues too.
+//! It never holds capture up: the frames reach it through a bounded queue
+//! (a frame without news is skipped when it is full, counted as `lagged`;
+//! one with news waits, in the write stage, which has its own bounded
+//! queue); MQTT and hooks have bounded queues too.
 
 pub mod config;
 pub mod hooks;
@@ -200,7 +202,8 @@ pub struct EventsStage {
     mqtt_task: Option<tokio::task::JoinHandle<()>>,
 }
 
-/// Frames waiting for the stage's thread before new ones are skipped.
+/// Frames waiting for the stage's thread before new ones without news are
+/// skipped.
 const QUEUE: usize = 4;
 
 /// Starts the stage on the current tokio runtime.
