@@ -5,7 +5,7 @@
 //! `deploy/wiperd.toml` lists every option with its default; a test loads it.
 
 use super::events_stage::config::{EventsConfig, HooksConfig, LensConfig, MqttConfig};
-use super::output::{ImageFormat, OutputSettings};
+use super::output::{ImageFormat, OutputSettings, SaveMode};
 use super::retention::Limits;
 use crate::pipeline::{CameraModel, Params};
 use serde::Deserialize;
@@ -212,6 +212,13 @@ pub struct OutputConfig {
     /// Also keep each captured frame, unaltered, as `…-raw.png` beside the
     /// restored one (named as `raw_file` in its `frames.jsonl` line).
     pub raw: bool,
+    /// Which frames' images are saved: `all`, or `events` (the frames of
+    /// events, with a pre-roll, and keyframes). Every frame keeps its
+    /// `frames.jsonl` line.
+    pub save: SaveMode,
+    /// With `save = "events"`: one frame saved every this many seconds,
+    /// events or not.
+    pub keyframe_interval_s: f64,
     pub retention: RetentionConfig,
 }
 
@@ -219,10 +226,14 @@ impl Default for OutputConfig {
     fn default() -> Self {
         OutputConfig {
             dir: PathBuf::from("/var/lib/wiperd"),
-            format: ImageFormat::Png,
-            jpeg_quality: 90,
+            // With save = "events", what keeps a week on a 32 GB card at
+            // 1280x720 (deploy/README.md, "How much disk it takes").
+            format: ImageFormat::Jpeg,
+            jpeg_quality: 75,
             queue_frames: 16,
             raw: false,
+            save: SaveMode::Events,
+            keyframe_interval_s: 60.0,
             retention: RetentionConfig::default(),
         }
     }
@@ -235,6 +246,8 @@ impl OutputConfig {
             jpeg_quality: self.jpeg_quality,
             limits: self.retention.limits(),
             raw: self.raw,
+            save: self.save,
+            keyframe_interval: Duration::from_secs_f64(self.keyframe_interval_s),
         }
     }
 }
@@ -553,6 +566,13 @@ impl Config {
                 o.jpeg_quality
             ));
         }
+        if !(o.keyframe_interval_s.is_finite() && (0.1..=86_400.0).contains(&o.keyframe_interval_s))
+        {
+            return Err(format!(
+                "output.keyframe_interval_s: must be between 0.1 and 86400 seconds, got {}",
+                o.keyframe_interval_s
+            ));
+        }
         if !(1..=1024).contains(&o.queue_frames) {
             return Err(format!(
                 "output.queue_frames: must be 1..=1024, got {}",
@@ -786,6 +806,14 @@ mod tests {
         assert!(error("[camera]\nwidth = 0\n").starts_with("camera.width"));
         assert!(error("[ptz]\nbaud = 1234\n").starts_with("ptz.baud:"));
         assert!(error("[output]\njpeg_quality = 300\n").starts_with("output.jpeg_quality:"));
+        for bad in ["0.0", "-5.0", "nan", "100000.0"] {
+            let e = error(&format!("[output]\nkeyframe_interval_s = {bad}\n"));
+            assert!(e.starts_with("output.keyframe_interval_s:"), "{e}");
+            assert!(!e.contains('\n'), "{e}");
+        }
+        let e = error("[output]\nsave = \"some\"\n");
+        assert!(e.contains("output.save"), "{e}");
+        assert!(e.contains("events"), "{e}");
         assert!(
             error("[output.retention]\nmax_age_days = -1\n")
                 .starts_with("output.retention.max_age_days:")

@@ -44,7 +44,8 @@ pub fn record(captured: &Captured<Arc<Frame>>, role: Role) -> FrameRecord {
         cycle: captured.cycle,
         sequence: captured.frame.sequence,
         role,
-        file: String::new(),
+        file: None,
+        saved: None,
         raw_file: None,
         restored: false,
         reason: None,
@@ -61,7 +62,7 @@ pub fn unrestored(captured: &Captured<Arc<Frame>>, why: Unpaired) -> OutFrame {
     let mut rec = record(captured, Role::Raw);
     rec.reason = Some(why.reason().to_string());
     OutFrame {
-        image: captured.frame.image.clone(),
+        image: Arc::new(captured.frame.image.clone()),
         wall_time: captured.frame.wall_time,
         record: rec,
         raw: Some(captured.frame.clone()),
@@ -94,7 +95,7 @@ pub fn restored(
     rec.noise_fraction = Some(what.noise_fraction);
     rec.movers = movers;
     OutFrame {
-        image: image.clone(),
+        image: Arc::new(image.clone()),
         wall_time: captured.frame.wall_time,
         record: rec,
         raw: Some(captured.frame.clone()),
