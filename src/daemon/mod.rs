@@ -317,7 +317,15 @@ async fn run_async(args: DaemonArgs, config: Config) -> Result<(), Failure> {
         ..ServiceSettings::default()
     };
     let summary = service::serve(rig, restorer, writer, settings, live_rx, shutdown).await;
-    events.finish(Duration::from_secs(3)).await;
+    // A service stop leaves the events stage 3 s to say `offline` and send
+    // what it holds; a run to its cycle limit (a test, a trial) lets it send
+    // everything, as the other stages do, within a bound.
+    let events_finish = if args.cycles.is_some() {
+        Duration::from_secs(30)
+    } else {
+        Duration::from_secs(3)
+    };
+    events.finish(events_finish).await;
     notifier.stopping();
     drop(sim_handles);
     info!(

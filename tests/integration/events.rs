@@ -266,10 +266,14 @@ fn mqtt_shows_availability_discovery_lens_and_a_walkers_event() {
     );
     std::thread::sleep(Duration::from_millis(300));
     let out = dir.path().join("out");
-    let config = write_config(dir.path(), &mqtt_section(port, ""));
+    // A queue that holds the whole run: what is checked here is what is
+    // published, not what a full queue drops (that has its own test), and a
+    // loaded machine can hold the client back for a while.
+    let config = write_config(dir.path(), &mqtt_section(port, "queue = 10000"));
     let result = wiperd(&config, &out, Some(40)).output().unwrap();
     let stderr = String::from_utf8_lossy(&result.stderr);
     assert!(result.status.success(), "{stderr}");
+    assert!(!stderr.contains("mqtt_dropped"), "{stderr}");
     sub.wait_for("offline", Duration::from_secs(10), |l| {
         payloads(l, "wiperd/available").last() == Some(&"offline")
     });
