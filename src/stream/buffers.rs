@@ -1,7 +1,93 @@
 //! Image operations of the stream models, free functions over flat buffers
 //! (interleaved RGB, one mask byte per pixel).
+//!
+//! The inner loops run row by row over pre-sliced rows; where a result is
+//! floating point, each one is computed with the same operations in the
+//! same order as its definition (the tests hold them to it bit for bit),
+//! so that a faster loop never changes what the restorer decides.
 
 use crate::pipeline::geometry::PanMap;
+use multiversion::multiversion;
+
+/// A [`PanMap`] evaluated over a pixel grid: the products of the column
+/// and of the row with the homography computed once each, every point then
+/// summed and divided exactly as [`PanMap::apply`] does (same bits).
+#[derive(Debug, Clone)]
+pub struct MapRows {
+    h: [f64; 9],
+    /// Per column x: `h[0]·x`, `h[3]·x`, `h[6]·x`.
+    cols: Vec<[f64; 3]>,
+}
+
+/// One row's products `h[1]·y`, `h[4]·y`, `h[7]·y` (see [`MapRows::row`]).
+#[derive(Debug, Clone, Copy)]
+pub struct MapRow([f64; 3]);
+
+impl MapRows {
+    /// The map over columns `0..w`.
+    pub fn new(map: &PanMap, w: usize) -> MapRows {
+        let h = map.h;
+        let cols = (0..w)
+            .map(|x| {
+                let x = x as f64;
+                [h[0] * x, h[3] * x, h[6] * x]
+            })
+            .collect();
+        MapRows { h, cols }
+    }
+
+    /// Row `y`'s products.
+    #[inline]
+    pub fn row(&self, y: usize) -> MapRow {
+        let (h, y) = (&self.h, y as f64);
+        MapRow([h[1] * y, h[4] * y, h[7] * y])
+    }
+
+    /// `map.apply(x, y)` for the row's `y`, bit for bit.
+    #[inline]
+    pub fn at(&self, x: usize, row: MapRow) -> Option<(f64, f64)> {
+        let (h, c, r) = (&self.h, self.cols[x], row.0);
+        let den = c[2] + r[2] + h[8];
+        if den <= 1e-9 {
+            return None;
+        }
+        Some(((c[0] + r[0] + h[2]) / den, (c[1] + r[1] + h[5]) / den))
+    }
+
+    /// [`Self::at`] where the point lies inside a `w`×`h` frame (edges
+    /// included), as `f32` for [`bilinear_at`].
+    #[inline]
+    pub fn inside(&self, x: usize, row: MapRow, (w, h): (usize, usize)) -> Option<(f32, f32)> {
+        let (sx, sy) = self.at(x, row)?;
+        (sx >= 0.0 && sy >= 0.0 && sx <= (w - 1) as f64 && sy <= (h - 1) as f64)
+            .then_some((sx as f32, sy as f32))
+    }
+
+    /// The index of the pixel nearest to [`Self::at`] (rounded half away
+    /// from zero, as `f64::round`), if inside the `w`×`h` frame.
+    #[inline]
+    pub fn nearest(&self, x: usize, row: MapRow, (w, h): (usize, usize)) -> Option<usize> {
+        let (sx, sy) = self.at(x, row)?;
+        nearest_index(sx, sy, w, h)
+    }
+}
+
+/// The index of pixel `(sx.round(), sy.round())` if inside the `w`×`h`
+/// frame, without the `round` library call.
+#[inline]
+pub fn nearest_index(sx: f64, sy: f64, w: usize, h: usize) -> Option<usize> {
+    let (x, y) = (round_half_away(sx), round_half_away(sy));
+    (x >= 0 && y >= 0 && (x as usize) < w && (y as usize) < h).then(|| y as usize * w + x as usize)
+}
+
+/// `v.round() as i64` for finite `v` (saturating beyond `i64`): the
+/// largest double below ½ added with `v`'s sign, then truncated, which is
+/// how LLVM itself expands `round` where the CPU has no instruction for it.
+#[inline]
+pub fn round_half_away(v: f64) -> i64 {
+    const BELOW_HALF: f64 = 0.49999999999999994;
+    (v + BELOW_HALF.copysign(v)) as i64
+}
 
 /// Bilinear resampling of an interleaved RGB image through `to_src` (output
 /// pixel → source pixel), times `scale`. Where the source point leaves the
@@ -17,22 +103,25 @@ pub fn warp_rgb<T: Copy + Into<f32>>(
     assert_eq!(src.len(), 3 * w * h);
     assert_eq!(out.len(), 3 * w * h);
     assert_eq!(valid.len(), w * h);
-    let (xmax, ymax) = ((w - 1) as f64, (h - 1) as f64);
-    for y in 0..h {
-        for x in 0..w {
-            let i = y * w + x;
-            let o = &mut out[3 * i..3 * i + 3];
-            match to_src.apply(x as f64, y as f64) {
-                Some((sx, sy)) if sx >= 0.0 && sy >= 0.0 && sx <= xmax && sy <= ymax => {
-                    let rgb = bilinear(src, w, sx as f32, sy as f32);
-                    for c in 0..3 {
-                        o[c] = rgb[c] * scale;
-                    }
-                    valid[i] = 1;
+    let map = MapRows::new(to_src, w);
+    for (y, (out_row, valid_row)) in out
+        .chunks_exact_mut(3 * w)
+        .zip(valid.chunks_exact_mut(w))
+        .enumerate()
+    {
+        let row = map.row(y);
+        for (x, (o, v)) in out_row.chunks_exact_mut(3).zip(valid_row).enumerate() {
+            match map.inside(x, row, (w, h)) {
+                Some((sx, sy)) => {
+                    let rgb = bilinear_at(src, (w, h), sx, sy);
+                    o[0] = rgb[0] * scale;
+                    o[1] = rgb[1] * scale;
+                    o[2] = rgb[2] * scale;
+                    *v = 1;
                 }
-                _ => {
+                None => {
                     o.fill(0.0);
-                    valid[i] = 0;
+                    *v = 0;
                 }
             }
         }
@@ -42,16 +131,35 @@ pub fn warp_rgb<T: Copy + Into<f32>>(
 /// The bilinear RGB sample of `src` (`w` wide) at `(x, y)`, inside the frame.
 #[inline]
 pub fn bilinear<T: Copy + Into<f32>>(src: &[T], w: usize, x: f32, y: f32) -> [f32; 3] {
-    let h = src.len() / (3 * w);
-    let (x0, y0) = (x.floor() as usize, y.floor() as usize);
+    bilinear_at(src, (w, src.len() / (3 * w)), x, y)
+}
+
+/// [`bilinear`] with the frame's height given.
+#[inline]
+pub fn bilinear_at<T: Copy + Into<f32>>(
+    src: &[T],
+    (w, h): (usize, usize),
+    x: f32,
+    y: f32,
+) -> [f32; 3] {
+    // Inside the frame x, y ≥ 0, so truncation is the floor (and below 0
+    // both give pixel 0 with the same fraction).
+    let (x0, y0) = (x as usize, y as usize);
     let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
     let (fx, fy) = (x - x0 as f32, y - y0 as f32);
-    let at = |xx: usize, yy: usize, c: usize| -> f32 { src[3 * (yy * w + xx) + c].into() };
+    let (top, bottom) = (
+        &src[3 * y0 * w..3 * (y0 + 1) * w],
+        &src[3 * y1 * w..3 * (y1 + 1) * w],
+    );
+    let (tl, tr) = (&top[3 * x0..3 * x0 + 3], &top[3 * x1..3 * x1 + 3]);
+    let (bl, br) = (&bottom[3 * x0..3 * x0 + 3], &bottom[3 * x1..3 * x1 + 3]);
     let mut out = [0.0; 3];
-    for (c, o) in out.iter_mut().enumerate() {
-        let top = at(x0, y0, c) + (at(x1, y0, c) - at(x0, y0, c)) * fx;
-        let bottom = at(x0, y1, c) + (at(x1, y1, c) - at(x0, y1, c)) * fx;
-        *o = top + (bottom - top) * fy;
+    for c in 0..3 {
+        let (a, b): (f32, f32) = (tl[c].into(), tr[c].into());
+        let (d, e): (f32, f32) = (bl[c].into(), br[c].into());
+        let top = a + (b - a) * fx;
+        let bottom = d + (e - d) * fx;
+        out[c] = top + (bottom - top) * fy;
     }
     out
 }
@@ -63,23 +171,50 @@ pub fn box3(src: &[f32], tmp: &mut [f32], dst: &mut [f32], w: usize, h: usize) {
     box3_in_place(dst, tmp, w, h);
 }
 
-/// [`box3`] in place: `buf` becomes its own 3×3 box mean.
+/// [`box3`] in place: `buf` becomes its own 3×3 box mean. Each mean sums
+/// its terms left to right, then top to bottom, as the definition (the tests' `box3_reference`)
+/// (running sums would round differently).
+#[multiversion(targets("x86_64+avx2+fma"))]
 pub fn box3_in_place(buf: &mut [f32], tmp: &mut [f32], w: usize, h: usize) {
     assert!(buf.len() == w * h && tmp.len() == w * h);
+    if w == 0 || h == 0 {
+        return;
+    }
     for (r, t) in buf.chunks_exact(w).zip(tmp.chunks_exact_mut(w)) {
-        for (x, o) in t.iter_mut().enumerate() {
-            let (a, b) = (x.saturating_sub(1), (x + 1).min(w - 1));
-            *o = (r[a..=b].iter().sum::<f32>()) / (b - a + 1) as f32;
+        if w == 1 {
+            t[0] = r[0];
+            continue;
         }
+        t[0] = (r[0] + r[1]) / 2.0;
+        for (o, ((&a, &b), &c)) in t[1..w - 1]
+            .iter_mut()
+            .zip(r.iter().zip(&r[1..]).zip(&r[2..]))
+        {
+            *o = (a + b + c) / 3.0;
+        }
+        t[w - 1] = (r[w - 2] + r[w - 1]) / 2.0;
     }
     for y in 0..h {
         let (a, b) = (y.saturating_sub(1), (y + 1).min(h - 1));
-        for x in 0..w {
-            let mut s = 0.0;
-            for yy in a..=b {
-                s += tmp[yy * w + x];
+        let out = &mut buf[y * w..(y + 1) * w];
+        let row = |yy: usize| &tmp[yy * w..(yy + 1) * w];
+        match b - a {
+            0 => {
+                for (o, &p) in out.iter_mut().zip(row(a)) {
+                    *o = 0.0 + p;
+                }
             }
-            buf[y * w + x] = s / (b - a + 1) as f32;
+            1 => {
+                for (o, (&p, &q)) in out.iter_mut().zip(row(a).iter().zip(row(b))) {
+                    *o = (0.0 + p + q) / 2.0;
+                }
+            }
+            _ => {
+                let (p, q, r) = (row(a), row(a + 1), row(b));
+                for (o, ((&p, &q), &r)) in out.iter_mut().zip(p.iter().zip(q).zip(r)) {
+                    *o = (0.0 + p + q + r) / 3.0;
+                }
+            }
         }
     }
 }
@@ -98,6 +233,69 @@ pub fn median(values: &mut [f32]) -> Option<f32> {
 mod tests {
     use super::*;
     use proptest::prelude::*;
+
+    /// The definition [`warp_rgb`] is held to: per pixel, the map applied,
+    /// the floor of the point, the bilinear blend.
+    fn warp_rgb_reference(
+        src: &[f32],
+        to_src: &PanMap,
+        scale: f32,
+        (w, h): (usize, usize),
+        out: &mut [f32],
+        valid: &mut [u8],
+    ) {
+        let (xmax, ymax) = ((w - 1) as f64, (h - 1) as f64);
+        for y in 0..h {
+            for x in 0..w {
+                let i = y * w + x;
+                let o = &mut out[3 * i..3 * i + 3];
+                match to_src.apply(x as f64, y as f64) {
+                    Some((sx, sy)) if sx >= 0.0 && sy >= 0.0 && sx <= xmax && sy <= ymax => {
+                        let (sx, sy) = (sx as f32, sy as f32);
+                        let (x0, y0) = (sx.floor() as usize, sy.floor() as usize);
+                        let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
+                        let (fx, fy) = (sx - x0 as f32, sy - y0 as f32);
+                        let at = |xx: usize, yy: usize, c: usize| src[3 * (yy * w + xx) + c];
+                        for (c, o) in o.iter_mut().enumerate() {
+                            let top = at(x0, y0, c) + (at(x1, y0, c) - at(x0, y0, c)) * fx;
+                            let bottom = at(x0, y1, c) + (at(x1, y1, c) - at(x0, y1, c)) * fx;
+                            *o = (top + (bottom - top) * fy) * scale;
+                        }
+                        valid[i] = 1;
+                    }
+                    _ => {
+                        o.fill(0.0);
+                        valid[i] = 0;
+                    }
+                }
+            }
+        }
+    }
+
+    /// The definition [`box3_in_place`] is held to: each mean summed from
+    /// 0, left to right, then top to bottom.
+    fn box3_reference(buf: &mut [f32], tmp: &mut [f32], w: usize, h: usize) {
+        for (r, t) in buf.chunks_exact(w).zip(tmp.chunks_exact_mut(w)) {
+            for (x, o) in t.iter_mut().enumerate() {
+                let (a, b) = (x.saturating_sub(1), (x + 1).min(w - 1));
+                *o = (r[a..=b].iter().sum::<f32>()) / (b - a + 1) as f32;
+            }
+        }
+        for y in 0..h {
+            let (a, b) = (y.saturating_sub(1), (y + 1).min(h - 1));
+            for x in 0..w {
+                let mut s = 0.0;
+                for yy in a..=b {
+                    s += tmp[yy * w + x];
+                }
+                buf[y * w + x] = s / (b - a + 1) as f32;
+            }
+        }
+    }
+
+    fn bits(v: &[f32]) -> Vec<u32> {
+        v.iter().map(|f| f.to_bits()).collect()
+    }
 
     #[test]
     fn no_pan_warps_to_the_same_image() {
@@ -119,6 +317,29 @@ mod tests {
         assert!(valid.iter().all(|&v| v == 1));
     }
 
+    #[test]
+    fn rounding_is_half_away_from_zero() {
+        let cases = [
+            0.0,
+            -0.0,
+            0.5,
+            -0.5,
+            1.5,
+            2.5,
+            -2.5,
+            0.49999999999999994,
+            -0.49999999999999994,
+            4503599627370495.5,
+            4503599627370497.0,
+            -0.3,
+            1e300,
+            -1e300,
+        ];
+        for v in cases {
+            assert_eq!(round_half_away(v), v.round() as i64, "{v}");
+        }
+    }
+
     proptest! {
         #[test]
         fn bilinear_is_exact_on_planes(a in -3.0f32..3.0, b in -3.0f32..3.0, x in 0.0f32..9.0, y in 0.0f32..5.0) {
@@ -135,6 +356,41 @@ mod tests {
         }
 
         #[test]
+        fn rounding_matches_round(v in -5000.0f64..5000.0, k in -4000i32..4000) {
+            prop_assert_eq!(round_half_away(v), v.round() as i64);
+            // Halves and their neighbours, where rounding turns.
+            let half = k as f64 + 0.5;
+            for t in [half, half.next_up(), half.next_down()] {
+                prop_assert_eq!(round_half_away(t), t.round() as i64);
+            }
+        }
+
+        #[test]
+        fn the_rows_map_as_the_map_does(theta in -0.8f64..0.8, f in 20.0f64..2000.0, x in 0usize..64, y in 0usize..48) {
+            let map = PanMap::new(theta, f, 31.5, 23.5);
+            let rows = MapRows::new(&map, 64);
+            let got = rows.at(x, rows.row(y));
+            let want = map.apply(x as f64, y as f64);
+            prop_assert_eq!(got.map(|(a, b)| (a.to_bits(), b.to_bits())), want.map(|(a, b)| (a.to_bits(), b.to_bits())));
+        }
+
+        #[test]
+        fn the_warp_is_its_definition_bit_for_bit(
+            vals in proptest::collection::vec(0.0f32..255.0, 3 * 19 * 11),
+            theta in -0.3f64..0.3,
+            scale in 0.5f32..2.0,
+        ) {
+            let (w, h) = (19, 11);
+            let map = PanMap::new(theta, 25.0, 9.0, 5.0);
+            let (mut got, mut want) = (vec![0.0; 3 * w * h], vec![1.0; 3 * w * h]);
+            let (mut got_valid, mut want_valid) = (vec![7; w * h], vec![7; w * h]);
+            warp_rgb(&vals, &map, scale, (w, h), &mut got, &mut got_valid);
+            warp_rgb_reference(&vals, &map, scale, (w, h), &mut want, &mut want_valid);
+            prop_assert_eq!(bits(&got), bits(&want));
+            prop_assert_eq!(got_valid, want_valid);
+        }
+
+        #[test]
         fn box3_keeps_constants_and_the_mean_range(vals in proptest::collection::vec(0.0f32..100.0, 48)) {
             let (w, h) = (8, 6);
             let mut tmp = vec![0.0; w * h];
@@ -146,6 +402,17 @@ mod tests {
             }
             box3(&[5.0; 48], &mut tmp, &mut dst, w, h);
             prop_assert!(dst.iter().all(|&d| (d - 5.0).abs() < 1e-5));
+        }
+
+        #[test]
+        fn box3_is_its_definition_bit_for_bit(vals in proptest::collection::vec(0.0f32..100.0, 1..80), w in 1usize..9) {
+            let h = vals.len() / w;
+            prop_assume!(h > 0);
+            let (mut got, mut want) = (vals[..w * h].to_vec(), vals[..w * h].to_vec());
+            let mut tmp = vec![0.0; w * h];
+            box3_in_place(&mut got, &mut tmp, w, h);
+            box3_reference(&mut want, &mut tmp, w, h);
+            prop_assert_eq!(bits(&got), bits(&want));
         }
     }
 

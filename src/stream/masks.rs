@@ -1,5 +1,6 @@
 //! Mask operations of the stream restorer, free functions over buffers.
 
+use super::buffers::MapRows;
 use super::{MoverBox, min_mover_pixels};
 use crate::pipeline::geometry::PanMap;
 use crate::pipeline::label;
@@ -42,23 +43,16 @@ fn warp_nearest_any<T: Copy + Default>(
 ) {
     assert_eq!(src.len(), w * h);
     assert_eq!(out.len(), w * h);
-    for y in 0..h {
-        for x in 0..w {
-            out[y * w + x] = match source_pixel(to_src, x, y, w, h) {
+    let map = MapRows::new(to_src, w);
+    for (y, out_row) in out.chunks_exact_mut(w).enumerate() {
+        let row = map.row(y);
+        for (x, o) in out_row.iter_mut().enumerate() {
+            *o = match map.nearest(x, row, (w, h)) {
                 Some(i) => src[i],
                 None => T::default(),
             };
         }
     }
-}
-
-/// The index of the pixel nearest to `to_src(x, y)`, if inside the frame.
-#[inline]
-fn source_pixel(to_src: &PanMap, x: usize, y: usize, w: usize, h: usize) -> Option<usize> {
-    let (sx, sy) = to_src.apply(x as f64, y as f64)?;
-    let (sx, sy) = (sx.round(), sy.round());
-    (sx >= 0.0 && sy >= 0.0 && sx < w as f64 && sy < h as f64)
-        .then(|| sy as usize * w + sx as usize)
 }
 
 /// Clears the regions (8-connected) of `mask` that touch a set pixel of
@@ -118,6 +112,33 @@ mod tests {
     }
 
     proptest! {
+        #[test]
+        fn the_nearest_warp_is_its_definition(
+            vals in proptest::collection::vec(any::<u8>(), 21 * 13),
+            theta in -0.4f64..0.4,
+        ) {
+            let (w, h) = (21, 13);
+            let map = PanMap::new(theta, 18.0, 10.0, 6.0);
+            let mut got = vec![9; w * h];
+            warp_nearest(&vals, &map, w, h, &mut got);
+            for y in 0..h {
+                for x in 0..w {
+                    let want = match map.apply(x as f64, y as f64) {
+                        Some((sx, sy)) => {
+                            let (sx, sy) = (sx.round(), sy.round());
+                            if sx >= 0.0 && sy >= 0.0 && sx < w as f64 && sy < h as f64 {
+                                vals[sy as usize * w + sx as usize]
+                            } else {
+                                0
+                            }
+                        }
+                        None => 0,
+                    };
+                    prop_assert_eq!(got[y * w + x], want, "pixel {} {}", x, y);
+                }
+            }
+        }
+
         #[test]
         fn warping_by_no_pan_is_the_identity(bits in proptest::collection::vec(any::<bool>(), 24 * 16)) {
             let src: Vec<u8> = bits.iter().map(|&b| if b { 255 } else { 0 }).collect();

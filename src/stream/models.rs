@@ -303,10 +303,13 @@ impl Models {
         let angle = model_angle + delta;
         let prev_angle = self.prev_angle_rad;
         let (prev_gain, prev) = (self.prev_gain, std::mem::take(&mut self.prev));
-        let gain = {
-            self.model_into_here(k, delta);
-            scene::exposure_gain(cur, &self.here, &self.valid, &self.protect, w)
-        };
+        let gain = scene::exposure_gain_through(
+            cur,
+            &self.positions[k].rgb,
+            &self.map(-delta),
+            &self.protect,
+            (w, h),
+        );
         let Some(gain) = gain.filter(|g| {
             let ratio = g / prev_gain;
             ratio < EXPOSURE_JUMP && ratio > 1.0 / EXPOSURE_JUMP

@@ -3,8 +3,9 @@
 //! there (each new frame is registered to it with a small angle search,
 //! since the pan unit lands only within its repeatability).
 
-use super::buffers::bilinear;
+use super::buffers::{MapRows, bilinear_at};
 use crate::pipeline::geometry::PanMap;
+use multiversion::multiversion;
 
 /// Half-width of the search of a frame's angle around its position's
 /// model, degrees: well beyond a pan unit's repeatability (±0.15°).
@@ -78,23 +79,25 @@ fn registration_score(
     delta_rad: f64,
 ) -> Option<f64> {
     let (cx, cy) = crate::pipeline::geometry::principal_point(w as u32, h as u32);
-    let to_model = PanMap::new(-delta_rad, focal_px, cx, cy);
+    let to_model = MapRows::new(&PanMap::new(-delta_rad, focal_px, cx, cy), w);
     let (mut cc, mut cm, mut mm, mut n) = (0.0f64, 0.0f64, 0.0f64, 0usize);
-    let (xmax, ymax) = ((w - 1) as f64, (h - 1) as f64);
     for y in (REGISTRATION_STRIDE / 2..h).step_by(REGISTRATION_STRIDE) {
+        let row = to_model.row(y);
+        let (frame_row, skip_row) = (
+            &frame[3 * y * w..3 * (y + 1) * w],
+            &skip[y * w..(y + 1) * w],
+        );
         for x in (REGISTRATION_STRIDE / 2..w).step_by(REGISTRATION_STRIDE) {
-            let i = y * w + x;
-            if skip[i] != 0 {
+            if skip_row[x] != 0 {
                 continue;
             }
-            let Some((sx, sy)) = to_model.apply(x as f64, y as f64) else {
+            let Some((sx, sy)) = to_model.inside(x, row, (w, h)) else {
                 continue;
             };
-            if !(sx >= 0.0 && sy >= 0.0 && sx <= xmax && sy <= ymax) {
-                continue;
-            }
-            let m = bilinear(model, w, sx as f32, sy as f32);
-            let (c, m) = (grey(frame, i) as f64, (m[0] + m[1] + m[2]) as f64);
+            let m = bilinear_at(model, (w, h), sx, sy);
+            let p = &frame_row[3 * x..3 * x + 3];
+            let c = p[0] as f32 + p[1] as f32 + p[2] as f32;
+            let (c, m) = (c as f64, (m[0] + m[1] + m[2]) as f64);
             cc += c * c;
             cm += c * m;
             mm += m * m;
@@ -175,10 +178,52 @@ pub fn exposure_gain(
     super::buffers::median(&mut ratios)
 }
 
+/// [`exposure_gain`] against `model` (interleaved RGB) resampled through
+/// `to_model` (frame pixel → model pixel) as [`super::buffers::warp_rgb`]
+/// would resample it, at the samples only: the same gain, without the
+/// whole warp.
+pub fn exposure_gain_through(
+    frame: &[u8],
+    model: &[f32],
+    to_model: &PanMap,
+    skip: &[u8],
+    (w, h): (usize, usize),
+) -> Option<f32> {
+    let map = MapRows::new(to_model, w);
+    let mut ratios = Vec::with_capacity(w * h / 16 + 1);
+    for y in (1..h).step_by(4) {
+        let row = map.row(y);
+        for x in (1..w).step_by(4) {
+            let i = y * w + x;
+            if skip[i] != 0 {
+                continue;
+            }
+            let Some((sx, sy)) = map.inside(x, row, (w, h)) else {
+                continue;
+            };
+            let rgb = bilinear_at(model, (w, h), sx, sy);
+            let m = rgb[0] + rgb[1] + rgb[2];
+            if m > 30.0 {
+                ratios.push(grey(frame, i) / m);
+            }
+        }
+    }
+    if ratios.len() < 64 {
+        return None;
+    }
+    super::buffers::median(&mut ratios)
+}
+
 /// Per pixel, how far `frame / gain` falls outside the model's range over
 /// the 3×3 neighbourhood (per channel, summed): tolerant of the
 /// registration's sub-pixel error at edges, blind to nothing else. 0 where
 /// the model has no data.
+///
+/// The range is separable (a row's minimum and maximum over three
+/// columns, then over three rows), kept for three rows at a time; the
+/// minimum of a set is the same whatever the grouping, so the result is
+/// the per-pixel definition's bit for bit.
+#[multiversion(targets("x86_64+avx2+fma"))]
 pub fn disagreement<T: Copy + Into<f32>>(
     frame: &[u8],
     model_here: &[T],
@@ -187,38 +232,116 @@ pub fn disagreement<T: Copy + Into<f32>>(
     (w, h): (usize, usize),
     out: &mut [f32],
 ) {
+    assert!(frame.len() == 3 * w * h && model_here.len() == 3 * w * h && out.len() == w * h);
+    assert!(valid.is_none_or(|v| v.len() == w * h));
+    if w == 0 || h == 0 {
+        return;
+    }
     let inv = 1.0 / gain;
+    let n = 3 * w;
+    // Rows y−1, y, y+1's ranges over columns, row r in slot r % 3.
+    let mut ranges = RowRanges {
+        lo: vec![0.0; 3 * n],
+        hi: vec![0.0; 3 * n],
+        held_lo: vec![0.0; n],
+        held_hi: vec![0.0; n],
+    };
+    let (mut lo, mut hi, mut excess) = (vec![0.0f32; n], vec![0.0f32; n], vec![0.0f32; n]);
+    let valid_row = |y: usize| valid.map(|v| &v[y * w..(y + 1) * w]);
+    for y in 0..h.min(2) {
+        ranges.compute(y % 3, &model_here[y * n..(y + 1) * n], valid_row(y));
+    }
     for y in 0..h {
+        if y >= 1 && y + 1 < h {
+            let r = y + 1;
+            ranges.compute(r % 3, &model_here[r * n..(r + 1) * n], valid_row(r));
+        }
         let (y0, y1) = (y.saturating_sub(1), (y + 1).min(h - 1));
-        for x in 0..w {
-            let i = y * w + x;
-            let holds = |j: usize| valid.is_none_or(|v| v[j] != 0);
-            if !holds(i) {
-                out[i] = 0.0;
-                continue;
+        lo.copy_from_slice(ranges.lo_of(y0));
+        hi.copy_from_slice(ranges.hi_of(y0));
+        for r in y0 + 1..=y1 {
+            for (l, &v) in lo.iter_mut().zip(ranges.lo_of(r)) {
+                *l = l.min(v);
             }
-            let (x0, x1) = (x.saturating_sub(1), (x + 1).min(w - 1));
-            let mut lo = [f32::MAX; 3];
-            let mut hi = [f32::MIN; 3];
-            for yy in y0..=y1 {
-                for xx in x0..=x1 {
-                    let j = yy * w + xx;
-                    if !holds(j) {
-                        continue;
-                    }
-                    for c in 0..3 {
-                        let m: f32 = model_here[3 * j + c].into();
-                        lo[c] = lo[c].min(m);
-                        hi[c] = hi[c].max(m);
-                    }
-                }
+            for (u, &v) in hi.iter_mut().zip(ranges.hi_of(r)) {
+                *u = u.max(v);
             }
-            let mut d = 0.0;
+        }
+        let frame_row = &frame[y * n..(y + 1) * n];
+        for (((e, &f), &l), &u) in excess.iter_mut().zip(frame_row).zip(&lo).zip(&hi) {
+            let v = f as f32 * inv;
+            *e = (v - u).max(l - v).max(0.0);
+        }
+        let out_row = &mut out[y * w..(y + 1) * w];
+        let holds = valid_row(y);
+        for (x, (o, e)) in out_row.iter_mut().zip(excess.chunks_exact(3)).enumerate() {
+            let d = 0.0 + e[0] + e[1] + e[2];
+            *o = if holds.is_none_or(|v| v[x] != 0) {
+                d * gain
+            } else {
+                0.0
+            };
+        }
+    }
+}
+
+/// Scratch of [`disagreement`]: three rows' per-channel minimum and maximum
+/// over each pixel's three columns, pixels without data left out.
+struct RowRanges {
+    lo: Vec<f32>,
+    hi: Vec<f32>,
+    /// The row's values, `f32::MAX` (for `lo`) or `f32::MIN` (for `hi`)
+    /// where the model has no data.
+    held_lo: Vec<f32>,
+    held_hi: Vec<f32>,
+}
+
+impl RowRanges {
+    fn lo_of(&self, y: usize) -> &[f32] {
+        let n = self.held_lo.len();
+        &self.lo[(y % 3) * n..(y % 3 + 1) * n]
+    }
+
+    fn hi_of(&self, y: usize) -> &[f32] {
+        let n = self.held_hi.len();
+        &self.hi[(y % 3) * n..(y % 3 + 1) * n]
+    }
+
+    #[inline(always)]
+    fn compute<T: Copy + Into<f32>>(&mut self, slot: usize, row: &[T], valid: Option<&[u8]>) {
+        let n = row.len();
+        for (x, ((l, u), px)) in self
+            .held_lo
+            .chunks_exact_mut(3)
+            .zip(self.held_hi.chunks_exact_mut(3))
+            .zip(row.chunks_exact(3))
+            .enumerate()
+        {
+            let holds = valid.is_none_or(|v| v[x] != 0);
             for c in 0..3 {
-                let v = frame[3 * i + c] as f32 * inv;
-                d += (v - hi[c]).max(lo[c] - v).max(0.0);
+                let m: f32 = px[c].into();
+                (l[c], u[c]) = if holds { (m, m) } else { (f32::MAX, f32::MIN) };
             }
-            out[i] = d * gain;
+        }
+        let lo = &mut self.lo[slot * n..(slot + 1) * n];
+        let hi = &mut self.hi[slot * n..(slot + 1) * n];
+        range3(&self.held_lo, lo, f32::min);
+        range3(&self.held_hi, hi, f32::max);
+    }
+}
+
+/// `out[3x + c]` = `op` over `row[3x' + c]` for x' in x−1 ..= x+1 inside
+/// the row (interleaved RGB).
+#[inline(always)]
+fn range3(row: &[f32], out: &mut [f32], op: impl Fn(f32, f32) -> f32) {
+    let n = row.len();
+    out.copy_from_slice(row);
+    if n > 3 {
+        for (o, &v) in out[3..].iter_mut().zip(&row[..n - 3]) {
+            *o = op(*o, v);
+        }
+        for (o, &v) in out[..n - 3].iter_mut().zip(&row[3..]) {
+            *o = op(*o, v);
         }
     }
 }
@@ -323,6 +446,93 @@ mod tests {
             learn(&mut model, &[1], &[f; 3], 1.0, &[fg]);
             let (lo, hi) = (m.min(f as f32), m.max(f as f32));
             prop_assert!(model[0] >= lo - 1e-3 && model[0] <= hi + 1e-3);
+        }
+    }
+
+    /// The definition [`disagreement`] is held to: per pixel, the range
+    /// over the 3×3 neighbours that hold data.
+    fn disagreement_reference(
+        frame: &[u8],
+        model_here: &[f32],
+        valid: Option<&[u8]>,
+        gain: f32,
+        (w, h): (usize, usize),
+        out: &mut [f32],
+    ) {
+        let inv = 1.0 / gain;
+        let holds = |j: usize| valid.is_none_or(|v| v[j] != 0);
+        for y in 0..h {
+            let (y0, y1) = (y.saturating_sub(1), (y + 1).min(h - 1));
+            for x in 0..w {
+                let i = y * w + x;
+                if !holds(i) {
+                    out[i] = 0.0;
+                    continue;
+                }
+                let (x0, x1) = (x.saturating_sub(1), (x + 1).min(w - 1));
+                let mut lo = [f32::MAX; 3];
+                let mut hi = [f32::MIN; 3];
+                for j in (y0..=y1).flat_map(|yy| (x0..=x1).map(move |xx| yy * w + xx)) {
+                    if holds(j) {
+                        for c in 0..3 {
+                            lo[c] = lo[c].min(model_here[3 * j + c]);
+                            hi[c] = hi[c].max(model_here[3 * j + c]);
+                        }
+                    }
+                }
+                let mut d = 0.0;
+                for c in 0..3 {
+                    let v = frame[3 * i + c] as f32 * inv;
+                    d += (v - hi[c]).max(lo[c] - v).max(0.0);
+                }
+                out[i] = d * gain;
+            }
+        }
+    }
+
+    proptest! {
+        #[test]
+        fn disagreement_is_its_definition_bit_for_bit(
+            w in 1usize..9,
+            h in 1usize..7,
+            seed in any::<u64>(),
+            gain in 0.5f32..2.0,
+            with_valid in any::<bool>(),
+        ) {
+            let mut rng = seed;
+            let mut next = move || {
+                rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                (rng >> 33) as u32
+            };
+            let frame: Vec<u8> = (0..3 * w * h).map(|_| next() as u8).collect();
+            let model: Vec<f32> = (0..3 * w * h).map(|_| (next() % 2600) as f32 / 10.0).collect();
+            let valid: Vec<u8> = (0..w * h).map(|_| u8::from(next() % 4 != 0)).collect();
+            let valid = with_valid.then_some(&valid[..]);
+            let (mut got, mut want) = (vec![7.0; w * h], vec![9.0; w * h]);
+            disagreement(&frame, &model, valid, gain, (w, h), &mut got);
+            disagreement_reference(&frame, &model, valid, gain, (w, h), &mut want);
+            let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+            prop_assert_eq!(bits(&got), bits(&want));
+        }
+
+        #[test]
+        fn the_gain_through_a_map_is_the_gain_of_the_warp(theta_px in -3.0f64..3.0, seed in 0u64..1000) {
+            let (w, h, f) = (60, 40, 80.0);
+            let frame = textured(w, h, f, 0.0);
+            let model: Vec<f32> = textured(w, h, f, (theta_px / f).atan())
+                .iter()
+                .enumerate()
+                .map(|(i, &v)| v as f32 * 0.9 + ((i as u64 * 31 + seed) % 7) as f32)
+                .collect();
+            let skip: Vec<u8> = (0..w * h).map(|i| u8::from((i as u64 + seed) % 5 == 0)).collect();
+            let (cx, cy) = crate::pipeline::geometry::principal_point(w as u32, h as u32);
+            let map = PanMap::new(theta_px / f, f, cx, cy);
+            let (mut here, mut valid) = (vec![0.0; 3 * w * h], vec![0; w * h]);
+            super::super::buffers::warp_rgb(&model, &map, 1.0, (w, h), &mut here, &mut valid);
+            let want = exposure_gain(&frame, &here, &valid, &skip, w);
+            let got = exposure_gain_through(&frame, &model, &map, &skip, (w, h));
+            prop_assert_eq!(got.map(f32::to_bits), want.map(f32::to_bits));
+            prop_assert!(got.is_some());
         }
     }
 
