@@ -135,7 +135,7 @@ pub fn bilinear<T: Copy + Into<f32>>(src: &[T], w: usize, x: f32, y: f32) -> [f3
 }
 
 /// [`bilinear`] with the frame's height given.
-#[inline]
+#[inline(always)]
 pub fn bilinear_at<T: Copy + Into<f32>>(
     src: &[T],
     (w, h): (usize, usize),
@@ -143,23 +143,20 @@ pub fn bilinear_at<T: Copy + Into<f32>>(
     y: f32,
 ) -> [f32; 3] {
     // Inside the frame x, y ≥ 0, so truncation is the floor (and below 0
-    // both give pixel 0 with the same fraction).
+    // both give pixel 0 with the same fraction). On the last column or row
+    // the far tap is the near one.
     let (x0, y0) = (x as usize, y as usize);
-    let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
+    let dx = if x0 + 1 < w { 3 } else { 0 };
+    let dy = if y0 + 1 < h { 3 * w } else { 0 };
     let (fx, fy) = (x - x0 as f32, y - y0 as f32);
-    let (top, bottom) = (
-        &src[3 * y0 * w..3 * (y0 + 1) * w],
-        &src[3 * y1 * w..3 * (y1 + 1) * w],
-    );
-    let (tl, tr) = (&top[3 * x0..3 * x0 + 3], &top[3 * x1..3 * x1 + 3]);
-    let (bl, br) = (&bottom[3 * x0..3 * x0 + 3], &bottom[3 * x1..3 * x1 + 3]);
+    let taps = &src[3 * (y0 * w + x0)..][..dy + dx + 3];
     let mut out = [0.0; 3];
-    for c in 0..3 {
-        let (a, b): (f32, f32) = (tl[c].into(), tr[c].into());
-        let (d, e): (f32, f32) = (bl[c].into(), br[c].into());
+    for (c, o) in out.iter_mut().enumerate() {
+        let (a, b): (f32, f32) = (taps[c].into(), taps[dx + c].into());
+        let (d, e): (f32, f32) = (taps[dy + c].into(), taps[dy + dx + c].into());
         let top = a + (b - a) * fx;
         let bottom = d + (e - d) * fx;
-        out[c] = top + (bottom - top) * fy;
+        *o = top + (bottom - top) * fy;
     }
     out
 }

@@ -354,16 +354,22 @@ pub const LEARN_AS_GLASS: u8 = 2;
 /// the model (fast), 1 disagrees (slowly), [`LEARN_AS_GLASS`] taken as it
 /// is; and taken as it is where the model had no data.
 pub fn learn(model_here: &mut [f32], valid: &[u8], frame: &[u8], gain: f32, learn_as: &[u8]) {
+    assert!(model_here.len() == frame.len() && valid.len() == learn_as.len());
+    assert_eq!(3 * valid.len(), frame.len());
     let inv = 1.0 / gain;
-    for (i, (&v, &class)) in valid.iter().zip(learn_as).enumerate() {
+    for (((m, f), &v), &class) in model_here
+        .chunks_exact_mut(3)
+        .zip(frame.chunks_exact(3))
+        .zip(valid)
+        .zip(learn_as)
+    {
         let rate = match (v, class) {
             (0, _) | (_, LEARN_AS_GLASS) => 1.0,
             (_, 0) => LEARN_RATE,
             _ => LEARN_RATE_FOREGROUND,
         };
         for c in 0..3 {
-            let m = &mut model_here[3 * i + c];
-            *m += rate * (frame[3 * i + c] as f32 * inv - *m);
+            m[c] += rate * (f[c] as f32 * inv - m[c]);
         }
     }
 }
