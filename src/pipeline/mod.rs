@@ -20,7 +20,7 @@ pub mod params;
 pub mod registration;
 pub mod removal;
 pub mod shading;
-mod simd;
+pub(crate) mod simd;
 mod stream_support;
 
 use image::{GrayImage, RgbImage};

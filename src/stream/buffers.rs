@@ -7,6 +7,7 @@
 //! so that a faster loop never changes what the restorer decides.
 
 use crate::pipeline::geometry::PanMap;
+use crate::pipeline::simd::F4;
 use multiversion::multiversion;
 
 /// A [`PanMap`] evaluated over a pixel grid: the products of the column
@@ -92,7 +93,7 @@ pub fn round_half_away(v: f64) -> i64 {
 /// Bilinear resampling of an interleaved RGB image through `to_src` (output
 /// pixel → source pixel), times `scale`. Where the source point leaves the
 /// frame, `out` is 0 and `valid` 0; elsewhere `valid` is 1.
-pub fn warp_rgb<T: Copy + Into<f32>>(
+pub fn warp_rgb<T: Channel>(
     src: &[T],
     to_src: &PanMap,
     scale: f32,
@@ -130,18 +131,34 @@ pub fn warp_rgb<T: Copy + Into<f32>>(
 
 /// The bilinear RGB sample of `src` (`w` wide) at `(x, y)`, inside the frame.
 #[inline]
-pub fn bilinear<T: Copy + Into<f32>>(src: &[T], w: usize, x: f32, y: f32) -> [f32; 3] {
+pub fn bilinear<T: Channel>(src: &[T], w: usize, x: f32, y: f32) -> [f32; 3] {
     bilinear_at(src, (w, src.len() / (3 * w)), x, y)
 }
 
-/// [`bilinear`] with the frame's height given.
+/// A channel type the warps read, four samples at a time.
+pub trait Channel: Copy + Into<f32> {
+    /// The first four samples of `s` (which holds at least four).
+    fn four(s: &[Self]) -> F4;
+}
+
+impl Channel for u8 {
+    #[inline(always)]
+    fn four(s: &[u8]) -> F4 {
+        F4::from_bytes([s[0], s[1], s[2], s[3]])
+    }
+}
+
+impl Channel for f32 {
+    #[inline(always)]
+    fn four(s: &[f32]) -> F4 {
+        F4::load(s)
+    }
+}
+
+/// [`bilinear`] with the frame's height given. R, G and B go through the
+/// lanes of one [`F4`] (the same operations per lane as per channel).
 #[inline(always)]
-pub fn bilinear_at<T: Copy + Into<f32>>(
-    src: &[T],
-    (w, h): (usize, usize),
-    x: f32,
-    y: f32,
-) -> [f32; 3] {
+pub fn bilinear_at<T: Channel>(src: &[T], (w, h): (usize, usize), x: f32, y: f32) -> [f32; 3] {
     // Inside the frame x, y ≥ 0, so truncation is the floor (and below 0
     // both give pixel 0 with the same fraction). On the last column or row
     // the far tap is the near one.
@@ -149,14 +166,31 @@ pub fn bilinear_at<T: Copy + Into<f32>>(
     let dx = if x0 + 1 < w { 3 } else { 0 };
     let dy = if y0 + 1 < h { 3 * w } else { 0 };
     let (fx, fy) = (x - x0 as f32, y - y0 as f32);
-    let taps = &src[3 * (y0 * w + x0)..][..dy + dx + 3];
+    let base = 3 * (y0 * w + x0);
+    // Four samples a tap where the image has a fourth after the last tap.
+    let Some(taps) = src.get(base..base + dy + dx + 4) else {
+        return bilinear_last(&src[base..base + dy + dx + 3], (dx, dy), fx, fy);
+    };
+    let px = |k: usize| T::four(&taps[k..k + 4]);
+    let (fx, fy) = (F4::splat(fx), F4::splat(fy));
+    let top = px(0).lerp(px(dx), fx);
+    let bottom = px(dy).lerp(px(dy + dx), fx);
+    let v = top.lerp(bottom, fy).to_array();
+    [v[0], v[1], v[2]]
+}
+
+/// [`bilinear_at`] channel by channel, where the last tap is the image's
+/// last pixel.
+#[cold]
+#[inline(never)]
+fn bilinear_last<T: Channel>(taps: &[T], (dx, dy): (usize, usize), fx: f32, fy: f32) -> [f32; 3] {
     let mut out = [0.0; 3];
     for (c, o) in out.iter_mut().enumerate() {
         let (a, b): (f32, f32) = (taps[c].into(), taps[dx + c].into());
         let (d, e): (f32, f32) = (taps[dy + c].into(), taps[dy + dx + c].into());
-        let top = a + (b - a) * fx;
-        let bottom = d + (e - d) * fx;
-        *o = top + (bottom - top) * fy;
+        let top = a + fx * (b - a);
+        let bottom = d + fx * (e - d);
+        *o = top + fy * (bottom - top);
     }
     out
 }
@@ -383,6 +417,13 @@ mod tests {
             let (mut got_valid, mut want_valid) = (vec![7; w * h], vec![7; w * h]);
             warp_rgb(&vals, &map, scale, (w, h), &mut got, &mut got_valid);
             warp_rgb_reference(&vals, &map, scale, (w, h), &mut want, &mut want_valid);
+            prop_assert_eq!(bits(&got), bits(&want));
+            prop_assert_eq!(&got_valid, &want_valid);
+            // Bytes are read as the floats they convert to.
+            let bytes: Vec<u8> = vals.iter().map(|&v| v as u8).collect();
+            let floats: Vec<f32> = bytes.iter().map(|&v| v as f32).collect();
+            warp_rgb(&bytes, &map, scale, (w, h), &mut got, &mut got_valid);
+            warp_rgb_reference(&floats, &map, scale, (w, h), &mut want, &mut want_valid);
             prop_assert_eq!(bits(&got), bits(&want));
             prop_assert_eq!(got_valid, want_valid);
         }
