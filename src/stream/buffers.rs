@@ -18,6 +18,11 @@ pub struct MapRows {
     h: [f64; 9],
     /// Per column x: `h[0]·x`, `h[3]·x`, `h[6]·x`.
     cols: Vec<[f64; 3]>,
+    /// For a pan (`h[1]` and `h[7]` zero), per column: the denominator and
+    /// the source x, the same in every row. `h[1]·y` and `h[7]·y` are then
+    /// zeros of one sign for every row y ≥ 0, so row 0's sums are every
+    /// row's, bit for bit.
+    pan_cols: Option<Vec<(f64, f64)>>,
 }
 
 /// One row's products `h[1]·y`, `h[4]·y`, `h[7]·y` (see [`MapRows::row`]).
@@ -28,13 +33,22 @@ impl MapRows {
     /// The map over columns `0..w`.
     pub fn new(map: &PanMap, w: usize) -> MapRows {
         let h = map.h;
-        let cols = (0..w)
+        let cols: Vec<[f64; 3]> = (0..w)
             .map(|x| {
                 let x = x as f64;
                 [h[0] * x, h[3] * x, h[6] * x]
             })
             .collect();
-        MapRows { h, cols }
+        let pan_cols = (h[1] == 0.0 && h[7] == 0.0).then(|| {
+            let (r0, r2) = (h[1] * 0.0, h[7] * 0.0);
+            cols.iter()
+                .map(|c| {
+                    let den = c[2] + r2 + h[8];
+                    (den, (c[0] + r0 + h[2]) / den)
+                })
+                .collect()
+        });
+        MapRows { h, cols, pan_cols }
     }
 
     /// Row `y`'s products.
@@ -48,6 +62,13 @@ impl MapRows {
     #[inline]
     pub fn at(&self, x: usize, row: MapRow) -> Option<(f64, f64)> {
         let (h, c, r) = (&self.h, self.cols[x], row.0);
+        if let Some(pan) = &self.pan_cols {
+            let (den, sx) = pan[x];
+            if den <= 1e-9 {
+                return None;
+            }
+            return Some((sx, (c[1] + r[1] + h[5]) / den));
+        }
         let den = c[2] + r[2] + h[8];
         if den <= 1e-9 {
             return None;
@@ -402,7 +423,15 @@ mod tests {
             let rows = MapRows::new(&map, 64);
             let got = rows.at(x, rows.row(y));
             let want = map.apply(x as f64, y as f64);
-            prop_assert_eq!(got.map(|(a, b)| (a.to_bits(), b.to_bits())), want.map(|(a, b)| (a.to_bits(), b.to_bits())));
+            let bits = |p: Option<(f64, f64)>| p.map(|(a, b)| (a.to_bits(), b.to_bits()));
+            prop_assert!(rows.pan_cols.is_some(), "a pan's map is a pan");
+            prop_assert_eq!(bits(got), bits(want));
+            // Any homography (a tilt too) goes the general way, as exactly.
+            let mut tilted = map;
+            (tilted.h[1], tilted.h[7]) = (0.01 * theta, 1e-4 * theta + 1e-6);
+            let rows = MapRows::new(&tilted, 64);
+            prop_assert!(rows.pan_cols.is_none());
+            prop_assert_eq!(bits(rows.at(x, rows.row(y))), bits(tilted.apply(x as f64, y as f64)));
         }
 
         #[test]
