@@ -82,13 +82,19 @@ pub struct PairMeasurements<'a> {
     /// registered difference is its drop, not this pixel's, and this pixel
     /// abstains from being glass-like.
     pub twin_evidence: &'a [u8],
+    /// 1 where something arrived at this sensor pixel: it disagrees with
+    /// this position's scene model now and the previous frame saw nothing
+    /// new there. A drop that lands stays at its pixels; an object whose
+    /// motion cancels the pan arrives at new pixels every other frame: a
+    /// pixel where something arrived abstains from being glass-like.
+    pub arrived: &'a [u8],
 }
 
 /// One pair's votes into the evidence.
 pub fn update_evidence(evidence: &mut [u8], m: PairMeasurements<'_>) {
     let n = evidence.len();
     assert!(m.same.len() == n && m.registered.len() == n && m.twin_registered.len() == n);
-    assert!(m.valid.len() == n && m.twin_evidence.len() == n);
+    assert!(m.valid.len() == n && m.twin_evidence.len() == n && m.arrived.len() == n);
     for (i, e) in evidence.iter_mut().enumerate() {
         if m.valid[i] == 0 {
             continue;
@@ -99,7 +105,7 @@ pub fn update_evidence(evidence: &mut [u8], m: PairMeasurements<'_>) {
             twin_registered: m.twin_registered[i],
         };
         *e = match vote(d) {
-            PairVote::GlassLike if m.twin_evidence[i] >= GLASS_AT => *e,
+            PairVote::GlassLike if m.twin_evidence[i] >= GLASS_AT || m.arrived[i] != 0 => *e,
             PairVote::GlassLike => (*e + 1).min(GLASS_CAP),
             PairVote::NotGlass => e.saturating_sub(1),
             PairVote::Abstain => *e,
@@ -126,6 +132,7 @@ mod tests {
             twin_registered: &[t],
             valid: &[1],
             twin_evidence: &[twin_evidence],
+            arrived: &[0],
         };
         update_evidence(e, m);
     }
@@ -212,6 +219,7 @@ mod tests {
             twin_registered: &[0.0],
             valid: &[0],
             twin_evidence: &[0],
+            arrived: &[0],
         };
         update_evidence(&mut e, m);
         assert_eq!(e[0], 2);

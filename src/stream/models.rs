@@ -28,10 +28,11 @@ pub const PROTECT_MARGIN_PX: u32 = 5;
 /// A frame agrees with the other position's last frame (L1 over RGB
 /// beyond its 3×3 range) below this: the same scene, no object.
 pub const GHOST_AGREE_L1: f32 = 12.0;
-/// A ghost is this far, pixels, from any moving object the other
-/// position's last frame saw: the inside of a slow walker that overlaps
-/// itself from frame to frame is not a ghost.
-pub const GHOST_OBJECT_MARGIN_PX: u32 = 10;
+/// A region that disagrees with its model is a ghost when at least this
+/// fraction of it agrees with the other position's last frame: a slow
+/// walker overlaps himself from frame to frame, but his leading and
+/// trailing edges, and the limbs that swing, do not.
+pub const GHOST_REGION_FRACTION: f64 = 0.85;
 /// Radius of the closing of the glass mask, pixels.
 pub const GLASS_CLOSING_PX: u32 = 2;
 /// Pan positions modelled.
@@ -56,8 +57,8 @@ pub struct Models {
     evidence: Vec<u8>,
     /// Pairs of frames the evidence has seen.
     age: u32,
-    /// The previous frame, corrected RGB8, its angle, exposure, position.
-    prev: Vec<u8>,
+    /// The previous frame's angle, exposure and position (the frame itself
+    /// is its position's `last`).
     prev_angle_rad: f64,
     prev_gain: f32,
     prev_position: usize,
@@ -72,6 +73,13 @@ pub struct Models {
     glass: Vec<u8>,
     moving: Vec<u8>,
     protect: Vec<u8>,
+    /// Scratch: what disagrees with the model (later: what is to be
+    /// filled).
+    disagree: Vec<u8>,
+    /// Scratch: ghosts (later: doubts, then the fill sources' exclusion).
+    ghost: Vec<u8>,
+    /// Scratch: how each pixel is learned ([`scene::learn`]).
+    learn_as: Vec<u8>,
     labels: Vec<u32>,
 }
 
@@ -91,7 +99,6 @@ impl Models {
             positions: Vec::new(),
             evidence: vec![0; n],
             age: 0,
-            prev: vec![0; 3 * n],
             prev_angle_rad: 0.0,
             prev_gain: 1.0,
             prev_position: 0,
@@ -104,6 +111,9 @@ impl Models {
             glass: vec![0; n],
             moving: vec![0; n],
             protect: vec![0; n],
+            disagree: vec![0; n],
+            ghost: vec![0; n],
+            learn_as: vec![0; n],
             labels: vec![0; n],
         }
     }
@@ -114,7 +124,6 @@ impl Models {
         self.positions.iter().map(SceneModel::bytes).sum::<usize>()
             + MAX_POSITIONS.saturating_sub(self.positions.len()) * (12 * n + n + 3 * n)
             + self.evidence.len()
-            + self.prev.len()
             + self.recent_moving.len()
             + 4 * self.here.len()
             + self.valid.len()
@@ -122,6 +131,9 @@ impl Models {
             + self.glass.len()
             + self.moving.len()
             + self.protect.len()
+            + self.disagree.len()
+            + self.ghost.len()
+            + self.learn_as.len()
             + 4 * self.labels.len()
     }
 
@@ -198,7 +210,6 @@ impl Models {
         warp_nearest(&a.foreground, &self.map(-theta), w, h, &mut b.foreground);
         self.positions = vec![a, b];
         self.vote_glass(rotated, reference, 1.0 / gain, theta, 0.0);
-        self.prev.copy_from_slice(rotated);
         self.prev_angle_rad = theta;
         self.prev_gain = gain;
         self.prev_position = 1;
@@ -206,7 +217,8 @@ impl Models {
 
     /// One pair's glass votes: this frame (`frame`, at angle `angle`) against
     /// the previous one (`prev`, at `prev_angle`, brightness times
-    /// `prev_scale` to match).
+    /// `prev_scale` to match); `self.glass` holds the pixels where something
+    /// arrived ([`glass::PairMeasurements::arrived`]).
     fn vote_glass(
         &mut self,
         frame: &[u8],
@@ -262,6 +274,7 @@ impl Models {
                 twin_registered: &self.tmp,
                 valid: &self.valid,
                 twin_evidence: &self.protect,
+                arrived: &self.glass,
             },
         );
         self.age += 1;
@@ -301,32 +314,17 @@ impl Models {
         )
         .ok_or(ModelBreak::Reset(ResetReason::SceneJump))?;
         let angle = model_angle + delta;
-        let prev_angle = self.prev_angle_rad;
-        let (prev_gain, prev) = (self.prev_gain, std::mem::take(&mut self.prev));
-        let gain = {
-            self.model_into_here(k, delta);
-            scene::exposure_gain(cur, &self.here, &self.valid, &self.protect, w)
-        };
-        let Some(gain) = gain.filter(|g| {
-            let ratio = g / prev_gain;
-            ratio < EXPOSURE_JUMP && ratio > 1.0 / EXPOSURE_JUMP
-        }) else {
-            self.prev = prev;
-            return Err(ModelBreak::Reset(ResetReason::ExposureJump));
-        };
-
-        // 2. Glass: this frame against the previous one.
-        self.vote_glass(cur, &prev, gain / prev_gain, angle, prev_angle);
-        self.prev = prev;
-        glass::glass_mask(&self.evidence, &mut self.glass);
-        // A drop's evidence is speckled inside (its refracted view changes
-        // with the pan): closed, then its holes filled.
-        morphology::dilate(&mut self.glass, w, h, GLASS_CLOSING_PX);
-        morphology::erode(&mut self.glass, w, h, GLASS_CLOSING_PX);
-        fill_holes(&mut self.glass, &mut self.labels, w, h);
-
-        // 3. Moving: disagreement with this position's model.
+        let (prev_angle, prev_gain) = (self.prev_angle_rad, self.prev_gain);
         self.model_into_here(k, delta);
+        let gain = scene::exposure_gain(cur, &self.here, &self.valid, &self.protect, w)
+            .filter(|g| {
+                let ratio = g / prev_gain;
+                ratio < EXPOSURE_JUMP && ratio > 1.0 / EXPOSURE_JUMP
+            })
+            .ok_or(ModelBreak::Reset(ResetReason::ExposureJump))?;
+
+        // 2. What disagrees with this position's model (a moving object, a
+        // drop too new for the model, or a ghost the model still holds).
         scene::disagreement(
             cur,
             &self.here,
@@ -335,66 +333,94 @@ impl Models {
             (w, h),
             &mut self.tmp,
         );
-        let disagreeing = self
-            .tmp
-            .iter()
-            .zip(&self.valid)
-            .filter(|&(&d, &v)| v != 0 && d > MOVING_L1)
-            .count();
-        let in_view = self.valid.iter().filter(|&&v| v != 0).count().max(1);
-        if disagreeing as f64 > SCENE_JUMP_FRACTION * in_view as f64 {
-            self.age -= 1;
+        for (d, &v) in self.disagree.iter_mut().zip(&self.tmp) {
+            *d = u8::from(v > MOVING_L1);
+        }
+        let disagreeing = fraction_set(&self.disagree);
+        let in_view = fraction_set(&self.valid).max(1e-9);
+        if disagreeing > SCENE_JUMP_FRACTION * in_view {
             return Err(ModelBreak::Reset(ResetReason::SceneJump));
         }
-        // Ghosts: the model holds an object that has left (the first
-        // frames', or one learned while it stood): the frame agrees there
-        // with the other position's last frame, which saw no object there.
-        let mut ghost = vec![0u8; w * h];
+
+        // 3. Glass: this frame against the previous one. A pixel that
+        // disagrees with its model now but agreed at the same sensor pixel
+        // in the previous frame is something that arrived there: not
+        // glass-like in this pair (an object whose motion cancels the pan
+        // arrives at new sensor pixels every other frame; a drop does not).
+        // (The previous frame's disagreement is taken as its moving objects.)
+        for ((a, &d), &p) in self
+            .glass
+            .iter_mut()
+            .zip(&self.disagree)
+            .zip(&self.positions[j].foreground)
+        {
+            *a = u8::from(d != 0 && p == 0);
+        }
+        let prev = std::mem::take(&mut self.positions[j].last);
+        self.vote_glass(cur, &prev, gain / prev_gain, angle, prev_angle);
+        self.positions[j].last = prev;
+        glass::glass_mask(&self.evidence, &mut self.glass);
+        // A drop's evidence is speckled inside (its refracted view changes
+        // with the pan): closed, then its holes filled.
+        morphology::dilate(&mut self.glass, w, h, GLASS_CLOSING_PX);
+        morphology::erode(&mut self.glass, w, h, GLASS_CLOSING_PX);
+        fill_holes(&mut self.glass, &mut self.labels, w, h);
+
+        // 4. Moving: what disagrees with this position's model, outside the
+        // glass and a ring around it (the registration's residue at its
+        // rim), whole regions at a time; a region that the other
+        // position's last frame sees as it is here, with no object there,
+        // is a ghost the model still holds, not an object.
+        self.model_into_here(k, delta);
+        self.protect.copy_from_slice(&self.glass);
+        morphology::dilate(&mut self.protect, w, h, 2);
+        for ((m, &d), &g) in self
+            .moving
+            .iter_mut()
+            .zip(&self.disagree)
+            .zip(&self.protect)
+        {
+            *m = u8::from(d != 0 && g == 0);
+        }
         let other = &self.positions[j];
-        self.protect.copy_from_slice(&other.foreground);
-        morphology::dilate(&mut self.protect, w, h, GHOST_OBJECT_MARGIN_PX);
         mark_ghosts(
             GhostInputs {
                 frame: cur,
                 gain,
                 other,
-                other_moving: &self.protect,
+                other_moving: &other.foreground,
                 to_other: &self.map(other.angle_rad - angle),
                 size: (w, h),
             },
-            &self.tmp,
-            &mut ghost,
+            &self.moving,
+            &mut self.ghost,
         );
-        // Glass, and a ring around it (the registration's residue at its rim),
-        // is never moving.
-        self.protect.copy_from_slice(&self.glass);
-        morphology::dilate(&mut self.protect, w, h, 2);
-        for (((m, &d), &g), &o) in self
-            .moving
-            .iter_mut()
-            .zip(&self.tmp)
-            .zip(&self.protect)
-            .zip(&ghost)
-        {
-            *m = u8::from(d > MOVING_L1 && g == 0 && o == 0);
-        }
+        ghost_regions(&mut self.moving, &mut self.ghost, &mut self.labels, w, h);
         // What disagrees is not learned fast, cleaned up or not; glass and
         // ghosts are learned as they are, so that what a position sees
         // agrees with its model from the next visit on.
-        let mut learn_as = self.moving.clone();
-        for ((l, &g), &o) in learn_as.iter_mut().zip(&self.glass).zip(&ghost) {
-            if g != 0 || o != 0 {
-                *l = scene::LEARN_AS_GLASS;
-            }
+        for (((l, &m), &g), &o) in self
+            .learn_as
+            .iter_mut()
+            .zip(&self.moving)
+            .zip(&self.glass)
+            .zip(&self.ghost)
+        {
+            *l = if g != 0 || o != 0 {
+                scene::LEARN_AS_GLASS
+            } else {
+                m
+            };
         }
-        // Glass that disagrees with the model may hide a moving object
-        // (or be a drop too new for the model): never replaced.
-        // So is any pixel to be filled that disagrees: an object's sliver
-        // beside the glass is too thin to be found as an object.
-        // The glass is compared with the last frame taken here, sensor pixel
-        // to sensor pixel: the scene model holds it where the scene was,
-        // blurred by the pan unit's jitter.
-        let mut doubtful = self.glass.clone();
+        objects_of(&mut self.moving, &mut self.labels, w, h);
+
+        // 5. Doubts: noise to be filled that may hide an object. On the
+        // glass, the frame is compared with the last frame taken here,
+        // sensor pixel to sensor pixel (the glass stays put; the model holds
+        // it where the scene was, blurred by the pan unit's jitter); beside
+        // it, with the registered model (the scene moves with the jitter).
+        let mut doubtful = std::mem::take(&mut self.ghost);
+        doubtful.copy_from_slice(&self.glass);
         morphology::dilate(&mut doubtful, w, h, FILL_DILATION_PX + 1);
         let here = &self.positions[k];
         scene::disagreement(
@@ -405,13 +431,22 @@ impl Models {
             (w, h),
             &mut self.same,
         );
-        for (d, &v) in doubtful.iter_mut().zip(&self.same) {
-            *d = u8::from(*d != 0 && v > MOVING_L1);
+        for (i, d) in doubtful.iter_mut().enumerate() {
+            let on_glass = self.glass[i] != 0 || self.valid[i] == 0;
+            let differs = if on_glass {
+                self.same[i] > MOVING_L1
+            } else {
+                self.disagree[i] != 0
+            };
+            *d = u8::from(*d != 0 && differs);
         }
         morphology::dilate(&mut doubtful, w, h, 2);
-        objects_of(&mut self.moving, &mut self.labels, w, h);
 
-        // 4. Protection: this frame's objects with a margin, and recent ones.
+        // 6. Protection: this frame's objects with a margin, and recent ones
+        // at the scene points where they were.
+        let to_prev = self.map(prev_angle - angle);
+        warp_nearest(&self.recent_moving, &to_prev, w, h, &mut self.protect);
+        std::mem::swap(&mut self.recent_moving, &mut self.protect);
         self.protect.copy_from_slice(&self.moving);
         morphology::dilate(&mut self.protect, w, h, PROTECT_MARGIN_PX);
         for (r, &p) in self.recent_moving.iter_mut().zip(&self.protect) {
@@ -430,23 +465,29 @@ impl Models {
             *p = u8::from(r > 0 || d != 0);
         }
         let mut restored = frame.clone();
-        let mut to_fill = self.glass.clone();
+        let mut to_fill = std::mem::take(&mut self.disagree);
+        to_fill.copy_from_slice(&self.glass);
         morphology::dilate(&mut to_fill, w, h, FILL_DILATION_PX);
         // Fill sources: the other position's last frame (one resampling,
         // sharp; the model is blurred by every registration), away from its
         // glass and its moving objects.
-        let near_glass = to_fill.clone();
-        // A noise region that a moving object (or a doubt) touches is kept
-        // whole: its untouched part may still be the object's.
+        let mut near_glass = doubtful;
+        near_glass.copy_from_slice(&to_fill);
+        // A noise region that a moving object touches is kept whole: its
+        // untouched part may still be the object's.
         drop_touched_regions(&mut to_fill, &self.recent_moving, &mut self.labels, w, h);
+        for (f, &p) in to_fill.iter_mut().zip(&self.protect) {
+            *f = u8::from(*f != 0 && p == 0);
+        }
+        let mut unknown = std::mem::take(&mut self.protect);
+        unknown.fill(0);
         let other = &self.positions[j];
         let to_other = self.map(other.angle_rad - angle);
-        let mut unknown = vec![0u8; w * h];
         let (xmax, ymax) = ((w - 1) as f64, (h - 1) as f64);
         for y in 0..h {
             for x in 0..w {
                 let i = y * w + x;
-                if to_fill[i] == 0 || self.protect[i] != 0 {
+                if to_fill[i] == 0 {
                     continue;
                 }
                 let source = to_other
@@ -469,13 +510,12 @@ impl Models {
             }
         }
         let mut inpainted = GrayImage::new(w as u32, h as u32);
-        for (o, &u) in inpainted.iter_mut().zip(&unknown) {
-            *o = if u != 0 { 255 } else { 0 };
-        }
+        write_mask(&mut inpainted, &unknown, w as u32, h as u32);
         removal::inpaint(restored.as_mut(), &mut unknown, w, h);
+        (self.disagree, self.ghost, self.protect) = (to_fill, near_glass, unknown);
 
-        // 5. Learn the frame into its position's model.
-        scene::learn(&mut self.here, &self.valid, cur, gain, &learn_as);
+        // 7. Learn the frame into its position's model.
+        scene::learn(&mut self.here, &self.valid, cur, gain, &self.learn_as);
         let model = &mut self.positions[k];
         std::mem::swap(&mut model.rgb, &mut self.here);
         model.foreground.copy_from_slice(&self.moving);
@@ -483,7 +523,6 @@ impl Models {
         model.visits += 1;
         model.last.copy_from_slice(cur);
         model.last_gain = gain;
-        self.prev.copy_from_slice(cur);
         self.prev_angle_rad = angle;
         self.prev_gain = gain;
         self.prev_position = k;
@@ -524,16 +563,16 @@ struct GhostInputs<'a> {
     size: (usize, usize),
 }
 
-/// Marks (1) the pixels that disagree with their own model (`disagreement`
-/// above [`MOVING_L1`]) but agree, within the 3×3 range, with the other
-/// position's last frame at the same scene point, where that frame saw no
-/// moving object nearby: the model is wrong there, not the frame.
-fn mark_ghosts(g: GhostInputs<'_>, disagreement: &[f32], ghost: &mut [u8]) {
+/// Marks (1) the pixels of `candidates` (those that disagree with their own
+/// model) that agree, within the 3×3 range, with the other position's last
+/// frame at the same scene point, where that frame saw no moving object:
+/// the model may be wrong there, not the frame.
+fn mark_ghosts(g: GhostInputs<'_>, candidates: &[u8], ghost: &mut [u8]) {
     let (w, h) = g.size;
     let scale = g.gain / g.other.last_gain;
-    for (i, (o, &d)) in ghost.iter_mut().zip(disagreement).enumerate() {
+    for (i, (o, &d)) in ghost.iter_mut().zip(candidates).enumerate() {
         *o = 0;
-        if d <= MOVING_L1 {
+        if d == 0 {
             continue;
         }
         let Some((sx, sy)) = g.to_other.apply((i % w) as f64, (i / w) as f64) else {
@@ -568,6 +607,37 @@ fn mark_ghosts(g: GhostInputs<'_>, disagreement: &[f32], ghost: &mut [u8]) {
             excess += (v - hi).max(lo - v).max(0.0);
         }
         *o = u8::from(excess <= GHOST_AGREE_L1);
+    }
+}
+
+/// Splits the regions (8-connected) of `moving` (0/1) into objects and
+/// ghosts, whole regions at a time: a region whose pixels are ghost-like
+/// ([`mark_ghosts`]) for at least [`GHOST_REGION_FRACTION`] of them is a
+/// ghost (cleared from `moving`, all of it set in `ghost`); any other region
+/// is an object, all of it (its ghost-like pixels are the inside of a slow
+/// object that overlaps itself from frame to frame). `labels` is scratch.
+fn ghost_regions(moving: &mut [u8], ghost: &mut [u8], labels: &mut Vec<u32>, w: usize, h: usize) {
+    let blobs = label::label(moving, w, h, labels);
+    let mut ghostly = vec![0u32; blobs.len() + 1];
+    for (&l, &g) in labels.iter().zip(ghost.iter()) {
+        if g != 0 {
+            ghostly[l as usize] += 1;
+        }
+    }
+    let is_ghost: Vec<bool> = std::iter::once(false)
+        .chain(
+            blobs
+                .iter()
+                .zip(&ghostly[1..])
+                .map(|(b, &g)| g as f64 >= GHOST_REGION_FRACTION * b.pixels as f64),
+        )
+        .collect();
+    for ((m, g), &l) in moving.iter_mut().zip(ghost.iter_mut()).zip(labels.iter()) {
+        let whole = is_ghost[l as usize];
+        *g = u8::from(whole);
+        if whole {
+            *m = 0;
+        }
     }
 }
 
@@ -633,7 +703,7 @@ mod tests {
                 to_other: &to_other,
                 size: (w, h),
             },
-            &vec![MOVING_L1 + 1.0; w * h],
+            &vec![1u8; w * h],
             &mut ghost,
         );
         ghost
