@@ -22,7 +22,7 @@ use image::{GrayImage, RgbImage};
 
 /// Frames after a moving object was seen at a pixel during which that pixel
 /// is never replaced.
-pub const RECENT_FRAMES: u8 = 3;
+pub const RECENT_FRAMES: u8 = 2;
 /// Margin around a moving object that is never replaced, pixels.
 pub const PROTECT_MARGIN_PX: u32 = 5;
 /// A frame agrees with the other position's last frame (L1 over RGB
