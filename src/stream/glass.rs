@@ -88,6 +88,27 @@ pub struct PairMeasurements<'a> {
     /// motion cancels the pan arrives at new pixels every other frame: a
     /// pixel where something arrived abstains from being glass-like.
     pub arrived: &'a [u8],
+    /// The view's brightness relative to a mid-grey one, in
+    /// [[`MIN_LEVEL`], 1]: a drop on a dark scene changes it by fewer
+    /// levels, so the differences are judged at this scale.
+    pub level: f32,
+}
+
+/// The least [`PairMeasurements::level`]: below it sensor noise would
+/// pass for glass.
+pub const MIN_LEVEL: f32 = 0.4;
+
+/// [`PairMeasurements::level`] of a corrected RGB8 frame: its mean over
+/// every eighth pixel, relative to 128, within [[`MIN_LEVEL`], 1].
+pub fn brightness_level(frame: &[u8]) -> f32 {
+    let (sum, n) = frame
+        .chunks_exact(3)
+        .step_by(8)
+        .fold((0u64, 0u64), |(s, n), p| {
+            (s + p.iter().map(|&v| v as u64).sum::<u64>(), n + 3)
+        });
+    let mean = sum as f32 / n.max(1) as f32;
+    (mean / 128.0).clamp(MIN_LEVEL, 1.0)
 }
 
 /// One pair's votes into the evidence.
@@ -95,14 +116,15 @@ pub fn update_evidence(evidence: &mut [u8], m: PairMeasurements<'_>) {
     let n = evidence.len();
     assert!(m.same.len() == n && m.registered.len() == n && m.twin_registered.len() == n);
     assert!(m.valid.len() == n && m.twin_evidence.len() == n && m.arrived.len() == n);
+    let inv_level = 1.0 / m.level.clamp(MIN_LEVEL, 1.0);
     for (i, e) in evidence.iter_mut().enumerate() {
         if m.valid[i] == 0 {
             continue;
         }
         let d = PixelDifferences {
-            same: m.same[i],
-            registered: m.registered[i],
-            twin_registered: m.twin_registered[i],
+            same: m.same[i] * inv_level,
+            registered: m.registered[i] * inv_level,
+            twin_registered: m.twin_registered[i] * inv_level,
         };
         *e = match vote(d) {
             PairVote::GlassLike if m.twin_evidence[i] >= GLASS_AT || m.arrived[i] != 0 => *e,
@@ -133,6 +155,7 @@ mod tests {
             valid: &[1],
             twin_evidence: &[twin_evidence],
             arrived: &[0],
+            level: 1.0,
         };
         update_evidence(e, m);
     }
@@ -220,9 +243,64 @@ mod tests {
             valid: &[0],
             twin_evidence: &[0],
             arrived: &[0],
+            level: 1.0,
         };
         update_evidence(&mut e, m);
         assert_eq!(e[0], 2);
+    }
+
+    #[test]
+    fn where_something_arrived_a_glass_like_pair_abstains() {
+        // An object cancelling the pan in one pair has just arrived at its
+        // pixels: the vote holds the evidence where it was.
+        for start in 0..=GLASS_CAP {
+            let mut e = [start];
+            let m = PairMeasurements {
+                same: &[GLASS.0],
+                registered: &[GLASS.1],
+                twin_registered: &[GLASS.2],
+                valid: &[1],
+                twin_evidence: &[0],
+                arrived: &[1],
+                level: 1.0,
+            };
+            update_evidence(&mut e, m);
+            assert_eq!(e[0], start);
+        }
+    }
+
+    #[test]
+    fn a_faint_drop_on_a_dark_scene_is_judged_at_its_level() {
+        // Half the levels of a drop that is glass-like on a mid-grey scene.
+        let faint = (GLASS.0 / 2.0, DIFFER_L1 * 0.6, GLASS.2 / 2.0);
+        let judged = |faint: (f32, f32, f32), level: f32| {
+            let mut e = [0u8];
+            for _ in 0..2 {
+                let m = PairMeasurements {
+                    same: &[faint.0],
+                    registered: &[faint.1],
+                    twin_registered: &[faint.2],
+                    valid: &[1],
+                    twin_evidence: &[0],
+                    arrived: &[0],
+                    level,
+                };
+                update_evidence(&mut e, m);
+            }
+            e[0] >= GLASS_AT
+        };
+        assert!(!judged(faint, 1.0), "too faint for a bright scene");
+        assert!(judged(faint, 0.5), "a drop on a dark scene");
+        // Sensor noise's few levels are never glass, however dark.
+        let noise = (1.0, AGREE_L1 * MIN_LEVEL * 0.9, 1.0);
+        assert!(!judged(noise, MIN_LEVEL) && !judged(noise, 0.01));
+    }
+
+    #[test]
+    fn the_level_is_the_mean_brightness_within_its_range() {
+        assert_eq!(brightness_level(&[64u8; 3 * 100]), 0.5);
+        assert_eq!(brightness_level(&[250u8; 3 * 100]), 1.0);
+        assert_eq!(brightness_level(&[5u8; 3 * 100]), MIN_LEVEL);
     }
 
     #[test]

@@ -275,6 +275,7 @@ impl Models {
                 valid: &self.valid,
                 twin_evidence: &self.protect,
                 arrived: &self.glass,
+                level: glass::brightness_level(frame),
             },
         );
         self.age += 1;
