@@ -281,3 +281,89 @@ fn the_models_fit_in_64_mb_at_1280x720() {
         "the two scene models alone are bigger: {mb:.1} MB"
     );
 }
+
+/// The outputs of a short sequence with one slow walker and a few drops,
+/// with each frame's truth: (output, walker mask, noise mask).
+fn slow_walker_sequence() -> Vec<(FrameOutput, image::GrayImage, image::GrayImage)> {
+    use wiperd_hal::sim::scene::WalkerPath;
+    use wiperd_hal::sim::sequence::{Sequence, SequenceSpec};
+    let scene = SceneConfig {
+        width: W,
+        height: H,
+        focal_px: 280.0,
+        k1: 0.0,
+        shading: false,
+        drops: 3,
+        mud: 1,
+        radius_px: (6.0, 10.0),
+        noise_sigma: 1.0,
+        seed: 41,
+        ..SceneConfig::default()
+    };
+    let mut spec = SequenceSpec::new("slow", scene, 10, 5.0);
+    spec.walkers = vec![WalkerPath {
+        x_px: -40.0,
+        feet_px: 60.0,
+        height_px: 70.0,
+        velocity_px_s: 8.0,
+    }];
+    let seq = Sequence::new(spec).unwrap();
+    let camera = CameraModel {
+        width: W,
+        height: H,
+        focal_px: 280.0,
+        k1: 0.0,
+        shading: false,
+    };
+    let mut r = StreamRestorer::new(camera, Params::default()).unwrap();
+    let mut outs = Vec::new();
+    let mut truths = Vec::new();
+    for k in 0..seq.len() {
+        let f = seq.frame(k);
+        outs.extend(push_one(&mut r, &f.frame.image, f.commanded_deg));
+        truths.push((f.frame.truth.moving, f.frame.truth.noise));
+    }
+    outs.extend(r.flush());
+    outs.into_iter()
+        .zip(truths)
+        .map(|(o, (m, n))| (o, m, n))
+        .collect()
+}
+
+fn overlap(a: &image::GrayImage, b: &image::GrayImage) -> (usize, usize, usize) {
+    let both = a
+        .iter()
+        .zip(b.iter())
+        .filter(|(x, y)| **x != 0 && **y != 0)
+        .count();
+    let na = a.iter().filter(|&&x| x != 0).count();
+    let nb = b.iter().filter(|&&x| x != 0).count();
+    (both, na, nb)
+}
+
+#[test]
+fn a_slow_walkers_silhouette_is_recalled_and_the_drops_judged_glass() {
+    let frames = slow_walker_sequence();
+    for (k, (out, walker, noise)) in frames.iter().enumerate().skip(4) {
+        assert_eq!(
+            out.model_age > 0,
+            true,
+            "frame {k} is restored from the models"
+        );
+        let (hits, _, on_walker) = overlap(&out.moving, walker);
+        assert!(on_walker > 200, "frame {k}: the walker is in view");
+        let recall = hits as f64 / on_walker as f64;
+        let (tp, found, truth) = overlap(&out.noise, noise);
+        let iou = tp as f64 / (found + truth - tp) as f64;
+        eprintln!("frame {k}: walker recall {recall:.2}, noise IoU {iou:.2}");
+        // Crescents (the edges a pair sees) are well under half of him.
+        assert!(recall >= 0.6, "frame {k}: walker recall {recall:.2}");
+        assert!(iou >= 0.6, "frame {k}: noise IoU {iou:.2}");
+        // The walker is never called glass.
+        let (on_glass, _, _) = overlap(&out.noise, walker);
+        assert!(
+            on_glass * 20 < on_walker,
+            "frame {k}: {on_glass} walker pixels called glass"
+        );
+    }
+}
