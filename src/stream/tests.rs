@@ -345,11 +345,7 @@ fn overlap(a: &image::GrayImage, b: &image::GrayImage) -> (usize, usize, usize) 
 fn a_slow_walkers_silhouette_is_recalled_and_the_drops_judged_glass() {
     let frames = slow_walker_sequence();
     for (k, (out, walker, noise)) in frames.iter().enumerate().skip(4) {
-        assert_eq!(
-            out.model_age > 0,
-            true,
-            "frame {k} is restored from the models"
-        );
+        assert!(out.model_age > 0, "frame {k} is restored from the models");
         let (hits, _, on_walker) = overlap(&out.moving, walker);
         assert!(on_walker > 200, "frame {k}: the walker is in view");
         let recall = hits as f64 / on_walker as f64;
