@@ -147,15 +147,25 @@ mod tests {
     use super::*;
     use proptest::prelude::*;
 
-    fn one(e: &mut [u8; 1], (s, r, t): (f32, f32, f32), twin_evidence: u8) {
+    fn one(e: &mut [u8; 1], v: (f32, f32, f32), twin_evidence: u8) {
+        one_at(e, v, (twin_evidence, 0), 1.0);
+    }
+
+    /// One pair's vote with (twin evidence, arrived) at brightness `level`.
+    fn one_at(
+        e: &mut [u8; 1],
+        (s, r, t): (f32, f32, f32),
+        (twin_evidence, arrived): (u8, u8),
+        level: f32,
+    ) {
         let m = PairMeasurements {
             same: &[s],
             registered: &[r],
             twin_registered: &[t],
             valid: &[1],
             twin_evidence: &[twin_evidence],
-            arrived: &[0],
-            level: 1.0,
+            arrived: &[arrived],
+            level,
         };
         update_evidence(e, m);
     }
@@ -255,16 +265,7 @@ mod tests {
         // pixels: the vote holds the evidence where it was.
         for start in 0..=GLASS_CAP {
             let mut e = [start];
-            let m = PairMeasurements {
-                same: &[GLASS.0],
-                registered: &[GLASS.1],
-                twin_registered: &[GLASS.2],
-                valid: &[1],
-                twin_evidence: &[0],
-                arrived: &[1],
-                level: 1.0,
-            };
-            update_evidence(&mut e, m);
+            one_at(&mut e, GLASS, (0, 1), 1.0);
             assert_eq!(e[0], start);
         }
     }
@@ -276,16 +277,7 @@ mod tests {
         let judged = |faint: (f32, f32, f32), level: f32| {
             let mut e = [0u8];
             for _ in 0..2 {
-                let m = PairMeasurements {
-                    same: &[faint.0],
-                    registered: &[faint.1],
-                    twin_registered: &[faint.2],
-                    valid: &[1],
-                    twin_evidence: &[0],
-                    arrived: &[0],
-                    level,
-                };
-                update_evidence(&mut e, m);
+                one_at(&mut e, faint, (0, 0), level);
             }
             e[0] >= GLASS_AT
         };
