@@ -62,7 +62,9 @@ t_systemd_frames_on_disk() {
     sleep 5
     n=$(pngs_under "$STATE")
     [ "$n" -ge "$first" ] || fail "frames vanish: $first PNGs, then $n ($(journalctl -q -o cat -u wiperd | grep -i retention | tail -n 2))"
-    bad=$(find "$STATE" -mindepth 1 ! -user wiperd | head -n 3)
+    # A frame being written (.NAME.tmp) may be renamed while find looks:
+    # skip those, and names gone before find could stat them.
+    bad=$(find "$STATE" -ignore_readdir_race -mindepth 1 ! -name '.*.tmp' ! -user wiperd | head -n 3)
     [ -z "$bad" ] || fail "not owned by wiperd: $bad"
     owner=$(stat -c %U:%G "$STATE")
     [ "$owner" = wiperd:wiperd ] || fail "$STATE is owned by $owner"
