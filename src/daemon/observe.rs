@@ -160,25 +160,10 @@ mod tests {
 
     #[test]
     fn events_and_lens_reach_their_watchers_without_waiting() {
-        use crate::events::{Event, EventKind, LABEL};
+        use crate::events::EventKind;
         let w = Watchers::new(2);
         // Nobody listens: publishing neither blocks nor fails.
-        let event = Event {
-            id: "1.000-0".into(),
-            camera: "cam".into(),
-            label: LABEL.into(),
-            bbox: [1, 2, 3, 4],
-            area: 4,
-            start_time: 1.0,
-            end_time: None,
-            frame_time: 1.0,
-            cycle: 1,
-            frame_file: "f".into(),
-            frames: 2,
-            has_snapshot: false,
-            snapshot: None,
-            lens_coverage: None,
-        };
+        let event = crate::events::test_event("1.000-0", 2);
         let message = EventMessage {
             kind: EventKind::New,
             before: None,

@@ -116,3 +116,24 @@ pub struct LensHealth {
     /// `"noise_fraction"` (only the record's fraction).
     pub source: String,
 }
+
+/// An event with every field set, for tests elsewhere in the crate.
+#[cfg(test)]
+pub(crate) fn test_event(id: &str, frames: u32) -> Event {
+    Event {
+        id: id.into(),
+        camera: "cam".into(),
+        label: LABEL.into(),
+        bbox: [1, 2, 3, 4],
+        area: 4,
+        start_time: 1.0,
+        end_time: None,
+        frame_time: 1.0,
+        cycle: 1,
+        frame_file: "f".into(),
+        frames,
+        has_snapshot: false,
+        snapshot: None,
+        lens_coverage: None,
+    }
+}

@@ -178,42 +178,6 @@ pub fn exposure_gain(
     super::buffers::median(&mut ratios)
 }
 
-/// [`exposure_gain`] against `model` (interleaved RGB) resampled through
-/// `to_model` (frame pixel → model pixel) as [`super::buffers::warp_rgb`]
-/// would resample it, at the samples only: the same gain, without the
-/// whole warp.
-pub fn exposure_gain_through(
-    frame: &[u8],
-    model: &[f32],
-    to_model: &PanMap,
-    skip: &[u8],
-    (w, h): (usize, usize),
-) -> Option<f32> {
-    let map = MapRows::new(to_model, w);
-    let mut ratios = Vec::with_capacity(w * h / 16 + 1);
-    for y in (1..h).step_by(4) {
-        let row = map.row(y);
-        for x in (1..w).step_by(4) {
-            let i = y * w + x;
-            if skip[i] != 0 {
-                continue;
-            }
-            let Some((sx, sy)) = map.inside(x, row, (w, h)) else {
-                continue;
-            };
-            let rgb = bilinear_at(model, (w, h), sx, sy);
-            let m = rgb[0] + rgb[1] + rgb[2];
-            if m > 30.0 {
-                ratios.push(grey(frame, i) / m);
-            }
-        }
-    }
-    if ratios.len() < 64 {
-        return None;
-    }
-    super::buffers::median(&mut ratios)
-}
-
 /// Per pixel, how far `frame / gain` falls outside the model's range over
 /// the 3×3 neighbourhood (per channel, summed): tolerant of the
 /// registration's sub-pixel error at edges, blind to nothing else. 0 where
@@ -519,26 +483,6 @@ mod tests {
             disagreement_reference(&frame, &model, valid, gain, (w, h), &mut want);
             let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
             prop_assert_eq!(bits(&got), bits(&want));
-        }
-
-        #[test]
-        fn the_gain_through_a_map_is_the_gain_of_the_warp(theta_px in -3.0f64..3.0, seed in 0u64..1000) {
-            let (w, h, f) = (60, 40, 80.0);
-            let frame = textured(w, h, f, 0.0);
-            let model: Vec<f32> = textured(w, h, f, (theta_px / f).atan())
-                .iter()
-                .enumerate()
-                .map(|(i, &v)| v as f32 * 0.9 + ((i as u64 * 31 + seed) % 7) as f32)
-                .collect();
-            let skip: Vec<u8> = (0..w * h).map(|i| u8::from((i as u64 + seed) % 5 == 0)).collect();
-            let (cx, cy) = crate::pipeline::geometry::principal_point(w as u32, h as u32);
-            let map = PanMap::new(theta_px / f, f, cx, cy);
-            let (mut here, mut valid) = (vec![0.0; 3 * w * h], vec![0; w * h]);
-            super::super::buffers::warp_rgb(&model, &map, 1.0, (w, h), &mut here, &mut valid);
-            let want = exposure_gain(&frame, &here, &valid, &skip, w);
-            let got = exposure_gain_through(&frame, &model, &map, &skip, (w, h));
-            prop_assert_eq!(got.map(f32::to_bits), want.map(f32::to_bits));
-            prop_assert!(got.is_some());
         }
     }
 

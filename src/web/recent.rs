@@ -48,30 +48,11 @@ impl RecentEvents {
 pub(crate) mod tests {
     use super::*;
 
-    pub(crate) fn event(id: &str, frames: u32) -> Event {
-        Event {
-            id: id.into(),
-            camera: "cam".into(),
-            label: crate::events::LABEL.into(),
-            bbox: [1, 2, 3, 4],
-            area: 4,
-            start_time: 1.0,
-            end_time: None,
-            frame_time: 1.0,
-            cycle: 1,
-            frame_file: "f".into(),
-            frames,
-            has_snapshot: false,
-            snapshot: None,
-            lens_coverage: None,
-        }
-    }
-
     fn message(kind: EventKind, id: &str, frames: u32) -> EventMessage {
         EventMessage {
             kind,
             before: None,
-            after: event(id, frames),
+            after: crate::events::test_event(id, frames),
         }
     }
 
