@@ -631,10 +631,12 @@ fn a_headless_browser_shows_live_frames_the_glass_overlay_and_events() {
     let api: serde_json::Value =
         serde_json::from_slice(&d.get("/api/events?limit=1").unwrap().body).unwrap();
     let id = api["events"][0]["id"].as_str().unwrap().to_string();
-    let listed = b.eval("[...document.querySelectorAll('#events li')].map((li) => li.dataset.id)");
-    assert!(
-        listed.as_array().unwrap().contains(&serde_json::json!(id)),
-        "the page lists the newest event {id}: {listed}"
+    // The page hears of it over its event stream, a moment after the API.
+    b.wait_for(
+        &format!("the page lists the newest event {id}"),
+        &format!(
+            "[...document.querySelectorAll('#events li')].some((li) => li.dataset.id === {id:?})"
+        ),
     );
     // The screenshot for the README: with boxes on it where there are any.
     b.wait_for(
