@@ -301,6 +301,12 @@ pub enum PacketError {
         /// Fragment length, bytes (17: longer than any packet).
         len: usize,
     },
+    /// Results the caller did not take in time were dropped, oldest first,
+    /// to keep the decoder's queue bounded.
+    Overflow {
+        /// Number of results (packets or faults) dropped.
+        dropped: usize,
+    },
     /// A well-framed packet that is not a reply this decoder knows.
     Unrecognised {
         /// First byte.
@@ -320,6 +326,12 @@ impl std::fmt::Display for PacketError {
             }
             PacketError::BadLength { len } => {
                 write!(f, "a {len}-byte fragment that is not a whole packet")
+            }
+            PacketError::Overflow { dropped } => {
+                write!(
+                    f,
+                    "{dropped} decoded result(s) dropped: replies came faster than they were read"
+                )
             }
             PacketError::Unrecognised { header, kind, len } => {
                 write!(
@@ -506,14 +518,20 @@ impl Packet {
 
 /// Cuts a byte stream into packets: a packet starts at a byte with the high
 /// bit set and ends at `FF`. A new header before the terminator, a packet
-/// past 16 bytes, or bytes outside a packet are reported and dropped.
-/// (Payload bytes are below 0x80 in every packet this crate speaks, so a
+/// past 16 bytes, or bytes outside a packet are reported and dropped; a
+/// packet too long is one fault, its tail up to the terminator is skipped
+/// with it. (Payload bytes are below 0x80 in every packet this crate speaks, so a
 /// high byte mid-packet means the packet was cut short.)
 #[derive(Debug, Default, Clone)]
 pub struct Decoder {
     current: Option<Packet>,
     garbage: usize,
+    /// In the tail of a packet already reported too long: bytes up to its
+    /// terminator (or the next header) belong to that fault, not to garbage.
+    skipping_overlong: bool,
     ready: std::collections::VecDeque<Result<Packet, PacketError>>,
+    /// Results dropped since the caller last took one, reported first.
+    dropped_overflow: usize,
 }
 
 /// Most decoded items held before the oldest are dropped.
@@ -526,7 +544,8 @@ impl Decoder {
     }
 
     /// Feeds received bytes; take the results with [`Decoder::next_packet`] or
-    /// [`Decoder::next_reply`]. Past 64 waiting results, the oldest are dropped.
+    /// [`Decoder::next_reply`]. Past 64 waiting results, the oldest are dropped
+    /// and reported as [`PacketError::Overflow`] by the next call.
     pub fn push(&mut self, bytes: &[u8]) {
         for &b in bytes {
             self.push_byte(b);
@@ -536,6 +555,7 @@ impl Decoder {
     fn emit(&mut self, item: Result<Packet, PacketError>) {
         if self.ready.len() >= MAX_READY {
             self.ready.pop_front();
+            self.dropped_overflow += 1;
         }
         self.ready.push_back(item);
     }
@@ -548,6 +568,15 @@ impl Decoder {
     }
 
     fn push_byte(&mut self, b: u8) {
+        if self.skipping_overlong {
+            if b & 0x80 == 0 {
+                return;
+            }
+            self.skipping_overlong = false;
+            if b == TERMINATOR {
+                return;
+            }
+        }
         match (&mut self.current, b) {
             (None, TERMINATOR) => self.garbage += 1,
             (None, b) if b & 0x80 == 0 => self.garbage += 1,
@@ -592,6 +621,7 @@ impl Decoder {
                 } else {
                     // No room left for the terminator: too long.
                     self.current = None;
+                    self.skipping_overlong = true;
                     self.emit(Err(PacketError::BadLength {
                         len: MAX_PACKET_LEN + 1,
                     }));
@@ -602,6 +632,10 @@ impl Decoder {
 
     /// The next packet or framing error, `None` when more bytes are needed.
     pub fn next_packet(&mut self) -> Option<Result<Packet, PacketError>> {
+        if self.dropped_overflow > 0 {
+            let dropped = std::mem::take(&mut self.dropped_overflow);
+            return Some(Err(PacketError::Overflow { dropped }));
+        }
         if self.ready.is_empty() {
             self.flush_garbage();
         }
@@ -791,10 +825,58 @@ mod tests {
                     len: 3
                 }),
                 Err(PacketError::BadLength { len: 17 }),
-                Err(PacketError::Garbage { skipped: 5 }),
                 Ok(Reply::Completion { from: 1, socket: 1 }),
             ]
         );
+    }
+
+    #[test]
+    fn an_overlong_packet_is_one_fault_up_to_its_terminator() {
+        let mut d = Decoder::new();
+        let mut overlong = vec![0x90];
+        overlong.extend_from_slice(&[0x01; 30]);
+        overlong.push(TERMINATOR);
+        d.push(&overlong);
+        d.push(&ack(1, 2));
+        // Garbage after the overlong packet's terminator is garbage again.
+        d.push(&[0x05, 0x06]);
+        d.push(&completion(1, 2));
+        let got: Vec<_> = std::iter::from_fn(|| d.next_reply()).collect();
+        assert_eq!(
+            got,
+            vec![
+                Err(PacketError::BadLength { len: 17 }),
+                Ok(Reply::Ack { from: 1, socket: 2 }),
+                Err(PacketError::Garbage { skipped: 2 }),
+                Ok(Reply::Completion { from: 1, socket: 2 }),
+            ]
+        );
+    }
+
+    #[test]
+    fn results_dropped_past_the_queue_bound_are_reported() {
+        let mut d = Decoder::new();
+        for socket in 0..(MAX_READY + 10) {
+            d.push(&ack(1, (socket % 16) as u8));
+        }
+        assert_eq!(
+            d.next_reply(),
+            Some(Err(PacketError::Overflow { dropped: 10 }))
+        );
+        // Then the newest 64, oldest of them first, and nothing else.
+        let kept: Vec<_> = std::iter::from_fn(|| d.next_reply()).collect();
+        assert_eq!(kept.len(), MAX_READY);
+        assert_eq!(
+            kept[0],
+            Ok(Reply::Ack {
+                from: 1,
+                socket: 10
+            })
+        );
+        assert!(kept.iter().all(|r| r.is_ok()));
+        // The count is reported once.
+        d.push(&ack(1, 1));
+        assert_eq!(d.next_reply(), Some(Ok(Reply::Ack { from: 1, socket: 1 })));
     }
 
     #[test]
