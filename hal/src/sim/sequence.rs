@@ -108,9 +108,113 @@ pub enum SequenceError {
     /// Frames asked for (valid: 2..=1000).
     #[error("a sequence needs 2 to 1000 frames, got {0}")]
     BadLength(u32),
-    /// Setting name, its maximum, and the value asked for.
-    #[error("{0} must be a finite number from 0 to {1}, got {2}")]
-    BadValue(&'static str, f64, f64),
+    /// Setting name, the range it must lie in, and the value asked for.
+    #[error("{0} must be a finite number {1}, got {2}")]
+    BadValue(&'static str, Bounds, f64),
+    /// The late drop's frame, and the sequence's length: it would never land.
+    #[error("late_drop.frame must be below the sequence's {1} frames, got {0}")]
+    LateDropAfterEnd(u32, u32),
+}
+
+/// The range a spec's setting must lie in.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Bounds {
+    /// Lower bound.
+    pub min: f64,
+    /// Whether the lower bound itself is excluded (a gain or interval of 0
+    /// makes black frames or a frozen scene, not a sequence).
+    pub above_min: bool,
+    /// Upper bound, included.
+    pub max: f64,
+}
+
+impl Bounds {
+    fn contains(&self, v: f64) -> bool {
+        v.is_finite() && (v > self.min || (!self.above_min && v == self.min)) && v <= self.max
+    }
+}
+
+impl std::fmt::Display for Bounds {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        if self.above_min {
+            write!(f, "above {} and at most {}", self.min, self.max)
+        } else {
+            write!(f, "from {} to {}", self.min, self.max)
+        }
+    }
+}
+
+fn check(name: &'static str, v: f64, bounds: Bounds) -> Result<(), SequenceError> {
+    if bounds.contains(v) {
+        Ok(())
+    } else {
+        Err(SequenceError::BadValue(name, bounds, v))
+    }
+}
+
+/// `0..=max`.
+fn up_to(max: f64) -> Bounds {
+    Bounds {
+        min: 0.0,
+        above_min: false,
+        max,
+    }
+}
+
+/// `(0, max]`.
+fn positive_up_to(max: f64) -> Bounds {
+    Bounds {
+        min: 0.0,
+        above_min: true,
+        max,
+    }
+}
+
+/// `-limit..=limit`.
+fn within(limit: f64) -> Bounds {
+    Bounds {
+        min: -limit,
+        above_min: false,
+        max: limit,
+    }
+}
+
+/// Every setting of `spec` in its range, the scene's own settings aside
+/// (the scene checks those).
+fn validate(spec: &SequenceSpec) -> Result<(), SequenceError> {
+    if !(2..=1000).contains(&spec.frames) {
+        return Err(SequenceError::BadLength(spec.frames));
+    }
+    check("pan_deg magnitude", spec.pan_deg.abs(), up_to(30.0))?;
+    for p in &spec.positions {
+        check("position magnitude", p.abs(), up_to(30.0))?;
+    }
+    check("interval_s", spec.interval_s, positive_up_to(3600.0))?;
+    check("pan_error_deg", spec.pan_error_deg, up_to(2.0))?;
+    check("gain", spec.gain as f64, positive_up_to(4.0))?;
+    check("flicker", spec.flicker as f64, up_to(0.5))?;
+    check("drop_strength", spec.drop_strength as f64, up_to(1.0))?;
+    let (w, h) = (spec.scene.width as f64, spec.scene.height as f64);
+    for walker in &spec.walkers {
+        // Paths may start and end off the picture; they must be numbers.
+        check("walker x_px", walker.x_px, within(1e6))?;
+        check("walker feet_px", walker.feet_px, within(1e6))?;
+        check(
+            "walker height_px",
+            walker.height_px,
+            positive_up_to(4.0 * h),
+        )?;
+        check("walker velocity_px_s", walker.velocity_px_s, within(1e4))?;
+    }
+    if let Some(d) = spec.late_drop {
+        if d.frame >= spec.frames {
+            return Err(SequenceError::LateDropAfterEnd(d.frame, spec.frames));
+        }
+        check("late_drop.x", d.x, up_to(w - 1.0))?;
+        check("late_drop.y", d.y, up_to(h - 1.0))?;
+        check("late_drop.radius", d.radius, positive_up_to(200.0))?;
+    }
+    Ok(())
 }
 
 /// One frame of a sequence and everything known about it.
@@ -148,25 +252,7 @@ impl Sequence {
     /// Checks `spec` and builds its scenes; the per-frame pan errors and
     /// gains are drawn here, from the scene's seed.
     pub fn new(spec: SequenceSpec) -> Result<Sequence, SequenceError> {
-        if !(2..=1000).contains(&spec.frames) {
-            return Err(SequenceError::BadLength(spec.frames));
-        }
-        let check = |name, v: f64, max: f64| {
-            if v.is_finite() && (0.0..=max).contains(&v) {
-                Ok(())
-            } else {
-                Err(SequenceError::BadValue(name, max, v))
-            }
-        };
-        check("pan_deg magnitude", spec.pan_deg.abs(), 30.0)?;
-        for p in &spec.positions {
-            check("position magnitude", p.abs(), 30.0)?;
-        }
-        check("interval_s", spec.interval_s, 3600.0)?;
-        check("pan_error_deg", spec.pan_error_deg, 2.0)?;
-        check("gain", spec.gain as f64, 4.0)?;
-        check("flicker", spec.flicker as f64, 0.5)?;
-        check("drop_strength", spec.drop_strength as f64, 1.0)?;
+        validate(&spec)?;
         let mut cfg = spec.scene.clone();
         cfg.max_pan_deg = cfg
             .max_pan_deg
@@ -443,5 +529,135 @@ mod tests {
             Sequence::new(s),
             Err(SequenceError::BadValue("flicker", ..))
         ));
+    }
+
+    fn rejected(edit: impl Fn(&mut SequenceSpec)) -> SequenceError {
+        let mut s = small(4);
+        edit(&mut s);
+        Sequence::new(s).expect_err("the spec should be refused")
+    }
+
+    #[test]
+    fn a_zero_or_negative_gain_or_interval_is_refused_naming_the_field() {
+        for gain in [0.0, -0.5, f32::NAN, f32::INFINITY] {
+            let e = rejected(|s| s.gain = gain);
+            assert!(matches!(e, SequenceError::BadValue("gain", ..)), "{e}");
+            let line = e.to_string();
+            assert!(
+                line.starts_with("gain must be a finite number above 0"),
+                "{line}"
+            );
+            assert!(!line.contains('\n'), "{line}");
+        }
+        for interval in [0.0, -1.0, f64::NAN] {
+            let e = rejected(|s| s.interval_s = interval);
+            assert!(
+                matches!(e, SequenceError::BadValue("interval_s", ..)),
+                "{e}"
+            );
+        }
+        // The smallest positive values and the bounds themselves still film.
+        for (gain, interval) in [(1e-3, 1e-3), (4.0, 3600.0)] {
+            let mut s = small(2);
+            s.gain = gain;
+            s.interval_s = interval;
+            assert!(Sequence::new(s).is_ok(), "gain {gain}, interval {interval}");
+        }
+        // Zero stays allowed where zero means "none": no flicker, exact pans,
+        // clear water.
+        let mut s = small(2);
+        s.flicker = 0.0;
+        s.pan_error_deg = 0.0;
+        s.drop_strength = 0.0;
+        assert!(Sequence::new(s).is_ok());
+    }
+
+    #[test]
+    fn a_late_drop_or_walker_that_cannot_be_filmed_is_refused() {
+        let drop = LateDrop {
+            frame: 1,
+            x: 60.0,
+            y: 50.0,
+            radius: 7.0,
+        };
+        assert_eq!(
+            rejected(|s| s.late_drop = Some(LateDrop { frame: 4, ..drop })),
+            SequenceError::LateDropAfterEnd(4, 4)
+        );
+        let cases: [(&str, LateDrop); 5] = [
+            (
+                "late_drop.radius",
+                LateDrop {
+                    radius: 0.0,
+                    ..drop
+                },
+            ),
+            (
+                "late_drop.radius",
+                LateDrop {
+                    radius: f64::NAN,
+                    ..drop
+                },
+            ),
+            ("late_drop.x", LateDrop { x: 160.0, ..drop }),
+            (
+                "late_drop.x",
+                LateDrop {
+                    x: f64::NAN,
+                    ..drop
+                },
+            ),
+            ("late_drop.y", LateDrop { y: -1.0, ..drop }),
+        ];
+        for (field, bad) in cases {
+            let e = rejected(|s| s.late_drop = Some(bad));
+            assert!(
+                matches!(e, SequenceError::BadValue(f, ..) if f == field),
+                "{field}: {e}"
+            );
+        }
+        let walker = WalkerPath {
+            x_px: -40.0,
+            feet_px: 40.0,
+            height_px: 60.0,
+            velocity_px_s: 20.0,
+        };
+        let cases: [(&str, WalkerPath); 4] = [
+            (
+                "walker height_px",
+                WalkerPath {
+                    height_px: 0.0,
+                    ..walker
+                },
+            ),
+            (
+                "walker x_px",
+                WalkerPath {
+                    x_px: f64::INFINITY,
+                    ..walker
+                },
+            ),
+            (
+                "walker feet_px",
+                WalkerPath {
+                    feet_px: f64::NAN,
+                    ..walker
+                },
+            ),
+            (
+                "walker velocity_px_s",
+                WalkerPath {
+                    velocity_px_s: f64::NAN,
+                    ..walker
+                },
+            ),
+        ];
+        for (field, bad) in cases {
+            let e = rejected(|s| s.walkers = vec![walker, bad]);
+            assert!(
+                matches!(e, SequenceError::BadValue(f, ..) if f == field),
+                "{field}: {e}"
+            );
+        }
     }
 }
