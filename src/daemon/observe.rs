@@ -4,7 +4,7 @@
 //! capture: the latest frame is a [`watch`] slot, the stream of frames a
 //! bounded [`broadcast`] whose slow receivers skip ahead (`Lagged`).
 
-use super::output::FrameRecord;
+use super::output::{FrameRecord, Saved};
 use crate::events::{EventMessage, LensHealth};
 use image::{GrayImage, RgbImage};
 use std::sync::Arc;
@@ -28,10 +28,40 @@ pub struct Observed {
     pub noise: Option<Arc<GrayImage>>,
 }
 
+/// The newest frame whose image was saved. With `output.save = "events"`
+/// the latest frame shown may not be saved (yet: it may still be, from the
+/// pre-roll, several frames later); this names the one on disk.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SavedFrame {
+    pub cycle: u64,
+    pub sequence: u64,
+    /// Relative to the output directory, as in `frames.jsonl`.
+    pub file: String,
+    /// Capture time, RFC 3339, as in `frames.jsonl`.
+    pub time: String,
+    /// Why it was saved (`None` with `save = "all"`).
+    pub saved: Option<Saved>,
+}
+
+impl SavedFrame {
+    /// The saved frame a written record names; `None` if its image was not
+    /// saved.
+    pub fn of(record: &FrameRecord) -> Option<SavedFrame> {
+        Some(SavedFrame {
+            cycle: record.cycle,
+            sequence: record.sequence,
+            file: record.file.clone()?,
+            time: record.time.clone(),
+            saved: record.saved,
+        })
+    }
+}
+
 /// The write stage's side of the watching: cheap to clone, never blocks.
 #[derive(Debug, Clone)]
 pub struct Watchers {
     latest: Arc<watch::Sender<Option<Arc<Observed>>>>,
+    saved: Arc<watch::Sender<Option<SavedFrame>>>,
     frames: broadcast::Sender<Arc<Observed>>,
     /// What the events stage says: events as they begin, change and end,
     /// and the latest lens health.
@@ -49,6 +79,7 @@ impl Watchers {
     pub fn new(backlog: usize) -> Self {
         Watchers {
             latest: Arc::new(watch::Sender::new(None)),
+            saved: Arc::new(watch::Sender::new(None)),
             frames: broadcast::Sender::new(backlog.max(1)),
             events: broadcast::Sender::new(EVENT_BACKLOG),
             lens: Arc::new(watch::Sender::new(None)),
@@ -75,6 +106,17 @@ impl Watchers {
     /// The latest written frame (`None` before the first).
     pub fn latest(&self) -> watch::Receiver<Option<Arc<Observed>>> {
         self.latest.subscribe()
+    }
+
+    /// Says that `frame`'s image is now on disk (at once, or later from
+    /// the pre-roll).
+    pub fn publish_saved(&self, frame: SavedFrame) {
+        self.saved.send_replace(Some(frame));
+    }
+
+    /// The newest frame whose image was saved (`None` before the first).
+    pub fn newest_saved(&self) -> Option<SavedFrame> {
+        self.saved.borrow().clone()
     }
 
     /// Every written frame from now on, in order; a receiver that falls

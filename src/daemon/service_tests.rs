@@ -658,3 +658,46 @@ async fn watchers_see_every_written_frame_with_its_noise_mask() {
     let newest = latest.borrow().as_ref().map(|f| f.record.cycle);
     assert_eq!(newest, r.records.last().map(|x| x.cycle));
 }
+
+/// `output.save = "events"`: the watchers (the web view) are shown every
+/// frame, without a `file` while its image is not saved, and are told which
+/// frame's image is the newest on disk once the pre-roll saves it.
+#[tokio::test]
+async fn events_mode_watchers_see_which_frame_is_the_newest_saved() {
+    use crate::daemon::observe::SavedFrame;
+    use crate::daemon::output::{SaveMode, Saved};
+    let watchers = Watchers::new(64);
+    let mut frames = watchers.frames();
+    let mut setup = Setup {
+        watchers: watchers.clone(),
+        ..Setup::new(fast(), Some(12))
+    };
+    setup.live.output.save = SaveMode::Events;
+    assert_eq!(watchers.newest_saved(), None);
+    let r = run_with(setup, |_| {}, std::future::pending()).await;
+    // No movers: only the first frame, the keyframe, is saved, once the
+    // pre-roll is past it.
+    let saved: Vec<&FrameRecord> = r.records.iter().filter(|x| x.file.is_some()).collect();
+    assert_eq!(saved.len(), 1, "{:?}", r.records);
+    assert_eq!(saved[0].saved, Some(Saved::Keyframe));
+    assert!(r.records.len() > crate::daemon::saving::PRE_ROLL_FRAMES + 1);
+    assert_eq!(watchers.newest_saved(), SavedFrame::of(saved[0]));
+    let mut seen = Vec::new();
+    while let Ok(f) = frames.try_recv() {
+        seen.push(f.record.clone());
+    }
+    let unsaved_lines: Vec<FrameRecord> = r
+        .records
+        .iter()
+        .map(|x| FrameRecord {
+            file: None,
+            saved: None,
+            raw_file: None,
+            ..x.clone()
+        })
+        .collect();
+    assert_eq!(
+        seen, unsaved_lines,
+        "shown when taken, before the pre-roll decided: no file yet"
+    );
+}

@@ -5,7 +5,7 @@
 use super::WebState;
 use super::frames::{Kind, frame_id, frame_label};
 use super::metrics::{self, MetricsSnapshot};
-use crate::daemon::observe::Observed;
+use crate::daemon::observe::{Observed, SavedFrame};
 use axum::Router;
 use axum::extract::{Query, Request, State};
 use axum::http::{HeaderValue, StatusCode, header};
@@ -95,23 +95,12 @@ fn latest(state: &WebState) -> Option<Arc<Observed>> {
 /// The state shown on every refresh: counts, devices, the latest frame.
 fn live_status(state: &WebState) -> Value {
     let s = state.settings.counters.summary();
-    let frame = latest(state).map(|f| {
-        let r = &f.record;
-        json!({
-            "id": frame_label(frame_id(&f)),
-            "cycle": r.cycle,
-            "time": r.time,
-            "restored": r.restored,
-            "reason": r.reason,
-            "width": f.image.width(),
-            "height": f.image.height(),
-            "has_glass": f.noise.is_some(),
-            "noise_fraction": r.noise_fraction,
-            "commanded_pan_deg": r.commanded_pan_deg,
-            "estimated_pan_deg": r.estimated_pan_deg,
-            "movers": r.movers.iter().map(|m| m.bbox).collect::<Vec<_>>(),
-        })
-    });
+    let frame = latest(state).map(|f| frame_status(&f));
+    let newest_saved = state
+        .settings
+        .watchers
+        .newest_saved()
+        .map(|s| saved_status(&s));
     let t = state.tracked();
     json!({
         "camera": { "source": state.settings.camera, "up": s.camera_up() },
@@ -133,6 +122,41 @@ fn live_status(state: &WebState) -> Value {
             "latest": t.events.newest(1).first().map(|e| format!("{}:{}:{}", e.id, e.frames, e.end_time.is_some())),
         },
         "frame": frame,
+        "newest_saved": newest_saved,
+    })
+}
+
+/// The latest frame as the page shows it. `file` is null while its image
+/// is not saved: with `output.save = "events"` it waits in the pre-roll
+/// and may be saved a few frames later, or not at all; `newest_saved`
+/// names the newest frame on disk.
+fn frame_status(f: &Observed) -> Value {
+    let r = &f.record;
+    json!({
+        "id": frame_label(frame_id(f)),
+        "cycle": r.cycle,
+        "time": r.time,
+        "file": r.file,
+        "saved": r.saved,
+        "restored": r.restored,
+        "reason": r.reason,
+        "width": f.image.width(),
+        "height": f.image.height(),
+        "has_glass": f.noise.is_some(),
+        "noise_fraction": r.noise_fraction,
+        "commanded_pan_deg": r.commanded_pan_deg,
+        "estimated_pan_deg": r.estimated_pan_deg,
+        "movers": r.movers.iter().map(|m| m.bbox).collect::<Vec<_>>(),
+    })
+}
+
+/// The newest saved frame, named as the page names frames.
+fn saved_status(s: &SavedFrame) -> Value {
+    json!({
+        "id": frame_label((s.cycle, s.sequence)),
+        "file": s.file,
+        "time": s.time,
+        "saved": s.saved,
     })
 }
 
@@ -286,7 +310,40 @@ fn inside_output(relative: &str) -> Option<&std::path::Path> {
 
 #[cfg(test)]
 mod tests {
-    use super::inside_output;
+    use super::{frame_status, inside_output, saved_status};
+    use crate::daemon::observe::SavedFrame;
+    use crate::daemon::output::Saved;
+
+    #[test]
+    fn an_unsaved_frame_says_so_and_the_newest_saved_one_is_named() {
+        // The fixture's record names a file: as a frame saved at once.
+        let saved_now = crate::web::frames::tests::observed(3, 10, true);
+        assert_eq!(frame_status(&saved_now)["file"], "f");
+        let mut record = saved_now.record.clone();
+        record.file = None;
+        let waiting = crate::daemon::observe::Observed {
+            record,
+            wall_time: saved_now.wall_time,
+            image: saved_now.image.clone(),
+            raw: None,
+            noise: None,
+        };
+        let v = frame_status(&waiting);
+        assert!(v["file"].is_null(), "{v}");
+        assert!(v["saved"].is_null(), "{v}");
+        assert_eq!(v["id"], "c3-s6");
+        let newest = SavedFrame {
+            cycle: 2,
+            sequence: 4,
+            file: "2026-12-15/x-c000002-rotated.jpg".into(),
+            time: "2026-12-15T05:00:00.000Z".into(),
+            saved: Some(Saved::Keyframe),
+        };
+        let s = saved_status(&newest);
+        assert_eq!(s["id"], "c2-s4");
+        assert_eq!(s["file"], "2026-12-15/x-c000002-rotated.jpg");
+        assert_eq!(s["saved"], "keyframe");
+    }
 
     #[test]
     fn snapshot_paths_stay_inside_the_output_directory() {

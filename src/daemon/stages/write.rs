@@ -5,8 +5,8 @@
 
 use super::super::events_stage::EventsFeed;
 use super::super::notify::Notifier;
-use super::super::observe::{Observed, Watchers};
-use super::super::output::{OutFrame, SaveMode, Writer, rfc3339};
+use super::super::observe::{Observed, SavedFrame, Watchers};
+use super::super::output::{FrameRecord, OutFrame, SaveMode, Writer, rfc3339};
 use super::super::progress::progress_line;
 use super::super::rate_limit::RateLimit;
 use super::super::restorer::{Batch, Outcome};
@@ -67,12 +67,13 @@ pub fn run(mut writer: Writer, mut ctx: WriteContext) {
             let planned = writer.planned_file(&frame.record, frame.wall_time);
             let step = feed.track(&frame, &planned);
             // Shared, not copied, and only if somebody watches.
-            let shown = (ctx.watchers.watching() || feed.connected()).then(|| {
+            let mut shown = (ctx.watchers.watching() || feed.connected()).then(|| {
                 let mut record = frame.record.clone();
                 record.time = rfc3339(frame.wall_time);
-                // With save = "events" the image may still be saved from
-                // the pre-roll: only frames.jsonl says.
-                record.file = (settings.save == SaveMode::All).then(|| planned.clone());
+                // `file` once it is saved, below: with save = "events" a
+                // frame that waits in the pre-roll is shown without one (it
+                // may be saved later; the watchers' newest saved frame says).
+                record.file = None;
                 Observed {
                     record,
                     wall_time: frame.wall_time,
@@ -99,7 +100,14 @@ pub fn run(mut writer: Writer, mut ctx: WriteContext) {
             for (i, (f, fate)) in decided.into_iter().enumerate() {
                 let is_this_one = leaves_now && i == last;
                 match write_one(&mut writer, f, fate, &ctx, &mut log) {
-                    Written::Saved => wrote += 1,
+                    Written::Saved(record) => {
+                        wrote += 1;
+                        if let Some(o) = shown.as_mut().filter(|_| is_this_one) {
+                            o.record.file = record.file;
+                            o.record.raw_file = record.raw_file;
+                            o.record.saved = record.saved;
+                        }
+                    }
                     Written::Logged => {}
                     Written::Failed => this_one_failed |= is_this_one,
                 }
@@ -129,8 +137,8 @@ pub fn run(mut writer: Writer, mut ctx: WriteContext) {
 }
 
 enum Written {
-    /// The image and its line.
-    Saved,
+    /// The image and its line (the line as written).
+    Saved(FrameRecord),
     /// Only the line (the image is not saved).
     Logged,
     Failed,
@@ -147,7 +155,7 @@ fn write_one(
     let result = match fate {
         Fate::Save(why) => {
             frame.record.saved = why;
-            writer.write(frame).map(|_| Written::Saved)
+            writer.write(frame).map(Written::Saved)
         }
         Fate::Skip => writer
             .log_unsaved(frame.record, frame.wall_time)
@@ -155,7 +163,10 @@ fn write_one(
     };
     match result {
         Ok(written) => {
-            if matches!(written, Written::Saved) {
+            if let Written::Saved(record) = &written {
+                if let Some(saved) = SavedFrame::of(record) {
+                    ctx.watchers.publish_saved(saved);
+                }
                 ctx.shared.counters.bump(|s| {
                     if restored {
                         &mut s.written_restored

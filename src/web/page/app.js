@@ -85,7 +85,14 @@ function update(s) {
   }
   const f = s.frame;
   if (!f) return;
-  text("frame-id", f.id + (f.restored ? "" : " (unrestored: " + (f.reason || "?") + ")"));
+  // With output.save = "events" most frames are shown but not saved (one
+  // in the pre-roll may be saved a few frames later): say which one is.
+  const newest = s.newest_saved;
+  const onDisk = f.file ? "" : " \u2014 not saved" + (newest
+    ? "; newest saved: " + newest.id + (newest.saved ? " (" + newest.saved + ")" : "")
+    : " yet");
+  body.dataset.saved = f.file ? f.id : (newest ? newest.id : "");
+  text("frame-id", f.id + (f.restored ? "" : " (unrestored: " + (f.reason || "?") + ")") + onDisk);
   text("pan-angle", fixed(f.estimated_pan_deg, 2) + "\u00b0 / " + fixed(f.commanded_pan_deg, 2) + "\u00b0");
   if (s.lens && s.lens.coverage !== null) {
     text("coverage-now", (100 * s.lens.coverage).toFixed(1) + " %");
