@@ -466,12 +466,13 @@ impl Writer {
     /// Indexes the event snapshots (written by the events stage) again if
     /// the index is older than [`EVENTS_RESCAN`]: they count toward the
     /// limits like the frames.
-    fn refresh_event_files(&mut self) {
+    /// Returns whether it did.
+    fn refresh_event_files(&mut self) -> bool {
         if self
             .events_scanned
             .is_some_and(|t| t.elapsed() < EVENTS_RESCAN)
         {
-            return;
+            return false;
         }
         self.events_scanned = Some(std::time::Instant::now());
         let dir = self.dir.join(crate::events::tracker::SNAPSHOT_DIR);
@@ -492,6 +493,7 @@ impl Writer {
             .collect();
         found.sort_by_key(|f| f.captured);
         self.event_files = found.into();
+        true
     }
 
     /// Bytes of the two logs, which count toward `max_bytes`.
@@ -509,7 +511,7 @@ impl Writer {
         {
             return 0;
         }
-        self.refresh_event_files();
+        let rescanned = self.refresh_event_files();
         // The logs take their share of the byte budget first (they shrink
         // as the files they name go).
         let logs = self.log_bytes();
@@ -569,7 +571,15 @@ impl Writer {
             if let Err(e) = trim_log(&log, &deleted, Some(&rfc3339(until))) {
                 tracing::warn!(error = %e, "retention: cannot trim {}", log.display());
             }
-            // Events last seen before what went are trimmed with it.
+        }
+        // Events last seen before what went are trimmed with it, and those
+        // older than max_age whether or not a file of that age was left to
+        // delete (checked with the snapshot index, not on every write).
+        let aged = limits
+            .max_age
+            .filter(|a| rescanned && !a.is_zero())
+            .and_then(|a| now.checked_sub(a));
+        if let Some(until) = newest_deleted.max(aged) {
             let oldest = until
                 .duration_since(UNIX_EPOCH)
                 .map_or(0.0, |d| d.as_secs_f64());
@@ -1330,6 +1340,45 @@ mod tests {
         assert_eq!(log.lines().count(), 1, "{log}");
         assert!(log.contains("\"id\":\"new\""));
         assert_eq!(log_points_at_existing_files(dir.path()).len(), 2);
+    }
+
+    /// One policy bounds events.jsonl: the writer's retention. Past
+    /// max_age its events go even when no frame of theirs is left to
+    /// delete (the events stage keeps no clock of its own for it).
+    #[test]
+    fn retention_trims_events_past_max_age_with_no_frame_to_delete() {
+        use crate::daemon::events_stage::EVENTS_LOG;
+        let dir = tempfile::tempdir().unwrap();
+        // Now: a write applies retention at the real time.
+        let t = SystemTime::now();
+        let day = Duration::from_secs(86_400);
+        let mut lines = String::new();
+        for (id, when) in [("old", t - 2 * day), ("recent", t - day / 2)] {
+            let secs = when.duration_since(UNIX_EPOCH).unwrap().as_secs_f64();
+            lines.push_str(&format!(
+                "{{\"type\":\"end\",\"before\":null,\"after\":{{\"id\":\"{id}\",\"frame_time\":{secs},\"snapshot\":null}}}}\n"
+            ));
+        }
+        fs::write(dir.path().join(EVENTS_LOG), &lines).unwrap();
+        let mut w = Writer::open(
+            dir.path(),
+            settings(Limits {
+                max_age: Some(day),
+                ..Limits::default()
+            }),
+        )
+        .unwrap();
+        let rec = w.write(frame(0, t)).unwrap();
+        // Nothing of the old event's age is on disk: no file is deleted.
+        assert_eq!(w.apply_retention(t), 0);
+        assert!(dir.path().join(rec.file.unwrap()).exists());
+        let log = fs::read_to_string(dir.path().join(EVENTS_LOG)).unwrap();
+        assert_eq!(log.lines().count(), 1, "{log}");
+        assert!(log.contains("\"id\":\"recent\""), "{log}");
+        // Half a day later the recent one is past the age too.
+        assert_eq!(w.apply_retention(t + day / 2 + Duration::from_secs(1)), 0);
+        let log = fs::read_to_string(dir.path().join(EVENTS_LOG)).unwrap();
+        assert_eq!(log, "");
     }
 
     /// A volume of `capacity` bytes holding only the output directory.

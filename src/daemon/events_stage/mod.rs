@@ -55,9 +55,6 @@ pub struct EventsSettings {
     pub jpeg_quality: u8,
     /// No frame for this long: the camera is lost.
     pub camera_lost_after: Duration,
-    /// Events older than this are trimmed from `events.jsonl` (with their
-    /// snapshots); `None` keeps them.
-    pub max_age: Option<Duration>,
     pub hooks: HooksConfig,
     pub mqtt: Option<MqttConfig>,
     /// How often the restored frame goes to MQTT (the HA camera).
@@ -74,7 +71,6 @@ impl EventsSettings {
             dir: config.output.dir.clone(),
             jpeg_quality: config.output.jpeg_quality,
             camera_lost_after: Duration::from_secs_f64(config.events.camera_lost_after_s),
-            max_age: config.output.retention.limits().max_age,
             hooks: config.hooks.clone(),
             mqtt: config.mqtt.enabled.then(|| config.mqtt.clone()),
             frame_every: Duration::from_secs(5),
@@ -357,7 +353,6 @@ struct Worker {
     last_frame_sent: Option<Instant>,
     motion: bool,
     write_failed: Option<Instant>,
-    trimmed_at: Option<Instant>,
 }
 
 impl Worker {
@@ -387,12 +382,10 @@ impl Worker {
             last_frame_sent: None,
             motion: false,
             write_failed: None,
-            trimmed_at: None,
         }
     }
 
     fn run(mut self, inputs: Receiver<Input>) {
-        self.trim(SystemTime::now());
         while let Ok(input) = inputs.recv() {
             match input {
                 Input::Frame(frame, step) => self.frame(&frame, step),
@@ -423,12 +416,6 @@ impl Worker {
             && self.last_frame.elapsed() >= self.settings.camera_lost_after
         {
             self.set_state(CameraState::CameraLost);
-        }
-        if self
-            .trimmed_at
-            .is_none_or(|t| t.elapsed() >= Duration::from_secs(3600))
-        {
-            self.trim(now);
         }
     }
 
@@ -627,19 +614,6 @@ impl Worker {
             }
         }
     }
-
-    /// Trims events older than the retention's age from the log, with
-    /// their snapshots.
-    fn trim(&mut self, now: SystemTime) {
-        self.trimmed_at = Some(Instant::now());
-        let Some(max_age) = self.settings.max_age else {
-            return;
-        };
-        let oldest = unix_seconds(now) - max_age.as_secs_f64();
-        if let Err(e) = trim_events(&self.settings.dir, oldest) {
-            warn!(error = %e, "cannot trim {EVENTS_LOG}");
-        }
-    }
 }
 
 /// The box grown by `margin` of its size each side, clipped to the image.
@@ -654,7 +628,12 @@ pub fn crop_with_margin(image: &RgbImage, b: [u32; 4], margin: f64) -> RgbImage 
 }
 
 /// Removes from `events.jsonl` the events whose last frame is older than
-/// `oldest` (Unix seconds), and the snapshots of those that ended.
+/// `oldest` (Unix seconds), and the snapshots of those that ended. Only the
+/// writer's retention calls it (`output.retention`: by bytes, free space
+/// and age, one policy for everything wiperd writes). Lines are appended in
+/// frame order (an end line carries its event's last sighting, a little
+/// earlier), so the first line stands for the oldest: when it is not too
+/// old, nothing is read further and the rest waits for the next pass.
 pub fn trim_events(dir: &Path, oldest: f64) -> io::Result<()> {
     #[derive(serde::Deserialize)]
     struct Line {
@@ -674,14 +653,14 @@ pub fn trim_events(dir: &Path, oldest: f64) -> io::Result<()> {
         Err(e) if e.kind() == io::ErrorKind::NotFound => return Ok(()),
         Err(e) => return Err(e),
     };
-    let mut old = false;
+    let mut first = None;
     for line in io::BufReader::new(file).split(b'\n') {
-        if serde_json::from_slice::<Line>(&line?).is_ok_and(|l| l.after.frame_time < oldest) {
-            old = true;
+        if let Ok(l) = serde_json::from_slice::<Line>(&line?) {
+            first = Some(l.after.frame_time);
             break;
         }
     }
-    if !old {
+    if first.is_none_or(|t| t >= oldest) {
         return Ok(());
     }
     let file = std::fs::File::open(&log)?;
