@@ -138,7 +138,7 @@ pub fn run(mut writer: Writer, mut ctx: WriteContext) {
 
 enum Written {
     /// The image and its line (the line as written).
-    Saved(FrameRecord),
+    Saved(Box<FrameRecord>),
     /// Only the line (the image is not saved).
     Logged,
     Failed,
@@ -155,7 +155,7 @@ fn write_one(
     let result = match fate {
         Fate::Save(why) => {
             frame.record.saved = why;
-            writer.write(frame).map(Written::Saved)
+            writer.write(frame).map(|r| Written::Saved(Box::new(r)))
         }
         Fate::Skip => writer
             .log_unsaved(frame.record, frame.wall_time)
