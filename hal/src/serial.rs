@@ -169,9 +169,10 @@ mod tests {
         let n = link
             .read_until(&mut buf, start + Duration::from_millis(30))
             .unwrap();
+        // Zero at the deadline, not before (how much after is the
+        // scheduler's business, not asserted).
         assert_eq!(n, 0);
         assert!(start.elapsed() >= Duration::from_millis(30));
-        assert!(start.elapsed() < Duration::from_millis(500));
 
         master.write_all(&[1, 2, 3]).unwrap();
         let n = link

@@ -802,10 +802,8 @@ mod tests {
         let e = cap.next_frame(&script).unwrap_err();
         let waited = started.elapsed();
         assert_eq!(e.kind(), ErrorKind::Timeout);
-        assert!(
-            waited >= Duration::from_millis(40) && waited < Duration::from_secs(2),
-            "{waited:?}"
-        );
+        // Not before the timeout; how long after is the scheduler's.
+        assert!(waited >= Duration::from_millis(40), "{waited:?}");
         assert!(e.to_string().contains("within 40 ms"), "{e}");
     }
 

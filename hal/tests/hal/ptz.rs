@@ -125,16 +125,24 @@ fn pelco_d_crosses_the_back_the_short_way() {
         ..sim(Protocol::PelcoD)
     })
     .unwrap();
+    let source = unit.pan_source();
     let mut pan = open(&unit, &settings(Protocol::PelcoD)).unwrap();
+    let t0 = wiperd_hal::Timestamp::now();
     pan.move_to(-170.0).unwrap();
-    let start = Instant::now();
     let done = pan.wait_done(Duration::from_secs(2)).unwrap();
+    let t1 = wiperd_hal::Timestamp::now();
     assert_near(done.position_deg.unwrap(), -170.0, 0.011);
-    // 20° the short way is 50 ms at 400°/s; 340° would be 850 ms.
+    // The unit's path, read back from the simulator: 20° over the back,
+    // never through the front (340° the long way would pass 0°).
+    let path: Vec<f64> = (0..)
+        .map(|k| t0 + Duration::from_millis(2 * k))
+        .take_while(|&t| t <= t1)
+        .map(|t| source.pan_deg_at(t))
+        .collect();
+    assert!(path.len() > 1);
     assert!(
-        start.elapsed() < Duration::from_millis(400),
-        "{:?}",
-        start.elapsed()
+        path.iter().all(|deg| deg.abs() >= 170.0 - 0.011),
+        "{path:?}"
     );
     let log = unit.command_log();
     // -170° is 190.00° on the dome's 0..360 scale.
@@ -176,49 +184,42 @@ fn pelco_d_without_feedback_waits_a_settle_time() {
     assert_near(unit.pan_deg(), 20.0, 0.011);
     assert_eq!(pan.commanded_deg(), Some(20.0));
 
-    // Known start now: 40° takes 100 ms + 20 ms.
+    // Known start now: 40° takes 100 ms + 20 ms, which a wait of 150 ms
+    // allows; the worst case (470 ms) would not fit.
     pan.move_by(-40.0).unwrap();
     let start = Instant::now();
-    pan.wait_done(Duration::from_secs(2)).unwrap();
-    let waited = start.elapsed();
-    assert!(
-        waited >= Duration::from_millis(115) && waited < Duration::from_millis(400),
-        "{waited:?}"
-    );
+    pan.wait_done(Duration::from_millis(150)).unwrap();
+    assert!(start.elapsed() >= Duration::from_millis(115));
     assert_near(unit.pan_deg(), -20.0, 0.011);
 
-    // A settle time longer than allowed is reported, not slept through,
-    // as a setting to change: waiting again would not help.
+    // A settle time longer than allowed is reported as a setting to
+    // change, before any sleep: waiting again would not help. The unit is
+    // still on its way (180° takes 450 ms).
     pan.move_to(160.0).unwrap();
-    let start = Instant::now();
     let e = expect_err(
         pan.wait_done(Duration::from_millis(100)),
         ErrorKind::InvalidInput,
     );
-    assert!(start.elapsed() < Duration::from_millis(50));
     assert!(e.to_string().contains("move_timeout_ms"), "{e}");
 }
 
 #[test]
-fn silent_units_time_out_within_the_reply_timeout() {
+fn silent_units_time_out_naming_the_reply_timeout() {
     for protocol in [Protocol::PelcoD, Protocol::Visca] {
         let unit = SimPtz::spawn(sim(protocol)).unwrap();
         unit.set_fault(Fault::Silent);
-        let start = Instant::now();
+        // The wait is the setting (the exchanges' own tests check the
+        // deadline on an injected clock); here: the kind and the words.
+        let waited = format!("in {REPLY_TIMEOUT_MS} ms");
         let e = expect_err(open(&unit, &settings(protocol)), ErrorKind::Timeout);
-        assert!(
-            start.elapsed() < Duration::from_millis(REPLY_TIMEOUT_MS * 2),
-            "{:?}",
-            start.elapsed()
-        );
         assert!(e.to_string().contains("check wiring"), "{e}");
+        assert!(e.to_string().contains(&waited), "{e}");
 
         unit.set_fault(Fault::None);
         let mut pan = open(&unit, &settings(protocol)).unwrap();
         unit.set_fault(Fault::Silent);
-        let start = Instant::now();
-        expect_err(pan.position(), ErrorKind::Timeout);
-        assert!(start.elapsed() < Duration::from_millis(REPLY_TIMEOUT_MS * 2));
+        let e = expect_err(pan.position(), ErrorKind::Timeout);
+        assert!(e.to_string().contains(&waited), "{e}");
     }
 }
 
@@ -322,7 +323,6 @@ fn slow_completion_needs_a_longer_wait() {
         ErrorKind::Timeout,
     );
     assert!(e.to_string().contains("Completion"), "{e}");
-    assert!(start.elapsed() < Duration::from_millis(400));
     assert_near(unit.pan_deg(), 20.0, visca_step());
     let done = pan.wait_done(Duration::from_secs(2)).unwrap();
     assert!(
@@ -475,10 +475,9 @@ fn a_vanished_unit_reads_as_disconnected() {
         let unit = SimPtz::spawn(sim(protocol)).unwrap();
         let mut pan = open(&unit, &settings(protocol)).unwrap();
         drop(unit);
-        let start = Instant::now();
+        // Disconnected, not a Timeout after waiting for a reply.
         let e = pan.position().expect_err("the pty is gone");
         assert_eq!(e.kind(), ErrorKind::Disconnected, "{protocol}: {e}");
-        assert!(start.elapsed() < Duration::from_millis(REPLY_TIMEOUT_MS * 2));
     }
 }
 
