@@ -9,6 +9,9 @@
 #   deploy/build-deps.sh --vm   also what the VM suite (tests/vm/run) needs:
 #                               QEMU, mmdebstrap (the guest's root file
 #                               system), cpio, e2fsprogs and kmod (its images)
+#   deploy/build-deps.sh --deploy
+#                               also what deploy/ci-check.sh needs: systemd
+#                               (systemd-analyze) and procps (/bin/kill)
 set -eu
 
 # chromium: the web view's test drives it headless (tests/integration/web.rs);
@@ -18,7 +21,8 @@ packages="libclang-dev pkg-config mosquitto mosquitto-clients chromium fonts-dej
 case "${1:-}" in
     "") ;;
     --vm) packages="$packages qemu-system-x86 mmdebstrap cpio e2fsprogs kmod" ;;
-    *) echo "build-deps: unknown option '$1' (try --vm)" >&2; exit 2 ;;
+    --deploy) packages="$packages systemd procps" ;;
+    *) echo "build-deps: unknown option '$1' (try --vm or --deploy)" >&2; exit 2 ;;
 esac
 
 missing=""

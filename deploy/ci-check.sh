@@ -30,22 +30,9 @@ ok() { echo "ci-check: ok: $*"; }
 
 # systemd-analyze ships in Debian's `systemd` package (--offline needs 250+);
 # the units' ExecReload= runs /bin/kill, from `procps`, and verify checks it.
-missing=""
-command -v systemd-analyze >/dev/null 2>&1 || missing="$missing systemd"
-[ -x /bin/kill ] || missing="$missing procps"
-if [ -n "$missing" ]; then
-    if [ "$(id -u)" -eq 0 ]; then
-        as_root=""
-    elif command -v sudo >/dev/null 2>&1; then
-        as_root="sudo"
-    else
-        echo "ci-check: missing packages:$missing; install them (needs root)" >&2
-        exit 1
-    fi
-    echo "ci-check: installing$missing" >&2
-    $as_root env DEBIAN_FRONTEND=noninteractive apt-get update -qq
-    # shellcheck disable=SC2086 # word splitting of the package list is intended
-    $as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $missing
+# The project's one installer puts them in.
+if ! command -v systemd-analyze >/dev/null 2>&1 || [ ! -x /bin/kill ]; then
+    deploy/build-deps.sh --deploy
 fi
 
 if [ -z "${WIPERD_BIN:-}" ]; then

@@ -97,22 +97,26 @@ struct EvalReport<'a> {
     seconds: f64,
 }
 
+/// `--sheet i` names one of the suite's `count` items (a `what`).
+fn check_sheet(sheet: Option<usize>, count: usize, what: &str) -> Result<(), Failure> {
+    match sheet {
+        Some(i) if i >= count => Err(Failure::new(
+            Failure::USAGE,
+            format!(
+                "--sheet {i} is not a {what}: the suite has {what}s 0 to {}",
+                count.saturating_sub(1)
+            ),
+        )),
+        _ => Ok(()),
+    }
+}
+
 pub fn run_eval(args: EvalArgs) -> Result<(), Failure> {
     if args.sequences {
         return run_sequence_eval(args);
     }
     let specs = suite::suite(args.quick);
-    if let Some(i) = args.sheet
-        && i >= specs.len()
-    {
-        return Err(Failure::new(
-            Failure::USAGE,
-            format!(
-                "--sheet {i} is not a pair: the suite has pairs 0 to {}",
-                specs.len() - 1
-            ),
-        ));
-    }
+    check_sheet(args.sheet, specs.len(), "pair")?;
     let started = Instant::now();
     let progress = std::io::stderr().is_terminal();
     let mut results = Vec::with_capacity(specs.len());
@@ -495,17 +499,7 @@ struct SequenceReport<'a> {
 
 fn run_sequence_eval(args: EvalArgs) -> Result<(), Failure> {
     let specs = sequences::suite(args.quick);
-    if let Some(i) = args.sheet
-        && i >= specs.len()
-    {
-        return Err(Failure::new(
-            Failure::USAGE,
-            format!(
-                "--sheet {i} is not a sequence: the suite has sequences 0 to {}",
-                specs.len() - 1
-            ),
-        ));
-    }
+    check_sheet(args.sheet, specs.len(), "sequence")?;
     let started = Instant::now();
     let progress = std::io::stderr().is_terminal();
     let kinds = sequences::RestorerKind::ALL;
@@ -604,4 +598,27 @@ fn run_sequence_eval(args: EvalArgs) -> Result<(), Failure> {
         )));
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_sheet_past_the_suite_is_a_usage_error_naming_the_range() {
+        assert_eq!(check_sheet(None, 3, "pair"), Ok(()));
+        assert_eq!(check_sheet(Some(2), 3, "pair"), Ok(()));
+        assert_eq!(
+            check_sheet(Some(3), 3, "pair"),
+            Err(Failure::new(
+                Failure::USAGE,
+                "--sheet 3 is not a pair: the suite has pairs 0 to 2"
+            ))
+        );
+        let e = check_sheet(Some(9), 7, "sequence").unwrap_err();
+        assert_eq!(
+            e.message,
+            "--sheet 9 is not a sequence: the suite has sequences 0 to 6"
+        );
+    }
 }

@@ -588,28 +588,35 @@ fn missing_devices_are_a_usage_error() {
     );
 }
 
+/// `wiperd --simulate` writing to `out` as `config` says, stdout discarded.
+fn spawn_simulated(out: &Path, config: &Path, stderr: Stdio) -> std::process::Child {
+    Command::new(WIPERD)
+        .args(["--simulate", "--output"])
+        .arg(out)
+        .arg("--config")
+        .arg(config)
+        .stdout(Stdio::null())
+        .stderr(stderr)
+        .spawn()
+        .unwrap()
+}
+
+/// Waits until `out`'s log has `n` lines; fails once `give_up` has passed
+/// since `start` (a run that writes nothing, not a speed check).
+fn wait_for_lines(out: &Path, n: usize, start: Instant, give_up: Duration) {
+    while read_log(out).len() < n {
+        assert!(start.elapsed() < give_up, "no frames written");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
 #[test]
 fn sigterm_stops_within_5_s_leaving_no_partial_file() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("out");
     let config = write_config(dir.path(), "");
-    let mut child = Command::new(WIPERD)
-        .args(["--simulate", "--output"])
-        .arg(&out)
-        .arg("--config")
-        .arg(&config)
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let start = Instant::now();
-    while read_log(&out).len() < 3 {
-        assert!(
-            start.elapsed() < Duration::from_secs(20),
-            "no frames written"
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    let mut child = spawn_simulated(&out, &config, Stdio::piped());
+    wait_for_lines(&out, 3, Instant::now(), Duration::from_secs(20));
     // Writes happen every cycle; signal right when one is likely under way.
     std::thread::sleep(Duration::from_millis(37));
     // SAFETY: kill(2) on our own child's pid.
@@ -634,25 +641,9 @@ fn sighup_reloads_the_pan_angle() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("out");
     let config = write_config(dir.path(), "");
-    let mut child = Command::new(WIPERD)
-        .args(["--simulate", "--output"])
-        .arg(&out)
-        .arg("--config")
-        .arg(&config)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut child = spawn_simulated(&out, &config, Stdio::null());
     let start = Instant::now();
-    let wait = |n: usize| {
-        while read_log(&out).len() < n {
-            assert!(
-                start.elapsed() < Duration::from_secs(30),
-                "no frames written"
-            );
-            std::thread::sleep(Duration::from_millis(20));
-        }
-    };
+    let wait = |n: usize| wait_for_lines(&out, n, start, Duration::from_secs(30));
     wait(2);
     std::fs::write(&config, format!("{SIM_TOML}\n[pan]\nangle_deg = 3.0\n")).unwrap();
     // SAFETY: kill(2) on our own child's pid.

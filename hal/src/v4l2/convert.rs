@@ -213,6 +213,10 @@ pub fn rgb3_copy_strided(
     Ok(())
 }
 
+/// The DC tables' values, the same for luminance and chrominance (the
+/// difference categories 0..=11).
+const DC_VALUES: [u8; 12] = [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11];
+
 /// The standard Huffman tables of JPEG (ITU-T T.81 Annex K.3): per table,
 /// its class/id byte, the count of codes of each length 1..=16, the values.
 ///
@@ -225,7 +229,7 @@ const STD_HUFFMAN_TABLES: [(u8, [u8; 16], &[u8]); 4] = [
     (
         0x00,
         [0, 1, 5, 1, 1, 1, 1, 1, 1, 0, 0, 0, 0, 0, 0, 0],
-        &[0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11],
+        &DC_VALUES,
     ),
     // K.5: luminance AC.
     (
@@ -250,7 +254,7 @@ const STD_HUFFMAN_TABLES: [(u8, [u8; 16], &[u8]); 4] = [
     (
         0x01,
         [0, 3, 1, 1, 1, 1, 1, 1, 1, 1, 1, 0, 0, 0, 0, 0],
-        &[0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11],
+        &DC_VALUES,
     ),
     // K.6: chrominance AC.
     (

@@ -510,6 +510,13 @@ pub struct Packet {
 }
 
 impl Packet {
+    /// A packet begun by its header byte.
+    fn starting(header: u8) -> Packet {
+        let mut bytes = [0; MAX_PACKET_LEN];
+        bytes[0] = header;
+        Packet { bytes, len: 1 }
+    }
+
     /// The packet's bytes, header to terminator.
     pub fn as_bytes(&self) -> &[u8] {
         &self.bytes[..self.len]
@@ -582,12 +589,7 @@ impl Decoder {
             (None, b) if b & 0x80 == 0 => self.garbage += 1,
             (None, b) => {
                 self.flush_garbage();
-                let mut p = Packet {
-                    bytes: [0; MAX_PACKET_LEN],
-                    len: 1,
-                };
-                p.bytes[0] = b;
-                self.current = Some(p);
+                self.current = Some(Packet::starting(b));
             }
             (Some(p), TERMINATOR) => {
                 if p.len < MAX_PACKET_LEN {
@@ -607,12 +609,7 @@ impl Decoder {
                 // A new header: the packet so far was cut short.
                 let len = p.len;
                 self.emit(Err(PacketError::BadLength { len }));
-                let mut p = Packet {
-                    bytes: [0; MAX_PACKET_LEN],
-                    len: 1,
-                };
-                p.bytes[0] = b;
-                self.current = Some(p);
+                self.current = Some(Packet::starting(b));
             }
             (Some(p), b) => {
                 if p.len < MAX_PACKET_LEN - 1 {
