@@ -48,7 +48,8 @@ pub struct FitSettings {
 pub struct Fitted {
     pub model: Model,
     /// Standard deviations of f (px), k1 and each pan (radians; 0 for the
-    /// anchor), from the normal matrix.
+    /// anchor): the sandwich covariance, its residuals clustered by scene
+    /// block (see [`clustered_meat`]).
     pub focal_sigma: f64,
     pub k1_sigma: f64,
     pub pan_sigmas: Vec<f64>,
@@ -149,6 +150,53 @@ fn cost(m: &Model, obs: &[Observation], s: &FitSettings) -> f64 {
         .sum()
 }
 
+/// One observation's part in the normal equations: the residual, its
+/// Huber weight and length, and its Jacobian's non-zero columns (unknown
+/// index, d residual / d unknown).
+struct Linearised {
+    r: (f64, f64),
+    w: f64,
+    e: f64,
+    cols: Vec<(usize, (f64, f64))>,
+}
+
+impl Linearised {
+    /// This observation's w·Jᵀr, added into `g`.
+    fn add_gradient(&self, g: &mut DVector<f64>) {
+        for &(i, ji) in &self.cols {
+            g[i] += self.w * (ji.0 * self.r.0 + ji.1 * self.r.1);
+        }
+    }
+}
+
+/// `o` linearised at `m`; `None` where the model cannot map it.
+fn linearise(m: &Model, o: &Observation, s: &FitSettings, layout: &Layout) -> Option<Linearised> {
+    let df = 1e-4 * m.focal_px;
+    let (dk, dp) = (1e-6, 1e-7);
+    let r = residual(m, o, s.centre)?;
+    let e = r.0.hypot(r.1);
+    let w = huber_weight(e, s.huber);
+    // Central differences of the residual in each unknown it depends on.
+    let diff = |change: &dyn Fn(&mut Model, f64), h: f64| -> Option<(f64, f64)> {
+        let (mut p, mut q) = (m.clone(), m.clone());
+        change(&mut p, h);
+        change(&mut q, -h);
+        let (rp, rq) = (residual(&p, o, s.centre)?, residual(&q, o, s.centre)?);
+        Some(((rp.0 - rq.0) / (2.0 * h), (rp.1 - rq.1) / (2.0 * h)))
+    };
+    let mut cols: Vec<(usize, (f64, f64))> = Vec::with_capacity(4);
+    cols.push((0, diff(&|m, h| m.focal_px += h, df)?));
+    if layout.free_k1 {
+        cols.push((1, diff(&|m, h| m.k1 += h, dk)?));
+    }
+    for frame in [o.a, o.b] {
+        if let Some(i) = layout.pan_index[frame] {
+            cols.push((i, diff(&|m, h| m.pans_rad[frame] += h, dp)?));
+        }
+    }
+    Some(Linearised { r, w, e, cols })
+}
+
 /// The weighted normal equations JᵀWJ, JᵀWr, and Σ w·e² with the count of
 /// residual components used.
 fn normal_equations(
@@ -162,55 +210,72 @@ fn normal_equations(
     let mut g = DVector::<f64>::zeros(n);
     let mut weighted = 0.0;
     let mut used = 0;
-    let df = 1e-4 * m.focal_px;
-    let (dk, dp) = (1e-6, 1e-7);
-    for o in obs {
-        let Some(r) = residual(m, o, s.centre) else {
-            continue;
-        };
-        let e = r.0.hypot(r.1);
-        let w = huber_weight(e, s.huber);
-        // Central differences of the residual in each unknown it depends on.
-        let diff = |change: &dyn Fn(&mut Model, f64), h: f64| -> Option<(f64, f64)> {
-            let (mut p, mut q) = (m.clone(), m.clone());
-            change(&mut p, h);
-            change(&mut q, -h);
-            let (rp, rq) = (residual(&p, o, s.centre)?, residual(&q, o, s.centre)?);
-            Some(((rp.0 - rq.0) / (2.0 * h), (rp.1 - rq.1) / (2.0 * h)))
-        };
-        let mut cols: Vec<(usize, (f64, f64))> = Vec::with_capacity(4);
-        let Some(jf) = diff(&|m, h| m.focal_px += h, df) else {
-            continue;
-        };
-        cols.push((0, jf));
-        if layout.free_k1 {
-            let Some(jk) = diff(&|m, h| m.k1 += h, dk) else {
-                continue;
-            };
-            cols.push((1, jk));
-        }
-        let mut ok = true;
-        for frame in [o.a, o.b] {
-            if let Some(i) = layout.pan_index[frame] {
-                match diff(&|m, h| m.pans_rad[frame] += h, dp) {
-                    Some(j) => cols.push((i, j)),
-                    None => ok = false,
-                }
+    for l in obs.iter().filter_map(|o| linearise(m, o, s, layout)) {
+        l.add_gradient(&mut g);
+        for &(i, ji) in &l.cols {
+            for &(k, jk) in &l.cols {
+                a[(i, k)] += l.w * (ji.0 * jk.0 + ji.1 * jk.1);
             }
         }
-        if !ok {
-            continue;
-        }
-        for &(i, ji) in &cols {
-            g[i] += w * (ji.0 * r.0 + ji.1 * r.1);
-            for &(k, jk) in &cols {
-                a[(i, k)] += w * (ji.0 * jk.0 + ji.1 * jk.1);
-            }
-        }
-        weighted += w * e * e;
+        weighted += l.w * l.e * l.e;
         used += 2;
     }
     (a, g, weighted, used)
+}
+
+/// Side of the scene blocks whose matches share their errors, pixels.
+const SCENE_BLOCK_PX: f64 = 32.0;
+
+/// Which block of the scene an observation's point lies in: its azimuth
+/// (the frame's pan plus the point's angle off the axis) and height, in
+/// blocks of [`SCENE_BLOCK_PX`].
+fn scene_block(m: &Model, o: &Observation, s: &FitSettings) -> (i64, i64) {
+    let azimuth = m.pans_rad[o.a] + ((o.c.in_a.0 - s.centre.0) / m.focal_px).atan();
+    (
+        (azimuth * m.focal_px / SCENE_BLOCK_PX).floor() as i64,
+        (o.c.in_a.1 / SCENE_BLOCK_PX).floor() as i64,
+    )
+}
+
+/// The middle of the sandwich covariance A⁻¹·B·A⁻¹, clustered by scene
+/// block: B = Σ over blocks of (Σ w·Jᵀr)(Σ w·Jᵀr)ᵀ, times G/(G−1) for G
+/// blocks.
+///
+/// Why clustered: the same patch of scene is matched in every pair of
+/// frames that sees it, and its texture biases each of those matches
+/// alike (sub-pixel interpolation, a corner that is not a point), so its
+/// residuals are not independent. Treating them as independent, as
+/// σ²·A⁻¹ does, counted one patch's error a dozen times as a dozen
+/// measurements: the sigmas came out about half what the spread of the
+/// estimates over simulated seeds is.
+fn clustered_meat(
+    m: &Model,
+    obs: &[Observation],
+    s: &FitSettings,
+    layout: &Layout,
+) -> Option<DMatrix<f64>> {
+    let n = layout.len;
+    let mut blocks: std::collections::HashMap<(i64, i64), DVector<f64>> =
+        std::collections::HashMap::new();
+    for o in obs {
+        if let Some(l) = linearise(m, o, s, layout) {
+            l.add_gradient(
+                blocks
+                    .entry(scene_block(m, o, s))
+                    .or_insert_with(|| DVector::zeros(n)),
+            );
+        }
+    }
+    let groups = blocks.len();
+    // Fewer blocks than unknowns cannot estimate their spread.
+    if groups <= n {
+        return None;
+    }
+    let mut meat = DMatrix::<f64>::zeros(n, n);
+    for g in blocks.values() {
+        meat += g * g.transpose();
+    }
+    Some(meat * (groups as f64 / (groups - 1) as f64))
 }
 
 /// Observations within this many Huber thresholds of the model are inliers;
@@ -322,10 +387,17 @@ fn finish(
     iterations: usize,
 ) -> Result<Fitted, FitFailure> {
     let (a, _, weighted, used) = normal_equations(&m, obs, s, layout);
-    let dof = used.saturating_sub(layout.len).max(1) as f64;
-    let variance = weighted / dof;
     let inverse = a.try_inverse().ok_or(FitFailure::Singular)?;
-    let sigma = |i: usize| (variance * inverse[(i, i)]).max(0.0).sqrt();
+    let covariance = match clustered_meat(&m, obs, s, layout) {
+        Some(meat) => &inverse * meat * &inverse,
+        None => {
+            // Too few blocks to cluster: the independent estimate, which
+            // is then all there is.
+            let dof = used.saturating_sub(layout.len).max(1) as f64;
+            &inverse * (weighted / dof)
+        }
+    };
+    let sigma = |i: usize| covariance[(i, i)].max(0.0).sqrt();
     let focal_sigma = sigma(0);
     let k1_sigma = if layout.free_k1 { sigma(1) } else { 0.0 };
     if !(focal_sigma.is_finite() && k1_sigma.is_finite()) {
@@ -446,6 +518,67 @@ mod tests {
         }
         assert!(f.inliers < obs.len(), "the outliers stay outliers");
         assert!(f.rms_px < 0.01, "{}", f.rms_px);
+    }
+
+    /// A value in [-1, 1) from `key`, the same for the same key.
+    fn noise(key: u64) -> f64 {
+        let mut x = key.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0xD1B5_4A32_D192_ED03;
+        x ^= x >> 31;
+        x = x.wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        x ^= x >> 29;
+        (x >> 11) as f64 / (1u64 << 52) as f64 - 1.0
+    }
+
+    /// The sandwich's clusters: matching errors shared by every match of
+    /// one scene block make sigmas larger than errors of the same size
+    /// drawn per match, which the independent formula could not tell apart.
+    #[test]
+    fn errors_shared_by_a_scene_block_widen_the_sigmas() {
+        let truth = Model {
+            focal_px: 600.0,
+            k1: -0.05,
+            pans_rad: [0.0, 3.0, -3.0, 6.0, -6.0]
+                .iter()
+                .map(|d: &f64| d.to_radians())
+                .collect(),
+        };
+        let s = settings(0);
+        let exact = synthetic(&truth, s.centre, 0);
+        let noisy = |shared: bool| -> Vec<Observation> {
+            exact
+                .iter()
+                .enumerate()
+                .map(|(i, o)| {
+                    let (bx, by) = scene_block(&truth, o, &s);
+                    let key = if shared {
+                        ((bx + 1000) as u64) << 20 | by as u64
+                    } else {
+                        i as u64 + (1 << 40)
+                    };
+                    let mut o = *o;
+                    o.c.in_b.0 += 0.3 * noise(2 * key);
+                    o.c.in_b.1 += 0.3 * noise(2 * key + 1);
+                    o
+                })
+                .collect()
+        };
+        let independent = fit(&noisy(false), &truth, &s).unwrap();
+        let shared = fit(&noisy(true), &truth, &s).unwrap();
+        // The same size of error...
+        let ratio = shared.rms_px / independent.rms_px;
+        assert!((0.8..1.25).contains(&ratio), "{ratio}");
+        // ...counted once a block, not once a match: a block holds a few
+        // matches (one scene point seen in several pairs), so its sigmas
+        // are larger by about the root of that.
+        assert!(
+            shared.focal_sigma > 1.5 * independent.focal_sigma,
+            "{} vs {}",
+            shared.focal_sigma,
+            independent.focal_sigma
+        );
+        assert!(shared.k1_sigma > 1.5 * independent.k1_sigma);
+        // And the truth is within a few of the wider sigmas.
+        assert!((shared.model.focal_px - 600.0).abs() < 4.0 * shared.focal_sigma);
     }
 
     #[test]

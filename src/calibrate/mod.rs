@@ -579,6 +579,17 @@ mod tests {
     /// Frames of a simulated lens at `pans` (commanded), the true pans off
     /// by `miss` degrees each.
     fn filmed(f: f64, k1: f64, pans: &[f64], miss: &[f64], drops: u32) -> Vec<RgbImage> {
+        filmed_seeded(f, k1, pans, miss, drops, 7)
+    }
+
+    fn filmed_seeded(
+        f: f64,
+        k1: f64,
+        pans: &[f64],
+        miss: &[f64],
+        drops: u32,
+        seed: u64,
+    ) -> Vec<RgbImage> {
         let scene = Scene::new(SceneConfig {
             photo: Photo::China,
             width: 640,
@@ -590,14 +601,16 @@ mod tests {
             mud: drops / 2,
             walkers: 1,
             max_pan_deg: 11.0,
-            seed: 7,
+            seed,
             ..SceneConfig::default()
         })
         .unwrap();
         pans.iter()
             .zip(miss.iter().cycle())
             .enumerate()
-            .map(|(k, (p, m))| scene.render_image(p + m, k as f64 * 0.5, 1.0, 100 + k as u64))
+            .map(|(k, (p, m))| {
+                scene.render_image(p + m, k as f64 * 0.5, 1.0, seed * 100 + k as u64)
+            })
             .collect()
     }
 
@@ -669,6 +682,31 @@ mod tests {
             run(&mixed, &[0.0, 5.0]).unwrap_err().kind(),
             CalibErrorKind::BadInput
         );
+    }
+
+    /// The sigmas are honest: over simulated recordings of several lenses,
+    /// seeds and pan misses, the truth lies within two sigmas of the
+    /// estimate for most of f and k1 (independent residuals put it there
+    /// in 11 of 16, their sigmas about half the estimates' spread).
+    #[test]
+    fn the_truth_lies_within_two_sigma_over_simulated_seeds() {
+        let pans = [0.0, 3.0, -3.0, 6.0, -6.0, 10.0, -10.0];
+        let mut z = Vec::new();
+        for seed in 1..=8u64 {
+            let miss: Vec<f64> = (0..7)
+                .map(|k| 0.1 * (((seed * 7 + k) % 5) as f64 - 2.0))
+                .collect();
+            let (f, k1) = (420.0 + 20.0 * seed as f64, -0.04 - 0.01 * seed as f64);
+            let images = filmed_seeded(f, k1, &pans, &miss, 6, seed);
+            let e = run(&images, &pans).unwrap();
+            let l = &e.lens;
+            z.push((l.focal_px - f) / l.focal_px_sigma);
+            z.push((l.k1_fitted - k1) / l.k1_sigma);
+        }
+        let within = z.iter().filter(|z| z.abs() <= 2.0).count();
+        assert!(within >= 12, "{within} of 16 within 2 sigma: {z:.2?}");
+        let rms = (z.iter().map(|z| z * z).sum::<f64>() / z.len() as f64).sqrt();
+        assert!(rms < 1.6, "RMS z {rms:.2}: {z:.2?}");
     }
 
     #[test]
