@@ -33,6 +33,12 @@ pub const GHOST_AGREE_L1: f32 = 12.0;
 /// walker overlaps himself from frame to frame, but his leading and
 /// trailing edges, and the limbs that swing, do not.
 pub const GHOST_REGION_FRACTION: f64 = 0.85;
+/// Disagreement with the model (as [`MOVING_L1`]) from which a pixel
+/// joins a moving region that holds a pixel beyond [`MOVING_L1`]: an
+/// object's parts that look like the scene behind them (clothes on a
+/// texture of the same shade) go with the rest of the silhouette, while
+/// the registration's speckle, with no strong pixel, stays out.
+pub const MOVING_WEAK_L1: f32 = 20.0;
 /// Radius of the closing of the glass mask, pixels.
 pub const GLASS_CLOSING_PX: u32 = 2;
 /// Pan positions modelled.
@@ -334,8 +340,15 @@ impl Models {
             (w, h),
             &mut self.tmp,
         );
-        for (d, &v) in self.disagree.iter_mut().zip(&self.tmp) {
+        // `learn_as` holds the weak disagreement until step 4.
+        for ((d, weak), &v) in self
+            .disagree
+            .iter_mut()
+            .zip(self.learn_as.iter_mut())
+            .zip(&self.tmp)
+        {
             *d = u8::from(v > MOVING_L1);
+            *weak = u8::from(v > MOVING_WEAK_L1);
         }
         let disagreeing = fraction_set(&self.disagree);
         let in_view = fraction_set(&self.valid).max(1e-9);
@@ -383,6 +396,10 @@ impl Models {
         {
             *m = u8::from(d != 0 && g == 0);
         }
+        for (weak, &g) in self.learn_as.iter_mut().zip(&self.protect) {
+            *weak = u8::from(*weak != 0 && g == 0);
+        }
+        grow_into(&mut self.moving, &self.learn_as, &mut self.labels, w, h);
         let other = &self.positions[j];
         mark_ghosts(
             GhostInputs {
@@ -642,6 +659,22 @@ fn ghost_regions(moving: &mut [u8], ghost: &mut [u8], labels: &mut Vec<u32>, w: 
     }
 }
 
+/// Hysteresis: `seeds` (0/1) grows to every region (8-connected) of `weak`
+/// (0/1) that holds a seed; seeds outside `weak` stay. `labels` is scratch.
+fn grow_into(seeds: &mut [u8], weak: &[u8], labels: &mut Vec<u32>, w: usize, h: usize) {
+    let blobs = label::label(weak, w, h, labels);
+    let mut seeded = vec![false; blobs.len() + 1];
+    for (&l, &s) in labels.iter().zip(seeds.iter()) {
+        seeded[l as usize] |= s != 0;
+    }
+    seeded[0] = false;
+    for (s, &l) in seeds.iter_mut().zip(labels.iter()) {
+        if seeded[l as usize] {
+            *s = 1;
+        }
+    }
+}
+
 /// Fills the holes of a mask's regions (0/1): a drop on a texture it
 /// reproduces is found at its rim only.
 fn fill_holes(mask: &mut [u8], labels: &mut Vec<u32>, w: usize, h: usize) {
@@ -708,6 +741,61 @@ mod tests {
             &mut ghost,
         );
         ghost
+    }
+
+    /// A walker's silhouette (a body and two legs) of which only the head
+    /// and a few pixels of one leg disagree strongly with the model, the rest
+    /// weakly; a patch of weak speckle apart.
+    #[test]
+    fn a_walker_seen_weakly_but_for_his_head_is_recalled_whole() {
+        let (w, h) = (30usize, 40usize);
+        let mut silhouette = vec![0u8; w * h];
+        let mut set = |x0: usize, x1: usize, y0: usize, y1: usize, m: &mut Vec<u8>| {
+            for y in y0..y1 {
+                for x in x0..x1 {
+                    m[y * w + x] = 1;
+                }
+            }
+        };
+        set(12, 16, 2, 6, &mut silhouette); // head
+        set(10, 18, 6, 22, &mut silhouette); // body
+        set(10, 12, 22, 36, &mut silhouette); // left leg
+        set(16, 18, 22, 36, &mut silhouette); // right leg
+        let mut speckle = vec![0u8; w * h];
+        set(2, 5, 30, 33, &mut speckle);
+        let weak: Vec<u8> = silhouette
+            .iter()
+            .zip(&speckle)
+            .map(|(&a, &b)| a | b)
+            .collect();
+        let mut strong = vec![0u8; w * h];
+        set(12, 16, 2, 6, &mut strong);
+        strong[34 * w + 17] = 1;
+        let mut labels = Vec::new();
+        grow_into(&mut strong, &weak, &mut labels, w, h);
+        assert_eq!(strong, silhouette);
+    }
+
+    proptest::proptest! {
+        #[test]
+        fn growth_keeps_the_seeds_and_adds_only_seeded_weak_regions(
+            seeds in proptest::collection::vec(0u8..=1, 16 * 12),
+            weak in proptest::collection::vec(0u8..=1, 16 * 12),
+        ) {
+            let (w, h) = (16usize, 12usize);
+            let mut grown = seeds.clone();
+            let mut labels = Vec::new();
+            grow_into(&mut grown, &weak, &mut labels, w, h);
+            let blobs = label::label(&weak, w, h, &mut labels);
+            let mut seeded = vec![false; blobs.len() + 1];
+            for (&l, &s) in labels.iter().zip(&seeds) {
+                seeded[l as usize] |= s != 0 && l != 0;
+            }
+            for i in 0..w * h {
+                let want = seeds[i] != 0 || seeded[labels[i] as usize];
+                proptest::prop_assert_eq!(grown[i] != 0, want, "pixel {}", i);
+            }
+        }
     }
 
     #[test]
