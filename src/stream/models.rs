@@ -39,8 +39,10 @@ pub const GHOST_REGION_FRACTION: f64 = 0.85;
 /// texture of the same shade) go with the rest of the silhouette, while
 /// the registration's speckle, with no strong pixel, stays out.
 pub const MOVING_WEAK_L1: f32 = 20.0;
-/// Radius of the closing of the glass mask, pixels.
-pub const GLASS_CLOSING_PX: u32 = 2;
+/// Radius of the closing of the glass mask, pixels: a drop over texture
+/// is found as a speckled ring, closed into its disc (a closing does not
+/// grow a region's outline, only fills its gaps).
+pub const GLASS_CLOSING_PX: u32 = 4;
 /// Pan positions modelled.
 pub const MAX_POSITIONS: usize = 2;
 /// An exposure change between consecutive frames beyond this factor is a
@@ -265,6 +267,13 @@ impl Models {
             (w, h),
             &mut self.registered,
         );
+        // `ghost` holds where the views agree at this very pixel, before
+        // the smoothing spreads a drop's difference onto the scene around
+        // it ([`trim_agreeing_rim`]).
+        let agree = glass::AGREE_L1 * glass::brightness_level(frame);
+        for (a, &r) in self.ghost.iter_mut().zip(&self.registered) {
+            *a = u8::from(r < agree);
+        }
         box3_in_place(&mut self.registered, &mut self.tmp, w, h);
         // At each pixel's twins: the evidence at the earlier frame's pixel
         // that saw its scene point, and the registered difference at the
@@ -374,6 +383,7 @@ impl Models {
         self.vote_glass(cur, &prev, gain / prev_gain, angle, prev_angle);
         self.positions[j].last = prev;
         glass::glass_mask(&self.evidence, &mut self.glass);
+        trim_agreeing_rim(&mut self.glass, &self.ghost, &mut self.protect, w, h);
         // A drop's evidence is speckled inside (its refracted view changes
         // with the pan): closed, then its holes filled.
         morphology::dilate(&mut self.glass, w, h, GLASS_CLOSING_PX);
@@ -675,6 +685,20 @@ fn grow_into(seeds: &mut [u8], weak: &[u8], labels: &mut Vec<u32>, w: usize, h: 
     }
 }
 
+/// Clears the outer ring (1 px) of `mask` (0/1) where `agree` is set: the
+/// evidence is smoothed over 3×3, so a drop's difference reaches a pixel
+/// beyond its edge, where the two views themselves agree. `scratch` is
+/// any buffer of the mask's size.
+fn trim_agreeing_rim(mask: &mut [u8], agree: &[u8], scratch: &mut [u8], w: usize, h: usize) {
+    scratch.copy_from_slice(mask);
+    morphology::erode(scratch, w, h, 1);
+    for ((m, &a), &inner) in mask.iter_mut().zip(agree).zip(scratch.iter()) {
+        if a != 0 && inner == 0 {
+            *m = 0;
+        }
+    }
+}
+
 /// Fills the holes of a mask's regions (0/1): a drop on a texture it
 /// reproduces is found at its rim only.
 fn fill_holes(mask: &mut [u8], labels: &mut Vec<u32>, w: usize, h: usize) {
@@ -741,6 +765,40 @@ mod tests {
             &mut ghost,
         );
         ghost
+    }
+
+    /// A disc of `r` pixels about (20, 15) in a 40×30 mask.
+    fn disc(r: f64) -> Vec<u8> {
+        (0..40 * 30)
+            .map(|i| {
+                let (x, y) = ((i % 40) as f64 - 20.0, (i / 40) as f64 - 15.0);
+                u8::from(x * x + y * y <= r * r)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_drop_smoothed_a_pixel_wide_is_trimmed_back_to_its_edge() {
+        let (w, h) = (40usize, 30usize);
+        let drop = disc(8.0);
+        // The smoothing's mask: the drop and a pixel around it.
+        let mut found = drop.clone();
+        morphology::dilate(&mut found, w, h, 1);
+        assert!(found.iter().zip(&drop).any(|(&f, &d)| f > d));
+        // The views agree outside the drop, and at a few pixels inside it
+        // (its refracted view matches the scene there): those stay.
+        let mut agree: Vec<u8> = drop.iter().map(|&d| 1 - d).collect();
+        agree[15 * w + 20] = 1;
+        agree[15 * w + 13] = 1;
+        let mut scratch = vec![0u8; w * h];
+        trim_agreeing_rim(&mut found, &agree, &mut scratch, w, h);
+        assert_eq!(found, drop);
+        // A mask that agrees nowhere stays as it is.
+        let mut grown = drop.clone();
+        morphology::dilate(&mut grown, w, h, 1);
+        let before = grown.clone();
+        trim_agreeing_rim(&mut grown, &vec![0u8; w * h], &mut scratch, w, h);
+        assert_eq!(grown, before);
     }
 
     /// A walker's silhouette (a body and two legs) of which only the head
