@@ -38,7 +38,7 @@ pub const GHOST_REGION_FRACTION: f64 = 0.85;
 /// object's parts that look like the scene behind them (clothes on a
 /// texture of the same shade) go with the rest of the silhouette, while
 /// the registration's speckle, with no strong pixel, stays out.
-pub const MOVING_WEAK_L1: f32 = 20.0;
+pub const MOVING_WEAK_L1: f32 = 15.0;
 /// Radius of the closing of the glass mask, pixels: a drop over texture
 /// is found as a speckled ring, closed into its disc (a closing does not
 /// grow a region's outline, only fills its gaps).
