@@ -808,26 +808,26 @@ mod tests {
     fn a_walker_seen_weakly_but_for_his_head_is_recalled_whole() {
         let (w, h) = (30usize, 40usize);
         let mut silhouette = vec![0u8; w * h];
-        let mut set = |x0: usize, x1: usize, y0: usize, y1: usize, m: &mut Vec<u8>| {
+        let set = |m: &mut [u8], (x0, x1, y0, y1): (usize, usize, usize, usize)| {
             for y in y0..y1 {
                 for x in x0..x1 {
                     m[y * w + x] = 1;
                 }
             }
         };
-        set(12, 16, 2, 6, &mut silhouette); // head
-        set(10, 18, 6, 22, &mut silhouette); // body
-        set(10, 12, 22, 36, &mut silhouette); // left leg
-        set(16, 18, 22, 36, &mut silhouette); // right leg
+        set(&mut silhouette, (12, 16, 2, 6)); // head
+        set(&mut silhouette, (10, 18, 6, 22)); // body
+        set(&mut silhouette, (10, 12, 22, 36)); // left leg
+        set(&mut silhouette, (16, 18, 22, 36)); // right leg
         let mut speckle = vec![0u8; w * h];
-        set(2, 5, 30, 33, &mut speckle);
+        set(&mut speckle, (2, 5, 30, 33));
         let weak: Vec<u8> = silhouette
             .iter()
             .zip(&speckle)
             .map(|(&a, &b)| a | b)
             .collect();
         let mut strong = vec![0u8; w * h];
-        set(12, 16, 2, 6, &mut strong);
+        set(&mut strong, (12, 16, 2, 6));
         strong[34 * w + 17] = 1;
         let mut labels = Vec::new();
         grow_into(&mut strong, &weak, &mut labels, w, h);
