@@ -33,8 +33,16 @@ pub const GHOST_AGREE_L1: f32 = 12.0;
 /// walker overlaps himself from frame to frame, but his leading and
 /// trailing edges, and the limbs that swing, do not.
 pub const GHOST_REGION_FRACTION: f64 = 0.85;
-/// Radius of the closing of the glass mask, pixels.
-pub const GLASS_CLOSING_PX: u32 = 2;
+/// Disagreement with the model (as [`MOVING_L1`]) from which a pixel
+/// joins a moving region that holds a pixel beyond [`MOVING_L1`]: an
+/// object's parts that look like the scene behind them (clothes on a
+/// texture of the same shade) go with the rest of the silhouette, while
+/// the registration's speckle, with no strong pixel, stays out.
+pub const MOVING_WEAK_L1: f32 = 15.0;
+/// Radius of the closing of the glass mask, pixels: a drop over texture
+/// is found as a speckled ring, closed into its disc (a closing does not
+/// grow a region's outline, only fills its gaps).
+pub const GLASS_CLOSING_PX: u32 = 4;
 /// Pan positions modelled.
 pub const MAX_POSITIONS: usize = 2;
 /// An exposure change between consecutive frames beyond this factor is a
@@ -259,6 +267,13 @@ impl Models {
             (w, h),
             &mut self.registered,
         );
+        // `ghost` holds where the views agree at this very pixel, before
+        // the smoothing spreads a drop's difference onto the scene around
+        // it ([`trim_agreeing_rim`]).
+        let agree = glass::AGREE_L1 * glass::brightness_level(frame);
+        for (a, &r) in self.ghost.iter_mut().zip(&self.registered) {
+            *a = u8::from(r < agree);
+        }
         box3_in_place(&mut self.registered, &mut self.tmp, w, h);
         // At each pixel's twins: the evidence at the earlier frame's pixel
         // that saw its scene point, and the registered difference at the
@@ -334,8 +349,15 @@ impl Models {
             (w, h),
             &mut self.tmp,
         );
-        for (d, &v) in self.disagree.iter_mut().zip(&self.tmp) {
+        // `learn_as` holds the weak disagreement until step 4.
+        for ((d, weak), &v) in self
+            .disagree
+            .iter_mut()
+            .zip(self.learn_as.iter_mut())
+            .zip(&self.tmp)
+        {
             *d = u8::from(v > MOVING_L1);
+            *weak = u8::from(v > MOVING_WEAK_L1);
         }
         let disagreeing = fraction_set(&self.disagree);
         let in_view = fraction_set(&self.valid).max(1e-9);
@@ -361,6 +383,7 @@ impl Models {
         self.vote_glass(cur, &prev, gain / prev_gain, angle, prev_angle);
         self.positions[j].last = prev;
         glass::glass_mask(&self.evidence, &mut self.glass);
+        trim_agreeing_rim(&mut self.glass, &self.ghost, &mut self.protect, w, h);
         // A drop's evidence is speckled inside (its refracted view changes
         // with the pan): closed, then its holes filled.
         morphology::dilate(&mut self.glass, w, h, GLASS_CLOSING_PX);
@@ -383,6 +406,10 @@ impl Models {
         {
             *m = u8::from(d != 0 && g == 0);
         }
+        for (weak, &g) in self.learn_as.iter_mut().zip(&self.protect) {
+            *weak = u8::from(*weak != 0 && g == 0);
+        }
+        grow_into(&mut self.moving, &self.learn_as, &mut self.labels, w, h);
         let other = &self.positions[j];
         mark_ghosts(
             GhostInputs {
@@ -642,6 +669,36 @@ fn ghost_regions(moving: &mut [u8], ghost: &mut [u8], labels: &mut Vec<u32>, w: 
     }
 }
 
+/// Hysteresis: `seeds` (0/1) grows to every region (8-connected) of `weak`
+/// (0/1) that holds a seed; seeds outside `weak` stay. `labels` is scratch.
+fn grow_into(seeds: &mut [u8], weak: &[u8], labels: &mut Vec<u32>, w: usize, h: usize) {
+    let blobs = label::label(weak, w, h, labels);
+    let mut seeded = vec![false; blobs.len() + 1];
+    for (&l, &s) in labels.iter().zip(seeds.iter()) {
+        seeded[l as usize] |= s != 0;
+    }
+    seeded[0] = false;
+    for (s, &l) in seeds.iter_mut().zip(labels.iter()) {
+        if seeded[l as usize] {
+            *s = 1;
+        }
+    }
+}
+
+/// Clears the outer ring (1 px) of `mask` (0/1) where `agree` is set: the
+/// evidence is smoothed over 3×3, so a drop's difference reaches a pixel
+/// beyond its edge, where the two views themselves agree. `scratch` is
+/// any buffer of the mask's size.
+fn trim_agreeing_rim(mask: &mut [u8], agree: &[u8], scratch: &mut [u8], w: usize, h: usize) {
+    scratch.copy_from_slice(mask);
+    morphology::erode(scratch, w, h, 1);
+    for ((m, &a), &inner) in mask.iter_mut().zip(agree).zip(scratch.iter()) {
+        if a != 0 && inner == 0 {
+            *m = 0;
+        }
+    }
+}
+
 /// Fills the holes of a mask's regions (0/1): a drop on a texture it
 /// reproduces is found at its rim only.
 fn fill_holes(mask: &mut [u8], labels: &mut Vec<u32>, w: usize, h: usize) {
@@ -708,6 +765,95 @@ mod tests {
             &mut ghost,
         );
         ghost
+    }
+
+    /// A disc of `r` pixels about (20, 15) in a 40×30 mask.
+    fn disc(r: f64) -> Vec<u8> {
+        (0..40 * 30)
+            .map(|i| {
+                let (x, y) = ((i % 40) as f64 - 20.0, (i / 40) as f64 - 15.0);
+                u8::from(x * x + y * y <= r * r)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_drop_smoothed_a_pixel_wide_is_trimmed_back_to_its_edge() {
+        let (w, h) = (40usize, 30usize);
+        let drop = disc(8.0);
+        // The smoothing's mask: the drop and a pixel around it.
+        let mut found = drop.clone();
+        morphology::dilate(&mut found, w, h, 1);
+        assert!(found.iter().zip(&drop).any(|(&f, &d)| f > d));
+        // The views agree outside the drop, and at a few pixels inside it
+        // (its refracted view matches the scene there): those stay.
+        let mut agree: Vec<u8> = drop.iter().map(|&d| 1 - d).collect();
+        agree[15 * w + 20] = 1;
+        agree[15 * w + 13] = 1;
+        let mut scratch = vec![0u8; w * h];
+        trim_agreeing_rim(&mut found, &agree, &mut scratch, w, h);
+        assert_eq!(found, drop);
+        // A mask that agrees nowhere stays as it is.
+        let mut grown = drop.clone();
+        morphology::dilate(&mut grown, w, h, 1);
+        let before = grown.clone();
+        trim_agreeing_rim(&mut grown, &vec![0u8; w * h], &mut scratch, w, h);
+        assert_eq!(grown, before);
+    }
+
+    /// A walker's silhouette (a body and two legs) of which only the head
+    /// and a few pixels of one leg disagree strongly with the model, the rest
+    /// weakly; a patch of weak speckle apart.
+    #[test]
+    fn a_walker_seen_weakly_but_for_his_head_is_recalled_whole() {
+        let (w, h) = (30usize, 40usize);
+        let mut silhouette = vec![0u8; w * h];
+        let set = |m: &mut [u8], (x0, x1, y0, y1): (usize, usize, usize, usize)| {
+            for y in y0..y1 {
+                for x in x0..x1 {
+                    m[y * w + x] = 1;
+                }
+            }
+        };
+        set(&mut silhouette, (12, 16, 2, 6)); // head
+        set(&mut silhouette, (10, 18, 6, 22)); // body
+        set(&mut silhouette, (10, 12, 22, 36)); // left leg
+        set(&mut silhouette, (16, 18, 22, 36)); // right leg
+        let mut speckle = vec![0u8; w * h];
+        set(&mut speckle, (2, 5, 30, 33));
+        let weak: Vec<u8> = silhouette
+            .iter()
+            .zip(&speckle)
+            .map(|(&a, &b)| a | b)
+            .collect();
+        let mut strong = vec![0u8; w * h];
+        set(&mut strong, (12, 16, 2, 6));
+        strong[34 * w + 17] = 1;
+        let mut labels = Vec::new();
+        grow_into(&mut strong, &weak, &mut labels, w, h);
+        assert_eq!(strong, silhouette);
+    }
+
+    proptest::proptest! {
+        #[test]
+        fn growth_keeps_the_seeds_and_adds_only_seeded_weak_regions(
+            seeds in proptest::collection::vec(0u8..=1, 16 * 12),
+            weak in proptest::collection::vec(0u8..=1, 16 * 12),
+        ) {
+            let (w, h) = (16usize, 12usize);
+            let mut grown = seeds.clone();
+            let mut labels = Vec::new();
+            grow_into(&mut grown, &weak, &mut labels, w, h);
+            let blobs = label::label(&weak, w, h, &mut labels);
+            let mut seeded = vec![false; blobs.len() + 1];
+            for (&l, &s) in labels.iter().zip(&seeds) {
+                seeded[l as usize] |= s != 0 && l != 0;
+            }
+            for i in 0..w * h {
+                let want = seeds[i] != 0 || seeded[labels[i] as usize];
+                proptest::prop_assert_eq!(grown[i] != 0, want, "pixel {}", i);
+            }
+        }
     }
 
     #[test]
