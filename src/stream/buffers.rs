@@ -131,20 +131,48 @@ pub fn warp_rgb<T: Channel>(
         .zip(valid.chunks_exact_mut(w))
         .enumerate()
     {
+        warp_row_into(src, &map, y, scale, (w, h), out_row, valid_row);
+    }
+}
+
+/// The `valid` plane of [`warp_rgb`] through `to_src` alone (1 where the
+/// source point lies inside the frame), without resampling anything.
+pub fn valid_into(to_src: &PanMap, (w, h): (usize, usize), valid: &mut [u8]) {
+    assert_eq!(valid.len(), w * h);
+    let map = MapRows::new(to_src, w);
+    for (y, valid_row) in valid.chunks_exact_mut(w).enumerate() {
         let row = map.row(y);
-        for (x, (o, v)) in out_row.chunks_exact_mut(3).zip(valid_row).enumerate() {
-            match map.inside(x, row, (w, h)) {
-                Some((sx, sy)) => {
-                    let rgb = bilinear_at(src, (w, h), sx, sy);
-                    o[0] = rgb[0] * scale;
-                    o[1] = rgb[1] * scale;
-                    o[2] = rgb[2] * scale;
-                    *v = 1;
-                }
-                None => {
-                    o.fill(0.0);
-                    *v = 0;
-                }
+        for (x, v) in valid_row.iter_mut().enumerate() {
+            *v = u8::from(map.inside(x, row, (w, h)).is_some());
+        }
+    }
+}
+
+/// Row `y` of [`warp_rgb`] through `map` (its [`MapRows`]): `out_row`
+/// (`3w`) and `valid_row` (`w`).
+#[inline(always)]
+pub fn warp_row_into<T: Channel>(
+    src: &[T],
+    map: &MapRows,
+    y: usize,
+    scale: f32,
+    (w, h): (usize, usize),
+    out_row: &mut [f32],
+    valid_row: &mut [u8],
+) {
+    let row = map.row(y);
+    for (x, (o, v)) in out_row.chunks_exact_mut(3).zip(valid_row).enumerate() {
+        match map.inside(x, row, (w, h)) {
+            Some((sx, sy)) => {
+                let rgb = bilinear_at(src, (w, h), sx, sy);
+                o[0] = rgb[0] * scale;
+                o[1] = rgb[1] * scale;
+                o[2] = rgb[2] * scale;
+                *v = 1;
+            }
+            None => {
+                o.fill(0.0);
+                *v = 0;
             }
         }
     }
@@ -347,6 +375,20 @@ mod tests {
 
     fn bits(v: &[f32]) -> Vec<u32> {
         v.iter().map(|f| f.to_bits()).collect()
+    }
+
+    proptest! {
+        #[test]
+        fn the_valid_plane_alone_is_the_warps(theta in -0.5f64..0.5) {
+            let (w, h) = (17, 9);
+            let map = PanMap::new(theta, 20.0, 8.0, 4.0);
+            let src = vec![1u8; 3 * w * h];
+            let (mut out, mut want) = (vec![0.0; 3 * w * h], vec![7; w * h]);
+            warp_rgb(&src, &map, 1.0, (w, h), &mut out, &mut want);
+            let mut got = vec![9; w * h];
+            valid_into(&map, (w, h), &mut got);
+            prop_assert_eq!(got, want);
+        }
     }
 
     #[test]

@@ -11,7 +11,7 @@
 //!    frame; noise no view covers is inpainted;
 //! 5. the frame is learned into k's model.
 
-use super::buffers::{bilinear, box3_in_place, warp_rgb};
+use super::buffers::{bilinear, box3_in_place, valid_into, warp_rgb};
 use super::glass;
 use super::masks::{drop_touched_regions, fraction_set, movers_of, warp_nearest, warp_nearest_f32};
 use super::scene::{self, MOVING_L1, SceneModel};
@@ -240,23 +240,19 @@ impl Models {
                 .sum();
         }
         box3_in_place(&mut self.same, &mut self.tmp, w, h);
-        // Registered: the same scene point.
-        warp_rgb(
-            prev,
-            &self.map(prev_angle - angle),
-            prev_scale,
-            (w, h),
-            &mut self.here,
-            &mut self.valid,
-        );
-        // Tolerant of the registration's sub-pixel error at the texture's
-        // edges, as the moving objects' test is.
-        scene::disagreement(
+        // Registered: the same scene point, tolerant of the registration's
+        // sub-pixel error at the texture's edges, as the moving objects'
+        // test is. Resampled a row at a time: `here` keeps the model.
+        scene::warped_disagreement(
             frame,
-            &self.here,
-            Some(&self.valid),
+            scene::Resampled {
+                src: prev,
+                to_src: &self.map(prev_angle - angle),
+                scale: prev_scale,
+            },
             1.0,
             (w, h),
+            &mut self.valid,
             &mut self.registered,
         );
         box3_in_place(&mut self.registered, &mut self.tmp, w, h);
@@ -371,8 +367,9 @@ impl Models {
         // glass and a ring around it (the registration's residue at its
         // rim), whole regions at a time; a region that the other
         // position's last frame sees as it is here, with no object there,
-        // is a ghost the model still holds, not an object.
-        self.model_into_here(k, delta);
+        // is a ghost the model still holds, not an object. (`here` kept
+        // the model through the glass votes; only its data mask is redone.)
+        valid_into(&self.map(-delta), (w, h), &mut self.valid);
         self.protect.copy_from_slice(&self.glass);
         morphology::dilate(&mut self.protect, w, h, 2);
         for ((m, &d), &g) in self

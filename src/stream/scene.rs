@@ -3,7 +3,7 @@
 //! there (each new frame is registered to it with a small angle search,
 //! since the pan unit lands only within its repeatability).
 
-use super::buffers::{MapRows, bilinear_at};
+use super::buffers::{Channel, MapRows, bilinear_at, warp_row_into};
 use crate::pipeline::geometry::PanMap;
 use multiversion::multiversion;
 
@@ -198,6 +198,125 @@ pub fn disagreement<T: Copy + Into<f32>>(
 ) {
     assert!(frame.len() == 3 * w * h && model_here.len() == 3 * w * h && out.len() == w * h);
     assert!(valid.is_none_or(|v| v.len() == w * h));
+    let mut rows = HeldRows {
+        model_here,
+        valid,
+        w,
+    };
+    disagreement_of(frame, &mut rows, gain, (w, h), out);
+}
+
+/// An interleaved RGB image resampled through a map (output pixel →
+/// source pixel), times a scale, as [`super::buffers::warp_rgb`] does.
+#[derive(Debug, Clone, Copy)]
+pub struct Resampled<'a, T> {
+    pub src: &'a [T],
+    pub to_src: &'a PanMap,
+    pub scale: f32,
+}
+
+/// [`disagreement`] of `frame` with a [`Resampled`] source, resampled a
+/// row at a time, so that no resampled plane is kept: the same bits as
+/// `warp_rgb` into `(here, valid)`, then
+/// `disagreement(frame, here, Some(valid), gain, ..)`. `valid` receives
+/// where the resampled source has data.
+#[multiversion(targets("x86_64+avx2+fma"))]
+pub fn warped_disagreement<T: Channel>(
+    frame: &[u8],
+    source: Resampled<'_, T>,
+    gain: f32,
+    (w, h): (usize, usize),
+    valid: &mut [u8],
+    out: &mut [f32],
+) {
+    let Resampled { src, to_src, scale } = source;
+    assert!(frame.len() == 3 * w * h && src.len() == 3 * w * h && out.len() == w * h);
+    assert_eq!(valid.len(), w * h);
+    let mut rows = WarpedRows {
+        src,
+        map: MapRows::new(to_src, w),
+        scale,
+        size: (w, h),
+        row: vec![0.0; 3 * w],
+        valid,
+    };
+    disagreement_of(frame, &mut rows, gain, (w, h), out);
+}
+
+/// Where [`disagreement_of`] takes the model's rows from.
+trait ModelRows {
+    /// Row `r`'s ranges into `slot` of `ranges`.
+    fn ranges_of(&mut self, r: usize, slot: usize, ranges: &mut RowRanges);
+    /// Row `y`'s data mask (`None`: data everywhere); called only once row
+    /// `y` went through [`Self::ranges_of`].
+    fn holds(&self, y: usize) -> Option<&[u8]>;
+}
+
+/// A model resampled into the frame beforehand.
+struct HeldRows<'a, T> {
+    model_here: &'a [T],
+    valid: Option<&'a [u8]>,
+    w: usize,
+}
+
+impl<T: Copy + Into<f32>> ModelRows for HeldRows<'_, T> {
+    #[inline(always)]
+    fn ranges_of(&mut self, r: usize, slot: usize, ranges: &mut RowRanges) {
+        let n = 3 * self.w;
+        let holds = self.valid.map(|v| &v[r * self.w..(r + 1) * self.w]);
+        ranges.compute(slot, &self.model_here[r * n..(r + 1) * n], holds);
+    }
+
+    #[inline(always)]
+    fn holds(&self, y: usize) -> Option<&[u8]> {
+        self.valid.map(|v| &v[y * self.w..(y + 1) * self.w])
+    }
+}
+
+/// A source resampled a row at a time ([`warped_disagreement`]).
+struct WarpedRows<'a, T> {
+    src: &'a [T],
+    map: MapRows,
+    scale: f32,
+    size: (usize, usize),
+    /// The row being resampled.
+    row: Vec<f32>,
+    valid: &'a mut [u8],
+}
+
+impl<T: Channel> ModelRows for WarpedRows<'_, T> {
+    #[inline(always)]
+    fn ranges_of(&mut self, r: usize, slot: usize, ranges: &mut RowRanges) {
+        let w = self.size.0;
+        let valid_row = &mut self.valid[r * w..(r + 1) * w];
+        warp_row_into(
+            self.src,
+            &self.map,
+            r,
+            self.scale,
+            self.size,
+            &mut self.row,
+            valid_row,
+        );
+        ranges.compute(slot, &self.row, Some(&self.valid[r * w..(r + 1) * w]));
+    }
+
+    #[inline(always)]
+    fn holds(&self, y: usize) -> Option<&[u8]> {
+        let w = self.size.0;
+        Some(&self.valid[y * w..(y + 1) * w])
+    }
+}
+
+/// The body of [`disagreement`] over any [`ModelRows`].
+#[inline(always)]
+fn disagreement_of<S: ModelRows>(
+    frame: &[u8],
+    rows: &mut S,
+    gain: f32,
+    (w, h): (usize, usize),
+    out: &mut [f32],
+) {
     if w == 0 || h == 0 {
         return;
     }
@@ -211,14 +330,13 @@ pub fn disagreement<T: Copy + Into<f32>>(
         held_hi: vec![0.0; n],
     };
     let (mut lo, mut hi, mut excess) = (vec![0.0f32; n], vec![0.0f32; n], vec![0.0f32; n]);
-    let valid_row = |y: usize| valid.map(|v| &v[y * w..(y + 1) * w]);
     for y in 0..h.min(2) {
-        ranges.compute(y % 3, &model_here[y * n..(y + 1) * n], valid_row(y));
+        rows.ranges_of(y, y % 3, &mut ranges);
     }
     for y in 0..h {
         if y >= 1 && y + 1 < h {
             let r = y + 1;
-            ranges.compute(r % 3, &model_here[r * n..(r + 1) * n], valid_row(r));
+            rows.ranges_of(r, r % 3, &mut ranges);
         }
         let (y0, y1) = (y.saturating_sub(1), (y + 1).min(h - 1));
         lo.copy_from_slice(ranges.lo_of(y0));
@@ -237,7 +355,7 @@ pub fn disagreement<T: Copy + Into<f32>>(
             *e = (v - u).max(l - v).max(0.0);
         }
         let out_row = &mut out[y * w..(y + 1) * w];
-        let holds = valid_row(y);
+        let holds = rows.holds(y);
         for (x, (o, e)) in out_row.iter_mut().zip(excess.chunks_exact(3)).enumerate() {
             let d = 0.0 + e[0] + e[1] + e[2];
             *o = if holds.is_none_or(|v| v[x] != 0) {
@@ -483,6 +601,36 @@ mod tests {
             disagreement_reference(&frame, &model, valid, gain, (w, h), &mut want);
             let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
             prop_assert_eq!(bits(&got), bits(&want));
+        }
+    }
+
+    proptest! {
+        #[test]
+        fn the_warped_disagreement_is_warp_then_disagreement_bit_for_bit(
+            seed in any::<u64>(),
+            theta in -0.3f64..0.3,
+            scale in 0.5f32..2.0,
+            gain in 0.5f32..2.0,
+        ) {
+            let (w, h) = (23, 9);
+            let mut rng = seed;
+            let mut next = move || {
+                rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                (rng >> 33) as u8
+            };
+            let frame: Vec<u8> = (0..3 * w * h).map(|_| next()).collect();
+            let src: Vec<u8> = (0..3 * w * h).map(|_| next()).collect();
+            let map = PanMap::new(theta, 25.0, 11.0, 4.0);
+            let (mut here, mut want_valid) = (vec![0.0; 3 * w * h], vec![7; w * h]);
+            super::super::buffers::warp_rgb(&src, &map, scale, (w, h), &mut here, &mut want_valid);
+            let mut want = vec![1.0; w * h];
+            disagreement(&frame, &here, Some(&want_valid), gain, (w, h), &mut want);
+            let (mut got, mut got_valid) = (vec![2.0; w * h], vec![9; w * h]);
+            let source = Resampled { src: &src[..], to_src: &map, scale };
+            warped_disagreement(&frame, source, gain, (w, h), &mut got_valid, &mut got);
+            let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+            prop_assert_eq!(bits(&got), bits(&want));
+            prop_assert_eq!(got_valid, want_valid);
         }
     }
 
