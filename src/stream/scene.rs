@@ -67,49 +67,68 @@ fn grey(frame: &[u8], i: usize) -> f32 {
     frame[3 * i] as f32 + frame[3 * i + 1] as f32 + frame[3 * i + 2] as f32
 }
 
-/// How well `frame` matches `model` seen from `delta_rad` further: the
-/// residual of the best gain, Σc² − (Σcm)²/Σm², per sample, over samples
-/// not excluded (`skip` 1) and inside the model. `None` if too few samples.
-fn registration_score(
-    frame: &[u8],
-    model: &[f32],
-    skip: &[u8],
-    (w, h): (usize, usize),
-    focal_px: f64,
-    delta_rad: f64,
-) -> Option<f64> {
-    let (cx, cy) = crate::pipeline::geometry::principal_point(w as u32, h as u32);
-    let to_model = MapRows::new(&PanMap::new(-delta_rad, focal_px, cx, cy), w);
-    let (mut cc, mut cm, mut mm, mut n) = (0.0f64, 0.0f64, 0.0f64, 0usize);
-    for y in (REGISTRATION_STRIDE / 2..h).step_by(REGISTRATION_STRIDE) {
-        let row = to_model.row(y);
-        let (frame_row, skip_row) = (
-            &frame[3 * y * w..3 * (y + 1) * w],
-            &skip[y * w..(y + 1) * w],
-        );
-        for x in (REGISTRATION_STRIDE / 2..w).step_by(REGISTRATION_STRIDE) {
-            if skip_row[x] != 0 {
-                continue;
+/// The samples a registration score is taken over: every `stride`-th
+/// pixel of every `stride`-th row, from `stride / 2`.
+#[derive(Clone, Copy)]
+struct Samples<'a> {
+    frame: &'a [u8],
+    model: &'a [f32],
+    skip: &'a [u8],
+    size: (usize, usize),
+    stride: usize,
+}
+
+impl Samples<'_> {
+    /// How well the frame matches the model seen from `delta_rad`
+    /// further: the residual of the best gain, Σc² − (Σcm)²/Σm², per
+    /// sample, over samples not excluded (`skip` 1) and inside the model.
+    /// `None` if too few samples.
+    fn score(&self, focal_px: f64, delta_rad: f64) -> Option<f64> {
+        let Samples {
+            frame,
+            model,
+            skip,
+            size: (w, h),
+            stride,
+        } = *self;
+        let (cx, cy) = crate::pipeline::geometry::principal_point(w as u32, h as u32);
+        let to_model = MapRows::new(&PanMap::new(-delta_rad, focal_px, cx, cy), w);
+        let (mut cc, mut cm, mut mm, mut n) = (0.0f64, 0.0f64, 0.0f64, 0usize);
+        for y in (stride / 2..h).step_by(stride) {
+            let row = to_model.row(y);
+            let (frame_row, skip_row) = (
+                &frame[3 * y * w..3 * (y + 1) * w],
+                &skip[y * w..(y + 1) * w],
+            );
+            for x in (stride / 2..w).step_by(stride) {
+                if skip_row[x] != 0 {
+                    continue;
+                }
+                let Some((sx, sy)) = to_model.inside(x, row, (w, h)) else {
+                    continue;
+                };
+                let m = bilinear_at(model, (w, h), sx, sy);
+                let p = &frame_row[3 * x..3 * x + 3];
+                let c = p[0] as f32 + p[1] as f32 + p[2] as f32;
+                let (c, m) = (c as f64, (m[0] + m[1] + m[2]) as f64);
+                cc += c * c;
+                cm += c * m;
+                mm += m * m;
+                n += 1;
             }
-            let Some((sx, sy)) = to_model.inside(x, row, (w, h)) else {
-                continue;
-            };
-            let m = bilinear_at(model, (w, h), sx, sy);
-            let p = &frame_row[3 * x..3 * x + 3];
-            let c = p[0] as f32 + p[1] as f32 + p[2] as f32;
-            let (c, m) = (c as f64, (m[0] + m[1] + m[2]) as f64);
-            cc += c * c;
-            cm += c * m;
-            mm += m * m;
-            n += 1;
         }
+        (n >= 64 && mm > 0.0).then(|| (cc - cm * cm / mm) / n as f64)
     }
-    (n >= 64 && mm > 0.0).then(|| (cc - cm * cm / mm) / n as f64)
 }
 
 /// The angle of `frame` relative to `model` (radians, the pan convention of
-/// [`PanMap`]): a one-pixel grid over ±[`REGISTRATION_RANGE_DEG`], then a
-/// parabola through the best three of a half-pixel step around the best.
+/// [`PanMap`]), coarse to fine: a one-pixel grid over
+/// ±[`REGISTRATION_RANGE_DEG`] on a quarter of the samples (every other
+/// sample row and column), then on all of them downhill from the best
+/// grid point to the nearest minimum of the grid, then a parabola through
+/// the best three of a half-pixel step around it. The grid point the
+/// coarse samples pick is the fine samples' best or next to it (one pixel
+/// is well inside a scene texture's basin); the walk settles which.
 /// `None` when the frame and the model do not overlap.
 pub fn register(
     frame: &[u8],
@@ -120,18 +139,61 @@ pub fn register(
 ) -> Option<f64> {
     let step = 1.0 / focal_px;
     let half = (REGISTRATION_RANGE_DEG.to_radians() / step).ceil() as i32;
-    let score = |d: f64| registration_score(frame, model, skip, size, focal_px, d);
-    let mut best: Option<(f64, f64)> = None;
-    for k in -half..=half {
-        let d = k as f64 * step;
-        if let Some(s) = score(d)
-            && best.is_none_or(|(_, b)| s < b)
-        {
-            best = Some((d, s));
+    let fine = Samples {
+        frame,
+        model,
+        skip,
+        size,
+        stride: REGISTRATION_STRIDE,
+    };
+    let coarse = Samples {
+        stride: 2 * REGISTRATION_STRIDE,
+        ..fine
+    };
+    let grid_best = |samples: &Samples<'_>| {
+        let mut best: Option<(i32, f64)> = None;
+        for k in -half..=half {
+            if let Some(s) = samples.score(focal_px, k as f64 * step)
+                && best.is_none_or(|(_, b)| s < b)
+            {
+                best = Some((k, s));
+            }
         }
-    }
-    let (d0, s0) = best?;
+        best
+    };
+    let (k0, s0) = match grid_best(&coarse) {
+        // Too few coarse samples (a small frame, much of it skipped): the
+        // whole grid on the fine ones.
+        None => grid_best(&fine)?,
+        Some((k, _)) => {
+            // Fine scores of grid points, each taken once.
+            let mut scores: Vec<Option<Option<f64>>> = vec![None; (2 * half + 1) as usize];
+            let mut at = |k: i32| -> Option<f64> {
+                if k.abs() > half {
+                    return None;
+                }
+                *scores[(k + half) as usize]
+                    .get_or_insert_with(|| fine.score(focal_px, k as f64 * step))
+            };
+            let (mut k, mut s) = (k, at(k));
+            loop {
+                let better = |t: Option<f64>| t.is_some_and(|t| s.is_none_or(|s| t < s));
+                let (left, right) = (at(k - 1), at(k + 1));
+                let go = match (better(left), better(right)) {
+                    (true, true) if right < left => 1,
+                    (true, _) => -1,
+                    (false, true) => 1,
+                    (false, false) => break,
+                };
+                k += go;
+                s = if go < 0 { left } else { right };
+            }
+            (k, s?)
+        }
+    };
+    let d0 = k0 as f64 * step;
     let h = step / 2.0;
+    let score = |d: f64| fine.score(focal_px, d);
     let (Some(sl), Some(sr)) = (score(d0 - h), score(d0 + h)) else {
         return Some(d0);
     };
@@ -497,6 +559,79 @@ mod tests {
                 got * f
             );
         }
+    }
+
+    /// The registration before coarse to fine: the whole one-pixel grid on
+    /// all the samples, then the half-pixel parabola.
+    fn register_on_the_whole_grid(
+        frame: &[u8],
+        model: &[f32],
+        size: (usize, usize),
+        f: f64,
+    ) -> f64 {
+        let skip = vec![0; size.0 * size.1];
+        let fine = Samples {
+            frame,
+            model,
+            skip: &skip,
+            size,
+            stride: REGISTRATION_STRIDE,
+        };
+        let (step, half) = (
+            1.0 / f,
+            (REGISTRATION_RANGE_DEG.to_radians() * f).ceil() as i32,
+        );
+        let (k0, s0) = (-half..=half)
+            .filter_map(|k| Some((k, fine.score(f, k as f64 * step)?)))
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .unwrap();
+        let d0 = k0 as f64 * step;
+        let (sl, sr) = (
+            fine.score(f, d0 - step / 2.0).unwrap(),
+            fine.score(f, d0 + step / 2.0).unwrap(),
+        );
+        d0 + parabola_vertex(sl, s0, sr) * step / 2.0
+    }
+
+    #[test]
+    fn coarse_to_fine_registration_finds_what_the_whole_grid_finds() {
+        // A finer texture and a longer focal length than above: ±0.4° is
+        // ±5.6 px, so the coarse grid has 13 points and the walk matters.
+        let (w, h, f) = (320, 180, 800.0);
+        let model: Vec<f32> = textured(w, h, f, 0.0).iter().map(|&v| v as f32).collect();
+        let skip = vec![0; w * h];
+        for px in [-5.4f64, -3.5, -1.2, 0.0, 0.45, 2.5, 4.9] {
+            let theta = (px / f).atan();
+            let frame = textured(w, h, f, theta);
+            let got = register(&frame, &model, &skip, (w, h), f).unwrap();
+            let whole = register_on_the_whole_grid(&frame, &model, (w, h), f);
+            assert!(
+                ((got - theta) * f).abs() < 0.1,
+                "{px} px: got {} px",
+                got * f
+            );
+            assert!(
+                ((got - whole) * f).abs() < 1e-9,
+                "{px} px: {} px, whole grid {} px",
+                got * f,
+                whole * f
+            );
+        }
+    }
+
+    #[test]
+    fn too_few_coarse_samples_fall_back_to_the_whole_grid() {
+        // 48×36 at stride 8 has 24 samples (fewer than 64); at stride 4, 108.
+        let (w, h, f) = (48, 36, 200.0);
+        let model: Vec<f32> = textured(w, h, f, 0.0).iter().map(|&v| v as f32).collect();
+        let theta = (0.8f64 / f).atan();
+        let frame = textured(w, h, f, theta);
+        let skip = vec![0; w * h];
+        let got = register(&frame, &model, &skip, (w, h), f);
+        assert!(
+            got.is_some_and(|g| ((g - theta) * f).abs() < 0.3),
+            "{got:?}"
+        );
     }
 
     #[test]
