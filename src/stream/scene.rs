@@ -401,20 +401,33 @@ fn disagreement_of<S: ModelRows>(
             rows.ranges_of(r, r % 3, &mut ranges);
         }
         let (y0, y1) = (y.saturating_sub(1), (y + 1).min(h - 1));
-        lo.copy_from_slice(ranges.lo_of(y0));
-        hi.copy_from_slice(ranges.hi_of(y0));
-        for r in y0 + 1..=y1 {
-            for (l, &v) in lo.iter_mut().zip(ranges.lo_of(r)) {
-                *l = l.min(v);
-            }
-            for (u, &v) in hi.iter_mut().zip(ranges.hi_of(r)) {
-                *u = u.max(v);
-            }
-        }
         let frame_row = &frame[y * n..(y + 1) * n];
-        for (((e, &f), &l), &u) in excess.iter_mut().zip(frame_row).zip(&lo).zip(&hi) {
-            let v = f as f32 * inv;
-            *e = (v - u).max(l - v).max(0.0);
+        if y1 - y0 == 2 {
+            // Inside: the three rows' ranges and the excess in one pass,
+            // folded in the same order as at the border below.
+            let (l0, l1, l2) = (ranges.lo_of(y0), ranges.lo_of(y0 + 1), ranges.lo_of(y1));
+            let (u0, u1, u2) = (ranges.hi_of(y0), ranges.hi_of(y0 + 1), ranges.hi_of(y1));
+            for (i, (e, &f)) in excess.iter_mut().zip(frame_row).enumerate() {
+                let l = l0[i].min(l1[i]).min(l2[i]);
+                let u = u0[i].max(u1[i]).max(u2[i]);
+                let v = f as f32 * inv;
+                *e = (v - u).max(l - v).max(0.0);
+            }
+        } else {
+            lo.copy_from_slice(ranges.lo_of(y0));
+            hi.copy_from_slice(ranges.hi_of(y0));
+            for r in y0 + 1..=y1 {
+                for (l, &v) in lo.iter_mut().zip(ranges.lo_of(r)) {
+                    *l = l.min(v);
+                }
+                for (u, &v) in hi.iter_mut().zip(ranges.hi_of(r)) {
+                    *u = u.max(v);
+                }
+            }
+            for (((e, &f), &l), &u) in excess.iter_mut().zip(frame_row).zip(&lo).zip(&hi) {
+                let v = f as f32 * inv;
+                *e = (v - u).max(l - v).max(0.0);
+            }
         }
         let out_row = &mut out[y * w..(y + 1) * w];
         let holds = rows.holds(y);
@@ -454,17 +467,15 @@ impl RowRanges {
     #[inline(always)]
     fn compute<T: Copy + Into<f32>>(&mut self, slot: usize, row: &[T], valid: Option<&[u8]>) {
         let n = row.len();
-        for (x, ((l, u), px)) in self
-            .held_lo
-            .chunks_exact_mut(3)
-            .zip(self.held_hi.chunks_exact_mut(3))
-            .zip(row.chunks_exact(3))
-            .enumerate()
-        {
-            let holds = valid.is_none_or(|v| v[x] != 0);
-            for c in 0..3 {
-                let m: f32 = px[c].into();
-                (l[c], u[c]) = if holds { (m, m) } else { (f32::MAX, f32::MIN) };
+        // Every value, then the pixels without data patched: flat loops.
+        for ((l, u), &px) in self.held_lo.iter_mut().zip(&mut self.held_hi).zip(row) {
+            let m: f32 = px.into();
+            (*l, *u) = (m, m);
+        }
+        if let Some(valid) = valid {
+            for (x, _) in valid.iter().enumerate().filter(|&(_, &v)| v == 0) {
+                self.held_lo[3 * x..3 * x + 3].fill(f32::MAX);
+                self.held_hi[3 * x..3 * x + 3].fill(f32::MIN);
             }
         }
         let lo = &mut self.lo[slot * n..(slot + 1) * n];
