@@ -3,7 +3,7 @@
 //! there (each new frame is registered to it with a small angle search,
 //! since the pan unit lands only within its repeatability).
 
-use super::buffers::{MapRows, bilinear_at};
+use super::buffers::{Channel, MapRows, bilinear_at, warp_row_into};
 use crate::pipeline::geometry::PanMap;
 use multiversion::multiversion;
 
@@ -67,49 +67,68 @@ fn grey(frame: &[u8], i: usize) -> f32 {
     frame[3 * i] as f32 + frame[3 * i + 1] as f32 + frame[3 * i + 2] as f32
 }
 
-/// How well `frame` matches `model` seen from `delta_rad` further: the
-/// residual of the best gain, Σc² − (Σcm)²/Σm², per sample, over samples
-/// not excluded (`skip` 1) and inside the model. `None` if too few samples.
-fn registration_score(
-    frame: &[u8],
-    model: &[f32],
-    skip: &[u8],
-    (w, h): (usize, usize),
-    focal_px: f64,
-    delta_rad: f64,
-) -> Option<f64> {
-    let (cx, cy) = crate::pipeline::geometry::principal_point(w as u32, h as u32);
-    let to_model = MapRows::new(&PanMap::new(-delta_rad, focal_px, cx, cy), w);
-    let (mut cc, mut cm, mut mm, mut n) = (0.0f64, 0.0f64, 0.0f64, 0usize);
-    for y in (REGISTRATION_STRIDE / 2..h).step_by(REGISTRATION_STRIDE) {
-        let row = to_model.row(y);
-        let (frame_row, skip_row) = (
-            &frame[3 * y * w..3 * (y + 1) * w],
-            &skip[y * w..(y + 1) * w],
-        );
-        for x in (REGISTRATION_STRIDE / 2..w).step_by(REGISTRATION_STRIDE) {
-            if skip_row[x] != 0 {
-                continue;
+/// The samples a registration score is taken over: every `stride`-th
+/// pixel of every `stride`-th row, from `stride / 2`.
+#[derive(Clone, Copy)]
+struct Samples<'a> {
+    frame: &'a [u8],
+    model: &'a [f32],
+    skip: &'a [u8],
+    size: (usize, usize),
+    stride: usize,
+}
+
+impl Samples<'_> {
+    /// How well the frame matches the model seen from `delta_rad`
+    /// further: the residual of the best gain, Σc² − (Σcm)²/Σm², per
+    /// sample, over samples not excluded (`skip` 1) and inside the model.
+    /// `None` if too few samples.
+    fn score(&self, focal_px: f64, delta_rad: f64) -> Option<f64> {
+        let Samples {
+            frame,
+            model,
+            skip,
+            size: (w, h),
+            stride,
+        } = *self;
+        let (cx, cy) = crate::pipeline::geometry::principal_point(w as u32, h as u32);
+        let to_model = MapRows::new(&PanMap::new(-delta_rad, focal_px, cx, cy), w);
+        let (mut cc, mut cm, mut mm, mut n) = (0.0f64, 0.0f64, 0.0f64, 0usize);
+        for y in (stride / 2..h).step_by(stride) {
+            let row = to_model.row(y);
+            let (frame_row, skip_row) = (
+                &frame[3 * y * w..3 * (y + 1) * w],
+                &skip[y * w..(y + 1) * w],
+            );
+            for x in (stride / 2..w).step_by(stride) {
+                if skip_row[x] != 0 {
+                    continue;
+                }
+                let Some((sx, sy)) = to_model.inside(x, row, (w, h)) else {
+                    continue;
+                };
+                let m = bilinear_at(model, (w, h), sx, sy);
+                let p = &frame_row[3 * x..3 * x + 3];
+                let c = p[0] as f32 + p[1] as f32 + p[2] as f32;
+                let (c, m) = (c as f64, (m[0] + m[1] + m[2]) as f64);
+                cc += c * c;
+                cm += c * m;
+                mm += m * m;
+                n += 1;
             }
-            let Some((sx, sy)) = to_model.inside(x, row, (w, h)) else {
-                continue;
-            };
-            let m = bilinear_at(model, (w, h), sx, sy);
-            let p = &frame_row[3 * x..3 * x + 3];
-            let c = p[0] as f32 + p[1] as f32 + p[2] as f32;
-            let (c, m) = (c as f64, (m[0] + m[1] + m[2]) as f64);
-            cc += c * c;
-            cm += c * m;
-            mm += m * m;
-            n += 1;
         }
+        (n >= 64 && mm > 0.0).then(|| (cc - cm * cm / mm) / n as f64)
     }
-    (n >= 64 && mm > 0.0).then(|| (cc - cm * cm / mm) / n as f64)
 }
 
 /// The angle of `frame` relative to `model` (radians, the pan convention of
-/// [`PanMap`]): a one-pixel grid over ±[`REGISTRATION_RANGE_DEG`], then a
-/// parabola through the best three of a half-pixel step around the best.
+/// [`PanMap`]), coarse to fine: a one-pixel grid over
+/// ±[`REGISTRATION_RANGE_DEG`] on a quarter of the samples (every other
+/// sample row and column), then on all of them downhill from the best
+/// grid point to the nearest minimum of the grid, then a parabola through
+/// the best three of a half-pixel step around it. The grid point the
+/// coarse samples pick is the fine samples' best or next to it (one pixel
+/// is well inside a scene texture's basin); the walk settles which.
 /// `None` when the frame and the model do not overlap.
 pub fn register(
     frame: &[u8],
@@ -120,18 +139,61 @@ pub fn register(
 ) -> Option<f64> {
     let step = 1.0 / focal_px;
     let half = (REGISTRATION_RANGE_DEG.to_radians() / step).ceil() as i32;
-    let score = |d: f64| registration_score(frame, model, skip, size, focal_px, d);
-    let mut best: Option<(f64, f64)> = None;
-    for k in -half..=half {
-        let d = k as f64 * step;
-        if let Some(s) = score(d)
-            && best.is_none_or(|(_, b)| s < b)
-        {
-            best = Some((d, s));
+    let fine = Samples {
+        frame,
+        model,
+        skip,
+        size,
+        stride: REGISTRATION_STRIDE,
+    };
+    let coarse = Samples {
+        stride: 2 * REGISTRATION_STRIDE,
+        ..fine
+    };
+    let grid_best = |samples: &Samples<'_>| {
+        let mut best: Option<(i32, f64)> = None;
+        for k in -half..=half {
+            if let Some(s) = samples.score(focal_px, k as f64 * step)
+                && best.is_none_or(|(_, b)| s < b)
+            {
+                best = Some((k, s));
+            }
         }
-    }
-    let (d0, s0) = best?;
+        best
+    };
+    let (k0, s0) = match grid_best(&coarse) {
+        // Too few coarse samples (a small frame, much of it skipped): the
+        // whole grid on the fine ones.
+        None => grid_best(&fine)?,
+        Some((k, _)) => {
+            // Fine scores of grid points, each taken once.
+            let mut scores: Vec<Option<Option<f64>>> = vec![None; (2 * half + 1) as usize];
+            let mut at = |k: i32| -> Option<f64> {
+                if k.abs() > half {
+                    return None;
+                }
+                *scores[(k + half) as usize]
+                    .get_or_insert_with(|| fine.score(focal_px, k as f64 * step))
+            };
+            let (mut k, mut s) = (k, at(k));
+            loop {
+                let better = |t: Option<f64>| t.is_some_and(|t| s.is_none_or(|s| t < s));
+                let (left, right) = (at(k - 1), at(k + 1));
+                let go = match (better(left), better(right)) {
+                    (true, true) if right < left => 1,
+                    (true, _) => -1,
+                    (false, true) => 1,
+                    (false, false) => break,
+                };
+                k += go;
+                s = if go < 0 { left } else { right };
+            }
+            (k, s?)
+        }
+    };
+    let d0 = k0 as f64 * step;
     let h = step / 2.0;
+    let score = |d: f64| fine.score(focal_px, d);
     let (Some(sl), Some(sr)) = (score(d0 - h), score(d0 + h)) else {
         return Some(d0);
     };
@@ -198,6 +260,125 @@ pub fn disagreement<T: Copy + Into<f32>>(
 ) {
     assert!(frame.len() == 3 * w * h && model_here.len() == 3 * w * h && out.len() == w * h);
     assert!(valid.is_none_or(|v| v.len() == w * h));
+    let mut rows = HeldRows {
+        model_here,
+        valid,
+        w,
+    };
+    disagreement_of(frame, &mut rows, gain, (w, h), out);
+}
+
+/// An interleaved RGB image resampled through a map (output pixel →
+/// source pixel), times a scale, as [`super::buffers::warp_rgb`] does.
+#[derive(Debug, Clone, Copy)]
+pub struct Resampled<'a, T> {
+    pub src: &'a [T],
+    pub to_src: &'a PanMap,
+    pub scale: f32,
+}
+
+/// [`disagreement`] of `frame` with a [`Resampled`] source, resampled a
+/// row at a time, so that no resampled plane is kept: the same bits as
+/// `warp_rgb` into `(here, valid)`, then
+/// `disagreement(frame, here, Some(valid), gain, ..)`. `valid` receives
+/// where the resampled source has data.
+#[multiversion(targets("x86_64+avx2+fma"))]
+pub fn warped_disagreement<T: Channel>(
+    frame: &[u8],
+    source: Resampled<'_, T>,
+    gain: f32,
+    (w, h): (usize, usize),
+    valid: &mut [u8],
+    out: &mut [f32],
+) {
+    let Resampled { src, to_src, scale } = source;
+    assert!(frame.len() == 3 * w * h && src.len() == 3 * w * h && out.len() == w * h);
+    assert_eq!(valid.len(), w * h);
+    let mut rows = WarpedRows {
+        src,
+        map: MapRows::new(to_src, w),
+        scale,
+        size: (w, h),
+        row: vec![0.0; 3 * w],
+        valid,
+    };
+    disagreement_of(frame, &mut rows, gain, (w, h), out);
+}
+
+/// Where [`disagreement_of`] takes the model's rows from.
+trait ModelRows {
+    /// Row `r`'s ranges into `slot` of `ranges`.
+    fn ranges_of(&mut self, r: usize, slot: usize, ranges: &mut RowRanges);
+    /// Row `y`'s data mask (`None`: data everywhere); called only once row
+    /// `y` went through [`Self::ranges_of`].
+    fn holds(&self, y: usize) -> Option<&[u8]>;
+}
+
+/// A model resampled into the frame beforehand.
+struct HeldRows<'a, T> {
+    model_here: &'a [T],
+    valid: Option<&'a [u8]>,
+    w: usize,
+}
+
+impl<T: Copy + Into<f32>> ModelRows for HeldRows<'_, T> {
+    #[inline(always)]
+    fn ranges_of(&mut self, r: usize, slot: usize, ranges: &mut RowRanges) {
+        let n = 3 * self.w;
+        let holds = self.valid.map(|v| &v[r * self.w..(r + 1) * self.w]);
+        ranges.compute(slot, &self.model_here[r * n..(r + 1) * n], holds);
+    }
+
+    #[inline(always)]
+    fn holds(&self, y: usize) -> Option<&[u8]> {
+        self.valid.map(|v| &v[y * self.w..(y + 1) * self.w])
+    }
+}
+
+/// A source resampled a row at a time ([`warped_disagreement`]).
+struct WarpedRows<'a, T> {
+    src: &'a [T],
+    map: MapRows,
+    scale: f32,
+    size: (usize, usize),
+    /// The row being resampled.
+    row: Vec<f32>,
+    valid: &'a mut [u8],
+}
+
+impl<T: Channel> ModelRows for WarpedRows<'_, T> {
+    #[inline(always)]
+    fn ranges_of(&mut self, r: usize, slot: usize, ranges: &mut RowRanges) {
+        let w = self.size.0;
+        let valid_row = &mut self.valid[r * w..(r + 1) * w];
+        warp_row_into(
+            self.src,
+            &self.map,
+            r,
+            self.scale,
+            self.size,
+            &mut self.row,
+            valid_row,
+        );
+        ranges.compute(slot, &self.row, Some(&self.valid[r * w..(r + 1) * w]));
+    }
+
+    #[inline(always)]
+    fn holds(&self, y: usize) -> Option<&[u8]> {
+        let w = self.size.0;
+        Some(&self.valid[y * w..(y + 1) * w])
+    }
+}
+
+/// The body of [`disagreement`] over any [`ModelRows`].
+#[inline(always)]
+fn disagreement_of<S: ModelRows>(
+    frame: &[u8],
+    rows: &mut S,
+    gain: f32,
+    (w, h): (usize, usize),
+    out: &mut [f32],
+) {
     if w == 0 || h == 0 {
         return;
     }
@@ -211,33 +392,45 @@ pub fn disagreement<T: Copy + Into<f32>>(
         held_hi: vec![0.0; n],
     };
     let (mut lo, mut hi, mut excess) = (vec![0.0f32; n], vec![0.0f32; n], vec![0.0f32; n]);
-    let valid_row = |y: usize| valid.map(|v| &v[y * w..(y + 1) * w]);
     for y in 0..h.min(2) {
-        ranges.compute(y % 3, &model_here[y * n..(y + 1) * n], valid_row(y));
+        rows.ranges_of(y, y % 3, &mut ranges);
     }
     for y in 0..h {
         if y >= 1 && y + 1 < h {
             let r = y + 1;
-            ranges.compute(r % 3, &model_here[r * n..(r + 1) * n], valid_row(r));
+            rows.ranges_of(r, r % 3, &mut ranges);
         }
         let (y0, y1) = (y.saturating_sub(1), (y + 1).min(h - 1));
-        lo.copy_from_slice(ranges.lo_of(y0));
-        hi.copy_from_slice(ranges.hi_of(y0));
-        for r in y0 + 1..=y1 {
-            for (l, &v) in lo.iter_mut().zip(ranges.lo_of(r)) {
-                *l = l.min(v);
-            }
-            for (u, &v) in hi.iter_mut().zip(ranges.hi_of(r)) {
-                *u = u.max(v);
-            }
-        }
         let frame_row = &frame[y * n..(y + 1) * n];
-        for (((e, &f), &l), &u) in excess.iter_mut().zip(frame_row).zip(&lo).zip(&hi) {
-            let v = f as f32 * inv;
-            *e = (v - u).max(l - v).max(0.0);
+        if y1 - y0 == 2 {
+            // Inside: the three rows' ranges and the excess in one pass,
+            // folded in the same order as at the border below.
+            let (l0, l1, l2) = (ranges.lo_of(y0), ranges.lo_of(y0 + 1), ranges.lo_of(y1));
+            let (u0, u1, u2) = (ranges.hi_of(y0), ranges.hi_of(y0 + 1), ranges.hi_of(y1));
+            for (i, (e, &f)) in excess.iter_mut().zip(frame_row).enumerate() {
+                let l = l0[i].min(l1[i]).min(l2[i]);
+                let u = u0[i].max(u1[i]).max(u2[i]);
+                let v = f as f32 * inv;
+                *e = (v - u).max(l - v).max(0.0);
+            }
+        } else {
+            lo.copy_from_slice(ranges.lo_of(y0));
+            hi.copy_from_slice(ranges.hi_of(y0));
+            for r in y0 + 1..=y1 {
+                for (l, &v) in lo.iter_mut().zip(ranges.lo_of(r)) {
+                    *l = l.min(v);
+                }
+                for (u, &v) in hi.iter_mut().zip(ranges.hi_of(r)) {
+                    *u = u.max(v);
+                }
+            }
+            for (((e, &f), &l), &u) in excess.iter_mut().zip(frame_row).zip(&lo).zip(&hi) {
+                let v = f as f32 * inv;
+                *e = (v - u).max(l - v).max(0.0);
+            }
         }
         let out_row = &mut out[y * w..(y + 1) * w];
-        let holds = valid_row(y);
+        let holds = rows.holds(y);
         for (x, (o, e)) in out_row.iter_mut().zip(excess.chunks_exact(3)).enumerate() {
             let d = 0.0 + e[0] + e[1] + e[2];
             *o = if holds.is_none_or(|v| v[x] != 0) {
@@ -274,17 +467,15 @@ impl RowRanges {
     #[inline(always)]
     fn compute<T: Copy + Into<f32>>(&mut self, slot: usize, row: &[T], valid: Option<&[u8]>) {
         let n = row.len();
-        for (x, ((l, u), px)) in self
-            .held_lo
-            .chunks_exact_mut(3)
-            .zip(self.held_hi.chunks_exact_mut(3))
-            .zip(row.chunks_exact(3))
-            .enumerate()
-        {
-            let holds = valid.is_none_or(|v| v[x] != 0);
-            for c in 0..3 {
-                let m: f32 = px[c].into();
-                (l[c], u[c]) = if holds { (m, m) } else { (f32::MAX, f32::MIN) };
+        // Every value, then the pixels without data patched: flat loops.
+        for ((l, u), &px) in self.held_lo.iter_mut().zip(&mut self.held_hi).zip(row) {
+            let m: f32 = px.into();
+            (*l, *u) = (m, m);
+        }
+        if let Some(valid) = valid {
+            for (x, _) in valid.iter().enumerate().filter(|&(_, &v)| v == 0) {
+                self.held_lo[3 * x..3 * x + 3].fill(f32::MAX);
+                self.held_hi[3 * x..3 * x + 3].fill(f32::MIN);
             }
         }
         let lo = &mut self.lo[slot * n..(slot + 1) * n];
@@ -379,6 +570,79 @@ mod tests {
                 got * f
             );
         }
+    }
+
+    /// The registration before coarse to fine: the whole one-pixel grid on
+    /// all the samples, then the half-pixel parabola.
+    fn register_on_the_whole_grid(
+        frame: &[u8],
+        model: &[f32],
+        size: (usize, usize),
+        f: f64,
+    ) -> f64 {
+        let skip = vec![0; size.0 * size.1];
+        let fine = Samples {
+            frame,
+            model,
+            skip: &skip,
+            size,
+            stride: REGISTRATION_STRIDE,
+        };
+        let (step, half) = (
+            1.0 / f,
+            (REGISTRATION_RANGE_DEG.to_radians() * f).ceil() as i32,
+        );
+        let (k0, s0) = (-half..=half)
+            .filter_map(|k| Some((k, fine.score(f, k as f64 * step)?)))
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .unwrap();
+        let d0 = k0 as f64 * step;
+        let (sl, sr) = (
+            fine.score(f, d0 - step / 2.0).unwrap(),
+            fine.score(f, d0 + step / 2.0).unwrap(),
+        );
+        d0 + parabola_vertex(sl, s0, sr) * step / 2.0
+    }
+
+    #[test]
+    fn coarse_to_fine_registration_finds_what_the_whole_grid_finds() {
+        // A finer texture and a longer focal length than above: ±0.4° is
+        // ±5.6 px, so the coarse grid has 13 points and the walk matters.
+        let (w, h, f) = (320, 180, 800.0);
+        let model: Vec<f32> = textured(w, h, f, 0.0).iter().map(|&v| v as f32).collect();
+        let skip = vec![0; w * h];
+        for px in [-5.4f64, -3.5, -1.2, 0.0, 0.45, 2.5, 4.9] {
+            let theta = (px / f).atan();
+            let frame = textured(w, h, f, theta);
+            let got = register(&frame, &model, &skip, (w, h), f).unwrap();
+            let whole = register_on_the_whole_grid(&frame, &model, (w, h), f);
+            assert!(
+                ((got - theta) * f).abs() < 0.1,
+                "{px} px: got {} px",
+                got * f
+            );
+            assert!(
+                ((got - whole) * f).abs() < 1e-9,
+                "{px} px: {} px, whole grid {} px",
+                got * f,
+                whole * f
+            );
+        }
+    }
+
+    #[test]
+    fn too_few_coarse_samples_fall_back_to_the_whole_grid() {
+        // 48×36 at stride 8 has 24 samples (fewer than 64); at stride 4, 108.
+        let (w, h, f) = (48, 36, 200.0);
+        let model: Vec<f32> = textured(w, h, f, 0.0).iter().map(|&v| v as f32).collect();
+        let theta = (0.8f64 / f).atan();
+        let frame = textured(w, h, f, theta);
+        let skip = vec![0; w * h];
+        let got = register(&frame, &model, &skip, (w, h), f);
+        assert!(
+            got.is_some_and(|g| ((g - theta) * f).abs() < 0.3),
+            "{got:?}"
+        );
     }
 
     #[test]
@@ -483,6 +747,36 @@ mod tests {
             disagreement_reference(&frame, &model, valid, gain, (w, h), &mut want);
             let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
             prop_assert_eq!(bits(&got), bits(&want));
+        }
+    }
+
+    proptest! {
+        #[test]
+        fn the_warped_disagreement_is_warp_then_disagreement_bit_for_bit(
+            seed in any::<u64>(),
+            theta in -0.3f64..0.3,
+            scale in 0.5f32..2.0,
+            gain in 0.5f32..2.0,
+        ) {
+            let (w, h) = (23, 9);
+            let mut rng = seed;
+            let mut next = move || {
+                rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                (rng >> 33) as u8
+            };
+            let frame: Vec<u8> = (0..3 * w * h).map(|_| next()).collect();
+            let src: Vec<u8> = (0..3 * w * h).map(|_| next()).collect();
+            let map = PanMap::new(theta, 25.0, 11.0, 4.0);
+            let (mut here, mut want_valid) = (vec![0.0; 3 * w * h], vec![7; w * h]);
+            super::super::buffers::warp_rgb(&src, &map, scale, (w, h), &mut here, &mut want_valid);
+            let mut want = vec![1.0; w * h];
+            disagreement(&frame, &here, Some(&want_valid), gain, (w, h), &mut want);
+            let (mut got, mut got_valid) = (vec![2.0; w * h], vec![9; w * h]);
+            let source = Resampled { src: &src[..], to_src: &map, scale };
+            warped_disagreement(&frame, source, gain, (w, h), &mut got_valid, &mut got);
+            let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+            prop_assert_eq!(bits(&got), bits(&want));
+            prop_assert_eq!(got_valid, want_valid);
         }
     }
 
