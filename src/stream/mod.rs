@@ -11,6 +11,7 @@
 //! give byte-identical outputs (`wiperd replay` and the daemon rely on it).
 
 pub mod buffers;
+mod fill;
 pub mod glass;
 mod masks;
 mod models;

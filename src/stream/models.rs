@@ -11,7 +11,8 @@
 //!    frame; noise no view covers is inpainted;
 //! 5. the frame is learned into k's model.
 
-use super::buffers::{bilinear, box3_in_place, warp_rgb};
+use super::buffers::{box3_in_place, warp_rgb};
+use super::fill;
 use super::glass;
 use super::masks::{drop_touched_regions, fraction_set, movers_of, warp_nearest, warp_nearest_f32};
 use super::scene::{self, MOVING_L1, SceneModel};
@@ -469,11 +470,12 @@ impl Models {
         let mut to_fill = std::mem::take(&mut self.disagree);
         to_fill.copy_from_slice(&self.glass);
         morphology::dilate(&mut to_fill, w, h, FILL_DILATION_PX);
-        // Fill sources: the other position's last frame (one resampling,
-        // sharp; the model is blurred by every registration), away from its
-        // glass and its moving objects.
+        // Fill sources: the other position's last frame, away from its glass
+        // (which is at the same sensor pixels) by a margin for the drops'
+        // soft rims, and from its moving objects.
         let mut near_glass = doubtful;
-        near_glass.copy_from_slice(&to_fill);
+        near_glass.copy_from_slice(&self.glass);
+        morphology::dilate(&mut near_glass, w, h, fill::SOURCE_MARGIN_PX);
         // A noise region that a moving object touches is kept whole: its
         // untouched part may still be the object's.
         drop_touched_regions(&mut to_fill, &self.recent_moving, &mut self.labels, w, h);
@@ -483,33 +485,19 @@ impl Models {
         let mut unknown = std::mem::take(&mut self.protect);
         unknown.fill(0);
         let other = &self.positions[j];
-        let to_other = self.map(other.angle_rad - angle);
-        let (xmax, ymax) = ((w - 1) as f64, (h - 1) as f64);
-        for y in 0..h {
-            for x in 0..w {
-                let i = y * w + x;
-                if to_fill[i] == 0 {
-                    continue;
-                }
-                let source = to_other
-                    .apply(x as f64, y as f64)
-                    .filter(|&(sx, sy)| sx >= 0.0 && sy >= 0.0 && sx <= xmax && sy <= ymax)
-                    .filter(|&(sx, sy)| {
-                        let s = sy.round() as usize * w + sx.round() as usize;
-                        near_glass[s] == 0 && self.evidence[s] == 0 && other.foreground[s] == 0
-                    });
-                match source {
-                    Some((sx, sy)) => {
-                        let rgb = bilinear(&other.last, w, sx as f32, sy as f32);
-                        let scale = gain / other.last_gain;
-                        for (o, v) in restored.as_mut()[3 * i..3 * i + 3].iter_mut().zip(rgb) {
-                            *o = crate::pipeline::to_u8(v * scale);
-                        }
-                    }
-                    None => unknown[i] = 1,
-                }
-            }
-        }
+        fill::fill_from_view(
+            restored.as_mut(),
+            &to_fill,
+            &fill::View {
+                last: &other.last,
+                scale: gain / other.last_gain,
+                to_view: &self.map(other.angle_rad - angle),
+                unusable: &near_glass,
+                moving: &other.foreground,
+            },
+            (w, h),
+            &mut unknown,
+        );
         let mut inpainted = GrayImage::new(w as u32, h as u32);
         write_mask(&mut inpainted, &unknown, w as u32, h as u32);
         removal::inpaint(restored.as_mut(), &mut unknown, w, h);

@@ -1,0 +1,177 @@
+//! Fills of the glass noise from the other position's last frame (step 5 of
+//! [`super::models::Models::restore`]), free functions over flat buffers.
+//!
+//! The source is the other position's last frame, not its model: one
+//! resampling, sharp (the model is blurred by every registration).
+
+use super::buffers::bilinear;
+use crate::pipeline::geometry::PanMap;
+
+/// A fill source is at least this far from the glass, pixels: a drop's
+/// soft rim, beyond the mask, is no source. (Wider, the fills that would
+/// have come from clean scene are inpainted instead: guesses, worse.)
+pub const SOURCE_MARGIN_PX: u32 = 1;
+
+/// The view fills are taken from.
+pub struct View<'a> {
+    /// The other position's last frame, corrected RGB8.
+    pub last: &'a [u8],
+    /// Its brightness times this is the frame's.
+    pub scale: f32,
+    /// The frame's pixels to the view's.
+    pub to_view: &'a PanMap,
+    /// 1 where the view's pixel is no source: on or near its glass.
+    pub unusable: &'a [u8],
+    /// 1 where the view saw a moving object.
+    pub moving: &'a [u8],
+}
+
+/// What became of the pixels to fill.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct FillCounts {
+    /// Taken from the view.
+    pub filled: usize,
+    /// No view covers them: marked for inpainting.
+    pub unknown: usize,
+    /// Kept as the camera saw them: the view saw a moving object at that
+    /// scene point, so the frame may be seeing it too.
+    pub kept: usize,
+}
+
+/// Fills the pixels of `to_fill` (1) in `restored` (RGB8, `w`×`h`) from
+/// `view`; pixels no usable view pixel covers are set in `unknown` (which
+/// is otherwise left as it is).
+pub fn fill_from_view(
+    restored: &mut [u8],
+    to_fill: &[u8],
+    view: &View<'_>,
+    (w, h): (usize, usize),
+    unknown: &mut [u8],
+) -> FillCounts {
+    let (xmax, ymax) = ((w - 1) as f64, (h - 1) as f64);
+    let mut counts = FillCounts::default();
+    for (i, _) in to_fill.iter().enumerate().filter(|&(_, &f)| f != 0) {
+        let source = view
+            .to_view
+            .apply((i % w) as f64, (i / w) as f64)
+            .filter(|&(sx, sy)| sx >= 0.0 && sy >= 0.0 && sx <= xmax && sy <= ymax);
+        let Some((sx, sy)) = source else {
+            unknown[i] = 1;
+            counts.unknown += 1;
+            continue;
+        };
+        let s = sy.round() as usize * w + sx.round() as usize;
+        if view.moving[s] != 0 {
+            counts.kept += 1;
+            continue;
+        }
+        if view.unusable[s] != 0 {
+            unknown[i] = 1;
+            counts.unknown += 1;
+            continue;
+        }
+        let rgb = bilinear(view.last, w, sx as f32, sy as f32);
+        for (o, v) in restored[3 * i..3 * i + 3].iter_mut().zip(rgb) {
+            *o = crate::pipeline::to_u8(v * view.scale);
+        }
+        counts.filled += 1;
+    }
+    counts
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::pipeline::geometry::principal_point;
+
+    /// A smooth colour ramp of the ray's azimuth, seen at pan `theta`.
+    fn ramp(w: usize, h: usize, f: f64, theta: f64) -> Vec<u8> {
+        let (cx, _) = principal_point(w as u32, h as u32);
+        (0..w * h)
+            .flat_map(|i| {
+                let az = ((i % w) as f64 - cx) / f;
+                let az = az.atan() - theta;
+                let v = 100.0 + 300.0 * az + 0.5 * (i / w) as f64;
+                [v as u8, (v * 0.7) as u8, (220.0 - v) as u8]
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_drop_is_filled_from_a_shifted_view_within_three_levels() {
+        let (w, h, f) = (80usize, 60usize, 200.0);
+        let theta = 3f64.to_radians();
+        let clean = ramp(w, h, f, 0.0);
+        // The other view, darker by half.
+        let other: Vec<u8> = ramp(w, h, f, theta)
+            .iter()
+            .map(|&v| (v as f32 * 0.5).round() as u8)
+            .collect();
+        let mut frame = clean.clone();
+        let mut to_fill = vec![0u8; w * h];
+        for y in 20..30 {
+            for x in 30..42 {
+                to_fill[y * w + x] = 1;
+                frame[3 * (y * w + x)..3 * (y * w + x) + 3].copy_from_slice(&[250, 250, 250]);
+            }
+        }
+        let (cx, cy) = principal_point(w as u32, h as u32);
+        let to_view = PanMap::new(theta, f, cx, cy);
+        let none = vec![0u8; w * h];
+        let view = View {
+            last: &other,
+            scale: 2.0,
+            to_view: &to_view,
+            unusable: &none,
+            moving: &none,
+        };
+        let mut unknown = vec![0u8; w * h];
+        let counts = fill_from_view(&mut frame, &to_fill, &view, (w, h), &mut unknown);
+        assert_eq!(counts.filled, 120);
+        assert!(unknown.iter().all(|&u| u == 0));
+        for (i, (a, b)) in frame.iter().zip(&clean).enumerate() {
+            // The ramp is quantised, then halved and doubled: a level or so each time.
+            assert!((*a as i16 - *b as i16).abs() <= 3, "pixel {}: {a} vs {b}", i / 3);
+        }
+    }
+
+    #[test]
+    fn a_mover_in_the_view_keeps_the_pixel_and_no_source_marks_it_unknown() {
+        let (w, h, f) = (40usize, 30usize, 100.0);
+        // A pan of 10 px: the frame's first columns have no source.
+        let theta = (10.0f64 / f).atan();
+        let other = vec![90u8; 3 * w * h];
+        let mut frame = vec![200u8; 3 * w * h];
+        let mut to_fill = vec![0u8; w * h];
+        let (near_edge, middle, beside) = (15 * w + 2, 15 * w + 20, 15 * w + 30);
+        for i in [near_edge, middle, beside] {
+            to_fill[i] = 1;
+        }
+        let (cx, cy) = principal_point(w as u32, h as u32);
+        let to_view = PanMap::new(-theta, f, cx, cy);
+        let (sx, sy) = to_view.apply(30.0, 15.0).unwrap();
+        let mut moving = vec![0u8; w * h];
+        moving[sy.round() as usize * w + sx.round() as usize] = 1;
+        let none = vec![0u8; w * h];
+        let view = View {
+            last: &other,
+            scale: 1.0,
+            to_view: &to_view,
+            unusable: &none,
+            moving: &moving,
+        };
+        let mut unknown = vec![0u8; w * h];
+        let counts = fill_from_view(&mut frame, &to_fill, &view, (w, h), &mut unknown);
+        assert_eq!(
+            counts,
+            FillCounts {
+                filled: 1,
+                unknown: 1,
+                kept: 1
+            }
+        );
+        assert_eq!(unknown[near_edge], 1);
+        assert_eq!(&frame[3 * middle..3 * middle + 3], &[90, 90, 90]);
+        assert_eq!(&frame[3 * beside..3 * beside + 3], &[200, 200, 200]);
+    }
+}
