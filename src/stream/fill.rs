@@ -97,6 +97,31 @@ mod tests {
             .collect()
     }
 
+    /// [`fill_from_view`] of `frame` (`w` wide) from `last`, `theta` away
+    /// (radians, focal length `f`) and `scale` brighter, with the view's
+    /// glass `unusable` and its moving objects `moving`: the counts and the
+    /// pixels left to inpaint.
+    fn fill_with(
+        frame: &mut [u8],
+        to_fill: &[u8],
+        (last, scale, theta): (&[u8], f32, f64),
+        (unusable, moving): (&[u8], &[u8]),
+        (w, f): (usize, f64),
+    ) -> (FillCounts, Vec<u8>) {
+        let h = to_fill.len() / w;
+        let (cx, cy) = principal_point(w as u32, h as u32);
+        let view = View {
+            last,
+            scale,
+            to_view: &PanMap::new(theta, f, cx, cy),
+            unusable,
+            moving,
+        };
+        let mut unknown = vec![0u8; w * h];
+        let counts = fill_from_view(frame, to_fill, &view, (w, h), &mut unknown);
+        (counts, unknown)
+    }
+
     #[test]
     fn a_drop_is_filled_from_a_shifted_view_within_three_levels() {
         let (w, h, f) = (80usize, 60usize, 200.0);
@@ -115,63 +140,67 @@ mod tests {
                 frame[3 * (y * w + x)..3 * (y * w + x) + 3].copy_from_slice(&[250, 250, 250]);
             }
         }
-        let (cx, cy) = principal_point(w as u32, h as u32);
-        let to_view = PanMap::new(theta, f, cx, cy);
         let none = vec![0u8; w * h];
-        let view = View {
-            last: &other,
-            scale: 2.0,
-            to_view: &to_view,
-            unusable: &none,
-            moving: &none,
-        };
-        let mut unknown = vec![0u8; w * h];
-        let counts = fill_from_view(&mut frame, &to_fill, &view, (w, h), &mut unknown);
+        let (counts, unknown) = fill_with(
+            &mut frame,
+            &to_fill,
+            (&other, 2.0, theta),
+            (&none, &none),
+            (w, f),
+        );
         assert_eq!(counts.filled, 120);
         assert!(unknown.iter().all(|&u| u == 0));
         for (i, (a, b)) in frame.iter().zip(&clean).enumerate() {
             // The ramp is quantised, then halved and doubled: a level or so each time.
-            assert!((*a as i16 - *b as i16).abs() <= 3, "pixel {}: {a} vs {b}", i / 3);
+            assert!(
+                (*a as i16 - *b as i16).abs() <= 3,
+                "pixel {}: {a} vs {b}",
+                i / 3
+            );
         }
     }
 
     #[test]
     fn a_mover_in_the_view_keeps_the_pixel_and_no_source_marks_it_unknown() {
         let (w, h, f) = (40usize, 30usize, 100.0);
-        // A pan of 10 px: the frame's first columns have no source.
-        let theta = (10.0f64 / f).atan();
+        // A pan of 10 px to the left: pixel x sees what the view shows at
+        // about x − 10, so the frame's first columns have no source.
+        let theta = -(10.0f64 / f).atan();
         let other = vec![90u8; 3 * w * h];
         let mut frame = vec![200u8; 3 * w * h];
         let mut to_fill = vec![0u8; w * h];
-        let (near_edge, middle, beside) = (15 * w + 2, 15 * w + 20, 15 * w + 30);
-        for i in [near_edge, middle, beside] {
+        let row = 15 * w;
+        let (near_edge, middle, beside, on_glass) = (row + 2, row + 20, row + 30, row + 35);
+        for i in [near_edge, middle, beside, on_glass] {
             to_fill[i] = 1;
         }
-        let (cx, cy) = principal_point(w as u32, h as u32);
-        let to_view = PanMap::new(-theta, f, cx, cy);
-        let (sx, sy) = to_view.apply(30.0, 15.0).unwrap();
-        let mut moving = vec![0u8; w * h];
-        moving[sy.round() as usize * w + sx.round() as usize] = 1;
-        let none = vec![0u8; w * h];
-        let view = View {
-            last: &other,
-            scale: 1.0,
-            to_view: &to_view,
-            unusable: &none,
-            moving: &moving,
-        };
-        let mut unknown = vec![0u8; w * h];
-        let counts = fill_from_view(&mut frame, &to_fill, &view, (w, h), &mut unknown);
+        // The view's object at the source of `beside`, its glass at that
+        // of `on_glass`.
+        let (mut moving, mut glass) = (vec![0u8; w * h], vec![0u8; w * h]);
+        for dx in -1..=1 {
+            moving[(row as isize + 20 + dx) as usize] = 1;
+            glass[(row as isize + 25 + dx) as usize] = 1;
+        }
+        let (counts, unknown) = fill_with(
+            &mut frame,
+            &to_fill,
+            (&other, 1.0, theta),
+            (&glass, &moving),
+            (w, f),
+        );
         assert_eq!(
             counts,
             FillCounts {
                 filled: 1,
-                unknown: 1,
+                unknown: 2,
                 kept: 1
             }
         );
         assert_eq!(unknown[near_edge], 1);
+        assert_eq!(unknown[on_glass], 1);
+        assert_eq!(unknown.iter().filter(|&&u| u != 0).count(), 2);
         assert_eq!(&frame[3 * middle..3 * middle + 3], &[90, 90, 90]);
         assert_eq!(&frame[3 * beside..3 * beside + 3], &[200, 200, 200]);
+        assert_eq!(&frame[3 * on_glass..3 * on_glass + 3], &[200, 200, 200]);
     }
 }
