@@ -472,7 +472,8 @@ impl Models {
         morphology::dilate(&mut to_fill, w, h, FILL_DILATION_PX);
         // Fill sources: the other position's last frame, away from its glass
         // (which is at the same sensor pixels) by a margin for the drops'
-        // soft rims, and from its moving objects.
+        // soft rims; where it saw a moving object the pixel is kept
+        // ([`fill::fill_from_view`]).
         let mut near_glass = doubtful;
         near_glass.copy_from_slice(&self.glass);
         morphology::dilate(&mut near_glass, w, h, fill::SOURCE_MARGIN_PX);
