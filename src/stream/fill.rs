@@ -26,6 +26,12 @@ pub struct View<'a> {
     pub moving: &'a [u8],
 }
 
+/// The glass is filled from the view this far around, pixels: a drop's
+/// soft rim reaches beyond the mask, and the view's pixels there are
+/// right. Inpainting, a guess, stays within the pipeline's
+/// [`crate::pipeline::FILL_DILATION_PX`].
+pub const FILL_RING_PX: u32 = 5;
+
 /// What became of the pixels to fill.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct FillCounts {

@@ -423,7 +423,7 @@ impl Models {
         // it, with the registered model (the scene moves with the jitter).
         let mut doubtful = std::mem::take(&mut self.ghost);
         doubtful.copy_from_slice(&self.glass);
-        morphology::dilate(&mut doubtful, w, h, FILL_DILATION_PX + 1);
+        morphology::dilate(&mut doubtful, w, h, fill::FILL_RING_PX + 1);
         let here = &self.positions[k];
         scene::disagreement(
             cur,
@@ -469,7 +469,7 @@ impl Models {
         let mut restored = frame.clone();
         let mut to_fill = std::mem::take(&mut self.disagree);
         to_fill.copy_from_slice(&self.glass);
-        morphology::dilate(&mut to_fill, w, h, FILL_DILATION_PX);
+        morphology::dilate(&mut to_fill, w, h, fill::FILL_RING_PX);
         // Fill sources: the other position's last frame, away from its glass
         // (which is at the same sensor pixels) by a margin for the drops'
         // soft rims; where it saw a moving object the pixel is kept
@@ -499,6 +499,13 @@ impl Models {
             (w, h),
             &mut unknown,
         );
+        // What no view covers beyond the inpainting's reach is left as the
+        // camera saw it.
+        near_glass.copy_from_slice(&self.glass);
+        morphology::dilate(&mut near_glass, w, h, FILL_DILATION_PX);
+        for (u, &g) in unknown.iter_mut().zip(&near_glass) {
+            *u &= g;
+        }
         let mut inpainted = GrayImage::new(w as u32, h as u32);
         write_mask(&mut inpainted, &unknown, w as u32, h as u32);
         removal::inpaint(restored.as_mut(), &mut unknown, w, h);
