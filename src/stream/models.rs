@@ -17,7 +17,9 @@ use super::masks::{drop_touched_regions, fraction_set, movers_of, warp_nearest, 
 use super::scene::{self, MOVING_L1, SceneModel};
 use super::{FrameOutput, FrameStatus, ResetReason, min_mover_pixels};
 use crate::pipeline::geometry::{PanMap, principal_point};
-use crate::pipeline::{FILL_DILATION_PX, Restoration, label, morphology, removal, write_mask};
+use crate::pipeline::{
+    FILL_DILATION_PX, FrameSide, RegionKind, Restoration, label, morphology, removal, write_mask,
+};
 use image::{GrayImage, RgbImage};
 
 /// Frames after a moving object was seen at a pixel during which that pixel
@@ -216,6 +218,46 @@ impl Models {
             scene::exposure_gain(rotated, &self.here, &self.valid, &self.glass, w).unwrap_or(1.0);
         let mut b = SceneModel::new(rotated_deg, theta, rotated, gain);
         warp_nearest(&a.foreground, &self.map(-theta), w, h, &mut b.foreground);
+        // Each frame's own movers are not scene: the other view, which saw
+        // the scene there, stands in for them in the model (otherwise the
+        // model holds a slow walker where he stood, and each position's
+        // ghost test defers to the other's objects, which hold him too).
+        // Where the pair could not tell which frame an object was in,
+        // neither view saw the scene: the model keeps what it has.
+        for region in r.regions.iter().filter(|g| g.kind == RegionKind::Moving) {
+            match (region.frame, region.bbox_rotated) {
+                (Some(FrameSide::Reference), _) => {
+                    warp_rgb(
+                        rotated,
+                        &self.map(theta),
+                        1.0 / gain,
+                        (w, h),
+                        &mut self.here,
+                        &mut self.valid,
+                    );
+                    replace_in_box(
+                        &mut a.rgb,
+                        &self.here,
+                        &self.valid,
+                        &a.foreground,
+                        region.bbox,
+                        w,
+                    );
+                }
+                (Some(FrameSide::Rotated), Some(bbox)) => {
+                    warp_rgb(
+                        reference,
+                        &self.map(-theta),
+                        1.0,
+                        (w, h),
+                        &mut self.here,
+                        &mut self.valid,
+                    );
+                    replace_in_box(&mut b.rgb, &self.here, &self.valid, &b.foreground, bbox, w);
+                }
+                _ => {}
+            }
+        }
         self.positions = vec![a, b];
         self.vote_glass(rotated, reference, 1.0 / gain, theta, 0.0);
         self.prev_angle_rad = theta;
@@ -574,6 +616,29 @@ impl Models {
     }
 }
 
+/// Copies `source` (interleaved RGB, where `valid`) into `model` at the
+/// pixels of `mask` inside `bbox` (`[x, y, w, h]`).
+fn replace_in_box(
+    model: &mut [f32],
+    source: &[f32],
+    valid: &[u8],
+    mask: &[u8],
+    [bx, by, bw, bh]: [u32; 4],
+    w: usize,
+) {
+    let h = mask.len() / w;
+    let (x0, y0) = (bx as usize, by as usize);
+    let (x1, y1) = ((x0 + bw as usize).min(w), (y0 + bh as usize).min(h));
+    for y in y0..y1 {
+        for x in x0..x1 {
+            let i = y * w + x;
+            if mask[i] != 0 && valid[i] != 0 {
+                model[3 * i..3 * i + 3].copy_from_slice(&source[3 * i..3 * i + 3]);
+            }
+        }
+    }
+}
+
 /// What [`mark_ghosts`] compares.
 struct GhostInputs<'a> {
     /// The frame, corrected RGB8, and its exposure.
@@ -878,5 +943,67 @@ mod tests {
         let g = ghosts_of(&person, &clear);
         assert_eq!(g[15 * w + 20], 0);
         assert_eq!(g[15 * w + 10], 1);
+    }
+
+    /// A first pair of a 40×30 ramp, a person (a magenta box) in the
+    /// frame on `side`, the pair's region for him said to be there.
+    fn started_with_person_in(side: FrameSide) -> (Models, Vec<u8>) {
+        let (w, h) = (40u32, 30u32);
+        let ramp = image::RgbImage::from_fn(w, h, |x, y| {
+            let v = (60 + 3 * x + y) as u8;
+            image::Rgb([v, v, v])
+        });
+        let bbox = [10, 8, 6, 12];
+        let mut person = ramp.clone();
+        let mut moving = GrayImage::new(w, h);
+        for y in 8..20 {
+            for x in 10..16 {
+                person.put_pixel(x, y, image::Rgb([255, 0, 255]));
+                moving.put_pixel(x, y, image::Luma([255]));
+            }
+        }
+        let (corrected_reference, corrected_rotated) = match side {
+            FrameSide::Rotated => (ramp.clone(), person),
+            _ => (person, ramp.clone()),
+        };
+        let r = Restoration {
+            corrected_reference,
+            corrected_rotated,
+            moving,
+            regions: vec![crate::pipeline::Region {
+                kind: RegionKind::Moving,
+                bbox,
+                pixels: 72,
+                e_reference: 0.0,
+                e_rotated: 0.0,
+                frame: Some(side),
+                bbox_rotated: Some(bbox),
+            }],
+            ..Restoration::default()
+        };
+        let mut models = Models::new(w, h, 50.0);
+        models.start_from_pair(&r, 0.0, 10.0);
+        (models, ramp.into_raw())
+    }
+
+    #[test]
+    fn the_first_pair_models_the_scene_behind_each_frames_own_movers() {
+        let at = 3 * (14 * 40 + 12);
+        for (side, k) in [(FrameSide::Reference, 0), (FrameSide::Rotated, 1)] {
+            let (models, ramp) = started_with_person_in(side);
+            let (model, other) = (&models.positions[k], &models.positions[1 - k]);
+            // The mover's frame: the scene from the other view, at its
+            // exposure; the other frame's model untouched.
+            for c in 0..3 {
+                let scene = ramp[at + c] as f32;
+                assert!((model.rgb[at + c] - scene).abs() < 1.0, "{side:?}");
+                assert!((other.rgb[at + c] - scene).abs() < 1.0, "{side:?}");
+            }
+            // Still not a fill source: its last frame holds him.
+            assert_eq!(model.foreground[at / 3], 1);
+        }
+        // Which frame he was in unknown: neither view saw the scene there.
+        let (models, _) = started_with_person_in(FrameSide::Unknown);
+        assert_eq!(models.positions[0].rgb[at + 1], 0.0);
     }
 }
