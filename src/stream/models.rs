@@ -224,39 +224,33 @@ impl Models {
         // ghost test defers to the other's objects, which hold him too).
         // Where the pair could not tell which frame an object was in,
         // neither view saw the scene: the model keeps what it has.
-        for region in r.regions.iter().filter(|g| g.kind == RegionKind::Moving) {
-            match (region.frame, region.bbox_rotated) {
-                (Some(FrameSide::Reference), _) => {
-                    warp_rgb(
-                        rotated,
-                        &self.map(theta),
-                        1.0 / gain,
-                        (w, h),
-                        &mut self.here,
-                        &mut self.valid,
-                    );
-                    replace_in_box(
-                        &mut a.rgb,
-                        &self.here,
-                        &self.valid,
-                        &a.foreground,
-                        region.bbox,
-                        w,
-                    );
-                }
-                (Some(FrameSide::Rotated), Some(bbox)) => {
-                    warp_rgb(
-                        reference,
-                        &self.map(-theta),
-                        1.0,
-                        (w, h),
-                        &mut self.here,
-                        &mut self.valid,
-                    );
-                    replace_in_box(&mut b.rgb, &self.here, &self.valid, &b.foreground, bbox, w);
-                }
-                _ => {}
-            }
+        let movers_in = |side| {
+            r.regions
+                .iter()
+                .filter(move |g| g.kind == RegionKind::Moving && g.frame == Some(side))
+        };
+        // `here` still holds the reference as the rotated frame sees it.
+        for bbox in movers_in(FrameSide::Rotated).filter_map(|g| g.bbox_rotated) {
+            replace_in_box(&mut b.rgb, &self.here, &self.valid, &b.foreground, bbox, w);
+        }
+        let to_rotated = self.map(theta);
+        warp_rgb(
+            rotated,
+            &to_rotated,
+            1.0 / gain,
+            (w, h),
+            &mut self.here,
+            &mut self.valid,
+        );
+        for region in movers_in(FrameSide::Reference) {
+            replace_in_box(
+                &mut a.rgb,
+                &self.here,
+                &self.valid,
+                &a.foreground,
+                region.bbox,
+                w,
+            );
         }
         self.positions = vec![a, b];
         self.vote_glass(rotated, reference, 1.0 / gain, theta, 0.0);
