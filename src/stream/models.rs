@@ -303,6 +303,19 @@ impl Models {
         // `ghost` holds where the views agree at this very pixel, before
         // the smoothing spreads a drop's difference onto the scene around
         // it ([`trim_agreeing_rim`]).
+        // Both ways: this frame's pixel against the earlier frame's range,
+        // and the earlier frame's sample against this frame's range.
+        glass::reverse_disagreement(
+            frame,
+            prev,
+            &self.map(prev_angle - angle),
+            prev_scale,
+            (w, h),
+            &mut self.tmp,
+        );
+        for (r, &b) in self.registered.iter_mut().zip(&self.tmp) {
+            *r = r.max(b);
+        }
         let agree = glass::AGREE_L1 * glass::brightness_level(frame);
         for (a, &r) in self.ghost.iter_mut().zip(&self.registered) {
             *a = u8::from(r < agree);
