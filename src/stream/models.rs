@@ -425,6 +425,19 @@ impl Models {
         {
             *a = u8::from(d != 0 && p == 0);
         }
+        // So is a pixel whose scene point the previous frame saw as an
+        // object: its registered difference is that object, which has left
+        // (the sky behind it agrees at the same sensor pixel, as at glass).
+        warp_nearest(
+            &self.positions[j].foreground,
+            &self.map(prev_angle - angle),
+            w,
+            h,
+            &mut self.moving,
+        );
+        for (a, &o) in self.glass.iter_mut().zip(&self.moving) {
+            *a |= o;
+        }
         let prev = std::mem::take(&mut self.positions[j].last);
         self.vote_glass(cur, &prev, gain / prev_gain, angle, prev_angle);
         self.positions[j].last = prev;
