@@ -99,7 +99,7 @@ pub struct PairMeasurements<'a> {
 
 /// The least [`PairMeasurements::level`]: below it sensor noise would
 /// pass for glass.
-pub const MIN_LEVEL: f32 = 0.4;
+pub const MIN_LEVEL: f32 = 0.3;
 
 /// [`PairMeasurements::level`] of a corrected RGB8 frame: its mean over
 /// every eighth pixel, relative to 128, within [[`MIN_LEVEL`], 1].

@@ -45,7 +45,7 @@ pub const MOVING_WEAK_L1: f32 = 15.0;
 /// Radius of the closing of the glass mask, pixels: a drop over texture
 /// is found as a speckled ring, closed into its disc (a closing does not
 /// grow a region's outline, only fills its gaps).
-pub const GLASS_CLOSING_PX: u32 = 4;
+pub const GLASS_CLOSING_PX: u32 = 3;
 /// Pan positions modelled.
 pub const MAX_POSITIONS: usize = 2;
 /// An exposure change between consecutive frames beyond this factor is a
