@@ -363,3 +363,71 @@ fn a_slow_walkers_silhouette_is_recalled_and_the_drops_judged_glass() {
         );
     }
 }
+
+/// A walker on a clean glass, `velocity_px_s` across the view: the noise
+/// mask of each restored frame (frames 4+), and the walker's truth.
+fn walker_on_clean_glass(velocity_px_s: f64) -> Vec<(FrameOutput, image::GrayImage)> {
+    use wiperd_hal::sim::scene::WalkerPath;
+    use wiperd_hal::sim::sequence::{Sequence, SequenceSpec};
+    let scene = SceneConfig {
+        width: W,
+        height: H,
+        focal_px: 280.0,
+        k1: 0.0,
+        shading: false,
+        drops: 0,
+        mud: 0,
+        noise_sigma: 1.0,
+        seed: 43,
+        ..SceneConfig::default()
+    };
+    let mut spec = SequenceSpec::new("walker", scene, 12, 5.0);
+    spec.walkers = vec![WalkerPath {
+        x_px: -100.0,
+        feet_px: 70.0,
+        height_px: 70.0,
+        velocity_px_s,
+    }];
+    let seq = Sequence::new(spec).unwrap();
+    let camera = CameraModel {
+        width: W,
+        height: H,
+        focal_px: 280.0,
+        k1: 0.0,
+        shading: false,
+    };
+    let mut r = StreamRestorer::new(camera, Params::default()).unwrap();
+    let mut outs = Vec::new();
+    let mut walkers = Vec::new();
+    for k in 0..seq.len() {
+        let f = seq.frame(k);
+        outs.extend(push_one(&mut r, &f.frame.image, f.commanded_deg));
+        walkers.push(f.frame.truth.moving);
+    }
+    outs.extend(r.flush());
+    outs.into_iter().zip(walkers).skip(4).collect()
+}
+
+#[test]
+fn where_a_walker_stood_one_pan_away_no_glass_is_found() {
+    // The previous frame saw him at this frame's pixels' scene points: the
+    // registered views differ there, while the sky behind him agrees at
+    // the same sensor pixels, as at glass. Two such pairs in a row made a
+    // ghost of him glass (hundreds of pixels in this sequence). A slower
+    // walker overlaps his old place, which the previous frame saw as him.
+    for velocity in [40.0] {
+        for (k, (out, walker)) in walker_on_clean_glass(velocity).iter().enumerate() {
+            let (_, called, walker_px) = overlap(&out.noise, walker);
+            eprintln!(
+                "{velocity} px/s, frame {}: {called} glass pixels, walker {walker_px}",
+                k + 4
+            );
+            assert!(walker_px > 300, "frame {}: the walker is in view", k + 4);
+            assert!(
+                called * 20 < walker_px,
+                "{velocity} px/s, frame {}: {called} pixels called glass on clean glass",
+                k + 4
+            );
+        }
+    }
+}
