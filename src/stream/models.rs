@@ -28,6 +28,12 @@ use image::{GrayImage, RgbImage};
 pub const RECENT_FRAMES: u8 = 2;
 /// Margin around a moving object that is never replaced, pixels.
 pub const PROTECT_MARGIN_PX: u32 = 5;
+/// A moving object this close to a drop (pixels, from the glass mask) may
+/// go on under it: the drop's noise region is kept whole. Objects are found
+/// from 2 px off the glass (the registration's residue at its rim is no
+/// object), and a silhouette is grown by a pixel: 4 px leaves 2 px of an
+/// object's edge unseen.
+pub const OCCLUSION_REACH_PX: u32 = 4;
 /// A frame agrees with the other position's last frame (L1 over RGB
 /// beyond its 3×3 range) below this: the same scene, no object.
 pub const GHOST_AGREE_L1: f32 = 12.0;
@@ -530,19 +536,35 @@ impl Models {
         let mut to_fill = std::mem::take(&mut self.disagree);
         to_fill.copy_from_slice(&self.glass);
         morphology::dilate(&mut to_fill, w, h, fill::FILL_RING_PX);
+        let mut near_glass = doubtful;
+        // The objects of this frame and of the last one, at the scene points
+        // they held, may go on under a drop beside them.
+        warp_nearest(
+            &self.positions[j].foreground,
+            &to_prev,
+            w,
+            h,
+            &mut near_glass,
+        );
+        for (t, &m) in near_glass.iter_mut().zip(&self.moving) {
+            *t |= m;
+        }
+        keep_regions_objects_reach(
+            &mut to_fill,
+            &self.glass,
+            &mut near_glass,
+            &mut self.labels,
+            (w, h),
+        );
+        for (f, &p) in to_fill.iter_mut().zip(&self.protect) {
+            *f = u8::from(*f != 0 && p == 0);
+        }
         // Fill sources: the other position's last frame, away from its glass
         // (which is at the same sensor pixels) by a margin for the drops'
         // soft rims; where it saw a moving object the pixel is kept
         // ([`fill::fill_from_view`]).
-        let mut near_glass = doubtful;
         near_glass.copy_from_slice(&self.glass);
         morphology::dilate(&mut near_glass, w, h, fill::SOURCE_MARGIN_PX);
-        // A noise region that a moving object touches is kept whole: its
-        // untouched part may still be the object's.
-        drop_touched_regions(&mut to_fill, &self.recent_moving, &mut self.labels, w, h);
-        for (f, &p) in to_fill.iter_mut().zip(&self.protect) {
-            *f = u8::from(*f != 0 && p == 0);
-        }
         let mut unknown = std::mem::take(&mut self.protect);
         unknown.fill(0);
         let other = &self.positions[j];
@@ -604,6 +626,26 @@ impl Models {
             reset: None,
         })
     }
+}
+
+/// Clears the regions (8-connected) of `to_fill` (0/1) whose glass (`glass`,
+/// 0/1) a set pixel of `objects` (0/1, overwritten) comes within
+/// [`OCCLUSION_REACH_PX`] of: the object may go on under the drop, and what
+/// the drop hides of it is no fill's. An object farther off has the scene
+/// between it and the drop, so the drop hides none of it (its margin is
+/// protected apart). `labels` is scratch.
+fn keep_regions_objects_reach(
+    to_fill: &mut [u8],
+    glass: &[u8],
+    objects: &mut [u8],
+    labels: &mut Vec<u32>,
+    (w, h): (usize, usize),
+) {
+    morphology::dilate(objects, w, h, OCCLUSION_REACH_PX);
+    for (o, &g) in objects.iter_mut().zip(glass) {
+        *o &= g;
+    }
+    drop_touched_regions(to_fill, objects, labels, w, h);
 }
 
 /// Copies `source` (interleaved RGB, where `valid`) into `model` at the
@@ -827,6 +869,46 @@ mod tests {
                 u8::from(x * x + y * y <= r * r)
             })
             .collect()
+    }
+
+    #[test]
+    fn a_drop_is_kept_whole_only_where_an_object_comes_within_reach() {
+        let (w, h) = (60usize, 30usize);
+        let r = OCCLUSION_REACH_PX as usize;
+        // Two drops, columns 10-19 and 40-49 of rows 10-19, each filled with
+        // a ring of 3 px: two regions.
+        let mut glass = vec![0u8; w * h];
+        for y in 10..20 {
+            for x in (10..20).chain(40..50) {
+                glass[y * w + x] = 1;
+            }
+        }
+        let mut ring = glass.clone();
+        morphology::dilate(&mut ring, w, h, 3);
+        // An object's column just within reach of the left drop, another
+        // just out of reach of the right one.
+        let object = |x: usize| {
+            let mut o = vec![0u8; w * h];
+            for y in 12..18 {
+                o[y * w + x] = 1;
+            }
+            o
+        };
+        let run = |x: usize| {
+            let mut to_fill = ring.clone();
+            let mut labels = Vec::new();
+            keep_regions_objects_reach(&mut to_fill, &glass, &mut object(x), &mut labels, (w, h));
+            to_fill
+        };
+        let left = run(20 + r - 1);
+        assert!((0..w * h).all(|i| left[i] == u8::from(i % w >= 30 && ring[i] != 0)));
+        assert_eq!(run(50 + r), ring);
+        // Above the drop, within reach diagonally (chessboard distance).
+        let mut to_fill = ring.clone();
+        let mut above = vec![0u8; w * h];
+        above[(10 - r) * w + 20 - 1 + r] = 1;
+        keep_regions_objects_reach(&mut to_fill, &glass, &mut above, &mut Vec::new(), (w, h));
+        assert!(to_fill[15 * w + 15] == 0 && to_fill[15 * w + 45] == 1);
     }
 
     #[test]
