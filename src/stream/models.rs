@@ -485,8 +485,9 @@ impl Models {
         // 5. Doubts: noise to be filled that may hide an object. On the
         // glass, the frame is compared with the last frame taken here,
         // sensor pixel to sensor pixel (the glass stays put; the model holds
-        // it where the scene was, blurred by the pan unit's jitter); beside
-        // it, with the registered model (the scene moves with the jitter).
+        // it where the scene was, blurred by the pan unit's jitter), minding
+        // the clipped values (a drop's highlight); beside it, with the
+        // registered model (the scene moves with the jitter).
         let mut doubtful = std::mem::take(&mut self.ghost);
         doubtful.copy_from_slice(&self.glass);
         morphology::dilate(&mut doubtful, w, h, fill::FILL_RING_PX + 1);
@@ -503,6 +504,8 @@ impl Models {
             let on_glass = self.glass[i] != 0 || self.valid[i] == 0;
             let differs = if on_glass {
                 self.same[i] > MOVING_L1
+                    && clipped_excess(cur, &here.last, gain / here.last_gain, i, (w, h))
+                        .is_none_or(|e| e > MOVING_L1)
             } else {
                 self.disagree[i] != 0
             };
@@ -646,6 +649,57 @@ fn keep_regions_objects_reach(
         *o &= g;
     }
     drop_touched_regions(to_fill, objects, labels, w, h);
+}
+
+/// Values from this on may be clipped: the sensor saw this much or more.
+pub const CLIPPED_LEVEL: u8 = 254;
+
+/// [`scene::disagreement`] of pixel `i` of `frame` with `reference` (both
+/// RGB8, `w`×`h`, the reference's brightness times `ratio` to match), aware
+/// of clipping: a clipped value only bounds the light from below, so a
+/// clipped frame value is never too dark, and a reference range holding a
+/// clipped value has no top (a drop's highlight clips, and the exposure's
+/// flicker cannot be scaled out of it). `None` where neither pixel nor the
+/// reference's 3×3 holds a clipped value (the plain disagreement stands).
+fn clipped_excess(
+    frame: &[u8],
+    reference: &[u8],
+    ratio: f32,
+    i: usize,
+    (w, h): (usize, usize),
+) -> Option<f32> {
+    let (x, y) = (i % w, i / w);
+    let around = || {
+        (y.saturating_sub(1)..(y + 2).min(h))
+            .flat_map(move |yy| (x.saturating_sub(1)..(x + 2).min(w)).map(move |xx| yy * w + xx))
+    };
+    let clipped = |v: u8| v >= CLIPPED_LEVEL;
+    let here = &frame[3 * i..3 * i + 3];
+    if !here.iter().any(|&v| clipped(v))
+        && !around().any(|j| reference[3 * j..3 * j + 3].iter().any(|&v| clipped(v)))
+    {
+        return None;
+    }
+    let mut excess = 0.0;
+    for (c, &f) in here.iter().enumerate() {
+        let (lo, hi) = around().fold((u8::MAX, u8::MIN), |(lo, hi), j| {
+            let v = reference[3 * j + c];
+            (lo.min(v), hi.max(v))
+        });
+        let f = f as f32;
+        let brighter = if clipped(hi) {
+            0.0
+        } else {
+            f - hi as f32 * ratio
+        };
+        let darker = if clipped(here[c]) {
+            0.0
+        } else {
+            lo as f32 * ratio - f
+        };
+        excess += brighter.max(darker).max(0.0);
+    }
+    Some(excess)
 }
 
 /// Copies `source` (interleaved RGB, where `valid`) into `model` at the
@@ -869,6 +923,40 @@ mod tests {
                 u8::from(x * x + y * y <= r * r)
             })
             .collect()
+    }
+
+    #[test]
+    fn clipped_values_bound_the_light_from_below_only() {
+        let (w, h) = (5usize, 5usize);
+        let centre = 2 * w + 2;
+        let grey = |v: u8| vec![v; 3 * w * h];
+        let with = |mut img: Vec<u8>, v: u8| {
+            img[3 * centre..3 * centre + 3].fill(v);
+            img
+        };
+        let excess = |frame: &[u8], reference: &[u8], ratio| {
+            clipped_excess(frame, reference, ratio, centre, (w, h))
+        };
+        // Nothing clipped: the plain disagreement stands.
+        assert_eq!(excess(&grey(100), &grey(200), 1.0), None);
+        // A highlight clipped in both frames, the exposure 15 % lower now:
+        // scaled, the reference would be 217, but the light was 255 or more.
+        assert_eq!(excess(&grey(255), &grey(255), 0.85), Some(0.0));
+        // A clipped frame is never too dark...
+        assert_eq!(excess(&with(grey(120), 255), &grey(255), 1.2), Some(0.0));
+        // ...but may be too bright: 255 against 150 × 1.2 = 180.
+        let e = excess(&with(grey(150), 255), &grey(150), 1.2).unwrap();
+        assert!((e - 3.0 * 75.0).abs() < 1e-3, "{e}");
+        // A clipped reference, brighter now, yet the frame shows 230: the
+        // light fell (the reference would show 255 × 1.1 or more).
+        let e = excess(&grey(230), &grey(255), 1.1).unwrap();
+        assert!((e - 3.0 * (280.5 - 230.0)).abs() < 1e-3, "{e}");
+        // One clipped neighbour lifts the range's top only.
+        let mut reference = grey(100);
+        reference[3 * (w + 1)..3 * (w + 2)].fill(255);
+        let e = excess(&grey(60), &reference, 1.0).unwrap();
+        assert!((e - 3.0 * 40.0).abs() < 1e-3, "{e}");
+        assert_eq!(excess(&grey(200), &reference, 1.0), Some(0.0));
     }
 
     #[test]
