@@ -28,6 +28,12 @@ use image::{GrayImage, RgbImage};
 pub const RECENT_FRAMES: u8 = 2;
 /// Margin around a moving object that is never replaced, pixels.
 pub const PROTECT_MARGIN_PX: u32 = 5;
+/// A moving object this close to a drop (pixels, from the glass mask) may
+/// go on under it: the drop's noise region is kept whole. Objects are found
+/// from 2 px off the glass (the registration's residue at its rim is no
+/// object), and a silhouette is grown by a pixel: 4 px leaves 2 px of an
+/// object's edge unseen.
+pub const OCCLUSION_REACH_PX: u32 = 4;
 /// A frame agrees with the other position's last frame (L1 over RGB
 /// beyond its 3×3 range) below this: the same scene, no object.
 pub const GHOST_AGREE_L1: f32 = 12.0;
@@ -505,8 +511,9 @@ impl Models {
         // 5. Doubts: noise to be filled that may hide an object. On the
         // glass, the frame is compared with the last frame taken here,
         // sensor pixel to sensor pixel (the glass stays put; the model holds
-        // it where the scene was, blurred by the pan unit's jitter); beside
-        // it, with the registered model (the scene moves with the jitter).
+        // it where the scene was, blurred by the pan unit's jitter), minding
+        // the clipped values (a drop's highlight); beside it, with the
+        // registered model (the scene moves with the jitter).
         let mut doubtful = std::mem::take(&mut self.ghost);
         doubtful.copy_from_slice(&self.glass);
         morphology::dilate(&mut doubtful, w, h, fill::FILL_RING_PX + 1);
@@ -523,6 +530,8 @@ impl Models {
             let on_glass = self.glass[i] != 0 || self.valid[i] == 0;
             let differs = if on_glass {
                 self.same[i] > MOVING_L1
+                    && clipped_excess(cur, &here.last, gain / here.last_gain, i, (w, h))
+                        .is_none_or(|e| e > MOVING_L1)
             } else {
                 self.disagree[i] != 0
             };
@@ -556,19 +565,35 @@ impl Models {
         let mut to_fill = std::mem::take(&mut self.disagree);
         to_fill.copy_from_slice(&self.glass);
         morphology::dilate(&mut to_fill, w, h, fill::FILL_RING_PX);
+        let mut near_glass = doubtful;
+        // The objects of this frame and of the last one, at the scene points
+        // they held, may go on under a drop beside them.
+        warp_nearest(
+            &self.positions[j].foreground,
+            &to_prev,
+            w,
+            h,
+            &mut near_glass,
+        );
+        for (t, &m) in near_glass.iter_mut().zip(&self.moving) {
+            *t |= m;
+        }
+        keep_regions_objects_reach(
+            &mut to_fill,
+            &self.glass,
+            &mut near_glass,
+            &mut self.labels,
+            (w, h),
+        );
+        for (f, &p) in to_fill.iter_mut().zip(&self.protect) {
+            *f = u8::from(*f != 0 && p == 0);
+        }
         // Fill sources: the other position's last frame, away from its glass
         // (which is at the same sensor pixels) by a margin for the drops'
         // soft rims; where it saw a moving object the pixel is kept
         // ([`fill::fill_from_view`]).
-        let mut near_glass = doubtful;
         near_glass.copy_from_slice(&self.glass);
         morphology::dilate(&mut near_glass, w, h, fill::SOURCE_MARGIN_PX);
-        // A noise region that a moving object touches is kept whole: its
-        // untouched part may still be the object's.
-        drop_touched_regions(&mut to_fill, &self.recent_moving, &mut self.labels, w, h);
-        for (f, &p) in to_fill.iter_mut().zip(&self.protect) {
-            *f = u8::from(*f != 0 && p == 0);
-        }
         let mut unknown = std::mem::take(&mut self.protect);
         unknown.fill(0);
         let other = &self.positions[j];
@@ -630,6 +655,77 @@ impl Models {
             reset: None,
         })
     }
+}
+
+/// Clears the regions (8-connected) of `to_fill` (0/1) whose glass (`glass`,
+/// 0/1) a set pixel of `objects` (0/1, overwritten) comes within
+/// [`OCCLUSION_REACH_PX`] of: the object may go on under the drop, and what
+/// the drop hides of it is no fill's. An object farther off has the scene
+/// between it and the drop, so the drop hides none of it (its margin is
+/// protected apart). `labels` is scratch.
+fn keep_regions_objects_reach(
+    to_fill: &mut [u8],
+    glass: &[u8],
+    objects: &mut [u8],
+    labels: &mut Vec<u32>,
+    (w, h): (usize, usize),
+) {
+    morphology::dilate(objects, w, h, OCCLUSION_REACH_PX);
+    for (o, &g) in objects.iter_mut().zip(glass) {
+        *o &= g;
+    }
+    drop_touched_regions(to_fill, objects, labels, w, h);
+}
+
+/// Values from this on may be clipped: the sensor saw this much or more.
+pub const CLIPPED_LEVEL: u8 = 254;
+
+/// [`scene::disagreement`] of pixel `i` of `frame` with `reference` (both
+/// RGB8, `w`×`h`, the reference's brightness times `ratio` to match), aware
+/// of clipping: a clipped value only bounds the light from below, so a
+/// clipped frame value is never too dark, and a reference range holding a
+/// clipped value has no top (a drop's highlight clips, and the exposure's
+/// flicker cannot be scaled out of it). `None` where neither pixel nor the
+/// reference's 3×3 holds a clipped value (the plain disagreement stands).
+fn clipped_excess(
+    frame: &[u8],
+    reference: &[u8],
+    ratio: f32,
+    i: usize,
+    (w, h): (usize, usize),
+) -> Option<f32> {
+    let (x, y) = (i % w, i / w);
+    let around = || {
+        (y.saturating_sub(1)..(y + 2).min(h))
+            .flat_map(move |yy| (x.saturating_sub(1)..(x + 2).min(w)).map(move |xx| yy * w + xx))
+    };
+    let clipped = |v: u8| v >= CLIPPED_LEVEL;
+    let here = &frame[3 * i..3 * i + 3];
+    if !here.iter().any(|&v| clipped(v))
+        && !around().any(|j| reference[3 * j..3 * j + 3].iter().any(|&v| clipped(v)))
+    {
+        return None;
+    }
+    let mut excess = 0.0;
+    for (c, &f) in here.iter().enumerate() {
+        let (lo, hi) = around().fold((u8::MAX, u8::MIN), |(lo, hi), j| {
+            let v = reference[3 * j + c];
+            (lo.min(v), hi.max(v))
+        });
+        let f = f as f32;
+        let brighter = if clipped(hi) {
+            0.0
+        } else {
+            f - hi as f32 * ratio
+        };
+        let darker = if clipped(here[c]) {
+            0.0
+        } else {
+            lo as f32 * ratio - f
+        };
+        excess += brighter.max(darker).max(0.0);
+    }
+    Some(excess)
 }
 
 /// Copies `source` (interleaved RGB, where `valid`) into `model` at the
@@ -853,6 +949,80 @@ mod tests {
                 u8::from(x * x + y * y <= r * r)
             })
             .collect()
+    }
+
+    #[test]
+    fn clipped_values_bound_the_light_from_below_only() {
+        let (w, h) = (5usize, 5usize);
+        let centre = 2 * w + 2;
+        let grey = |v: u8| vec![v; 3 * w * h];
+        let with = |mut img: Vec<u8>, v: u8| {
+            img[3 * centre..3 * centre + 3].fill(v);
+            img
+        };
+        let excess = |frame: &[u8], reference: &[u8], ratio| {
+            clipped_excess(frame, reference, ratio, centre, (w, h))
+        };
+        // Nothing clipped: the plain disagreement stands.
+        assert_eq!(excess(&grey(100), &grey(200), 1.0), None);
+        // A highlight clipped in both frames, the exposure 15 % lower now:
+        // scaled, the reference would be 217, but the light was 255 or more.
+        assert_eq!(excess(&grey(255), &grey(255), 0.85), Some(0.0));
+        // A clipped frame is never too dark...
+        assert_eq!(excess(&with(grey(120), 255), &grey(255), 1.2), Some(0.0));
+        // ...but may be too bright: 255 against 150 × 1.2 = 180.
+        let e = excess(&with(grey(150), 255), &grey(150), 1.2).unwrap();
+        assert!((e - 3.0 * 75.0).abs() < 1e-3, "{e}");
+        // A clipped reference, brighter now, yet the frame shows 230: the
+        // light fell (the reference would show 255 × 1.1 or more).
+        let e = excess(&grey(230), &grey(255), 1.1).unwrap();
+        assert!((e - 3.0 * (280.5 - 230.0)).abs() < 1e-3, "{e}");
+        // One clipped neighbour lifts the range's top only.
+        let mut reference = grey(100);
+        reference[3 * (w + 1)..3 * (w + 2)].fill(255);
+        let e = excess(&grey(60), &reference, 1.0).unwrap();
+        assert!((e - 3.0 * 40.0).abs() < 1e-3, "{e}");
+        assert_eq!(excess(&grey(200), &reference, 1.0), Some(0.0));
+    }
+
+    #[test]
+    fn a_drop_is_kept_whole_only_where_an_object_comes_within_reach() {
+        let (w, h) = (60usize, 30usize);
+        let r = OCCLUSION_REACH_PX as usize;
+        // Two drops, columns 10-19 and 40-49 of rows 10-19, each filled with
+        // a ring of 3 px: two regions.
+        let mut glass = vec![0u8; w * h];
+        for y in 10..20 {
+            for x in (10..20).chain(40..50) {
+                glass[y * w + x] = 1;
+            }
+        }
+        let mut ring = glass.clone();
+        morphology::dilate(&mut ring, w, h, 3);
+        // An object's column just within reach of the left drop, another
+        // just out of reach of the right one.
+        let object = |x: usize| {
+            let mut o = vec![0u8; w * h];
+            for y in 12..18 {
+                o[y * w + x] = 1;
+            }
+            o
+        };
+        let run = |x: usize| {
+            let mut to_fill = ring.clone();
+            let mut labels = Vec::new();
+            keep_regions_objects_reach(&mut to_fill, &glass, &mut object(x), &mut labels, (w, h));
+            to_fill
+        };
+        let left = run(20 + r - 1);
+        assert!((0..w * h).all(|i| left[i] == u8::from(i % w >= 30 && ring[i] != 0)));
+        assert_eq!(run(50 + r), ring);
+        // Above the drop, within reach diagonally (chessboard distance).
+        let mut to_fill = ring.clone();
+        let mut above = vec![0u8; w * h];
+        above[(10 - r) * w + 20 - 1 + r] = 1;
+        keep_regions_objects_reach(&mut to_fill, &glass, &mut above, &mut Vec::new(), (w, h));
+        assert!(to_fill[15 * w + 15] == 0 && to_fill[15 * w + 45] == 1);
     }
 
     #[test]
