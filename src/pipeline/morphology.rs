@@ -51,37 +51,94 @@ pub fn dilate(mask: &mut [u8], w: usize, h: usize, n: u32) {
 /// (2n+1)×(2n+1) square, which is separable, so two passes (a row window,
 /// then a column window) replace 2n. Windows are cut at the border, as in
 /// [`pass3`].
+///
+/// Masks are mostly empty, so the work is confined to the set pixels'
+/// bounding box grown by `n` (cut at the frame): outside it every window
+/// holds zeros only, and inside it the windows that the box cuts would
+/// only add zeros beyond it, which change neither a dilation (a maximum
+/// of bytes) nor an erosion of the box's own pixels (a window that
+/// reaches beyond the grown box reaches beyond the frame, where it is cut
+/// anyway). Rows of zeros are skipped in both passes.
 #[multiversion(targets("x86_64+avx2+fma"))]
 fn square_pass(mask: &mut [u8], w: usize, h: usize, n: usize, erode: bool) {
     if n == 0 || mask.is_empty() {
         return;
     }
+    // No set pixel: both operations give the empty mask it already is.
+    let Some((x0, y0, x1, y1)) = set_bounds(mask, w) else {
+        return;
+    };
+    let (rx0, ry0) = (x0.saturating_sub(n), y0.saturating_sub(n));
+    let (rx1, ry1) = ((x1 + n + 1).min(w), (y1 + n + 1).min(h));
+    let (rw, rh) = (rx1 - rx0, ry1 - ry0);
     let op = |a: u8, b: u8| if erode { a.min(b) } else { a.max(b) };
-    let mut tmp = mask.to_vec();
+    let region_row = |y: usize| (ry0 + y) * w + rx0..(ry0 + y) * w + rx1;
+    let mut tmp = vec![0u8; rw * rh];
+    // `maybe_set[y]`: row y of `tmp` may hold a set pixel (false: all zero,
+    // as a row of zeros stays under either operation).
+    let mut maybe_set = vec![false; rh];
     // Rows: tmp[x] = op over mask[x−n ..= x+n], by whole shifted slices.
-    for (row, out) in mask.chunks_exact(w).zip(tmp.chunks_exact_mut(w)) {
-        for k in 1..=n.min(w - 1) {
-            for (o, &v) in out[k..].iter_mut().zip(&row[..w - k]) {
+    for (y, out) in tmp.chunks_exact_mut(rw).enumerate() {
+        let row = &mask[region_row(y)];
+        if !any_set(row) {
+            continue;
+        }
+        maybe_set[y] = true;
+        out.copy_from_slice(row);
+        for k in 1..=n.min(rw - 1) {
+            for (o, &v) in out[k..].iter_mut().zip(&row[..rw - k]) {
                 *o = op(*o, v);
             }
-            for (o, &v) in out[..w - k].iter_mut().zip(&row[k..]) {
+            for (o, &v) in out[..rw - k].iter_mut().zip(&row[k..]) {
                 *o = op(*o, v);
             }
         }
     }
     // Columns: mask row y = op over tmp rows y−n ..= y+n.
-    for y in 0..h {
-        let out = &mut mask[y * w..(y + 1) * w];
-        out.copy_from_slice(&tmp[y * w..(y + 1) * w]);
-        for yy in y.saturating_sub(n)..(y + n + 1).min(h) {
-            if yy == y {
-                continue;
-            }
-            for (o, &v) in out.iter_mut().zip(&tmp[yy * w..(yy + 1) * w]) {
+    for y in 0..rh {
+        let out = &mut mask[region_row(y)];
+        let window = y.saturating_sub(n)..(y + n + 1).min(rh);
+        let zero = if erode {
+            maybe_set[window.clone()].iter().any(|&s| !s)
+        } else {
+            !maybe_set[window.clone()].iter().any(|&s| s)
+        };
+        if zero {
+            out.fill(0);
+            continue;
+        }
+        out.copy_from_slice(&tmp[y * rw..(y + 1) * rw]);
+        for yy in window.filter(|&yy| yy != y) {
+            for (o, &v) in out.iter_mut().zip(&tmp[yy * rw..(yy + 1) * rw]) {
                 *o = op(*o, v);
             }
         }
     }
+}
+
+/// Whether any byte of `row` is non-zero (no early exit: the OR of the
+/// whole row vectorises).
+#[inline(always)]
+fn any_set(row: &[u8]) -> bool {
+    row.iter().fold(0u8, |a, &v| a | v) != 0
+}
+
+/// The bounding box `(x0, y0, x1, y1)` (inclusive) of the non-zero pixels
+/// of a mask `w` wide; `None` if there are none.
+fn set_bounds(mask: &[u8], w: usize) -> Option<(usize, usize, usize, usize)> {
+    let mut bounds: Option<(usize, usize, usize, usize)> = None;
+    for (y, row) in mask.chunks_exact(w).enumerate() {
+        if !any_set(row) {
+            continue;
+        }
+        let first = row.iter().position(|&v| v != 0).unwrap_or(0);
+        let last = row.iter().rposition(|&v| v != 0).unwrap_or(0);
+        bounds = Some(match bounds {
+            None => (first, y, last, y),
+            Some((x0, y0, x1, _)) => (x0.min(first), y0, x1.max(last), y),
+        });
+    }
+    bounds
 }
 
 /// Morphological opening (`n` erosions then `n` dilations): removes specks
@@ -203,6 +260,34 @@ mod tests {
             erode in proptest::bool::ANY,
         ) {
             let (w, h) = (23, 17);
+            let mut want = bits.clone();
+            let (mut out, mut tmp) = (vec![0; w * h], vec![0; w * h]);
+            for _ in 0..n {
+                pass3(&want, &mut out, &mut tmp, w, h, erode);
+                want.copy_from_slice(&out);
+            }
+            let mut got = bits;
+            square_pass(&mut got, w, h, n as usize, erode);
+            proptest::prop_assert_eq!(got, want);
+        }
+
+        /// Sparse masks (the work confined to their bounding box): a few
+        /// blocks anywhere, the border included, or none at all.
+        #[test]
+        fn sparse_masks_are_repeated_3x3_too(
+            blocks in proptest::collection::vec((0usize..29, 0usize..19, 1usize..6, 1usize..6, 1u8..=255), 0..4),
+            n in 1u32..6,
+            erode in proptest::bool::ANY,
+        ) {
+            let (w, h) = (29, 19);
+            let mut bits = vec![0u8; w * h];
+            for (x0, y0, bw, bh, v) in blocks {
+                for y in y0..(y0 + bh).min(h) {
+                    for x in x0..(x0 + bw).min(w) {
+                        bits[y * w + x] = v;
+                    }
+                }
+            }
             let mut want = bits.clone();
             let (mut out, mut tmp) = (vec![0; w * h], vec![0; w * h]);
             for _ in 0..n {

@@ -7,7 +7,7 @@
 //! so that a faster loop never changes what the restorer decides.
 
 use crate::pipeline::geometry::PanMap;
-use crate::pipeline::simd::F4;
+use crate::pipeline::simd::{F4, truncate};
 use multiversion::multiversion;
 
 /// A [`PanMap`] evaluated over a pixel grid: the products of the column
@@ -18,22 +18,49 @@ pub struct MapRows {
     h: [f64; 9],
     /// Per column x: `h[0]·x`, `h[3]·x`, `h[6]·x`.
     cols: Vec<[f64; 3]>,
-    /// For a pan (`h[1]` and `h[7]` zero), per column: the denominator and
-    /// the source x, the same in every row. `h[1]·y` and `h[7]·y` are then
-    /// zeros of one sign for every row y ≥ 0, so row 0's sums are every
-    /// row's, bit for bit.
-    pan_cols: Option<Vec<(f64, f64)>>,
+    /// For a pan (`h[1]` and `h[7]` zero): what is the same in every row.
+    /// `h[1]·y` and `h[7]·y` are then zeros of one sign for every row
+    /// y ≥ 0, so row 0's sums are every row's, bit for bit.
+    pan_cols: Option<PanCols>,
+}
+
+/// The per-column terms of a pan's map, one flat slice each, so that a
+/// row's divisions vectorise ([`MapRows::points`]).
+#[derive(Debug, Clone)]
+struct PanCols {
+    /// The denominator; 1 where it is too small (the column maps nowhere).
+    den: Vec<f64>,
+    /// The source x; [`NOWHERE`] where the column maps nowhere.
+    sx: Vec<f64>,
+    /// `h[3]·x`, the column's part of the source y's numerator.
+    c1: Vec<f64>,
+    /// Whether the column maps somewhere (its denominator above 1e-9).
+    live: Vec<bool>,
 }
 
 /// One row's products `h[1]·y`, `h[4]·y`, `h[7]·y` (see [`MapRows::row`]).
 #[derive(Debug, Clone, Copy)]
 pub struct MapRow([f64; 3]);
 
+/// Columns whose source points [`MapRows::points`] computes at once.
+pub const CHUNK: usize = 8;
+
+/// The source coordinates [`MapRows::points`] gives a point that maps
+/// nowhere: outside every frame, for [`inside`] and [`nearest_index`]
+/// alike (as a point left of the frame is).
+pub const NOWHERE: f64 = -1.0;
+
 impl MapRows {
     /// The map over columns `0..w`.
     pub fn new(map: &PanMap, w: usize) -> MapRows {
+        MapRows::over_columns(map, 0..w)
+    }
+
+    /// The map over the columns `xs` (the k-th of them is column index k
+    /// of [`Self::at`] and [`Self::points`]): a registration's samples.
+    pub fn over_columns(map: &PanMap, xs: impl Iterator<Item = usize>) -> MapRows {
         let h = map.h;
-        let cols: Vec<[f64; 3]> = (0..w)
+        let cols: Vec<[f64; 3]> = xs
             .map(|x| {
                 let x = x as f64;
                 [h[0] * x, h[3] * x, h[6] * x]
@@ -41,14 +68,32 @@ impl MapRows {
             .collect();
         let pan_cols = (h[1] == 0.0 && h[7] == 0.0).then(|| {
             let (r0, r2) = (h[1] * 0.0, h[7] * 0.0);
-            cols.iter()
-                .map(|c| {
-                    let den = c[2] + r2 + h[8];
-                    (den, (c[0] + r0 + h[2]) / den)
-                })
-                .collect()
+            let mut pan = PanCols {
+                den: Vec::with_capacity(cols.len()),
+                sx: Vec::with_capacity(cols.len()),
+                c1: Vec::with_capacity(cols.len()),
+                live: Vec::with_capacity(cols.len()),
+            };
+            for c in &cols {
+                let den = c[2] + r2 + h[8];
+                let live = den > 1e-9;
+                pan.live.push(live);
+                pan.den.push(if live { den } else { 1.0 });
+                pan.sx.push(if live {
+                    (c[0] + r0 + h[2]) / den
+                } else {
+                    NOWHERE
+                });
+                pan.c1.push(c[1]);
+            }
+            pan
         });
         MapRows { h, cols, pan_cols }
+    }
+
+    /// How many columns the map covers.
+    pub fn width(&self) -> usize {
+        self.cols.len()
     }
 
     /// Row `y`'s products.
@@ -63,10 +108,10 @@ impl MapRows {
     pub fn at(&self, x: usize, row: MapRow) -> Option<(f64, f64)> {
         let (h, c, r) = (&self.h, self.cols[x], row.0);
         if let Some(pan) = &self.pan_cols {
-            let (den, sx) = pan[x];
-            if den <= 1e-9 {
+            if !pan.live[x] {
                 return None;
             }
+            let (den, sx) = (pan.den[x], pan.sx[x]);
             return Some((sx, (c[1] + r[1] + h[5]) / den));
         }
         let den = c[2] + r[2] + h[8];
@@ -76,13 +121,47 @@ impl MapRows {
         Some(((c[0] + r[0] + h[2]) / den, (c[1] + r[1] + h[5]) / den))
     }
 
+    /// [`Self::at`] of the columns `x0..x0 + n` of a row into `sx` and
+    /// `sy`, ([`NOWHERE`], [`NOWHERE`]) where it is `None`; `n` (the
+    /// count returned) is [`CHUNK`] but at the last columns. A pan's
+    /// chunk is one flat loop (its divisions vectorise), the same
+    /// operations as [`Self::at`]'s.
+    #[inline(always)]
+    pub fn points(
+        &self,
+        x0: usize,
+        row: MapRow,
+        sx: &mut [f64; CHUNK],
+        sy: &mut [f64; CHUNK],
+    ) -> usize {
+        let n = CHUNK.min(self.cols.len() - x0);
+        match &self.pan_cols {
+            Some(pan) if n == CHUNK => {
+                let (r1, h5) = (row.0[1], self.h[5]);
+                let cols = x0..x0 + CHUNK;
+                let (den, c1) = (&pan.den[cols.clone()], &pan.c1[cols.clone()]);
+                let (px, live) = (&pan.sx[cols.clone()], &pan.live[cols]);
+                for k in 0..CHUNK {
+                    let y = (c1[k] + r1 + h5) / den[k];
+                    sy[k] = if live[k] { y } else { NOWHERE };
+                    sx[k] = px[k];
+                }
+            }
+            _ => {
+                for k in 0..n {
+                    (sx[k], sy[k]) = self.at(x0 + k, row).unwrap_or((NOWHERE, NOWHERE));
+                }
+            }
+        }
+        n
+    }
+
     /// [`Self::at`] where the point lies inside a `w`×`h` frame (edges
     /// included), as `f32` for [`bilinear_at`].
     #[inline]
-    pub fn inside(&self, x: usize, row: MapRow, (w, h): (usize, usize)) -> Option<(f32, f32)> {
+    pub fn inside(&self, x: usize, row: MapRow, size: (usize, usize)) -> Option<(f32, f32)> {
         let (sx, sy) = self.at(x, row)?;
-        (sx >= 0.0 && sy >= 0.0 && sx <= (w - 1) as f64 && sy <= (h - 1) as f64)
-            .then_some((sx as f32, sy as f32))
+        inside(sx, sy, size)
     }
 
     /// The index of the pixel nearest to [`Self::at`] (rounded half away
@@ -94,26 +173,55 @@ impl MapRows {
     }
 }
 
+/// Source point `(sx, sy)` as `f32` for [`bilinear_at`] if it lies inside a
+/// `w`×`h` frame (edges included).
+#[inline(always)]
+pub fn inside(sx: f64, sy: f64, (w, h): (usize, usize)) -> Option<(f32, f32)> {
+    (sx >= 0.0 && sy >= 0.0 && sx <= (w - 1) as f64 && sy <= (h - 1) as f64)
+        .then_some((sx as f32, sy as f32))
+}
+
 /// The index of pixel `(sx.round(), sy.round())` if inside the `w`×`h`
-/// frame, without the `round` library call.
+/// frame, without the `round` library call. Rounded and compared as
+/// doubles, which vectorises (the integers [`round_half_away`] would
+/// give are these doubles' values).
 #[inline]
 pub fn nearest_index(sx: f64, sy: f64, w: usize, h: usize) -> Option<usize> {
-    let (x, y) = (round_half_away(sx), round_half_away(sy));
-    (x >= 0 && y >= 0 && (x as usize) < w && (y as usize) < h).then(|| y as usize * w + x as usize)
+    let (x, y) = (round_half_away_f64(sx), round_half_away_f64(sy));
+    (x >= 0.0 && y >= 0.0 && x < w as f64 && y < h as f64).then(|| y as usize * w + x as usize)
 }
+
+/// [`nearest_index`] as an `i32`, −1 for `None`, for frames of fewer
+/// than 2³¹ pixels: branch-free, so that a row of them vectorises.
+#[inline(always)]
+pub fn nearest_index_i32(sx: f64, sy: f64, w: usize, h: usize) -> i32 {
+    let (x, y) = (round_half_away_f64(sx), round_half_away_f64(sy));
+    let ok = x >= 0.0 && y >= 0.0 && x < w as f64 && y < h as f64;
+    let (x, y) = if ok { (x, y) } else { (-1.0, 0.0) };
+    y as i32 * w as i32 + x as i32
+}
+
+/// [`round_half_away`] as a double: `v.round()` for finite `v`.
+#[inline(always)]
+fn round_half_away_f64(v: f64) -> f64 {
+    (v + BELOW_HALF.copysign(v)).trunc()
+}
+
+/// The largest double below ½.
+const BELOW_HALF: f64 = 0.49999999999999994;
 
 /// `v.round() as i64` for finite `v` (saturating beyond `i64`): the
 /// largest double below ½ added with `v`'s sign, then truncated, which is
 /// how LLVM itself expands `round` where the CPU has no instruction for it.
 #[inline]
 pub fn round_half_away(v: f64) -> i64 {
-    const BELOW_HALF: f64 = 0.49999999999999994;
     (v + BELOW_HALF.copysign(v)) as i64
 }
 
 /// Bilinear resampling of an interleaved RGB image through `to_src` (output
 /// pixel → source pixel), times `scale`. Where the source point leaves the
 /// frame, `out` is 0 and `valid` 0; elsewhere `valid` is 1.
+#[multiversion(targets("x86_64+avx2+fma"))]
 pub fn warp_rgb<T: Channel>(
     src: &[T],
     to_src: &PanMap,
@@ -137,13 +245,18 @@ pub fn warp_rgb<T: Channel>(
 
 /// The `valid` plane of [`warp_rgb`] through `to_src` alone (1 where the
 /// source point lies inside the frame), without resampling anything.
+#[multiversion(targets("x86_64+avx2+fma"))]
 pub fn valid_into(to_src: &PanMap, (w, h): (usize, usize), valid: &mut [u8]) {
     assert_eq!(valid.len(), w * h);
     let map = MapRows::new(to_src, w);
+    let (mut sx, mut sy) = ([0.0; CHUNK], [0.0; CHUNK]);
     for (y, valid_row) in valid.chunks_exact_mut(w).enumerate() {
         let row = map.row(y);
-        for (x, v) in valid_row.iter_mut().enumerate() {
-            *v = u8::from(map.inside(x, row, (w, h)).is_some());
+        for (c, out) in valid_row.chunks_mut(CHUNK).enumerate() {
+            map.points(c * CHUNK, row, &mut sx, &mut sy);
+            for (k, v) in out.iter_mut().enumerate() {
+                *v = u8::from(inside(sx[k], sy[k], (w, h)).is_some());
+            }
         }
     }
 }
@@ -161,18 +274,26 @@ pub fn warp_row_into<T: Channel>(
     valid_row: &mut [u8],
 ) {
     let row = map.row(y);
-    for (x, (o, v)) in out_row.chunks_exact_mut(3).zip(valid_row).enumerate() {
-        match map.inside(x, row, (w, h)) {
-            Some((sx, sy)) => {
-                let rgb = bilinear_at(src, (w, h), sx, sy);
-                o[0] = rgb[0] * scale;
-                o[1] = rgb[1] * scale;
-                o[2] = rgb[2] * scale;
-                *v = 1;
-            }
-            None => {
-                o.fill(0.0);
-                *v = 0;
+    let (mut sx, mut sy) = ([0.0; CHUNK], [0.0; CHUNK]);
+    for (c, (out, valid)) in out_row
+        .chunks_mut(3 * CHUNK)
+        .zip(valid_row.chunks_mut(CHUNK))
+        .enumerate()
+    {
+        map.points(c * CHUNK, row, &mut sx, &mut sy);
+        for (k, (o, v)) in out.chunks_exact_mut(3).zip(valid).enumerate() {
+            match inside(sx[k], sy[k], (w, h)) {
+                Some((sx, sy)) => {
+                    let rgb = bilinear_at(src, (w, h), sx, sy);
+                    o[0] = rgb[0] * scale;
+                    o[1] = rgb[1] * scale;
+                    o[2] = rgb[2] * scale;
+                    *v = 1;
+                }
+                None => {
+                    o.fill(0.0);
+                    *v = 0;
+                }
             }
         }
     }
@@ -211,7 +332,7 @@ pub fn bilinear_at<T: Channel>(src: &[T], (w, h): (usize, usize), x: f32, y: f32
     // Inside the frame x, y ≥ 0, so truncation is the floor (and below 0
     // both give pixel 0 with the same fraction). On the last column or row
     // the far tap is the near one.
-    let (x0, y0) = (x as usize, y as usize);
+    let (x0, y0) = (truncate(x).max(0) as usize, truncate(y).max(0) as usize);
     let dx = if x0 + 1 < w { 3 } else { 0 };
     let dy = if y0 + 1 < h { 3 * w } else { 0 };
     let (fx, fy) = (x - x0 as f32, y - y0 as f32);
@@ -452,10 +573,12 @@ mod tests {
         #[test]
         fn rounding_matches_round(v in -5000.0f64..5000.0, k in -4000i32..4000) {
             prop_assert_eq!(round_half_away(v), v.round() as i64);
+            prop_assert_eq!(round_half_away_f64(v).to_bits(), v.round().to_bits());
             // Halves and their neighbours, where rounding turns.
             let half = k as f64 + 0.5;
             for t in [half, half.next_up(), half.next_down()] {
                 prop_assert_eq!(round_half_away(t), t.round() as i64);
+                prop_assert_eq!(round_half_away_f64(t), t.round());
             }
         }
 
@@ -474,6 +597,35 @@ mod tests {
             let rows = MapRows::new(&tilted, 64);
             prop_assert!(rows.pan_cols.is_none());
             prop_assert_eq!(bits(rows.at(x, rows.row(y))), bits(tilted.apply(x as f64, y as f64)));
+        }
+
+        #[test]
+        fn a_rows_points_are_its_map_bit_for_bit(theta in -0.8f64..0.8, w in 1usize..40, y in 0usize..48, tilt in proptest::bool::ANY) {
+            let mut map = PanMap::new(theta, 30.0, 19.5, 23.5);
+            if tilt {
+                (map.h[1], map.h[7]) = (0.01 * theta, 1e-4 * theta + 1e-6);
+            }
+            let rows = MapRows::new(&map, w);
+            let row = rows.row(y);
+            let (mut sx, mut sy) = ([0.0; CHUNK], [0.0; CHUNK]);
+            for x0 in (0..w).step_by(CHUNK) {
+                let n = rows.points(x0, row, &mut sx, &mut sy);
+                prop_assert_eq!(n, CHUNK.min(w - x0));
+                for k in 0..n {
+                    let want = map.apply((x0 + k) as f64, y as f64).unwrap_or((NOWHERE, NOWHERE));
+                    prop_assert_eq!((sx[k].to_bits(), sy[k].to_bits()), (want.0.to_bits(), want.1.to_bits()));
+                }
+            }
+            // Strided columns, as a registration samples them.
+            let sampled = MapRows::over_columns(&map, (2..w).step_by(4));
+            for x0 in (0..sampled.width()).step_by(CHUNK) {
+                let n = sampled.points(x0, row, &mut sx, &mut sy);
+                for k in 0..n {
+                    let x = 2 + 4 * (x0 + k);
+                    let want = map.apply(x as f64, y as f64).unwrap_or((NOWHERE, NOWHERE));
+                    prop_assert_eq!((sx[k].to_bits(), sy[k].to_bits()), (want.0.to_bits(), want.1.to_bits()));
+                }
+            }
         }
 
         #[test]

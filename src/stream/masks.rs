@@ -1,10 +1,11 @@
 //! Mask operations of the stream restorer, free functions over buffers.
 
-use super::buffers::MapRows;
+use super::buffers::{CHUNK, MapRows, nearest_index_i32};
 use super::{MoverBox, min_mover_pixels};
 use crate::pipeline::geometry::PanMap;
 use crate::pipeline::label;
 use image::GrayImage;
+use multiversion::multiversion;
 
 /// The moving objects of a mask (255 = moving): its 8-connected regions of
 /// at least [`crate::pipeline::MIN_MOVER_FRACTION`] of the frame, in raster
@@ -34,6 +35,7 @@ pub fn warp_nearest_f32(src: &[f32], to_src: &PanMap, w: usize, h: usize, out: &
     warp_nearest_any(src, to_src, w, h, out);
 }
 
+#[multiversion(targets("x86_64+avx2+fma"))]
 fn warp_nearest_any<T: Copy + Default>(
     src: &[T],
     to_src: &PanMap,
@@ -44,13 +46,24 @@ fn warp_nearest_any<T: Copy + Default>(
     assert_eq!(src.len(), w * h);
     assert_eq!(out.len(), w * h);
     let map = MapRows::new(to_src, w);
+    let (mut sx, mut sy) = ([0.0; CHUNK], [0.0; CHUNK]);
     for (y, out_row) in out.chunks_exact_mut(w).enumerate() {
         let row = map.row(y);
-        for (x, o) in out_row.iter_mut().enumerate() {
-            *o = match map.nearest(x, row, (w, h)) {
-                Some(i) => src[i],
-                None => T::default(),
-            };
+        for (c, out) in out_row.chunks_mut(CHUNK).enumerate() {
+            map.points(c * CHUNK, row, &mut sx, &mut sy);
+            // The indices first, in one flat loop (it vectorises; −1 where
+            // the point is outside), then the lookups.
+            let mut at = [-1i32; CHUNK];
+            for (i, (&sx, &sy)) in at.iter_mut().zip(sx.iter().zip(&sy)) {
+                *i = nearest_index_i32(sx, sy, w, h);
+            }
+            for (o, &i) in out.iter_mut().zip(&at) {
+                *o = if i >= 0 {
+                    src[i as usize]
+                } else {
+                    T::default()
+                };
+            }
         }
     }
 }

@@ -3,7 +3,7 @@
 //! there (each new frame is registered to it with a small angle search,
 //! since the pan unit lands only within its repeatability).
 
-use super::buffers::{Channel, MapRows, bilinear_at, warp_row_into};
+use super::buffers::{CHUNK, Channel, MapRows, bilinear_at, inside, warp_row_into};
 use crate::pipeline::geometry::PanMap;
 use multiversion::multiversion;
 
@@ -84,27 +84,42 @@ impl Samples<'_> {
     /// sample, over samples not excluded (`skip` 1) and inside the model.
     /// `None` if too few samples.
     fn score(&self, focal_px: f64, delta_rad: f64) -> Option<f64> {
-        let Samples {
-            frame,
-            model,
-            skip,
-            size: (w, h),
-            stride,
-        } = *self;
-        let (cx, cy) = crate::pipeline::geometry::principal_point(w as u32, h as u32);
-        let to_model = MapRows::new(&PanMap::new(-delta_rad, focal_px, cx, cy), w);
-        let (mut cc, mut cm, mut mm, mut n) = (0.0f64, 0.0f64, 0.0f64, 0usize);
-        for y in (stride / 2..h).step_by(stride) {
-            let row = to_model.row(y);
-            let (frame_row, skip_row) = (
-                &frame[3 * y * w..3 * (y + 1) * w],
-                &skip[y * w..(y + 1) * w],
-            );
-            for x in (stride / 2..w).step_by(stride) {
+        score_of(*self, focal_px, delta_rad)
+    }
+}
+
+/// [`Samples::score`].
+#[multiversion(targets("x86_64+avx2+fma"))]
+fn score_of<'a>(samples: Samples<'a>, focal_px: f64, delta_rad: f64) -> Option<f64> {
+    let Samples {
+        frame,
+        model,
+        skip,
+        size: (w, h),
+        stride,
+    } = samples;
+    let (cx, cy) = crate::pipeline::geometry::principal_point(w as u32, h as u32);
+    // The sampled columns only: column index k is x = stride/2 + k·stride.
+    let to_model = MapRows::over_columns(
+        &PanMap::new(-delta_rad, focal_px, cx, cy),
+        (stride / 2..w).step_by(stride),
+    );
+    let (mut sx, mut sy) = ([0.0; CHUNK], [0.0; CHUNK]);
+    let (mut cc, mut cm, mut mm, mut n) = (0.0f64, 0.0f64, 0.0f64, 0usize);
+    for y in (stride / 2..h).step_by(stride) {
+        let row = to_model.row(y);
+        let (frame_row, skip_row) = (
+            &frame[3 * y * w..3 * (y + 1) * w],
+            &skip[y * w..(y + 1) * w],
+        );
+        for c in (0..to_model.width()).step_by(CHUNK) {
+            let got = to_model.points(c, row, &mut sx, &mut sy);
+            for k in 0..got {
+                let x = stride / 2 + (c + k) * stride;
                 if skip_row[x] != 0 {
                     continue;
                 }
-                let Some((sx, sy)) = to_model.inside(x, row, (w, h)) else {
+                let Some((sx, sy)) = inside(sx[k], sy[k], (w, h)) else {
                     continue;
                 };
                 let m = bilinear_at(model, (w, h), sx, sy);
@@ -117,8 +132,8 @@ impl Samples<'_> {
                 n += 1;
             }
         }
-        (n >= 64 && mm > 0.0).then(|| (cc - cm * cm / mm) / n as f64)
     }
+    (n >= 64 && mm > 0.0).then(|| (cc - cm * cm / mm) / n as f64)
 }
 
 /// The angle of `frame` relative to `model` (radians, the pan convention of
