@@ -281,21 +281,93 @@ pub fn warp_row_into<T: Channel>(
         .enumerate()
     {
         map.points(c * CHUNK, row, &mut sx, &mut sy);
+        let taps = Taps::of(&sx, &sy, (w, h));
         for (k, (o, v)) in out.chunks_exact_mut(3).zip(valid).enumerate() {
-            match inside(sx[k], sy[k], (w, h)) {
-                Some((sx, sy)) => {
-                    let rgb = bilinear_at(src, (w, h), sx, sy);
-                    o[0] = rgb[0] * scale;
-                    o[1] = rgb[1] * scale;
-                    o[2] = rgb[2] * scale;
-                    *v = 1;
-                }
-                None => {
-                    o.fill(0.0);
-                    *v = 0;
-                }
+            if taps.inside[k] {
+                let rgb = (taps.blend4(src, k) * F4::splat(scale)).to_array();
+                o.copy_from_slice(&rgb[..3]);
+                *v = 1;
+            } else {
+                o.fill(0.0);
+                *v = 0;
             }
         }
+    }
+}
+
+/// The bilinear taps of a chunk of source points ([`MapRows::points`]) in
+/// a `w`×`h` frame: what [`bilinear_at`] derives from each point inside
+/// the frame ([`inside`]), for all of them in one flat loop (it
+/// vectorises), so that only the blends are left per pixel.
+#[derive(Debug, Clone, Copy)]
+pub struct Taps {
+    /// The point lies inside the frame (the other fields are meaningless
+    /// where it does not).
+    pub inside: [bool; CHUNK],
+    /// The top-left tap's first sample.
+    base: [i32; CHUNK],
+    /// The offsets of the right and of the lower taps (0 on the last
+    /// column or row).
+    dx: [i32; CHUNK],
+    dy: [i32; CHUNK],
+    fx: [f32; CHUNK],
+    fy: [f32; CHUNK],
+}
+
+impl Taps {
+    /// The taps of points `(sx[k], sy[k])`.
+    #[inline(always)]
+    pub fn of(sx: &[f64; CHUNK], sy: &[f64; CHUNK], (w, h): (usize, usize)) -> Taps {
+        let mut t = Taps {
+            inside: [false; CHUNK],
+            base: [0; CHUNK],
+            dx: [0; CHUNK],
+            dy: [0; CHUNK],
+            fx: [0.0; CHUNK],
+            fy: [0.0; CHUNK],
+        };
+        let (xmax, ymax) = ((w - 1) as f64, (h - 1) as f64);
+        let (w32, h32) = (w as i32, h as i32);
+        for k in 0..CHUNK {
+            let (px, py) = (sx[k], sy[k]);
+            let inside = px >= 0.0 && py >= 0.0 && px <= xmax && py <= ymax;
+            // As `inside` and `bilinear_at`: the point as f32, its floor
+            // (truncation, x, y ≥ 0), the fractions.
+            let (x, y) = if inside {
+                (px as f32, py as f32)
+            } else {
+                (0.0, 0.0)
+            };
+            // i32, whose conversion vectorises (frames hold fewer than
+            // 2³¹ samples).
+            let (x0, y0) = (x as i32, y as i32);
+            t.inside[k] = inside;
+            t.fx[k] = x - x0 as f32;
+            t.fy[k] = y - y0 as f32;
+            t.dx[k] = if x0 + 1 < w32 { 3 } else { 0 };
+            t.dy[k] = if y0 + 1 < h32 { 3 * w32 } else { 0 };
+            t.base[k] = 3 * (y0 * w32 + x0);
+        }
+        t
+    }
+
+    /// [`bilinear_at`] of point `k` (inside the frame), bit for bit.
+    #[inline(always)]
+    pub fn blend<T: Channel>(&self, src: &[T], k: usize) -> [f32; 3] {
+        let v = self.blend4(src, k).to_array();
+        [v[0], v[1], v[2]]
+    }
+
+    /// [`Self::blend`] in the lanes 0–2 of an [`F4`] (lane 3 meaningless).
+    #[inline(always)]
+    pub fn blend4<T: Channel>(&self, src: &[T], k: usize) -> F4 {
+        blend(
+            src,
+            self.base[k] as usize,
+            (self.dx[k] as usize, self.dy[k] as usize),
+            self.fx[k],
+            self.fy[k],
+        )
     }
 }
 
@@ -336,17 +408,24 @@ pub fn bilinear_at<T: Channel>(src: &[T], (w, h): (usize, usize), x: f32, y: f32
     let dx = if x0 + 1 < w { 3 } else { 0 };
     let dy = if y0 + 1 < h { 3 * w } else { 0 };
     let (fx, fy) = (x - x0 as f32, y - y0 as f32);
-    let base = 3 * (y0 * w + x0);
+    let v = blend(src, 3 * (y0 * w + x0), (dx, dy), fx, fy).to_array();
+    [v[0], v[1], v[2]]
+}
+
+/// The bilinear blend of the four taps from sample `base` (the right and
+/// lower ones `dx` and `dy` further) at fractions `fx`, `fy`, in lanes 0–2.
+#[inline(always)]
+fn blend<T: Channel>(src: &[T], base: usize, (dx, dy): (usize, usize), fx: f32, fy: f32) -> F4 {
     // Four samples a tap where the image has a fourth after the last tap.
     let Some(taps) = src.get(base..base + dy + dx + 4) else {
-        return bilinear_last(&src[base..base + dy + dx + 3], (dx, dy), fx, fy);
+        let [r, g, b] = bilinear_last(&src[base..base + dy + dx + 3], (dx, dy), fx, fy);
+        return F4::load(&[r, g, b, 0.0]);
     };
     let px = |k: usize| T::four(&taps[k..k + 4]);
     let (fx, fy) = (F4::splat(fx), F4::splat(fy));
     let top = px(0).lerp(px(dx), fx);
     let bottom = px(dy).lerp(px(dy + dx), fx);
-    let v = top.lerp(bottom, fy).to_array();
-    [v[0], v[1], v[2]]
+    top.lerp(bottom, fy)
 }
 
 /// [`bilinear_at`] channel by channel, where the last tap is the image's

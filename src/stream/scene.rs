@@ -3,7 +3,7 @@
 //! there (each new frame is registered to it with a small angle search,
 //! since the pan unit lands only within its repeatability).
 
-use super::buffers::{CHUNK, Channel, MapRows, bilinear_at, inside, warp_row_into};
+use super::buffers::{CHUNK, Channel, MapRows, Taps, warp_row_into};
 use crate::pipeline::geometry::PanMap;
 use multiversion::multiversion;
 
@@ -83,14 +83,23 @@ impl Samples<'_> {
     /// further: the residual of the best gain, Σc² − (Σcm)²/Σm², per
     /// sample, over samples not excluded (`skip` 1) and inside the model.
     /// `None` if too few samples.
+    #[cfg(test)]
     fn score(&self, focal_px: f64, delta_rad: f64) -> Option<f64> {
-        score_of(*self, focal_px, delta_rad)
+        self.scores(focal_px, &[delta_rad])[0]
+    }
+
+    /// [`Self::score`] of each of `deltas`, all in one pass over the
+    /// samples: the angles are a few pixels apart, so each sample row's
+    /// model rows are read once for all of them, not once each. Each
+    /// score sums its samples in the same order as alone (same bits).
+    fn scores(&self, focal_px: f64, deltas: &[f64]) -> Vec<Option<f64>> {
+        scores_of(*self, focal_px, deltas)
     }
 }
 
-/// [`Samples::score`].
+/// [`Samples::scores`].
 #[multiversion(targets("x86_64+avx2+fma"))]
-fn score_of<'a>(samples: Samples<'a>, focal_px: f64, delta_rad: f64) -> Option<f64> {
+fn scores_of<'a>(samples: Samples<'a>, focal_px: f64, deltas: &[f64]) -> Vec<Option<f64>> {
     let Samples {
         frame,
         model,
@@ -100,40 +109,50 @@ fn score_of<'a>(samples: Samples<'a>, focal_px: f64, delta_rad: f64) -> Option<f
     } = samples;
     let (cx, cy) = crate::pipeline::geometry::principal_point(w as u32, h as u32);
     // The sampled columns only: column index k is x = stride/2 + k·stride.
-    let to_model = MapRows::over_columns(
-        &PanMap::new(-delta_rad, focal_px, cx, cy),
-        (stride / 2..w).step_by(stride),
-    );
+    let maps: Vec<MapRows> = deltas
+        .iter()
+        .map(|&d| {
+            MapRows::over_columns(
+                &PanMap::new(-d, focal_px, cx, cy),
+                (stride / 2..w).step_by(stride),
+            )
+        })
+        .collect();
     let (mut sx, mut sy) = ([0.0; CHUNK], [0.0; CHUNK]);
-    let (mut cc, mut cm, mut mm, mut n) = (0.0f64, 0.0f64, 0.0f64, 0usize);
+    // Per angle: Σc², Σcm, Σm², samples.
+    let mut sums = vec![(0.0f64, 0.0f64, 0.0f64, 0usize); deltas.len()];
     for y in (stride / 2..h).step_by(stride) {
-        let row = to_model.row(y);
         let (frame_row, skip_row) = (
             &frame[3 * y * w..3 * (y + 1) * w],
             &skip[y * w..(y + 1) * w],
         );
-        for c in (0..to_model.width()).step_by(CHUNK) {
-            let got = to_model.points(c, row, &mut sx, &mut sy);
-            for k in 0..got {
-                let x = stride / 2 + (c + k) * stride;
-                if skip_row[x] != 0 {
-                    continue;
+        for (to_model, sum) in maps.iter().zip(sums.iter_mut()) {
+            let (mut cc, mut cm, mut mm, mut n) = *sum;
+            let row = to_model.row(y);
+            for c in (0..to_model.width()).step_by(CHUNK) {
+                let got = to_model.points(c, row, &mut sx, &mut sy);
+                let taps = Taps::of(&sx, &sy, (w, h));
+                for k in 0..got {
+                    let x = stride / 2 + (c + k) * stride;
+                    if skip_row[x] != 0 || !taps.inside[k] {
+                        continue;
+                    }
+                    let m = taps.blend(model, k);
+                    let p = &frame_row[3 * x..3 * x + 3];
+                    let c = p[0] as f32 + p[1] as f32 + p[2] as f32;
+                    let (c, m) = (c as f64, (m[0] + m[1] + m[2]) as f64);
+                    cc += c * c;
+                    cm += c * m;
+                    mm += m * m;
+                    n += 1;
                 }
-                let Some((sx, sy)) = inside(sx[k], sy[k], (w, h)) else {
-                    continue;
-                };
-                let m = bilinear_at(model, (w, h), sx, sy);
-                let p = &frame_row[3 * x..3 * x + 3];
-                let c = p[0] as f32 + p[1] as f32 + p[2] as f32;
-                let (c, m) = (c as f64, (m[0] + m[1] + m[2]) as f64);
-                cc += c * c;
-                cm += c * m;
-                mm += m * m;
-                n += 1;
             }
+            *sum = (cc, cm, mm, n);
         }
     }
-    (n >= 64 && mm > 0.0).then(|| (cc - cm * cm / mm) / n as f64)
+    sums.into_iter()
+        .map(|(cc, cm, mm, n)| (n >= 64 && mm > 0.0).then(|| (cc - cm * cm / mm) / n as f64))
+        .collect()
 }
 
 /// The angle of `frame` relative to `model` (radians, the pan convention of
@@ -165,10 +184,12 @@ pub fn register(
         stride: 2 * REGISTRATION_STRIDE,
         ..fine
     };
+    let angle = |k: i32| k as f64 * step;
     let grid_best = |samples: &Samples<'_>| {
+        let grid: Vec<f64> = (-half..=half).map(angle).collect();
         let mut best: Option<(i32, f64)> = None;
-        for k in -half..=half {
-            if let Some(s) = samples.score(focal_px, k as f64 * step)
+        for (k, s) in (-half..=half).zip(samples.scores(focal_px, &grid)) {
+            if let Some(s) = s
                 && best.is_none_or(|(_, b)| s < b)
             {
                 best = Some((k, s));
@@ -181,14 +202,20 @@ pub fn register(
         // whole grid on the fine ones.
         None => grid_best(&fine)?,
         Some((k, _)) => {
-            // Fine scores of grid points, each taken once.
+            // Fine scores of grid points, each taken once; the walk's
+            // first three (the point and its neighbours) in one pass.
             let mut scores: Vec<Option<Option<f64>>> = vec![None; (2 * half + 1) as usize];
+            let first: Vec<i32> = (k - 1..=k + 1).filter(|k| k.abs() <= half).collect();
+            let angles: Vec<f64> = first.iter().map(|&k| angle(k)).collect();
+            for (&k, s) in first.iter().zip(fine.scores(focal_px, &angles)) {
+                scores[(k + half) as usize] = Some(s);
+            }
             let mut at = |k: i32| -> Option<f64> {
                 if k.abs() > half {
                     return None;
                 }
                 *scores[(k + half) as usize]
-                    .get_or_insert_with(|| fine.score(focal_px, k as f64 * step))
+                    .get_or_insert_with(|| fine.scores(focal_px, &[angle(k)])[0])
             };
             let (mut k, mut s) = (k, at(k));
             loop {
@@ -208,8 +235,10 @@ pub fn register(
     };
     let d0 = k0 as f64 * step;
     let h = step / 2.0;
-    let score = |d: f64| fine.score(focal_px, d);
-    let (Some(sl), Some(sr)) = (score(d0 - h), score(d0 + h)) else {
+    let (Some(sl), Some(sr)) = (match fine.scores(focal_px, &[d0 - h, d0 + h])[..] {
+        [l, r] => (l, r),
+        _ => unreachable!("two angles, two scores"),
+    }) else {
         return Some(d0);
     };
     Some(d0 + parabola_vertex(sl, s0, sr) * h)
@@ -523,23 +552,29 @@ pub const LEARN_AS_GLASS: u8 = 2;
 /// (`model_here`, updated in place), per pixel by `learn_as`: 0 agrees with
 /// the model (fast), 1 disagrees (slowly), [`LEARN_AS_GLASS`] taken as it
 /// is; and taken as it is where the model had no data.
+#[multiversion(targets("x86_64+avx2+fma"))]
 pub fn learn(model_here: &mut [f32], valid: &[u8], frame: &[u8], gain: f32, learn_as: &[u8]) {
     assert!(model_here.len() == frame.len() && valid.len() == learn_as.len());
     assert_eq!(3 * valid.len(), frame.len());
+    const PX: usize = 16;
     let inv = 1.0 / gain;
-    for (((m, f), &v), &class) in model_here
-        .chunks_exact_mut(3)
-        .zip(frame.chunks_exact(3))
-        .zip(valid)
-        .zip(learn_as)
+    // A chunk's rates, one a sample, then its samples in one flat loop
+    // (it vectorises; the same operations per sample).
+    let mut rates = [0.0f32; 3 * PX];
+    for ((m, f), (v, class)) in model_here
+        .chunks_mut(3 * PX)
+        .zip(frame.chunks(3 * PX))
+        .zip(valid.chunks(PX).zip(learn_as.chunks(PX)))
     {
-        let rate = match (v, class) {
-            (0, _) | (_, LEARN_AS_GLASS) => 1.0,
-            (_, 0) => LEARN_RATE,
-            _ => LEARN_RATE_FOREGROUND,
-        };
-        for c in 0..3 {
-            m[c] += rate * (f[c] as f32 * inv - m[c]);
+        for ((r, &v), &class) in rates.chunks_exact_mut(3).zip(v).zip(class) {
+            r.fill(match (v, class) {
+                (0, _) | (_, LEARN_AS_GLASS) => 1.0,
+                (_, 0) => LEARN_RATE,
+                _ => LEARN_RATE_FOREGROUND,
+            });
+        }
+        for ((m, &f), &rate) in m.iter_mut().zip(f).zip(&rates) {
+            *m += rate * (f as f32 * inv - *m);
         }
     }
 }
@@ -695,6 +730,31 @@ mod tests {
             learn(&mut model, &[1], &[f; 3], 1.0, &[fg]);
             let (lo, hi) = (m.min(f as f32), m.max(f as f32));
             prop_assert!(model[0] >= lo - 1e-3 && model[0] <= hi + 1e-3);
+        }
+    }
+
+    proptest! {
+        #[test]
+        fn learning_is_its_definition_bit_for_bit(
+            px in proptest::collection::vec((0.0f32..300.0, any::<u8>(), 0u8..2, 0u8..3), 1..60),
+            gain in 0.5f32..2.0,
+        ) {
+            let model: Vec<f32> = px.iter().flat_map(|p| [p.0, p.0 * 0.5, p.0 + 1.0]).collect();
+            let frame: Vec<u8> = px.iter().flat_map(|p| [p.1, p.1 / 2, 255 - p.1]).collect();
+            let valid: Vec<u8> = px.iter().map(|p| p.2).collect();
+            let class: Vec<u8> = px.iter().map(|p| p.3).collect();
+            let mut got = model.clone();
+            learn(&mut got, &valid, &frame, gain, &class);
+            let inv = 1.0 / gain;
+            for (i, &m) in model.iter().enumerate() {
+                let rate = match (valid[i / 3], class[i / 3]) {
+                    (0, _) | (_, LEARN_AS_GLASS) => 1.0,
+                    (_, 0) => LEARN_RATE,
+                    _ => LEARN_RATE_FOREGROUND,
+                };
+                let want = m + rate * (frame[i] as f32 * inv - m);
+                prop_assert_eq!(got[i].to_bits(), want.to_bits(), "sample {}", i);
+            }
         }
     }
 
