@@ -499,6 +499,28 @@ pub fn box3_in_place(buf: &mut [f32], tmp: &mut [f32], w: usize, h: usize) {
     }
 }
 
+/// Per pixel of two interleaved RGB8 images, the sum over R, G and B of
+/// `|a − b·b_scale|`, into `out`: a chunk's differences in one flat loop
+/// (it vectorises), then each pixel's three summed in channel order.
+#[multiversion(targets("x86_64+avx2+fma"))]
+pub fn abs_diff_sums(a: &[u8], b: &[u8], b_scale: f32, out: &mut [f32]) {
+    assert!(a.len() == 3 * out.len() && b.len() == a.len());
+    const PX: usize = 16;
+    let mut d = [0.0f32; 3 * PX];
+    for ((o, a), b) in out
+        .chunks_mut(PX)
+        .zip(a.chunks(3 * PX))
+        .zip(b.chunks(3 * PX))
+    {
+        for ((d, &a), &b) in d.iter_mut().zip(a).zip(b) {
+            *d = (a as f32 - b as f32 * b_scale).abs();
+        }
+        for (o, d) in o.iter_mut().zip(d.chunks_exact(3)) {
+            *o = d[0] + d[1] + d[2];
+        }
+    }
+}
+
 /// The median of `values` (reordered); `None` when empty.
 pub fn median(values: &mut [f32]) -> Option<f32> {
     if values.is_empty() {
@@ -753,6 +775,25 @@ mod tests {
             box3_in_place(&mut got, &mut tmp, w, h);
             box3_reference(&mut want, &mut tmp, w, h);
             prop_assert_eq!(bits(&got), bits(&want));
+        }
+    }
+
+    proptest! {
+        #[test]
+        fn abs_diff_sums_are_the_per_pixel_sums_bit_for_bit(
+            px in proptest::collection::vec(any::<(u8, u8)>(), 3..150),
+            scale in 0.5f32..2.0,
+        ) {
+            let n = px.len() / 3;
+            let (a, b): (Vec<u8>, Vec<u8>) = px[..3 * n].iter().copied().unzip();
+            let mut got = vec![7.0; n];
+            abs_diff_sums(&a, &b, scale, &mut got);
+            for (i, &g) in got.iter().enumerate() {
+                let want: f32 = (0..3)
+                    .map(|k| (a[3 * i + k] as f32 - b[3 * i + k] as f32 * scale).abs())
+                    .sum();
+                prop_assert_eq!(g.to_bits(), want.to_bits(), "pixel {}", i);
+            }
         }
     }
 

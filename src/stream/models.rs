@@ -11,7 +11,7 @@
 //!    frame; noise no view covers is inpainted;
 //! 5. the frame is learned into k's model.
 
-use super::buffers::{box3_in_place, valid_into, warp_rgb};
+use super::buffers::{abs_diff_sums, box3_in_place, valid_into, warp_rgb};
 use super::fill;
 use super::glass;
 use super::masks::{drop_touched_regions, fraction_set, movers_of, warp_nearest, warp_nearest_f32};
@@ -274,16 +274,7 @@ impl Models {
     ) {
         let (w, h) = (self.w, self.h);
         // Unregistered: the same sensor pixel.
-        for ((s, c), p) in self
-            .same
-            .iter_mut()
-            .zip(frame.chunks_exact(3))
-            .zip(prev.chunks_exact(3))
-        {
-            *s = (0..3)
-                .map(|k| (c[k] as f32 - p[k] as f32 * prev_scale).abs())
-                .sum();
-        }
+        abs_diff_sums(frame, prev, prev_scale, &mut self.same);
         box3_in_place(&mut self.same, &mut self.tmp, w, h);
         // Registered: the same scene point, tolerant of the registration's
         // sub-pixel error at the texture's edges, as the moving objects'

@@ -511,19 +511,23 @@ impl RowRanges {
     #[inline(always)]
     fn compute<T: Copy + Into<f32>>(&mut self, slot: usize, row: &[T], valid: Option<&[u8]>) {
         let n = row.len();
-        // Every value, then the pixels without data patched: flat loops.
-        for ((l, u), &px) in self.held_lo.iter_mut().zip(&mut self.held_hi).zip(row) {
-            let m: f32 = px.into();
-            (*l, *u) = (m, m);
-        }
-        if let Some(valid) = valid {
-            for (x, _) in valid.iter().enumerate().filter(|&(_, &v)| v == 0) {
-                self.held_lo[3 * x..3 * x + 3].fill(f32::MAX);
-                self.held_hi[3 * x..3 * x + 3].fill(f32::MIN);
-            }
-        }
         let lo = &mut self.lo[slot * n..(slot + 1) * n];
         let hi = &mut self.hi[slot * n..(slot + 1) * n];
+        // Every value, then the pixels without data patched: flat loops.
+        for (l, &px) in self.held_lo.iter_mut().zip(row) {
+            *l = px.into();
+        }
+        let Some(valid) = valid.filter(|v| v.contains(&0)) else {
+            // Data everywhere (most rows): both ranges from the one row.
+            range3(&self.held_lo, hi, f32::max);
+            range3(&self.held_lo, lo, f32::min);
+            return;
+        };
+        self.held_hi.copy_from_slice(&self.held_lo);
+        for (x, _) in valid.iter().enumerate().filter(|&(_, &v)| v == 0) {
+            self.held_lo[3 * x..3 * x + 3].fill(f32::MAX);
+            self.held_hi[3 * x..3 * x + 3].fill(f32::MIN);
+        }
         range3(&self.held_lo, lo, f32::min);
         range3(&self.held_hi, hi, f32::max);
     }
