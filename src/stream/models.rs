@@ -52,6 +52,12 @@ pub const MOVING_WEAK_L1: f32 = 15.0;
 /// is found as a speckled ring, closed into its disc (a closing does not
 /// grow a region's outline, only fills its gaps).
 pub const GLASS_CLOSING_PX: u32 = 3;
+/// Glass regions smaller than this, pixels, are dropped: a speck a few
+/// pixels wide is the residue of an edge or of a person's limb that
+/// overlapped itself, not a drop (the smallest drop that matters covers a
+/// disc of 2.5 px radius), and its fill ring would replace 100 pixels
+/// around it (a walker's leg, in the lens sequence).
+pub const MIN_GLASS_PIXELS: u32 = 20;
 /// Pan positions modelled.
 pub const MAX_POSITIONS: usize = 2;
 /// An exposure change between consecutive frames beyond this factor is a
@@ -444,7 +450,7 @@ impl Models {
         // with the pan): closed, then its holes filled.
         morphology::dilate(&mut self.glass, w, h, GLASS_CLOSING_PX);
         morphology::erode(&mut self.glass, w, h, GLASS_CLOSING_PX);
-        fill_holes(&mut self.glass, &mut self.labels, w, h);
+        glass_regions(&mut self.glass, &mut self.labels, w, h);
 
         // 4. Moving: what disagrees with this position's model, outside the
         // glass and a ring around it (the registration's residue at its
@@ -864,20 +870,24 @@ fn trim_agreeing_rim(mask: &mut [u8], agree: &[u8], scratch: &mut [u8], w: usize
     }
 }
 
-/// Fills the holes of a mask's regions (0/1): a drop on a texture it
-/// reproduces is found at its rim only.
-fn fill_holes(mask: &mut [u8], labels: &mut Vec<u32>, w: usize, h: usize) {
+/// The glass regions of a closed glass mask (0/1): specks smaller than
+/// [`MIN_GLASS_PIXELS`] dropped, the holes of the rest filled (a drop on a
+/// texture it reproduces is found at its rim only).
+fn glass_regions(mask: &mut [u8], labels: &mut Vec<u32>, w: usize, h: usize) {
     let mut blobs = label::label(mask, w, h, labels);
+    drop_small_regions(mask, labels, &mut blobs, MIN_GLASS_PIXELS, w);
     morphology::fill_holes(mask, labels, &mut blobs, w);
 }
 
-/// Keeps the objects of a disagreement mask (0/1): speckle opened away,
-/// regions too small for an object dropped, holes filled, then grown by a
-/// pixel so that the silhouette's rim goes with it.
-fn objects_of(mask: &mut [u8], labels: &mut Vec<u32>, w: usize, h: usize) {
-    morphology::open(mask, w, h, 1);
-    let mut blobs = label::label(mask, w, h, labels);
-    let min = min_mover_pixels(w as u32, h as u32);
+/// Clears the regions of fewer than `min` pixels from `mask` and `labels`
+/// (as [`label::label`] left them), and empties their blobs.
+fn drop_small_regions(
+    mask: &mut [u8],
+    labels: &mut [u32],
+    blobs: &mut [label::Blob],
+    min: u32,
+    w: usize,
+) {
     for (k, b) in blobs.iter_mut().enumerate() {
         if b.pixels < min {
             let id = k as u32 + 1;
@@ -893,6 +903,16 @@ fn objects_of(mask: &mut [u8], labels: &mut Vec<u32>, w: usize, h: usize) {
             (b.pixels, b.x1, b.y1) = (0, b.x0, b.y0);
         }
     }
+}
+
+/// Keeps the objects of a disagreement mask (0/1): speckle opened away,
+/// regions too small for an object dropped, holes filled, then grown by a
+/// pixel so that the silhouette's rim goes with it.
+fn objects_of(mask: &mut [u8], labels: &mut Vec<u32>, w: usize, h: usize) {
+    morphology::open(mask, w, h, 1);
+    let mut blobs = label::label(mask, w, h, labels);
+    let min = min_mover_pixels(w as u32, h as u32);
+    drop_small_regions(mask, labels, &mut blobs, min, w);
     morphology::fill_holes(mask, labels, &mut blobs, w);
     morphology::dilate(mask, w, h, 1);
 }
@@ -900,6 +920,35 @@ fn objects_of(mask: &mut [u8], labels: &mut Vec<u32>, w: usize, h: usize) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A speck of glass is dropped; a drop found as a ring (a texture it
+    /// reproduces) is kept, its hole filled.
+    #[test]
+    fn glass_regions_drop_specks_and_fill_rings() {
+        let (w, h) = (30usize, 20usize);
+        let mut mask = vec![0u8; w * h];
+        // A 2x2 speck at (2, 2).
+        for (x, y) in [(2, 2), (3, 2), (2, 3), (3, 3)] {
+            mask[y * w + x] = 1;
+        }
+        // A 7x7 ring (24 pixels) at (15..22, 5..12), hollow inside.
+        for y in 5..12 {
+            for x in 15..22 {
+                if y == 5 || y == 11 || x == 15 || x == 21 {
+                    mask[y * w + x] = 1;
+                }
+            }
+        }
+        let mut labels = Vec::new();
+        glass_regions(&mut mask, &mut labels, w, h);
+        assert_eq!(mask[2 * w + 2], 0, "the speck is gone");
+        assert_eq!(
+            mask.iter().filter(|&&m| m != 0).count(),
+            49,
+            "the ring is a disc"
+        );
+        assert_eq!(mask[8 * w + 18], 1, "its hole is filled");
+    }
 
     /// The ghosts of `frame` (40×30) where every pixel disagrees with its
     /// own model, the other position's last frame a smooth ramp seen from
