@@ -13,9 +13,6 @@
 //! and changed in the next (the pan reverses, it does not), so it never
 //! reaches the mark.
 
-use super::buffers::{MapRows, bilinear_at};
-use crate::pipeline::geometry::PanMap;
-
 /// Evidence at or above which a pixel is glass noise.
 pub const GLASS_AT: u8 = 2;
 /// Most evidence a pixel keeps: a drop that runs or dries leaves the model
@@ -114,53 +111,6 @@ pub fn brightness_level(frame: &[u8]) -> f32 {
     (mean / 128.0).clamp(MIN_LEVEL, 1.0)
 }
 
-/// The registered difference seen from the other side: per pixel of
-/// `frame`, how far the earlier frame's sample at the same scene point
-/// (`src` through `to_src`, bilinear, times `scale`) falls outside `frame`'s
-/// own 3×3 range (per channel, summed); 0 where the point leaves `src`.
-/// The forward test (the frame's pixel against the earlier frame's range)
-/// is blind to a drop or mud whose colour lies within the range of a
-/// contrasted texture behind it; the drop's own neighbourhood is smooth, so
-/// the texture's pixel falls outside it. Like the forward test it tolerates
-/// a sub-pixel shift of the scene's edges.
-pub fn reverse_disagreement(
-    frame: &[u8],
-    src: &[u8],
-    to_src: &PanMap,
-    scale: f32,
-    (w, h): (usize, usize),
-    out: &mut [f32],
-) {
-    assert!(frame.len() == 3 * w * h && src.len() == 3 * w * h && out.len() == w * h);
-    let map = MapRows::new(to_src, w);
-    for y in 0..h {
-        let row = map.row(y);
-        let (y0, y1) = (y.saturating_sub(1), (y + 1).min(h - 1));
-        for x in 0..w {
-            let o = &mut out[y * w + x];
-            let Some((sx, sy)) = map.inside(x, row, (w, h)) else {
-                *o = 0.0;
-                continue;
-            };
-            let v = bilinear_at(src, (w, h), sx, sy);
-            let (x0, x1) = (x.saturating_sub(1), (x + 1).min(w - 1));
-            let mut excess = 0.0;
-            for (c, &vc) in v.iter().enumerate() {
-                let (mut lo, mut hi) = (u8::MAX, u8::MIN);
-                for yy in y0..=y1 {
-                    let span = &frame[3 * (yy * w + x0) + c..=3 * (yy * w + x1) + c];
-                    for &p in span.iter().step_by(3) {
-                        (lo, hi) = (lo.min(p), hi.max(p));
-                    }
-                }
-                let vc = vc * scale;
-                excess += (vc - hi as f32).max(lo as f32 - vc).max(0.0);
-            }
-            *o = excess;
-        }
-    }
-}
-
 /// One pair's votes into the evidence.
 pub fn update_evidence(evidence: &mut [u8], m: PairMeasurements<'_>) {
     let n = evidence.len();
@@ -194,7 +144,9 @@ pub fn glass_mask(evidence: &[u8], mask: &mut [u8]) {
 
 #[cfg(test)]
 mod tests {
+    use super::super::scene;
     use super::*;
+    use crate::pipeline::geometry::PanMap;
     use proptest::prelude::*;
 
     fn one(e: &mut [u8; 1], v: (f32, f32, f32), twin_evidence: u8) {
@@ -293,6 +245,23 @@ mod tests {
         }
     }
 
+    /// [`scene::reverse_warped_disagreement`] of `frame` with `src`.
+    fn reverse(
+        frame: &[u8],
+        src: &[u8],
+        map: &PanMap,
+        scale: f32,
+        size: (usize, usize),
+        out: &mut [f32],
+    ) {
+        let source = scene::Resampled {
+            src,
+            to_src: map,
+            scale,
+        };
+        scene::reverse_warped_disagreement(frame, source, size, out);
+    }
+
     /// A 20×12 frame of vertical stripes (black and white, 1 px), and the
     /// identity map.
     fn stripes() -> (Vec<u8>, PanMap) {
@@ -315,7 +284,7 @@ mod tests {
             }
         }
         let mut back = vec![0.0; w * h];
-        reverse_disagreement(&muddy, &texture, &map, 1.0, (w, h), &mut back);
+        reverse(&muddy, &texture, &map, 1.0, (w, h), &mut back);
         // Inside the mud the stripes' pixel is 120 (or 130) levels per
         // channel outside the mud's range.
         let centre = back[6 * w + 10].min(back[6 * w + 9]);
@@ -323,7 +292,7 @@ mod tests {
         // Far from the mud the two views are the same: no difference.
         assert_eq!(back[w + 2], 0.0);
         // Mud-free views, the same frame: nothing anywhere.
-        reverse_disagreement(&texture, &texture, &map, 1.0, (w, h), &mut back);
+        reverse(&texture, &texture, &map, 1.0, (w, h), &mut back);
         assert!(back.iter().all(|&d| d == 0.0));
     }
 
@@ -338,11 +307,11 @@ mod tests {
         let f = 30.0;
         let shift = PanMap::new((0.6f64 / f).atan(), f, 9.5, 5.5);
         let mut back = vec![9.0; w * h];
-        reverse_disagreement(&step, &step, &shift, 1.0, (w, h), &mut back);
+        reverse(&step, &step, &shift, 1.0, (w, h), &mut back);
         assert!(back.iter().all(|&d| d == 0.0), "{back:?}");
         // The earlier frame darker by a factor: its samples scaled back.
         let dark: Vec<u8> = step.iter().map(|&v| v / 2).collect();
-        reverse_disagreement(&step, &dark, &shift, 2.0, (w, h), &mut back);
+        reverse(&step, &dark, &shift, 2.0, (w, h), &mut back);
         assert!(back.iter().all(|&d| d < 1e-3), "{back:?}");
     }
 

@@ -308,11 +308,13 @@ impl Models {
         // it ([`trim_agreeing_rim`]).
         // Both ways: this frame's pixel against the earlier frame's range,
         // and the earlier frame's sample against this frame's range.
-        glass::reverse_disagreement(
+        scene::reverse_warped_disagreement(
             frame,
-            prev,
-            &self.map(prev_angle - angle),
-            prev_scale,
+            scene::Resampled {
+                src: prev,
+                to_src: &self.map(prev_angle - angle),
+                scale: prev_scale,
+            },
             (w, h),
             &mut self.tmp,
         );

@@ -349,6 +349,77 @@ pub fn warped_disagreement<T: Channel>(
     disagreement_of(frame, &mut rows, gain, (w, h), out);
 }
 
+/// The registered difference seen from the other side: per pixel of
+/// `frame`, how far the source's sample at the same scene point (bilinear,
+/// times its scale) falls outside `frame`'s own 3×3 range (per channel,
+/// summed); 0 where the point leaves the source. The forward test
+/// ([`warped_disagreement`]: the frame's pixel against the source's range)
+/// is blind to a drop or mud whose colour lies within the range of a
+/// contrasted texture behind it; the drop's own neighbourhood is smooth, so
+/// the texture's pixel falls outside it. Like the forward test it tolerates
+/// a sub-pixel shift of the scene's edges. The frame's ranges roll over
+/// three rows and the source is resampled a row at a time, as there.
+#[multiversion(targets("x86_64+avx2+fma"))]
+pub fn reverse_warped_disagreement<'a>(
+    frame: &[u8],
+    source: Resampled<'a, u8>,
+    (w, h): (usize, usize),
+    out: &mut [f32],
+) {
+    let Resampled { src, to_src, scale } = source;
+    assert!(frame.len() == 3 * w * h && src.len() == 3 * w * h && out.len() == w * h);
+    if w == 0 || h == 0 {
+        return;
+    }
+    let n = 3 * w;
+    let map = MapRows::new(to_src, w);
+    let mut frame_rows = HeldRows {
+        model_here: frame,
+        valid: None,
+        w,
+    };
+    let mut ranges = RowRanges {
+        lo: vec![0.0; 3 * n],
+        hi: vec![0.0; 3 * n],
+        held_lo: vec![0.0; n],
+        held_hi: vec![0.0; n],
+    };
+    let (mut lo, mut hi) = (vec![0.0f32; n], vec![0.0f32; n]);
+    let (mut sample, mut inside) = (vec![0.0f32; n], vec![0u8; w]);
+    let mut excess = vec![0.0f32; n];
+    for y in 0..h.min(2) {
+        frame_rows.ranges_of(y, y % 3, &mut ranges);
+    }
+    for y in 0..h {
+        if y >= 1 && y + 1 < h {
+            frame_rows.ranges_of(y + 1, (y + 1) % 3, &mut ranges);
+        }
+        let (y0, y1) = (y.saturating_sub(1), (y + 1).min(h - 1));
+        lo.copy_from_slice(ranges.lo_of(y0));
+        hi.copy_from_slice(ranges.hi_of(y0));
+        for r in y0 + 1..=y1 {
+            for (l, &v) in lo.iter_mut().zip(ranges.lo_of(r)) {
+                *l = l.min(v);
+            }
+            for (u, &v) in hi.iter_mut().zip(ranges.hi_of(r)) {
+                *u = u.max(v);
+            }
+        }
+        warp_row_into(src, &map, y, scale, (w, h), &mut sample, &mut inside);
+        for (((e, &v), &l), &u) in excess.iter_mut().zip(&sample).zip(&lo).zip(&hi) {
+            *e = (v - u).max(l - v).max(0.0);
+        }
+        let out_row = &mut out[y * w..(y + 1) * w];
+        for ((o, e), &i) in out_row.iter_mut().zip(excess.chunks_exact(3)).zip(&inside) {
+            *o = if i != 0 {
+                0.0 + e[0] + e[1] + e[2]
+            } else {
+                0.0
+            };
+        }
+    }
+}
+
 /// Where [`disagreement_of`] takes the model's rows from.
 trait ModelRows {
     /// Row `r`'s ranges into `slot` of `ranges`.
@@ -856,6 +927,70 @@ mod tests {
             let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
             prop_assert_eq!(bits(&got), bits(&want));
             prop_assert_eq!(got_valid, want_valid);
+        }
+    }
+
+    /// The definition [`reverse_warped_disagreement`] is held to: per
+    /// pixel, the source's bilinear sample against the frame's 3×3 range.
+    fn reverse_reference(
+        frame: &[u8],
+        src: &[u8],
+        map: &PanMap,
+        scale: f32,
+        (w, h): (usize, usize),
+    ) -> Vec<f32> {
+        let rows = MapRows::new(map, w);
+        let mut out = vec![0.0; w * h];
+        for y in 0..h {
+            let row = rows.row(y);
+            let (y0, y1) = (y.saturating_sub(1), (y + 1).min(h - 1));
+            for x in 0..w {
+                let Some((sx, sy)) = rows.inside(x, row, (w, h)) else {
+                    continue;
+                };
+                let v = super::super::buffers::bilinear_at(src, (w, h), sx, sy);
+                let (x0, x1) = (x.saturating_sub(1), (x + 1).min(w - 1));
+                let mut excess = 0.0;
+                for (c, &vc) in v.iter().enumerate() {
+                    let (mut lo, mut hi) = (u8::MAX, u8::MIN);
+                    for yy in y0..=y1 {
+                        for xx in x0..=x1 {
+                            let p = frame[3 * (yy * w + xx) + c];
+                            (lo, hi) = (lo.min(p), hi.max(p));
+                        }
+                    }
+                    let vc = vc * scale;
+                    excess += (vc - hi as f32).max(lo as f32 - vc).max(0.0);
+                }
+                out[y * w + x] = excess;
+            }
+        }
+        out
+    }
+
+    proptest! {
+        #[test]
+        fn the_reverse_disagreement_is_its_definition_bit_for_bit(
+            seed in any::<u64>(),
+            theta in -0.3f64..0.3,
+            scale in 0.5f32..2.0,
+            w in 1usize..30,
+            h in 1usize..9,
+        ) {
+            let mut rng = seed;
+            let mut next = move || {
+                rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                (rng >> 33) as u8
+            };
+            let frame: Vec<u8> = (0..3 * w * h).map(|_| next()).collect();
+            let src: Vec<u8> = (0..3 * w * h).map(|_| next()).collect();
+            let map = PanMap::new(theta, 25.0, w as f64 / 2.0, h as f64 / 2.0);
+            let mut got = vec![3.0; w * h];
+            let source = Resampled { src: &src[..], to_src: &map, scale };
+            reverse_warped_disagreement(&frame, source, (w, h), &mut got);
+            let want = reverse_reference(&frame, &src, &map, scale, (w, h));
+            let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+            prop_assert_eq!(bits(&got), bits(&want));
         }
     }
 
