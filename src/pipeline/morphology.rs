@@ -251,6 +251,18 @@ mod tests {
         assert_eq!(m, square(w, h, 8, 8, 2));
     }
 
+    /// `n` passes of the 3×3 square over `bits`: what the big square is
+    /// held to.
+    fn repeated_3x3(bits: &[u8], w: usize, h: usize, n: u32, erode: bool) -> Vec<u8> {
+        let mut want = bits.to_vec();
+        let (mut out, mut tmp) = (vec![0; w * h], vec![0; w * h]);
+        for _ in 0..n {
+            pass3(&want, &mut out, &mut tmp, w, h, erode);
+            want.copy_from_slice(&out);
+        }
+        want
+    }
+
     proptest::proptest! {
         /// One pass with the big square is n passes with the 3×3 one.
         #[test]
@@ -260,12 +272,7 @@ mod tests {
             erode in proptest::bool::ANY,
         ) {
             let (w, h) = (23, 17);
-            let mut want = bits.clone();
-            let (mut out, mut tmp) = (vec![0; w * h], vec![0; w * h]);
-            for _ in 0..n {
-                pass3(&want, &mut out, &mut tmp, w, h, erode);
-                want.copy_from_slice(&out);
-            }
+            let want = repeated_3x3(&bits, w, h, n, erode);
             let mut got = bits;
             square_pass(&mut got, w, h, n as usize, erode);
             proptest::prop_assert_eq!(got, want);
@@ -288,12 +295,7 @@ mod tests {
                     }
                 }
             }
-            let mut want = bits.clone();
-            let (mut out, mut tmp) = (vec![0; w * h], vec![0; w * h]);
-            for _ in 0..n {
-                pass3(&want, &mut out, &mut tmp, w, h, erode);
-                want.copy_from_slice(&out);
-            }
+            let want = repeated_3x3(&bits, w, h, n, erode);
             let mut got = bits;
             square_pass(&mut got, w, h, n as usize, erode);
             proptest::prop_assert_eq!(got, want);

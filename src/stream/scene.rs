@@ -909,13 +909,7 @@ mod tests {
             gain in 0.5f32..2.0,
         ) {
             let (w, h) = (23, 9);
-            let mut rng = seed;
-            let mut next = move || {
-                rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-                (rng >> 33) as u8
-            };
-            let frame: Vec<u8> = (0..3 * w * h).map(|_| next()).collect();
-            let src: Vec<u8> = (0..3 * w * h).map(|_| next()).collect();
+            let (frame, src) = two_random_frames(seed, w * h);
             let map = PanMap::new(theta, 25.0, 11.0, 4.0);
             let (mut here, mut want_valid) = (vec![0.0; 3 * w * h], vec![7; w * h]);
             super::super::buffers::warp_rgb(&src, &map, scale, (w, h), &mut here, &mut want_valid);
@@ -928,6 +922,20 @@ mod tests {
             prop_assert_eq!(bits(&got), bits(&want));
             prop_assert_eq!(got_valid, want_valid);
         }
+    }
+
+    /// Two RGB8 frames of `pixels` pixels of noise from `seed`.
+    fn two_random_frames(seed: u64, pixels: usize) -> (Vec<u8>, Vec<u8>) {
+        let mut rng = seed;
+        let mut next = move || {
+            rng = rng
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (rng >> 33) as u8
+        };
+        let frame = (0..3 * pixels).map(|_| next()).collect();
+        let src = (0..3 * pixels).map(|_| next()).collect();
+        (frame, src)
     }
 
     /// The definition [`reverse_warped_disagreement`] is held to: per
@@ -977,13 +985,7 @@ mod tests {
             w in 1usize..30,
             h in 1usize..9,
         ) {
-            let mut rng = seed;
-            let mut next = move || {
-                rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-                (rng >> 33) as u8
-            };
-            let frame: Vec<u8> = (0..3 * w * h).map(|_| next()).collect();
-            let src: Vec<u8> = (0..3 * w * h).map(|_| next()).collect();
+            let (frame, src) = two_random_frames(seed, w * h);
             let map = PanMap::new(theta, 25.0, w as f64 / 2.0, h as f64 / 2.0);
             let mut got = vec![3.0; w * h];
             let source = Resampled { src: &src[..], to_src: &map, scale };

@@ -282,11 +282,36 @@ fn the_models_fit_in_64_mb_at_1280x720() {
     );
 }
 
+/// Every frame of `spec` (a W×H scene, f = 280 px, no lens) through a
+/// stream restorer, with its truth.
+fn run_sequence(
+    spec: wiperd_hal::sim::sequence::SequenceSpec,
+) -> Vec<(FrameOutput, wiperd_hal::sim::scene::Truth)> {
+    let seq = wiperd_hal::sim::sequence::Sequence::new(spec).unwrap();
+    let camera = CameraModel {
+        width: W,
+        height: H,
+        focal_px: 280.0,
+        k1: 0.0,
+        shading: false,
+    };
+    let mut r = StreamRestorer::new(camera, Params::default()).unwrap();
+    let mut outs = Vec::new();
+    let mut truths = Vec::new();
+    for k in 0..seq.len() {
+        let f = seq.frame(k);
+        outs.extend(push_one(&mut r, &f.frame.image, f.commanded_deg));
+        truths.push(f.frame.truth);
+    }
+    outs.extend(r.flush());
+    outs.into_iter().zip(truths).collect()
+}
+
 /// The outputs of a short sequence with one slow walker and a few drops,
 /// with each frame's truth: (output, walker mask, noise mask).
 fn slow_walker_sequence() -> Vec<(FrameOutput, image::GrayImage, image::GrayImage)> {
     use wiperd_hal::sim::scene::WalkerPath;
-    use wiperd_hal::sim::sequence::{Sequence, SequenceSpec};
+    use wiperd_hal::sim::sequence::SequenceSpec;
     let scene = SceneConfig {
         width: W,
         height: H,
@@ -307,26 +332,9 @@ fn slow_walker_sequence() -> Vec<(FrameOutput, image::GrayImage, image::GrayImag
         height_px: 70.0,
         velocity_px_s: 8.0,
     }];
-    let seq = Sequence::new(spec).unwrap();
-    let camera = CameraModel {
-        width: W,
-        height: H,
-        focal_px: 280.0,
-        k1: 0.0,
-        shading: false,
-    };
-    let mut r = StreamRestorer::new(camera, Params::default()).unwrap();
-    let mut outs = Vec::new();
-    let mut truths = Vec::new();
-    for k in 0..seq.len() {
-        let f = seq.frame(k);
-        outs.extend(push_one(&mut r, &f.frame.image, f.commanded_deg));
-        truths.push((f.frame.truth.moving, f.frame.truth.noise));
-    }
-    outs.extend(r.flush());
-    outs.into_iter()
-        .zip(truths)
-        .map(|(o, (m, n))| (o, m, n))
+    run_sequence(spec)
+        .into_iter()
+        .map(|(o, truth)| (o, truth.moving, truth.noise))
         .collect()
 }
 
@@ -368,7 +376,7 @@ fn a_slow_walkers_silhouette_is_recalled_and_the_drops_judged_glass() {
 /// mask of each restored frame (frames 4+), and the walker's truth.
 fn walker_on_clean_glass(velocity_px_s: f64) -> Vec<(FrameOutput, image::GrayImage)> {
     use wiperd_hal::sim::scene::WalkerPath;
-    use wiperd_hal::sim::sequence::{Sequence, SequenceSpec};
+    use wiperd_hal::sim::sequence::SequenceSpec;
     let scene = SceneConfig {
         width: W,
         height: H,
@@ -388,24 +396,11 @@ fn walker_on_clean_glass(velocity_px_s: f64) -> Vec<(FrameOutput, image::GrayIma
         height_px: 70.0,
         velocity_px_s,
     }];
-    let seq = Sequence::new(spec).unwrap();
-    let camera = CameraModel {
-        width: W,
-        height: H,
-        focal_px: 280.0,
-        k1: 0.0,
-        shading: false,
-    };
-    let mut r = StreamRestorer::new(camera, Params::default()).unwrap();
-    let mut outs = Vec::new();
-    let mut walkers = Vec::new();
-    for k in 0..seq.len() {
-        let f = seq.frame(k);
-        outs.extend(push_one(&mut r, &f.frame.image, f.commanded_deg));
-        walkers.push(f.frame.truth.moving);
-    }
-    outs.extend(r.flush());
-    outs.into_iter().zip(walkers).skip(4).collect()
+    run_sequence(spec)
+        .into_iter()
+        .map(|(o, truth)| (o, truth.moving))
+        .skip(4)
+        .collect()
 }
 
 #[test]
