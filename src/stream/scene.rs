@@ -378,12 +378,7 @@ pub fn reverse_warped_disagreement<'a>(
         valid: None,
         w,
     };
-    let mut ranges = RowRanges {
-        lo: vec![0.0; 3 * n],
-        hi: vec![0.0; 3 * n],
-        held_lo: vec![0.0; n],
-        held_hi: vec![0.0; n],
-    };
+    let mut ranges = RowRanges::new(n);
     let (mut lo, mut hi) = (vec![0.0f32; n], vec![0.0f32; n]);
     let (mut sample, mut inside) = (vec![0.0f32; n], vec![0u8; w]);
     let mut excess = vec![0.0f32; n];
@@ -395,16 +390,7 @@ pub fn reverse_warped_disagreement<'a>(
             frame_rows.ranges_of(y + 1, (y + 1) % 3, &mut ranges);
         }
         let (y0, y1) = (y.saturating_sub(1), (y + 1).min(h - 1));
-        lo.copy_from_slice(ranges.lo_of(y0));
-        hi.copy_from_slice(ranges.hi_of(y0));
-        for r in y0 + 1..=y1 {
-            for (l, &v) in lo.iter_mut().zip(ranges.lo_of(r)) {
-                *l = l.min(v);
-            }
-            for (u, &v) in hi.iter_mut().zip(ranges.hi_of(r)) {
-                *u = u.max(v);
-            }
-        }
+        ranges.fold(y0, y1, &mut lo, &mut hi);
         warp_row_into(src, &map, y, scale, (w, h), &mut sample, &mut inside);
         for (((e, &v), &l), &u) in excess.iter_mut().zip(&sample).zip(&lo).zip(&hi) {
             *e = (v - u).max(l - v).max(0.0);
@@ -500,12 +486,7 @@ fn disagreement_of<S: ModelRows>(
     let inv = 1.0 / gain;
     let n = 3 * w;
     // Rows y−1, y, y+1's ranges over columns, row r in slot r % 3.
-    let mut ranges = RowRanges {
-        lo: vec![0.0; 3 * n],
-        hi: vec![0.0; 3 * n],
-        held_lo: vec![0.0; n],
-        held_hi: vec![0.0; n],
-    };
+    let mut ranges = RowRanges::new(n);
     let (mut lo, mut hi, mut excess) = (vec![0.0f32; n], vec![0.0f32; n], vec![0.0f32; n]);
     for y in 0..h.min(2) {
         rows.ranges_of(y, y % 3, &mut ranges);
@@ -529,16 +510,7 @@ fn disagreement_of<S: ModelRows>(
                 *e = (v - u).max(l - v).max(0.0);
             }
         } else {
-            lo.copy_from_slice(ranges.lo_of(y0));
-            hi.copy_from_slice(ranges.hi_of(y0));
-            for r in y0 + 1..=y1 {
-                for (l, &v) in lo.iter_mut().zip(ranges.lo_of(r)) {
-                    *l = l.min(v);
-                }
-                for (u, &v) in hi.iter_mut().zip(ranges.hi_of(r)) {
-                    *u = u.max(v);
-                }
-            }
+            ranges.fold(y0, y1, &mut lo, &mut hi);
             for (((e, &f), &l), &u) in excess.iter_mut().zip(frame_row).zip(&lo).zip(&hi) {
                 let v = f as f32 * inv;
                 *e = (v - u).max(l - v).max(0.0);
@@ -569,6 +541,30 @@ struct RowRanges {
 }
 
 impl RowRanges {
+    /// Scratch for rows of `n` samples.
+    fn new(n: usize) -> Self {
+        RowRanges {
+            lo: vec![0.0; 3 * n],
+            hi: vec![0.0; 3 * n],
+            held_lo: vec![0.0; n],
+            held_hi: vec![0.0; n],
+        }
+    }
+
+    /// The ranges of rows `y0..=y1` folded into `lo` and `hi`.
+    fn fold(&self, y0: usize, y1: usize, lo: &mut [f32], hi: &mut [f32]) {
+        lo.copy_from_slice(self.lo_of(y0));
+        hi.copy_from_slice(self.hi_of(y0));
+        for r in y0 + 1..=y1 {
+            for (l, &v) in lo.iter_mut().zip(self.lo_of(r)) {
+                *l = l.min(v);
+            }
+            for (u, &v) in hi.iter_mut().zip(self.hi_of(r)) {
+                *u = u.max(v);
+            }
+        }
+    }
+
     fn lo_of(&self, y: usize) -> &[f32] {
         let n = self.held_lo.len();
         &self.lo[(y % 3) * n..(y % 3 + 1) * n]
