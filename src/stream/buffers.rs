@@ -91,6 +91,11 @@ impl MapRows {
         MapRows { h, cols, pan_cols }
     }
 
+    /// Whether the map is a pan's (no tilt: `h[1]` and `h[7]` zero).
+    pub fn is_pan(&self) -> bool {
+        self.pan_cols.is_some()
+    }
+
     /// How many columns the map covers.
     pub fn width(&self) -> usize {
         self.cols.len()

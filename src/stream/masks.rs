@@ -26,43 +26,134 @@ pub fn movers_of(mask: &GrayImage) -> Vec<MoverBox> {
 
 /// `out(q) = src(to_src(q))`, nearest pixel; 0 where `to_src(q)` leaves the
 /// frame. Both masks `w`×`h`.
+///
+/// Masks are mostly empty, so the output is taken in blocks, and a block
+/// whose source points all fall where the source holds only zeros is
+/// zeroed without a lookup ([`warp_nearest_sparse`]).
 pub fn warp_nearest(src: &[u8], to_src: &PanMap, w: usize, h: usize, out: &mut [u8]) {
-    warp_nearest_any(src, to_src, w, h, out);
+    assert_eq!(src.len(), w * h);
+    assert_eq!(out.len(), w * h);
+    let map = MapRows::new(to_src, w);
+    if map.is_pan() {
+        warp_nearest_sparse(src, &map, w, h, out);
+    } else {
+        warp_nearest_any(src, &map, w, h, out);
+    }
 }
 
 /// [`warp_nearest`] for a plane of floats.
 pub fn warp_nearest_f32(src: &[f32], to_src: &PanMap, w: usize, h: usize, out: &mut [f32]) {
-    warp_nearest_any(src, to_src, w, h, out);
+    assert_eq!(src.len(), w * h);
+    assert_eq!(out.len(), w * h);
+    warp_nearest_any(src, &MapRows::new(to_src, w), w, h, out);
 }
 
 #[multiversion(targets("x86_64+avx2+fma"))]
 fn warp_nearest_any<T: Copy + Default>(
     src: &[T],
-    to_src: &PanMap,
+    map: &MapRows,
     w: usize,
     h: usize,
     out: &mut [T],
 ) {
-    assert_eq!(src.len(), w * h);
-    assert_eq!(out.len(), w * h);
-    let map = MapRows::new(to_src, w);
-    let (mut sx, mut sy) = ([0.0; CHUNK], [0.0; CHUNK]);
     for (y, out_row) in out.chunks_exact_mut(w).enumerate() {
-        let row = map.row(y);
-        for (c, out) in out_row.chunks_mut(CHUNK).enumerate() {
-            map.points(c * CHUNK, row, &mut sx, &mut sy);
-            // The indices first, in one flat loop (it vectorises; −1 where
-            // the point is outside), then the lookups.
-            let mut at = [-1i32; CHUNK];
-            for (i, (&sx, &sy)) in at.iter_mut().zip(sx.iter().zip(&sy)) {
-                *i = nearest_index_i32(sx, sy, w, h);
-            }
-            for (o, &i) in out.iter_mut().zip(&at) {
-                *o = if i >= 0 {
-                    src[i as usize]
+        nearest_span(src, map, (w, h), y, 0, out_row);
+    }
+}
+
+/// Columns `x0..x0 + out.len()` of row `y` of the nearest warp through
+/// `map`; `x0` a multiple of [`CHUNK`].
+#[inline(always)]
+fn nearest_span<T: Copy + Default>(
+    src: &[T],
+    map: &MapRows,
+    (w, h): (usize, usize),
+    y: usize,
+    x0: usize,
+    out: &mut [T],
+) {
+    let row = map.row(y);
+    let (mut sx, mut sy) = ([0.0; CHUNK], [0.0; CHUNK]);
+    for (c, out) in out.chunks_mut(CHUNK).enumerate() {
+        map.points(x0 + c * CHUNK, row, &mut sx, &mut sy);
+        // The indices first, in one flat loop (it vectorises; −1 where
+        // the point is outside), then the lookups.
+        let mut at = [-1i32; CHUNK];
+        for (i, (&sx, &sy)) in at.iter_mut().zip(sx.iter().zip(&sy)) {
+            *i = nearest_index_i32(sx, sy, w, h);
+        }
+        for (o, &i) in out.iter_mut().zip(&at) {
+            *o = if i >= 0 {
+                src[i as usize]
+            } else {
+                T::default()
+            };
+        }
+    }
+}
+
+/// Side of the source's occupancy tiles, pixels.
+const TILE: usize = 16;
+/// Output blocks of [`warp_nearest_sparse`]: rows, and columns (a multiple
+/// of [`CHUNK`], so that the blocks' chunks are the whole rows' chunks).
+const BLOCK_ROWS: usize = 8;
+const BLOCK_COLS: usize = 8 * CHUNK;
+
+/// [`warp_nearest_any`] through a pan's map, block by block. A pan maps
+/// `(x, y)` to `sx = (h0·x + h2)/(h6·x + h8)` and
+/// `sy = (h3·x + h4·y + h5)/(h6·x + h8)`: with the denominator positive
+/// over a block, `sx` is monotonic in `x`, and `sy` in `y` (for each `x`)
+/// and in `x` (for each `y`), so over a block both lie between their values
+/// at its corners. A block whose corners' range, widened by a pixel (far
+/// beyond rounding error), covers only source tiles of zeros reads only
+/// zeros (or leaves the frame, 0 too): it is zeroed. Any other block is
+/// warped as [`warp_nearest_any`] does, so every pixel is the same.
+#[multiversion(targets("x86_64+avx2+fma"))]
+fn warp_nearest_sparse(src: &[u8], map: &MapRows, w: usize, h: usize, out: &mut [u8]) {
+    let (tw, th) = (w.div_ceil(TILE), h.div_ceil(TILE));
+    let mut occupied = vec![false; tw * th];
+    for (y, row) in src.chunks_exact(w).enumerate() {
+        let tiles = &mut occupied[(y / TILE) * tw..(y / TILE + 1) * tw];
+        for (t, px) in tiles.iter_mut().zip(row.chunks(TILE)) {
+            *t |= px.iter().fold(0u8, |a, &v| a | v) != 0;
+        }
+    }
+    // The tiles a source range of pixels `lo..=hi` (clamped) touches.
+    let tiles_of = |lo: f64, hi: f64, n: usize| -> Option<(usize, usize)> {
+        let (lo, hi) = ((lo - 1.0).floor().max(0.0), (hi + 1.0).ceil());
+        (hi >= 0.0 && lo < n as f64).then(|| (lo as usize / TILE, (hi as usize).min(n - 1) / TILE))
+    };
+    for by in (0..h).step_by(BLOCK_ROWS) {
+        let y1 = (by + BLOCK_ROWS).min(h);
+        let (top, bottom) = (map.row(by), map.row(y1 - 1));
+        for bx in (0..w).step_by(BLOCK_COLS) {
+            let x1 = (bx + BLOCK_COLS).min(w);
+            let corners = [
+                map.at(bx, top),
+                map.at(x1 - 1, top),
+                map.at(bx, bottom),
+                map.at(x1 - 1, bottom),
+            ];
+            let empty = corners.iter().all(Option::is_some) && {
+                let (mut sx, mut sy) = ((f64::MAX, f64::MIN), (f64::MAX, f64::MIN));
+                for (px, py) in corners.into_iter().flatten() {
+                    sx = (sx.0.min(px), sx.1.max(px));
+                    sy = (sy.0.min(py), sy.1.max(py));
+                }
+                match (tiles_of(sx.0, sx.1, w), tiles_of(sy.0, sy.1, h)) {
+                    (Some((tx0, tx1)), Some((ty0, ty1))) => (ty0..=ty1)
+                        .all(|ty| occupied[ty * tw + tx0..=ty * tw + tx1].iter().all(|&o| !o)),
+                    // Outside the frame: zeros.
+                    _ => true,
+                }
+            };
+            for y in by..y1 {
+                let out = &mut out[y * w + bx..y * w + x1];
+                if empty {
+                    out.fill(0);
                 } else {
-                    T::default()
-                };
+                    nearest_span(src, map, (w, h), y, bx, out);
+                }
             }
         }
     }
@@ -150,6 +241,46 @@ mod tests {
                     prop_assert_eq!(got[y * w + x], want, "pixel {} {}", x, y);
                 }
             }
+        }
+
+        #[test]
+        fn the_block_warp_of_a_sparse_mask_is_its_definition(
+            spots in proptest::collection::vec((0usize..150, 0usize..90, 1usize..12), 0..5),
+            theta in -0.3f64..0.3,
+            f in 60.0f64..400.0,
+        ) {
+            // Masks of a few blocks of set pixels, the frame not a whole
+            // number of tiles or blocks, warped through pans.
+            let (w, h) = (150, 90);
+            let mut src = vec![0u8; w * h];
+            for (x0, y0, r) in spots {
+                for y in y0..(y0 + r).min(h) {
+                    for x in x0..(x0 + r).min(w) {
+                        src[y * w + x] = (1 + x % 250) as u8;
+                    }
+                }
+            }
+            let map = PanMap::new(theta, f, 74.5, 44.5);
+            let (mut got, mut want) = (vec![9; w * h], vec![7; w * h]);
+            warp_nearest(&src, &map, w, h, &mut got);
+            warp_nearest_any(&src, &MapRows::new(&map, w), w, h, &mut want);
+            for y in 0..h {
+                for x in 0..w {
+                    let def = match map.apply(x as f64, y as f64) {
+                        Some((sx, sy)) => {
+                            let (sx, sy) = (sx.round(), sy.round());
+                            if sx >= 0.0 && sy >= 0.0 && sx < w as f64 && sy < h as f64 {
+                                src[sy as usize * w + sx as usize]
+                            } else {
+                                0
+                            }
+                        }
+                        None => 0,
+                    };
+                    prop_assert_eq!(want[y * w + x], def, "pixel {} {}", x, y);
+                }
+            }
+            prop_assert_eq!(got, want);
         }
 
         #[test]

@@ -291,14 +291,15 @@ impl Models {
         // Registered: the same scene point, tolerant of the registration's
         // sub-pixel error at the texture's edges, as the moving objects'
         // test is. Resampled a row at a time: `here` keeps the model.
-        scene::warped_disagreement(
+        // Both ways: this frame's pixel against the earlier frame's range,
+        // and the earlier frame's sample against this frame's range.
+        scene::registered_disagreement(
             frame,
             scene::Resampled {
                 src: prev,
                 to_src: &self.map(prev_angle - angle),
                 scale: prev_scale,
             },
-            1.0,
             (w, h),
             &mut self.valid,
             &mut self.registered,
@@ -306,21 +307,6 @@ impl Models {
         // `ghost` holds where the views agree at this very pixel, before
         // the smoothing spreads a drop's difference onto the scene around
         // it ([`trim_agreeing_rim`]).
-        // Both ways: this frame's pixel against the earlier frame's range,
-        // and the earlier frame's sample against this frame's range.
-        scene::reverse_warped_disagreement(
-            frame,
-            scene::Resampled {
-                src: prev,
-                to_src: &self.map(prev_angle - angle),
-                scale: prev_scale,
-            },
-            (w, h),
-            &mut self.tmp,
-        );
-        for (r, &b) in self.registered.iter_mut().zip(&self.tmp) {
-            *r = r.max(b);
-        }
         let agree = glass::AGREE_L1 * glass::brightness_level(frame);
         for (a, &r) in self.ghost.iter_mut().zip(&self.registered) {
             *a = u8::from(r < agree);

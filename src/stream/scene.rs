@@ -406,6 +406,111 @@ pub fn reverse_warped_disagreement<'a>(
     }
 }
 
+/// [`warped_disagreement`] (gain 1) and [`reverse_warped_disagreement`] of
+/// the same source at once, their per-pixel maximum into `out` (the glass
+/// votes' registered difference, both ways), `valid` where the resampled
+/// source has data: each resampled row serves both tests, so the source
+/// is resampled once, not twice. The same bits as the two apart, then
+/// `a.max(b)` (the border rows' two-row ranges are taken as three with a
+/// row twice, which changes no minimum or maximum).
+#[multiversion(targets("x86_64+avx2+fma"))]
+pub fn registered_disagreement<'a>(
+    frame: &[u8],
+    source: Resampled<'a, u8>,
+    (w, h): (usize, usize),
+    valid: &mut [u8],
+    out: &mut [f32],
+) {
+    let Resampled { src, to_src, scale } = source;
+    assert!(frame.len() == 3 * w * h && src.len() == 3 * w * h && out.len() == w * h);
+    assert_eq!(valid.len(), w * h);
+    if w == 0 || h == 0 {
+        return;
+    }
+    let n = 3 * w;
+    let map = MapRows::new(to_src, w);
+    // Rows r of the resampled source (kept for the reverse test) and the
+    // ranges of both images, row r in slot r % 3.
+    let mut resampled = vec![0.0f32; 3 * n];
+    let (mut source_ranges, mut frame_ranges) = (RowRanges::new(n), RowRanges::new(n));
+    let (mut forward, mut reverse) = (vec![0.0f32; n], vec![0.0f32; n]);
+    let take_row =
+        |r: usize, resampled: &mut [f32], valid: &mut [u8], ranges: [&mut RowRanges; 2]| {
+            let (row, valid_row) = (
+                &mut resampled[(r % 3) * n..(r % 3 + 1) * n],
+                &mut valid[r * w..(r + 1) * w],
+            );
+            warp_row_into(src, &map, r, scale, (w, h), row, valid_row);
+            let [source_ranges, frame_ranges] = ranges;
+            source_ranges.compute(r % 3, row, Some(valid_row));
+            frame_ranges.compute(r % 3, &frame[r * n..(r + 1) * n], None);
+        };
+    for r in 0..h.min(2) {
+        take_row(
+            r,
+            &mut resampled,
+            valid,
+            [&mut source_ranges, &mut frame_ranges],
+        );
+    }
+    // The forward test's gain is 1: `v · (1/1)` and `d · 1` are exact.
+    let (inv, gain) = (1.0f32 / 1.0, 1.0f32);
+    for y in 0..h {
+        if y >= 1 && y + 1 < h {
+            take_row(
+                y + 1,
+                &mut resampled,
+                valid,
+                [&mut source_ranges, &mut frame_ranges],
+            );
+        }
+        let (y0, y1) = (y.saturating_sub(1), (y + 1).min(h - 1));
+        let (sl, su) = (
+            [y0, y, y1].map(|r| source_ranges.lo_of(r)),
+            [y0, y, y1].map(|r| source_ranges.hi_of(r)),
+        );
+        let (fl, fu) = (
+            [y0, y, y1].map(|r| frame_ranges.lo_of(r)),
+            [y0, y, y1].map(|r| frame_ranges.hi_of(r)),
+        );
+        let frame_row = &frame[y * n..(y + 1) * n];
+        let sample = &resampled[(y % 3) * n..(y % 3 + 1) * n];
+        for (i, ((e, r), (&f, &s))) in forward
+            .iter_mut()
+            .zip(reverse.iter_mut())
+            .zip(frame_row.iter().zip(sample))
+            .enumerate()
+        {
+            let (l, u) = (
+                sl[0][i].min(sl[1][i]).min(sl[2][i]),
+                su[0][i].max(su[1][i]).max(su[2][i]),
+            );
+            let v = f as f32 * inv;
+            *e = (v - u).max(l - v).max(0.0);
+            let (l, u) = (
+                fl[0][i].min(fl[1][i]).min(fl[2][i]),
+                fu[0][i].max(fu[1][i]).max(fu[2][i]),
+            );
+            *r = (s - u).max(l - s).max(0.0);
+        }
+        let out_row = &mut out[y * w..(y + 1) * w];
+        let holds = &valid[y * w..(y + 1) * w];
+        for (((o, e), r), &v) in out_row
+            .iter_mut()
+            .zip(forward.chunks_exact(3))
+            .zip(reverse.chunks_exact(3))
+            .zip(holds)
+        {
+            let (a, b) = if v != 0 {
+                ((0.0 + e[0] + e[1] + e[2]) * gain, 0.0 + r[0] + r[1] + r[2])
+            } else {
+                (0.0, 0.0)
+            };
+            *o = a.max(b);
+        }
+    }
+}
+
 /// Where [`disagreement_of`] takes the model's rows from.
 trait ModelRows {
     /// Row `r`'s ranges into `slot` of `ranges`.
@@ -989,6 +1094,31 @@ mod tests {
             let want = reverse_reference(&frame, &src, &map, scale, (w, h));
             let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
             prop_assert_eq!(bits(&got), bits(&want));
+        }
+    }
+
+    proptest! {
+        #[test]
+        fn both_registered_tests_at_once_are_the_two_apart_bit_for_bit(
+            seed in any::<u64>(),
+            theta in -0.3f64..0.3,
+            scale in 0.5f32..2.0,
+            w in 1usize..30,
+            h in 1usize..9,
+        ) {
+            let (frame, src) = two_random_frames(seed, w * h);
+            let map = PanMap::new(theta, 25.0, w as f64 / 2.0, h as f64 / 2.0);
+            let source = Resampled { src: &src[..], to_src: &map, scale };
+            let (mut forward, mut want_valid) = (vec![2.0; w * h], vec![9; w * h]);
+            warped_disagreement(&frame, source, 1.0, (w, h), &mut want_valid, &mut forward);
+            let mut reverse = vec![3.0; w * h];
+            reverse_warped_disagreement(&frame, source, (w, h), &mut reverse);
+            let want: Vec<f32> = forward.iter().zip(&reverse).map(|(a, &b)| a.max(b)).collect();
+            let (mut got, mut got_valid) = (vec![5.0; w * h], vec![7; w * h]);
+            registered_disagreement(&frame, source, (w, h), &mut got_valid, &mut got);
+            let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+            prop_assert_eq!(bits(&got), bits(&want));
+            prop_assert_eq!(got_valid, want_valid);
         }
     }
 
