@@ -169,15 +169,46 @@ pub fn drop_touched_regions(
     h: usize,
 ) {
     let blobs = label::label(mask, w, h, labels);
-    let mut touched = vec![false; blobs.len() + 1];
-    for (&l, &t) in labels.iter().zip(touch) {
-        if l != 0 && t != 0 {
-            touched[l as usize] = true;
+    for (k, b) in blobs.iter().enumerate() {
+        let id = label::Regions::id(k);
+        if region_any(labels, b, id, w, |i| touch[i] != 0) {
+            region_for_each(labels, b, id, w, |i| mask[i] = 0);
         }
     }
-    for (m, &l) in mask.iter_mut().zip(labels.iter()) {
-        if touched[l as usize] {
-            *m = 0;
+}
+
+/// Whether `test` holds at a pixel of region `id` (whose bounding box is
+/// `b`, as [`label::label`] gave them): every pixel of a region lies in its
+/// box, so the box is all there is to look at (masks are mostly empty, and
+/// their regions small).
+pub fn region_any(
+    labels: &[u32],
+    b: &label::Blob,
+    id: u32,
+    w: usize,
+    mut test: impl FnMut(usize) -> bool,
+) -> bool {
+    (b.y0 as usize..=b.y1 as usize).any(|y| {
+        let row = y * w;
+        (row + b.x0 as usize..=row + b.x1 as usize).any(|i| labels[i] == id && test(i))
+    })
+}
+
+/// Calls `f` at each pixel of region `id` (bounding box `b`), see
+/// [`region_any`].
+pub fn region_for_each(
+    labels: &[u32],
+    b: &label::Blob,
+    id: u32,
+    w: usize,
+    mut f: impl FnMut(usize),
+) {
+    for y in b.y0 as usize..=b.y1 as usize {
+        let row = y * w;
+        for i in row + b.x0 as usize..=row + b.x1 as usize {
+            if labels[i] == id {
+                f(i);
+            }
         }
     }
 }
@@ -290,6 +321,30 @@ mod tests {
             let mut out = vec![7; src.len()];
             warp_nearest(&src, &map, 24, 16, &mut out);
             prop_assert_eq!(out, src);
+        }
+    }
+
+    proptest! {
+        #[test]
+        fn dropping_touched_regions_is_its_definition(
+            mask in proptest::collection::vec(0u8..=1, 17 * 11),
+            touch in proptest::collection::vec(proptest::bool::weighted(0.05), 17 * 11),
+        ) {
+            let (w, h) = (17, 11);
+            let touch: Vec<u8> = touch.iter().map(|&t| u8::from(t)).collect();
+            let mut labels = Vec::new();
+            let mut got = mask.clone();
+            drop_touched_regions(&mut got, &touch, &mut labels, w, h);
+            // Per pixel: cleared when any pixel of its region is touched.
+            let blobs = label::label(&mask, w, h, &mut labels);
+            let mut touched = vec![false; blobs.len() + 1];
+            for (&l, &t) in labels.iter().zip(&touch) {
+                touched[l as usize] |= l != 0 && t != 0;
+            }
+            for i in 0..w * h {
+                let want = if touched[labels[i] as usize] { 0 } else { mask[i] };
+                prop_assert_eq!(got[i], want, "pixel {}", i);
+            }
         }
     }
 

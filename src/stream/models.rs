@@ -14,7 +14,10 @@
 use super::buffers::{abs_diff_sums, box3_in_place, valid_into, warp_rgb};
 use super::fill;
 use super::glass;
-use super::masks::{drop_touched_regions, fraction_set, movers_of, warp_nearest, warp_nearest_f32};
+use super::masks::{
+    drop_touched_regions, fraction_set, movers_of, region_any, region_for_each, warp_nearest,
+    warp_nearest_f32,
+};
 use super::scene::{self, MOVING_L1, SceneModel};
 use super::{FrameOutput, FrameStatus, ResetReason, min_mover_pixels};
 use crate::pipeline::geometry::{PanMap, principal_point};
@@ -503,15 +506,31 @@ impl Models {
         doubtful.copy_from_slice(&self.glass);
         morphology::dilate(&mut doubtful, w, h, fill::FILL_RING_PX + 1);
         let here = &self.positions[k];
-        scene::disagreement(
+        // The comparison with the last frame is needed only at the doubtful
+        // pixels on the glass: the rows that hold one.
+        let mut on_glass_rows = vec![false; h];
+        for ((wanted, d), (g, v)) in on_glass_rows
+            .iter_mut()
+            .zip(doubtful.chunks_exact(w))
+            .zip(self.glass.chunks_exact(w).zip(self.valid.chunks_exact(w)))
+        {
+            *wanted = d
+                .iter()
+                .zip(g.iter().zip(v))
+                .any(|(&d, (&g, &v))| d != 0 && (g != 0 || v == 0));
+        }
+        scene::disagreement_on_rows(
             cur,
             &here.last,
-            None,
             gain / here.last_gain,
             (w, h),
+            &on_glass_rows,
             &mut self.same,
         );
         for (i, d) in doubtful.iter_mut().enumerate() {
+            if *d == 0 {
+                continue;
+            }
             let on_glass = self.glass[i] != 0 || self.valid[i] == 0;
             let differs = if on_glass {
                 self.same[i] > MOVING_L1
@@ -520,7 +539,7 @@ impl Models {
             } else {
                 self.disagree[i] != 0
             };
-            *d = u8::from(*d != 0 && differs);
+            *d = u8::from(differs);
         }
         morphology::dilate(&mut doubtful, w, h, 2);
 
@@ -805,26 +824,24 @@ fn mark_ghosts(g: GhostInputs<'_>, candidates: &[u8], ghost: &mut [u8]) {
 /// object that overlaps itself from frame to frame). `labels` is scratch.
 fn ghost_regions(moving: &mut [u8], ghost: &mut [u8], labels: &mut Vec<u32>, w: usize, h: usize) {
     let blobs = label::label(moving, w, h, labels);
-    let mut ghostly = vec![0u32; blobs.len() + 1];
-    for (&l, &g) in labels.iter().zip(ghost.iter()) {
-        if g != 0 {
-            ghostly[l as usize] += 1;
-        }
-    }
-    let is_ghost: Vec<bool> = std::iter::once(false)
-        .chain(
-            blobs
-                .iter()
-                .zip(&ghostly[1..])
-                .map(|(b, &g)| g as f64 >= GHOST_REGION_FRACTION * b.pixels as f64),
-        )
+    // Each region's pixels lie in its box: only the boxes are visited.
+    let is_ghost: Vec<bool> = blobs
+        .iter()
+        .enumerate()
+        .map(|(k, b)| {
+            let mut ghostly = 0u32;
+            region_for_each(labels, b, label::Regions::id(k), w, |i| {
+                ghostly += u32::from(ghost[i] != 0);
+            });
+            ghostly as f64 >= GHOST_REGION_FRACTION * b.pixels as f64
+        })
         .collect();
-    for ((m, g), &l) in moving.iter_mut().zip(ghost.iter_mut()).zip(labels.iter()) {
-        let whole = is_ghost[l as usize];
-        *g = u8::from(whole);
-        if whole {
-            *m = 0;
-        }
+    ghost.fill(0);
+    for (k, b) in blobs.iter().enumerate().filter(|&(k, _)| is_ghost[k]) {
+        region_for_each(labels, b, label::Regions::id(k), w, |i| {
+            ghost[i] = 1;
+            moving[i] = 0;
+        });
     }
 }
 
@@ -832,14 +849,10 @@ fn ghost_regions(moving: &mut [u8], ghost: &mut [u8], labels: &mut Vec<u32>, w: 
 /// (0/1) that holds a seed; seeds outside `weak` stay. `labels` is scratch.
 fn grow_into(seeds: &mut [u8], weak: &[u8], labels: &mut Vec<u32>, w: usize, h: usize) {
     let blobs = label::label(weak, w, h, labels);
-    let mut seeded = vec![false; blobs.len() + 1];
-    for (&l, &s) in labels.iter().zip(seeds.iter()) {
-        seeded[l as usize] |= s != 0;
-    }
-    seeded[0] = false;
-    for (s, &l) in seeds.iter_mut().zip(labels.iter()) {
-        if seeded[l as usize] {
-            *s = 1;
+    for (k, b) in blobs.iter().enumerate() {
+        let id = label::Regions::id(k);
+        if region_any(labels, b, id, w, |i| seeds[i] != 0) {
+            region_for_each(labels, b, id, w, |i| seeds[i] = 1);
         }
     }
 }
@@ -1128,6 +1141,36 @@ mod tests {
             for i in 0..w * h {
                 let want = seeds[i] != 0 || seeded[labels[i] as usize];
                 proptest::prop_assert_eq!(grown[i] != 0, want, "pixel {}", i);
+            }
+        }
+    }
+
+    proptest::proptest! {
+        #[test]
+        fn ghost_regions_are_their_definition(
+            moving in proptest::collection::vec(0u8..=1, 16 * 12),
+            ghostly in proptest::collection::vec(proptest::bool::weighted(0.8), 16 * 12),
+        ) {
+            let (w, h) = (16usize, 12usize);
+            let (mut got_moving, mut got_ghost) = (moving.clone(), vec![0u8; w * h]);
+            for (g, (&m, &t)) in got_ghost.iter_mut().zip(moving.iter().zip(&ghostly)) {
+                *g = u8::from(m != 0 && t);
+            }
+            let ghost_in = got_ghost.clone();
+            let mut labels = Vec::new();
+            ghost_regions(&mut got_moving, &mut got_ghost, &mut labels, w, h);
+            // Per region: a ghost when enough of its pixels are ghost-like.
+            let blobs = label::label(&moving, w, h, &mut labels);
+            let mut count = vec![0u32; blobs.len() + 1];
+            for (&l, &g) in labels.iter().zip(&ghost_in) {
+                count[l as usize] += u32::from(g != 0);
+            }
+            for i in 0..w * h {
+                let l = labels[i] as usize;
+                let whole = l != 0
+                    && count[l] as f64 >= GHOST_REGION_FRACTION * blobs[l - 1].pixels as f64;
+                proptest::prop_assert_eq!(got_ghost[i], u8::from(whole), "pixel {}", i);
+                proptest::prop_assert_eq!(got_moving[i], if whole { 0 } else { moving[i] });
             }
         }
     }

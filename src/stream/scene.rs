@@ -309,7 +309,28 @@ pub fn disagreement<T: Copy + Into<f32>>(
         valid,
         w,
     };
-    disagreement_of(frame, &mut rows, gain, (w, h), out);
+    disagreement_of(frame, &mut rows, gain, (w, h), None, out);
+}
+
+/// [`disagreement`] (no data mask) of the rows `wanted` marks only, the
+/// same bits there; the other rows of `out` are left as they were.
+#[multiversion(targets("x86_64+avx2+fma"))]
+pub fn disagreement_on_rows(
+    frame: &[u8],
+    reference: &[u8],
+    gain: f32,
+    (w, h): (usize, usize),
+    wanted: &[bool],
+    out: &mut [f32],
+) {
+    assert!(frame.len() == 3 * w * h && reference.len() == 3 * w * h && out.len() == w * h);
+    assert_eq!(wanted.len(), h);
+    let mut rows = HeldRows {
+        model_here: reference,
+        valid: None,
+        w,
+    };
+    disagreement_of(frame, &mut rows, gain, (w, h), Some(wanted), out);
 }
 
 /// An interleaved RGB image resampled through a map (output pixel →
@@ -346,7 +367,7 @@ pub fn warped_disagreement<T: Channel>(
         row: vec![0.0; 3 * w],
         valid,
     };
-    disagreement_of(frame, &mut rows, gain, (w, h), out);
+    disagreement_of(frame, &mut rows, gain, (w, h), None, out);
 }
 
 /// The registered difference seen from the other side: per pixel of
@@ -576,30 +597,40 @@ impl<T: Channel> ModelRows for WarpedRows<'_, T> {
     }
 }
 
-/// The body of [`disagreement`] over any [`ModelRows`].
+/// The body of [`disagreement`] over any [`ModelRows`]; with `wanted`,
+/// only the rows it marks are computed (and the model's rows they need).
 #[inline(always)]
 fn disagreement_of<S: ModelRows>(
     frame: &[u8],
     rows: &mut S,
     gain: f32,
     (w, h): (usize, usize),
+    wanted: Option<&[bool]>,
     out: &mut [f32],
 ) {
     if w == 0 || h == 0 {
         return;
     }
+    let wanted_row = |y: usize| wanted.is_none_or(|r| r[y]);
+    // Row r's ranges serve rows r − 1 ..= r + 1.
+    let needed = |r: usize| (r.saturating_sub(1)..(r + 2).min(h)).any(wanted_row);
     let inv = 1.0 / gain;
     let n = 3 * w;
     // Rows y−1, y, y+1's ranges over columns, row r in slot r % 3.
     let mut ranges = RowRanges::new(n);
     let (mut lo, mut hi, mut excess) = (vec![0.0f32; n], vec![0.0f32; n], vec![0.0f32; n]);
     for y in 0..h.min(2) {
-        rows.ranges_of(y, y % 3, &mut ranges);
+        if needed(y) {
+            rows.ranges_of(y, y % 3, &mut ranges);
+        }
     }
     for y in 0..h {
-        if y >= 1 && y + 1 < h {
+        if y >= 1 && y + 1 < h && needed(y + 1) {
             let r = y + 1;
             rows.ranges_of(r, r % 3, &mut ranges);
+        }
+        if !wanted_row(y) {
+            continue;
         }
         let (y0, y1) = (y.saturating_sub(1), (y + 1).min(h - 1));
         let frame_row = &frame[y * n..(y + 1) * n];
@@ -998,6 +1029,29 @@ mod tests {
             disagreement_reference(&frame, &model, valid, gain, (w, h), &mut want);
             let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
             prop_assert_eq!(bits(&got), bits(&want));
+        }
+    }
+
+    proptest! {
+        #[test]
+        fn the_disagreement_of_some_rows_is_the_whole_ones_there(
+            w in 1usize..9,
+            h in 1usize..9,
+            seed in any::<u64>(),
+            rows in proptest::collection::vec(any::<bool>(), 9),
+            gain in 0.5f32..2.0,
+        ) {
+            let (frame, reference) = two_random_frames(seed, w * h);
+            let mut want = vec![7.0; w * h];
+            disagreement(&frame, &reference, None, gain, (w, h), &mut want);
+            let mut got = vec![9.0; w * h];
+            disagreement_on_rows(&frame, &reference, gain, (w, h), &rows[..h], &mut got);
+            for y in 0..h {
+                for x in 0..w {
+                    let want = if rows[y] { want[y * w + x] } else { 9.0 };
+                    prop_assert_eq!(got[y * w + x].to_bits(), want.to_bits(), "pixel {} {}", x, y);
+                }
+            }
         }
     }
 
