@@ -716,16 +716,16 @@ impl RowRanges {
         let n = row.len();
         let lo = &mut self.lo[slot * n..(slot + 1) * n];
         let hi = &mut self.hi[slot * n..(slot + 1) * n];
+        let Some(valid) = valid.filter(|v| v.contains(&0)) else {
+            // Data everywhere (most rows): both ranges from the row itself.
+            range3(row, hi, f32::max);
+            range3(row, lo, f32::min);
+            return;
+        };
         // Every value, then the pixels without data patched: flat loops.
         for (l, &px) in self.held_lo.iter_mut().zip(row) {
             *l = px.into();
         }
-        let Some(valid) = valid.filter(|v| v.contains(&0)) else {
-            // Data everywhere (most rows): both ranges from the one row.
-            range3(&self.held_lo, hi, f32::max);
-            range3(&self.held_lo, lo, f32::min);
-            return;
-        };
         self.held_hi.copy_from_slice(&self.held_lo);
         for (x, _) in valid.iter().enumerate().filter(|&(_, &v)| v == 0) {
             self.held_lo[3 * x..3 * x + 3].fill(f32::MAX);
@@ -738,17 +738,31 @@ impl RowRanges {
 
 /// `out[3x + c]` = `op` over `row[3x' + c]` for x' in x−1 ..= x+1 inside
 /// the row (interleaved RGB).
+/// Each value is `op(op(v, left), right)`, the order of the definition
+/// (the value itself, then the left neighbour's, then the right one's),
+/// in one pass that reads the row as it is (no converted copy).
 #[inline(always)]
-fn range3(row: &[f32], out: &mut [f32], op: impl Fn(f32, f32) -> f32) {
+fn range3<T: Copy + Into<f32>>(row: &[T], out: &mut [f32], op: impl Fn(f32, f32) -> f32) {
     let n = row.len();
-    out.copy_from_slice(row);
-    if n > 3 {
-        for (o, &v) in out[3..].iter_mut().zip(&row[..n - 3]) {
-            *o = op(*o, v);
+    assert_eq!(out.len(), n);
+    if n <= 3 {
+        for (o, &v) in out.iter_mut().zip(row) {
+            *o = v.into();
         }
-        for (o, &v) in out[..n - 3].iter_mut().zip(&row[3..]) {
-            *o = op(*o, v);
-        }
+        return;
+    }
+    let f = |i: usize| -> f32 { row[i].into() };
+    for i in 0..3 {
+        out[i] = op(f(i), f(i + 3));
+        out[n - 3 + i] = op(f(n - 3 + i), f(n - 6 + i));
+    }
+    for (((o, &v), &l), &r) in out[3..n - 3]
+        .iter_mut()
+        .zip(&row[3..n - 3])
+        .zip(&row[..n - 6])
+        .zip(&row[6..])
+    {
+        *o = op(op(v.into(), l.into()), r.into());
     }
 }
 
