@@ -204,9 +204,10 @@ pub fn region_for_each(
     mut f: impl FnMut(usize),
 ) {
     for y in b.y0 as usize..=b.y1 as usize {
-        let row = y * w;
-        for i in row + b.x0 as usize..=row + b.x1 as usize {
-            if labels[i] == id {
+        let first = y * w + b.x0 as usize;
+        let row = &labels[first..=y * w + b.x1 as usize];
+        for (i, &l) in (first..).zip(row) {
+            if l == id {
                 f(i);
             }
         }

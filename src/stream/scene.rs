@@ -474,8 +474,8 @@ pub fn registered_disagreement<'a>(
             [&mut source_ranges, &mut frame_ranges],
         );
     }
-    // The forward test's gain is 1: `v · (1/1)` and `d · 1` are exact.
-    let (inv, gain) = (1.0f32 / 1.0, 1.0f32);
+    // The forward test's gain is 1: its `v · (1/1)` and `d · 1` are `v`
+    // and `d` exactly, left out.
     for y in 0..h {
         if y >= 1 && y + 1 < h {
             take_row(
@@ -506,7 +506,7 @@ pub fn registered_disagreement<'a>(
                 sl[0][i].min(sl[1][i]).min(sl[2][i]),
                 su[0][i].max(su[1][i]).max(su[2][i]),
             );
-            let v = f as f32 * inv;
+            let v = f as f32;
             *e = (v - u).max(l - v).max(0.0);
             let (l, u) = (
                 fl[0][i].min(fl[1][i]).min(fl[2][i]),
@@ -523,7 +523,7 @@ pub fn registered_disagreement<'a>(
             .zip(holds)
         {
             let (a, b) = if v != 0 {
-                ((0.0 + e[0] + e[1] + e[2]) * gain, 0.0 + r[0] + r[1] + r[2])
+                (0.0 + e[0] + e[1] + e[2], 0.0 + r[0] + r[1] + r[2])
             } else {
                 (0.0, 0.0)
             };
