@@ -34,6 +34,14 @@ pub const PROTECT_MARGIN_PX: u32 = 5;
 /// object), and a silhouette is grown by a pixel: 4 px leaves 2 px of an
 /// object's edge unseen.
 pub const OCCLUSION_REACH_PX: u32 = 4;
+/// A doubt (step 5 of [`Models::restore`]) stands only beside a glass region
+/// that a moving object (this or the last frame) comes within this many
+/// pixels of: an object the drop hides goes on beyond it, where it is found
+/// (from 2 px off the glass, so that [`OCCLUSION_REACH_PX`] would do; the
+/// rest is margin). Beside a drop no object comes near, what differs is the
+/// drop's refracted view of something elsewhere (a distant walker), or the
+/// drop itself.
+pub const DOUBT_REACH_PX: u32 = 10;
 /// A frame agrees with the other position's last frame (L1 over RGB
 /// beyond its 3×3 range) below this: the same scene, no object.
 pub const GHOST_AGREE_L1: f32 = 12.0;
@@ -536,6 +544,26 @@ impl Models {
             };
             *d = u8::from(*d != 0 && differs);
         }
+        // A drop no object comes near hides none: what differs on it is
+        // the drop's refracted view of something elsewhere.
+        let mut objects = vec![0u8; w * h];
+        warp_nearest(
+            &self.positions[j].foreground,
+            &self.map(prev_angle - angle),
+            w,
+            h,
+            &mut objects,
+        );
+        for (o, &m) in objects.iter_mut().zip(&self.moving) {
+            *o |= m;
+        }
+        drop_doubts_far_from_objects(
+            &mut doubtful,
+            &self.glass,
+            &mut objects,
+            &mut self.labels,
+            (w, h),
+        );
         morphology::dilate(&mut doubtful, w, h, 2);
 
         // 6. Protection: this frame's objects with a margin, and recent ones
@@ -674,6 +702,32 @@ fn keep_regions_objects_reach(
         *o &= g;
     }
     drop_touched_regions(to_fill, objects, labels, w, h);
+}
+
+/// Clears the doubts (`doubtful`, 0/1) within the fill ring (and the
+/// doubts' own 1 px more) of each glass region (`glass`, 0/1) that no set
+/// pixel of `objects` (0/1, overwritten) comes within [`DOUBT_REACH_PX`]
+/// of; regions are those of the glass grown by the ring, so two drops whose
+/// rings meet go together. `labels` is scratch.
+fn drop_doubts_far_from_objects(
+    doubtful: &mut [u8],
+    glass: &[u8],
+    objects: &mut [u8],
+    labels: &mut Vec<u32>,
+    (w, h): (usize, usize),
+) {
+    morphology::dilate(objects, w, h, DOUBT_REACH_PX);
+    for (o, &g) in objects.iter_mut().zip(glass) {
+        *o &= g;
+    }
+    let mut far = glass.to_vec();
+    morphology::dilate(&mut far, w, h, fill::FILL_RING_PX + 1);
+    drop_touched_regions(&mut far, objects, labels, w, h);
+    for (d, &f) in doubtful.iter_mut().zip(&far) {
+        if f != 0 {
+            *d = 0;
+        }
+    }
 }
 
 /// Values from this on may be clipped: the sensor saw this much or more.
@@ -1065,6 +1119,32 @@ mod tests {
         above[(10 - r) * w + 20 - 1 + r] = 1;
         keep_regions_objects_reach(&mut to_fill, &glass, &mut above, &mut Vec::new(), (w, h));
         assert!(to_fill[15 * w + 15] == 0 && to_fill[15 * w + 45] == 1);
+    }
+
+    #[test]
+    fn doubts_stand_only_beside_a_drop_an_object_comes_near() {
+        let (w, h) = (80usize, 30usize);
+        let reach = DOUBT_REACH_PX as usize;
+        // Two drops, columns 10-19 and 50-59 of rows 10-19, doubtful all
+        // over, their rings and a pixel more.
+        let mut glass = vec![0u8; w * h];
+        for y in 10..20 {
+            for x in (10..20).chain(50..60) {
+                glass[y * w + x] = 1;
+            }
+        }
+        let mut ring = glass.clone();
+        morphology::dilate(&mut ring, w, h, fill::FILL_RING_PX + 1);
+        // An object just within reach of the left drop, another just out of
+        // reach of the right one.
+        let mut objects = vec![0u8; w * h];
+        for y in 12..18 {
+            objects[y * w + 19 + reach] = 1;
+            objects[y * w + 60 + reach] = 1;
+        }
+        let mut doubtful = ring.clone();
+        drop_doubts_far_from_objects(&mut doubtful, &glass, &mut objects, &mut Vec::new(), (w, h));
+        assert!((0..w * h).all(|i| doubtful[i] == u8::from(i % w < 40 && ring[i] != 0)));
     }
 
     #[test]
