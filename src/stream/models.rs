@@ -544,16 +544,31 @@ impl Models {
             };
             *d = u8::from(*d != 0 && differs);
         }
-        // A drop no object comes near hides none: what differs on it is
-        // the drop's refracted view of something elsewhere.
-        let mut objects = vec![0u8; w * h];
+        // The last frame's objects at the scene points they held, less
+        // those this frame shows were never there.
+        let mut last_objects = vec![0u8; w * h];
         warp_nearest(
             &self.positions[j].foreground,
             &self.map(prev_angle - angle),
             w,
             h,
-            &mut objects,
+            &mut last_objects,
         );
+        let mut before_still = last_objects.clone();
+        drop_still_regions(
+            &mut last_objects,
+            StillInputs {
+                registered: &self.registered,
+                agree: glass::AGREE_L1 * glass::brightness_level(cur),
+                disagree: &self.disagree,
+                glass: &self.glass,
+            },
+            &mut self.labels,
+            (w, h),
+        );
+        // A drop no object comes near hides none: what differs on it is
+        // the drop's refracted view of something elsewhere.
+        let mut objects = last_objects.clone();
         for (o, &m) in objects.iter_mut().zip(&self.moving) {
             *o |= m;
         }
@@ -571,6 +586,23 @@ impl Models {
         let to_prev = self.map(prev_angle - angle);
         warp_nearest(&self.recent_moving, &to_prev, w, h, &mut self.protect);
         std::mem::swap(&mut self.recent_moving, &mut self.protect);
+        // The last frame's objects this frame shows were never there are
+        // not protected either (the recent protection holds them, grown).
+        let mut ghosts = std::mem::take(&mut before_still);
+        for (g, &l) in ghosts.iter_mut().zip(&last_objects) {
+            *g &= 1 - l;
+        }
+        if ghosts.contains(&1) {
+            self.protect.copy_from_slice(&ghosts);
+            morphology::dilate(&mut self.protect, w, h, PROTECT_MARGIN_PX);
+            let mut kept = last_objects.clone();
+            morphology::dilate(&mut kept, w, h, PROTECT_MARGIN_PX);
+            for ((r, &g), &k) in self.recent_moving.iter_mut().zip(&self.protect).zip(&kept) {
+                if g != 0 && k == 0 {
+                    *r = 0;
+                }
+            }
+        }
         self.protect.copy_from_slice(&self.moving);
         morphology::dilate(&mut self.protect, w, h, PROTECT_MARGIN_PX);
         for (r, &p) in self.recent_moving.iter_mut().zip(&self.protect) {
@@ -595,13 +627,7 @@ impl Models {
         let mut near_glass = doubtful;
         // The objects of this frame and of the last one, at the scene points
         // they held, may go on under a drop beside them.
-        warp_nearest(
-            &self.positions[j].foreground,
-            &to_prev,
-            w,
-            h,
-            &mut near_glass,
-        );
+        near_glass.copy_from_slice(&last_objects);
         for (t, &m) in near_glass.iter_mut().zip(&self.moving) {
             *t |= m;
         }
@@ -623,6 +649,13 @@ impl Models {
         morphology::dilate(&mut near_glass, w, h, fill::SOURCE_MARGIN_PX);
         let mut unknown = std::mem::take(&mut self.protect);
         unknown.fill(0);
+        // The view's objects, less those found above to be ghosts.
+        let mut view_moving = self.positions[j].foreground.clone();
+        if ghosts.contains(&1) {
+            let mut at_view = vec![0u8; w * h];
+            warp_nearest(&ghosts, &self.map(angle - prev_angle), w, h, &mut at_view);
+            drop_touched_regions(&mut view_moving, &at_view, &mut self.labels, w, h);
+        }
         let other = &self.positions[j];
         fill::fill_from_view(
             restored.as_mut(),
@@ -632,7 +665,7 @@ impl Models {
                 scale: gain / other.last_gain,
                 to_view: &self.map(other.angle_rad - angle),
                 unusable: &near_glass,
-                moving: &other.foreground,
+                moving: &view_moving,
             },
             (w, h),
             &mut unknown,
@@ -726,6 +759,49 @@ fn drop_doubts_far_from_objects(
     for (d, &f) in doubtful.iter_mut().zip(&far) {
         if f != 0 {
             *d = 0;
+        }
+    }
+}
+
+/// What [`drop_still_regions`] compares.
+struct StillInputs<'a> {
+    /// This frame's registered difference with the last frame.
+    registered: &'a [f32],
+    /// Below it the two agree.
+    agree: f32,
+    /// 1 where this frame disagrees with its own model.
+    disagree: &'a [u8],
+    glass: &'a [u8],
+}
+
+/// Clears the regions (8-connected) of `last` (0/1: the last frame's
+/// objects, at this frame's pixels) where this frame, off the glass, both
+/// sees what the last frame saw and agrees with its own model, at
+/// [`GHOST_REGION_FRACTION`] of the region's pixels or more: nothing moved
+/// there, the last frame's object was its model's ghost. (An object that
+/// stayed disagrees with the model; one that left, with the last frame.)
+fn drop_still_regions(
+    last: &mut [u8],
+    t: StillInputs<'_>,
+    labels: &mut Vec<u32>,
+    (w, h): (usize, usize),
+) {
+    let blobs = label::label(last, w, h, labels);
+    let mut seen = vec![(0u32, 0u32); blobs.len() + 1];
+    for (i, &l) in labels.iter().enumerate() {
+        if l == 0 || t.glass[i] != 0 {
+            continue;
+        }
+        let s = &mut seen[l as usize];
+        s.0 += 1;
+        if t.registered[i] < t.agree && t.disagree[i] == 0 {
+            s.1 += 1;
+        }
+    }
+    for (m, &l) in last.iter_mut().zip(labels.iter()) {
+        let (n, still) = seen[l as usize];
+        if l != 0 && n > 0 && still as f64 >= GHOST_REGION_FRACTION * n as f64 {
+            *m = 0;
         }
     }
 }
@@ -1145,6 +1221,52 @@ mod tests {
         let mut doubtful = ring.clone();
         drop_doubts_far_from_objects(&mut doubtful, &glass, &mut objects, &mut Vec::new(), (w, h));
         assert!((0..w * h).all(|i| doubtful[i] == u8::from(i % w < 40 && ring[i] != 0)));
+    }
+
+    /// Three of the last frame's objects: a ghost (this frame sees what the
+    /// last one saw, and its model agrees), one that left (this frame
+    /// differs from the last one) and one that stayed (this frame differs
+    /// from its model); only the ghost goes, though part of it is on glass.
+    #[test]
+    fn the_last_frames_ghosts_go_and_its_objects_stay() {
+        let (w, h) = (60usize, 20usize);
+        let mut last = vec![0u8; w * h];
+        let (mut registered, mut disagree) = (vec![0.0f32; w * h], vec![0u8; w * h]);
+        let mut glass = vec![0u8; w * h];
+        for y in 5..15 {
+            for x in (5..15).chain(25..35).chain(45..55) {
+                last[y * w + x] = 1;
+            }
+            // The ghost's right part is on glass, where this frame differs.
+            for x in 12..15 {
+                glass[y * w + x] = 1;
+                registered[y * w + x] = 50.0;
+            }
+            for x in 25..35 {
+                registered[y * w + x] = 50.0;
+            }
+            for x in 45..55 {
+                disagree[y * w + x] = 1;
+            }
+        }
+        // A few pixels of the ghost off the glass differ (noise): under
+        // 1 − GHOST_REGION_FRACTION of them.
+        registered[5 * w + 5] = 50.0;
+        let t = StillInputs {
+            registered: &registered,
+            agree: 9.0,
+            disagree: &disagree,
+            glass: &glass,
+        };
+        let before = last.clone();
+        drop_still_regions(&mut last, t, &mut Vec::new(), (w, h));
+        for i in 0..w * h {
+            assert_eq!(
+                last[i],
+                u8::from(before[i] != 0 && i % w >= 20),
+                "pixel {i}"
+            );
+        }
     }
 
     #[test]
