@@ -3,7 +3,7 @@
 use super::buffers::{CHUNK, MapRows, nearest_index_i32};
 use super::{MoverBox, min_mover_pixels};
 use crate::pipeline::geometry::PanMap;
-use crate::pipeline::label;
+use crate::pipeline::{label, morphology};
 use image::GrayImage;
 use multiversion::multiversion;
 
@@ -91,6 +91,166 @@ pub fn drop_touched_regions(
     }
 }
 
+/// Clears the outline pixels of `mask` (0/1: set, with a pixel of the
+/// 3×3 around them clear) whose difference from the scene behind them
+/// ([`Behind`], L1 over RGB) is under [`HALF_CONTRAST`] of the largest of
+/// their neighbours' inside the outline. A drop or mud blends over the
+/// scene by its opacity, which falls from 1 to 0 across its edge in about
+/// a pixel, so the difference follows it; the edge is where the opacity is
+/// a half, and a pixel a pixel further in is opaque: a pixel with less
+/// than half its inner neighbours' difference is the soft rim outside the
+/// edge. Decided against the mask as it was (no cascade); `scratch` is any
+/// buffer of the mask's size.
+pub fn trim_half_contrast_rim(
+    mask: &mut [u8],
+    frame: &[u8],
+    behind: Behind<'_>,
+    scratch: &mut [u8],
+    (w, h): (usize, usize),
+) {
+    assert!(mask.len() == w * h && frame.len() == 3 * w * h && scratch.len() == w * h);
+    scratch.copy_from_slice(mask);
+    morphology::erode(scratch, w, h, 1);
+    let contrast = |i: usize| {
+        behind
+            .at(i % w, i / w, w, h)
+            .map(|s| l1(&frame[3 * i..3 * i + 3], &s))
+    };
+    for y in 1..h.saturating_sub(1) {
+        for x in 1..w - 1 {
+            let i = y * w + x;
+            if mask[i] == 0 || scratch[i] != 0 {
+                continue;
+            }
+            let Some(here) = contrast(i) else {
+                continue;
+            };
+            let inner = [
+                i - w - 1,
+                i - w,
+                i - w + 1,
+                i - 1,
+                i + 1,
+                i + w - 1,
+                i + w,
+                i + w + 1,
+            ]
+            .into_iter()
+            .filter(|&j| scratch[j] != 0)
+            .filter_map(contrast)
+            .fold(0.0f32, f32::max);
+            if here < HALF_CONTRAST * inner {
+                mask[i] = 0;
+            }
+        }
+    }
+}
+
+/// L1 distance over RGB.
+fn l1(a: &[u8], b: &[f32; 3]) -> f32 {
+    (0..3).map(|c| (a[c] as f32 - b[c]).abs()).sum()
+}
+
+/// See [`trim_half_contrast_rim`].
+pub const HALF_CONTRAST: f32 = 0.5;
+
+/// The scene behind a frame's glass: the earlier frame, which saw each
+/// scene point at other sensor pixels, resampled into this frame.
+#[derive(Debug, Clone, Copy)]
+pub struct Behind<'a> {
+    /// Corrected RGB8, the same size as the frame.
+    pub prev: &'a [u8],
+    /// This frame's pixels to `prev`'s.
+    pub to_prev: &'a PanMap,
+    /// `prev`'s brightness times this matches the frame's.
+    pub scale: f32,
+}
+
+impl Behind<'_> {
+    /// The bilinear sample at pixel (x, y) of the frame; `None` outside.
+    fn at(&self, x: usize, y: usize, w: usize, h: usize) -> Option<[f32; 3]> {
+        let (sx, sy) = self.to_prev.apply(x as f64, y as f64)?;
+        if !(sx >= 0.0 && sy >= 0.0 && sx <= (w - 1) as f64 && sy <= (h - 1) as f64) {
+            return None;
+        }
+        let (x0, y0) = ((sx as usize).min(w - 2), (sy as usize).min(h - 2));
+        let (fx, fy) = ((sx - x0 as f64) as f32, (sy - y0 as f64) as f32);
+        let p = |xx: usize, yy: usize, c: usize| self.prev[3 * (yy * w + xx) + c] as f32;
+        Some(std::array::from_fn(|c| {
+            let top = p(x0, y0, c) * (1.0 - fx) + p(x0 + 1, y0, c) * fx;
+            let bottom = p(x0, y0 + 1, c) * (1.0 - fx) + p(x0 + 1, y0 + 1, c) * fx;
+            (top * (1.0 - fy) + bottom * fy) * self.scale
+        }))
+    }
+}
+
+/// Margin (L1 over RGB) by which a pixel must be nearer the drop's colour
+/// than the scene's behind it to join the glass.
+pub const JOIN_MARGIN_L1: f32 = 12.0;
+
+/// Pixels the glass may grow by ([`grow_by_colour`]): the ring of a
+/// drop's rim the smoothed votes miss.
+pub const GROW_STEPS: u32 = 2;
+
+/// Grows `mask` (0/1) by up to [`GROW_STEPS`] pixels where the frame's colour is
+/// nearer the glass beside it than the scene behind it ([`Behind`]), by
+/// [`JOIN_MARGIN_L1`] times `level`, and never where `forbid` is set (an
+/// object may be there). The glass beside a pixel is its set neighbour
+/// whose colour is farthest from the scene behind the pixel (the most
+/// opaque): a pixel that blends the drop and the scene is the drop's where
+/// its opacity is over a half. A drop's rim over a texture is missed by
+/// the smoothed votes (its 3×3 mean holds the scene beside it).
+pub fn grow_by_colour(
+    mask: &mut [u8],
+    frame: &[u8],
+    behind: Behind<'_>,
+    level: f32,
+    forbid: &[u8],
+    scratch: &mut [u8],
+    (w, h): (usize, usize),
+) {
+    for _ in 0..GROW_STEPS {
+        scratch.copy_from_slice(mask);
+        for y in 1..h.saturating_sub(1) {
+            for x in 1..w - 1 {
+                let i = y * w + x;
+                if scratch[i] != 0 || forbid[i] != 0 {
+                    continue;
+                }
+                let around = [
+                    i - w - 1,
+                    i - w,
+                    i - w + 1,
+                    i - 1,
+                    i + 1,
+                    i + w - 1,
+                    i + w,
+                    i + w + 1,
+                ];
+                if around.iter().all(|&j| scratch[j] == 0) {
+                    continue;
+                }
+                let Some(s) = behind.at(x, y, w, h) else {
+                    continue;
+                };
+                let Some(glass) = around
+                    .iter()
+                    .filter(|&&j| scratch[j] != 0)
+                    .map(|&j| &frame[3 * j..3 * j + 3])
+                    .max_by(|a, b| l1(a, &s).total_cmp(&l1(b, &s)))
+                else {
+                    continue;
+                };
+                let glass = [glass[0] as f32, glass[1] as f32, glass[2] as f32];
+                let here = &frame[3 * i..3 * i + 3];
+                if l1(here, &glass) + JOIN_MARGIN_L1 * level < l1(here, &s) {
+                    mask[i] = 1;
+                }
+            }
+        }
+    }
+}
+
 /// The fraction of a mask's pixels that are set.
 pub fn fraction_set(mask: &[u8]) -> f64 {
     if mask.is_empty() {
@@ -160,6 +320,127 @@ mod tests {
             warp_nearest(&src, &map, 24, 16, &mut out);
             prop_assert_eq!(out, src);
         }
+    }
+
+    /// A disc of radius `r` about (cx, cy) in a `w`-wide mask of `n` pixels.
+    fn disc(w: usize, n: usize, (cx, cy): (f64, f64), r: f64) -> Vec<u8> {
+        (0..n)
+            .map(|i| {
+                let (x, y) = ((i % w) as f64 - cx, (i / w) as f64 - cy);
+                u8::from(x * x + y * y <= r * r)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_rim_under_half_the_inner_contrast_is_trimmed() {
+        let (w, h) = (30usize, 30usize);
+        let drop = disc(w, w * h, (15.0, 15.0), 6.0);
+        let mut grown = drop.clone();
+        morphology::dilate(&mut grown, w, h, 1);
+        let mut scratch = vec![0u8; w * h];
+        let scene = vec![100u8; 3 * w * h];
+        let map = PanMap::new(0.0, 50.0, 14.5, 14.5);
+        let behind = Behind {
+            prev: &scene,
+            to_prev: &map,
+            scale: 1.0,
+        };
+        // A dark drop on a plain scene; the ring around it blends a little
+        // of it (0.3, under a half), or much (0.6).
+        for (ring, kept) in [(0.3f32, false), (0.6, true)] {
+            let frame: Vec<u8> = (0..3 * w * h)
+                .map(|k| {
+                    let a = if drop[k / 3] != 0 {
+                        1.0
+                    } else if grown[k / 3] != 0 {
+                        ring
+                    } else {
+                        0.0
+                    };
+                    (100.0 - 80.0 * a).round() as u8
+                })
+                .collect();
+            let mut mask = grown.clone();
+            trim_half_contrast_rim(&mut mask, &frame, behind, &mut scratch, (w, h));
+            assert_eq!(mask, if kept { grown.clone() } else { drop.clone() });
+            // Only the outline goes: the inside, plain scene seen through
+            // the drop at one pixel, stays.
+            let mut frame = frame;
+            frame[3 * (15 * w + 15)..3 * (15 * w + 15) + 3].fill(100);
+            let mut mask = drop.clone();
+            trim_half_contrast_rim(&mut mask, &frame, behind, &mut scratch, (w, h));
+            assert_eq!(mask, drop);
+        }
+    }
+
+    /// A 40×40 textured scene (a checker of 2 px), a uniform drop's colour
+    /// blended over it by `alpha(i)`; the scene as the identity map's
+    /// earlier frame.
+    fn blended(alpha: impl Fn(usize) -> f32) -> (Vec<u8>, Vec<u8>) {
+        let w = 40usize;
+        let scene: Vec<u8> = (0..w * w)
+            .flat_map(|i| {
+                let v = if ((i % w) / 2 + (i / w) / 2) % 2 == 0 {
+                    60
+                } else {
+                    190
+                };
+                [v, v, v + 10]
+            })
+            .collect();
+        let drop = [120.0f32, 110.0, 40.0];
+        let frame = scene
+            .iter()
+            .enumerate()
+            .map(|(k, &s)| {
+                let a = alpha(k / 3);
+                ((1.0 - a) * s as f32 + a * drop[k % 3]).round() as u8
+            })
+            .collect();
+        (frame, scene)
+    }
+
+    #[test]
+    fn a_drop_s_rim_over_texture_joins_where_it_is_over_half_opaque() {
+        let (w, h) = (40usize, 40usize);
+        let drop = disc(w, w * h, (20.0, 20.0), 8.0);
+        let mut around = drop.clone();
+        morphology::dilate(&mut around, w, h, 1);
+        let mut outer = around.clone();
+        morphology::dilate(&mut outer, w, h, 1);
+        // Opaque on the disc, 0.7 on the ring round it, 0.3 on the next.
+        let alpha = |i: usize| match (drop[i], around[i], outer[i]) {
+            (1, _, _) => 1.0,
+            (_, 1, _) => 0.7,
+            (_, _, 1) => 0.3,
+            _ => 0.0,
+        };
+        let (frame, scene) = blended(alpha);
+        let map = PanMap::new(0.0, 50.0, 19.5, 19.5);
+        let behind = Behind {
+            prev: &scene,
+            to_prev: &map,
+            scale: 1.0,
+        };
+        // Found to its opaque edge: the ring joins, not the next.
+        let mut found = drop.clone();
+        let mut scratch = vec![0u8; w * h];
+        let none = vec![0u8; w * h];
+        grow_by_colour(&mut found, &frame, behind, 1.0, &none, &mut scratch, (w, h));
+        assert_eq!(found, around, "the disc and its ring over a half, no more");
+        // Never onto what may be an object.
+        let mut found = drop.clone();
+        grow_by_colour(
+            &mut found,
+            &frame,
+            behind,
+            1.0,
+            &around,
+            &mut scratch,
+            (w, h),
+        );
+        assert_eq!(found, drop);
     }
 
     #[test]

@@ -14,7 +14,10 @@
 use super::buffers::{abs_diff_sums, box3_in_place, valid_into, warp_rgb};
 use super::fill;
 use super::glass;
-use super::masks::{drop_touched_regions, fraction_set, movers_of, warp_nearest, warp_nearest_f32};
+use super::masks::{
+    Behind, drop_touched_regions, fraction_set, grow_by_colour, movers_of, trim_half_contrast_rim,
+    warp_nearest, warp_nearest_f32,
+};
 use super::scene::{self, MOVING_L1, SceneModel};
 use super::{FrameOutput, FrameStatus, ResetReason, min_mover_pixels};
 use crate::pipeline::geometry::{PanMap, principal_point};
@@ -453,6 +456,33 @@ impl Models {
         morphology::dilate(&mut self.glass, w, h, GLASS_CLOSING_PX);
         morphology::erode(&mut self.glass, w, h, GLASS_CLOSING_PX);
         glass_regions(&mut self.glass, &mut self.labels, w, h);
+        let to_prev = self.map(prev_angle - angle);
+        let behind = Behind {
+            prev: &self.positions[j].last,
+            to_prev: &to_prev,
+            scale: gain / prev_gain,
+        };
+        trim_half_contrast_rim(&mut self.glass, cur, behind, &mut self.protect, (w, h));
+        // Never grown onto what may be an object: what disagrees with the
+        // model, what the previous frame saw as one, a recent one.
+        for (((f, &d), &o), &r) in self
+            .ghost
+            .iter_mut()
+            .zip(&self.disagree)
+            .zip(&self.moving)
+            .zip(&self.recent_moving)
+        {
+            *f = u8::from(d != 0 || o != 0 || r != 0);
+        }
+        grow_by_colour(
+            &mut self.glass,
+            cur,
+            behind,
+            glass::brightness_level(cur),
+            &self.ghost,
+            &mut self.protect,
+            (w, h),
+        );
 
         // 4. Moving: what disagrees with this position's model, outside the
         // glass and a ring around it (the registration's residue at its
@@ -526,7 +556,7 @@ impl Models {
             &mut self.same,
         );
         for (i, d) in doubtful.iter_mut().enumerate() {
-            let on_glass = self.glass[i] != 0 || self.valid[i] == 0;
+            let on_glass = self.protect[i] != 0 || self.valid[i] == 0;
             let differs = if on_glass {
                 self.same[i] > MOVING_L1
                     && clipped_excess(cur, &here.last, gain / here.last_gain, i, (w, h))
