@@ -186,7 +186,7 @@ impl Behind<'_> {
 
 /// Margin (L1 over RGB) by which a pixel must be nearer the drop's colour
 /// than the scene's behind it to join the glass.
-pub const JOIN_MARGIN_L1: f32 = 12.0;
+pub const JOIN_MARGIN_L1: f32 = 6.0;
 
 /// Pixels the glass may grow by ([`grow_by_colour`]): the ring of a
 /// drop's rim the smoothed votes miss.
