@@ -151,8 +151,10 @@ fn l1(a: &[u8], b: &[f32; 3]) -> f32 {
     (0..3).map(|c| (a[c] as f32 - b[c]).abs()).sum()
 }
 
-/// See [`trim_half_contrast_rim`].
-pub const HALF_CONTRAST: f32 = 0.5;
+/// See [`trim_half_contrast_rim`]: a little over a half, as the pixel a
+/// pixel further in is not always wholly opaque (a diagonal, a drop's
+/// thinner rim) and the sensor's noise adds to the smaller difference.
+pub const HALF_CONTRAST: f32 = 0.55;
 
 /// The scene behind a frame's glass: the earlier frame, which saw each
 /// scene point at other sensor pixels, resampled into this frame.
