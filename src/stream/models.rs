@@ -15,8 +15,8 @@ use super::buffers::{abs_diff_sums, box3_in_place, valid_into, warp_rgb};
 use super::fill;
 use super::glass;
 use super::masks::{
-    drop_touched_regions, fraction_set, movers_of, region_any, region_for_each, warp_nearest,
-    warp_nearest_f32,
+    Behind, drop_touched_regions, fraction_set, grow_by_colour, movers_of, region_any,
+    region_for_each, trim_half_contrast_rim, warp_nearest, warp_nearest_f32,
 };
 use super::scene::{self, MOVING_L1, SceneModel};
 use super::{FrameOutput, FrameStatus, ResetReason, min_mover_pixels};
@@ -450,6 +450,33 @@ impl Models {
         morphology::dilate(&mut self.glass, w, h, GLASS_CLOSING_PX);
         morphology::erode(&mut self.glass, w, h, GLASS_CLOSING_PX);
         glass_regions(&mut self.glass, &mut self.labels, w, h);
+        let to_prev = self.map(prev_angle - angle);
+        let behind = Behind {
+            prev: &self.positions[j].last,
+            to_prev: &to_prev,
+            scale: gain / prev_gain,
+        };
+        trim_half_contrast_rim(&mut self.glass, cur, behind, &mut self.protect, (w, h));
+        // Never grown onto what may be an object: what disagrees with the
+        // model, what the previous frame saw as one, a recent one.
+        for (((f, &d), &o), &r) in self
+            .ghost
+            .iter_mut()
+            .zip(&self.disagree)
+            .zip(&self.moving)
+            .zip(&self.recent_moving)
+        {
+            *f = u8::from(d != 0 || o != 0 || r != 0);
+        }
+        grow_by_colour(
+            &mut self.glass,
+            cur,
+            behind,
+            glass::brightness_level(cur),
+            &self.ghost,
+            &mut self.protect,
+            (w, h),
+        );
 
         // 4. Moving: what disagrees with this position's model, outside the
         // glass and a ring around it (the registration's residue at its
@@ -515,12 +542,13 @@ impl Models {
         morphology::dilate(&mut doubtful, w, h, fill::FILL_RING_PX + 1);
         let here = &self.positions[k];
         // The comparison with the last frame is needed only at the doubtful
-        // pixels on the glass: the rows that hold one.
+        // pixels on the glass and its 2 px rim (`protect`): the rows that
+        // hold one.
         let mut on_glass_rows = vec![false; h];
         for ((wanted, d), (g, v)) in on_glass_rows
             .iter_mut()
             .zip(doubtful.chunks_exact(w))
-            .zip(self.glass.chunks_exact(w).zip(self.valid.chunks_exact(w)))
+            .zip(self.protect.chunks_exact(w).zip(self.valid.chunks_exact(w)))
         {
             *wanted = d
                 .iter()
@@ -539,7 +567,7 @@ impl Models {
             if *d == 0 {
                 continue;
             }
-            let on_glass = self.glass[i] != 0 || self.valid[i] == 0;
+            let on_glass = self.protect[i] != 0 || self.valid[i] == 0;
             let differs = if on_glass {
                 self.same[i] > MOVING_L1
                     && clipped_excess(cur, &here.last, gain / here.last_gain, i, (w, h))
