@@ -211,12 +211,16 @@ pub fn grow_by_colour(
     scratch: &mut [u8],
     (w, h): (usize, usize),
 ) {
+    // Each step judges against the mask as it was: the pixels it adds are
+    // marked 2 until it ends. Candidates are the clear pixels of the mask
+    // grown by one (a vectorised pass, then a byte test a pixel).
     for _ in 0..GROW_STEPS {
         scratch.copy_from_slice(mask);
+        morphology::dilate(scratch, w, h, 1);
         for y in 1..h.saturating_sub(1) {
             for x in 1..w - 1 {
                 let i = y * w + x;
-                if scratch[i] != 0 || forbid[i] != 0 {
+                if scratch[i] == 0 || mask[i] != 0 || forbid[i] != 0 {
                     continue;
                 }
                 let around = [
@@ -229,15 +233,12 @@ pub fn grow_by_colour(
                     i + w,
                     i + w + 1,
                 ];
-                if around.iter().all(|&j| scratch[j] == 0) {
-                    continue;
-                }
                 let Some(s) = behind.at(x, y, w, h) else {
                     continue;
                 };
                 let Some(glass) = around
                     .iter()
-                    .filter(|&&j| scratch[j] != 0)
+                    .filter(|&&j| mask[j] == 1)
                     .map(|&j| &frame[3 * j..3 * j + 3])
                     .max_by(|a, b| l1(a, &s).total_cmp(&l1(b, &s)))
                 else {
@@ -246,9 +247,12 @@ pub fn grow_by_colour(
                 let glass = [glass[0] as f32, glass[1] as f32, glass[2] as f32];
                 let here = &frame[3 * i..3 * i + 3];
                 if l1(here, &glass) + JOIN_MARGIN_L1 * level < l1(here, &s) {
-                    mask[i] = 1;
+                    mask[i] = 2;
                 }
             }
+        }
+        for m in mask.iter_mut() {
+            *m = u8::from(*m != 0);
         }
     }
 }
