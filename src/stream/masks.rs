@@ -168,13 +168,27 @@ pub fn drop_touched_regions(
     w: usize,
     h: usize,
 ) {
-    let blobs = label::label(mask, w, h, labels);
+    let blobs = label_scratch(mask, w, h, labels);
     for (k, b) in blobs.iter().enumerate() {
         let id = label::Regions::id(k);
         if region_any(labels, b, id, w, |i| touch[i] != 0) {
             region_for_each(labels, b, id, w, |i| mask[i] = 0);
         }
     }
+    label::clear(labels, &blobs, w);
+}
+
+/// [`label::label`] into a scratch map that its users leave all zeros
+/// ([`label::clear`] over the regions' boxes once done with them): a frame
+/// labels several masks, and zeroing the whole `w·h` map each time cost
+/// more than labelling its few small regions. A map of another size (or
+/// none yet) is made anew.
+pub fn label_scratch(mask: &[u8], w: usize, h: usize, labels: &mut Vec<u32>) -> Vec<label::Blob> {
+    if labels.len() != w * h {
+        labels.clear();
+        labels.resize(w * h, 0);
+    }
+    label::label_cleared(mask, w, h, labels)
 }
 
 /// Whether `test` holds at a pixel of region `id` (whose bounding box is
@@ -498,6 +512,8 @@ mod tests {
             let mut labels = Vec::new();
             let mut got = mask.clone();
             drop_touched_regions(&mut got, &touch, &mut labels, w, h);
+            // The scratch map is left all zeros for the next labelling.
+            prop_assert!(labels.iter().all(|&l| l == 0));
             // Per pixel: cleared when any pixel of its region is touched.
             let blobs = label::label(&mask, w, h, &mut labels);
             let mut touched = vec![false; blobs.len() + 1];

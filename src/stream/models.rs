@@ -15,8 +15,8 @@ use super::buffers::{abs_diff_sums, box3_in_place, valid_into, warp_rgb};
 use super::fill;
 use super::glass;
 use super::masks::{
-    Behind, drop_touched_regions, fraction_set, grow_by_colour, movers_of, region_any,
-    region_for_each, trim_half_contrast_rim, warp_nearest, warp_nearest_f32,
+    Behind, drop_touched_regions, fraction_set, grow_by_colour, label_scratch, movers_of,
+    region_any, region_for_each, trim_half_contrast_rim, warp_nearest, warp_nearest_f32,
 };
 use super::scene::{self, MOVING_L1, SceneModel};
 use super::{FrameOutput, FrameStatus, ResetReason, min_mover_pixels};
@@ -430,14 +430,17 @@ impl Models {
         // So is a pixel whose scene point the previous frame saw as an
         // object: its registered difference is that object, which has left
         // (the sky behind it agrees at the same sensor pixel, as at glass).
+        // (Kept for the glass outline, the doubts and the fills, so that
+        // `moving` is scratch until the moving objects are found.)
+        let mut last_objects = vec![0u8; w * h];
         warp_nearest(
             &self.positions[j].foreground,
             &self.map(prev_angle - angle),
             w,
             h,
-            &mut self.moving,
+            &mut last_objects,
         );
-        for (a, &o) in self.glass.iter_mut().zip(&self.moving) {
+        for (a, &o) in self.glass.iter_mut().zip(&last_objects) {
             *a |= o;
         }
         let prev = std::mem::take(&mut self.positions[j].last);
@@ -463,7 +466,7 @@ impl Models {
             .ghost
             .iter_mut()
             .zip(&self.disagree)
-            .zip(&self.moving)
+            .zip(&last_objects)
             .zip(&self.recent_moving)
         {
             *f = u8::from(d != 0 || o != 0 || r != 0);
@@ -577,16 +580,8 @@ impl Models {
             };
             *d = u8::from(differs);
         }
-        // The last frame's objects at the scene points they held, less
-        // those this frame shows were never there.
-        let mut last_objects = vec![0u8; w * h];
-        warp_nearest(
-            &self.positions[j].foreground,
-            &self.map(prev_angle - angle),
-            w,
-            h,
-            &mut last_objects,
-        );
+        // The last frame's objects at the scene points they held (step 3),
+        // less those this frame shows were never there.
         let mut before_still = last_objects.clone();
         drop_still_regions(
             &mut last_objects,
@@ -819,24 +814,22 @@ fn drop_still_regions(
     labels: &mut Vec<u32>,
     (w, h): (usize, usize),
 ) {
-    let blobs = label::label(last, w, h, labels);
-    let mut seen = vec![(0u32, 0u32); blobs.len() + 1];
-    for (i, &l) in labels.iter().enumerate() {
-        if l == 0 || t.glass[i] != 0 {
-            continue;
-        }
-        let s = &mut seen[l as usize];
-        s.0 += 1;
-        if t.registered[i] < t.agree && t.disagree[i] == 0 {
-            s.1 += 1;
-        }
-    }
-    for (m, &l) in last.iter_mut().zip(labels.iter()) {
-        let (n, still) = seen[l as usize];
-        if l != 0 && n > 0 && still as f64 >= GHOST_REGION_FRACTION * n as f64 {
-            *m = 0;
+    let blobs = label_scratch(last, w, h, labels);
+    // Each region's pixels lie in its box: only the boxes are visited.
+    for (k, b) in blobs.iter().enumerate() {
+        let id = label::Regions::id(k);
+        let (mut n, mut still) = (0u32, 0u32);
+        region_for_each(labels, b, id, w, |i| {
+            if t.glass[i] == 0 {
+                n += 1;
+                still += u32::from(t.registered[i] < t.agree && t.disagree[i] == 0);
+            }
+        });
+        if n > 0 && still as f64 >= GHOST_REGION_FRACTION * n as f64 {
+            region_for_each(labels, b, id, w, |i| last[i] = 0);
         }
     }
+    label::clear(labels, &blobs, w);
 }
 
 /// Values from this on may be clipped: the sensor saw this much or more.
@@ -981,7 +974,7 @@ fn mark_ghosts(g: GhostInputs<'_>, candidates: &[u8], ghost: &mut [u8]) {
 /// is an object, all of it (its ghost-like pixels are the inside of a slow
 /// object that overlaps itself from frame to frame). `labels` is scratch.
 fn ghost_regions(moving: &mut [u8], ghost: &mut [u8], labels: &mut Vec<u32>, w: usize, h: usize) {
-    let blobs = label::label(moving, w, h, labels);
+    let blobs = label_scratch(moving, w, h, labels);
     // Each region's pixels lie in its box: only the boxes are visited.
     let is_ghost: Vec<bool> = blobs
         .iter()
@@ -1001,18 +994,20 @@ fn ghost_regions(moving: &mut [u8], ghost: &mut [u8], labels: &mut Vec<u32>, w: 
             moving[i] = 0;
         });
     }
+    label::clear(labels, &blobs, w);
 }
 
 /// Hysteresis: `seeds` (0/1) grows to every region (8-connected) of `weak`
 /// (0/1) that holds a seed; seeds outside `weak` stay. `labels` is scratch.
 fn grow_into(seeds: &mut [u8], weak: &[u8], labels: &mut Vec<u32>, w: usize, h: usize) {
-    let blobs = label::label(weak, w, h, labels);
+    let blobs = label_scratch(weak, w, h, labels);
     for (k, b) in blobs.iter().enumerate() {
         let id = label::Regions::id(k);
         if region_any(labels, b, id, w, |i| seeds[i] != 0) {
             region_for_each(labels, b, id, w, |i| seeds[i] = 1);
         }
     }
+    label::clear(labels, &blobs, w);
 }
 
 /// Clears the outer ring (1 px) of `mask` (0/1) where `agree` is set: the
@@ -1033,9 +1028,11 @@ fn trim_agreeing_rim(mask: &mut [u8], agree: &[u8], scratch: &mut [u8], w: usize
 /// [`MIN_GLASS_PIXELS`] dropped, the holes of the rest filled (a drop on a
 /// texture it reproduces is found at its rim only).
 fn glass_regions(mask: &mut [u8], labels: &mut Vec<u32>, w: usize, h: usize) {
-    let mut blobs = label::label(mask, w, h, labels);
+    let mut blobs = label_scratch(mask, w, h, labels);
     drop_small_regions(mask, labels, &mut blobs, MIN_GLASS_PIXELS, w);
     morphology::fill_holes(mask, labels, &mut blobs, w);
+    // The small regions' labels are zeroed, fill_holes labels inside boxes.
+    label::clear(labels, &blobs, w);
 }
 
 /// Clears the regions of fewer than `min` pixels from `mask` and `labels`
@@ -1069,10 +1066,11 @@ fn drop_small_regions(
 /// pixel so that the silhouette's rim goes with it.
 fn objects_of(mask: &mut [u8], labels: &mut Vec<u32>, w: usize, h: usize) {
     morphology::open(mask, w, h, 1);
-    let mut blobs = label::label(mask, w, h, labels);
+    let mut blobs = label_scratch(mask, w, h, labels);
     let min = min_mover_pixels(w as u32, h as u32);
     drop_small_regions(mask, labels, &mut blobs, min, w);
     morphology::fill_holes(mask, labels, &mut blobs, w);
+    label::clear(labels, &blobs, w);
     morphology::dilate(mask, w, h, 1);
 }
 
@@ -1107,6 +1105,12 @@ mod tests {
             "the ring is a disc"
         );
         assert_eq!(mask[8 * w + 18], 1, "its hole is filled");
+        // The scratch labels are left zeros (the hole's label and the
+        // speck's included), and a second labelling over them agrees.
+        assert!(labels.iter().all(|&l| l == 0));
+        let once = mask.clone();
+        glass_regions(&mut mask, &mut labels, w, h);
+        assert_eq!(mask, once);
     }
 
     /// The ghosts of `frame` (40×30) where every pixel disagrees with its
@@ -1363,6 +1367,7 @@ mod tests {
             let mut grown = seeds.clone();
             let mut labels = Vec::new();
             grow_into(&mut grown, &weak, &mut labels, w, h);
+            proptest::prop_assert!(labels.iter().all(|&l| l == 0));
             let blobs = label::label(&weak, w, h, &mut labels);
             let mut seeded = vec![false; blobs.len() + 1];
             for (&l, &s) in labels.iter().zip(&seeds) {
@@ -1389,6 +1394,7 @@ mod tests {
             let ghost_in = got_ghost.clone();
             let mut labels = Vec::new();
             ghost_regions(&mut got_moving, &mut got_ghost, &mut labels, w, h);
+            proptest::prop_assert!(labels.iter().all(|&l| l == 0));
             // Per region: a ghost when enough of its pixels are ghost-like.
             let blobs = label::label(&moving, w, h, &mut labels);
             let mut count = vec![0u32; blobs.len() + 1];
