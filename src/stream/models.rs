@@ -11,7 +11,7 @@
 //!    frame; noise no view covers is inpainted;
 //! 5. the frame is learned into k's model.
 
-use super::buffers::{abs_diff_sums, box3_in_place, valid_into, warp_rgb};
+use super::buffers::{abs_diff_sums, box3_in_place, warp_rgb};
 use super::fill;
 use super::glass;
 use super::masks::{
@@ -303,7 +303,9 @@ impl Models {
         // sub-pixel error at the texture's edges, as the moving objects'
         // test is. Resampled a row at a time: `here` keeps the model.
         // Both ways: this frame's pixel against the earlier frame's range,
-        // and the earlier frame's sample against this frame's range.
+        // and the earlier frame's sample against this frame's range. Where
+        // the earlier frame has data goes to `moving`, scratch until the
+        // moving objects are found, so that `valid` keeps the model's.
         scene::registered_disagreement(
             frame,
             scene::Resampled {
@@ -312,7 +314,7 @@ impl Models {
                 scale: prev_scale,
             },
             (w, h),
-            &mut self.valid,
+            &mut self.moving,
             &mut self.registered,
         );
         // `ghost` holds where the views agree at this very pixel, before
@@ -335,7 +337,7 @@ impl Models {
                 same: &self.same,
                 registered: &self.registered,
                 twin_registered: &self.tmp,
-                valid: &self.valid,
+                valid: &self.moving,
                 twin_evidence: &self.protect,
                 arrived: &self.glass,
                 level: glass::brightness_level(frame),
@@ -485,20 +487,18 @@ impl Models {
         // glass and a ring around it (the registration's residue at its
         // rim), whole regions at a time; a region that the other
         // position's last frame sees as it is here, with no object there,
-        // is a ghost the model still holds, not an object. (`here` kept
-        // the model through the glass votes; only its data mask is redone.)
-        valid_into(&self.map(-delta), (w, h), &mut self.valid);
+        // is a ghost the model still holds, not an object. (`here` and
+        // `valid` kept the model through the glass votes.)
         self.protect.copy_from_slice(&self.glass);
         morphology::dilate(&mut self.protect, w, h, 2);
-        for ((m, &d), &g) in self
+        for (((m, weak), &d), &g) in self
             .moving
             .iter_mut()
+            .zip(self.learn_as.iter_mut())
             .zip(&self.disagree)
             .zip(&self.protect)
         {
             *m = u8::from(d != 0 && g == 0);
-        }
-        for (weak, &g) in self.learn_as.iter_mut().zip(&self.protect) {
             *weak = u8::from(*weak != 0 && g == 0);
         }
         grow_into(&mut self.moving, &self.learn_as, &mut self.labels, w, h);
