@@ -427,6 +427,27 @@ mod tests {
         );
     }
 
+    /// The nearest warp's value at (x, y): the source pixel nearest the
+    /// pan's map of it, zero off the frame.
+    fn nearest_by_definition(
+        src: &[u8],
+        map: &PanMap,
+        (w, h): (usize, usize),
+        (x, y): (usize, usize),
+    ) -> u8 {
+        match map.apply(x as f64, y as f64) {
+            Some((sx, sy)) => {
+                let (sx, sy) = (sx.round(), sy.round());
+                if sx >= 0.0 && sy >= 0.0 && sx < w as f64 && sy < h as f64 {
+                    src[sy as usize * w + sx as usize]
+                } else {
+                    0
+                }
+            }
+            None => 0,
+        }
+    }
+
     proptest! {
         #[test]
         fn the_nearest_warp_is_its_definition(
@@ -439,17 +460,7 @@ mod tests {
             warp_nearest(&vals, &map, w, h, &mut got);
             for y in 0..h {
                 for x in 0..w {
-                    let want = match map.apply(x as f64, y as f64) {
-                        Some((sx, sy)) => {
-                            let (sx, sy) = (sx.round(), sy.round());
-                            if sx >= 0.0 && sy >= 0.0 && sx < w as f64 && sy < h as f64 {
-                                vals[sy as usize * w + sx as usize]
-                            } else {
-                                0
-                            }
-                        }
-                        None => 0,
-                    };
+                    let want = nearest_by_definition(&vals, &map, (w, h), (x, y));
                     prop_assert_eq!(got[y * w + x], want, "pixel {} {}", x, y);
                 }
             }
@@ -478,17 +489,7 @@ mod tests {
             warp_nearest_any(&src, &MapRows::new(&map, w), w, h, &mut want);
             for y in 0..h {
                 for x in 0..w {
-                    let def = match map.apply(x as f64, y as f64) {
-                        Some((sx, sy)) => {
-                            let (sx, sy) = (sx.round(), sy.round());
-                            if sx >= 0.0 && sy >= 0.0 && sx < w as f64 && sy < h as f64 {
-                                src[sy as usize * w + sx as usize]
-                            } else {
-                                0
-                            }
-                        }
-                        None => 0,
-                    };
+                    let def = nearest_by_definition(&src, &map, (w, h), (x, y));
                     prop_assert_eq!(want[y * w + x], def, "pixel {} {}", x, y);
                 }
             }
