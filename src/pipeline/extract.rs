@@ -229,16 +229,7 @@ pub fn grow(
             let (x, y) = (i % w, i / w);
             if x > 0 && y > 0 && x + 1 < w && y + 1 < h {
                 // Inside the frame: all eight neighbours exist.
-                for j in [
-                    i - w - 1,
-                    i - w,
-                    i - w + 1,
-                    i - 1,
-                    i + 1,
-                    i + w - 1,
-                    i + w,
-                    i + w + 1,
-                ] {
+                for j in morphology::neighbours8(i, w) {
                     take(j, mask, &mut next);
                 }
                 continue;

@@ -8,6 +8,21 @@ use multiversion::multiversion;
 /// [`square_pass`] is tested against. Pixels beyond the border are
 /// ignored, so a region touching the border is not eaten from outside.
 /// Written as whole-row slice operations so the compiler vectorises them.
+/// The eight neighbours of pixel `i` of a `w`-wide frame, `i` not on its
+/// border (the caller checks: no bounds are tested here).
+pub fn neighbours8(i: usize, w: usize) -> [usize; 8] {
+    [
+        i - w - 1,
+        i - w,
+        i - w + 1,
+        i - 1,
+        i + 1,
+        i + w - 1,
+        i + w,
+        i + w + 1,
+    ]
+}
+
 #[cfg(test)]
 fn pass3(src: &[u8], dst: &mut [u8], tmp: &mut [u8], w: usize, h: usize, erode: bool) {
     let op = |a: u8, b: u8| if erode { a.min(b) } else { a.max(b) };

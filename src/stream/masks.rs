@@ -262,20 +262,11 @@ pub fn trim_half_contrast_rim(
             let Some(here) = contrast(i) else {
                 continue;
             };
-            let inner = [
-                i - w - 1,
-                i - w,
-                i - w + 1,
-                i - 1,
-                i + 1,
-                i + w - 1,
-                i + w,
-                i + w + 1,
-            ]
-            .into_iter()
-            .filter(|&j| scratch[j] != 0)
-            .filter_map(contrast)
-            .fold(0.0f32, f32::max);
+            let inner = morphology::neighbours8(i, w)
+                .into_iter()
+                .filter(|&j| scratch[j] != 0)
+                .filter_map(contrast)
+                .fold(0.0f32, f32::max);
             if here < HALF_CONTRAST * inner {
                 mask[i] = 0;
             }
@@ -360,16 +351,7 @@ pub fn grow_by_colour(
                 if scratch[i] == 0 || mask[i] != 0 || forbid[i] != 0 {
                     continue;
                 }
-                let around = [
-                    i - w - 1,
-                    i - w,
-                    i - w + 1,
-                    i - 1,
-                    i + 1,
-                    i + w - 1,
-                    i + w,
-                    i + w + 1,
-                ];
+                let around = morphology::neighbours8(i, w);
                 let Some(s) = behind.at(x, y, w, h) else {
                     continue;
                 };
