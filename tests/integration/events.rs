@@ -98,17 +98,35 @@ struct Sub {
 }
 
 impl Sub {
+    /// Returns once the broker delivers to it: a probe topic of its own
+    /// (outside `wiperd/#`) is published until it comes back, so that
+    /// nothing wiperd says afterwards can arrive before the subscription.
     fn start(dir: &Path, port: u16, name: &str, args: &[&str]) -> Sub {
         let file = dir.join(format!("{name}.txt"));
         let out = std::fs::File::create(&file).unwrap();
+        let probe = format!("wiperd-probe/{name}");
         let child = Command::new(tool("mosquitto_sub"))
             .args(["-h", "127.0.0.1", "-p", &port.to_string()])
             .args(args)
+            .args(["-t", &probe])
             .stdout(out)
             .stderr(Stdio::null())
             .spawn()
             .unwrap();
-        Sub { child, file }
+        let sub = Sub { child, file };
+        let start = Instant::now();
+        while !sub.lines().iter().any(|l| l.contains(&probe)) {
+            assert!(
+                start.elapsed() < Duration::from_secs(20),
+                "mosquitto_sub {name} never subscribed"
+            );
+            let _ = Command::new(tool("mosquitto_pub"))
+                .args(["-h", "127.0.0.1", "-p", &port.to_string()])
+                .args(["-t", &probe, "-m", "ready"])
+                .status();
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        sub
     }
 
     /// Everything but the images, `retained|topic|payload` a line.
@@ -231,6 +249,19 @@ fn events_log(out: &Path) -> Vec<serde_json::Value> {
         .collect()
 }
 
+/// `type:id` of each message, to say briefly how two lists differ.
+fn kinds(messages: &[serde_json::Value]) -> String {
+    let kind = |m: &serde_json::Value| {
+        format!(
+            "{}:{}",
+            m["type"].as_str().unwrap_or("?"),
+            m["after"]["id"].as_str().unwrap_or("?")
+        )
+    };
+    let all: Vec<String> = messages.iter().map(kind).collect();
+    format!("{} [{}]", all.len(), all.join(" "))
+}
+
 /// new, then update(s), then end, all of one id: the first event that
 /// went all the way.
 fn one_whole_event(messages: &[serde_json::Value]) -> Option<String> {
@@ -264,7 +295,6 @@ fn mqtt_shows_availability_discovery_lens_and_a_walkers_event() {
         "snap",
         &["-F", "%t %l", "-t", "wiperd/+/snapshot"],
     );
-    std::thread::sleep(Duration::from_millis(300));
     let out = dir.path().join("out");
     // A queue that holds the whole run: what is checked here is what is
     // published, not what a full queue drops (that has its own test), and a
@@ -355,7 +385,14 @@ fn mqtt_shows_availability_discovery_lens_and_a_walkers_event() {
             .any(|l| l.starts_with("wiperd/camera/snapshot "))
     );
     // events.jsonl says the same as MQTT.
-    assert_eq!(events_log(&out), events);
+    let logged = events_log(&out);
+    assert_eq!(
+        logged,
+        events,
+        "events.jsonl (left) and MQTT (right) differ: {} against {}",
+        kinds(&logged),
+        kinds(&events)
+    );
 }
 
 #[test]
