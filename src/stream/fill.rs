@@ -85,6 +85,91 @@ pub fn fill_from_view(
     counts
 }
 
+/// Over-relaxation of [`inpaint_harmonic`]'s sweeps: between 1 (plain
+/// Gauss–Seidel) and 2 (diverges); near 2 converges fastest on holes tens
+/// of pixels across.
+const RELAXATION: f32 = 1.8;
+/// [`inpaint_harmonic`] stops once no value moved more than this in a sweep,
+/// levels: far below the 8-bit quantisation.
+const CONVERGED_LEVELS: f32 = 0.02;
+/// Sweeps at most: a hole 100 px across converges in a few hundred.
+const MAX_SWEEPS: usize = 2000;
+
+/// Fills the pixels marked in `unknown` (1; cleared) of `img` (RGB8, `w`×`h`)
+/// with the smoothest surface that meets the known pixels around them: each
+/// value the mean of its four neighbours (Laplace's equation, the known
+/// pixels its boundary; at the frame's edge, the neighbours in the frame).
+/// With nothing known about what is hidden, this is the fill least far from
+/// the unseen scene on the whole: it interpolates between all sides of the
+/// hole, where growing rings in from the nearest side (the onion peel, the
+/// starting point here) smears one side's texture across the hole as
+/// streaks. A linear ramp is recovered exactly. Returns how many were
+/// filled.
+pub fn inpaint_harmonic(img: &mut [u8], unknown: &mut [u8], w: usize, h: usize) -> usize {
+    let holes: Vec<usize> = (0..w * h).filter(|&i| unknown[i] != 0).collect();
+    if holes.is_empty() {
+        return 0;
+    }
+    crate::pipeline::removal::inpaint(img, unknown, w, h);
+    // Per hole pixel: its in-frame neighbours, each another hole pixel
+    // (its slot) or a known value (summed apart, fixed).
+    let mut neighbours: Vec<([u32; 4], u8, [f32; 3], f32)> = Vec::with_capacity(holes.len());
+    for &i in &holes {
+        let (x, y) = (i % w, i / w);
+        let mut entry = ([0u32; 4], 0u8, [0.0f32; 3], 0.0f32);
+        let around = [
+            (x > 0).then(|| i - 1),
+            (x + 1 < w).then(|| i + 1),
+            (y > 0).then(|| i - w),
+            (y + 1 < h).then(|| i + w),
+        ];
+        for j in around.into_iter().flatten() {
+            entry.3 += 1.0;
+            match holes.binary_search(&j) {
+                Ok(slot) => {
+                    entry.0[entry.1 as usize] = slot as u32;
+                    entry.1 += 1;
+                }
+                Err(_) => {
+                    for (c, v) in entry.2.iter_mut().zip(&img[3 * j..3 * j + 3]) {
+                        *c += *v as f32;
+                    }
+                }
+            }
+        }
+        neighbours.push(entry);
+    }
+    let mut values: Vec<[f32; 3]> = holes
+        .iter()
+        .map(|&i| [0, 1, 2].map(|c| img[3 * i + c] as f32))
+        .collect();
+    for _ in 0..MAX_SWEEPS {
+        let mut moved = 0.0f32;
+        for (slot, (others, n_unknown, known_sum, n)) in neighbours.iter().enumerate() {
+            let mut sum = *known_sum;
+            for &o in &others[..*n_unknown as usize] {
+                for (s, v) in sum.iter_mut().zip(values[o as usize]) {
+                    *s += v;
+                }
+            }
+            for (v, s) in values[slot].iter_mut().zip(sum) {
+                let step = RELAXATION * (s / n - *v);
+                *v += step;
+                moved = moved.max(step.abs());
+            }
+        }
+        if moved < CONVERGED_LEVELS {
+            break;
+        }
+    }
+    for (&i, v) in holes.iter().zip(&values) {
+        for (o, &c) in img[3 * i..3 * i + 3].iter_mut().zip(v) {
+            *o = crate::pipeline::to_u8(c);
+        }
+    }
+    holes.len()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -208,5 +293,96 @@ mod tests {
         assert_eq!(&frame[3 * middle..3 * middle + 3], &[90, 90, 90]);
         assert_eq!(&frame[3 * beside..3 * beside + 3], &[200, 200, 200]);
         assert_eq!(&frame[3 * on_glass..3 * on_glass + 3], &[200, 200, 200]);
+    }
+
+    /// `inpaint_harmonic` of `truth` (RGB8, `w` wide) with the pixels
+    /// `hole` picks whitened out: the largest error, levels, after checking
+    /// every hole pixel was counted, cleared and no other pixel touched.
+    fn harmonic_error(truth: &[u8], w: usize, hole: impl Fn(usize, usize) -> bool) -> u8 {
+        let h = truth.len() / 3 / w;
+        let mut img = truth.to_vec();
+        let mut unknown = vec![0u8; w * h];
+        for i in (0..w * h).filter(|&i| hole(i % w, i / w)) {
+            unknown[i] = 1;
+            img[3 * i..3 * i + 3].fill(255);
+        }
+        let holes = unknown.iter().filter(|&&u| u != 0).count();
+        assert!(holes > 0);
+        assert_eq!(inpaint_harmonic(&mut img, &mut unknown, w, h), holes);
+        assert!(unknown.iter().all(|&u| u == 0));
+        for i in (0..w * h).filter(|&i| !hole(i % w, i / w)) {
+            assert_eq!(img[3 * i..3 * i + 3], truth[3 * i..3 * i + 3]);
+        }
+        img.iter()
+            .zip(truth)
+            .map(|(a, b)| a.abs_diff(*b))
+            .max()
+            .unwrap()
+    }
+
+    #[test]
+    fn a_hole_in_a_tilted_ramp_is_filled_with_the_ramp() {
+        // A plane is harmonic: the fill is the plane, up to rounding.
+        let (w, h) = (60usize, 50usize);
+        let plane: Vec<u8> = (0..w * h)
+            .flat_map(|i| {
+                let (x, y) = ((i % w) as f32, (i / w) as f32);
+                let v = 20.0 + 2.5 * x + 1.5 * y;
+                [v, 200.0 - 1.2 * x, 30.0 + 3.0 * y].map(|c| c.round() as u8)
+            })
+            .collect();
+        let disc = |x: usize, y: usize| {
+            (x as f32 - 30.0).powi(2) + (y as f32 - 25.0).powi(2) <= 15.0f32.powi(2)
+        };
+        assert!(harmonic_error(&plane, w, disc) <= 1);
+        // The onion peel, for comparison, grows the nearest ring inwards
+        // and is off by several levels in the middle.
+        let mut img = plane.clone();
+        let mut unknown: Vec<u8> = (0..w * h).map(|i| u8::from(disc(i % w, i / w))).collect();
+        crate::pipeline::removal::inpaint(&mut img, &mut unknown, w, h);
+        let onion = img
+            .iter()
+            .zip(&plane)
+            .map(|(a, b)| a.abs_diff(*b))
+            .max()
+            .unwrap();
+        assert!(onion > 3, "onion peel off by {onion}");
+    }
+
+    #[test]
+    fn a_hole_at_the_frame_edge_is_filled_from_the_sides_it_has() {
+        // A ramp along the edge, a hole cut into the edge: the frame's
+        // border holds no value, and the fill follows the ramp there too.
+        let (w, h) = (40usize, 60usize);
+        let ramp: Vec<u8> = (0..w * h)
+            .flat_map(|i| [(10 + 3 * (i / w)) as u8, 90, (200 - 2 * (i / w)) as u8])
+            .collect();
+        assert!(harmonic_error(&ramp, w, |x, y| x < 12 && (20..42).contains(&y)) <= 1);
+    }
+
+    #[test]
+    fn a_hole_between_two_flat_regions_is_filled_between_them() {
+        // Sky (200) above, foliage (40) below, the hole across the line:
+        // no value outside the two, each row between them, darker downwards.
+        let (w, h) = (40usize, 40usize);
+        let two: Vec<u8> = (0..w * h)
+            .flat_map(|i| [if i / w < 20 { 200 } else { 40 }; 3])
+            .collect();
+        let mut img = two.clone();
+        let mut unknown = vec![0u8; w * h];
+        for y in 10..30 {
+            for x in 10..30 {
+                unknown[y * w + x] = 1;
+            }
+        }
+        inpaint_harmonic(&mut img, &mut unknown, w, h);
+        let at = |x: usize, y: usize| img[3 * (y * w + x)];
+        for y in 10..29 {
+            assert!(at(20, y) >= at(20, y + 1), "row {y}: {}", at(20, y));
+            assert!((40..=200).contains(&at(20, y)));
+        }
+        // Symmetric about the line: the middle rows straddle the mean.
+        assert!(at(20, 19) > 120 && at(20, 20) < 120);
+        assert!((at(20, 19) as i16 + at(20, 20) as i16 - 240).abs() <= 2);
     }
 }

@@ -22,7 +22,7 @@ use super::scene::{self, MOVING_L1, SceneModel};
 use super::{FrameOutput, FrameStatus, ResetReason, min_mover_pixels};
 use crate::pipeline::geometry::{PanMap, principal_point};
 use crate::pipeline::{
-    FILL_DILATION_PX, FrameSide, RegionKind, Restoration, label, morphology, removal, write_mask,
+    FILL_DILATION_PX, FrameSide, RegionKind, Restoration, label, morphology, write_mask,
 };
 use image::{GrayImage, RgbImage};
 
@@ -707,7 +707,7 @@ impl Models {
         }
         let mut inpainted = GrayImage::new(w as u32, h as u32);
         write_mask(&mut inpainted, &unknown, w as u32, h as u32);
-        removal::inpaint(restored.as_mut(), &mut unknown, w, h);
+        fill::inpaint_harmonic(restored.as_mut(), &mut unknown, w, h);
         (self.disagree, self.ghost, self.protect) = (to_fill, near_glass, unknown);
 
         // 7. Learn the frame into its position's model.
