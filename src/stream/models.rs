@@ -277,7 +277,11 @@ impl Models {
             );
         }
         self.positions = vec![a, b];
+        self.ghost.fill(0);
         self.vote_glass(rotated, reference, 1.0 / gain, theta, 0.0);
+        // No glass mask is made from one pair: the next frame's votes judge
+        // their twins by the evidence alone.
+        self.ghost.fill(0);
         self.prev_angle_rad = theta;
         self.prev_gain = gain;
         self.prev_position = 1;
@@ -286,7 +290,8 @@ impl Models {
     /// One pair's glass votes: this frame (`frame`, at angle `angle`) against
     /// the previous one (`prev`, at `prev_angle`, brightness times
     /// `prev_scale` to match); `self.glass` holds the pixels where something
-    /// arrived ([`glass::PairMeasurements::arrived`]).
+    /// arrived ([`glass::PairMeasurements::arrived`]), `self.ghost` the
+    /// previous frame's glass mask (0/1; all 0 for a chain's first pair).
     fn vote_glass(
         &mut self,
         frame: &[u8],
@@ -296,6 +301,16 @@ impl Models {
         prev_angle: f64,
     ) {
         let (w, h) = (self.w, self.h);
+        // The earlier frame's glass is its mask (`ghost` on entry), not the
+        // raw evidence alone: a drop's evidence is speckled inside (its
+        // refracted view changes with the pan), and a pixel whose twin fell
+        // in a gap would vote glass-like on the drop's difference: a false
+        // drop one pan away from the real one, hiding its only clean view.
+        let (to_prev, from_prev) = (self.map(prev_angle - angle), self.map(angle - prev_angle));
+        for (g, &e) in self.ghost.iter_mut().zip(&self.evidence) {
+            *g = if *g != 0 { e.max(glass::GLASS_AT) } else { e };
+        }
+        warp_nearest(&self.ghost, &to_prev, w, h, &mut self.protect);
         // Unregistered: the same sensor pixel.
         abs_diff_sums(frame, prev, prev_scale, &mut self.same);
         box3_in_place(&mut self.same, &mut self.tmp, w, h);
@@ -328,8 +343,6 @@ impl Models {
         // At each pixel's twins: the evidence at the earlier frame's pixel
         // that saw its scene point, and the registered difference at the
         // later frame's pixel that sees what the earlier frame saw here.
-        let (to_prev, from_prev) = (self.map(prev_angle - angle), self.map(angle - prev_angle));
-        warp_nearest(&self.evidence, &to_prev, w, h, &mut self.protect);
         warp_nearest_f32(&self.registered, &from_prev, w, h, &mut self.tmp);
         glass::update_evidence(
             &mut self.evidence,
@@ -708,6 +721,8 @@ impl Models {
         let mut inpainted = GrayImage::new(w as u32, h as u32);
         write_mask(&mut inpainted, &unknown, w as u32, h as u32);
         fill::inpaint_harmonic(restored.as_mut(), &mut unknown, w, h);
+        // `ghost` keeps this frame's glass for the next frame's votes.
+        near_glass.copy_from_slice(&self.glass);
         (self.disagree, self.ghost, self.protect) = (to_fill, near_glass, unknown);
 
         // 7. Learn the frame into its position's model.
