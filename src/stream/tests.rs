@@ -426,3 +426,56 @@ fn where_a_walker_stood_one_pan_away_no_glass_is_found() {
         }
     }
 }
+
+/// Found glass pixels farther than 3 px from the true noise, per restored
+/// frame (4+) of a textured scene with drops and no walker.
+fn false_glass_per_frame(seed: u64) -> Vec<usize> {
+    use wiperd_hal::sim::sequence::SequenceSpec;
+    let scene = SceneConfig {
+        width: W,
+        height: H,
+        focal_px: 280.0,
+        k1: 0.0,
+        shading: false,
+        drops: 6,
+        mud: 2,
+        radius_px: (6.0, 12.0),
+        walkers: 0,
+        noise_sigma: 1.0,
+        seed,
+        ..SceneConfig::default()
+    };
+    let mut spec = SequenceSpec::new("drops", scene, 12, 5.0);
+    spec.walkers = Vec::new();
+    run_sequence(spec)
+        .into_iter()
+        .skip(4)
+        .map(|(out, truth)| {
+            let mut near: Vec<u8> = truth.noise.iter().map(|&v| u8::from(v != 0)).collect();
+            crate::pipeline::morphology::dilate(&mut near, W as usize, H as usize, 3);
+            out.noise
+                .iter()
+                .zip(&near)
+                .filter(|&(&n, &t)| n != 0 && t == 0)
+                .count()
+        })
+        .collect()
+}
+
+#[test]
+fn no_glass_is_found_one_pan_away_from_a_drop() {
+    // Where the previous frame saw a pixel's scene point through a drop,
+    // the registered views differ as at glass; the drop's own evidence is
+    // speckled inside (its refracted view changes with the pan), so its
+    // twins are judged by the glass mask, or a false drop grows one pan
+    // away from the real one.
+    // With the raw evidence, these two scenes grew 57–59 and 68–69 false
+    // pixels a frame.
+    for seed in [52, 55] {
+        let counts = false_glass_per_frame(seed);
+        assert!(
+            counts.iter().all(|&c| c == 0),
+            "seed {seed}: false glass pixels per frame {counts:?}"
+        );
+    }
+}
