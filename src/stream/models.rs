@@ -655,7 +655,9 @@ impl Models {
         let mut near_glass = doubtful;
         // The objects of this frame and of the last one, at the scene points
         // they held, may go on under a drop beside them.
+        // (The last frame's, only those a drop beside them could hide whole.)
         near_glass.copy_from_slice(&last_objects);
+        drop_objects_no_drop_hides(&mut near_glass, &self.glass, &mut self.labels, (w, h));
         for (t, &m) in near_glass.iter_mut().zip(&self.moving) {
             *t |= m;
         }
@@ -763,6 +765,52 @@ fn keep_regions_objects_reach(
         *o &= g;
     }
     drop_touched_regions(to_fill, objects, labels, w, h);
+}
+
+/// Clears the regions (8-connected) of `objects` (0/1: the last frame's
+/// objects, at this frame's pixels) that no glass region (`glass`, 0/1)
+/// within [`OCCLUSION_REACH_PX`] of them could hide whole: each is wider or
+/// taller than it. Such an object, gone on under a drop, shows the rest of
+/// itself beside it in this frame, where this frame's own objects are found
+/// (and keep the drop, [`keep_regions_objects_reach`]); when it shows
+/// nothing there, it went elsewhere. An object the last frame saw only in
+/// part (beside a drop that hid the rest) looks smaller: kept, the safe
+/// side. `labels` is scratch.
+fn drop_objects_no_drop_hides(
+    objects: &mut [u8],
+    glass: &[u8],
+    labels: &mut Vec<u32>,
+    (w, h): (usize, usize),
+) {
+    if !objects.contains(&1) {
+        return;
+    }
+    let mut drop_labels = vec![0u32; w * h];
+    let drops = label::label_cleared(glass, w, h, &mut drop_labels);
+    let blobs = label_scratch(objects, w, h, labels);
+    let r = OCCLUSION_REACH_PX as usize;
+    for (k, b) in blobs.iter().enumerate() {
+        let id = label::Regions::id(k);
+        let [_, _, ow, oh] = b.bbox();
+        // The reach is a square, as the dilation of keep_regions_objects_reach.
+        let hidable = region_any(labels, b, id, w, |i| {
+            let (x, y) = (i % w, i / w);
+            (y.saturating_sub(r)..(y + r + 1).min(h)).any(|yy| {
+                drop_labels[yy * w + x.saturating_sub(r)..yy * w + (x + r + 1).min(w)]
+                    .iter()
+                    .any(|&d| {
+                        d != 0 && {
+                            let [_, _, dw, dh] = drops[d as usize - 1].bbox();
+                            ow <= dw && oh <= dh
+                        }
+                    })
+            })
+        });
+        if !hidable {
+            region_for_each(labels, b, id, w, |i| objects[i] = 0);
+        }
+    }
+    label::clear(labels, &blobs, w);
 }
 
 /// Clears the doubts (`doubtful`, 0/1) within the fill ring (and the
@@ -1226,6 +1274,56 @@ mod tests {
         above[(10 - r) * w + 20 - 1 + r] = 1;
         keep_regions_objects_reach(&mut to_fill, &glass, &mut above, &mut Vec::new(), (w, h));
         assert!(to_fill[15 * w + 15] == 0 && to_fill[15 * w + 45] == 1);
+    }
+
+    #[test]
+    fn only_an_object_a_drop_beside_it_could_hide_whole_is_kept() {
+        let (w, h) = (80usize, 60usize);
+        let r = OCCLUSION_REACH_PX as usize;
+        // A drop 10x10 (columns 20-29, rows 20-29) and a wide one 30x6
+        // (columns 45-74, rows 5-10).
+        let mut glass = vec![0u8; w * h];
+        for y in 20..30 {
+            for x in 20..30 {
+                glass[y * w + x] = 1;
+            }
+        }
+        for y in 5..11 {
+            for x in 45..75 {
+                glass[y * w + x] = 1;
+            }
+        }
+        let rect = |x0: usize, x1: usize, y0: usize, y1: usize| {
+            let mut o = vec![0u8; w * h];
+            for y in y0..y1 {
+                for x in x0..x1 {
+                    o[y * w + x] = 1;
+                }
+            }
+            o
+        };
+        let run = |o: &[u8]| {
+            let mut o = o.to_vec();
+            drop_objects_no_drop_hides(&mut o, &glass, &mut Vec::new(), (w, h));
+            o
+        };
+        // Beside the small drop: 4x10 fits under it; 4x11 (too tall) and
+        // 11x4 (too wide) do not.
+        let x0 = 30 + r - 1;
+        let fits = rect(x0, x0 + 4, 20, 30);
+        assert_eq!(run(&fits), fits);
+        assert!(!run(&rect(x0, x0 + 4, 19, 30)).contains(&1));
+        assert!(!run(&rect(x0, x0 + 11, 22, 26)).contains(&1));
+        // The same 4x11 out of reach of every drop: no drop hides it.
+        assert!(!run(&rect(x0 + 1, x0 + 5, 19, 30)).contains(&1));
+        // A wide flat object under the wide drop fits it, not the small one;
+        // both objects at once are judged each on its own.
+        let flat = rect(50, 70, 12 + r - 1 - 1, 12 + r - 1 + 1);
+        let mut both = flat.clone();
+        for (b, &t) in both.iter_mut().zip(&rect(x0, x0 + 4, 19, 30)) {
+            *b |= t;
+        }
+        assert_eq!(run(&both), flat);
     }
 
     #[test]
