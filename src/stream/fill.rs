@@ -2,9 +2,9 @@
 //! [`super::models::Models::restore`]), free functions over flat buffers.
 //!
 //! The source is the other position's last frame, not its model: one
-//! resampling, sharp (the model is blurred by every registration).
+//! resampling, sharp (the model is blurred by every registration), and a
+//! cubic one ([`cubic`]): a bilinear sample blurs the texture it falls in.
 
-use super::buffers::bilinear;
 use crate::pipeline::geometry::PanMap;
 
 /// A fill source is at least this far from the glass, pixels: a drop's
@@ -76,13 +76,44 @@ pub fn fill_from_view(
             counts.unknown += 1;
             continue;
         }
-        let rgb = bilinear(view.last, w, sx as f32, sy as f32);
+        let rgb = cubic(view.last, (w, h), sx as f32, sy as f32);
         for (o, v) in restored[3 * i..3 * i + 3].iter_mut().zip(rgb) {
             *o = crate::pipeline::to_u8(v * view.scale);
         }
         counts.filled += 1;
     }
     counts
+}
+
+/// Keys' cubic convolution weights (a = -1/2) of the taps at offsets -1,
+/// 0, 1 and 2 from a sample at fraction `t` (0..1) past tap 0. They sum to
+/// 1 and reproduce any quadratic exactly.
+fn cubic_weights(t: f32) -> [f32; 4] {
+    let near = |d: f32| (1.5 * d - 2.5) * d * d + 1.0;
+    let far = |d: f32| ((-0.5 * d + 2.5) * d - 4.0) * d + 2.0;
+    [far(1.0 + t), near(t), near(1.0 - t), far(2.0 - t)]
+}
+
+/// The cubic RGB sample of `src` (RGB8, `w`×`h`) at `(x, y)` inside the
+/// frame, taps beyond its edge clamped to it. A fill is the view resampled
+/// once: a bilinear sample averages the texture it falls between (the
+/// frame saw it sharp), the cubic one keeps it to within its curvature.
+pub fn cubic(src: &[u8], (w, h): (usize, usize), x: f32, y: f32) -> [f32; 3] {
+    let (x0, y0) = (x.floor(), y.floor());
+    let (wx, wy) = (cubic_weights(x - x0), cubic_weights(y - y0));
+    let (x0, y0) = (x0 as isize - 1, y0 as isize - 1);
+    let mut out = [0f32; 3];
+    for (dy, &ky) in wy.iter().enumerate() {
+        let yy = (y0 + dy as isize).clamp(0, h as isize - 1) as usize;
+        for (dx, &kx) in wx.iter().enumerate() {
+            let xx = (x0 + dx as isize).clamp(0, w as isize - 1) as usize;
+            let p = 3 * (yy * w + xx);
+            for (o, &v) in out.iter_mut().zip(&src[p..p + 3]) {
+                *o += ky * kx * f32::from(v);
+            }
+        }
+    }
+    out
 }
 
 #[cfg(test)]
@@ -164,6 +195,43 @@ mod tests {
                 i / 3
             );
         }
+    }
+
+    #[test]
+    fn the_cubic_sample_is_the_pixel_on_it_and_any_quadratic_between() {
+        let (w, h) = (9usize, 7usize);
+        // A quadratic in x and y (per channel), within 0..255.
+        let q = |x: f32, y: f32, c: usize| {
+            40.0 + 2.0 * x * x + 3.0 * y + x * y + 10.0 * c as f32 - y * y
+        };
+        let mut src = vec![0u8; 3 * w * h];
+        for y in 0..h {
+            for x in 0..w {
+                for c in 0..3 {
+                    src[3 * (y * w + x) + c] = q(x as f32, y as f32, c) as u8;
+                }
+            }
+        }
+        assert!((0..w * h).all(|i| {
+            let rgb = cubic(&src, (w, h), (i % w) as f32, (i / w) as f32);
+            (0..3).all(|c| rgb[c] == f32::from(src[3 * i + c]))
+        }));
+        // Two taps from every edge, the quadratic exactly (its values are
+        // whole numbers at the pixels, so the frame holds it unquantised).
+        for &(x, y) in &[(2.5f32, 2.5f32), (3.25, 2.75), (4.9, 3.1), (5.0, 4.5)] {
+            let rgb = cubic(&src, (w, h), x, y);
+            for (c, v) in rgb.into_iter().enumerate() {
+                assert!(
+                    (v - q(x, y, c)).abs() < 1e-3,
+                    "({x}, {y}) {c}: {v} vs {}",
+                    q(x, y, c)
+                );
+            }
+        }
+        assert!((cubic_weights(0.3).iter().sum::<f32>() - 1.0).abs() < 1e-6);
+        // A fraction past the edge clamps to it instead of reading past it.
+        let edge = cubic(&src, (w, h), 0.0, (h - 1) as f32);
+        assert_eq!(edge[0], f32::from(src[3 * (h - 1) * w]));
     }
 
     #[test]
