@@ -640,13 +640,24 @@ impl Models {
                 r.saturating_sub(1)
             };
         }
-        for ((p, &r), &d) in self
+        // On the glass, the last frame's objects (protected from then, below
+        // RECENT_FRAMES now) are protected only where a drop could hide one
+        // whole: a larger one under a drop shows the rest of itself beside
+        // it, found as this frame's object (margin and all). Off the glass
+        // the margin stands (this frame may see the object there unfound).
+        let mut hidable = last_objects.clone();
+        drop_objects_no_drop_hides(&mut hidable, &self.glass, &mut self.labels, (w, h));
+        let mut hidable_margin = hidable.clone();
+        morphology::dilate(&mut hidable_margin, w, h, PROTECT_MARGIN_PX);
+        for ((((p, &r), &d), &g), &m) in self
             .protect
             .iter_mut()
             .zip(&self.recent_moving)
             .zip(&doubtful)
+            .zip(&self.glass)
+            .zip(&hidable_margin)
         {
-            *p = u8::from(r > 0 || d != 0);
+            *p = u8::from(protected(r, d != 0, g != 0, m != 0));
         }
         let mut restored = frame.clone();
         let mut to_fill = std::mem::take(&mut self.disagree);
@@ -656,8 +667,7 @@ impl Models {
         // The objects of this frame and of the last one, at the scene points
         // they held, may go on under a drop beside them.
         // (The last frame's, only those a drop beside them could hide whole.)
-        near_glass.copy_from_slice(&last_objects);
-        drop_objects_no_drop_hides(&mut near_glass, &self.glass, &mut self.labels, (w, h));
+        near_glass.copy_from_slice(&hidable);
         for (t, &m) in near_glass.iter_mut().zip(&self.moving) {
             *t |= m;
         }
@@ -765,6 +775,19 @@ fn keep_regions_objects_reach(
         *o &= g;
     }
     drop_touched_regions(to_fill, objects, labels, w, h);
+}
+
+/// Whether a pixel to fill is protected (step 6 of [`Models::restore`]):
+/// `recent` frames left of its protection ([`RECENT_FRAMES`] where this
+/// frame's object or its margin is, fewer from an earlier frame's), a
+/// doubt, on the glass, near (within the margin of) a last-frame object a
+/// drop could hide whole. An earlier object's protection does not stand on
+/// the glass but near such an object: a larger one, gone on under the drop,
+/// shows the rest of itself beside it, found as this frame's object.
+fn protected(recent: u8, doubt: bool, on_glass: bool, near_hidable: bool) -> bool {
+    let earlier = recent > 0 && recent < RECENT_FRAMES;
+    let lifted = earlier && on_glass && !near_hidable;
+    (recent > 0 && !lifted) || doubt
 }
 
 /// Clears the regions (8-connected) of `objects` (0/1: the last frame's
@@ -1274,6 +1297,21 @@ mod tests {
         above[(10 - r) * w + 20 - 1 + r] = 1;
         keep_regions_objects_reach(&mut to_fill, &glass, &mut above, &mut Vec::new(), (w, h));
         assert!(to_fill[15 * w + 15] == 0 && to_fill[15 * w + 45] == 1);
+    }
+
+    #[test]
+    fn an_earlier_objects_protection_stands_on_the_glass_only_near_one_a_drop_hides() {
+        for on_glass in [false, true] {
+            for near in [false, true] {
+                // This frame's objects and the doubts: always; none: never.
+                assert!(protected(RECENT_FRAMES, false, on_glass, near));
+                assert!(protected(0, true, on_glass, near));
+                assert!(!protected(0, false, on_glass, near));
+                // An earlier frame's: off the glass, or near one a drop could hide.
+                assert_eq!(protected(1, false, on_glass, near), !on_glass || near);
+                assert!(protected(1, true, on_glass, near));
+            }
+        }
     }
 
     #[test]
