@@ -88,18 +88,21 @@ fn square_pass(mask: &mut [u8], w: usize, h: usize, n: usize, erode: bool) {
     let (rw, rh) = (rx1 - rx0, ry1 - ry0);
     let op = |a: u8, b: u8| if erode { a.min(b) } else { a.max(b) };
     let region_row = |y: usize| (ry0 + y) * w + rx0..(ry0 + y) * w + rx1;
-    let mut tmp = vec![0u8; rw * rh];
-    // `maybe_set[y]`: row y of `tmp` may hold a set pixel (false: all zero,
-    // as a row of zeros stays under either operation).
-    let mut maybe_set = vec![false; rh];
+    // The row pass of the rows that hold a set pixel only, one after the
+    // other (nothing to zero first); `slot[y]`: where row y's is in `tmp`
+    // (`None`: a row of zeros, which stays one under either operation).
+    let mut tmp: Vec<u8> = Vec::with_capacity(rw * rh);
+    let mut slot: Vec<Option<usize>> = vec![None; rh];
     // Rows: tmp[x] = op over mask[x−n ..= x+n], by whole shifted slices.
-    for (y, out) in tmp.chunks_exact_mut(rw).enumerate() {
+    for (y, s) in slot.iter_mut().enumerate() {
         let row = &mask[region_row(y)];
         if !any_set(row) {
             continue;
         }
-        maybe_set[y] = true;
-        out.copy_from_slice(row);
+        let start = tmp.len();
+        *s = Some(start);
+        tmp.extend_from_slice(row);
+        let out = &mut tmp[start..start + rw];
         for k in 1..=n.min(rw - 1) {
             for (o, &v) in out[k..].iter_mut().zip(&row[..rw - k]) {
                 *o = op(*o, v);
@@ -109,22 +112,25 @@ fn square_pass(mask: &mut [u8], w: usize, h: usize, n: usize, erode: bool) {
             }
         }
     }
-    // Columns: mask row y = op over tmp rows y−n ..= y+n.
+    // Columns: mask row y = op over tmp rows y−n ..= y+n. A dilation's rows
+    // of zeros add nothing to its maxima; an erosion's window with one is
+    // zero.
     for y in 0..rh {
         let out = &mut mask[region_row(y)];
-        let window = y.saturating_sub(n)..(y + n + 1).min(rh);
+        let window = &slot[y.saturating_sub(n)..(y + n + 1).min(rh)];
         let zero = if erode {
-            maybe_set[window.clone()].iter().any(|&s| !s)
+            window.iter().any(Option::is_none)
         } else {
-            !maybe_set[window.clone()].iter().any(|&s| s)
+            window.iter().all(Option::is_none)
         };
         if zero {
             out.fill(0);
             continue;
         }
-        out.copy_from_slice(&tmp[y * rw..(y + 1) * rw]);
-        for yy in window.filter(|&yy| yy != y) {
-            for (o, &v) in out.iter_mut().zip(&tmp[yy * rw..(yy + 1) * rw]) {
+        let mut rows = window.iter().flatten().map(|&s| &tmp[s..s + rw]);
+        out.copy_from_slice(rows.next().expect("a row that holds a set pixel"));
+        for row in rows {
+            for (o, &v) in out.iter_mut().zip(row) {
                 *o = op(*o, v);
             }
         }

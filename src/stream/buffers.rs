@@ -343,9 +343,10 @@ impl Taps {
             } else {
                 (0.0, 0.0)
             };
-            // i32, whose conversion vectorises (frames hold fewer than
-            // 2³¹ samples).
-            let (x0, y0) = (x as i32, y as i32);
+            // Truncation without `as i32`'s NaN and saturation fix-ups,
+            // which made this loop scalar: x, y lie in [0, w − 1] and
+            // [0, h − 1] (frames hold fewer than 2³¹ samples).
+            let (x0, y0) = (truncate(x), truncate(y));
             t.inside[k] = inside;
             t.fx[k] = x - x0 as f32;
             t.fy[k] = y - y0 as f32;

@@ -111,12 +111,32 @@ pub fn brightness_level(frame: &[u8]) -> f32 {
     (mean / 128.0).clamp(MIN_LEVEL, 1.0)
 }
 
+/// What [`update_evidence`] multiplies the differences by at `level`.
+fn inv_level(level: f32) -> f32 {
+    1.0 / level.clamp(MIN_LEVEL, 1.0)
+}
+
+/// Whether [`vote`] can depend on `twin_registered` for a pixel whose
+/// `registered` is this: below [`DIFFER_L1`] it cannot.
+#[inline]
+pub fn needs_twin(registered: f32) -> bool {
+    registered >= DIFFER_L1
+}
+
+/// The pixels where [`update_evidence`] at `level` can depend on
+/// `twin_registered` ([`needs_twin`]): elsewhere the twins need not be
+/// measured.
+pub fn twin_wanted(registered: &[f32], level: f32) -> impl Fn(usize) -> bool + '_ {
+    let inv = inv_level(level);
+    move |i| needs_twin(registered[i] * inv)
+}
+
 /// One pair's votes into the evidence.
 pub fn update_evidence(evidence: &mut [u8], m: PairMeasurements<'_>) {
     let n = evidence.len();
     assert!(m.same.len() == n && m.registered.len() == n && m.twin_registered.len() == n);
     assert!(m.valid.len() == n && m.twin_evidence.len() == n && m.arrived.len() == n);
-    let inv_level = 1.0 / m.level.clamp(MIN_LEVEL, 1.0);
+    let inv_level = inv_level(m.level);
     for (i, e) in evidence.iter_mut().enumerate() {
         if m.valid[i] == 0 {
             continue;
@@ -236,6 +256,21 @@ mod tests {
         ) {
             let d = PixelDifferences { same: k * r, registered: r, twin_registered: t };
             prop_assert_ne!(vote(d), PairVote::GlassLike);
+        }
+
+        #[test]
+        fn the_vote_ignores_the_twin_where_it_is_not_needed(
+            r in 0.0f32..255.0, s in 0.0f32..255.0, t in 0.0f32..255.0, u in 0.0f32..255.0,
+        ) {
+            let d = |twin_registered| PixelDifferences { same: s, registered: r, twin_registered };
+            if !needs_twin(r) {
+                prop_assert_eq!(vote(d(t)), vote(d(u)));
+            }
+            // And the twin is needed where it can turn the vote.
+            if r >= DIFFER_L1 && s > SAME_FRACTION * r {
+                prop_assert!(needs_twin(r));
+                prop_assert_ne!(vote(d(0.0)), vote(d(DIFFER_L1)));
+            }
         }
 
         #[test]

@@ -41,11 +41,31 @@ pub fn warp_nearest(src: &[u8], to_src: &PanMap, w: usize, h: usize, out: &mut [
     }
 }
 
-/// [`warp_nearest`] for a plane of floats.
-pub fn warp_nearest_f32(src: &[f32], to_src: &PanMap, w: usize, h: usize, out: &mut [f32]) {
+/// [`warp_nearest`] of a plane of floats where `wanted` (a pixel index) holds, by chunks
+/// of [`CHUNK`] columns (a chunk that holds a wanted pixel is warped
+/// whole, with the same bits); 0 in the other chunks. For a plane read at
+/// a few pixels only.
+pub fn warp_nearest_f32_where(
+    src: &[f32],
+    to_src: &PanMap,
+    (w, h): (usize, usize),
+    out: &mut [f32],
+    wanted: impl Fn(usize) -> bool,
+) {
     assert_eq!(src.len(), w * h);
     assert_eq!(out.len(), w * h);
-    warp_nearest_any(src, &MapRows::new(to_src, w), w, h, out);
+    let map = MapRows::new(to_src, w);
+    for (y, out_row) in out.chunks_exact_mut(w).enumerate() {
+        for (c, out) in out_row.chunks_mut(CHUNK).enumerate() {
+            let x0 = c * CHUNK;
+            let first = y * w + x0;
+            if (first..first + out.len()).any(&wanted) {
+                nearest_span(src, &map, (w, h), y, x0, out);
+            } else {
+                out.fill(0.0);
+            }
+        }
+    }
 }
 
 #[multiversion(targets("x86_64+avx2+fma"))]
@@ -254,6 +274,10 @@ pub fn trim_half_contrast_rim(
             .map(|s| l1(&frame[3 * i..3 * i + 3], &s))
     };
     for y in 1..h.saturating_sub(1) {
+        // Masks are mostly empty: rows without a set pixel hold no outline.
+        if !any_set(&mask[y * w..(y + 1) * w]) {
+            continue;
+        }
         for x in 1..w - 1 {
             let i = y * w + x;
             if mask[i] == 0 || scratch[i] != 0 {
@@ -346,6 +370,10 @@ pub fn grow_by_colour(
         scratch.copy_from_slice(mask);
         morphology::dilate(scratch, w, h, 1);
         for y in 1..h.saturating_sub(1) {
+            // Rows the grown mask misses hold no candidate.
+            if !any_set(&scratch[y * w..(y + 1) * w]) {
+                continue;
+            }
             for x in 1..w - 1 {
                 let i = y * w + x;
                 if scratch[i] == 0 || mask[i] != 0 || forbid[i] != 0 {
@@ -374,6 +402,13 @@ pub fn grow_by_colour(
             *m = u8::from(*m != 0);
         }
     }
+}
+
+/// Whether any byte of `row` is non-zero (the OR of the whole row, which
+/// vectorises).
+#[inline]
+fn any_set(row: &[u8]) -> bool {
+    row.iter().fold(0u8, |a, &v| a | v) != 0
 }
 
 /// The fraction of a mask's pixels that are set.
@@ -476,6 +511,32 @@ mod tests {
                 }
             }
             prop_assert_eq!(got, want);
+        }
+
+        #[test]
+        fn the_float_warp_where_wanted_is_the_whole_ones_there(
+            vals in proptest::collection::vec(0u8..=255, 21 * 13),
+            wanted in proptest::collection::vec(proptest::bool::weighted(0.03), 21 * 13),
+            theta in -0.4f64..0.4,
+        ) {
+            let (w, h) = (21, 13);
+            let floats: Vec<f32> = vals.iter().map(|&v| v as f32 + 0.25).collect();
+            let map = PanMap::new(theta, 18.0, 10.0, 6.0);
+            let mut got = vec![9.0; w * h];
+            warp_nearest_f32_where(&floats, &map, (w, h), &mut got, |i| wanted[i]);
+            for y in 0..h {
+                for x in 0..w {
+                    let i = y * w + x;
+                    let def = nearest_by_definition(&vals, &map, (w, h), (x, y));
+                    let want = if map.apply(x as f64, y as f64).is_some_and(|(sx, sy)| {
+                        let (sx, sy) = (sx.round(), sy.round());
+                        sx >= 0.0 && sy >= 0.0 && sx < w as f64 && sy < h as f64
+                    }) { def as f32 + 0.25 } else { 0.0 };
+                    if wanted[i] {
+                        prop_assert_eq!(got[i].to_bits(), want.to_bits(), "pixel {} {}", x, y);
+                    }
+                }
+            }
         }
 
         #[test]

@@ -16,7 +16,7 @@ use super::fill;
 use super::glass;
 use super::masks::{
     Behind, drop_touched_regions, fraction_set, grow_by_colour, label_scratch, movers_of,
-    region_any, region_for_each, trim_half_contrast_rim, warp_nearest, warp_nearest_f32,
+    region_any, region_for_each, trim_half_contrast_rim, warp_nearest, warp_nearest_f32_where,
 };
 use super::scene::{self, MOVING_L1, SceneModel};
 use super::{FrameOutput, FrameStatus, ResetReason, min_mover_pixels};
@@ -330,7 +330,16 @@ impl Models {
         // later frame's pixel that sees what the earlier frame saw here.
         let (to_prev, from_prev) = (self.map(prev_angle - angle), self.map(angle - prev_angle));
         warp_nearest(&self.evidence, &to_prev, w, h, &mut self.protect);
-        warp_nearest_f32(&self.registered, &from_prev, w, h, &mut self.tmp);
+        // The twins' differences are read only where this pixel's own
+        // difference is large enough to count ([`glass::needs_twin`]).
+        let level = glass::brightness_level(frame);
+        warp_nearest_f32_where(
+            &self.registered,
+            &from_prev,
+            (w, h),
+            &mut self.tmp,
+            glass::twin_wanted(&self.registered, level),
+        );
         glass::update_evidence(
             &mut self.evidence,
             glass::PairMeasurements {
@@ -340,7 +349,7 @@ impl Models {
                 valid: &self.moving,
                 twin_evidence: &self.protect,
                 arrived: &self.glass,
-                level: glass::brightness_level(frame),
+                level,
             },
         );
         self.age += 1;
