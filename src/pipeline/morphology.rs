@@ -152,14 +152,38 @@ fn set_bounds(mask: &[u8], w: usize) -> Option<(usize, usize, usize, usize)> {
         if !any_set(row) {
             continue;
         }
-        let first = row.iter().position(|&v| v != 0).unwrap_or(0);
-        let last = row.iter().rposition(|&v| v != 0).unwrap_or(0);
+        let (first, last) = (first_set(row), last_set(row));
         bounds = Some(match bounds {
             None => (first, y, last, y),
             Some((x0, y0, x1, _)) => (x0.min(first), y0, x1.max(last), y),
         });
     }
     bounds
+}
+
+/// Chunks [`first_set`] and [`last_set`] test at once (a byte at a time,
+/// the search was most of a dilation's time).
+const SEARCH_CHUNK: usize = 32;
+
+/// The index of the first non-zero byte of `row` (0 if none).
+fn first_set(row: &[u8]) -> usize {
+    row.chunks(SEARCH_CHUNK)
+        .enumerate()
+        .find(|(_, c)| any_set(c))
+        .and_then(|(k, c)| Some(k * SEARCH_CHUNK + c.iter().position(|&v| v != 0)?))
+        .unwrap_or(0)
+}
+
+/// The index of the last non-zero byte of `row` (0 if none).
+fn last_set(row: &[u8]) -> usize {
+    row.rchunks(SEARCH_CHUNK)
+        .enumerate()
+        .find(|(_, c)| any_set(c))
+        .and_then(|(k, c)| {
+            let start = row.len().saturating_sub((k + 1) * SEARCH_CHUNK);
+            Some(start + c.iter().rposition(|&v| v != 0)?)
+        })
+        .unwrap_or(0)
 }
 
 /// Morphological opening (`n` erosions then `n` dilations): removes specks
@@ -320,6 +344,14 @@ mod tests {
             let mut got = bits;
             square_pass(&mut got, w, h, n as usize, erode);
             proptest::prop_assert_eq!(got, want);
+        }
+
+        #[test]
+        fn the_chunked_searches_find_the_first_and_last_set_bytes(
+            row in proptest::collection::vec(proptest::sample::select(vec![0u8, 0, 0, 0, 0, 0, 0, 1, 7]), 0..140),
+        ) {
+            proptest::prop_assert_eq!(first_set(&row), row.iter().position(|&v| v != 0).unwrap_or(0));
+            proptest::prop_assert_eq!(last_set(&row), row.iter().rposition(|&v| v != 0).unwrap_or(0));
         }
     }
 

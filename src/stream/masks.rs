@@ -407,7 +407,7 @@ pub fn grow_by_colour(
 /// Whether any byte of `row` is non-zero (the OR of the whole row, which
 /// vectorises).
 #[inline]
-fn any_set(row: &[u8]) -> bool {
+pub fn any_set(row: &[u8]) -> bool {
     row.iter().fold(0u8, |a, &v| a | v) != 0
 }
 
@@ -416,7 +416,12 @@ pub fn fraction_set(mask: &[u8]) -> f64 {
     if mask.is_empty() {
         return 0.0;
     }
-    mask.iter().filter(|&&v| v != 0).count() as f64 / mask.len() as f64
+    // Counted in bytes by chunks of 255 (no overflow), which vectorises.
+    let set: usize = mask
+        .chunks(255)
+        .map(|c| c.iter().map(|&v| u8::from(v != 0)).sum::<u8>() as usize)
+        .sum();
+    set as f64 / mask.len() as f64
 }
 
 #[cfg(test)]
@@ -511,6 +516,12 @@ mod tests {
                 }
             }
             prop_assert_eq!(got, want);
+        }
+
+        #[test]
+        fn the_fraction_set_counts_the_set_bytes(mask in proptest::collection::vec(proptest::sample::select(vec![0u8, 0, 1, 255]), 1..2000)) {
+            let want = mask.iter().filter(|&&v| v != 0).count() as f64 / mask.len() as f64;
+            prop_assert_eq!(fraction_set(&mask).to_bits(), want.to_bits());
         }
 
         #[test]

@@ -15,14 +15,14 @@ use super::buffers::{abs_diff_sums, box3_in_place, warp_rgb};
 use super::fill;
 use super::glass;
 use super::masks::{
-    Behind, drop_touched_regions, fraction_set, grow_by_colour, label_scratch, movers_of,
+    Behind, any_set, drop_touched_regions, fraction_set, grow_by_colour, label_scratch, movers_of,
     region_any, region_for_each, trim_half_contrast_rim, warp_nearest, warp_nearest_f32_where,
 };
 use super::scene::{self, MOVING_L1, SceneModel};
 use super::{FrameOutput, FrameStatus, ResetReason, min_mover_pixels};
 use crate::pipeline::geometry::{PanMap, principal_point};
 use crate::pipeline::{
-    FILL_DILATION_PX, FrameSide, RegionKind, Restoration, label, morphology, removal, write_mask,
+    FILL_DILATION_PX, FrameSide, RegionKind, Restoration, label, morphology, removal,
 };
 use image::{GrayImage, RgbImage};
 
@@ -377,7 +377,7 @@ impl Models {
             .zip(&self.evidence)
             .zip(&self.recent_moving)
         {
-            *s = u8::from(e > 0 || r > 0);
+            *s = u8::from((e | r) != 0);
         }
         let model_angle = self.positions[k].angle_rad;
         let delta = scene::register(
@@ -436,7 +436,7 @@ impl Models {
             .zip(&self.disagree)
             .zip(&self.positions[j].foreground)
         {
-            *a = u8::from(d != 0 && p == 0);
+            *a = u8::from(d != 0) & u8::from(p == 0);
         }
         // So is a pixel whose scene point the previous frame saw as an
         // object: its registered difference is that object, which has left
@@ -480,7 +480,7 @@ impl Models {
             .zip(&last_objects)
             .zip(&self.recent_moving)
         {
-            *f = u8::from(d != 0 || o != 0 || r != 0);
+            *f = u8::from((d | o | r) != 0);
         }
         grow_by_colour(
             &mut self.glass,
@@ -507,8 +507,8 @@ impl Models {
             .zip(&self.disagree)
             .zip(&self.protect)
         {
-            *m = u8::from(d != 0 && g == 0);
-            *weak = u8::from(*weak != 0 && g == 0);
+            *m = u8::from(d != 0) & u8::from(g == 0);
+            *weak = u8::from(*weak != 0) & u8::from(g == 0);
         }
         grow_into(&mut self.moving, &self.learn_as, &mut self.labels, w, h);
         let other = &self.positions[j];
@@ -575,7 +575,14 @@ impl Models {
             &on_glass_rows,
             &mut self.same,
         );
-        for (i, d) in doubtful.iter_mut().enumerate() {
+        // Rows without a doubtful pixel skipped whole (the mask is mostly
+        // empty).
+        for (i, d) in doubtful
+            .chunks_exact_mut(w)
+            .enumerate()
+            .filter(|(_, row)| any_set(row))
+            .flat_map(|(y, row)| (y * w..).zip(row))
+        {
             if *d == 0 {
                 continue;
             }
@@ -655,7 +662,7 @@ impl Models {
             .zip(&self.recent_moving)
             .zip(&doubtful)
         {
-            *p = u8::from(r > 0 || d != 0);
+            *p = u8::from((r | d) != 0);
         }
         let mut restored = frame.clone();
         let mut to_fill = std::mem::take(&mut self.disagree);
@@ -676,7 +683,7 @@ impl Models {
             (w, h),
         );
         for (f, &p) in to_fill.iter_mut().zip(&self.protect) {
-            *f = u8::from(*f != 0 && p == 0);
+            *f = u8::from(*f != 0) & u8::from(p == 0);
         }
         // Fill sources: the other position's last frame, away from its glass
         // (which is at the same sensor pixels) by a margin for the drops'
@@ -714,8 +721,7 @@ impl Models {
         for (u, &g) in unknown.iter_mut().zip(&near_glass) {
             *u &= g;
         }
-        let mut inpainted = GrayImage::new(w as u32, h as u32);
-        write_mask(&mut inpainted, &unknown, w as u32, h as u32);
+        let inpainted = mask_image(&unknown, w, h);
         removal::inpaint(restored.as_mut(), &mut unknown, w, h);
         (self.disagree, self.ghost, self.protect) = (to_fill, near_glass, unknown);
 
@@ -732,10 +738,8 @@ impl Models {
         self.prev_gain = gain;
         self.prev_position = k;
 
-        let mut noise = GrayImage::new(w as u32, h as u32);
-        write_mask(&mut noise, &self.glass, w as u32, h as u32);
-        let mut moving = GrayImage::new(w as u32, h as u32);
-        write_mask(&mut moving, &self.moving, w as u32, h as u32);
+        let noise = mask_image(&self.glass, w, h);
+        let moving = mask_image(&self.moving, w, h);
         Ok(FrameOutput {
             index,
             status: FrameStatus::Restored,
@@ -752,6 +756,14 @@ impl Models {
             reset: None,
         })
     }
+}
+
+/// A `w`×`h` mask (non-zero = set) as an image, 255 where set, as
+/// [`crate::pipeline::write_mask`] writes it, without zeroing a new image
+/// first.
+fn mask_image(mask: &[u8], w: usize, h: usize) -> GrayImage {
+    let px = mask.iter().map(|&v| if v != 0 { 255 } else { 0 }).collect();
+    GrayImage::from_raw(w as u32, h as u32, px).expect("a mask of the frame's size")
 }
 
 /// Clears the regions (8-connected) of `to_fill` (0/1) whose glass (`glass`,
@@ -794,9 +806,7 @@ fn drop_doubts_far_from_objects(
     morphology::dilate(&mut far, w, h, fill::FILL_RING_PX + 1);
     drop_touched_regions(&mut far, objects, labels, w, h);
     for (d, &f) in doubtful.iter_mut().zip(&far) {
-        if f != 0 {
-            *d = 0;
-        }
+        *d = if f != 0 { 0 } else { *d };
     }
 }
 
@@ -936,8 +946,14 @@ struct GhostInputs<'a> {
 fn mark_ghosts(g: GhostInputs<'_>, candidates: &[u8], ghost: &mut [u8]) {
     let (w, h) = g.size;
     let scale = g.gain / g.other.last_gain;
-    for (i, (o, &d)) in ghost.iter_mut().zip(candidates).enumerate() {
-        *o = 0;
+    ghost.fill(0);
+    // Rows without a candidate skipped whole (the mask is mostly empty).
+    let rows = ghost.chunks_exact_mut(w).zip(candidates.chunks_exact(w));
+    for (i, (o, &d)) in rows
+        .enumerate()
+        .filter(|(_, (_, c))| any_set(c))
+        .flat_map(|(y, (o, c))| (y * w..).zip(o.iter_mut().zip(c)))
+    {
         if d == 0 {
             continue;
         }
@@ -1027,9 +1043,8 @@ fn trim_agreeing_rim(mask: &mut [u8], agree: &[u8], scratch: &mut [u8], w: usize
     scratch.copy_from_slice(mask);
     morphology::erode(scratch, w, h, 1);
     for ((m, &a), &inner) in mask.iter_mut().zip(agree).zip(scratch.iter()) {
-        if a != 0 && inner == 0 {
-            *m = 0;
-        }
+        // Branch-free (it vectorises).
+        *m = if (a != 0) & (inner == 0) { 0 } else { *m };
     }
 }
 
@@ -1089,6 +1104,15 @@ mod tests {
 
     /// A speck of glass is dropped; a drop found as a ring (a texture it
     /// reproduces) is kept, its hole filled.
+    #[test]
+    fn a_mask_image_is_the_written_mask() {
+        let (w, h) = (7, 5);
+        let mask: Vec<u8> = (0..w * h).map(|i| [0, 1, 0, 2, 255][i % 5]).collect();
+        let mut want = GrayImage::new(1, 1);
+        crate::pipeline::write_mask(&mut want, &mask, w as u32, h as u32);
+        assert_eq!(mask_image(&mask, w, h), want);
+    }
+
     #[test]
     fn glass_regions_drop_specks_and_fill_rings() {
         let (w, h) = (30usize, 20usize);

@@ -455,20 +455,30 @@ pub fn registered_disagreement<'a>(
     let mut resampled = vec![0.0f32; 3 * n];
     let (mut source_ranges, mut frame_ranges) = (RowRanges::new(n), RowRanges::new(n));
     let (mut forward, mut reverse) = (vec![0.0f32; n], vec![0.0f32; n]);
-    let take_row =
-        |r: usize, resampled: &mut [f32], valid: &mut [u8], ranges: [&mut RowRanges; 2]| {
-            let (row, valid_row) = (
-                &mut resampled[(r % 3) * n..(r % 3 + 1) * n],
-                &mut valid[r * w..(r + 1) * w],
-            );
-            warp_row_into(src, &map, r, scale, (w, h), row, valid_row);
-            let [source_ranges, frame_ranges] = ranges;
-            source_ranges.compute(r % 3, row, Some(valid_row));
-            frame_ranges.compute(r % 3, &frame[r * n..(r + 1) * n], None);
-        };
+    // A function, not a closure: a closure is compiled apart, without the
+    // target features of the version it is called from.
+    #[inline(always)]
+    fn take_row(
+        (r, src, map, scale, frame): (usize, &[u8], &MapRows, f32, &[u8]),
+        (w, h): (usize, usize),
+        resampled: &mut [f32],
+        valid: &mut [u8],
+        ranges: [&mut RowRanges; 2],
+    ) {
+        let n = 3 * w;
+        let (row, valid_row) = (
+            &mut resampled[(r % 3) * n..(r % 3 + 1) * n],
+            &mut valid[r * w..(r + 1) * w],
+        );
+        warp_row_into(src, map, r, scale, (w, h), row, valid_row);
+        let [source_ranges, frame_ranges] = ranges;
+        source_ranges.compute(r % 3, row, Some(valid_row));
+        frame_ranges.compute(r % 3, &frame[r * n..(r + 1) * n], None);
+    }
     for r in 0..h.min(2) {
         take_row(
-            r,
+            (r, src, &map, scale, frame),
+            (w, h),
             &mut resampled,
             valid,
             [&mut source_ranges, &mut frame_ranges],
@@ -479,7 +489,8 @@ pub fn registered_disagreement<'a>(
     for y in 0..h {
         if y >= 1 && y + 1 < h {
             take_row(
-                y + 1,
+                (y + 1, src, &map, scale, frame),
+                (w, h),
                 &mut resampled,
                 valid,
                 [&mut source_ranges, &mut frame_ranges],
