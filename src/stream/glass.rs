@@ -136,22 +136,28 @@ pub fn update_evidence(evidence: &mut [u8], m: PairMeasurements<'_>) {
     let n = evidence.len();
     assert!(m.same.len() == n && m.registered.len() == n && m.twin_registered.len() == n);
     assert!(m.valid.len() == n && m.twin_evidence.len() == n && m.arrived.len() == n);
-    let inv_level = inv_level(m.level);
+    update_evidence_of(evidence, m, inv_level(m.level));
+}
+
+/// The loop of [`update_evidence`], without a branch a pixel (each
+/// pixel's new evidence is computed, then kept where it holds data), so
+/// that it vectorises.
+#[multiversion::multiversion(targets("x86_64+avx2+fma"))]
+fn update_evidence_of<'a>(evidence: &mut [u8], m: PairMeasurements<'a>, inv_level: f32) {
     for (i, e) in evidence.iter_mut().enumerate() {
-        if m.valid[i] == 0 {
-            continue;
-        }
         let d = PixelDifferences {
             same: m.same[i] * inv_level,
             registered: m.registered[i] * inv_level,
             twin_registered: m.twin_registered[i] * inv_level,
         };
-        *e = match vote(d) {
-            PairVote::GlassLike if m.twin_evidence[i] >= GLASS_AT || m.arrived[i] != 0 => *e,
+        let held = (m.twin_evidence[i] >= GLASS_AT) | (m.arrived[i] != 0);
+        let new = match vote(d) {
+            PairVote::GlassLike if held => *e,
             PairVote::GlassLike => (*e + 1).min(GLASS_CAP),
             PairVote::NotGlass => e.saturating_sub(1),
             PairVote::Abstain => *e,
         };
+        *e = if m.valid[i] != 0 { new } else { *e };
     }
 }
 

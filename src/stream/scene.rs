@@ -664,14 +664,20 @@ fn disagreement_of<S: ModelRows>(
             }
         }
         let out_row = &mut out[y * w..(y + 1) * w];
-        let holds = rows.holds(y);
-        for (x, (o, e)) in out_row.iter_mut().zip(excess.chunks_exact(3)).enumerate() {
-            let d = 0.0 + e[0] + e[1] + e[2];
-            *o = if holds.is_none_or(|v| v[x] != 0) {
-                d * gain
-            } else {
-                0.0
-            };
+        // Two loops, so that neither tests the mask's presence a pixel.
+        let sums = out_row.iter_mut().zip(excess.chunks_exact(3));
+        match rows.holds(y) {
+            None => {
+                for (o, e) in sums {
+                    *o = (0.0 + e[0] + e[1] + e[2]) * gain;
+                }
+            }
+            Some(holds) => {
+                for ((o, e), &v) in sums.zip(holds) {
+                    let d = (0.0 + e[0] + e[1] + e[2]) * gain;
+                    *o = if v != 0 { d } else { 0.0 };
+                }
+            }
         }
     }
 }
