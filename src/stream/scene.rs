@@ -455,20 +455,30 @@ pub fn registered_disagreement<'a>(
     let mut resampled = vec![0.0f32; 3 * n];
     let (mut source_ranges, mut frame_ranges) = (RowRanges::new(n), RowRanges::new(n));
     let (mut forward, mut reverse) = (vec![0.0f32; n], vec![0.0f32; n]);
-    let take_row =
-        |r: usize, resampled: &mut [f32], valid: &mut [u8], ranges: [&mut RowRanges; 2]| {
-            let (row, valid_row) = (
-                &mut resampled[(r % 3) * n..(r % 3 + 1) * n],
-                &mut valid[r * w..(r + 1) * w],
-            );
-            warp_row_into(src, &map, r, scale, (w, h), row, valid_row);
-            let [source_ranges, frame_ranges] = ranges;
-            source_ranges.compute(r % 3, row, Some(valid_row));
-            frame_ranges.compute(r % 3, &frame[r * n..(r + 1) * n], None);
-        };
+    // A function, not a closure: a closure is compiled apart, without the
+    // target features of the version it is called from.
+    #[inline(always)]
+    fn take_row(
+        (r, src, map, scale, frame): (usize, &[u8], &MapRows, f32, &[u8]),
+        (w, h): (usize, usize),
+        resampled: &mut [f32],
+        valid: &mut [u8],
+        ranges: [&mut RowRanges; 2],
+    ) {
+        let n = 3 * w;
+        let (row, valid_row) = (
+            &mut resampled[(r % 3) * n..(r % 3 + 1) * n],
+            &mut valid[r * w..(r + 1) * w],
+        );
+        warp_row_into(src, map, r, scale, (w, h), row, valid_row);
+        let [source_ranges, frame_ranges] = ranges;
+        source_ranges.compute(r % 3, row, Some(valid_row));
+        frame_ranges.compute(r % 3, &frame[r * n..(r + 1) * n], None);
+    }
     for r in 0..h.min(2) {
         take_row(
-            r,
+            (r, src, &map, scale, frame),
+            (w, h),
             &mut resampled,
             valid,
             [&mut source_ranges, &mut frame_ranges],
@@ -479,7 +489,8 @@ pub fn registered_disagreement<'a>(
     for y in 0..h {
         if y >= 1 && y + 1 < h {
             take_row(
-                y + 1,
+                (y + 1, src, &map, scale, frame),
+                (w, h),
                 &mut resampled,
                 valid,
                 [&mut source_ranges, &mut frame_ranges],
@@ -653,14 +664,20 @@ fn disagreement_of<S: ModelRows>(
             }
         }
         let out_row = &mut out[y * w..(y + 1) * w];
-        let holds = rows.holds(y);
-        for (x, (o, e)) in out_row.iter_mut().zip(excess.chunks_exact(3)).enumerate() {
-            let d = 0.0 + e[0] + e[1] + e[2];
-            *o = if holds.is_none_or(|v| v[x] != 0) {
-                d * gain
-            } else {
-                0.0
-            };
+        // Two loops, so that neither tests the mask's presence a pixel.
+        let sums = out_row.iter_mut().zip(excess.chunks_exact(3));
+        match rows.holds(y) {
+            None => {
+                for (o, e) in sums {
+                    *o = (0.0 + e[0] + e[1] + e[2]) * gain;
+                }
+            }
+            Some(holds) => {
+                for ((o, e), &v) in sums.zip(holds) {
+                    let d = (0.0 + e[0] + e[1] + e[2]) * gain;
+                    *o = if v != 0 { d } else { 0.0 };
+                }
+            }
         }
     }
 }
