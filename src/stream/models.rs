@@ -21,9 +21,7 @@ use super::masks::{
 use super::scene::{self, MOVING_L1, SceneModel};
 use super::{FrameOutput, FrameStatus, ResetReason, min_mover_pixels};
 use crate::pipeline::geometry::{PanMap, principal_point};
-use crate::pipeline::{
-    FILL_DILATION_PX, FrameSide, RegionKind, Restoration, label, morphology,
-};
+use crate::pipeline::{FILL_DILATION_PX, FrameSide, RegionKind, Restoration, label, morphology};
 use image::{GrayImage, RgbImage};
 
 /// Frames after a moving object was seen at a pixel during which that pixel
