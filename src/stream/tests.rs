@@ -307,23 +307,31 @@ fn run_sequence(
     outs.into_iter().zip(truths).collect()
 }
 
+/// The sequence tests' scene: the test frame size, an ideal lens (no
+/// distortion, no shading) and a quiet sensor; each test sets its noise.
+fn sequence_scene(seed: u64) -> SceneConfig {
+    SceneConfig {
+        width: W,
+        height: H,
+        focal_px: 280.0,
+        k1: 0.0,
+        shading: false,
+        noise_sigma: 1.0,
+        seed,
+        ..SceneConfig::default()
+    }
+}
+
 /// The outputs of a short sequence with one slow walker and a few drops,
 /// with each frame's truth: (output, walker mask, noise mask).
 fn slow_walker_sequence() -> Vec<(FrameOutput, image::GrayImage, image::GrayImage)> {
     use wiperd_hal::sim::scene::WalkerPath;
     use wiperd_hal::sim::sequence::SequenceSpec;
     let scene = SceneConfig {
-        width: W,
-        height: H,
-        focal_px: 280.0,
-        k1: 0.0,
-        shading: false,
         drops: 3,
         mud: 1,
         radius_px: (6.0, 10.0),
-        noise_sigma: 1.0,
-        seed: 41,
-        ..SceneConfig::default()
+        ..sequence_scene(41)
     };
     let mut spec = SequenceSpec::new("slow", scene, 10, 5.0);
     spec.walkers = vec![WalkerPath {
@@ -378,16 +386,9 @@ fn walker_on_clean_glass(velocity_px_s: f64) -> Vec<(FrameOutput, image::GrayIma
     use wiperd_hal::sim::scene::WalkerPath;
     use wiperd_hal::sim::sequence::SequenceSpec;
     let scene = SceneConfig {
-        width: W,
-        height: H,
-        focal_px: 280.0,
-        k1: 0.0,
-        shading: false,
         drops: 0,
         mud: 0,
-        noise_sigma: 1.0,
-        seed: 43,
-        ..SceneConfig::default()
+        ..sequence_scene(43)
     };
     let mut spec = SequenceSpec::new("walker", scene, 12, 5.0);
     spec.walkers = vec![WalkerPath {
@@ -432,18 +433,11 @@ fn where_a_walker_stood_one_pan_away_no_glass_is_found() {
 fn false_glass_per_frame(seed: u64) -> Vec<usize> {
     use wiperd_hal::sim::sequence::SequenceSpec;
     let scene = SceneConfig {
-        width: W,
-        height: H,
-        focal_px: 280.0,
-        k1: 0.0,
-        shading: false,
         drops: 6,
         mud: 2,
         radius_px: (6.0, 12.0),
         walkers: 0,
-        noise_sigma: 1.0,
-        seed,
-        ..SceneConfig::default()
+        ..sequence_scene(seed)
     };
     let mut spec = SequenceSpec::new("drops", scene, 12, 5.0);
     spec.walkers = Vec::new();
