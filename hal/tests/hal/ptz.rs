@@ -208,19 +208,34 @@ fn silent_units_time_out_naming_the_reply_timeout() {
     for protocol in [Protocol::PelcoD, Protocol::Visca] {
         let unit = SimPtz::spawn(sim(protocol)).unwrap();
         unit.set_fault(Fault::Silent);
-        // The wait is the setting (the exchanges' own tests check the
-        // deadline on an injected clock); here: the kind and the words.
-        let waited = format!("in {REPLY_TIMEOUT_MS} ms");
+        // The exchanges' own tests check the deadline on an injected clock;
+        // here: the kind, the words, and the time waited as measured, which
+        // is the setting or a little more on a loaded machine.
         let e = expect_err(open(&unit, &settings(protocol)), ErrorKind::Timeout);
         assert!(e.to_string().contains("check wiring"), "{e}");
-        assert!(e.to_string().contains(&waited), "{e}");
+        assert_waited_the_setting(&e.to_string());
 
         unit.set_fault(Fault::None);
         let mut pan = open(&unit, &settings(protocol)).unwrap();
         unit.set_fault(Fault::Silent);
         let e = expect_err(pan.position(), ErrorKind::Timeout);
-        assert!(e.to_string().contains(&waited), "{e}");
+        assert_waited_the_setting(&e.to_string());
     }
+}
+
+/// The message says `in N ms` with N the reply timeout (a millisecond less
+/// from rounding down), or up to a scheduler's delay beyond it: the time
+/// is measured, not the setting echoed.
+fn assert_waited_the_setting(message: &str) {
+    let n: u64 = message
+        .split_once(" ms")
+        .and_then(|(before, _)| before.rsplit_once(" in "))
+        .and_then(|(_, n)| n.parse().ok())
+        .unwrap_or_else(|| panic!("no `in N ms` in: {message}"));
+    assert!(
+        (REPLY_TIMEOUT_MS - 1..REPLY_TIMEOUT_MS + 250).contains(&n),
+        "waited {n} ms, the setting is {REPLY_TIMEOUT_MS} ms: {message}"
+    );
 }
 
 #[test]
