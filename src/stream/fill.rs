@@ -144,7 +144,10 @@ pub fn inpaint_harmonic(img: &mut [u8], unknown: &mut [u8], w: usize, h: usize) 
         .map(|&i| [0, 1, 2].map(|c| img[3 * i + c] as f32))
         .collect();
     for _ in 0..MAX_SWEEPS {
-        let mut moved = 0.0f32;
+        // Whether any value moved by the threshold or more: the same test
+        // as the largest step's, without `f32::max`'s NaN handling in the
+        // inner loop (the values are finite: means of finite values).
+        let mut moving = false;
         for (slot, (others, n_unknown, known_sum, n)) in neighbours.iter().enumerate() {
             let mut sum = *known_sum;
             for &o in &others[..*n_unknown as usize] {
@@ -155,10 +158,10 @@ pub fn inpaint_harmonic(img: &mut [u8], unknown: &mut [u8], w: usize, h: usize) 
             for (v, s) in values[slot].iter_mut().zip(sum) {
                 let step = RELAXATION * (s / n - *v);
                 *v += step;
-                moved = moved.max(step.abs());
+                moving |= step.abs() >= CONVERGED_LEVELS;
             }
         }
-        if moved < CONVERGED_LEVELS {
+        if !moving {
             break;
         }
     }
