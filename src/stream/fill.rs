@@ -56,7 +56,7 @@ pub fn fill_from_view(
 ) -> FillCounts {
     let (xmax, ymax) = ((w - 1) as f64, (h - 1) as f64);
     let mut counts = FillCounts::default();
-    for (i, _) in to_fill.iter().enumerate().filter(|&(_, &f)| f != 0) {
+    for i in set_indices(to_fill) {
         let source = view
             .to_view
             .apply((i % w) as f64, (i / w) as f64)
@@ -85,6 +85,20 @@ pub fn fill_from_view(
     counts
 }
 
+/// The indices of `mask`'s nonzero bytes, in order. The masks are mostly
+/// zero: eight bytes at a time are skipped while they are all zero.
+fn set_indices(mask: &[u8]) -> impl Iterator<Item = usize> + '_ {
+    mask.chunks(8).enumerate().flat_map(|(c, chunk)| {
+        let zero = chunk.len() == 8 && u64::from_ne_bytes(chunk.try_into().unwrap()) == 0;
+        let from = if zero { chunk.len() } else { 0 };
+        chunk[from..]
+            .iter()
+            .enumerate()
+            .filter(|&(_, &b)| b != 0)
+            .map(move |(k, _)| 8 * c + from + k)
+    })
+}
+
 /// Over-relaxation of [`inpaint_harmonic`]'s sweeps: between 1 (plain
 /// Gauss–Seidel) and 2 (diverges); near 2 converges fastest on holes tens
 /// of pixels across.
@@ -106,7 +120,7 @@ const MAX_SWEEPS: usize = 2000;
 /// streaks. A linear ramp is recovered exactly. Returns how many were
 /// filled.
 pub fn inpaint_harmonic(img: &mut [u8], unknown: &mut [u8], w: usize, h: usize) -> usize {
-    let holes: Vec<usize> = (0..w * h).filter(|&i| unknown[i] != 0).collect();
+    let holes: Vec<usize> = set_indices(&unknown[..w * h]).collect();
     if holes.is_empty() {
         return 0;
     }
@@ -245,6 +259,20 @@ mod tests {
         let mut unknown = vec![0u8; w * h];
         let counts = fill_from_view(frame, to_fill, &view, (w, h), &mut unknown);
         (counts, unknown)
+    }
+
+    #[test]
+    fn set_indices_are_the_nonzero_bytes_in_order() {
+        // Runs of zeros longer than a chunk, set bytes at chunk edges and
+        // a tail shorter than a chunk.
+        let mut mask = vec![0u8; 45];
+        for i in [0, 7, 8, 15, 23, 24, 40, 44] {
+            mask[i] = 1 + i as u8;
+        }
+        let want: Vec<usize> = (0..mask.len()).filter(|&i| mask[i] != 0).collect();
+        assert_eq!(set_indices(&mask).collect::<Vec<_>>(), want);
+        assert_eq!(set_indices(&[0u8; 3]).count(), 0);
+        assert_eq!(set_indices(&[]).count(), 0);
     }
 
     #[test]
