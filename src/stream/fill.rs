@@ -128,7 +128,7 @@ pub fn inpaint_harmonic(img: &mut [u8], unknown: &mut [u8], w: usize, h: usize) 
     // Per hole pixel: its in-frame neighbours, each another hole pixel
     // (its slot) or a known value (summed apart, fixed).
     let mut neighbours: Vec<([u32; 4], u8, [f32; 3], f32)> = Vec::with_capacity(holes.len());
-    for &i in &holes {
+    for (slot, &i) in holes.iter().enumerate() {
         let (x, y) = (i % w, i / w);
         let mut entry = ([0u32; 4], 0u8, [0.0f32; 3], 0.0f32);
         let around = [
@@ -139,7 +139,24 @@ pub fn inpaint_harmonic(img: &mut [u8], unknown: &mut [u8], w: usize, h: usize) 
         ];
         for j in around.into_iter().flatten() {
             entry.3 += 1.0;
-            match holes.binary_search(&j) {
+            // `holes` is sorted: the row's neighbours are next to `slot`
+            // if they are holes, the column's are searched on their side.
+            let found = match j {
+                _ if j + 1 == i => (slot > 0 && holes[slot - 1] == j)
+                    .then(|| slot - 1)
+                    .ok_or(()),
+                _ if j == i + 1 => holes
+                    .get(slot + 1)
+                    .filter(|&&n| n == j)
+                    .map(|_| slot + 1)
+                    .ok_or(()),
+                _ if j < i => holes[..slot].binary_search(&j).map_err(|_| ()),
+                _ => holes[slot + 1..]
+                    .binary_search(&j)
+                    .map(|k| slot + 1 + k)
+                    .map_err(|_| ()),
+            };
+            match found {
                 Ok(slot) => {
                     entry.0[entry.1 as usize] = slot as u32;
                     entry.1 += 1;
