@@ -13,6 +13,8 @@
 //! and changed in the next (the pan reverses, it does not), so it never
 //! reaches the mark.
 
+use std::ops::Range;
+
 /// Evidence at or above which a pixel is glass noise.
 pub const GLASS_AT: u8 = 2;
 /// Most evidence a pixel keeps: a drop that runs or dries leaves the model
@@ -123,12 +125,17 @@ pub fn needs_twin(registered: f32) -> bool {
     registered >= DIFFER_L1
 }
 
-/// The pixels where [`update_evidence`] at `level` can depend on
-/// `twin_registered` ([`needs_twin`]): elsewhere the twins need not be
-/// measured.
-pub fn twin_wanted(registered: &[f32], level: f32) -> impl Fn(usize) -> bool + '_ {
+/// Whether [`update_evidence`] at `level` can depend on `twin_registered`
+/// at any pixel of a span of indices ([`needs_twin`]): elsewhere the twins
+/// need not be measured. Each span's pixels are all tested, without an
+/// early exit, so that the test vectorises.
+pub fn twin_wanted(registered: &[f32], level: f32) -> impl Fn(Range<usize>) -> bool + '_ {
     let inv = inv_level(level);
-    move |i| needs_twin(registered[i] * inv)
+    move |span| {
+        registered[span]
+            .iter()
+            .fold(false, |any, &r| any | needs_twin(r * inv))
+    }
 }
 
 /// One pair's votes into the evidence.
@@ -277,6 +284,18 @@ mod tests {
                 prop_assert!(needs_twin(r));
                 prop_assert_ne!(vote(d(0.0)), vote(d(DIFFER_L1)));
             }
+        }
+
+        #[test]
+        fn a_span_is_wanted_where_one_of_its_pixels_needs_its_twin(
+            registered in proptest::collection::vec(0.0f32..40.0, 1..40),
+            level in 0.1f32..1.0,
+            cut in any::<proptest::sample::Index>(),
+        ) {
+            let wanted = twin_wanted(&registered, level);
+            let (a, b) = (cut.index(registered.len()), registered.len());
+            let want = registered[a..b].iter().any(|&r| needs_twin(r * inv_level(level)));
+            prop_assert_eq!(wanted(a..b), want);
         }
 
         #[test]

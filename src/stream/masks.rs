@@ -6,6 +6,7 @@ use crate::pipeline::geometry::PanMap;
 use crate::pipeline::{label, morphology};
 use image::GrayImage;
 use multiversion::multiversion;
+use std::ops::Range;
 
 /// The moving objects of a mask (255 = moving): its 8-connected regions of
 /// at least [`crate::pipeline::MIN_MOVER_FRACTION`] of the frame, in raster
@@ -41,25 +42,31 @@ pub fn warp_nearest(src: &[u8], to_src: &PanMap, w: usize, h: usize, out: &mut [
     }
 }
 
-/// [`warp_nearest`] of a plane of floats where `wanted` (a pixel index) holds, by chunks
+/// [`warp_nearest`] of a plane of floats where `wanted` holds, by chunks
 /// of [`CHUNK`] columns (a chunk that holds a wanted pixel is warped
 /// whole, with the same bits); 0 in the other chunks. For a plane read at
-/// a few pixels only.
+/// a few pixels only. `wanted(span)` says whether any pixel index in
+/// `span` is wanted: asked of a whole row first (most rows hold none),
+/// then of its chunks.
 pub fn warp_nearest_f32_where(
     src: &[f32],
     to_src: &PanMap,
     (w, h): (usize, usize),
     out: &mut [f32],
-    wanted: impl Fn(usize) -> bool,
+    wanted: impl Fn(Range<usize>) -> bool,
 ) {
     assert_eq!(src.len(), w * h);
     assert_eq!(out.len(), w * h);
     let map = MapRows::new(to_src, w);
     for (y, out_row) in out.chunks_exact_mut(w).enumerate() {
+        if !wanted(y * w..(y + 1) * w) {
+            out_row.fill(0.0);
+            continue;
+        }
         for (c, out) in out_row.chunks_mut(CHUNK).enumerate() {
             let x0 = c * CHUNK;
             let first = y * w + x0;
-            if (first..first + out.len()).any(&wanted) {
+            if wanted(first..first + out.len()) {
                 nearest_span(src, &map, (w, h), y, x0, out);
             } else {
                 out.fill(0.0);
@@ -534,7 +541,7 @@ mod tests {
             let floats: Vec<f32> = vals.iter().map(|&v| v as f32 + 0.25).collect();
             let map = PanMap::new(theta, 18.0, 10.0, 6.0);
             let mut got = vec![9.0; w * h];
-            warp_nearest_f32_where(&floats, &map, (w, h), &mut got, |i| wanted[i]);
+            warp_nearest_f32_where(&floats, &map, (w, h), &mut got, |span| wanted[span].contains(&true));
             for y in 0..h {
                 for x in 0..w {
                     let i = y * w + x;
