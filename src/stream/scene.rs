@@ -433,7 +433,9 @@ pub fn reverse_warped_disagreement<'a>(
 /// source has data: each resampled row serves both tests, so the source
 /// is resampled once, not twice. The same bits as the two apart, then
 /// `a.max(b)` (the border rows' two-row ranges are taken as three with a
-/// row twice, which changes no minimum or maximum).
+/// row twice, which changes no minimum or maximum). The frame's ranges
+/// are taken on its bytes ([`frame_ranges`]): the minimum of bytes
+/// converted is the converted minimum, so the same values.
 #[multiversion(targets("x86_64+avx2+fma"))]
 pub fn registered_disagreement<'a>(
     frame: &[u8],
@@ -450,20 +452,21 @@ pub fn registered_disagreement<'a>(
     }
     let n = 3 * w;
     let map = MapRows::new(to_src, w);
-    // Rows r of the resampled source (kept for the reverse test) and the
-    // ranges of both images, row r in slot r % 3.
+    // Rows r of the resampled source (kept for the reverse test) and their
+    // ranges, row r in slot r % 3.
     let mut resampled = vec![0.0f32; 3 * n];
-    let (mut source_ranges, mut frame_ranges) = (RowRanges::new(n), RowRanges::new(n));
+    let mut source_ranges = RowRanges::new(n);
+    let mut frame_range = FrameRanges::new(n);
     let (mut forward, mut reverse) = (vec![0.0f32; n], vec![0.0f32; n]);
     // A function, not a closure: a closure is compiled apart, without the
     // target features of the version it is called from.
     #[inline(always)]
     fn take_row(
-        (r, src, map, scale, frame): (usize, &[u8], &MapRows, f32, &[u8]),
+        (r, src, map, scale): (usize, &[u8], &MapRows, f32),
         (w, h): (usize, usize),
         resampled: &mut [f32],
         valid: &mut [u8],
-        ranges: [&mut RowRanges; 2],
+        source_ranges: &mut RowRanges,
     ) {
         let n = 3 * w;
         let (row, valid_row) = (
@@ -471,17 +474,15 @@ pub fn registered_disagreement<'a>(
             &mut valid[r * w..(r + 1) * w],
         );
         warp_row_into(src, map, r, scale, (w, h), row, valid_row);
-        let [source_ranges, frame_ranges] = ranges;
         source_ranges.compute(r % 3, row, Some(valid_row));
-        frame_ranges.compute(r % 3, &frame[r * n..(r + 1) * n], None);
     }
     for r in 0..h.min(2) {
         take_row(
-            (r, src, &map, scale, frame),
+            (r, src, &map, scale),
             (w, h),
             &mut resampled,
             valid,
-            [&mut source_ranges, &mut frame_ranges],
+            &mut source_ranges,
         );
     }
     // The forward test's gain is 1: its `v · (1/1)` and `d · 1` are `v`
@@ -489,11 +490,11 @@ pub fn registered_disagreement<'a>(
     for y in 0..h {
         if y >= 1 && y + 1 < h {
             take_row(
-                (y + 1, src, &map, scale, frame),
+                (y + 1, src, &map, scale),
                 (w, h),
                 &mut resampled,
                 valid,
-                [&mut source_ranges, &mut frame_ranges],
+                &mut source_ranges,
             );
         }
         let (y0, y1) = (y.saturating_sub(1), (y + 1).min(h - 1));
@@ -501,10 +502,8 @@ pub fn registered_disagreement<'a>(
             [y0, y, y1].map(|r| source_ranges.lo_of(r)),
             [y0, y, y1].map(|r| source_ranges.hi_of(r)),
         );
-        let (fl, fu) = (
-            [y0, y, y1].map(|r| frame_ranges.lo_of(r)),
-            [y0, y, y1].map(|r| frame_ranges.hi_of(r)),
-        );
+        frame_range.compute(frame, (w, h), y);
+        let (fl, fu) = (&frame_range.lo[..n], &frame_range.hi[..n]);
         let frame_row = &frame[y * n..(y + 1) * n];
         let sample = &resampled[(y % 3) * n..(y % 3 + 1) * n];
         for (i, ((e, r), (&f, &s))) in forward
@@ -519,27 +518,160 @@ pub fn registered_disagreement<'a>(
             );
             let v = f as f32;
             *e = (v - u).max(l - v).max(0.0);
-            let (l, u) = (
-                fl[0][i].min(fl[1][i]).min(fl[2][i]),
-                fu[0][i].max(fu[1][i]).max(fu[2][i]),
-            );
+            let (l, u) = (fl[i] as f32, fu[i] as f32);
             *r = (s - u).max(l - s).max(0.0);
         }
         let out_row = &mut out[y * w..(y + 1) * w];
         let holds = &valid[y * w..(y + 1) * w];
-        for (((o, e), r), &v) in out_row
-            .iter_mut()
-            .zip(forward.chunks_exact(3))
-            .zip(reverse.chunks_exact(3))
-            .zip(holds)
-        {
-            let (a, b) = if v != 0 {
-                (0.0 + e[0] + e[1] + e[2], 0.0 + r[0] + r[1] + r[2])
-            } else {
-                (0.0, 0.0)
-            };
-            *o = a.max(b);
+        larger_pixel_sums(&forward, &reverse, holds, out_row);
+    }
+}
+
+/// Eight pixels' worth of interleaved RGB samples: the unit
+/// [`larger_pixel_sums`] and [`pixel_sums`] work in (as fixed arrays, the
+/// split of the channels vectorises).
+const SUM_PX: usize = 8;
+
+/// Per pixel `x`, the sum of its channels in channel order,
+/// `0.0 + a[3x] + a[3x + 1] + a[3x + 2]`.
+#[inline(always)]
+fn pixel_sum(a: &[f32]) -> f32 {
+    0.0 + a[0] + a[1] + a[2]
+}
+
+/// Per pixel, the larger of [`pixel_sum`] of `a` and of `b` where `holds`
+/// is set, 0 elsewhere.
+#[inline(always)]
+fn larger_pixel_sums(a: &[f32], b: &[f32], holds: &[u8], out: &mut [f32]) {
+    let whole = out.len() / SUM_PX * SUM_PX;
+    let (out_whole, out_rest) = out.split_at_mut(whole);
+    for (((o, a), b), v) in out_whole
+        .chunks_exact_mut(SUM_PX)
+        .zip(a.chunks_exact(3 * SUM_PX))
+        .zip(b.chunks_exact(3 * SUM_PX))
+        .zip(holds.chunks_exact(SUM_PX))
+    {
+        let (a, b): (&[f32; 3 * SUM_PX], &[f32; 3 * SUM_PX]) =
+            (a.try_into().unwrap(), b.try_into().unwrap());
+        let v: &[u8; SUM_PX] = v.try_into().unwrap();
+        for k in 0..SUM_PX {
+            let (s, t) = (pixel_sum(&a[3 * k..]), pixel_sum(&b[3 * k..]));
+            o[k] = if v[k] != 0 { s.max(t) } else { 0.0 };
         }
+    }
+    for (k, o) in out_rest.iter_mut().enumerate() {
+        let x = whole + k;
+        let (s, t) = (pixel_sum(&a[3 * x..]), pixel_sum(&b[3 * x..]));
+        *o = if holds[x] != 0 { s.max(t) } else { 0.0 };
+    }
+}
+
+/// Per pixel, [`pixel_sum`] of `a` times `gain`, where `holds` is set
+/// (everywhere without it), 0 elsewhere.
+#[inline(always)]
+fn pixel_sums(a: &[f32], gain: f32, holds: Option<&[u8]>, out: &mut [f32]) {
+    let whole = out.len() / SUM_PX * SUM_PX;
+    let (out_whole, out_rest) = out.split_at_mut(whole);
+    let chunks = out_whole
+        .chunks_exact_mut(SUM_PX)
+        .zip(a.chunks_exact(3 * SUM_PX));
+    // Two loops, so that neither tests the mask's presence a pixel.
+    match holds {
+        None => {
+            for (o, a) in chunks {
+                let a: &[f32; 3 * SUM_PX] = a.try_into().unwrap();
+                for k in 0..SUM_PX {
+                    o[k] = pixel_sum(&a[3 * k..]) * gain;
+                }
+            }
+        }
+        Some(holds) => {
+            for ((o, a), v) in chunks.zip(holds.chunks_exact(SUM_PX)) {
+                let a: &[f32; 3 * SUM_PX] = a.try_into().unwrap();
+                let v: &[u8; SUM_PX] = v.try_into().unwrap();
+                for k in 0..SUM_PX {
+                    let d = pixel_sum(&a[3 * k..]) * gain;
+                    o[k] = if v[k] != 0 { d } else { 0.0 };
+                }
+            }
+        }
+    }
+    for (k, o) in out_rest.iter_mut().enumerate() {
+        let x = whole + k;
+        let d = pixel_sum(&a[3 * x..]) * gain;
+        *o = if holds.is_none_or(|v| v[x] != 0) {
+            d
+        } else {
+            0.0
+        };
+    }
+}
+
+/// A row's per-channel minimum and maximum of an RGB8 frame over each
+/// pixel's 3×3 neighbourhood inside the frame, on bytes (a vector holds
+/// 32): the three rows' range per sample, then over three columns.
+struct FrameRanges {
+    lo: Vec<u8>,
+    hi: Vec<u8>,
+    /// The three rows' range per sample.
+    rows_lo: Vec<u8>,
+    rows_hi: Vec<u8>,
+}
+
+impl FrameRanges {
+    /// Scratch for rows of `n` samples.
+    fn new(n: usize) -> Self {
+        FrameRanges {
+            lo: vec![0; n],
+            hi: vec![0; n],
+            rows_lo: vec![0; n],
+            rows_hi: vec![0; n],
+        }
+    }
+
+    /// Row `y`'s ranges into `lo` and `hi`.
+    #[inline(always)]
+    fn compute(&mut self, frame: &[u8], (w, h): (usize, usize), y: usize) {
+        let n = 3 * w;
+        let (y0, y1) = (y.saturating_sub(1), (y + 1).min(h - 1));
+        let row = |r: usize| &frame[r * n..(r + 1) * n];
+        let (a, b, c) = (row(y0), row(y), row(y1));
+        for (((l, u), (&a, &b)), &c) in self
+            .rows_lo
+            .iter_mut()
+            .zip(self.rows_hi.iter_mut())
+            .zip(a.iter().zip(b))
+            .zip(c)
+        {
+            (*l, *u) = (a.min(b).min(c), a.max(b).max(c));
+        }
+        columns3(&self.rows_lo, &mut self.lo, u8::min);
+        columns3(&self.rows_hi, &mut self.hi, u8::max);
+    }
+}
+
+/// `out[3x + c]` = `op` over `row[3x' + c]` for x' in x−1 ..= x+1 inside
+/// the row (interleaved RGB), for an `op` whose grouping does not matter
+/// (a minimum or maximum of integers).
+#[inline(always)]
+fn columns3<T: Copy>(row: &[T], out: &mut [T], op: impl Fn(T, T) -> T) {
+    let n = row.len();
+    assert_eq!(out.len(), n);
+    if n <= 3 {
+        out.copy_from_slice(row);
+        return;
+    }
+    for i in 0..3 {
+        out[i] = op(row[i], row[i + 3]);
+        out[n - 3 + i] = op(row[n - 3 + i], row[n - 6 + i]);
+    }
+    for (((o, &v), &l), &r) in out[3..n - 3]
+        .iter_mut()
+        .zip(&row[3..n - 3])
+        .zip(&row[..n - 6])
+        .zip(&row[6..])
+    {
+        *o = op(op(v, l), r);
     }
 }
 
@@ -664,21 +796,7 @@ fn disagreement_of<S: ModelRows>(
             }
         }
         let out_row = &mut out[y * w..(y + 1) * w];
-        // Two loops, so that neither tests the mask's presence a pixel.
-        let sums = out_row.iter_mut().zip(excess.chunks_exact(3));
-        match rows.holds(y) {
-            None => {
-                for (o, e) in sums {
-                    *o = (0.0 + e[0] + e[1] + e[2]) * gain;
-                }
-            }
-            Some(holds) => {
-                for ((o, e), &v) in sums.zip(holds) {
-                    let d = (0.0 + e[0] + e[1] + e[2]) * gain;
-                    *o = if v != 0 { d } else { 0.0 };
-                }
-            }
-        }
+        pixel_sums(&excess, gain, rows.holds(y), out_row);
     }
 }
 
@@ -1040,7 +1158,7 @@ mod tests {
     proptest! {
         #[test]
         fn disagreement_is_its_definition_bit_for_bit(
-            w in 1usize..9,
+            w in 1usize..20,
             h in 1usize..7,
             seed in any::<u64>(),
             gain in 0.5f32..2.0,
