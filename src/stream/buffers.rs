@@ -467,50 +467,113 @@ pub fn box3_in_place(buf: &mut [f32], tmp: &mut [f32], w: usize, h: usize) {
         return;
     }
     for (r, t) in buf.chunks_exact(w).zip(tmp.chunks_exact_mut(w)) {
-        if w == 1 {
-            t[0] = r[0];
-            continue;
-        }
-        t[0] = (r[0] + r[1]) / 2.0;
-        for (o, ((&a, &b), &c)) in t[1..w - 1]
-            .iter_mut()
-            .zip(r.iter().zip(&r[1..]).zip(&r[2..]))
-        {
-            *o = (a + b + c) / 3.0;
-        }
-        t[w - 1] = (r[w - 2] + r[w - 1]) / 2.0;
+        box3_across(r, t);
     }
-    for y in 0..h {
-        let (a, b) = (y.saturating_sub(1), (y + 1).min(h - 1));
-        let out = &mut buf[y * w..(y + 1) * w];
-        let row = |yy: usize| &tmp[yy * w..(yy + 1) * w];
-        match b - a {
-            0 => {
-                for (o, &p) in out.iter_mut().zip(row(a)) {
-                    *o = 0.0 + p;
-                }
-            }
-            1 => {
-                for (o, (&p, &q)) in out.iter_mut().zip(row(a).iter().zip(row(b))) {
-                    *o = (0.0 + p + q) / 2.0;
-                }
-            }
-            _ => {
-                let (p, q, r) = (row(a), row(a + 1), row(b));
-                for (o, ((&p, &q), &r)) in out.iter_mut().zip(p.iter().zip(q).zip(r)) {
-                    *o = (0.0 + p + q + r) / 3.0;
-                }
-            }
+    let row = |y: usize| &tmp[y * w..(y + 1) * w];
+    for (y, out) in buf.chunks_exact_mut(w).enumerate() {
+        match (y.saturating_sub(1), (y + 1).min(h - 1)) {
+            (a, b) if a == b => box3_down(&[row(a)], out),
+            (a, b) if a + 1 == b => box3_down(&[row(a), row(b)], out),
+            (a, b) => box3_down(&[row(a), row(a + 1), row(b)], out),
         }
     }
 }
 
-/// Per pixel of two interleaved RGB8 images, the sum over R, G and B of
-/// `|a − b·b_scale|`, into `out`: a chunk's differences in one flat loop
-/// (it vectorises), then each pixel's three summed in channel order.
+/// The first pass of [`box3_in_place`]: each value of `row` the mean of
+/// itself and its neighbours in the row, into `out`.
+#[inline(always)]
+fn box3_across(row: &[f32], out: &mut [f32]) {
+    let w = row.len();
+    if w == 1 {
+        out[0] = row[0];
+        return;
+    }
+    out[0] = (row[0] + row[1]) / 2.0;
+    for (o, ((&a, &b), &c)) in out[1..w - 1]
+        .iter_mut()
+        .zip(row.iter().zip(&row[1..]).zip(&row[2..]))
+    {
+        *o = (a + b + c) / 3.0;
+    }
+    out[w - 1] = (row[w - 2] + row[w - 1]) / 2.0;
+}
+
+/// The second pass of [`box3_in_place`]: per column, the mean of `rows`
+/// (one to three), top to bottom, into `out`.
+#[inline(always)]
+fn box3_down(rows: &[&[f32]], out: &mut [f32]) {
+    match *rows {
+        [p] => {
+            for (o, &p) in out.iter_mut().zip(p) {
+                *o = 0.0 + p;
+            }
+        }
+        [p, q] => {
+            for (o, (&p, &q)) in out.iter_mut().zip(p.iter().zip(q)) {
+                *o = (0.0 + p + q) / 2.0;
+            }
+        }
+        [p, q, r] => {
+            for (o, ((&p, &q), &r)) in out.iter_mut().zip(p.iter().zip(q).zip(r)) {
+                *o = (0.0 + p + q + r) / 3.0;
+            }
+        }
+        _ => unreachable!("one to three rows"),
+    }
+}
+
+/// The 3×3 box mean ([`box3_in_place`]) of the per-pixel sums over R, G
+/// and B of `|a − b·b_scale|` of two interleaved RGB8 `w`×`h` images,
+/// into `out`, a row at a time: the rows' sums and means across are kept
+/// for three rows only, so that no full plane but `out` is written. The
+/// same bits as the sums into a plane, then [`box3_in_place`].
 #[multiversion(targets("x86_64+avx2+fma"))]
-pub fn abs_diff_sums(a: &[u8], b: &[u8], b_scale: f32, out: &mut [f32]) {
-    assert!(a.len() == 3 * out.len() && b.len() == a.len());
+pub fn abs_diff_box_means(
+    a: &[u8],
+    b: &[u8],
+    b_scale: f32,
+    (w, h): (usize, usize),
+    out: &mut [f32],
+) {
+    assert!(out.len() == w * h && a.len() == 3 * out.len() && b.len() == a.len());
+    if w == 0 || h == 0 {
+        return;
+    }
+    // Rows' means across, row r in slot r % 3: three are enough for the
+    // pass down.
+    let (mut sums, mut across) = (vec![0.0f32; w], vec![0.0f32; 3 * w]);
+    let n = 3 * w;
+    // A function, not a closure: a closure is compiled apart, without the
+    // target features of the version it is called from.
+    #[inline(always)]
+    fn down(across: &[f32], (w, h): (usize, usize), y: usize, out: &mut [f32]) {
+        let row = |r: usize| &across[(r % 3) * w..(r % 3 + 1) * w];
+        let out = &mut out[y * w..(y + 1) * w];
+        match (y.saturating_sub(1), (y + 1).min(h - 1)) {
+            (a, b) if a == b => box3_down(&[row(a)], out),
+            (a, b) if a + 1 == b => box3_down(&[row(a), row(b)], out),
+            (a, b) => box3_down(&[row(a), row(a + 1), row(b)], out),
+        }
+    }
+    for r in 0..h {
+        let (a, b) = (&a[r * n..(r + 1) * n], &b[r * n..(r + 1) * n]);
+        abs_diff_row(a, b, b_scale, &mut sums);
+        box3_across(&sums, &mut across[(r % 3) * w..(r % 3 + 1) * w]);
+        // Row r completes row r − 1's neighbourhood, the last row its own.
+        if r >= 1 {
+            down(&across, (w, h), r - 1, out);
+        }
+        if r + 1 == h {
+            down(&across, (w, h), r, out);
+        }
+    }
+}
+
+/// One row of [`abs_diff_box_means`]' per-pixel sums: a chunk's
+/// differences in one flat loop (it vectorises), then each pixel's three
+/// summed in channel order.
+#[inline(always)]
+fn abs_diff_row(a: &[u8], b: &[u8], b_scale: f32, out: &mut [f32]) {
     const PX: usize = 16;
     let mut d = [0.0f32; 3 * PX];
     for ((o, a), b) in out
@@ -786,20 +849,22 @@ mod tests {
 
     proptest! {
         #[test]
-        fn abs_diff_sums_are_the_per_pixel_sums_bit_for_bit(
+        fn abs_diff_box_means_are_the_box_mean_of_the_per_pixel_sums_bit_for_bit(
             px in proptest::collection::vec(any::<(u8, u8)>(), 3..150),
             scale in 0.5f32..2.0,
+            w in 1usize..20,
         ) {
-            let n = px.len() / 3;
-            let (a, b): (Vec<u8>, Vec<u8>) = px[..3 * n].iter().copied().unzip();
-            let mut got = vec![7.0; n];
-            abs_diff_sums(&a, &b, scale, &mut got);
-            for (i, &g) in got.iter().enumerate() {
-                let want: f32 = (0..3)
-                    .map(|k| (a[3 * i + k] as f32 - b[3 * i + k] as f32 * scale).abs())
-                    .sum();
-                prop_assert_eq!(g.to_bits(), want.to_bits(), "pixel {}", i);
-            }
+            let h = px.len() / 3 / w;
+            prop_assume!(h > 0);
+            let (a, b): (Vec<u8>, Vec<u8>) = px[..3 * w * h].iter().copied().unzip();
+            let mut want: Vec<f32> = (0..w * h)
+                .map(|i| (0..3).map(|k| (a[3 * i + k] as f32 - b[3 * i + k] as f32 * scale).abs()).sum())
+                .collect();
+            let mut tmp = vec![0.0; w * h];
+            box3_reference(&mut want, &mut tmp, w, h);
+            let mut got = vec![7.0; w * h];
+            abs_diff_box_means(&a, &b, scale, (w, h), &mut got);
+            prop_assert_eq!(bits(&got), bits(&want));
         }
     }
 

@@ -11,7 +11,7 @@
 //!    frame; noise no view covers is inpainted;
 //! 5. the frame is learned into k's model.
 
-use super::buffers::{abs_diff_sums, box3_in_place, warp_rgb};
+use super::buffers::{abs_diff_box_means, box3_in_place, warp_rgb};
 use super::fill;
 use super::glass;
 use super::masks::{
@@ -310,8 +310,7 @@ impl Models {
         }
         warp_nearest(&self.ghost, &to_prev, w, h, &mut self.protect);
         // Unregistered: the same sensor pixel.
-        abs_diff_sums(frame, prev, prev_scale, &mut self.same);
-        box3_in_place(&mut self.same, &mut self.tmp, w, h);
+        abs_diff_box_means(frame, prev, prev_scale, (w, h), &mut self.same);
         // Registered: the same scene point, tolerant of the registration's
         // sub-pixel error at the texture's edges, as the moving objects'
         // test is. Resampled a row at a time: `here` keeps the model.
