@@ -862,13 +862,31 @@ impl RowRanges {
             *l = px.into();
         }
         self.held_hi.copy_from_slice(&self.held_lo);
-        for (x, _) in valid.iter().enumerate().filter(|&(_, &v)| v == 0) {
-            self.held_lo[3 * x..3 * x + 3].fill(f32::MAX);
-            self.held_hi[3 * x..3 * x + 3].fill(f32::MIN);
+        // Eight pixels a word: words of pixels all with data (nearly all)
+        // are skipped whole, not tested a byte at a time.
+        for (c, word) in valid.chunks(8).enumerate() {
+            if word.len() == 8 && !has_zero_byte(u64::from_ne_bytes(word.try_into().unwrap())) {
+                continue;
+            }
+            for (k, _) in word.iter().enumerate().filter(|&(_, &v)| v == 0) {
+                let x = 8 * c + k;
+                self.held_lo[3 * x..3 * x + 3].fill(f32::MAX);
+                self.held_hi[3 * x..3 * x + 3].fill(f32::MIN);
+            }
         }
         range3(&self.held_lo, lo, f32::min);
         range3(&self.held_hi, hi, f32::max);
     }
+}
+
+/// Whether any of the eight bytes of `word` is zero: the top bit of a
+/// byte of `word − 0x0101…` outside `word`'s own top bits is set first at
+/// its lowest zero byte (a borrow starts only there).
+#[inline(always)]
+fn has_zero_byte(word: u64) -> bool {
+    const ONES: u64 = u64::from_ne_bytes([0x01; 8]);
+    const TOPS: u64 = u64::from_ne_bytes([0x80; 8]);
+    word.wrapping_sub(ONES) & !word & TOPS != 0
 }
 
 /// `out[3x + c]` = `op` over `row[3x' + c]` for x' in x−1 ..= x+1 inside
@@ -1152,6 +1170,15 @@ mod tests {
                 }
                 out[i] = d * gain;
             }
+        }
+    }
+
+    proptest! {
+        #[test]
+        fn a_zero_byte_is_found_in_any_word(
+            bytes in proptest::array::uniform8(prop_oneof![Just(0u8), Just(1), Just(0x80), Just(0x81), Just(0xff), any::<u8>()]),
+        ) {
+            prop_assert_eq!(has_zero_byte(u64::from_ne_bytes(bytes)), bytes.contains(&0));
         }
     }
 
