@@ -36,6 +36,15 @@ struct PanCols {
     c1: Vec<f64>,
     /// Whether the column maps somewhere (its denominator above 1e-9).
     live: Vec<bool>,
+    /// The source frame's width the x taps below are for.
+    src_w: usize,
+    /// The column's part of its [`Taps`], the same in every row: its
+    /// source x lies inside the frame (and it maps somewhere), the left
+    /// tap's first sample `3·x0`, the right tap's offset, the fraction.
+    x_inside: Vec<bool>,
+    x_base: Vec<i32>,
+    x_dx: Vec<i32>,
+    x_fx: Vec<f32>,
 }
 
 /// One row's products `h[1]·y`, `h[4]·y`, `h[7]·y` (see [`MapRows::row`]).
@@ -51,14 +60,15 @@ pub const CHUNK: usize = 8;
 pub const NOWHERE: f64 = -1.0;
 
 impl MapRows {
-    /// The map over columns `0..w`.
+    /// The map over columns `0..w` of a source frame as wide.
     pub fn new(map: &PanMap, w: usize) -> MapRows {
-        MapRows::over_columns(map, 0..w)
+        MapRows::over_columns(map, 0..w, w)
     }
 
     /// The map over the columns `xs` (the k-th of them is column index k
-    /// of [`Self::at`] and [`Self::points`]): a registration's samples.
-    pub fn over_columns(map: &PanMap, xs: impl Iterator<Item = usize>) -> MapRows {
+    /// of [`Self::at`] and [`Self::points`]) of a source frame `src_w`
+    /// wide: a registration's samples.
+    pub fn over_columns(map: &PanMap, xs: impl Iterator<Item = usize>, src_w: usize) -> MapRows {
         let h = map.h;
         let cols: Vec<[f64; 3]> = xs
             .map(|x| {
@@ -68,23 +78,39 @@ impl MapRows {
             .collect();
         let pan_cols = (h[1] == 0.0 && h[7] == 0.0).then(|| {
             let (r0, r2) = (h[1] * 0.0, h[7] * 0.0);
+            let n = cols.len();
             let mut pan = PanCols {
-                den: Vec::with_capacity(cols.len()),
-                sx: Vec::with_capacity(cols.len()),
-                c1: Vec::with_capacity(cols.len()),
-                live: Vec::with_capacity(cols.len()),
+                den: Vec::with_capacity(n),
+                sx: Vec::with_capacity(n),
+                c1: Vec::with_capacity(n),
+                live: Vec::with_capacity(n),
+                src_w,
+                x_inside: Vec::with_capacity(n),
+                x_base: Vec::with_capacity(n),
+                x_dx: Vec::with_capacity(n),
+                x_fx: Vec::with_capacity(n),
             };
+            let xmax = src_w as f64 - 1.0;
             for c in &cols {
                 let den = c[2] + r2 + h[8];
                 let live = den > 1e-9;
-                pan.live.push(live);
-                pan.den.push(if live { den } else { 1.0 });
-                pan.sx.push(if live {
+                let sx = if live {
                     (c[0] + r0 + h[2]) / den
                 } else {
                     NOWHERE
-                });
+                };
+                pan.live.push(live);
+                pan.den.push(if live { den } else { 1.0 });
+                pan.sx.push(sx);
                 pan.c1.push(c[1]);
+                // As `Taps::of` derives them from the point's x.
+                let inside = sx >= 0.0 && sx <= xmax;
+                let x = if inside { sx as f32 } else { 0.0 };
+                let x0 = truncate(x);
+                pan.x_inside.push(inside);
+                pan.x_base.push(3 * x0);
+                pan.x_dx.push(if (x0 as usize) + 1 < src_w { 3 } else { 0 });
+                pan.x_fx.push(x - x0 as f32);
             }
             pan
         });
@@ -159,6 +185,46 @@ impl MapRows {
             }
         }
         n
+    }
+
+    /// The [`Taps`] of the columns `x0..x0 + n` of a row in the `w`×`h`
+    /// source frame, and `n` (as [`Self::points`]): `Taps::of` the points,
+    /// bit for bit. A pan's chunk takes its columns' x taps as they are
+    /// (the source x depends on the column only) and derives the y taps
+    /// in one flat loop.
+    #[inline(always)]
+    pub fn taps(&self, x0: usize, row: MapRow, (w, h): (usize, usize)) -> (Taps, usize) {
+        let n = CHUNK.min(self.cols.len() - x0);
+        match &self.pan_cols {
+            Some(pan) if n == CHUNK && pan.src_w == w => {
+                let (r1, h5) = (row.0[1], self.h[5]);
+                let cols = x0..x0 + CHUNK;
+                let (den, c1) = (&pan.den[cols.clone()], &pan.c1[cols.clone()]);
+                let (x_inside, x_base) = (&pan.x_inside[cols.clone()], &pan.x_base[cols.clone()]);
+                let (x_dx, x_fx) = (&pan.x_dx[cols.clone()], &pan.x_fx[cols]);
+                let mut t = Taps::default();
+                let ymax = (h - 1) as f64;
+                let (h32, w3) = (h as i32, 3 * w as i32);
+                for k in 0..CHUNK {
+                    let py = (c1[k] + r1 + h5) / den[k];
+                    let inside = x_inside[k] && py >= 0.0 && py <= ymax;
+                    let y = if inside { py as f32 } else { 0.0 };
+                    let y0 = truncate(y);
+                    t.inside[k] = inside;
+                    t.fx[k] = x_fx[k];
+                    t.fy[k] = y - y0 as f32;
+                    t.dx[k] = x_dx[k];
+                    t.dy[k] = if y0 + 1 < h32 { w3 } else { 0 };
+                    t.base[k] = y0 * w3 + x_base[k];
+                }
+                (t, n)
+            }
+            _ => {
+                let (mut sx, mut sy) = ([0.0; CHUNK], [0.0; CHUNK]);
+                self.points(x0, row, &mut sx, &mut sy);
+                (Taps::of(&sx, &sy, (w, h)), n)
+            }
+        }
     }
 
     /// [`Self::at`] where the point lies inside a `w`×`h` frame (edges
@@ -278,23 +344,25 @@ pub fn warp_row_into<T: Channel>(
     out_row: &mut [f32],
     valid_row: &mut [u8],
 ) {
+    assert!(out_row.len() == 3 * w && valid_row.len() == w);
     let row = map.row(y);
-    let (mut sx, mut sy) = ([0.0; CHUNK], [0.0; CHUNK]);
-    for (c, (out, valid)) in out_row
-        .chunks_mut(3 * CHUNK)
-        .zip(valid_row.chunks_mut(CHUNK))
-        .enumerate()
-    {
-        map.points(c * CHUNK, row, &mut sx, &mut sy);
-        let taps = Taps::of(&sx, &sy, (w, h));
-        for (k, (o, v)) in out.chunks_exact_mut(3).zip(valid).enumerate() {
-            if taps.inside[k] {
-                let rgb = (taps.blend4(src, k) * F4::splat(scale)).to_array();
-                o.copy_from_slice(&rgb[..3]);
-                *v = 1;
+    for x0 in (0..w).step_by(CHUNK) {
+        let (taps, n) = map.taps(x0, row, (w, h));
+        for k in 0..n {
+            let x = x0 + k;
+            let rgb = if taps.inside[k] {
+                valid_row[x] = 1;
+                taps.blend4(src, k) * F4::splat(scale)
             } else {
-                o.fill(0.0);
-                *v = 0;
+                valid_row[x] = 0;
+                F4::splat(0.0)
+            };
+            // Four lanes, the fourth on the next pixel's red (which that
+            // pixel then writes): one store, not two.
+            if x + 1 < w {
+                out_row[3 * x..3 * x + 4].copy_from_slice(&rgb.to_array());
+            } else {
+                out_row[3 * x..3 * x + 3].copy_from_slice(&rgb.to_array()[..3]);
             }
         }
     }
@@ -304,7 +372,7 @@ pub fn warp_row_into<T: Channel>(
 /// a `w`×`h` frame: what [`bilinear_at`] derives from each point inside
 /// the frame ([`inside`]), for all of them in one flat loop (it
 /// vectorises), so that only the blends are left per pixel.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone, Copy, Default)]
 pub struct Taps {
     /// The point lies inside the frame (the other fields are meaningless
     /// where it does not).
@@ -724,13 +792,48 @@ mod tests {
                 }
             }
             // Strided columns, as a registration samples them.
-            let sampled = MapRows::over_columns(&map, (2..w).step_by(4));
+            let sampled = MapRows::over_columns(&map, (2..w).step_by(4), w);
             for x0 in (0..sampled.width()).step_by(CHUNK) {
                 let n = sampled.points(x0, row, &mut sx, &mut sy);
                 for k in 0..n {
                     let x = 2 + 4 * (x0 + k);
                     let want = map.apply(x as f64, y as f64).unwrap_or((NOWHERE, NOWHERE));
                     prop_assert_eq!((sx[k].to_bits(), sy[k].to_bits()), (want.0.to_bits(), want.1.to_bits()));
+                }
+            }
+        }
+
+        #[test]
+        fn a_rows_taps_are_those_of_its_points_bit_for_bit(
+            theta in -0.8f64..0.8,
+            w in 1usize..40,
+            h in 1usize..30,
+            y in 0usize..40,
+            stride in 1usize..4,
+            tilt in proptest::bool::ANY,
+        ) {
+            // Points that leave the frame at either side, above and below
+            // (y beyond the frame's rows) included.
+            let mut map = PanMap::new(theta, 30.0, w as f64 / 2.0, h as f64 / 2.0);
+            if tilt {
+                (map.h[1], map.h[7]) = (0.01 * theta, 1e-4 * theta + 1e-6);
+            }
+            let rows = MapRows::over_columns(&map, (stride / 2..w).step_by(stride), w);
+            let row = rows.row(y);
+            let (mut sx, mut sy) = ([0.0; CHUNK], [0.0; CHUNK]);
+            for x0 in (0..rows.width()).step_by(CHUNK) {
+                let (got, n) = rows.taps(x0, row, (w, h));
+                prop_assert_eq!(n, rows.points(x0, row, &mut sx, &mut sy));
+                let want = Taps::of(&sx, &sy, (w, h));
+                for k in 0..n {
+                    prop_assert_eq!(got.inside[k], want.inside[k], "column {}", x0 + k);
+                    if want.inside[k] {
+                        prop_assert_eq!(
+                            (got.base[k], got.dx[k], got.dy[k], got.fx[k].to_bits(), got.fy[k].to_bits()),
+                            (want.base[k], want.dx[k], want.dy[k], want.fx[k].to_bits(), want.fy[k].to_bits()),
+                            "column {}", x0 + k
+                        );
+                    }
                 }
             }
         }

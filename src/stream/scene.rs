@@ -3,7 +3,7 @@
 //! there (each new frame is registered to it with a small angle search,
 //! since the pan unit lands only within its repeatability).
 
-use super::buffers::{CHUNK, Channel, MapRows, Taps, warp_row_into};
+use super::buffers::{CHUNK, Channel, MapRows, warp_row_into};
 use crate::pipeline::geometry::PanMap;
 use multiversion::multiversion;
 
@@ -109,16 +109,21 @@ fn scores_of<'a>(samples: Samples<'a>, focal_px: f64, deltas: &[f64]) -> Vec<Opt
     } = samples;
     let (cx, cy) = crate::pipeline::geometry::principal_point(w as u32, h as u32);
     // The sampled columns only: column index k is x = stride/2 + k·stride.
+    let columns: Vec<usize> = (stride / 2..w).step_by(stride).collect();
     let maps: Vec<MapRows> = deltas
         .iter()
         .map(|&d| {
             MapRows::over_columns(
                 &PanMap::new(-d, focal_px, cx, cy),
-                (stride / 2..w).step_by(stride),
+                columns.iter().copied(),
+                w,
             )
         })
         .collect();
-    let (mut sx, mut sy) = ([0.0; CHUNK], [0.0; CHUNK]);
+    // Per sample of a row, what every angle reads of the frame: whether it
+    // is taken (not skipped), its grey c and c².
+    let mut taken = vec![false; columns.len()];
+    let (mut grey, mut grey_squared) = (vec![0.0f64; columns.len()], vec![0.0f64; columns.len()]);
     // Per angle: Σc², Σcm, Σm², samples.
     let mut sums = vec![(0.0f64, 0.0f64, 0.0f64, 0usize); deltas.len()];
     for y in (stride / 2..h).step_by(stride) {
@@ -126,23 +131,25 @@ fn scores_of<'a>(samples: Samples<'a>, focal_px: f64, deltas: &[f64]) -> Vec<Opt
             &frame[3 * y * w..3 * (y + 1) * w],
             &skip[y * w..(y + 1) * w],
         );
+        for (i, &x) in columns.iter().enumerate() {
+            let p = &frame_row[3 * x..3 * x + 3];
+            let c = (p[0] as f32 + p[1] as f32 + p[2] as f32) as f64;
+            (taken[i], grey[i], grey_squared[i]) = (skip_row[x] == 0, c, c * c);
+        }
         for (to_model, sum) in maps.iter().zip(sums.iter_mut()) {
             let (mut cc, mut cm, mut mm, mut n) = *sum;
             let row = to_model.row(y);
-            for c in (0..to_model.width()).step_by(CHUNK) {
-                let got = to_model.points(c, row, &mut sx, &mut sy);
-                let taps = Taps::of(&sx, &sy, (w, h));
+            for c in (0..columns.len()).step_by(CHUNK) {
+                let (taps, got) = to_model.taps(c, row, (w, h));
                 for k in 0..got {
-                    let x = stride / 2 + (c + k) * stride;
-                    if skip_row[x] != 0 || !taps.inside[k] {
+                    let i = c + k;
+                    if !taken[i] || !taps.inside[k] {
                         continue;
                     }
                     let m = taps.blend(model, k);
-                    let p = &frame_row[3 * x..3 * x + 3];
-                    let c = p[0] as f32 + p[1] as f32 + p[2] as f32;
-                    let (c, m) = (c as f64, (m[0] + m[1] + m[2]) as f64);
-                    cc += c * c;
-                    cm += c * m;
+                    let m = (m[0] + m[1] + m[2]) as f64;
+                    cc += grey_squared[i];
+                    cm += grey[i] * m;
                     mm += m * m;
                     n += 1;
                 }
