@@ -68,7 +68,8 @@ fn grey(frame: &[u8], i: usize) -> f32 {
 }
 
 /// The samples a registration score is taken over: every `stride`-th
-/// pixel of every `stride`-th row, from `stride / 2`.
+/// pixel of every `row_stride`-th row, from `stride / 2` and
+/// `row_stride / 2`.
 #[derive(Clone, Copy)]
 struct Samples<'a> {
     frame: &'a [u8],
@@ -76,6 +77,7 @@ struct Samples<'a> {
     skip: &'a [u8],
     size: (usize, usize),
     stride: usize,
+    row_stride: usize,
 }
 
 impl Samples<'_> {
@@ -106,6 +108,7 @@ fn scores_of<'a>(samples: Samples<'a>, focal_px: f64, deltas: &[f64]) -> Vec<Opt
         skip,
         size: (w, h),
         stride,
+        row_stride,
     } = samples;
     let (cx, cy) = crate::pipeline::geometry::principal_point(w as u32, h as u32);
     // The sampled columns only: column index k is x = stride/2 + k·stride.
@@ -126,7 +129,7 @@ fn scores_of<'a>(samples: Samples<'a>, focal_px: f64, deltas: &[f64]) -> Vec<Opt
     let (mut grey, mut grey_squared) = (vec![0.0f64; columns.len()], vec![0.0f64; columns.len()]);
     // Per angle: Σc², Σcm, Σm², samples.
     let mut sums = vec![(0.0f64, 0.0f64, 0.0f64, 0usize); deltas.len()];
-    for y in (stride / 2..h).step_by(stride) {
+    for y in (row_stride / 2..h).step_by(row_stride) {
         let (frame_row, skip_row) = (
             &frame[3 * y * w..3 * (y + 1) * w],
             &skip[y * w..(y + 1) * w],
@@ -164,8 +167,10 @@ fn scores_of<'a>(samples: Samples<'a>, focal_px: f64, deltas: &[f64]) -> Vec<Opt
 
 /// The angle of `frame` relative to `model` (radians, the pan convention of
 /// [`PanMap`]), coarse to fine: a one-pixel grid over
-/// ±[`REGISTRATION_RANGE_DEG`] on a quarter of the samples (every other
-/// sample row and column), then on all of them downhill from the best
+/// ±[`REGISTRATION_RANGE_DEG`] on an eighth of the samples (every other
+/// sample column of every fourth sample row: a pan moves the scene
+/// sideways, so the columns matter more than the rows), then on all of
+/// them downhill from the best
 /// grid point to the nearest minimum of the grid, then a parabola through
 /// the best three of a half-pixel step around it. The grid point the
 /// coarse samples pick is the fine samples' best or next to it (one pixel
@@ -186,9 +191,11 @@ pub fn register(
         skip,
         size,
         stride: REGISTRATION_STRIDE,
+        row_stride: REGISTRATION_STRIDE,
     };
     let coarse = Samples {
         stride: 2 * REGISTRATION_STRIDE,
+        row_stride: 4 * REGISTRATION_STRIDE,
         ..fine
     };
     let angle = |k: i32| k as f64 * step;
@@ -882,6 +889,7 @@ mod tests {
             skip: &skip,
             size,
             stride: REGISTRATION_STRIDE,
+            row_stride: REGISTRATION_STRIDE,
         };
         let (step, half) = (
             1.0 / f,
@@ -927,7 +935,8 @@ mod tests {
 
     #[test]
     fn too_few_coarse_samples_fall_back_to_the_whole_grid() {
-        // 48×36 at stride 8 has 24 samples (fewer than 64); at stride 4, 108.
+        // 48×36 at stride 8 (16 rows) has 12 samples (fewer than 64); at
+        // stride 4, 108.
         let (w, h, f) = (48, 36, 200.0);
         let model: Vec<f32> = textured(w, h, f, 0.0).iter().map(|&v| v as f32).collect();
         let theta = (0.8f64 / f).atan();
