@@ -804,31 +804,119 @@ pub const LEARN_AS_GLASS: u8 = 2;
 /// (`model_here`, updated in place), per pixel by `learn_as`: 0 agrees with
 /// the model (fast), 1 disagrees (slowly), [`LEARN_AS_GLASS`] taken as it
 /// is; and taken as it is where the model had no data.
-#[multiversion(targets("x86_64+avx2+fma"))]
 pub fn learn(model_here: &mut [f32], valid: &[u8], frame: &[u8], gain: f32, learn_as: &[u8]) {
     assert!(model_here.len() == frame.len() && valid.len() == learn_as.len());
     assert_eq!(3 * valid.len(), frame.len());
-    const PX: usize = 16;
+    #[cfg(target_arch = "x86_64")]
+    if is_x86_feature_detected!("avx2") {
+        // SAFETY: AVX2 is present (detected just above); the lengths are
+        // checked above as `learn_avx2` requires.
+        unsafe { learn_avx2(model_here, valid, frame, gain, learn_as) };
+        return;
+    }
+    learn_plain(model_here, valid, frame, gain, learn_as, 0);
+}
+
+/// The rate [`learn`] takes a pixel's samples at.
+#[inline(always)]
+fn learning_rate(valid: u8, class: u8) -> f32 {
+    match (valid, class) {
+        (0, _) | (_, LEARN_AS_GLASS) => 1.0,
+        (_, 0) => LEARN_RATE,
+        _ => LEARN_RATE_FOREGROUND,
+    }
+}
+
+/// [`learn`] of the pixels from `first` on, one sample at a time.
+fn learn_plain(
+    model_here: &mut [f32],
+    valid: &[u8],
+    frame: &[u8],
+    gain: f32,
+    learn_as: &[u8],
+    first: usize,
+) {
     let inv = 1.0 / gain;
-    // A chunk's rates, one a sample, then its samples in one flat loop
-    // (it vectorises; the same operations per sample).
-    let mut rates = [0.0f32; 3 * PX];
-    for ((m, f), (v, class)) in model_here
-        .chunks_mut(3 * PX)
-        .zip(frame.chunks(3 * PX))
-        .zip(valid.chunks(PX).zip(learn_as.chunks(PX)))
+    let samples = 3 * first..;
+    for (i, (m, &f)) in model_here[samples.clone()]
+        .iter_mut()
+        .zip(&frame[samples])
+        .enumerate()
     {
-        for ((r, &v), &class) in rates.chunks_exact_mut(3).zip(v).zip(class) {
-            r.fill(match (v, class) {
-                (0, _) | (_, LEARN_AS_GLASS) => 1.0,
-                (_, 0) => LEARN_RATE,
-                _ => LEARN_RATE_FOREGROUND,
-            });
-        }
-        for ((m, &f), &rate) in m.iter_mut().zip(f).zip(&rates) {
-            *m += rate * (f as f32 * inv - *m);
+        let px = first + i / 3;
+        *m += learning_rate(valid[px], learn_as[px]) * (f as f32 * inv - *m);
+    }
+}
+
+/// [`learn`] eight pixels (24 samples, three AVX registers) at a time, bit
+/// for bit: the rates are picked per pixel in one register and spread to
+/// the samples by lane permutes, so they never go through memory (eight
+/// scalar stores read back as wide loads stalled the loop); the sum and
+/// products are the plain ones, unfused.
+///
+/// # Safety
+/// AVX2 must be present; `model_here` and `frame` must hold three samples
+/// per pixel of `valid`, and `learn_as` one per pixel.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn learn_avx2(
+    model_here: &mut [f32],
+    valid: &[u8],
+    frame: &[u8],
+    gain: f32,
+    learn_as: &[u8],
+) {
+    use std::arch::x86_64::*;
+    const PX: usize = 8;
+    let inv = _mm256_set1_ps(1.0 / gain);
+    let (one, fast, slow) = (
+        _mm256_set1_ps(1.0),
+        _mm256_set1_ps(LEARN_RATE),
+        _mm256_set1_ps(LEARN_RATE_FOREGROUND),
+    );
+    let glass = _mm_set1_epi8(LEARN_AS_GLASS as i8);
+    // Which pixel's rate each of a chunk's 24 samples takes.
+    let spread = [
+        _mm256_setr_epi32(0, 0, 0, 1, 1, 1, 2, 2),
+        _mm256_setr_epi32(2, 3, 3, 3, 4, 4, 4, 5),
+        _mm256_setr_epi32(5, 5, 6, 6, 6, 7, 7, 7),
+    ];
+    let chunks = valid.len() / PX;
+    let (m, f) = (model_here.as_mut_ptr(), frame.as_ptr());
+    for c in 0..chunks {
+        // SAFETY (all the loads and stores): pixels c·8..c·8 + 8 and their
+        // samples lie inside the slices (c < len / 8; lengths as required).
+        let (v, class) = unsafe {
+            (
+                _mm_loadl_epi64(valid.as_ptr().add(c * PX).cast()),
+                _mm_loadl_epi64(learn_as.as_ptr().add(c * PX).cast()),
+            )
+        };
+        let as_is = _mm_or_si128(
+            _mm_cmpeq_epi8(v, _mm_setzero_si128()),
+            _mm_cmpeq_epi8(class, glass),
+        );
+        let agrees = _mm_cmpeq_epi8(class, _mm_setzero_si128());
+        // The byte masks widened to the lanes of the pixels' rates.
+        let (agrees, as_is) = (
+            _mm256_castsi256_ps(_mm256_cvtepi8_epi32(agrees)),
+            _mm256_castsi256_ps(_mm256_cvtepi8_epi32(as_is)),
+        );
+        let rates = _mm256_blendv_ps(slow, fast, agrees);
+        let rates = _mm256_blendv_ps(rates, one, as_is);
+        for (k, spread) in spread.iter().enumerate() {
+            let at = 3 * PX * c + 8 * k;
+            unsafe {
+                let bytes = _mm_loadl_epi64(f.add(at).cast());
+                let seen = _mm256_cvtepi32_ps(_mm256_cvtepu8_epi32(bytes));
+                let old = _mm256_loadu_ps(m.add(at));
+                let rate = _mm256_permutevar8x32_ps(rates, *spread);
+                let step = _mm256_mul_ps(rate, _mm256_sub_ps(_mm256_mul_ps(seen, inv), old));
+                _mm256_storeu_ps(m.add(at), _mm256_add_ps(old, step));
+            }
         }
     }
+    learn_plain(model_here, valid, frame, gain, learn_as, PX * chunks);
 }
 
 #[cfg(test)]
@@ -999,6 +1087,8 @@ mod tests {
             let class: Vec<u8> = px.iter().map(|p| p.3).collect();
             let mut got = model.clone();
             learn(&mut got, &valid, &frame, gain, &class);
+            let mut plain = model.clone();
+            learn_plain(&mut plain, &valid, &frame, gain, &class, 0);
             let inv = 1.0 / gain;
             for (i, &m) in model.iter().enumerate() {
                 let rate = match (valid[i / 3], class[i / 3]) {
@@ -1008,6 +1098,7 @@ mod tests {
                 };
                 let want = m + rate * (frame[i] as f32 * inv - m);
                 prop_assert_eq!(got[i].to_bits(), want.to_bits(), "sample {}", i);
+                prop_assert_eq!(plain[i].to_bits(), want.to_bits(), "plain, sample {}", i);
             }
         }
     }
