@@ -3,7 +3,7 @@
 //! there (each new frame is registered to it with a small angle search,
 //! since the pan unit lands only within its repeatability).
 
-use super::buffers::{CHUNK, Channel, MapRows, Taps, warp_row_into};
+use super::buffers::{CHUNK, Channel, MapRows, warp_row_into};
 use crate::pipeline::geometry::PanMap;
 use multiversion::multiversion;
 
@@ -68,7 +68,8 @@ fn grey(frame: &[u8], i: usize) -> f32 {
 }
 
 /// The samples a registration score is taken over: every `stride`-th
-/// pixel of every `stride`-th row, from `stride / 2`.
+/// pixel of every `row_stride`-th row, from `stride / 2` and
+/// `row_stride / 2`.
 #[derive(Clone, Copy)]
 struct Samples<'a> {
     frame: &'a [u8],
@@ -76,6 +77,7 @@ struct Samples<'a> {
     skip: &'a [u8],
     size: (usize, usize),
     stride: usize,
+    row_stride: usize,
 }
 
 impl Samples<'_> {
@@ -106,43 +108,51 @@ fn scores_of<'a>(samples: Samples<'a>, focal_px: f64, deltas: &[f64]) -> Vec<Opt
         skip,
         size: (w, h),
         stride,
+        row_stride,
     } = samples;
     let (cx, cy) = crate::pipeline::geometry::principal_point(w as u32, h as u32);
     // The sampled columns only: column index k is x = stride/2 + k·stride.
+    let columns: Vec<usize> = (stride / 2..w).step_by(stride).collect();
     let maps: Vec<MapRows> = deltas
         .iter()
         .map(|&d| {
             MapRows::over_columns(
                 &PanMap::new(-d, focal_px, cx, cy),
-                (stride / 2..w).step_by(stride),
+                columns.iter().copied(),
+                w,
             )
         })
         .collect();
-    let (mut sx, mut sy) = ([0.0; CHUNK], [0.0; CHUNK]);
+    // Per sample of a row, what every angle reads of the frame: whether it
+    // is taken (not skipped), its grey c and c².
+    let mut taken = vec![false; columns.len()];
+    let (mut grey, mut grey_squared) = (vec![0.0f64; columns.len()], vec![0.0f64; columns.len()]);
     // Per angle: Σc², Σcm, Σm², samples.
     let mut sums = vec![(0.0f64, 0.0f64, 0.0f64, 0usize); deltas.len()];
-    for y in (stride / 2..h).step_by(stride) {
+    for y in (row_stride / 2..h).step_by(row_stride) {
         let (frame_row, skip_row) = (
             &frame[3 * y * w..3 * (y + 1) * w],
             &skip[y * w..(y + 1) * w],
         );
+        for (i, &x) in columns.iter().enumerate() {
+            let p = &frame_row[3 * x..3 * x + 3];
+            let c = (p[0] as f32 + p[1] as f32 + p[2] as f32) as f64;
+            (taken[i], grey[i], grey_squared[i]) = (skip_row[x] == 0, c, c * c);
+        }
         for (to_model, sum) in maps.iter().zip(sums.iter_mut()) {
             let (mut cc, mut cm, mut mm, mut n) = *sum;
             let row = to_model.row(y);
-            for c in (0..to_model.width()).step_by(CHUNK) {
-                let got = to_model.points(c, row, &mut sx, &mut sy);
-                let taps = Taps::of(&sx, &sy, (w, h));
+            for c in (0..columns.len()).step_by(CHUNK) {
+                let (taps, got) = to_model.taps(c, row, (w, h));
                 for k in 0..got {
-                    let x = stride / 2 + (c + k) * stride;
-                    if skip_row[x] != 0 || !taps.inside[k] {
+                    let i = c + k;
+                    if !taken[i] || !taps.inside[k] {
                         continue;
                     }
                     let m = taps.blend(model, k);
-                    let p = &frame_row[3 * x..3 * x + 3];
-                    let c = p[0] as f32 + p[1] as f32 + p[2] as f32;
-                    let (c, m) = (c as f64, (m[0] + m[1] + m[2]) as f64);
-                    cc += c * c;
-                    cm += c * m;
+                    let m = (m[0] + m[1] + m[2]) as f64;
+                    cc += grey_squared[i];
+                    cm += grey[i] * m;
                     mm += m * m;
                     n += 1;
                 }
@@ -157,8 +167,10 @@ fn scores_of<'a>(samples: Samples<'a>, focal_px: f64, deltas: &[f64]) -> Vec<Opt
 
 /// The angle of `frame` relative to `model` (radians, the pan convention of
 /// [`PanMap`]), coarse to fine: a one-pixel grid over
-/// ±[`REGISTRATION_RANGE_DEG`] on a quarter of the samples (every other
-/// sample row and column), then on all of them downhill from the best
+/// ±[`REGISTRATION_RANGE_DEG`] on an eighth of the samples (every other
+/// sample column of every fourth sample row: a pan moves the scene
+/// sideways, so the columns matter more than the rows), then on all of
+/// them downhill from the best
 /// grid point to the nearest minimum of the grid, then a parabola through
 /// the best three of a half-pixel step around it. The grid point the
 /// coarse samples pick is the fine samples' best or next to it (one pixel
@@ -179,9 +191,11 @@ pub fn register(
         skip,
         size,
         stride: REGISTRATION_STRIDE,
+        row_stride: REGISTRATION_STRIDE,
     };
     let coarse = Samples {
         stride: 2 * REGISTRATION_STRIDE,
+        row_stride: 4 * REGISTRATION_STRIDE,
         ..fine
     };
     let angle = |k: i32| k as f64 * step;
@@ -926,31 +940,119 @@ pub const LEARN_AS_GLASS: u8 = 2;
 /// (`model_here`, updated in place), per pixel by `learn_as`: 0 agrees with
 /// the model (fast), 1 disagrees (slowly), [`LEARN_AS_GLASS`] taken as it
 /// is; and taken as it is where the model had no data.
-#[multiversion(targets("x86_64+avx2+fma"))]
 pub fn learn(model_here: &mut [f32], valid: &[u8], frame: &[u8], gain: f32, learn_as: &[u8]) {
     assert!(model_here.len() == frame.len() && valid.len() == learn_as.len());
     assert_eq!(3 * valid.len(), frame.len());
-    const PX: usize = 16;
+    #[cfg(target_arch = "x86_64")]
+    if is_x86_feature_detected!("avx2") {
+        // SAFETY: AVX2 is present (detected just above); the lengths are
+        // checked above as `learn_avx2` requires.
+        unsafe { learn_avx2(model_here, valid, frame, gain, learn_as) };
+        return;
+    }
+    learn_plain(model_here, valid, frame, gain, learn_as, 0);
+}
+
+/// The rate [`learn`] takes a pixel's samples at.
+#[inline(always)]
+fn learning_rate(valid: u8, class: u8) -> f32 {
+    match (valid, class) {
+        (0, _) | (_, LEARN_AS_GLASS) => 1.0,
+        (_, 0) => LEARN_RATE,
+        _ => LEARN_RATE_FOREGROUND,
+    }
+}
+
+/// [`learn`] of the pixels from `first` on, one sample at a time.
+fn learn_plain(
+    model_here: &mut [f32],
+    valid: &[u8],
+    frame: &[u8],
+    gain: f32,
+    learn_as: &[u8],
+    first: usize,
+) {
     let inv = 1.0 / gain;
-    // A chunk's rates, one a sample, then its samples in one flat loop
-    // (it vectorises; the same operations per sample).
-    let mut rates = [0.0f32; 3 * PX];
-    for ((m, f), (v, class)) in model_here
-        .chunks_mut(3 * PX)
-        .zip(frame.chunks(3 * PX))
-        .zip(valid.chunks(PX).zip(learn_as.chunks(PX)))
+    let samples = 3 * first..;
+    for (i, (m, &f)) in model_here[samples.clone()]
+        .iter_mut()
+        .zip(&frame[samples])
+        .enumerate()
     {
-        for ((r, &v), &class) in rates.chunks_exact_mut(3).zip(v).zip(class) {
-            r.fill(match (v, class) {
-                (0, _) | (_, LEARN_AS_GLASS) => 1.0,
-                (_, 0) => LEARN_RATE,
-                _ => LEARN_RATE_FOREGROUND,
-            });
-        }
-        for ((m, &f), &rate) in m.iter_mut().zip(f).zip(&rates) {
-            *m += rate * (f as f32 * inv - *m);
+        let px = first + i / 3;
+        *m += learning_rate(valid[px], learn_as[px]) * (f as f32 * inv - *m);
+    }
+}
+
+/// [`learn`] eight pixels (24 samples, three AVX registers) at a time, bit
+/// for bit: the rates are picked per pixel in one register and spread to
+/// the samples by lane permutes, so they never go through memory (eight
+/// scalar stores read back as wide loads stalled the loop); the sum and
+/// products are the plain ones, unfused.
+///
+/// # Safety
+/// AVX2 must be present; `model_here` and `frame` must hold three samples
+/// per pixel of `valid`, and `learn_as` one per pixel.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn learn_avx2(
+    model_here: &mut [f32],
+    valid: &[u8],
+    frame: &[u8],
+    gain: f32,
+    learn_as: &[u8],
+) {
+    use std::arch::x86_64::*;
+    const PX: usize = 8;
+    let inv = _mm256_set1_ps(1.0 / gain);
+    let (one, fast, slow) = (
+        _mm256_set1_ps(1.0),
+        _mm256_set1_ps(LEARN_RATE),
+        _mm256_set1_ps(LEARN_RATE_FOREGROUND),
+    );
+    let glass = _mm_set1_epi8(LEARN_AS_GLASS as i8);
+    // Which pixel's rate each of a chunk's 24 samples takes.
+    let spread = [
+        _mm256_setr_epi32(0, 0, 0, 1, 1, 1, 2, 2),
+        _mm256_setr_epi32(2, 3, 3, 3, 4, 4, 4, 5),
+        _mm256_setr_epi32(5, 5, 6, 6, 6, 7, 7, 7),
+    ];
+    let chunks = valid.len() / PX;
+    let (m, f) = (model_here.as_mut_ptr(), frame.as_ptr());
+    for c in 0..chunks {
+        // SAFETY (all the loads and stores): pixels c·8..c·8 + 8 and their
+        // samples lie inside the slices (c < len / 8; lengths as required).
+        let (v, class) = unsafe {
+            (
+                _mm_loadl_epi64(valid.as_ptr().add(c * PX).cast()),
+                _mm_loadl_epi64(learn_as.as_ptr().add(c * PX).cast()),
+            )
+        };
+        let as_is = _mm_or_si128(
+            _mm_cmpeq_epi8(v, _mm_setzero_si128()),
+            _mm_cmpeq_epi8(class, glass),
+        );
+        let agrees = _mm_cmpeq_epi8(class, _mm_setzero_si128());
+        // The byte masks widened to the lanes of the pixels' rates.
+        let (agrees, as_is) = (
+            _mm256_castsi256_ps(_mm256_cvtepi8_epi32(agrees)),
+            _mm256_castsi256_ps(_mm256_cvtepi8_epi32(as_is)),
+        );
+        let rates = _mm256_blendv_ps(slow, fast, agrees);
+        let rates = _mm256_blendv_ps(rates, one, as_is);
+        for (k, spread) in spread.iter().enumerate() {
+            let at = 3 * PX * c + 8 * k;
+            unsafe {
+                let bytes = _mm_loadl_epi64(f.add(at).cast());
+                let seen = _mm256_cvtepi32_ps(_mm256_cvtepu8_epi32(bytes));
+                let old = _mm256_loadu_ps(m.add(at));
+                let rate = _mm256_permutevar8x32_ps(rates, *spread);
+                let step = _mm256_mul_ps(rate, _mm256_sub_ps(_mm256_mul_ps(seen, inv), old));
+                _mm256_storeu_ps(m.add(at), _mm256_add_ps(old, step));
+            }
         }
     }
+    learn_plain(model_here, valid, frame, gain, learn_as, PX * chunks);
 }
 
 #[cfg(test)]
@@ -1011,6 +1113,7 @@ mod tests {
             skip: &skip,
             size,
             stride: REGISTRATION_STRIDE,
+            row_stride: REGISTRATION_STRIDE,
         };
         let (step, half) = (
             1.0 / f,
@@ -1056,7 +1159,8 @@ mod tests {
 
     #[test]
     fn too_few_coarse_samples_fall_back_to_the_whole_grid() {
-        // 48×36 at stride 8 has 24 samples (fewer than 64); at stride 4, 108.
+        // 48×36 at stride 8 (16 rows) has 12 samples (fewer than 64); at
+        // stride 4, 108.
         let (w, h, f) = (48, 36, 200.0);
         let model: Vec<f32> = textured(w, h, f, 0.0).iter().map(|&v| v as f32).collect();
         let theta = (0.8f64 / f).atan();
@@ -1119,6 +1223,8 @@ mod tests {
             let class: Vec<u8> = px.iter().map(|p| p.3).collect();
             let mut got = model.clone();
             learn(&mut got, &valid, &frame, gain, &class);
+            let mut plain = model.clone();
+            learn_plain(&mut plain, &valid, &frame, gain, &class, 0);
             let inv = 1.0 / gain;
             for (i, &m) in model.iter().enumerate() {
                 let rate = match (valid[i / 3], class[i / 3]) {
@@ -1128,6 +1234,7 @@ mod tests {
                 };
                 let want = m + rate * (frame[i] as f32 * inv - m);
                 prop_assert_eq!(got[i].to_bits(), want.to_bits(), "sample {}", i);
+                prop_assert_eq!(plain[i].to_bits(), want.to_bits(), "plain, sample {}", i);
             }
         }
     }
