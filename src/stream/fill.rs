@@ -5,6 +5,7 @@
 //! resampling, sharp (the model is blurred by every registration), and a
 //! cubic one ([`cubic`]): a bilinear sample blurs the texture it falls in.
 
+use super::buffers::MapRows;
 use crate::pipeline::geometry::PanMap;
 
 /// A fill source is at least this far from the glass, pixels: a drop's
@@ -56,10 +57,17 @@ pub fn fill_from_view(
 ) -> FillCounts {
     let (xmax, ymax) = ((w - 1) as f64, (h - 1) as f64);
     let mut counts = FillCounts::default();
+    // The map's per-column terms once, its per-row ones once a row (the
+    // pixels come in raster order): the same points as `apply`'s.
+    let map = MapRows::new(view.to_view, w);
+    let mut row = (usize::MAX, map.row(0));
     for i in set_indices(to_fill) {
-        let source = view
-            .to_view
-            .apply((i % w) as f64, (i / w) as f64)
+        let (x, y) = (i % w, i / w);
+        if row.0 != y {
+            row = (y, map.row(y));
+        }
+        let source = map
+            .at(x, row.1)
             .filter(|&(sx, sy)| sx >= 0.0 && sy >= 0.0 && sx <= xmax && sy <= ymax);
         let Some((sx, sy)) = source else {
             unknown[i] = 1;
@@ -109,6 +117,30 @@ const CONVERGED_LEVELS: f32 = 0.02;
 /// Sweeps at most: a hole 100 px across converges in a few hundred.
 const MAX_SWEEPS: usize = 2000;
 
+/// A hole pixel of [`inpaint_harmonic`]: the slots of its neighbours in
+/// the hole, the sum of those outside it (fixed), how many it has and
+/// its reciprocal.
+struct Hole {
+    others: [u32; 4],
+    known_sum: [f32; 3],
+    count: f32,
+    recip: f32,
+}
+
+impl Hole {
+    /// `sum / count`. A count of 1, 2 or 4 has an exact reciprocal, so the
+    /// product is the quotient bit for bit, a shorter step of the sweep's
+    /// chain of dependent operations; 3 (at the frame's edge) divides.
+    #[inline(always)]
+    fn mean(&self, sum: f32) -> f32 {
+        if self.count == 3.0 {
+            sum / 3.0
+        } else {
+            sum * self.recip
+        }
+    }
+}
+
 /// Fills the pixels marked in `unknown` (1; cleared) of `img` (RGB8, `w`×`h`)
 /// with the smoothest surface that meets the known pixels around them: each
 /// value the mean of its four neighbours (Laplace's equation, the known
@@ -126,11 +158,21 @@ pub fn inpaint_harmonic(img: &mut [u8], unknown: &mut [u8], w: usize, h: usize) 
     }
     crate::pipeline::removal::inpaint(img, unknown, w, h);
     // Per hole pixel: its in-frame neighbours, each another hole pixel
-    // (its slot) or a known value (summed apart, fixed).
-    let mut neighbours: Vec<([u32; 4], u8, [f32; 3], f32)> = Vec::with_capacity(holes.len());
+    // (its slot) or a known value (summed apart, fixed). A hole with fewer
+    // than four hole neighbours points the rest at a slot past the holes
+    // that holds zeros: adding +0 leaves a sum as it is (no sum is −0: the
+    // known sum starts at +0), so every sweep is one flat loop.
+    let zeros = holes.len() as u32;
+    let mut neighbours: Vec<Hole> = Vec::with_capacity(holes.len());
     for (slot, &i) in holes.iter().enumerate() {
         let (x, y) = (i % w, i / w);
-        let mut entry = ([0u32; 4], 0u8, [0.0f32; 3], 0.0f32);
+        let mut hole = Hole {
+            others: [zeros; 4],
+            known_sum: [0.0; 3],
+            count: 0.0,
+            recip: 0.0,
+        };
+        let mut n_unknown = 0;
         let around = [
             (x > 0).then(|| i - 1),
             (x + 1 < w).then(|| i + 1),
@@ -138,7 +180,7 @@ pub fn inpaint_harmonic(img: &mut [u8], unknown: &mut [u8], w: usize, h: usize) 
             (y + 1 < h).then(|| i + w),
         ];
         for j in around.into_iter().flatten() {
-            entry.3 += 1.0;
+            hole.count += 1.0;
             // `holes` is sorted: the row's neighbours are next to `slot`
             // if they are holes, the column's are searched on their side.
             let found = match j {
@@ -158,36 +200,38 @@ pub fn inpaint_harmonic(img: &mut [u8], unknown: &mut [u8], w: usize, h: usize) 
             };
             match found {
                 Ok(slot) => {
-                    entry.0[entry.1 as usize] = slot as u32;
-                    entry.1 += 1;
+                    hole.others[n_unknown] = slot as u32;
+                    n_unknown += 1;
                 }
                 Err(_) => {
-                    for (c, v) in entry.2.iter_mut().zip(&img[3 * j..3 * j + 3]) {
+                    for (c, v) in hole.known_sum.iter_mut().zip(&img[3 * j..3 * j + 3]) {
                         *c += *v as f32;
                     }
                 }
             }
         }
-        neighbours.push(entry);
+        hole.recip = 1.0 / hole.count;
+        neighbours.push(hole);
     }
     let mut values: Vec<[f32; 3]> = holes
         .iter()
         .map(|&i| [0, 1, 2].map(|c| img[3 * i + c] as f32))
+        .chain([[0.0; 3]])
         .collect();
     for _ in 0..MAX_SWEEPS {
         // Whether any value moved by the threshold or more: the same test
         // as the largest step's, without `f32::max`'s NaN handling in the
         // inner loop (the values are finite: means of finite values).
         let mut moving = false;
-        for (slot, (others, n_unknown, known_sum, n)) in neighbours.iter().enumerate() {
-            let mut sum = *known_sum;
-            for &o in &others[..*n_unknown as usize] {
+        for (slot, hole) in neighbours.iter().enumerate() {
+            let mut sum = hole.known_sum;
+            for &o in &hole.others {
                 for (s, v) in sum.iter_mut().zip(values[o as usize]) {
                     *s += v;
                 }
             }
             for (v, s) in values[slot].iter_mut().zip(sum) {
-                let step = RELAXATION * (s / n - *v);
+                let step = RELAXATION * (hole.mean(s) - *v);
                 *v += step;
                 moving |= step.abs() >= CONVERGED_LEVELS;
             }
@@ -222,6 +266,20 @@ pub fn cubic(src: &[u8], (w, h): (usize, usize), x: f32, y: f32) -> [f32; 3] {
     let (wx, wy) = (cubic_weights(x - x0), cubic_weights(y - y0));
     let (x0, y0) = (x0 as isize - 1, y0 as isize - 1);
     let mut out = [0f32; 3];
+    if x0 >= 0 && y0 >= 0 && x0 + 3 < w as isize && y0 + 3 < h as isize {
+        // All taps in the frame (nearly every sample): no clamping, each
+        // row of taps one slice; the same sums in the same order.
+        let (x0, y0) = (x0 as usize, y0 as usize);
+        for (dy, &ky) in wy.iter().enumerate() {
+            let taps = &src[3 * ((y0 + dy) * w + x0)..][..12];
+            for (px, &kx) in taps.chunks_exact(3).zip(&wx) {
+                for (o, &v) in out.iter_mut().zip(px) {
+                    *o += ky * kx * f32::from(v);
+                }
+            }
+        }
+        return out;
+    }
     for (dy, &ky) in wy.iter().enumerate() {
         let yy = (y0 + dy as isize).clamp(0, h as isize - 1) as usize;
         for (dx, &kx) in wx.iter().enumerate() {
@@ -365,6 +423,36 @@ mod tests {
         // A fraction past the edge clamps to it instead of reading past it.
         let edge = cubic(&src, (w, h), 0.0, (h - 1) as f32);
         assert_eq!(edge[0], f32::from(src[3 * (h - 1) * w]));
+    }
+
+    /// [`cubic`] by its definition: every tap clamped to the frame.
+    fn cubic_clamped(src: &[u8], (w, h): (usize, usize), x: f32, y: f32) -> [f32; 3] {
+        let (x0, y0) = (x.floor(), y.floor());
+        let (wx, wy) = (cubic_weights(x - x0), cubic_weights(y - y0));
+        let mut out = [0f32; 3];
+        for (dy, &ky) in wy.iter().enumerate() {
+            let yy = (y0 as isize - 1 + dy as isize).clamp(0, h as isize - 1) as usize;
+            for (dx, &kx) in wx.iter().enumerate() {
+                let xx = (x0 as isize - 1 + dx as isize).clamp(0, w as isize - 1) as usize;
+                for (c, o) in out.iter_mut().enumerate() {
+                    *o += ky * kx * f32::from(src[3 * (yy * w + xx) + c]);
+                }
+            }
+        }
+        out
+    }
+
+    proptest::proptest! {
+        #[test]
+        fn the_cubic_sample_is_its_clamped_definition_bit_for_bit(
+            src in proptest::collection::vec(proptest::prelude::any::<u8>(), 3 * 11 * 7),
+            points in proptest::collection::vec((0.0f32..=10.0, 0.0f32..=6.0), 1..40),
+        ) {
+            for (x, y) in points {
+                let (got, want) = (cubic(&src, (11, 7), x, y), cubic_clamped(&src, (11, 7), x, y));
+                proptest::prop_assert_eq!(got.map(f32::to_bits), want.map(f32::to_bits), "({}, {})", x, y);
+            }
+        }
     }
 
     #[test]

@@ -509,8 +509,19 @@ impl Models {
         // position's last frame sees as it is here, with no object there,
         // is a ghost the model still holds, not an object. (`here` and
         // `valid` kept the model through the glass votes.)
-        self.protect.copy_from_slice(&self.glass);
-        morphology::dilate(&mut self.protect, w, h, 2);
+        // The glass is final: grown by every distance a later step needs,
+        // each from the one before (square dilations add up), instead of
+        // each from the glass.
+        let near_source = dilated(&self.glass, fill::SOURCE_MARGIN_PX, (w, h));
+        self.protect.copy_from_slice(&near_source);
+        morphology::dilate(&mut self.protect, w, h, RIM_PX - fill::SOURCE_MARGIN_PX);
+        let inpaint_reach = dilated(&self.protect, FILL_DILATION_PX - RIM_PX, (w, h));
+        let fill_ring = dilated(
+            &inpaint_reach,
+            fill::FILL_RING_PX - FILL_DILATION_PX,
+            (w, h),
+        );
+        let mut doubt_ring = dilated(&fill_ring, 1, (w, h));
         for (((m, weak), &d), &g) in self
             .moving
             .iter_mut()
@@ -561,8 +572,7 @@ impl Models {
         // the clipped values (a drop's highlight); beside it, with the
         // registered model (the scene moves with the jitter).
         let mut doubtful = std::mem::take(&mut self.ghost);
-        doubtful.copy_from_slice(&self.glass);
-        morphology::dilate(&mut doubtful, w, h, fill::FILL_RING_PX + 1);
+        doubtful.copy_from_slice(&doubt_ring);
         let here = &self.positions[k];
         // The comparison with the last frame is needed only at the doubtful
         // pixels on the glass and its 2 px rim (`protect`): the rows that
@@ -630,6 +640,7 @@ impl Models {
         drop_doubts_far_from_objects(
             &mut doubtful,
             &self.glass,
+            &mut doubt_ring,
             &mut objects,
             &mut self.labels,
             (w, h),
@@ -687,9 +698,7 @@ impl Models {
             *p = u8::from(protected(r, d != 0, g != 0, m != 0));
         }
         let mut restored = frame.clone();
-        let mut to_fill = std::mem::take(&mut self.disagree);
-        to_fill.copy_from_slice(&self.glass);
-        morphology::dilate(&mut to_fill, w, h, fill::FILL_RING_PX);
+        let mut to_fill = fill_ring;
         let mut near_glass = doubtful;
         // The objects of this frame and of the last one, at the scene points
         // they held, may go on under a drop beside them.
@@ -712,8 +721,6 @@ impl Models {
         // (which is at the same sensor pixels) by a margin for the drops'
         // soft rims; where it saw a moving object the pixel is kept
         // ([`fill::fill_from_view`]).
-        near_glass.copy_from_slice(&self.glass);
-        morphology::dilate(&mut near_glass, w, h, fill::SOURCE_MARGIN_PX);
         let mut unknown = std::mem::take(&mut self.protect);
         unknown.fill(0);
         // The view's objects, less those found above to be ghosts.
@@ -731,7 +738,7 @@ impl Models {
                 last: &other.last,
                 scale: gain / other.last_gain,
                 to_view: &self.map(other.angle_rad - angle),
-                unusable: &near_glass,
+                unusable: &near_source,
                 moving: &view_moving,
             },
             (w, h),
@@ -739,9 +746,7 @@ impl Models {
         );
         // What no view covers beyond the inpainting's reach is left as the
         // camera saw it.
-        near_glass.copy_from_slice(&self.glass);
-        morphology::dilate(&mut near_glass, w, h, FILL_DILATION_PX);
-        for (u, &g) in unknown.iter_mut().zip(&near_glass) {
+        for (u, &g) in unknown.iter_mut().zip(&inpaint_reach) {
             *u &= g;
         }
         let inpainted = mask_image(&unknown, w, h);
@@ -781,6 +786,24 @@ impl Models {
             reset: None,
         })
     }
+}
+
+/// The glass's rim (its dilation) where moving objects are not looked
+/// for: the registration's residue, pixels.
+const RIM_PX: u32 = 2;
+// The chain of the glass's dilations in `Models::restore` grows each from
+// the one before.
+const _: () = assert!(
+    fill::SOURCE_MARGIN_PX <= RIM_PX
+        && RIM_PX <= FILL_DILATION_PX
+        && FILL_DILATION_PX <= fill::FILL_RING_PX
+);
+
+/// `mask` (`w`×`h`) dilated `by` times more, as a new mask.
+fn dilated(mask: &[u8], by: u32, (w, h): (usize, usize)) -> Vec<u8> {
+    let mut out = mask.to_vec();
+    morphology::dilate(&mut out, w, h, by);
+    out
 }
 
 /// A `w`×`h` mask (non-zero = set) as an image, 255 where set, as
@@ -873,11 +896,13 @@ fn drop_objects_no_drop_hides(
 /// Clears the doubts (`doubtful`, 0/1) within the fill ring (and the
 /// doubts' own 1 px more) of each glass region (`glass`, 0/1) that no set
 /// pixel of `objects` (0/1, overwritten) comes within [`DOUBT_REACH_PX`]
-/// of; regions are those of the glass grown by the ring, so two drops whose
+/// of; regions are those of the glass grown by the ring (`ring`: the glass
+/// dilated by [`fill::FILL_RING_PX`] + 1, overwritten), so two drops whose
 /// rings meet go together. `labels` is scratch.
 fn drop_doubts_far_from_objects(
     doubtful: &mut [u8],
     glass: &[u8],
+    ring: &mut [u8],
     objects: &mut [u8],
     labels: &mut Vec<u32>,
     (w, h): (usize, usize),
@@ -886,10 +911,9 @@ fn drop_doubts_far_from_objects(
     for (o, &g) in objects.iter_mut().zip(glass) {
         *o &= g;
     }
-    let mut far = glass.to_vec();
-    morphology::dilate(&mut far, w, h, fill::FILL_RING_PX + 1);
-    drop_touched_regions(&mut far, objects, labels, w, h);
-    for (d, &f) in doubtful.iter_mut().zip(&far) {
+    let far = ring;
+    drop_touched_regions(far, objects, labels, w, h);
+    for (d, &f) in doubtful.iter_mut().zip(far.iter()) {
         *d = if f != 0 { 0 } else { *d };
     }
 }
@@ -1432,7 +1456,14 @@ mod tests {
             objects[y * w + 60 + reach] = 1;
         }
         let mut doubtful = ring.clone();
-        drop_doubts_far_from_objects(&mut doubtful, &glass, &mut objects, &mut Vec::new(), (w, h));
+        drop_doubts_far_from_objects(
+            &mut doubtful,
+            &glass,
+            &mut ring.clone(),
+            &mut objects,
+            &mut Vec::new(),
+            (w, h),
+        );
         assert!((0..w * h).all(|i| doubtful[i] == u8::from(i % w < 40 && ring[i] != 0)));
     }
 
