@@ -865,18 +865,28 @@ fn drop_objects_no_drop_hides(
     if !objects.contains(&1) {
         return;
     }
-    let mut drop_labels = vec![0u32; w * h];
-    let drops = label::label_cleared(glass, w, h, &mut drop_labels);
+    // The objects' regions as lists of their pixels (a few small ones),
+    // so that the one scratch map can then hold the drops' labels, instead
+    // of a second map zeroed a frame.
     let blobs = label_scratch(objects, w, h, labels);
+    let regions: Vec<(Vec<usize>, [u32; 4])> = blobs
+        .iter()
+        .enumerate()
+        .map(|(k, b)| {
+            let mut pixels = Vec::with_capacity(b.pixels as usize);
+            region_for_each(labels, b, label::Regions::id(k), w, |i| pixels.push(i));
+            (pixels, b.bbox())
+        })
+        .collect();
+    label::clear(labels, &blobs, w);
+    let drops = label_scratch(glass, w, h, labels);
     let r = OCCLUSION_REACH_PX as usize;
-    for (k, b) in blobs.iter().enumerate() {
-        let id = label::Regions::id(k);
-        let [_, _, ow, oh] = b.bbox();
+    for (pixels, [_, _, ow, oh]) in regions {
         // The reach is a square, as the dilation of keep_regions_objects_reach.
-        let hidable = region_any(labels, b, id, w, |i| {
+        let hidable = pixels.iter().any(|&i| {
             let (x, y) = (i % w, i / w);
             (y.saturating_sub(r)..(y + r + 1).min(h)).any(|yy| {
-                drop_labels[yy * w + x.saturating_sub(r)..yy * w + (x + r + 1).min(w)]
+                labels[yy * w + x.saturating_sub(r)..yy * w + (x + r + 1).min(w)]
                     .iter()
                     .any(|&d| {
                         d != 0 && {
@@ -887,10 +897,12 @@ fn drop_objects_no_drop_hides(
             })
         });
         if !hidable {
-            region_for_each(labels, b, id, w, |i| objects[i] = 0);
+            for i in pixels {
+                objects[i] = 0;
+            }
         }
     }
-    label::clear(labels, &blobs, w);
+    label::clear(labels, &drops, w);
 }
 
 /// Clears the doubts (`doubtful`, 0/1) within the fill ring (and the
