@@ -162,9 +162,28 @@ pub fn inpaint_harmonic(img: &mut [u8], unknown: &mut [u8], w: usize, h: usize) 
     // than four hole neighbours points the rest at a slot past the holes
     // that holds zeros: adding +0 leaves a sum as it is (no sum is −0: the
     // known sum starts at +0), so every sweep is one flat loop.
+    //
+    // The slots are in red-black order: the holes on even squares of the
+    // checkerboard (x + y even) first, then the odd ones. A pixel's four
+    // neighbours are all of the other colour, so each colour's half-sweep
+    // has no value depending on another updated in it: the updates
+    // overlap in the CPU instead of waiting on each other, and the
+    // over-relaxation converges as fast as in raster order (the 5-point
+    // Laplacian is consistently ordered both ways).
     let zeros = holes.len() as u32;
+    let red = |i: usize| (i % w + i / w) % 2 == 0;
+    let order: Vec<usize> = (0..holes.len())
+        .filter(|&slot| red(holes[slot]))
+        .chain((0..holes.len()).filter(|&slot| !red(holes[slot])))
+        .collect();
+    let reds = holes.iter().filter(|&&i| red(i)).count();
+    let mut coloured_slot = vec![0u32; holes.len()];
+    for (coloured, &slot) in order.iter().enumerate() {
+        coloured_slot[slot] = coloured as u32;
+    }
     let mut neighbours: Vec<Hole> = Vec::with_capacity(holes.len());
-    for (slot, &i) in holes.iter().enumerate() {
+    for &slot in &order {
+        let i = holes[slot];
         let (x, y) = (i % w, i / w);
         let mut hole = Hole {
             others: [zeros; 4],
@@ -200,7 +219,7 @@ pub fn inpaint_harmonic(img: &mut [u8], unknown: &mut [u8], w: usize, h: usize) 
             };
             match found {
                 Ok(slot) => {
-                    hole.others[n_unknown] = slot as u32;
+                    hole.others[n_unknown] = coloured_slot[slot];
                     n_unknown += 1;
                 }
                 Err(_) => {
@@ -213,9 +232,9 @@ pub fn inpaint_harmonic(img: &mut [u8], unknown: &mut [u8], w: usize, h: usize) 
         hole.recip = 1.0 / hole.count;
         neighbours.push(hole);
     }
-    let mut values: Vec<[f32; 3]> = holes
+    let mut values: Vec<[f32; 3]> = order
         .iter()
-        .map(|&i| [0, 1, 2].map(|c| img[3 * i + c] as f32))
+        .map(|&slot| [0, 1, 2].map(|c| img[3 * holes[slot] + c] as f32))
         .chain([[0.0; 3]])
         .collect();
     for _ in 0..MAX_SWEEPS {
@@ -223,24 +242,28 @@ pub fn inpaint_harmonic(img: &mut [u8], unknown: &mut [u8], w: usize, h: usize) 
         // as the largest step's, without `f32::max`'s NaN handling in the
         // inner loop (the values are finite: means of finite values).
         let mut moving = false;
-        for (slot, hole) in neighbours.iter().enumerate() {
-            let mut sum = hole.known_sum;
-            for &o in &hole.others {
-                for (s, v) in sum.iter_mut().zip(values[o as usize]) {
-                    *s += v;
+        for colour in [0..reds, reds..holes.len()] {
+            for slot in colour {
+                let hole = &neighbours[slot];
+                let mut sum = hole.known_sum;
+                for &o in &hole.others {
+                    for (s, v) in sum.iter_mut().zip(values[o as usize]) {
+                        *s += v;
+                    }
                 }
-            }
-            for (v, s) in values[slot].iter_mut().zip(sum) {
-                let step = RELAXATION * (hole.mean(s) - *v);
-                *v += step;
-                moving |= step.abs() >= CONVERGED_LEVELS;
+                for (v, s) in values[slot].iter_mut().zip(sum) {
+                    let step = RELAXATION * (hole.mean(s) - *v);
+                    *v += step;
+                    moving |= step.abs() >= CONVERGED_LEVELS;
+                }
             }
         }
         if !moving {
             break;
         }
     }
-    for (&i, v) in holes.iter().zip(&values) {
+    for (&slot, v) in order.iter().zip(&values) {
+        let i = holes[slot];
         for (o, &c) in img[3 * i..3 * i + 3].iter_mut().zip(v) {
             *o = crate::pipeline::to_u8(c);
         }
@@ -522,6 +545,98 @@ mod tests {
             .map(|(a, b)| a.abs_diff(*b))
             .max()
             .unwrap()
+    }
+
+    /// The harmonic fill by its plain definition: Gauss–Seidel sweeps in
+    /// raster order, from zero, in f64, until no value moves by 1e-7.
+    fn plain_gauss_seidel(img: &mut [u8], unknown: &[u8], w: usize, h: usize) {
+        let mut values: Vec<[f64; 3]> = (0..w * h)
+            .map(|i| {
+                [0, 1, 2].map(|c| {
+                    if unknown[i] != 0 {
+                        0.0
+                    } else {
+                        img[3 * i + c] as f64
+                    }
+                })
+            })
+            .collect();
+        loop {
+            let mut largest = 0f64;
+            for i in (0..w * h).filter(|&i| unknown[i] != 0) {
+                let (x, y) = (i % w, i / w);
+                let around = [
+                    (x > 0).then(|| i - 1),
+                    (x + 1 < w).then(|| i + 1),
+                    (y > 0).then(|| i - w),
+                    (y + 1 < h).then(|| i + w),
+                ];
+                let around: Vec<usize> = around.into_iter().flatten().collect();
+                let mut means = [0f64; 3];
+                for &j in &around {
+                    for (m, v) in means.iter_mut().zip(values[j]) {
+                        *m += v / around.len() as f64;
+                    }
+                }
+                for (v, m) in values[i].iter_mut().zip(means) {
+                    largest = largest.max((m - *v).abs());
+                    *v = m;
+                }
+            }
+            if largest < 1e-7 {
+                break;
+            }
+        }
+        for (i, v) in values.iter().enumerate() {
+            for c in 0..3 {
+                img[3 * i + c] = v[c].round() as u8;
+            }
+        }
+    }
+
+    #[test]
+    fn the_fill_is_the_plain_gauss_seidel_solution_on_a_random_hole() {
+        // A textured frame (random levels) and a hole of random discs, some
+        // over the frame's edge: the fill is the plain solution's, to the
+        // 8-bit rounding.
+        let (w, h) = (90usize, 70usize);
+        let mut seed = 0x2545_f491_4f6c_dd1du64;
+        let mut next = move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            seed
+        };
+        let truth: Vec<u8> = (0..3 * w * h).map(|_| (next() % 256) as u8).collect();
+        let discs: Vec<(f32, f32, f32)> = (0..6)
+            .map(|_| {
+                let (x, y) = ((next() % w as u64) as f32, (next() % h as u64) as f32);
+                (x, y, 3.0 + (next() % 14) as f32)
+            })
+            .collect();
+        let hole = |x: usize, y: usize| {
+            discs
+                .iter()
+                .any(|&(cx, cy, r)| (x as f32 - cx).powi(2) + (y as f32 - cy).powi(2) <= r * r)
+        };
+        let unknown: Vec<u8> = (0..w * h).map(|i| u8::from(hole(i % w, i / w))).collect();
+        let mut plain = truth.clone();
+        plain_gauss_seidel(&mut plain, &unknown, w, h);
+        let mut img = truth.clone();
+        let mut cleared = unknown.clone();
+        inpaint_harmonic(&mut img, &mut cleared, w, h);
+        let off = img
+            .iter()
+            .zip(&plain)
+            .map(|(a, b)| a.abs_diff(*b))
+            .max()
+            .unwrap();
+        let wrong = img.iter().zip(&plain).filter(|(a, b)| a != b).count();
+        eprintln!(
+            "off by {off} at most, {wrong} of {} values",
+            3 * unknown.iter().filter(|&&u| u != 0).count()
+        );
+        assert!(off <= 1, "off by {off}");
     }
 
     #[test]
