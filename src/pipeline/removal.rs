@@ -269,7 +269,7 @@ pub fn inpaint(img: &mut [u8], unknown: &mut [u8], w: usize, h: usize) -> usize 
 /// (diagonals weigh 0.7), all computed before any is written. The next ring
 /// is found among the neighbours of the last, so the work is proportional to
 /// the unknown area.
-fn inpaint_window(
+pub fn inpaint_window(
     img: &mut [u8],
     w: usize,
     unknown: &mut [u8],

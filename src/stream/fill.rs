@@ -156,7 +156,7 @@ pub fn inpaint_harmonic(img: &mut [u8], unknown: &mut [u8], w: usize, h: usize) 
     if holes.is_empty() {
         return 0;
     }
-    crate::pipeline::removal::inpaint(img, unknown, w, h);
+    inpaint_around(img, unknown, &holes, w, h);
     // Per hole pixel: its in-frame neighbours, each another hole pixel
     // (its slot) or a known value (summed apart, fixed). A hole with fewer
     // than four hole neighbours points the rest at a slot past the holes
@@ -271,6 +271,32 @@ pub fn inpaint_harmonic(img: &mut [u8], unknown: &mut [u8], w: usize, h: usize) 
     holes.len()
 }
 
+/// [`crate::pipeline::removal::inpaint`] of the holes (`holes`: the set
+/// pixels of `unknown`, in order; cleared), over their bounding box grown
+/// by a pixel only: it holds every neighbour in the frame of a hole, so
+/// the rings, their order and their values are those of the whole frame's,
+/// without a pass over it.
+fn inpaint_around(img: &mut [u8], unknown: &mut [u8], holes: &[usize], w: usize, h: usize) {
+    let (Some(&first), Some(&last)) = (holes.first(), holes.last()) else {
+        return;
+    };
+    let (x_lo, x_hi) = holes.iter().fold((w, 0), |(lo, hi), &i| {
+        let x = i % w;
+        (lo.min(x), hi.max(x))
+    });
+    let (x0, y0) = (x_lo.saturating_sub(1), (first / w).saturating_sub(1));
+    let (x1, y1) = ((x_hi + 2).min(w), (last / w + 2).min(h));
+    let (ww, wh) = (x1 - x0, y1 - y0);
+    let mut window = vec![0u8; ww * wh];
+    for (row, y) in window.chunks_exact_mut(ww).zip(y0..y1) {
+        row.copy_from_slice(&unknown[y * w + x0..y * w + x1]);
+    }
+    crate::pipeline::removal::inpaint_window(img, w, &mut window, (x0, y0, ww, wh));
+    for (row, y) in window.chunks_exact(ww).zip(y0..y1) {
+        unknown[y * w + x0..y * w + x1].copy_from_slice(row);
+    }
+}
+
 /// Keys' cubic convolution weights (a = -1/2) of the taps at offsets -1,
 /// 0, 1 and 2 from a sample at fraction `t` (0..1) past tap 0. They sum to
 /// 1 and reproduce any quadratic exactly.
@@ -357,6 +383,34 @@ mod tests {
         let mut unknown = vec![0u8; w * h];
         let counts = fill_from_view(frame, to_fill, &view, (w, h), &mut unknown);
         (counts, unknown)
+    }
+
+    proptest::proptest! {
+        #[test]
+        fn the_inpainting_around_the_holes_is_the_whole_frame_s(
+            spots in proptest::collection::vec((0usize..30, 0usize..20, 1usize..6), 0..4),
+            seed in proptest::prelude::any::<u64>(),
+            (w, h) in (1usize..30, 1usize..20),
+        ) {
+            let img: Vec<u8> = (0..3 * w * h)
+                .map(|i| (seed.wrapping_mul(2 * i as u64 + 1) >> 29) as u8)
+                .collect();
+            let mut unknown = vec![0u8; w * h];
+            for (x0, y0, r) in spots {
+                for y in y0.min(h)..(y0 + r).min(h) {
+                    for x in x0.min(w)..(x0 + r).min(w) {
+                        unknown[y * w + x] = 1;
+                    }
+                }
+            }
+            let holes: Vec<usize> = set_indices(&unknown).collect();
+            let (mut got, mut want) = (img.clone(), img);
+            let (mut got_unknown, mut want_unknown) = (unknown.clone(), unknown);
+            inpaint_around(&mut got, &mut got_unknown, &holes, w, h);
+            crate::pipeline::removal::inpaint(&mut want, &mut want_unknown, w, h);
+            proptest::prop_assert_eq!(got, want);
+            proptest::prop_assert_eq!(got_unknown, want_unknown);
+        }
     }
 
     #[test]

@@ -280,18 +280,26 @@ pub fn trim_half_contrast_rim(
             .at(i % w, i / w, w, h)
             .map(|s| l1(&frame[3 * i..3 * i + 3], &s))
     };
+    // The outline of a row (set, not in the erosion), found in one flat
+    // pass: the mask changes at the visited pixel only.
+    let mut outline = vec![0u8; w];
     for y in 1..h.saturating_sub(1) {
+        let row = y * w..(y + 1) * w;
         // Masks are mostly empty: rows without a set pixel hold no outline.
-        if !any_set(&mask[y * w..(y + 1) * w]) {
+        if !any_set(&mask[row.clone()]) {
             continue;
         }
-        for x in 1..w - 1 {
-            let i = y * w + x;
-            if mask[i] == 0 || scratch[i] != 0 {
-                continue;
-            }
+        for ((o, &m), &inner) in outline
+            .iter_mut()
+            .zip(&mask[row.clone()])
+            .zip(&scratch[row])
+        {
+            *o = u8::from(m != 0) & u8::from(inner == 0);
+        }
+        for_each_set(&outline[1..w.saturating_sub(1).max(1)], |k| {
+            let i = y * w + 1 + k;
             let Some(here) = contrast(i) else {
-                continue;
+                return;
             };
             let inner = morphology::neighbours8(i, w)
                 .into_iter()
@@ -301,7 +309,7 @@ pub fn trim_half_contrast_rim(
             if here < HALF_CONTRAST * inner {
                 mask[i] = 0;
             }
-        }
+        });
     }
 }
 
@@ -373,22 +381,32 @@ pub fn grow_by_colour(
     // Each step judges against the mask as it was: the pixels it adds are
     // marked 2 until it ends. Candidates are the clear pixels of the mask
     // grown by one (a vectorised pass, then a byte test a pixel).
+    // A row's candidates are found in one flat pass first: a step changes
+    // the mask at the visited pixel only (to 2, which no test takes for
+    // glass).
+    let mut candidates = vec![0u8; w];
     for _ in 0..GROW_STEPS {
         scratch.copy_from_slice(mask);
         morphology::dilate(scratch, w, h, 1);
         for y in 1..h.saturating_sub(1) {
+            let row = y * w..(y + 1) * w;
             // Rows the grown mask misses hold no candidate.
-            if !any_set(&scratch[y * w..(y + 1) * w]) {
+            if !any_set(&scratch[row.clone()]) {
                 continue;
             }
-            for x in 1..w - 1 {
-                let i = y * w + x;
-                if scratch[i] == 0 || mask[i] != 0 || forbid[i] != 0 {
-                    continue;
-                }
+            for (c, ((&s, &m), &f)) in candidates.iter_mut().zip(
+                scratch[row.clone()]
+                    .iter()
+                    .zip(&mask[row.clone()])
+                    .zip(&forbid[row]),
+            ) {
+                *c = u8::from(s != 0) & u8::from(m == 0) & u8::from(f == 0);
+            }
+            for_each_set(&candidates[1..w.saturating_sub(1).max(1)], |k| {
+                let (x, i) = (1 + k, y * w + 1 + k);
                 let around = morphology::neighbours8(i, w);
                 let Some(s) = behind.at(x, y, w, h) else {
-                    continue;
+                    return;
                 };
                 let Some(glass) = around
                     .iter()
@@ -396,14 +414,14 @@ pub fn grow_by_colour(
                     .map(|&j| &frame[3 * j..3 * j + 3])
                     .max_by(|a, b| l1(a, &s).total_cmp(&l1(b, &s)))
                 else {
-                    continue;
+                    return;
                 };
                 let glass = [glass[0] as f32, glass[1] as f32, glass[2] as f32];
                 let here = &frame[3 * i..3 * i + 3];
                 if l1(here, &glass) + JOIN_MARGIN_L1 * level < l1(here, &s) {
                     mask[i] = 2;
                 }
-            }
+            });
         }
         for m in mask.iter_mut() {
             *m = u8::from(*m != 0);
@@ -416,6 +434,60 @@ pub fn grow_by_colour(
 #[inline]
 pub fn any_set(row: &[u8]) -> bool {
     row.iter().fold(0u8, |a, &v| a | v) != 0
+}
+
+/// Calls `f` with the index of each non-zero byte of `mask`, in order.
+/// Masks are mostly empty: eight bytes at a time are passed by while they
+/// are all zero.
+#[inline]
+pub fn for_each_set(mask: &[u8], mut f: impl FnMut(usize)) {
+    let chunks = mask.chunks_exact(8);
+    let tail = chunks.remainder();
+    for (c, chunk) in chunks.enumerate() {
+        if u64::from_ne_bytes(chunk.try_into().expect("8 bytes")) == 0 {
+            continue;
+        }
+        for (k, &b) in chunk.iter().enumerate() {
+            if b != 0 {
+                f(8 * c + k);
+            }
+        }
+    }
+    let start = mask.len() - tail.len();
+    for (k, &b) in tail.iter().enumerate() {
+        if b != 0 {
+            f(start + k);
+        }
+    }
+}
+
+/// [`for_each_set`] over a `w`-wide mask, each set byte given to `f` with
+/// its index to change; rows of zeros are passed by whole first (an OR
+/// that vectorises).
+#[inline]
+pub fn for_each_set_mut(mask: &mut [u8], w: usize, mut f: impl FnMut(usize, &mut u8)) {
+    for (y, row) in mask.chunks_exact_mut(w).enumerate() {
+        if !any_set(row) {
+            continue;
+        }
+        let mut chunks = row.chunks_exact_mut(8);
+        for (c, chunk) in chunks.by_ref().enumerate() {
+            if u64::from_ne_bytes((&*chunk).try_into().expect("8 bytes")) == 0 {
+                continue;
+            }
+            for (k, b) in chunk.iter_mut().enumerate() {
+                if *b != 0 {
+                    f(y * w + 8 * c + k, b);
+                }
+            }
+        }
+        let start = y * w + w - w % 8;
+        for (k, b) in chunks.into_remainder().iter_mut().enumerate() {
+            if *b != 0 {
+                f(start + k, b);
+            }
+        }
+    }
 }
 
 /// The fraction of a mask's pixels that are set.
@@ -558,6 +630,83 @@ mod tests {
         }
 
         #[test]
+        fn the_set_bytes_are_visited_in_order(
+            mask in proptest::collection::vec(proptest::sample::select(vec![0u8, 0, 0, 0, 1, 2]), 0..200),
+            w in 1usize..40,
+        ) {
+            let want: Vec<usize> = (0..mask.len()).filter(|&i| mask[i] != 0).collect();
+            let mut got = Vec::new();
+            for_each_set(&mask, |i| got.push(i));
+            prop_assert_eq!(&got, &want);
+            // Whole rows only for the `w`-wide version.
+            let rows = mask.len() / w * w;
+            let mut m = mask[..rows].to_vec();
+            let mut got_mut = Vec::new();
+            for_each_set_mut(&mut m, w, |i, b| {
+                got_mut.push((i, *b));
+                *b = 7;
+            });
+            let want_mut: Vec<(usize, u8)> = want.iter().filter(|&&i| i < rows).map(|&i| (i, mask[i])).collect();
+            prop_assert_eq!(got_mut, want_mut);
+            for (i, (&after, &before)) in m.iter().zip(&mask).enumerate() {
+                prop_assert_eq!(after, if before != 0 { 7 } else { 0 }, "byte {}", i);
+            }
+        }
+
+        #[test]
+        fn the_rim_trim_and_the_growth_are_their_definitions(
+            spots in proptest::collection::vec((0usize..40, 0usize..30, 1.0f64..9.0), 0..4),
+            forbid_spots in proptest::collection::vec((0usize..40, 0usize..30, 1.0f64..5.0), 0..3),
+            seed in any::<u64>(),
+            (w, h) in (1usize..40, 1usize..30),
+            theta in -0.1f64..0.1,
+            level in 0.3f32..1.0,
+        ) {
+            // Drops of random sizes over a random texture (a brighter
+            // disc in the frame), the earlier frame a noisy copy.
+            let mut mask = vec![0u8; w * h];
+            let mut frame: Vec<u8> = (0..3 * w * h)
+                .map(|i| (seed.wrapping_mul(i as u64 + 1).rotate_left(17) % 200) as u8)
+                .collect();
+            let prev: Vec<u8> = frame
+                .iter()
+                .enumerate()
+                .map(|(i, &v)| v.wrapping_add((seed >> (i % 50)) as u8 % 9))
+                .collect();
+            for &(cx, cy, r) in &spots {
+                for i in 0..w * h {
+                    let (x, y) = ((i % w) as f64, (i / w) as f64);
+                    let d = ((x - cx as f64).powi(2) + (y - cy as f64).powi(2)).sqrt();
+                    if d <= r {
+                        mask[i] = 1;
+                    }
+                    if d <= r + 1.5 {
+                        for v in &mut frame[3 * i..3 * i + 3] {
+                            *v = v.saturating_add(60);
+                        }
+                    }
+                }
+            }
+            let mut forbid = vec![0u8; w * h];
+            for &(cx, cy, r) in &forbid_spots {
+                for (i, f) in forbid.iter_mut().enumerate() {
+                    let (x, y) = ((i % w) as f64, (i / w) as f64);
+                    *f |= u8::from((x - cx as f64).powi(2) + (y - cy as f64).powi(2) <= r * r);
+                }
+            }
+            let map = PanMap::new(theta, 30.0, w as f64 / 2.0, h as f64 / 2.0);
+            let behind = Behind { prev: &prev, to_prev: &map, scale: 1.1 };
+            let mut scratch = vec![0u8; w * h];
+            let (mut got, mut want) = (mask.clone(), mask.clone());
+            trim_half_contrast_rim(&mut got, &frame, behind, &mut scratch, (w, h));
+            trim_by_definition(&mut want, &frame, behind, (w, h));
+            prop_assert_eq!(&got, &want);
+            grow_by_colour(&mut got, &frame, behind, level, &forbid, &mut scratch, (w, h));
+            grow_by_definition(&mut want, &frame, behind, level, &forbid, (w, h));
+            prop_assert_eq!(&got, &want);
+        }
+
+        #[test]
         fn warping_by_no_pan_is_the_identity(bits in proptest::collection::vec(any::<bool>(), 24 * 16)) {
             let src: Vec<u8> = bits.iter().map(|&b| if b { 255 } else { 0 }).collect();
             let map = PanMap::new(0.0, 30.0, 11.5, 7.5);
@@ -594,6 +743,83 @@ mod tests {
     }
 
     /// A disc of radius `r` about (cx, cy) in a `w`-wide mask of `n` pixels.
+    /// [`trim_half_contrast_rim`] a pixel at a time, as first written.
+    fn trim_by_definition(
+        mask: &mut [u8],
+        frame: &[u8],
+        behind: Behind<'_>,
+        (w, h): (usize, usize),
+    ) {
+        let mut inner = mask.to_vec();
+        crate::pipeline::morphology::erode(&mut inner, w, h, 1);
+        let contrast = |i: usize| {
+            behind
+                .at(i % w, i / w, w, h)
+                .map(|s| l1(&frame[3 * i..3 * i + 3], &s))
+        };
+        for y in 1..h.saturating_sub(1) {
+            for x in 1..w - 1 {
+                let i = y * w + x;
+                if mask[i] == 0 || inner[i] != 0 {
+                    continue;
+                }
+                let Some(here) = contrast(i) else {
+                    continue;
+                };
+                let most = morphology::neighbours8(i, w)
+                    .into_iter()
+                    .filter(|&j| inner[j] != 0)
+                    .filter_map(contrast)
+                    .fold(0.0f32, f32::max);
+                if here < HALF_CONTRAST * most {
+                    mask[i] = 0;
+                }
+            }
+        }
+    }
+
+    /// [`grow_by_colour`] a pixel at a time, as first written.
+    fn grow_by_definition(
+        mask: &mut [u8],
+        frame: &[u8],
+        behind: Behind<'_>,
+        level: f32,
+        forbid: &[u8],
+        (w, h): (usize, usize),
+    ) {
+        for _ in 0..GROW_STEPS {
+            let mut grown = mask.to_vec();
+            crate::pipeline::morphology::dilate(&mut grown, w, h, 1);
+            for y in 1..h.saturating_sub(1) {
+                for x in 1..w - 1 {
+                    let i = y * w + x;
+                    if grown[i] == 0 || mask[i] != 0 || forbid[i] != 0 {
+                        continue;
+                    }
+                    let Some(s) = behind.at(x, y, w, h) else {
+                        continue;
+                    };
+                    let Some(glass) = morphology::neighbours8(i, w)
+                        .iter()
+                        .filter(|&&j| mask[j] == 1)
+                        .map(|&j| &frame[3 * j..3 * j + 3])
+                        .max_by(|a, b| l1(a, &s).total_cmp(&l1(b, &s)))
+                    else {
+                        continue;
+                    };
+                    let glass = [glass[0] as f32, glass[1] as f32, glass[2] as f32];
+                    let here = &frame[3 * i..3 * i + 3];
+                    if l1(here, &glass) + JOIN_MARGIN_L1 * level < l1(here, &s) {
+                        mask[i] = 2;
+                    }
+                }
+            }
+            for m in mask.iter_mut() {
+                *m = u8::from(*m != 0);
+            }
+        }
+    }
+
     fn disc(w: usize, n: usize, (cx, cy): (f64, f64), r: f64) -> Vec<u8> {
         (0..n)
             .map(|i| {

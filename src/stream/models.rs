@@ -15,8 +15,9 @@ use super::buffers::{abs_diff_box_means, box3_in_place, warp_rgb};
 use super::fill;
 use super::glass;
 use super::masks::{
-    Behind, any_set, drop_touched_regions, fraction_set, grow_by_colour, label_scratch, movers_of,
-    region_any, region_for_each, trim_half_contrast_rim, warp_nearest, warp_nearest_f32_where,
+    Behind, drop_touched_regions, for_each_set, for_each_set_mut, fraction_set, grow_by_colour,
+    label_scratch, movers_of, region_any, region_for_each, trim_half_contrast_rim, warp_nearest,
+    warp_nearest_f32_where,
 };
 use super::scene::{self, MOVING_L1, SceneModel};
 use super::{FrameOutput, FrameStatus, ResetReason, min_mover_pixels};
@@ -276,7 +277,8 @@ impl Models {
         }
         self.positions = vec![a, b];
         self.ghost.fill(0);
-        self.vote_glass(rotated, reference, 1.0 / gain, theta, 0.0);
+        let level = glass::brightness_level(rotated);
+        self.vote_glass(rotated, reference, 1.0 / gain, (theta, 0.0), level);
         // No glass mask is made from one pair: the next frame's votes judge
         // their twins by the evidence alone.
         self.ghost.fill(0);
@@ -289,14 +291,15 @@ impl Models {
     /// the previous one (`prev`, at `prev_angle`, brightness times
     /// `prev_scale` to match); `self.glass` holds the pixels where something
     /// arrived ([`glass::PairMeasurements::arrived`]), `self.ghost` the
-    /// previous frame's glass mask (0/1; all 0 for a chain's first pair).
+    /// previous frame's glass mask (0/1; all 0 for a chain's first pair);
+    /// `level` is the frame's [`glass::brightness_level`].
     fn vote_glass(
         &mut self,
         frame: &[u8],
         prev: &[u8],
         prev_scale: f32,
-        angle: f64,
-        prev_angle: f64,
+        (angle, prev_angle): (f64, f64),
+        level: f32,
     ) {
         let (w, h) = (self.w, self.h);
         // The earlier frame's glass is its mask (`ghost` on entry), not the
@@ -332,7 +335,7 @@ impl Models {
         // `ghost` holds where the views agree at this very pixel, before
         // the smoothing spreads a drop's difference onto the scene around
         // it ([`trim_agreeing_rim`]).
-        let agree = glass::AGREE_L1 * glass::brightness_level(frame);
+        let agree = glass::AGREE_L1 * level;
         for (a, &r) in self.ghost.iter_mut().zip(&self.registered) {
             *a = u8::from(r < agree);
         }
@@ -342,7 +345,6 @@ impl Models {
         // later frame's pixel that sees what the earlier frame saw here.
         // The twins' differences are read only where this pixel's own
         // difference is large enough to count ([`glass::needs_twin`]).
-        let level = glass::brightness_level(frame);
         warp_nearest_f32_where(
             &self.registered,
             &from_prev,
@@ -465,7 +467,9 @@ impl Models {
             *a |= o;
         }
         let prev = std::mem::take(&mut self.positions[j].last);
-        self.vote_glass(cur, &prev, gain / prev_gain, angle, prev_angle);
+        // The frame's brightness, measured once for every test it scales.
+        let level = glass::brightness_level(cur);
+        self.vote_glass(cur, &prev, gain / prev_gain, (angle, prev_angle), level);
         self.positions[j].last = prev;
         glass::glass_mask(&self.evidence, &mut self.glass);
         trim_agreeing_rim(&mut self.glass, &self.ghost, &mut self.protect, w, h);
@@ -496,7 +500,7 @@ impl Models {
             &mut self.glass,
             cur,
             behind,
-            glass::brightness_level(cur),
+            level,
             &self.ghost,
             &mut self.protect,
             (w, h),
@@ -582,10 +586,14 @@ impl Models {
             .zip(doubtful.chunks_exact(w))
             .zip(self.protect.chunks_exact(w).zip(self.valid.chunks_exact(w)))
         {
+            // The whole row, without an early exit: it vectorises.
             *wanted = d
                 .iter()
                 .zip(g.iter().zip(v))
-                .any(|(&d, (&g, &v))| d != 0 && (g != 0 || v == 0));
+                .fold(0u8, |any, (&d, (&g, &v))| {
+                    any | (u8::from(d != 0) & (u8::from(g != 0) | u8::from(v == 0)))
+                })
+                != 0;
         }
         scene::disagreement_on_rows(
             cur,
@@ -595,17 +603,8 @@ impl Models {
             &on_glass_rows,
             &mut self.same,
         );
-        // Rows without a doubtful pixel skipped whole (the mask is mostly
-        // empty).
-        for (i, d) in doubtful
-            .chunks_exact_mut(w)
-            .enumerate()
-            .filter(|(_, row)| any_set(row))
-            .flat_map(|(y, row)| (y * w..).zip(row))
-        {
-            if *d == 0 {
-                continue;
-            }
+        // Only the doubtful pixels are visited (the mask is mostly empty).
+        for_each_set_mut(&mut doubtful, w, |i, d| {
             let on_glass = self.protect[i] != 0 || self.valid[i] == 0;
             let differs = if on_glass {
                 self.same[i] > MOVING_L1
@@ -615,7 +614,7 @@ impl Models {
                 self.disagree[i] != 0
             };
             *d = u8::from(differs);
-        }
+        });
         // The last frame's objects at the scene points they held (step 3),
         // less those this frame shows were never there.
         let mut before_still = last_objects.clone();
@@ -623,7 +622,7 @@ impl Models {
             &mut last_objects,
             StillInputs {
                 registered: &self.registered,
-                agree: glass::AGREE_L1 * glass::brightness_level(cur),
+                agree: glass::AGREE_L1 * level,
                 disagree: &self.disagree,
                 glass: &self.glass,
             },
@@ -840,10 +839,12 @@ fn keep_regions_objects_reach(
 /// drop could hide whole. An earlier object's protection does not stand on
 /// the glass but near such an object: a larger one, gone on under the drop,
 /// shows the rest of itself beside it, found as this frame's object.
+/// (Bitwise, without a branch: the frame's loop over it vectorises.)
+#[inline(always)]
 fn protected(recent: u8, doubt: bool, on_glass: bool, near_hidable: bool) -> bool {
-    let earlier = recent > 0 && recent < RECENT_FRAMES;
-    let lifted = earlier && on_glass && !near_hidable;
-    (recent > 0 && !lifted) || doubt
+    let earlier = (recent > 0) & (recent < RECENT_FRAMES);
+    let lifted = earlier & on_glass & !near_hidable;
+    ((recent > 0) & !lifted) | doubt
 }
 
 /// Clears the regions (8-connected) of `objects` (0/1: the last frame's
@@ -1066,22 +1067,14 @@ fn mark_ghosts(g: GhostInputs<'_>, candidates: &[u8], ghost: &mut [u8]) {
     let (w, h) = g.size;
     let scale = g.gain / g.other.last_gain;
     ghost.fill(0);
-    // Rows without a candidate skipped whole (the mask is mostly empty).
-    let rows = ghost.chunks_exact_mut(w).zip(candidates.chunks_exact(w));
-    for (i, (o, &d)) in rows
-        .enumerate()
-        .filter(|(_, (_, c))| any_set(c))
-        .flat_map(|(y, (o, c))| (y * w..).zip(o.iter_mut().zip(c)))
-    {
-        if d == 0 {
-            continue;
-        }
+    // Only the candidates are visited (the mask is mostly empty).
+    for_each_set(candidates, |i| {
         let Some((sx, sy)) = g.to_other.apply((i % w) as f64, (i / w) as f64) else {
-            continue;
+            return;
         };
         let (sx, sy) = (sx.round(), sy.round());
         if !(sx >= 1.0 && sy >= 1.0 && sx < (w - 1) as f64 && sy < (h - 1) as f64) {
-            continue;
+            return;
         }
         let s = sy as usize * w + sx as usize;
         let around = [
@@ -1096,7 +1089,7 @@ fn mark_ghosts(g: GhostInputs<'_>, candidates: &[u8], ghost: &mut [u8]) {
             s + w + 1,
         ];
         if g.other_moving[s] != 0 {
-            continue;
+            return;
         }
         let mut excess = 0.0;
         for c in 0..3 {
@@ -1107,8 +1100,8 @@ fn mark_ghosts(g: GhostInputs<'_>, candidates: &[u8], ghost: &mut [u8]) {
             let v = g.frame[3 * i + c] as f32;
             excess += (v - hi).max(lo - v).max(0.0);
         }
-        *o = u8::from(excess <= GHOST_AGREE_L1);
-    }
+        ghost[i] = u8::from(excess <= GHOST_AGREE_L1);
+    });
 }
 
 /// Splits the regions (8-connected) of `moving` (0/1) into objects and
@@ -1230,6 +1223,20 @@ mod tests {
         let mut want = GrayImage::new(1, 1);
         crate::pipeline::write_mask(&mut want, &mask, w as u32, h as u32);
         assert_eq!(mask_image(&mask, w, h), want);
+    }
+
+    /// The bitwise protection test is the logical one, at every input.
+    #[test]
+    fn protection_is_its_logical_definition() {
+        for recent in 0..=u8::MAX {
+            for bits in 0..8u8 {
+                let (doubt, on_glass, near) = (bits & 1 != 0, bits & 2 != 0, bits & 4 != 0);
+                let earlier = recent > 0 && recent < RECENT_FRAMES;
+                let lifted = earlier && on_glass && !near;
+                let want = (recent > 0 && !lifted) || doubt;
+                assert_eq!(protected(recent, doubt, on_glass, near), want);
+            }
+        }
     }
 
     #[test]
