@@ -308,8 +308,14 @@ impl Models {
         // in a gap would vote glass-like on the drop's difference: a false
         // drop one pan away from the real one, hiding its only clean view.
         let (to_prev, from_prev) = (self.map(prev_angle - angle), self.map(angle - prev_angle));
+        // Only whether the twin's evidence reaches glass::GLASS_AT counts
+        // (glass::update_evidence): the earlier frame's glass as that value,
+        // 0 elsewhere, is a sparse mask, whose warp passes most of the frame
+        // by (a nearest warp maps 0 to 0, so thresholding after it is the
+        // same).
         for (g, &e) in self.ghost.iter_mut().zip(&self.evidence) {
-            *g = if *g != 0 { e.max(glass::GLASS_AT) } else { e };
+            let held = (*g != 0) | (e >= glass::GLASS_AT);
+            *g = if held { glass::GLASS_AT } else { 0 };
         }
         warp_nearest(&self.ghost, &to_prev, w, h, &mut self.protect);
         // Unregistered: the same sensor pixel.
@@ -616,9 +622,9 @@ impl Models {
             *d = u8::from(differs);
         });
         // The last frame's objects at the scene points they held (step 3),
-        // less those this frame shows were never there.
-        let mut before_still = last_objects.clone();
-        drop_still_regions(
+        // less those this frame shows were never there (`ghosts`: their
+        // pixels).
+        let ghosts = drop_still_regions(
             &mut last_objects,
             StillInputs {
                 registered: &self.registered,
@@ -631,15 +637,15 @@ impl Models {
         );
         // A drop no object comes near hides none: what differs on it is
         // the drop's refracted view of something elsewhere.
-        let mut objects = last_objects.clone();
-        for (o, &m) in objects.iter_mut().zip(&self.moving) {
-            *o |= m;
+        // (`protect` is scratch from here to step 6.)
+        for ((o, &l), &m) in self.protect.iter_mut().zip(&last_objects).zip(&self.moving) {
+            *o = l | m;
         }
         drop_doubts_far_from_objects(
             &mut doubtful,
             &self.glass,
             &mut doubt_ring,
-            &mut objects,
+            &mut self.protect,
             &mut self.labels,
             (w, h),
         );
@@ -652,12 +658,11 @@ impl Models {
         std::mem::swap(&mut self.recent_moving, &mut self.protect);
         // The last frame's objects this frame shows were never there are
         // not protected either (the recent protection holds them, grown).
-        let mut ghosts = std::mem::take(&mut before_still);
-        for (g, &l) in ghosts.iter_mut().zip(&last_objects) {
-            *g &= 1 - l;
-        }
-        if ghosts.contains(&1) {
-            self.protect.copy_from_slice(&ghosts);
+        if !ghosts.is_empty() {
+            self.protect.fill(0);
+            for &i in &ghosts {
+                self.protect[i] = 1;
+            }
             morphology::dilate(&mut self.protect, w, h, PROTECT_MARGIN_PX);
             let mut kept = last_objects.clone();
             morphology::dilate(&mut kept, w, h, PROTECT_MARGIN_PX);
@@ -681,7 +686,7 @@ impl Models {
         // whole: a larger one under a drop shows the rest of itself beside
         // it, found as this frame's object (margin and all). Off the glass
         // the margin stands (this frame may see the object there unfound).
-        let mut hidable = last_objects.clone();
+        let mut hidable = last_objects;
         drop_objects_no_drop_hides(&mut hidable, &self.glass, &mut self.labels, (w, h));
         let mut hidable_margin = hidable.clone();
         morphology::dilate(&mut hidable_margin, w, h, PROTECT_MARGIN_PX);
@@ -701,9 +706,8 @@ impl Models {
         // The objects of this frame and of the last one, at the scene points
         // they held, may go on under a drop beside them.
         // (The last frame's, only those a drop beside them could hide whole.)
-        near_glass.copy_from_slice(&hidable);
-        for (t, &m) in near_glass.iter_mut().zip(&self.moving) {
-            *t |= m;
+        for ((t, &o), &m) in near_glass.iter_mut().zip(&hidable).zip(&self.moving) {
+            *t = o | m;
         }
         keep_regions_objects_reach(
             &mut to_fill,
@@ -722,11 +726,22 @@ impl Models {
         let mut unknown = std::mem::take(&mut self.protect);
         unknown.fill(0);
         // The view's objects, less those found above to be ghosts.
-        let mut view_moving = self.positions[j].foreground.clone();
-        if ghosts.contains(&1) {
+        // (Borrowed as it is when there are none, as in most frames.)
+        let mut view_moving = std::borrow::Cow::Borrowed(&self.positions[j].foreground[..]);
+        if !ghosts.is_empty() {
+            let mut ghost_mask = vec![0u8; w * h];
+            for &i in &ghosts {
+                ghost_mask[i] = 1;
+            }
             let mut at_view = vec![0u8; w * h];
-            warp_nearest(&ghosts, &self.map(angle - prev_angle), w, h, &mut at_view);
-            drop_touched_regions(&mut view_moving, &at_view, &mut self.labels, w, h);
+            warp_nearest(
+                &ghost_mask,
+                &self.map(angle - prev_angle),
+                w,
+                h,
+                &mut at_view,
+            );
+            drop_touched_regions(view_moving.to_mut(), &at_view, &mut self.labels, w, h);
         }
         let other = &self.positions[j];
         fill::fill_from_view(
@@ -947,12 +962,14 @@ struct StillInputs<'a> {
 /// [`GHOST_REGION_FRACTION`] of the region's pixels or more: nothing moved
 /// there, the last frame's object was its model's ghost. (An object that
 /// stayed disagrees with the model; one that left, with the last frame.)
+/// Returns the pixels cleared (a few, if any: no mask of them is made).
 fn drop_still_regions(
     last: &mut [u8],
     t: StillInputs<'_>,
     labels: &mut Vec<u32>,
     (w, h): (usize, usize),
-) {
+) -> Vec<usize> {
+    let mut cleared = Vec::new();
     let blobs = label_scratch(last, w, h, labels);
     // Each region's pixels lie in its box: only the boxes are visited.
     for (k, b) in blobs.iter().enumerate() {
@@ -965,10 +982,14 @@ fn drop_still_regions(
             }
         });
         if n > 0 && still as f64 >= GHOST_REGION_FRACTION * n as f64 {
-            region_for_each(labels, b, id, w, |i| last[i] = 0);
+            region_for_each(labels, b, id, w, |i| {
+                last[i] = 0;
+                cleared.push(i);
+            });
         }
     }
     label::clear(labels, &blobs, w);
+    cleared
 }
 
 /// Values from this on may be clipped: the sensor saw this much or more.
@@ -1521,7 +1542,12 @@ mod tests {
             glass: &glass,
         };
         let before = last.clone();
-        drop_still_regions(&mut last, t, &mut Vec::new(), (w, h));
+        let mut cleared = drop_still_regions(&mut last, t, &mut Vec::new(), (w, h));
+        cleared.sort_unstable();
+        let want: Vec<usize> = (0..w * h)
+            .filter(|&i| before[i] != 0 && last[i] == 0)
+            .collect();
+        assert_eq!(cleared, want, "the pixels cleared are returned");
         for i in 0..w * h {
             assert_eq!(
                 last[i],
