@@ -62,6 +62,29 @@ pub fn dilate(mask: &mut [u8], w: usize, h: usize, n: u32) {
     square_pass(mask, w, h, n as usize, false);
 }
 
+/// A box `(x0, y0, x1, y1)` (inclusive) of a mask's pixels.
+pub type Bounds = (usize, usize, usize, usize);
+
+/// [`dilate`] of a mask whose set pixels all lie in `bounds` (as
+/// [`set_bounds`] finds them, or any box that holds them), without the
+/// pass over the mask that finds them: a chain of dilations of one mask
+/// finds them once. Outside the box every pixel is zero, as it is outside
+/// the set pixels' own box, so the dilation is the same. Returns the box
+/// grown by `n` (cut at the frame), which holds the result's set pixels.
+pub fn dilate_within(mask: &mut [u8], w: usize, h: usize, n: u32, bounds: Bounds) -> Bounds {
+    let n = n as usize;
+    if n > 0 && !mask.is_empty() {
+        square_pass_in(mask, w, h, n, false, bounds);
+    }
+    let (x0, y0, x1, y1) = bounds;
+    (
+        x0.saturating_sub(n),
+        y0.saturating_sub(n),
+        (x1 + n).min(w - 1),
+        (y1 + n).min(h - 1),
+    )
+}
+
 /// `n` 3×3 erosions or dilations at once: n 3×3 squares add up to one
 /// (2n+1)×(2n+1) square, which is separable, so two passes (a row window,
 /// then a column window) replace 2n. Windows are cut at the border, as in
@@ -74,15 +97,22 @@ pub fn dilate(mask: &mut [u8], w: usize, h: usize, n: u32) {
 /// of bytes) nor an erosion of the box's own pixels (a window that
 /// reaches beyond the grown box reaches beyond the frame, where it is cut
 /// anyway). Rows of zeros are skipped in both passes.
-#[multiversion(targets("x86_64+avx2+fma"))]
 fn square_pass(mask: &mut [u8], w: usize, h: usize, n: usize, erode: bool) {
     if n == 0 || mask.is_empty() {
         return;
     }
     // No set pixel: both operations give the empty mask it already is.
-    let Some((x0, y0, x1, y1)) = set_bounds(mask, w) else {
+    let Some(bounds) = set_bounds(mask, w) else {
         return;
     };
+    square_pass_in(mask, w, h, n, erode, bounds);
+}
+
+/// [`square_pass`] of a mask whose set pixels lie in `(x0, y0, x1, y1)`;
+/// `n` > 0.
+#[multiversion(targets("x86_64+avx2+fma"))]
+fn square_pass_in(mask: &mut [u8], w: usize, h: usize, n: usize, erode: bool, bounds: Bounds) {
+    let (x0, y0, x1, y1) = bounds;
     let (rx0, ry0) = (x0.saturating_sub(n), y0.saturating_sub(n));
     let (rx1, ry1) = ((x1 + n + 1).min(w), (y1 + n + 1).min(h));
     let (rw, rh) = (rx1 - rx0, ry1 - ry0);
@@ -146,7 +176,7 @@ fn any_set(row: &[u8]) -> bool {
 
 /// The bounding box `(x0, y0, x1, y1)` (inclusive) of the non-zero pixels
 /// of a mask `w` wide; `None` if there are none.
-fn set_bounds(mask: &[u8], w: usize) -> Option<(usize, usize, usize, usize)> {
+pub fn set_bounds(mask: &[u8], w: usize) -> Option<(usize, usize, usize, usize)> {
     let mut bounds: Option<(usize, usize, usize, usize)> = None;
     for (y, row) in mask.chunks_exact(w).enumerate() {
         if !any_set(row) {
@@ -344,6 +374,45 @@ mod tests {
             let mut got = bits;
             square_pass(&mut got, w, h, n as usize, erode);
             proptest::prop_assert_eq!(got, want);
+        }
+
+        /// A dilation within a box that holds the set pixels (theirs, or a
+        /// larger one) is the plain one, and the box it returns holds the
+        /// result's.
+        #[test]
+        fn a_dilation_within_known_bounds_is_the_plain_one(
+            blocks in proptest::collection::vec((0usize..29, 0usize..19, 1usize..6, 1usize..6, 1u8..=255), 1..4),
+            n in 0u32..7,
+            (w, h) in (1usize..29, 1usize..19),
+            loose in (0usize..4, 0usize..4, 0usize..4, 0usize..4),
+        ) {
+            let mut bits = vec![0u8; w * h];
+            for (x0, y0, bw, bh, v) in blocks {
+                for y in y0.min(h - 1)..(y0 + bh).min(h) {
+                    for x in x0.min(w - 1)..(x0 + bw).min(w) {
+                        bits[y * w + x] = v;
+                    }
+                }
+            }
+            let (x0, y0, x1, y1) = set_bounds(&bits, w).expect("a set pixel");
+            let wider = (
+                x0.saturating_sub(loose.0),
+                y0.saturating_sub(loose.1),
+                (x1 + loose.2).min(w - 1),
+                (y1 + loose.3).min(h - 1),
+            );
+            let mut want = bits.clone();
+            dilate(&mut want, w, h, n);
+            for bounds in [(x0, y0, x1, y1), wider] {
+                let mut got = bits.clone();
+                let grown = dilate_within(&mut got, w, h, n, bounds);
+                proptest::prop_assert_eq!(&got, &want);
+                let (gx0, gy0, gx1, gy1) = set_bounds(&got, w).expect("a set pixel");
+                proptest::prop_assert!(grown.0 <= gx0 && grown.1 <= gy0 && grown.2 >= gx1 && grown.3 >= gy1);
+                if bounds == (x0, y0, x1, y1) {
+                    proptest::prop_assert_eq!(grown, (gx0, gy0, gx1, gy1));
+                }
+            }
         }
 
         #[test]

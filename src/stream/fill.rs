@@ -74,7 +74,7 @@ pub fn fill_from_view(
             counts.unknown += 1;
             continue;
         };
-        let s = sy.round() as usize * w + sx.round() as usize;
+        let s = round_index(sy) * w + round_index(sx);
         if view.moving[s] != 0 {
             counts.kept += 1;
             continue;
@@ -91,6 +91,15 @@ pub fn fill_from_view(
         counts.filled += 1;
     }
     counts
+}
+
+/// `v.round() as usize` for a `v` in `0.0..2^52`, without the call into
+/// libm that `f64::round` is: `v − ⌊v⌋` is exact there, and rounding half
+/// away from zero rounds a positive value up from a fraction of a half.
+#[inline(always)]
+fn round_index(v: f64) -> usize {
+    let down = v as usize;
+    down + usize::from(v - down as f64 >= 0.5)
 }
 
 /// The indices of `mask`'s nonzero bytes, in order. The masks are mostly
@@ -272,28 +281,39 @@ pub fn inpaint_harmonic(img: &mut [u8], unknown: &mut [u8], w: usize, h: usize) 
 }
 
 /// [`crate::pipeline::removal::inpaint`] of the holes (`holes`: the set
-/// pixels of `unknown`, in order; cleared), over their bounding box grown
-/// by a pixel only: it holds every neighbour in the frame of a hole, so
-/// the rings, their order and their values are those of the whole frame's,
-/// without a pass over it.
+/// pixels of `unknown`, in order; cleared), band by band: a band is a run
+/// of rows that hold holes, with no hole in the row before or after it, so
+/// no hole of one band touches one of another (the rings of each are its
+/// own). Each band is inpainted over its bounding box grown by a pixel,
+/// which holds every neighbour in the frame of its holes: the rings, their
+/// order and their values are those of the whole frame's, without a pass
+/// over it.
 fn inpaint_around(img: &mut [u8], unknown: &mut [u8], holes: &[usize], w: usize, h: usize) {
-    let (Some(&first), Some(&last)) = (holes.first(), holes.last()) else {
-        return;
-    };
-    let (x_lo, x_hi) = holes.iter().fold((w, 0), |(lo, hi), &i| {
-        let x = i % w;
-        (lo.min(x), hi.max(x))
-    });
-    let (x0, y0) = (x_lo.saturating_sub(1), (first / w).saturating_sub(1));
-    let (x1, y1) = ((x_hi + 2).min(w), (last / w + 2).min(h));
-    let (ww, wh) = (x1 - x0, y1 - y0);
-    let mut window = vec![0u8; ww * wh];
-    for (row, y) in window.chunks_exact_mut(ww).zip(y0..y1) {
-        row.copy_from_slice(&unknown[y * w + x0..y * w + x1]);
-    }
-    crate::pipeline::removal::inpaint_window(img, w, &mut window, (x0, y0, ww, wh));
-    for (row, y) in window.chunks_exact(ww).zip(y0..y1) {
-        unknown[y * w + x0..y * w + x1].copy_from_slice(row);
+    let mut rest = holes;
+    while let Some(&first) = rest.first() {
+        // The band ends where a row without holes follows its last one.
+        let mut end = 1;
+        while end < rest.len() && rest[end] / w <= rest[end - 1] / w + 1 {
+            end += 1;
+        }
+        let (band, later) = rest.split_at(end);
+        rest = later;
+        let last = band[band.len() - 1];
+        let (x_lo, x_hi) = band.iter().fold((w, 0), |(lo, hi), &i| {
+            let x = i % w;
+            (lo.min(x), hi.max(x))
+        });
+        let (x0, y0) = (x_lo.saturating_sub(1), (first / w).saturating_sub(1));
+        let (x1, y1) = ((x_hi + 2).min(w), (last / w + 2).min(h));
+        let (ww, wh) = (x1 - x0, y1 - y0);
+        let mut window = vec![0u8; ww * wh];
+        for &i in band {
+            window[(i / w - y0) * ww + i % w - x0] = 1;
+        }
+        crate::pipeline::removal::inpaint_window(img, w, &mut window, (x0, y0, ww, wh));
+        for &i in band {
+            unknown[i] = window[(i / w - y0) * ww + i % w - x0];
+        }
     }
 }
 
@@ -447,6 +467,30 @@ mod tests {
             crate::pipeline::removal::inpaint(&mut want, &mut want_unknown, w, h);
             proptest::prop_assert_eq!(got, want);
             proptest::prop_assert_eq!(got_unknown, want_unknown);
+        }
+    }
+
+    #[test]
+    fn an_index_rounds_as_f64_round_does() {
+        let below_half = 0.5f64.next_down();
+        let mut values = vec![
+            0.0,
+            below_half,
+            0.5,
+            1.5,
+            2.5,
+            1279.5,
+            1279.0 + below_half,
+            719.49,
+        ];
+        values.extend((0..20_000).map(|k| k as f64 * 0.0637 + 1e-9 * (k % 7) as f64));
+        values.extend(
+            (0..2000)
+                .map(|k| k as f64 + 0.5)
+                .flat_map(|v| [v.next_down(), v, v.next_up()]),
+        );
+        for v in values {
+            assert_eq!(round_index(v), v.round() as usize, "{v:e}");
         }
     }
 

@@ -521,16 +521,27 @@ impl Models {
         // The glass is final: grown by every distance a later step needs,
         // each from the one before (square dilations add up), instead of
         // each from the glass.
-        let near_source = dilated(&self.glass, fill::SOURCE_MARGIN_PX, (w, h));
+        // (The glass's bounds found once, each dilation's grown from them.)
+        let mut bounds = morphology::set_bounds(&self.glass, w);
+        let near_source = dilated(&self.glass, fill::SOURCE_MARGIN_PX, (w, h), &mut bounds);
         self.protect.copy_from_slice(&near_source);
-        morphology::dilate(&mut self.protect, w, h, RIM_PX - fill::SOURCE_MARGIN_PX);
-        let inpaint_reach = dilated(&self.protect, FILL_DILATION_PX - RIM_PX, (w, h));
+        if let Some(b) = bounds.as_mut() {
+            let by = RIM_PX - fill::SOURCE_MARGIN_PX;
+            *b = morphology::dilate_within(&mut self.protect, w, h, by, *b);
+        }
+        let inpaint_reach = dilated(
+            &self.protect,
+            FILL_DILATION_PX - RIM_PX,
+            (w, h),
+            &mut bounds,
+        );
         let fill_ring = dilated(
             &inpaint_reach,
             fill::FILL_RING_PX - FILL_DILATION_PX,
             (w, h),
+            &mut bounds,
         );
-        let mut doubt_ring = dilated(&fill_ring, 1, (w, h));
+        let mut doubt_ring = dilated(&fill_ring, 1, (w, h), &mut bounds);
         for (((m, weak), &d), &g) in self
             .moving
             .iter_mut()
@@ -812,10 +823,18 @@ const _: () = assert!(
         && FILL_DILATION_PX <= fill::FILL_RING_PX
 );
 
-/// `mask` (`w`×`h`) dilated `by` times more, as a new mask.
-fn dilated(mask: &[u8], by: u32, (w, h): (usize, usize)) -> Vec<u8> {
+/// `mask` (`w`×`h`) dilated `by` times more, as a new mask; `bounds` hold
+/// its set pixels (`None`: it has none), then the new mask's.
+fn dilated(
+    mask: &[u8],
+    by: u32,
+    (w, h): (usize, usize),
+    bounds: &mut Option<morphology::Bounds>,
+) -> Vec<u8> {
     let mut out = mask.to_vec();
-    morphology::dilate(&mut out, w, h, by);
+    if let Some(b) = bounds.as_mut() {
+        *b = morphology::dilate_within(&mut out, w, h, by, *b);
+    }
     out
 }
 
