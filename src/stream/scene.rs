@@ -99,7 +99,14 @@ impl Samples<'_> {
     }
 }
 
-/// [`Samples::scores`].
+/// Angles whose sums [`scores_of`] runs side by side, one a lane.
+const LANES: usize = 4;
+
+/// [`Samples::scores`]. Per sample row, each angle's terms go into one
+/// lane of a row of lanes first (the blends, no sum carried from sample to
+/// sample), then four angles' sums add a row's terms at once, lane by
+/// lane in the samples' order: each sum the same chain of additions as
+/// one angle alone, kept in registers.
 #[multiversion(targets("x86_64+avx2+fma"))]
 fn scores_of<'a>(samples: Samples<'a>, focal_px: f64, deltas: &[f64]) -> Vec<Option<f64>> {
     let Samples {
@@ -127,8 +134,14 @@ fn scores_of<'a>(samples: Samples<'a>, focal_px: f64, deltas: &[f64]) -> Vec<Opt
     // is taken (not skipped), its grey c and c².
     let mut taken = vec![false; columns.len()];
     let (mut grey, mut grey_squared) = (vec![0.0f64; columns.len()], vec![0.0f64; columns.len()]);
-    // Per angle: Σc², Σcm, Σm², samples.
-    let mut sums = vec![(0.0f64, 0.0f64, 0.0f64, 0usize); deltas.len()];
+    // Per sample of a row and angle (lane) of a group: what the sample
+    // adds to Σc² and its model's grey m, both 0 where it is not taken or
+    // leaves the model (adding +0 changes no sum: they start at +0).
+    let mut cc_terms = vec![[0.0f64; LANES]; columns.len()];
+    let mut m_terms = vec![[0.0f64; LANES]; columns.len()];
+    // Per group of angles, per lane: Σc², Σcm, Σm²; per angle, samples.
+    let mut sums = vec![[[0.0f64; LANES]; 3]; deltas.len().div_ceil(LANES)];
+    let mut counts = vec![0usize; deltas.len()];
     for y in (row_stride / 2..h).step_by(row_stride) {
         let (frame_row, skip_row) = (
             &frame[3 * y * w..3 * (y + 1) * w],
@@ -139,30 +152,83 @@ fn scores_of<'a>(samples: Samples<'a>, focal_px: f64, deltas: &[f64]) -> Vec<Opt
             let c = (p[0] as f32 + p[1] as f32 + p[2] as f32) as f64;
             (taken[i], grey[i], grey_squared[i]) = (skip_row[x] == 0, c, c * c);
         }
-        for (to_model, sum) in maps.iter().zip(sums.iter_mut()) {
-            let (mut cc, mut cm, mut mm, mut n) = *sum;
-            let row = to_model.row(y);
-            for c in (0..columns.len()).step_by(CHUNK) {
-                let (taps, got) = to_model.taps(c, row, (w, h));
-                for k in 0..got {
-                    let i = c + k;
-                    if !taken[i] || !taps.inside[k] {
-                        continue;
+        for (group, sum) in sums.iter_mut().enumerate() {
+            for lane in 0..LANES {
+                let a = group * LANES + lane;
+                let Some(to_model) = maps.get(a) else {
+                    // No angle in this lane: it adds nothing.
+                    for (t, m) in cc_terms.iter_mut().zip(m_terms.iter_mut()) {
+                        (t[lane], m[lane]) = (0.0, 0.0);
                     }
-                    let m = taps.blend(model, k);
-                    let m = (m[0] + m[1] + m[2]) as f64;
-                    cc += grey_squared[i];
-                    cm += grey[i] * m;
-                    mm += m * m;
-                    n += 1;
+                    continue;
+                };
+                let row = to_model.row(y);
+                let mut n = 0;
+                for c in (0..columns.len()).step_by(CHUNK) {
+                    if a == 0 {
+                        // The next sample row's model rows (a pan keeps
+                        // rows within a pixel or two) are on their way
+                        // while this one is blended: the rows a sample row
+                        // reads are too far apart for the hardware to
+                        // foresee.
+                        let next = y + row_stride;
+                        let x = columns[c];
+                        for r in next..(next + 2).min(h) {
+                            let from = 3 * (r * w + x);
+                            prefetch(model, from..from + 3 * (CHUNK * stride).min(w - x));
+                        }
+                    }
+                    let (taps, got) = to_model.taps(c, row, (w, h));
+                    for k in 0..got {
+                        let i = c + k;
+                        let (t, m) = if taken[i] && taps.inside[k] {
+                            n += 1;
+                            let m = taps.blend(model, k);
+                            (grey_squared[i], (m[0] + m[1] + m[2]) as f64)
+                        } else {
+                            (0.0, 0.0)
+                        };
+                        (cc_terms[i][lane], m_terms[i][lane]) = (t, m);
+                    }
+                }
+                counts[a] += n;
+            }
+            let [mut cc, mut cm, mut mm] = *sum;
+            for ((t, m), &c) in cc_terms.iter().zip(&m_terms).zip(&grey) {
+                for l in 0..LANES {
+                    cc[l] += t[l];
+                    cm[l] += c * m[l];
+                    mm[l] += m[l] * m[l];
                 }
             }
-            *sum = (cc, cm, mm, n);
+            *sum = [cc, cm, mm];
         }
     }
-    sums.into_iter()
-        .map(|(cc, cm, mm, n)| (n >= 64 && mm > 0.0).then(|| (cc - cm * cm / mm) / n as f64))
+    counts
+        .iter()
+        .enumerate()
+        .map(|(a, &n)| {
+            let [cc, cm, mm] = sums[a / LANES].map(|s| s[a % LANES]);
+            (n >= 64 && mm > 0.0).then(|| (cc - cm * cm / mm) / n as f64)
+        })
         .collect()
+}
+
+/// Asks the cache for the lines holding `data[range]` (a hint: it changes
+/// no result).
+#[inline(always)]
+fn prefetch<T>(data: &[T], range: std::ops::Range<usize>) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_MM_HINT_T0, _mm_prefetch};
+        let end = range.end.min(data.len());
+        for i in (range.start..end).step_by((64 / size_of::<T>()).max(1)) {
+            // SAFETY: a prefetch reads nothing; `i` is inside `data`.
+            unsafe { _mm_prefetch::<_MM_HINT_T0>(data.as_ptr().add(i).cast()) };
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (data, range);
 }
 
 /// The angle of `frame` relative to `model` (radians, the pan convention of
@@ -211,30 +277,26 @@ pub fn register(
         }
         best
     };
+    let mut scores = FineScores {
+        fine,
+        focal_px,
+        step,
+        half,
+        known: Vec::new(),
+    };
     let (k0, s0) = match grid_best(&coarse) {
         // Too few coarse samples (a small frame, much of it skipped): the
         // whole grid on the fine ones.
         None => grid_best(&fine)?,
         Some((k, _)) => {
-            // Fine scores of grid points, each taken once; the walk's
-            // first three (the point and its neighbours) in one pass.
-            let mut scores: Vec<Option<Option<f64>>> = vec![None; (2 * half + 1) as usize];
-            let first: Vec<i32> = (k - 1..=k + 1).filter(|k| k.abs() <= half).collect();
-            let angles: Vec<f64> = first.iter().map(|&k| angle(k)).collect();
-            for (&k, s) in first.iter().zip(fine.scores(focal_px, &angles)) {
-                scores[(k + half) as usize] = Some(s);
-            }
-            let mut at = |k: i32| -> Option<f64> {
-                if k.abs() > half {
-                    return None;
-                }
-                *scores[(k + half) as usize]
-                    .get_or_insert_with(|| fine.scores(focal_px, &[angle(k)])[0])
-            };
-            let (mut k, mut s) = (k, at(k));
+            // The walk's first three (the point and its neighbours) and the
+            // parabola's two around the point in one pass: the point is
+            // nearly always the walk's end.
+            scores.take(&[Grid(k - 1), Grid(k), Grid(k + 1), Left(k), Right(k)]);
+            let (mut k, mut s) = (k, scores.of(Grid(k)));
             loop {
                 let better = |t: Option<f64>| t.is_some_and(|t| s.is_none_or(|s| t < s));
-                let (left, right) = (at(k - 1), at(k + 1));
+                let (left, right) = (scores.of(Grid(k - 1)), scores.of(Grid(k + 1)));
                 let go = match (better(left), better(right)) {
                     (true, true) if right < left => 1,
                     (true, _) => -1,
@@ -243,19 +305,73 @@ pub fn register(
                 };
                 k += go;
                 s = if go < 0 { left } else { right };
+                scores.take(&[Grid(k - 1), Grid(k + 1), Left(k), Right(k)]);
             }
             (k, s?)
         }
     };
-    let d0 = k0 as f64 * step;
-    let h = step / 2.0;
-    let (Some(sl), Some(sr)) = (match fine.scores(focal_px, &[d0 - h, d0 + h])[..] {
-        [l, r] => (l, r),
-        _ => unreachable!("two angles, two scores"),
-    }) else {
-        return Some(d0);
+    scores.take(&[Left(k0), Right(k0)]);
+    let (Some(sl), Some(sr)) = (scores.of(Left(k0)), scores.of(Right(k0))) else {
+        return Some(k0 as f64 * step);
     };
-    Some(d0 + parabola_vertex(sl, s0, sr) * h)
+    Some(k0 as f64 * step + parabola_vertex(sl, s0, sr) * (step / 2.0))
+}
+
+/// An angle [`register`] scores on the fine samples: grid point k (k steps
+/// of a pixel), or half a step left or right of it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Probe {
+    Grid(i32),
+    Left(i32),
+    Right(i32),
+}
+use Probe::{Grid, Left, Right};
+
+/// The fine scores [`register`] took so far, each angle once, those
+/// wanted together in one pass over the samples.
+struct FineScores<'a> {
+    fine: Samples<'a>,
+    focal_px: f64,
+    /// One pixel's angle, and the grid's half-width in steps (grid points
+    /// beyond it have no score).
+    step: f64,
+    half: i32,
+    known: Vec<(Probe, Option<f64>)>,
+}
+
+impl FineScores<'_> {
+    fn angle(&self, probe: Probe) -> f64 {
+        match probe {
+            Grid(k) => k as f64 * self.step,
+            Left(k) => k as f64 * self.step - self.step / 2.0,
+            Right(k) => k as f64 * self.step + self.step / 2.0,
+        }
+    }
+
+    /// Scores the probes not yet known, all in one pass.
+    fn take(&mut self, probes: &[Probe]) {
+        let missing: Vec<Probe> = probes
+            .iter()
+            .copied()
+            .filter(|&p| !matches!(p, Grid(k) if k.abs() > self.half))
+            .filter(|p| self.known.iter().all(|(q, _)| q != p))
+            .collect();
+        if missing.is_empty() {
+            return;
+        }
+        let angles: Vec<f64> = missing.iter().map(|&p| self.angle(p)).collect();
+        let scores = self.fine.scores(self.focal_px, &angles);
+        self.known.extend(missing.into_iter().zip(scores));
+    }
+
+    /// The score of a probe taken before (`None` for grid points beyond
+    /// the grid, or where too few samples overlap).
+    fn of(&self, probe: Probe) -> Option<f64> {
+        self.known
+            .iter()
+            .find(|(q, _)| *q == probe)
+            .and_then(|&(_, s)| s)
+    }
 }
 
 /// The vertex of the parabola through (−1, a), (0, b), (1, c), clamped to
@@ -1129,6 +1245,77 @@ mod tests {
             fine.score(f, d0 + step / 2.0).unwrap(),
         );
         d0 + parabola_vertex(sl, s0, sr) * step / 2.0
+    }
+
+    /// The definition [`Samples::score`] is held to: one angle, its sums
+    /// over the samples in order, each model sample [`bilinear_at`] of the
+    /// point [`PanMap::apply`] gives.
+    ///
+    /// [`bilinear_at`]: super::super::buffers::bilinear_at
+    fn score_reference(samples: &Samples<'_>, f: f64, delta: f64) -> Option<f64> {
+        let (w, h) = samples.size;
+        let (cx, cy) = crate::pipeline::geometry::principal_point(w as u32, h as u32);
+        let map = PanMap::new(-delta, f, cx, cy);
+        let (mut cc, mut cm, mut mm, mut n) = (0.0f64, 0.0f64, 0.0f64, 0usize);
+        for y in (samples.row_stride / 2..h).step_by(samples.row_stride) {
+            for x in (samples.stride / 2..w).step_by(samples.stride) {
+                let i = y * w + x;
+                let Some((sx, sy)) = map
+                    .apply(x as f64, y as f64)
+                    .and_then(|(sx, sy)| super::super::buffers::inside(sx, sy, (w, h)))
+                else {
+                    continue;
+                };
+                if samples.skip[i] != 0 {
+                    continue;
+                }
+                let c = grey(samples.frame, i) as f64;
+                let m = super::super::buffers::bilinear_at(samples.model, (w, h), sx, sy);
+                let m = (m[0] + m[1] + m[2]) as f64;
+                cc += c * c;
+                cm += c * m;
+                mm += m * m;
+                n += 1;
+            }
+        }
+        (n >= 64 && mm > 0.0).then(|| (cc - cm * cm / mm) / n as f64)
+    }
+
+    proptest! {
+        #[test]
+        fn the_scores_of_many_angles_are_each_ones_definition_bit_for_bit(
+            seed in any::<u64>(),
+            shift in -3.0f64..3.0,
+            angles in 1usize..11,
+            strides in (1usize..5, 1usize..5),
+            skipped in 0u64..4,
+        ) {
+            let (w, h, f) = (61, 37, 150.0);
+            let model: Vec<f32> = textured(w, h, f, 0.0).iter().map(|&v| v as f32 * 0.9).collect();
+            let frame = textured(w, h, f, (shift / f).atan());
+            let mut rng = seed;
+            let skip: Vec<u8> = (0..w * h)
+                .map(|_| {
+                    rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                    u8::from((rng >> 33) % 4 < skipped)
+                })
+                .collect();
+            let samples = Samples {
+                frame: &frame,
+                model: &model,
+                skip: &skip,
+                size: (w, h),
+                stride: strides.0,
+                row_stride: strides.1,
+            };
+            // Some angles far enough for the samples to leave the model.
+            let deltas: Vec<f64> = (0..angles).map(|k| (k as f64 * 7.3 - 20.0) / f).collect();
+            let got = samples.scores(f, &deltas);
+            for (&d, got) in deltas.iter().zip(got) {
+                let want = score_reference(&samples, f, d);
+                prop_assert_eq!(got.map(f64::to_bits), want.map(f64::to_bits), "delta {}", d * f);
+            }
+        }
     }
 
     #[test]
