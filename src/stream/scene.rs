@@ -10,8 +10,11 @@ use multiversion::multiversion;
 /// Half-width of the search of a frame's angle around its position's
 /// model, degrees: well beyond a pan unit's repeatability (±0.15°).
 pub const REGISTRATION_RANGE_DEG: f64 = 0.4;
-/// Sample spacing of the registration, pixels.
+/// Sample spacing of the registration, pixels: along a row, and between
+/// sample rows (a pan moves the scene sideways, so the columns matter more
+/// than the rows).
 const REGISTRATION_STRIDE: usize = 4;
+const REGISTRATION_ROW_STRIDE: usize = 8;
 /// Learning rate of background pixels.
 pub const LEARN_RATE: f32 = 0.3;
 /// Learning rate of pixels that disagree with the model: a person standing
@@ -233,10 +236,9 @@ fn prefetch<T>(data: &[T], range: std::ops::Range<usize>) {
 
 /// The angle of `frame` relative to `model` (radians, the pan convention of
 /// [`PanMap`]), coarse to fine: a one-pixel grid over
-/// ±[`REGISTRATION_RANGE_DEG`] on an eighth of the samples (every other
-/// sample column of every fourth sample row: a pan moves the scene
-/// sideways, so the columns matter more than the rows), then on all of
-/// them downhill from the best
+/// ±[`REGISTRATION_RANGE_DEG`] on a quarter of the samples (every other
+/// sample column of every other sample row), then on all of them downhill
+/// from the best
 /// grid point to the nearest minimum of the grid, then a parabola through
 /// the best three of a half-pixel step around it. The grid point the
 /// coarse samples pick is the fine samples' best or next to it (one pixel
@@ -257,11 +259,11 @@ pub fn register(
         skip,
         size,
         stride: REGISTRATION_STRIDE,
-        row_stride: REGISTRATION_STRIDE,
+        row_stride: REGISTRATION_ROW_STRIDE,
     };
     let coarse = Samples {
         stride: 2 * REGISTRATION_STRIDE,
-        row_stride: 4 * REGISTRATION_STRIDE,
+        row_stride: 2 * REGISTRATION_ROW_STRIDE,
         ..fine
     };
     let angle = |k: i32| k as f64 * step;
@@ -1229,7 +1231,7 @@ mod tests {
             skip: &skip,
             size,
             stride: REGISTRATION_STRIDE,
-            row_stride: REGISTRATION_STRIDE,
+            row_stride: REGISTRATION_ROW_STRIDE,
         };
         let (step, half) = (
             1.0 / f,
@@ -1346,9 +1348,9 @@ mod tests {
 
     #[test]
     fn too_few_coarse_samples_fall_back_to_the_whole_grid() {
-        // 48×36 at stride 8 (16 rows) has 12 samples (fewer than 64); at
-        // stride 4, 108.
-        let (w, h, f) = (48, 36, 200.0);
+        // 48×64 at stride 8 (16 rows) has 24 samples (fewer than 64); at
+        // stride 4 (8 rows), 96.
+        let (w, h, f) = (48, 64, 200.0);
         let model: Vec<f32> = textured(w, h, f, 0.0).iter().map(|&v| v as f32).collect();
         let theta = (0.8f64 / f).atan();
         let frame = textured(w, h, f, theta);
