@@ -236,8 +236,8 @@ fn prefetch<T>(data: &[T], range: std::ops::Range<usize>) {
 
 /// The angle of `frame` relative to `model` (radians, the pan convention of
 /// [`PanMap`]), coarse to fine: a one-pixel grid over
-/// ±[`REGISTRATION_RANGE_DEG`] on a quarter of the samples (every other
-/// sample column of every other sample row), then on all of them downhill
+/// ±[`REGISTRATION_RANGE_DEG`] on an eighth of the samples (every other
+/// sample column of every fourth sample row), then on all of them downhill
 /// from the best
 /// grid point to the nearest minimum of the grid, then a parabola through
 /// the best three of a half-pixel step around it. The grid point the
@@ -263,7 +263,7 @@ pub fn register(
     };
     let coarse = Samples {
         stride: 2 * REGISTRATION_STRIDE,
-        row_stride: 2 * REGISTRATION_ROW_STRIDE,
+        row_stride: 4 * REGISTRATION_ROW_STRIDE,
         ..fine
     };
     let angle = |k: i32| k as f64 * step;
@@ -1348,7 +1348,7 @@ mod tests {
 
     #[test]
     fn too_few_coarse_samples_fall_back_to_the_whole_grid() {
-        // 48×64 at stride 8 (16 rows) has 24 samples (fewer than 64); at
+        // 48×64 at stride 8 (32 rows) has 12 samples (fewer than 64); at
         // stride 4 (8 rows), 96.
         let (w, h, f) = (48, 64, 200.0);
         let model: Vec<f32> = textured(w, h, f, 0.0).iter().map(|&v| v as f32).collect();
