@@ -14,7 +14,7 @@ pub const REGISTRATION_RANGE_DEG: f64 = 0.4;
 /// sample rows (a pan moves the scene sideways, so the columns matter more
 /// than the rows).
 const REGISTRATION_STRIDE: usize = 4;
-const REGISTRATION_ROW_STRIDE: usize = 8;
+const REGISTRATION_ROW_STRIDE: usize = 12;
 /// Learning rate of background pixels.
 pub const LEARN_RATE: f32 = 0.3;
 /// Learning rate of pixels that disagree with the model: a person standing
@@ -1348,9 +1348,9 @@ mod tests {
 
     #[test]
     fn too_few_coarse_samples_fall_back_to_the_whole_grid() {
-        // 48×64 at stride 8 (32 rows) has 12 samples (fewer than 64); at
-        // stride 4 (8 rows), 96.
-        let (w, h, f) = (48, 64, 200.0);
+        // 48×80 at stride 8 (48 rows) has 12 samples (fewer than 64); at
+        // stride 4 (12 rows), 84.
+        let (w, h, f) = (48, 80, 200.0);
         let model: Vec<f32> = textured(w, h, f, 0.0).iter().map(|&v| v as f32).collect();
         let theta = (0.8f64 / f).atan();
         let frame = textured(w, h, f, theta);
