@@ -317,38 +317,6 @@ fn inpaint_around(img: &mut [u8], unknown: &mut [u8], holes: &[usize], w: usize,
     }
 }
 
-/// [`cubic`]'s sum when every tap is in the frame (taps from `(x0, y0)`),
-/// the three channels of a tap in one register: per channel the same
-/// products and sums in the same order (SSE2 has no fused multiply-add),
-/// so the same bits, in a third of the instructions.
-#[cfg(target_arch = "x86_64")]
-#[inline]
-fn cubic_inside_sse2(
-    src: &[u8],
-    w: usize,
-    (x0, y0): (usize, usize),
-    (wx, wy): ([f32; 4], [f32; 4]),
-) -> [f32; 3] {
-    use std::arch::x86_64::*;
-    // SAFETY: SSE2 is part of x86_64; the intrinsics touch registers only.
-    unsafe {
-        let zero = _mm_setzero_si128();
-        let mut acc = _mm_setzero_ps();
-        for (dy, &ky) in wy.iter().enumerate() {
-            let taps = &src[3 * ((y0 + dy) * w + x0)..][..12];
-            for (px, &kx) in taps.chunks_exact(3).zip(&wx) {
-                let bytes = i32::from_le_bytes([px[0], px[1], px[2], 0]);
-                let v = _mm_unpacklo_epi16(_mm_unpacklo_epi8(_mm_cvtsi32_si128(bytes), zero), zero);
-                let term = _mm_mul_ps(_mm_set1_ps(ky * kx), _mm_cvtepi32_ps(v));
-                acc = _mm_add_ps(acc, term);
-            }
-        }
-        let mut lanes = [0f32; 4];
-        _mm_storeu_ps(lanes.as_mut_ptr(), acc);
-        [lanes[0], lanes[1], lanes[2]]
-    }
-}
-
 /// Keys' cubic convolution weights (a = -1/2) of the taps at offsets -1,
 /// 0, 1 and 2 from a sample at fraction `t` (0..1) past tap 0. They sum to
 /// 1 and reproduce any quadratic exactly.
@@ -371,20 +339,15 @@ pub fn cubic(src: &[u8], (w, h): (usize, usize), x: f32, y: f32) -> [f32; 3] {
         // All taps in the frame (nearly every sample): no clamping, each
         // row of taps one slice; the same sums in the same order.
         let (x0, y0) = (x0 as usize, y0 as usize);
-        #[cfg(target_arch = "x86_64")]
-        return cubic_inside_sse2(src, w, (x0, y0), (wx, wy));
-        #[cfg(not(target_arch = "x86_64"))]
-        {
-            for (dy, &ky) in wy.iter().enumerate() {
-                let taps = &src[3 * ((y0 + dy) * w + x0)..][..12];
-                for (px, &kx) in taps.chunks_exact(3).zip(&wx) {
-                    for (o, &v) in out.iter_mut().zip(px) {
-                        *o += ky * kx * f32::from(v);
-                    }
+        for (dy, &ky) in wy.iter().enumerate() {
+            let taps = &src[3 * ((y0 + dy) * w + x0)..][..12];
+            for (px, &kx) in taps.chunks_exact(3).zip(&wx) {
+                for (o, &v) in out.iter_mut().zip(px) {
+                    *o += ky * kx * f32::from(v);
                 }
             }
-            return out;
         }
+        return out;
     }
     for (dy, &ky) in wy.iter().enumerate() {
         let yy = (y0 + dy as isize).clamp(0, h as isize - 1) as usize;
