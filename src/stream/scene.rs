@@ -10,10 +10,10 @@ use multiversion::multiversion;
 /// Half-width of the search of a frame's angle around its position's
 /// model, degrees: well beyond a pan unit's repeatability (±0.15°).
 pub const REGISTRATION_RANGE_DEG: f64 = 0.4;
-/// Sample spacing of the registration, pixels: along a row, and between
-/// sample rows (a pan moves the scene sideways, so the columns matter more
-/// than the rows).
+/// Sample spacing of the registration along a row, pixels.
 const REGISTRATION_STRIDE: usize = 4;
+/// Spacing of the registration's sample rows, pixels: wider, because a pan
+/// moves the scene sideways, so the columns matter more than the rows.
 const REGISTRATION_ROW_STRIDE: usize = 12;
 /// Learning rate of background pixels.
 pub const LEARN_RATE: f32 = 0.3;
@@ -168,19 +168,6 @@ fn scores_of<'a>(samples: Samples<'a>, focal_px: f64, deltas: &[f64]) -> Vec<Opt
                 let row = to_model.row(y);
                 let mut n = 0;
                 for c in (0..columns.len()).step_by(CHUNK) {
-                    if a == 0 {
-                        // The next sample row's model rows (a pan keeps
-                        // rows within a pixel or two) are on their way
-                        // while this one is blended: the rows a sample row
-                        // reads are too far apart for the hardware to
-                        // foresee.
-                        let next = y + row_stride;
-                        let x = columns[c];
-                        for r in next..(next + 2).min(h) {
-                            let from = 3 * (r * w + x);
-                            prefetch(model, from..from + 3 * (CHUNK * stride).min(w - x));
-                        }
-                    }
                     let (taps, got) = to_model.taps(c, row, (w, h));
                     for k in 0..got {
                         let i = c + k;
@@ -215,23 +202,6 @@ fn scores_of<'a>(samples: Samples<'a>, focal_px: f64, deltas: &[f64]) -> Vec<Opt
             (n >= 64 && mm > 0.0).then(|| (cc - cm * cm / mm) / n as f64)
         })
         .collect()
-}
-
-/// Asks the cache for the lines holding `data[range]` (a hint: it changes
-/// no result).
-#[inline(always)]
-fn prefetch<T>(data: &[T], range: std::ops::Range<usize>) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        use std::arch::x86_64::{_MM_HINT_T0, _mm_prefetch};
-        let end = range.end.min(data.len());
-        for i in (range.start..end).step_by((64 / size_of::<T>()).max(1)) {
-            // SAFETY: a prefetch reads nothing; `i` is inside `data`.
-            unsafe { _mm_prefetch::<_MM_HINT_T0>(data.as_ptr().add(i).cast()) };
-        }
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    let _ = (data, range);
 }
 
 /// The angle of `frame` relative to `model` (radians, the pan convention of
