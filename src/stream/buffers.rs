@@ -345,27 +345,202 @@ pub fn warp_row_into<T: Channel>(
     valid_row: &mut [u8],
 ) {
     assert!(out_row.len() == 3 * w && valid_row.len() == w);
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: AVX2 is present (detected just above); the rows' lengths
+        // are checked above.
+        unsafe { warp_row_avx2(src, map, y, scale, (w, h), out_row, valid_row) };
+        return;
+    }
     let row = map.row(y);
     for x0 in (0..w).step_by(CHUNK) {
         let (taps, n) = map.taps(x0, row, (w, h));
-        for k in 0..n {
-            let x = x0 + k;
-            let rgb = if taps.inside[k] {
-                valid_row[x] = 1;
-                taps.blend4(src, k) * F4::splat(scale)
-            } else {
-                valid_row[x] = 0;
-                F4::splat(0.0)
-            };
-            // Four lanes, the fourth on the next pixel's red (which that
-            // pixel then writes): one store, not two.
-            if x + 1 < w {
-                out_row[3 * x..3 * x + 4].copy_from_slice(&rgb.to_array());
-            } else {
-                out_row[3 * x..3 * x + 3].copy_from_slice(&rgb.to_array()[..3]);
-            }
+        warp_chunk_plain(src, &taps, (x0, n), scale, w, out_row, valid_row);
+    }
+}
+
+/// The pixels `x0..x0 + n` of a row of [`warp_rgb`] from their [`Taps`],
+/// one at a time.
+#[inline(always)]
+fn warp_chunk_plain<T: Channel>(
+    src: &[T],
+    taps: &Taps,
+    (x0, n): (usize, usize),
+    scale: f32,
+    w: usize,
+    out_row: &mut [f32],
+    valid_row: &mut [u8],
+) {
+    for k in 0..n {
+        let x = x0 + k;
+        let rgb = if taps.inside[k] {
+            valid_row[x] = 1;
+            taps.blend4(src, k) * F4::splat(scale)
+        } else {
+            valid_row[x] = 0;
+            F4::splat(0.0)
+        };
+        // Four lanes, the fourth on the next pixel's red (which that
+        // pixel then writes): one store, not two.
+        if x + 1 < w {
+            out_row[3 * x..3 * x + 4].copy_from_slice(&rgb.to_array());
+        } else {
+            out_row[3 * x..3 * x + 3].copy_from_slice(&rgb.to_array()[..3]);
         }
     }
+}
+
+/// [`warp_row_into`] with two pixels to an AVX register: a chunk whose
+/// pixels all lie inside the frame (nearly every chunk) is blended in
+/// pairs, the lanes 0–3 and 4–7 each a pixel's R, G, B and a spare lane,
+/// with the same operations per lane as [`Taps::blend4`] (unfused), so the
+/// same bits; a chunk wholly outside is zeros; the others go pixel by
+/// pixel.
+///
+/// # Safety
+/// AVX2 must be present; `out_row` must hold `3w` samples and `valid_row`
+/// `w`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn warp_row_avx2<T: Channel>(
+    src: &[T],
+    map: &MapRows,
+    y: usize,
+    scale: f32,
+    (w, h): (usize, usize),
+    out_row: &mut [f32],
+    valid_row: &mut [u8],
+) {
+    use std::arch::x86_64::*;
+    let row = map.row(y);
+    let scale8 = _mm256_set1_ps(scale);
+    // Which pixel's fraction each lane of a pair takes.
+    let spread = [
+        _mm256_setr_epi32(0, 0, 0, 0, 1, 1, 1, 1),
+        _mm256_setr_epi32(2, 2, 2, 2, 3, 3, 3, 3),
+        _mm256_setr_epi32(4, 4, 4, 4, 5, 5, 5, 5),
+        _mm256_setr_epi32(6, 6, 6, 6, 7, 7, 7, 7),
+    ];
+    let out = out_row.as_mut_ptr();
+    let pan = map
+        .pan_cols
+        .as_ref()
+        .filter(|pan| pan.src_w == w && map.width() == w && 3 * w * h < i32::MAX as usize);
+    for x0 in (0..w).step_by(CHUNK) {
+        // Every lane store below stays inside the row: the last pixel's
+        // fourth lane is the next chunk's first red.
+        if x0 + CHUNK < w {
+            let (taps, inside) = match pan {
+                // SAFETY: AVX2 is present; the columns exist (x0 + 8 < w).
+                Some(pan) => unsafe { pan_taps_avx2(pan, x0, (row.0[1], map.h[5]), (w, h)) },
+                None => {
+                    let (taps, _) = map.taps(x0, row, (w, h));
+                    let mut inside = 0;
+                    for (k, &i) in taps.inside.iter().enumerate() {
+                        inside |= u32::from(i) << k;
+                    }
+                    (taps, inside)
+                }
+            };
+            let (all_in, any_in) = (inside == (1 << CHUNK) - 1, inside != 0);
+            if all_in && T::pairs_fit(&taps, src.len()) {
+                // SAFETY: the loads are within `src` (`pairs_fit`), the
+                // stores within `out_row` (x0 + 8 < w, 3w samples).
+                unsafe {
+                    let fx = _mm256_loadu_ps(taps.fx.as_ptr());
+                    let fy = _mm256_loadu_ps(taps.fy.as_ptr());
+                    for (pair, spread) in spread.iter().enumerate() {
+                        let k = 2 * pair;
+                        let [tl, tr, bl, br] = T::pair_taps_avx2(src, &taps, k);
+                        let fx = _mm256_permutevar8x32_ps(fx, *spread);
+                        let fy = _mm256_permutevar8x32_ps(fy, *spread);
+                        let top = _mm256_add_ps(tl, _mm256_mul_ps(fx, _mm256_sub_ps(tr, tl)));
+                        let bottom = _mm256_add_ps(bl, _mm256_mul_ps(fx, _mm256_sub_ps(br, bl)));
+                        let v = _mm256_add_ps(top, _mm256_mul_ps(fy, _mm256_sub_ps(bottom, top)));
+                        let v = _mm256_mul_ps(v, scale8);
+                        let at = out.add(3 * (x0 + k));
+                        _mm_storeu_ps(at, _mm256_castps256_ps128(v));
+                        _mm_storeu_ps(at.add(3), _mm256_extractf128_ps::<1>(v));
+                    }
+                }
+                valid_row[x0..x0 + CHUNK].copy_from_slice(&[1; CHUNK]);
+                continue;
+            }
+            if !any_in {
+                out_row[3 * x0..3 * (x0 + CHUNK)].fill(0.0);
+                valid_row[x0..x0 + CHUNK].fill(0);
+                continue;
+            }
+        }
+        let (taps, n) = map.taps(x0, row, (w, h));
+        warp_chunk_plain(src, &taps, (x0, n), scale, w, out_row, valid_row);
+    }
+}
+
+/// [`MapRows::taps`] of a pan's columns `x0..x0 + 8` (which exist) in a
+/// `w`×`h` source frame as wide as the map, in AVX registers, the same
+/// operations lane by lane (so the same bits where inside; the fields of
+/// a point outside are not the same, and meaningless as there), and which
+/// points lie inside as the low 8 bits.
+///
+/// # Safety
+/// AVX2 must be present; `x0 + 8` columns must exist.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn pan_taps_avx2(
+    pan: &PanCols,
+    x0: usize,
+    (r1, h5): (f64, f64),
+    (w, h): (usize, usize),
+) -> (Taps, u32) {
+    use std::arch::x86_64::*;
+    let cols = x0..x0 + CHUNK;
+    let (c1, den) = (&pan.c1[cols.clone()], &pan.den[cols.clone()]);
+    let (x_inside, x_base) = (&pan.x_inside[cols.clone()], &pan.x_base[cols.clone()]);
+    let (x_dx, x_fx) = (&pan.x_dx[cols.clone()], &pan.x_fx[cols]);
+    let mut t = Taps::default();
+    // SAFETY: each slice holds the 8 values loaded; the stores are into
+    // the taps' arrays of 8.
+    let inside = unsafe {
+        let (r1, h5) = (_mm256_set1_pd(r1), _mm256_set1_pd(h5));
+        let (zero, ymax) = (_mm256_setzero_pd(), _mm256_set1_pd((h - 1) as f64));
+        let half = |i: usize| {
+            let py = _mm256_div_pd(
+                _mm256_add_pd(_mm256_add_pd(_mm256_loadu_pd(c1.as_ptr().add(i)), r1), h5),
+                _mm256_loadu_pd(den.as_ptr().add(i)),
+            );
+            let ok = _mm256_and_pd(
+                _mm256_cmp_pd::<_CMP_GE_OQ>(py, zero),
+                _mm256_cmp_pd::<_CMP_LE_OQ>(py, ymax),
+            );
+            (_mm256_cvtpd_ps(py), _mm256_movemask_pd(ok) as u32)
+        };
+        let ((lo, lo_ok), (hi, hi_ok)) = (half(0), half(4));
+        let x_in = _mm_loadl_epi64(x_inside.as_ptr().cast());
+        let x_in = _mm_movemask_epi8(_mm_cmpeq_epi8(x_in, _mm_setzero_si128())) as u32;
+        let inside = (lo_ok | hi_ok << 4) & !x_in & 0xff;
+        let py = _mm256_set_m128(hi, lo);
+        let y0 = _mm256_cvttps_epi32(py);
+        let fy = _mm256_sub_ps(py, _mm256_cvtepi32_ps(y0));
+        let (h32, w3) = (_mm256_set1_epi32(h as i32), _mm256_set1_epi32(3 * w as i32));
+        let below = _mm256_cmpgt_epi32(h32, _mm256_add_epi32(y0, _mm256_set1_epi32(1)));
+        let dy = _mm256_and_si256(below, w3);
+        let base = _mm256_add_epi32(
+            _mm256_mullo_epi32(y0, w3),
+            _mm256_loadu_si256(x_base.as_ptr().cast()),
+        );
+        _mm256_storeu_ps(t.fy.as_mut_ptr(), fy);
+        _mm256_storeu_si256(t.dy.as_mut_ptr().cast(), dy);
+        _mm256_storeu_si256(t.base.as_mut_ptr().cast(), base);
+        inside
+    };
+    t.dx.copy_from_slice(x_dx);
+    t.fx.copy_from_slice(x_fx);
+    for (k, i) in t.inside.iter_mut().enumerate() {
+        *i = inside >> k & 1 != 0;
+    }
+    (t, inside)
 }
 
 /// The bilinear taps of a chunk of source points ([`MapRows::points`]) in
@@ -455,6 +630,20 @@ pub fn bilinear<T: Channel>(src: &[T], w: usize, x: f32, y: f32) -> [f32; 3] {
 pub trait Channel: Copy + Into<f32> {
     /// The first four samples of `s` (which holds at least four).
     fn four(s: &[Self]) -> F4;
+
+    /// Whether [`Self::pair_taps_avx2`] may read the taps of all the
+    /// chunk's points from a source of `len` samples.
+    fn pairs_fit(taps: &Taps, len: usize) -> bool;
+
+    /// The four taps (top left, top right, bottom left, bottom right) of
+    /// points `k` and `k + 1`, each as the four samples from its first
+    /// (as [`Self::four`]) in the lanes 0–3 and 4–7.
+    ///
+    /// # Safety
+    /// AVX2 must be present and [`Self::pairs_fit`] hold for `src.len()`.
+    #[cfg(target_arch = "x86_64")]
+    unsafe fn pair_taps_avx2(src: &[Self], taps: &Taps, k: usize)
+    -> [std::arch::x86_64::__m256; 4];
 }
 
 impl Channel for u8 {
@@ -462,12 +651,92 @@ impl Channel for u8 {
     fn four(s: &[u8]) -> F4 {
         F4::from_bytes([s[0], s[1], s[2], s[3]])
     }
+
+    /// Each row's pair of taps is one 8-byte load (left RGB, right RGB),
+    /// so the right tap must be the next pixel (not the last column).
+    #[inline(always)]
+    fn pairs_fit(taps: &Taps, len: usize) -> bool {
+        let mut ok = true;
+        for k in 0..CHUNK {
+            ok &= taps.dx[k] == 3 && (taps.base[k] + taps.dy[k]) as usize + 8 <= len;
+        }
+        ok
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    unsafe fn pair_taps_avx2(src: &[u8], taps: &Taps, k: usize) -> [std::arch::x86_64::__m256; 4] {
+        use std::arch::x86_64::*;
+        let p = src.as_ptr();
+        let (b0, b1) = (taps.base[k] as usize, taps.base[k + 1] as usize);
+        let (d0, d1) = (taps.dy[k] as usize, taps.dy[k + 1] as usize);
+        // SAFETY: AVX2 is present and the 8 bytes from each row's left tap
+        // lie within `src` (as the caller guarantees).
+        unsafe {
+            let row_of = |a: usize, b: usize| {
+                _mm256_set_m128i(
+                    _mm_loadl_epi64(p.add(b).cast()),
+                    _mm_loadl_epi64(p.add(a).cast()),
+                )
+            };
+            let (top, bottom) = (row_of(b0, b1), row_of(b0 + d0, b1 + d1));
+            // Bytes 0–3 (the left tap) and 3–6 (the right) of each lane's
+            // 8, widened to 32 bits.
+            let left = _mm256_setr_epi8(
+                0, -1, -1, -1, 1, -1, -1, -1, 2, -1, -1, -1, 3, -1, -1, -1, 0, -1, -1, -1, 1, -1,
+                -1, -1, 2, -1, -1, -1, 3, -1, -1, -1,
+            );
+            let right = _mm256_setr_epi8(
+                3, -1, -1, -1, 4, -1, -1, -1, 5, -1, -1, -1, 6, -1, -1, -1, 3, -1, -1, -1, 4, -1,
+                -1, -1, 5, -1, -1, -1, 6, -1, -1, -1,
+            );
+            let f = |v: __m256i, m: __m256i| _mm256_cvtepi32_ps(_mm256_shuffle_epi8(v, m));
+            [
+                f(top, left),
+                f(top, right),
+                f(bottom, left),
+                f(bottom, right),
+            ]
+        }
+    }
 }
 
 impl Channel for f32 {
     #[inline(always)]
     fn four(s: &[f32]) -> F4 {
         F4::load(s)
+    }
+
+    #[inline(always)]
+    fn pairs_fit(taps: &Taps, len: usize) -> bool {
+        let mut ok = true;
+        for k in 0..CHUNK {
+            ok &= (taps.base[k] + taps.dy[k] + taps.dx[k]) as usize + 4 <= len;
+        }
+        ok
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    unsafe fn pair_taps_avx2(src: &[f32], taps: &Taps, k: usize) -> [std::arch::x86_64::__m256; 4] {
+        use std::arch::x86_64::*;
+        let p = src.as_ptr();
+        let (b0, b1) = (taps.base[k] as usize, taps.base[k + 1] as usize);
+        let (x0, x1) = (taps.dx[k] as usize, taps.dx[k + 1] as usize);
+        let (d0, d1) = (taps.dy[k] as usize, taps.dy[k + 1] as usize);
+        // SAFETY: AVX2 is present and the four samples from each tap lie
+        // within `src` (as the caller guarantees).
+        unsafe {
+            let tap = |a: usize, b: usize| {
+                _mm256_set_m128(_mm_loadu_ps(p.add(b)), _mm_loadu_ps(p.add(a)))
+            };
+            [
+                tap(b0, b1),
+                tap(b0 + x0, b1 + x1),
+                tap(b0 + d0, b1 + d1),
+                tap(b0 + d0 + x0, b1 + d1 + x1),
+            ]
+        }
     }
 }
 
