@@ -426,11 +426,21 @@ unsafe fn warp_row_avx2<T: Channel>(
         .pan_cols
         .as_ref()
         .filter(|pan| pan.src_w == w && map.width() == w && 3 * w * h < i32::MAX as usize);
-    for x0 in (0..w).step_by(CHUNK) {
-        // Every lane store below stays inside the row: the last pixel's
-        // fourth lane is the next chunk's first red.
-        if x0 + CHUNK < w {
-            let (taps, inside) = match pan {
+    // The taps of a block of chunks are derived before any of them is
+    // blended, so that the divisions of the ones overlap the blends of the
+    // others.
+    let mut block = [(Taps::default(), 0u32); BLOCK];
+    for b0 in (0..w).step_by(CHUNK * BLOCK) {
+        let chunks = (w - b0).div_ceil(CHUNK).min(BLOCK);
+        // Every lane store below stays inside the row (x0 + 8 < w): the
+        // last pixel's fourth lane is the next chunk's first red.
+        let full = |c: usize| b0 + (c + 1) * CHUNK < w;
+        for (c, slot) in block.iter_mut().enumerate().take(chunks) {
+            let x0 = b0 + c * CHUNK;
+            if !full(c) {
+                break;
+            }
+            *slot = match pan {
                 // SAFETY: AVX2 is present; the columns exist (x0 + 8 < w).
                 Some(pan) => unsafe { pan_taps_avx2(pan, x0, (row.0[1], map.h[5]), (w, h)) },
                 None => {
@@ -442,52 +452,64 @@ unsafe fn warp_row_avx2<T: Channel>(
                     (taps, inside)
                 }
             };
-            let (all_in, any_in) = (inside == (1 << CHUNK) - 1, inside != 0);
-            if all_in && T::pairs_fit(&taps, src.len()) {
-                // SAFETY: the loads are within `src` (`pairs_fit`), the
-                // stores within `out_row` (x0 + 8 < w, 3w samples).
-                unsafe {
-                    let fx = _mm256_loadu_ps(taps.fx.as_ptr());
-                    let fy = _mm256_loadu_ps(taps.fy.as_ptr());
-                    for (pair, spread) in spread.iter().enumerate() {
-                        let k = 2 * pair;
-                        let [tl, tr, bl, br] = T::pair_taps_avx2(src, &taps, k);
-                        let fx = _mm256_permutevar8x32_ps(fx, *spread);
-                        let fy = _mm256_permutevar8x32_ps(fy, *spread);
-                        let top = _mm256_add_ps(tl, _mm256_mul_ps(fx, _mm256_sub_ps(tr, tl)));
-                        let bottom = _mm256_add_ps(bl, _mm256_mul_ps(fx, _mm256_sub_ps(br, bl)));
-                        let v = _mm256_add_ps(top, _mm256_mul_ps(fy, _mm256_sub_ps(bottom, top)));
-                        let v = _mm256_mul_ps(v, scale8);
-                        let at = out.add(3 * (x0 + k));
-                        _mm_storeu_ps(at, _mm256_castps256_ps128(v));
-                        _mm_storeu_ps(at.add(3), _mm256_extractf128_ps::<1>(v));
-                    }
-                }
-                valid_row[x0..x0 + CHUNK].copy_from_slice(&[1; CHUNK]);
-                continue;
-            }
-            if !any_in {
-                out_row[3 * x0..3 * (x0 + CHUNK)].fill(0.0);
-                valid_row[x0..x0 + CHUNK].fill(0);
-                continue;
-            }
         }
-        let (taps, n) = map.taps(x0, row, (w, h));
-        warp_chunk_plain(src, &taps, (x0, n), scale, w, out_row, valid_row);
+        for (c, (taps, inside)) in block.iter().enumerate().take(chunks) {
+            let x0 = b0 + c * CHUNK;
+            if full(c) {
+                let (all_in, any_in) = (*inside == (1 << CHUNK) - 1, *inside != 0);
+                if all_in && T::pairs_fit(taps, src.len()) {
+                    // SAFETY: the loads are within `src` (`pairs_fit`), the
+                    // stores within `out_row` (x0 + 8 < w, 3w samples).
+                    unsafe {
+                        let fx = _mm256_loadu_ps(taps.fx.as_ptr());
+                        let fy = _mm256_loadu_ps(taps.fy.as_ptr());
+                        for (pair, spread) in spread.iter().enumerate() {
+                            let k = 2 * pair;
+                            let [tl, tr, bl, br] = T::pair_taps_avx2(src, taps, k);
+                            let fx = _mm256_permutevar8x32_ps(fx, *spread);
+                            let fy = _mm256_permutevar8x32_ps(fy, *spread);
+                            let top = _mm256_add_ps(tl, _mm256_mul_ps(fx, _mm256_sub_ps(tr, tl)));
+                            let bottom =
+                                _mm256_add_ps(bl, _mm256_mul_ps(fx, _mm256_sub_ps(br, bl)));
+                            let v =
+                                _mm256_add_ps(top, _mm256_mul_ps(fy, _mm256_sub_ps(bottom, top)));
+                            let v = _mm256_mul_ps(v, scale8);
+                            let at = out.add(3 * (x0 + k));
+                            _mm_storeu_ps(at, _mm256_castps256_ps128(v));
+                            _mm_storeu_ps(at.add(3), _mm256_extractf128_ps::<1>(v));
+                        }
+                    }
+                    valid_row[x0..x0 + CHUNK].copy_from_slice(&[1; CHUNK]);
+                    continue;
+                }
+                if !any_in {
+                    out_row[3 * x0..3 * (x0 + CHUNK)].fill(0.0);
+                    valid_row[x0..x0 + CHUNK].fill(0);
+                    continue;
+                }
+            }
+            let (taps, n) = map.taps(x0, row, (w, h));
+            warp_chunk_plain(src, &taps, (x0, n), scale, w, out_row, valid_row);
+        }
     }
 }
+
+/// Chunks a block of [`warp_row_avx2`] takes.
+#[cfg(target_arch = "x86_64")]
+const BLOCK: usize = 8;
 
 /// [`MapRows::taps`] of a pan's columns `x0..x0 + 8` (which exist) in a
 /// `w`×`h` source frame as wide as the map, in AVX registers, the same
 /// operations lane by lane (so the same bits where inside; the fields of
-/// a point outside are not the same, and meaningless as there), and which
-/// points lie inside as the low 8 bits.
+/// a point outside are not the same, and meaningless as there; `inside`
+/// is left all false), and which points lie inside as the mask's low 8
+/// bits.
 ///
 /// # Safety
-/// AVX2 must be present; `x0 + 8` columns must exist.
+/// AVX2 must be present (the caller's target features: this is inlined
+/// into it); `x0 + 8` columns must exist.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-#[inline]
+#[inline(always)]
 unsafe fn pan_taps_avx2(
     pan: &PanCols,
     x0: usize,
@@ -505,18 +527,31 @@ unsafe fn pan_taps_avx2(
     let inside = unsafe {
         let (r1, h5) = (_mm256_set1_pd(r1), _mm256_set1_pd(h5));
         let (zero, ymax) = (_mm256_setzero_pd(), _mm256_set1_pd((h - 1) as f64));
-        let half = |i: usize| {
-            let py = _mm256_div_pd(
-                _mm256_add_pd(_mm256_add_pd(_mm256_loadu_pd(c1.as_ptr().add(i)), r1), h5),
-                _mm256_loadu_pd(den.as_ptr().add(i)),
-            );
-            let ok = _mm256_and_pd(
-                _mm256_cmp_pd::<_CMP_GE_OQ>(py, zero),
-                _mm256_cmp_pd::<_CMP_LE_OQ>(py, ymax),
-            );
-            (_mm256_cvtpd_ps(py), _mm256_movemask_pd(ok) as u32)
-        };
-        let ((lo, lo_ok), (hi, hi_ok)) = (half(0), half(4));
+        // A function, not a closure: a closure is compiled apart, without
+        // the target features of the function it is inlined into.
+        #[inline(always)]
+        unsafe fn half(
+            (c1, den): (*const f64, *const f64),
+            (r1, h5): (__m256d, __m256d),
+            (zero, ymax): (__m256d, __m256d),
+        ) -> (__m128, u32) {
+            // SAFETY: AVX is present and four values at each pointer (as
+            // the caller says).
+            unsafe {
+                let py = _mm256_div_pd(
+                    _mm256_add_pd(_mm256_add_pd(_mm256_loadu_pd(c1), r1), h5),
+                    _mm256_loadu_pd(den),
+                );
+                let ok = _mm256_and_pd(
+                    _mm256_cmp_pd::<_CMP_GE_OQ>(py, zero),
+                    _mm256_cmp_pd::<_CMP_LE_OQ>(py, ymax),
+                );
+                (_mm256_cvtpd_ps(py), _mm256_movemask_pd(ok) as u32)
+            }
+        }
+        let (c1, den) = (c1.as_ptr(), den.as_ptr());
+        let (lo, lo_ok) = half((c1, den), (r1, h5), (zero, ymax));
+        let (hi, hi_ok) = half((c1.add(4), den.add(4)), (r1, h5), (zero, ymax));
         let x_in = _mm_loadl_epi64(x_inside.as_ptr().cast());
         let x_in = _mm_movemask_epi8(_mm_cmpeq_epi8(x_in, _mm_setzero_si128())) as u32;
         let inside = (lo_ok | hi_ok << 4) & !x_in & 0xff;
@@ -537,9 +572,6 @@ unsafe fn pan_taps_avx2(
     };
     t.dx.copy_from_slice(x_dx);
     t.fx.copy_from_slice(x_fx);
-    for (k, i) in t.inside.iter_mut().enumerate() {
-        *i = inside >> k & 1 != 0;
-    }
     (t, inside)
 }
 
@@ -1191,6 +1223,37 @@ mod tests {
             warp_rgb_reference(&floats, &map, scale, (w, h), &mut want, &mut want_valid);
             prop_assert_eq!(bits(&got), bits(&want));
             prop_assert_eq!(got_valid, want_valid);
+        }
+
+        #[test]
+        fn the_paired_warp_is_its_definition_bit_for_bit(
+            vals in proptest::collection::vec(0.0f32..255.0, 3 * 61 * 9),
+            w in 9usize..61,
+            theta in -0.02f64..0.02,
+            scale in 0.5f32..2.0,
+            tilt in proptest::bool::ANY,
+        ) {
+            // Small pans of wide frames: most chunks lie wholly inside
+            // (blended in pairs), some at the sides partly; the last column
+            // and row (a far tap that is the near one) included.
+            let h = 9;
+            let vals = &vals[..3 * w * h];
+            let mut map = PanMap::new(theta, 200.0, w as f64 / 2.0, 4.0);
+            if tilt {
+                (map.h[1], map.h[7]) = (0.01 * theta, 1e-4 * theta + 1e-6);
+            }
+            let (mut got, mut want) = (vec![0.0; 3 * w * h], vec![1.0; 3 * w * h]);
+            let (mut got_valid, mut want_valid) = (vec![7; w * h], vec![7; w * h]);
+            warp_rgb(vals, &map, scale, (w, h), &mut got, &mut got_valid);
+            warp_rgb_reference(vals, &map, scale, (w, h), &mut want, &mut want_valid);
+            prop_assert_eq!(bits(&got), bits(&want));
+            prop_assert_eq!(&got_valid, &want_valid);
+            let bytes: Vec<u8> = vals.iter().map(|&v| v as u8).collect();
+            let floats: Vec<f32> = bytes.iter().map(|&v| v as f32).collect();
+            warp_rgb(&bytes, &map, scale, (w, h), &mut got, &mut got_valid);
+            warp_rgb_reference(&floats, &map, scale, (w, h), &mut want, &mut want_valid);
+            prop_assert_eq!(bits(&got), bits(&want));
+            prop_assert_eq!(&got_valid, &want_valid);
         }
 
         #[test]
