@@ -665,6 +665,7 @@ pub trait Channel: Copy + Into<f32> {
 
     /// Whether [`Self::pair_taps_avx2`] may read the taps of all the
     /// chunk's points from a source of `len` samples.
+    #[cfg(target_arch = "x86_64")]
     fn pairs_fit(taps: &Taps, len: usize) -> bool;
 
     /// The four taps (top left, top right, bottom left, bottom right) of
@@ -686,6 +687,7 @@ impl Channel for u8 {
 
     /// Each row's pair of taps is one 8-byte load (left RGB, right RGB),
     /// so the right tap must be the next pixel (not the last column).
+    #[cfg(target_arch = "x86_64")]
     #[inline(always)]
     fn pairs_fit(taps: &Taps, len: usize) -> bool {
         let mut ok = true;
@@ -739,6 +741,7 @@ impl Channel for f32 {
         F4::load(s)
     }
 
+    #[cfg(target_arch = "x86_64")]
     #[inline(always)]
     fn pairs_fit(taps: &Taps, len: usize) -> bool {
         let mut ok = true;
