@@ -401,7 +401,7 @@ fn warp_chunk_plain<T: Channel>(
 /// AVX2 must be present; `out_row` must hold `3w` samples and `valid_row`
 /// `w`.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
+#[target_feature(enable = "avx2")]
 unsafe fn warp_row_avx2<T: Channel>(
     src: &[T],
     map: &MapRows,
