@@ -6,6 +6,7 @@
 use super::buffers::{CHUNK, Channel, MapRows, warp_row_into};
 use crate::pipeline::geometry::PanMap;
 use multiversion::multiversion;
+use multiversion::target::selected_target;
 
 /// Half-width of the search of a frame's angle around its position's
 /// model, degrees: well beyond a pan unit's repeatability (±0.15°).
@@ -411,7 +412,15 @@ pub fn disagreement<T: Copy + Into<f32>>(
         valid,
         w,
     };
-    disagreement_of(frame, &mut rows, gain, (w, h), None, out);
+    disagreement_of(
+        frame,
+        &mut rows,
+        gain,
+        (w, h),
+        None,
+        out,
+        selected_target!().supports_feature_str("avx2"),
+    );
 }
 
 /// [`disagreement`] (no data mask) of the rows `wanted` marks only, the
@@ -432,7 +441,15 @@ pub fn disagreement_on_rows(
         valid: None,
         w,
     };
-    disagreement_of(frame, &mut rows, gain, (w, h), Some(wanted), out);
+    disagreement_of(
+        frame,
+        &mut rows,
+        gain,
+        (w, h),
+        Some(wanted),
+        out,
+        selected_target!().supports_feature_str("avx2"),
+    );
 }
 
 /// An interleaved RGB image resampled through a map (output pixel →
@@ -469,7 +486,15 @@ pub fn warped_disagreement<T: Channel>(
         row: vec![0.0; 3 * w],
         valid,
     };
-    disagreement_of(frame, &mut rows, gain, (w, h), None, out);
+    disagreement_of(
+        frame,
+        &mut rows,
+        gain,
+        (w, h),
+        None,
+        out,
+        selected_target!().supports_feature_str("avx2"),
+    );
 }
 
 /// The registered difference seen from the other side: per pixel of
@@ -516,7 +541,7 @@ pub fn reverse_warped_disagreement<'a>(
         ranges.fold(y0, y1, &mut lo, &mut hi);
         warp_row_into(src, &map, y, scale, (w, h), &mut sample, &mut inside);
         for (((e, &v), &l), &u) in excess.iter_mut().zip(&sample).zip(&lo).zip(&hi) {
-            *e = (v - u).max(l - v).max(0.0);
+            *e = excess_over(v, l, u);
         }
         let out_row = &mut out[y * w..(y + 1) * w];
         for ((o, e), &i) in out_row.iter_mut().zip(excess.chunks_exact(3)).zip(&inside) {
@@ -553,6 +578,7 @@ pub fn registered_disagreement<'a>(
         return;
     }
     let n = 3 * w;
+    let avx2 = selected_target!().supports_feature_str("avx2");
     let map = MapRows::new(to_src, w);
     // Rows r of the resampled source (kept for the reverse test) and their
     // ranges, row r in slot r % 3.
@@ -615,23 +641,44 @@ pub fn registered_disagreement<'a>(
             .enumerate()
         {
             let (l, u) = (
-                sl[0][i].min(sl[1][i]).min(sl[2][i]),
-                su[0][i].max(su[1][i]).max(su[2][i]),
+                min_of(min_of(sl[0][i], sl[1][i]), sl[2][i]),
+                max_of(max_of(su[0][i], su[1][i]), su[2][i]),
             );
             let v = f as f32;
-            *e = (v - u).max(l - v).max(0.0);
+            *e = excess_over(v, l, u);
             let (l, u) = (fl[i] as f32, fu[i] as f32);
-            *r = (s - u).max(l - s).max(0.0);
+            *r = excess_over(s, l, u);
         }
         let out_row = &mut out[y * w..(y + 1) * w];
         let holds = &valid[y * w..(y + 1) * w];
-        larger_pixel_sums(&forward, &reverse, holds, out_row);
+        larger_pixel_sums(&forward, &reverse, holds, out_row, avx2);
     }
+}
+
+/// `a.min(b)` for values that are never NaN (but for the sign of a zero
+/// result, which no sum of [`pixel_sum`] keeps): one instruction, where
+/// `f32::min`'s handling of NaN costs two more a vector.
+#[inline(always)]
+fn min_of(a: f32, b: f32) -> f32 {
+    if a < b { a } else { b }
+}
+
+/// `a.max(b)` for values that are never NaN, as [`min_of`].
+#[inline(always)]
+fn max_of(a: f32, b: f32) -> f32 {
+    if a > b { a } else { b }
+}
+
+/// How far `v` lies outside `lo..=hi`, `(v − hi).max(lo − v).max(0)`
+/// ([`max_of`]).
+#[inline(always)]
+fn excess_over(v: f32, lo: f32, hi: f32) -> f32 {
+    max_of(max_of(v - hi, lo - v), 0.0)
 }
 
 /// Eight pixels' worth of interleaved RGB samples: the unit
 /// [`larger_pixel_sums`] and [`pixel_sums`] work in (as fixed arrays, the
-/// split of the channels vectorises).
+/// loops vectorise).
 const SUM_PX: usize = 8;
 
 /// Per pixel `x`, the sum of its channels in channel order,
@@ -642,71 +689,156 @@ fn pixel_sum(a: &[f32]) -> f32 {
 }
 
 /// Per pixel, the larger of [`pixel_sum`] of `a` and of `b` where `holds`
-/// is set, 0 elsewhere.
+/// is set, 0 elsewhere; `avx2`: AVX2 is present (the caller's version has
+/// it).
 #[inline(always)]
-fn larger_pixel_sums(a: &[f32], b: &[f32], holds: &[u8], out: &mut [f32]) {
-    let whole = out.len() / SUM_PX * SUM_PX;
-    let (out_whole, out_rest) = out.split_at_mut(whole);
-    for (((o, a), b), v) in out_whole
-        .chunks_exact_mut(SUM_PX)
-        .zip(a.chunks_exact(3 * SUM_PX))
-        .zip(b.chunks_exact(3 * SUM_PX))
-        .zip(holds.chunks_exact(SUM_PX))
-    {
-        let (a, b): (&[f32; 3 * SUM_PX], &[f32; 3 * SUM_PX]) =
-            (a.try_into().unwrap(), b.try_into().unwrap());
-        let v: &[u8; SUM_PX] = v.try_into().unwrap();
-        for k in 0..SUM_PX {
-            let (s, t) = (pixel_sum(&a[3 * k..]), pixel_sum(&b[3 * k..]));
-            o[k] = if v[k] != 0 { s.max(t) } else { 0.0 };
-        }
+fn larger_pixel_sums(a: &[f32], b: &[f32], holds: &[u8], out: &mut [f32], avx2: bool) {
+    let px = out.len();
+    assert!(a.len() == 3 * px && b.len() == 3 * px && holds.len() == px);
+    let mut done = 0;
+    #[cfg(target_arch = "x86_64")]
+    if avx2 {
+        // SAFETY: AVX2 is present (`avx2`).
+        done = unsafe { larger_pixel_sums_avx2(a, b, holds, out) };
     }
-    for (k, o) in out_rest.iter_mut().enumerate() {
-        let x = whole + k;
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = avx2;
+    for x in done..px {
         let (s, t) = (pixel_sum(&a[3 * x..]), pixel_sum(&b[3 * x..]));
-        *o = if holds[x] != 0 { s.max(t) } else { 0.0 };
+        out[x] = if holds[x] != 0 { max_of(s, t) } else { 0.0 };
     }
 }
 
 /// Per pixel, [`pixel_sum`] of `a` times `gain`, where `holds` is set
-/// (everywhere without it), 0 elsewhere.
+/// (everywhere without it), 0 elsewhere; `avx2` as [`larger_pixel_sums`].
 #[inline(always)]
-fn pixel_sums(a: &[f32], gain: f32, holds: Option<&[u8]>, out: &mut [f32]) {
-    let whole = out.len() / SUM_PX * SUM_PX;
-    let (out_whole, out_rest) = out.split_at_mut(whole);
-    let chunks = out_whole
-        .chunks_exact_mut(SUM_PX)
-        .zip(a.chunks_exact(3 * SUM_PX));
-    // Two loops, so that neither tests the mask's presence a pixel.
-    match holds {
-        None => {
-            for (o, a) in chunks {
-                let a: &[f32; 3 * SUM_PX] = a.try_into().unwrap();
-                for k in 0..SUM_PX {
-                    o[k] = pixel_sum(&a[3 * k..]) * gain;
-                }
-            }
-        }
-        Some(holds) => {
-            for ((o, a), v) in chunks.zip(holds.chunks_exact(SUM_PX)) {
-                let a: &[f32; 3 * SUM_PX] = a.try_into().unwrap();
-                let v: &[u8; SUM_PX] = v.try_into().unwrap();
-                for k in 0..SUM_PX {
-                    let d = pixel_sum(&a[3 * k..]) * gain;
-                    o[k] = if v[k] != 0 { d } else { 0.0 };
-                }
-            }
-        }
+fn pixel_sums(a: &[f32], gain: f32, holds: Option<&[u8]>, out: &mut [f32], avx2: bool) {
+    let px = out.len();
+    assert!(a.len() == 3 * px && holds.is_none_or(|v| v.len() == px));
+    let mut done = 0;
+    #[cfg(target_arch = "x86_64")]
+    if avx2 {
+        // SAFETY: AVX2 is present (`avx2`).
+        done = unsafe { pixel_sums_avx2(a, gain, holds, out) };
     }
-    for (k, o) in out_rest.iter_mut().enumerate() {
-        let x = whole + k;
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = avx2;
+    for x in done..px {
         let d = pixel_sum(&a[3 * x..]) * gain;
-        *o = if holds.is_none_or(|v| v[x] != 0) {
+        out[x] = if holds.is_none_or(|v| v[x] != 0) {
             d
         } else {
             0.0
         };
     }
+}
+
+/// [`pixel_sum`] of eight pixels' interleaved samples, bit for bit: the
+/// channels split by blends and lane permutes (the compiler gathered them
+/// a sample at a time, which cost more than the sums' test itself).
+///
+/// # Safety
+/// AVX2 must be present.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn pixel_sums8(a: &[f32; 3 * SUM_PX]) -> std::arch::x86_64::__m256 {
+    use std::arch::x86_64::*;
+    // SAFETY: the three loads read `a`'s 24 samples.
+    let (v0, v1, v2) = unsafe {
+        (
+            _mm256_loadu_ps(a.as_ptr()),
+            _mm256_loadu_ps(a.as_ptr().add(8)),
+            _mm256_loadu_ps(a.as_ptr().add(16)),
+        )
+    };
+    // Sample 3x + c lies in lane (3x + c) % 8 of register (3x + c) / 8:
+    // each channel takes lanes {0, 3, 6} (0x49), {1, 4, 7} (0x92) and
+    // {2, 5} (0x24) from the three registers in turn, then its pixels'
+    // order back.
+    let r = _mm256_blend_ps::<0x24>(_mm256_blend_ps::<0x92>(v0, v1), v2);
+    let g = _mm256_blend_ps::<0x49>(_mm256_blend_ps::<0x24>(v0, v1), v2);
+    let b = _mm256_blend_ps::<0x92>(_mm256_blend_ps::<0x49>(v0, v1), v2);
+    let r = _mm256_permutevar8x32_ps(r, _mm256_setr_epi32(0, 3, 6, 1, 4, 7, 2, 5));
+    let g = _mm256_permutevar8x32_ps(g, _mm256_setr_epi32(1, 4, 7, 2, 5, 0, 3, 6));
+    let b = _mm256_permutevar8x32_ps(b, _mm256_setr_epi32(2, 5, 0, 3, 6, 1, 4, 7));
+    _mm256_add_ps(_mm256_add_ps(_mm256_add_ps(_mm256_setzero_ps(), r), g), b)
+}
+
+/// All ones in the lanes of eight pixels whose `holds` byte is 0.
+///
+/// # Safety
+/// AVX2 must be present.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn held_nowhere8(holds: &[u8; SUM_PX]) -> std::arch::x86_64::__m256 {
+    use std::arch::x86_64::*;
+    let bytes = _mm_cvtsi64_si128(i64::from_ne_bytes(*holds));
+    let none = _mm_cmpeq_epi8(bytes, _mm_setzero_si128());
+    _mm256_castsi256_ps(_mm256_cvtepi8_epi32(none))
+}
+
+/// [`larger_pixel_sums`] of the whole chunks of [`SUM_PX`] pixels, bit for
+/// bit (the sums are never NaN, so the vector maximum is `f32::max`);
+/// returns how many pixels it did.
+///
+/// # Safety
+/// AVX2 must be present.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn larger_pixel_sums_avx2(a: &[f32], b: &[f32], holds: &[u8], out: &mut [f32]) -> usize {
+    use std::arch::x86_64::*;
+    let chunks = out.len() / SUM_PX;
+    for (((o, a), b), v) in out
+        .chunks_exact_mut(SUM_PX)
+        .zip(a.chunks_exact(3 * SUM_PX))
+        .zip(b.chunks_exact(3 * SUM_PX))
+        .zip(holds.chunks_exact(SUM_PX))
+    {
+        // SAFETY: AVX2 is present; the store writes `o`'s eight values.
+        unsafe {
+            let larger = _mm256_max_ps(
+                pixel_sums8(a.try_into().unwrap()),
+                pixel_sums8(b.try_into().unwrap()),
+            );
+            let kept = _mm256_andnot_ps(held_nowhere8(v.try_into().unwrap()), larger);
+            _mm256_storeu_ps(o.as_mut_ptr(), kept);
+        }
+    }
+    chunks * SUM_PX
+}
+
+/// [`pixel_sums`] of the whole chunks of [`SUM_PX`] pixels, bit for bit;
+/// returns how many pixels it did.
+///
+/// # Safety
+/// AVX2 must be present.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn pixel_sums_avx2(a: &[f32], gain: f32, holds: Option<&[u8]>, out: &mut [f32]) -> usize {
+    use std::arch::x86_64::*;
+    let chunks = out.len() / SUM_PX;
+    let gain = _mm256_set1_ps(gain);
+    for (c, (o, a)) in out
+        .chunks_exact_mut(SUM_PX)
+        .zip(a.chunks_exact(3 * SUM_PX))
+        .enumerate()
+    {
+        // SAFETY: AVX2 is present; the store writes `o`'s eight values.
+        unsafe {
+            let d = _mm256_mul_ps(pixel_sums8(a.try_into().unwrap()), gain);
+            let d = match holds {
+                Some(holds) => {
+                    let v = &holds[c * SUM_PX..(c + 1) * SUM_PX];
+                    _mm256_andnot_ps(held_nowhere8(v.try_into().unwrap()), d)
+                }
+                None => d,
+            };
+            _mm256_storeu_ps(o.as_mut_ptr(), d);
+        }
+    }
+    chunks * SUM_PX
 }
 
 /// A row's per-channel minimum and maximum of an RGB8 frame over each
@@ -852,6 +984,7 @@ fn disagreement_of<S: ModelRows>(
     (w, h): (usize, usize),
     wanted: Option<&[bool]>,
     out: &mut [f32],
+    avx2: bool,
 ) {
     if w == 0 || h == 0 {
         return;
@@ -885,20 +1018,20 @@ fn disagreement_of<S: ModelRows>(
             let (l0, l1, l2) = (ranges.lo_of(y0), ranges.lo_of(y0 + 1), ranges.lo_of(y1));
             let (u0, u1, u2) = (ranges.hi_of(y0), ranges.hi_of(y0 + 1), ranges.hi_of(y1));
             for (i, (e, &f)) in excess.iter_mut().zip(frame_row).enumerate() {
-                let l = l0[i].min(l1[i]).min(l2[i]);
-                let u = u0[i].max(u1[i]).max(u2[i]);
+                let l = min_of(min_of(l0[i], l1[i]), l2[i]);
+                let u = max_of(max_of(u0[i], u1[i]), u2[i]);
                 let v = f as f32 * inv;
-                *e = (v - u).max(l - v).max(0.0);
+                *e = excess_over(v, l, u);
             }
         } else {
             ranges.fold(y0, y1, &mut lo, &mut hi);
             for (((e, &f), &l), &u) in excess.iter_mut().zip(frame_row).zip(&lo).zip(&hi) {
                 let v = f as f32 * inv;
-                *e = (v - u).max(l - v).max(0.0);
+                *e = excess_over(v, l, u);
             }
         }
         let out_row = &mut out[y * w..(y + 1) * w];
-        pixel_sums(&excess, gain, rows.holds(y), out_row);
+        pixel_sums(&excess, gain, rows.holds(y), out_row, avx2);
     }
 }
 
@@ -930,10 +1063,10 @@ impl RowRanges {
         hi.copy_from_slice(self.hi_of(y0));
         for r in y0 + 1..=y1 {
             for (l, &v) in lo.iter_mut().zip(self.lo_of(r)) {
-                *l = l.min(v);
+                *l = min_of(*l, v);
             }
             for (u, &v) in hi.iter_mut().zip(self.hi_of(r)) {
-                *u = u.max(v);
+                *u = max_of(*u, v);
             }
         }
     }
@@ -955,8 +1088,8 @@ impl RowRanges {
         let hi = &mut self.hi[slot * n..(slot + 1) * n];
         let Some(valid) = valid.filter(|v| v.contains(&0)) else {
             // Data everywhere (most rows): both ranges from the row itself.
-            range3(row, hi, f32::max);
-            range3(row, lo, f32::min);
+            range3(row, hi, max_of);
+            range3(row, lo, min_of);
             return;
         };
         // Every value, then the pixels without data patched: flat loops.
@@ -976,8 +1109,8 @@ impl RowRanges {
                 self.held_hi[3 * x..3 * x + 3].fill(f32::MIN);
             }
         }
-        range3(&self.held_lo, lo, f32::min);
-        range3(&self.held_hi, hi, f32::max);
+        range3(&self.held_lo, lo, min_of);
+        range3(&self.held_hi, hi, max_of);
     }
 }
 
@@ -1440,6 +1573,48 @@ mod tests {
     }
 
     proptest! {
+        #[test]
+        fn the_pixel_sums_are_their_definition_bit_for_bit(
+            px in 0usize..40,
+            seed in any::<u64>(),
+            gain in 0.5f32..2.0,
+            with_holds in any::<bool>(),
+        ) {
+            let mut rng = seed;
+            let mut next = move || {
+                rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                (rng >> 33) as u32
+            };
+            let mut value = || (next() % 8000) as f32 / 10.0;
+            let a: Vec<f32> = (0..3 * px).map(|_| value()).collect();
+            let b: Vec<f32> = (0..3 * px).map(|_| value()).collect();
+            let holds: Vec<u8> = (0..px).map(|x| u8::from((a[3 * x] as u32) % 3 != 0)).collect();
+            let sum = |v: &[f32], x: usize| {
+                let mut d = 0.0;
+                for c in 0..3 {
+                    d += v[3 * x + c];
+                }
+                d
+            };
+            #[cfg(target_arch = "x86_64")]
+            let avx2 = is_x86_feature_detected!("avx2");
+            #[cfg(not(target_arch = "x86_64"))]
+            let avx2 = false;
+            let mut got = vec![7.0; px];
+            larger_pixel_sums(&a, &b, &holds, &mut got, avx2);
+            for x in 0..px {
+                let want = if holds[x] != 0 { sum(&a, x).max(sum(&b, x)) } else { 0.0 };
+                prop_assert_eq!(got[x].to_bits(), want.to_bits(), "larger, pixel {}", x);
+            }
+            let holds = with_holds.then_some(&holds[..]);
+            pixel_sums(&a, gain, holds, &mut got, avx2);
+            for x in 0..px {
+                let kept = holds.is_none_or(|v| v[x] != 0);
+                let want = if kept { sum(&a, x) * gain } else { 0.0 };
+                prop_assert_eq!(got[x].to_bits(), want.to_bits(), "gain, pixel {}", x);
+            }
+        }
+
         #[test]
         fn a_zero_byte_is_found_in_any_word(
             bytes in proptest::array::uniform8(prop_oneof![Just(0u8), Just(1), Just(0x80), Just(0x81), Just(0xff), any::<u8>()]),
