@@ -61,9 +61,16 @@ struct Run {
 /// Appends the runs of set pixels of `row` (row number `y`) to `runs`. Masks
 /// are mostly empty, so zeros are skipped eight bytes at a time.
 fn find_runs(row: &[u8], y: u32, runs: &mut Vec<Run>) {
+    // Most rows hold none: the OR of the whole row (it vectorises) first.
+    if row.iter().fold(0u8, |a, &v| a | v) == 0 {
+        return;
+    }
     let w = row.len();
     let mut x = 0;
     while x < w {
+        while x + 32 <= w && row[x..x + 32].iter().fold(0u8, |a, &v| a | v) == 0 {
+            x += 32;
+        }
         while x + 8 <= w && u64::from_ne_bytes(row[x..x + 8].try_into().unwrap()) == 0 {
             x += 8;
         }
@@ -286,6 +293,21 @@ mod tests {
             prop_assert!(reused.iter().all(|&l| l == 0));
             prop_assert_eq!(label_cleared(&bits, w, h, &mut reused), blobs);
             prop_assert_eq!(&reused, &want);
+        }
+
+        /// Sparse masks with wide rows (whole rows of zeros, and runs of
+        /// zeros longer than the skipped chunks): still the flood fill's.
+        #[test]
+        fn sparse_wide_masks_label_as_a_flood_fill(
+            bits in proptest::collection::vec(proptest::bool::weighted(0.04), 83 * 11)
+        ) {
+            let (w, h) = (83, 11);
+            let bits: Vec<u8> = bits.into_iter().map(u8::from).collect();
+            let mut labels = Vec::new();
+            let blobs = label(&bits, w, h, &mut labels);
+            prop_assert_eq!(&labels, &flood_labels(&bits, w, h));
+            let total: u32 = blobs.iter().map(|b| b.pixels).sum();
+            prop_assert_eq!(total as usize, bits.iter().filter(|&&b| b != 0).count());
         }
 
         /// Every set pixel gets a label, neighbours share it, pixel counts add up.

@@ -175,7 +175,9 @@ fn any_set(row: &[u8]) -> bool {
 }
 
 /// The bounding box `(x0, y0, x1, y1)` (inclusive) of the non-zero pixels
-/// of a mask `w` wide; `None` if there are none.
+/// of a mask `w` wide; `None` if there are none. (Compiled for AVX2 too:
+/// the rows' ORs are most of it.)
+#[multiversion(targets("x86_64+avx2+fma"))]
 pub fn set_bounds(mask: &[u8], w: usize) -> Option<(usize, usize, usize, usize)> {
     let mut bounds: Option<(usize, usize, usize, usize)> = None;
     for (y, row) in mask.chunks_exact(w).enumerate() {

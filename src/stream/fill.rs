@@ -5,7 +5,8 @@
 //! resampling, sharp (the model is blurred by every registration), and a
 //! cubic one ([`cubic`]): a bilinear sample blurs the texture it falls in.
 
-use super::buffers::MapRows;
+use super::buffers::{CHUNK, MapRows};
+use super::masks::{any_set, for_each_set};
 use crate::pipeline::geometry::PanMap;
 
 /// A fill source is at least this far from the glass, pixels: a drop's
@@ -57,38 +58,65 @@ pub fn fill_from_view(
 ) -> FillCounts {
     let (xmax, ymax) = ((w - 1) as f64, (h - 1) as f64);
     let mut counts = FillCounts::default();
-    // The map's per-column terms once, its per-row ones once a row (the
-    // pixels come in raster order): the same points as `apply`'s.
+    // The map's per-column terms once, its per-row ones once a row: the
+    // same points as `apply`'s.
     let map = MapRows::new(view.to_view, w);
-    let mut row = (usize::MAX, map.row(0));
-    for i in set_indices(to_fill) {
-        let (x, y) = (i % w, i / w);
-        if row.0 != y {
-            row = (y, map.row(y));
-        }
-        let source = map
-            .at(x, row.1)
-            .filter(|&(sx, sy)| sx >= 0.0 && sy >= 0.0 && sx <= xmax && sy <= ymax);
-        let Some((sx, sy)) = source else {
-            unknown[i] = 1;
-            counts.unknown += 1;
-            continue;
-        };
-        let s = round_index(sy) * w + round_index(sx);
-        if view.moving[s] != 0 {
-            counts.kept += 1;
+    // A pan's source x is its column's alone (`MapRows::at`): the cubic's
+    // x taps too, once a column.
+    let column_taps: Option<Vec<CubicTaps>> = map.is_pan().then(|| {
+        let row0 = map.row(0);
+        (0..w)
+            .map(|x| CubicTaps::of(map.at(x, row0).map_or(0.0, |(sx, _)| sx as f32)))
+            .collect()
+    });
+    // Rows without a pixel to fill (most) are passed by whole, then chunks
+    // of CHUNK columns without one; a chunk's source points at once (its
+    // divisions vectorise), the same as `at`'s (NOWHERE where it is None,
+    // which is outside the frame).
+    let (mut sxs, mut sys) = ([0.0; CHUNK], [0.0; CHUNK]);
+    for (y, mask_row) in to_fill.chunks_exact(w).enumerate() {
+        if !any_set(mask_row) {
             continue;
         }
-        if view.unusable[s] != 0 {
-            unknown[i] = 1;
-            counts.unknown += 1;
-            continue;
+        let row = map.row(y);
+        for (c, chunk) in mask_row.chunks(CHUNK).enumerate() {
+            if !any_set(chunk) {
+                continue;
+            }
+            let x0 = c * CHUNK;
+            map.points(x0, row, &mut sxs, &mut sys);
+            for (k, &m) in chunk.iter().enumerate() {
+                if m == 0 {
+                    continue;
+                }
+                let (x, i) = (x0 + k, y * w + x0 + k);
+                let (sx, sy) = (sxs[k], sys[k]);
+                if !(sx >= 0.0 && sy >= 0.0 && sx <= xmax && sy <= ymax) {
+                    unknown[i] = 1;
+                    counts.unknown += 1;
+                    continue;
+                }
+                let s = round_index(sy) * w + round_index(sx);
+                if view.moving[s] != 0 {
+                    counts.kept += 1;
+                    continue;
+                }
+                if view.unusable[s] != 0 {
+                    unknown[i] = 1;
+                    counts.unknown += 1;
+                    continue;
+                }
+                let x_taps = match &column_taps {
+                    Some(taps) => taps[x],
+                    None => CubicTaps::of(sx as f32),
+                };
+                let rgb = cubic_with(view.last, (w, h), x_taps, CubicTaps::of(sy as f32));
+                for (o, v) in restored[3 * i..3 * i + 3].iter_mut().zip(rgb) {
+                    *o = crate::pipeline::to_u8(v * view.scale);
+                }
+                counts.filled += 1;
+            }
         }
-        let rgb = cubic(view.last, (w, h), sx as f32, sy as f32);
-        for (o, v) in restored[3 * i..3 * i + 3].iter_mut().zip(rgb) {
-            *o = crate::pipeline::to_u8(v * view.scale);
-        }
-        counts.filled += 1;
     }
     counts
 }
@@ -104,6 +132,7 @@ fn round_index(v: f64) -> usize {
 
 /// The indices of `mask`'s nonzero bytes, in order. The masks are mostly
 /// zero: eight bytes at a time are skipped while they are all zero.
+#[cfg(test)]
 fn set_indices(mask: &[u8]) -> impl Iterator<Item = usize> + '_ {
     mask.chunks(8).enumerate().flat_map(|(c, chunk)| {
         let zero = chunk.len() == 8 && u64::from_ne_bytes(chunk.try_into().unwrap()) == 0;
@@ -131,21 +160,28 @@ const MAX_SWEEPS: usize = 2000;
 /// its reciprocal.
 struct Hole {
     others: [u32; 4],
-    known_sum: [f32; 3],
+    known_sum: Rgb0,
     count: f32,
     recip: f32,
 }
 
+/// An RGB value and a fourth lane held at +0: the three channels' sums,
+/// means and steps, each the same operations, go as one four-lane vector
+/// (the fourth lane's are +0 throughout: sums and means of +0, which no
+/// step moves).
+type Rgb0 = [f32; 4];
+
 impl Hole {
-    /// `sum / count`. A count of 1, 2 or 4 has an exact reciprocal, so the
-    /// product is the quotient bit for bit, a shorter step of the sweep's
-    /// chain of dependent operations; 3 (at the frame's edge) divides.
+    /// `sum / count`, per lane. A count of 1, 2 or 4 has an exact
+    /// reciprocal, so the product is the quotient bit for bit, a shorter
+    /// step of the sweep's chain of dependent operations; 3 (at the
+    /// frame's edge) divides.
     #[inline(always)]
-    fn mean(&self, sum: f32) -> f32 {
+    fn mean(&self, sum: Rgb0) -> Rgb0 {
         if self.count == 3.0 {
-            sum / 3.0
+            sum.map(|s| s / 3.0)
         } else {
-            sum * self.recip
+            sum.map(|s| s * self.recip)
         }
     }
 }
@@ -161,7 +197,16 @@ impl Hole {
 /// streaks. A linear ramp is recovered exactly. Returns how many were
 /// filled.
 pub fn inpaint_harmonic(img: &mut [u8], unknown: &mut [u8], w: usize, h: usize) -> usize {
-    let holes: Vec<usize> = set_indices(&unknown[..w * h]).collect();
+    if w == 0 {
+        return 0;
+    }
+    // Rows without a hole (most) are passed by whole.
+    let mut holes: Vec<usize> = Vec::new();
+    for (y, row) in unknown[..w * h].chunks_exact(w).enumerate() {
+        if any_set(row) {
+            for_each_set(row, |x| holes.push(y * w + x));
+        }
+    }
     if holes.is_empty() {
         return 0;
     }
@@ -196,7 +241,7 @@ pub fn inpaint_harmonic(img: &mut [u8], unknown: &mut [u8], w: usize, h: usize) 
         let (x, y) = (i % w, i / w);
         let mut hole = Hole {
             others: [zeros; 4],
-            known_sum: [0.0; 3],
+            known_sum: [0.0; 4],
             count: 0.0,
             recip: 0.0,
         };
@@ -241,10 +286,18 @@ pub fn inpaint_harmonic(img: &mut [u8], unknown: &mut [u8], w: usize, h: usize) 
         hole.recip = 1.0 / hole.count;
         neighbours.push(hole);
     }
-    let mut values: Vec<[f32; 3]> = order
+    let mut values: Vec<Rgb0> = order
         .iter()
-        .map(|&slot| [0, 1, 2].map(|c| img[3 * holes[slot] + c] as f32))
-        .chain([[0.0; 3]])
+        .map(|&slot| {
+            let i = holes[slot];
+            [
+                img[3 * i] as f32,
+                img[3 * i + 1] as f32,
+                img[3 * i + 2] as f32,
+                0.0,
+            ]
+        })
+        .chain([[0.0; 4]])
         .collect();
     for _ in 0..MAX_SWEEPS {
         // Whether any value moved by the threshold or more: the same test
@@ -256,15 +309,20 @@ pub fn inpaint_harmonic(img: &mut [u8], unknown: &mut [u8], w: usize, h: usize) 
                 let hole = &neighbours[slot];
                 let mut sum = hole.known_sum;
                 for &o in &hole.others {
-                    for (s, v) in sum.iter_mut().zip(values[o as usize]) {
-                        *s += v;
+                    let v = values[o as usize];
+                    for c in 0..4 {
+                        sum[c] += v[c];
                     }
                 }
-                for (v, s) in values[slot].iter_mut().zip(sum) {
-                    let step = RELAXATION * (hole.mean(s) - *v);
-                    *v += step;
-                    moving |= step.abs() >= CONVERGED_LEVELS;
+                let mean = hole.mean(sum);
+                let v = &mut values[slot];
+                let mut moved = false;
+                for c in 0..4 {
+                    let step = RELAXATION * (mean[c] - v[c]);
+                    v[c] += step;
+                    moved |= step.abs() >= CONVERGED_LEVELS;
                 }
+                moving |= moved;
             }
         }
         if !moving {
@@ -273,7 +331,7 @@ pub fn inpaint_harmonic(img: &mut [u8], unknown: &mut [u8], w: usize, h: usize) 
     }
     for (&slot, v) in order.iter().zip(&values) {
         let i = holes[slot];
-        for (o, &c) in img[3 * i..3 * i + 3].iter_mut().zip(v) {
+        for (o, &c) in img[3 * i..3 * i + 3].iter_mut().zip(&v[..3]) {
             *o = crate::pipeline::to_u8(c);
         }
     }
@@ -330,10 +388,41 @@ fn cubic_weights(t: f32) -> [f32; 4] {
 /// frame, taps beyond its edge clamped to it. A fill is the view resampled
 /// once: a bilinear sample averages the texture it falls between (the
 /// frame saw it sharp), the cubic one keeps it to within its curvature.
-pub fn cubic(src: &[u8], (w, h): (usize, usize), x: f32, y: f32) -> [f32; 3] {
-    let (x0, y0) = (x.floor(), y.floor());
-    let (wx, wy) = (cubic_weights(x - x0), cubic_weights(y - y0));
-    let (x0, y0) = (x0 as isize - 1, y0 as isize - 1);
+#[cfg(test)]
+pub fn cubic(src: &[u8], size: (usize, usize), x: f32, y: f32) -> [f32; 3] {
+    cubic_with(src, size, CubicTaps::of(x), CubicTaps::of(y))
+}
+
+/// One axis of a [`cubic`] sample: its first tap (the pixel before the
+/// sample's) and the taps' weights.
+#[derive(Debug, Clone, Copy)]
+struct CubicTaps {
+    first: isize,
+    weights: [f32; 4],
+}
+
+impl CubicTaps {
+    /// The taps of a sample at `v` along the axis.
+    #[inline(always)]
+    fn of(v: f32) -> CubicTaps {
+        let v0 = v.floor();
+        CubicTaps {
+            first: v0 as isize - 1,
+            weights: cubic_weights(v - v0),
+        }
+    }
+}
+
+/// [`cubic`] of the taps along x and y.
+#[inline(always)]
+fn cubic_with(
+    src: &[u8],
+    (w, h): (usize, usize),
+    x_taps: CubicTaps,
+    y_taps: CubicTaps,
+) -> [f32; 3] {
+    let (wx, wy) = (x_taps.weights, y_taps.weights);
+    let (x0, y0) = (x_taps.first, y_taps.first);
     let mut out = [0f32; 3];
     if x0 >= 0 && y0 >= 0 && x0 + 3 < w as isize && y0 + 3 < h as isize {
         // All taps in the frame (nearly every sample): no clamping, each
@@ -428,6 +517,82 @@ mod tests {
             let (mut got_unknown, mut want_unknown) = (unknown.clone(), unknown);
             inpaint_around(&mut got, &mut got_unknown, &holes, w, h);
             crate::pipeline::removal::inpaint(&mut want, &mut want_unknown, w, h);
+            proptest::prop_assert_eq!(got, want);
+            proptest::prop_assert_eq!(got_unknown, want_unknown);
+        }
+    }
+
+    /// [`fill_from_view`] by its plain definition: every set pixel in
+    /// raster order, the map applied and the view sampled at it.
+    fn fill_by_definition(
+        restored: &mut [u8],
+        to_fill: &[u8],
+        view: &View<'_>,
+        (w, h): (usize, usize),
+        unknown: &mut [u8],
+    ) -> FillCounts {
+        let mut counts = FillCounts::default();
+        for i in (0..w * h).filter(|&i| to_fill[i] != 0) {
+            let source = view
+                .to_view
+                .apply((i % w) as f64, (i / w) as f64)
+                .filter(|&(sx, sy)| {
+                    sx >= 0.0 && sy >= 0.0 && sx <= (w - 1) as f64 && sy <= (h - 1) as f64
+                });
+            let Some((sx, sy)) = source else {
+                unknown[i] = 1;
+                counts.unknown += 1;
+                continue;
+            };
+            let s = sy.round() as usize * w + sx.round() as usize;
+            if view.moving[s] != 0 {
+                counts.kept += 1;
+            } else if view.unusable[s] != 0 {
+                unknown[i] = 1;
+                counts.unknown += 1;
+            } else {
+                let rgb = cubic_clamped(view.last, (w, h), sx as f32, sy as f32);
+                for (o, v) in restored[3 * i..3 * i + 3].iter_mut().zip(rgb) {
+                    *o = crate::pipeline::to_u8(v * view.scale);
+                }
+                counts.filled += 1;
+            }
+        }
+        counts
+    }
+
+    proptest::proptest! {
+        #[test]
+        fn the_fill_is_its_plain_definition_bit_for_bit(
+            (w, h) in (1usize..40, 1usize..25),
+            seed in proptest::prelude::any::<u64>(),
+            theta in -0.3f64..0.3,
+            scale in 0.5f32..2.0,
+        ) {
+            let mut next = {
+                let mut s = seed | 1;
+                move || {
+                    s ^= s << 13;
+                    s ^= s >> 7;
+                    s ^= s << 17;
+                    s
+                }
+            };
+            let frame: Vec<u8> = (0..3 * w * h).map(|_| next() as u8).collect();
+            let last: Vec<u8> = (0..3 * w * h).map(|_| next() as u8).collect();
+            let mut bits = |one_in: u64| -> Vec<u8> {
+                (0..w * h).map(|_| u8::from(next() % one_in == 0)).collect()
+            };
+            let (to_fill, unusable, moving) = (bits(2), bits(5), bits(7));
+            let (cx, cy) = principal_point(w as u32, h as u32);
+            let map = PanMap::new(theta, 30.0, cx, cy);
+            let view = View { last: &last, scale, to_view: &map, unusable: &unusable, moving: &moving };
+            let (mut got, mut want) = (frame.clone(), frame);
+            let (mut got_unknown, mut want_unknown) = (vec![0u8; w * h], vec![0u8; w * h]);
+            let got_counts = fill_from_view(&mut got, &to_fill, &view, (w, h), &mut got_unknown);
+            let want_counts =
+                fill_by_definition(&mut want, &to_fill, &view, (w, h), &mut want_unknown);
+            proptest::prop_assert_eq!(got_counts, want_counts);
             proptest::prop_assert_eq!(got, want);
             proptest::prop_assert_eq!(got_unknown, want_unknown);
         }

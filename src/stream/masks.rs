@@ -14,8 +14,17 @@ use std::ops::Range;
 pub fn movers_of(mask: &GrayImage) -> Vec<MoverBox> {
     let (w, h) = mask.dimensions();
     let mut labels = Vec::new();
-    let min = min_mover_pixels(w, h);
-    label::label(mask.as_raw(), w as usize, h as usize, &mut labels)
+    movers_in(mask.as_raw(), w as usize, h as usize, &mut labels)
+}
+
+/// [`movers_of`] a `w`×`h` mask (non-zero = moving), labelled in the
+/// scratch map `labels` ([`label_scratch`]; left all zeros): a frame's
+/// moving mask is labelled without a new label map zeroed first.
+pub fn movers_in(mask: &[u8], w: usize, h: usize, labels: &mut Vec<u32>) -> Vec<MoverBox> {
+    let blobs = label_scratch(mask, w, h, labels);
+    label::clear(labels, &blobs, w);
+    let min = min_mover_pixels(w as u32, h as u32);
+    blobs
         .into_iter()
         .filter(|b| b.pixels >= min)
         .map(|b| MoverBox {
@@ -138,11 +147,19 @@ const BLOCK_COLS: usize = 8 * CHUNK;
 #[multiversion(targets("x86_64+avx2+fma"))]
 fn warp_nearest_sparse(src: &[u8], map: &MapRows, w: usize, h: usize, out: &mut [u8]) {
     let (tw, th) = (w.div_ceil(TILE), h.div_ceil(TILE));
+    // A band of TILE rows ORed into one row first (whole-row vector ORs),
+    // then each tile's columns of it.
     let mut occupied = vec![false; tw * th];
-    for (y, row) in src.chunks_exact(w).enumerate() {
-        let tiles = &mut occupied[(y / TILE) * tw..(y / TILE + 1) * tw];
-        for (t, px) in tiles.iter_mut().zip(row.chunks(TILE)) {
-            *t |= px.iter().fold(0u8, |a, &v| a | v) != 0;
+    let mut band_or = vec![0u8; w];
+    for (band, tiles) in src.chunks(TILE * w).zip(occupied.chunks_exact_mut(tw)) {
+        band_or.fill(0);
+        for row in band.chunks_exact(w) {
+            for (o, &v) in band_or.iter_mut().zip(row) {
+                *o |= v;
+            }
+        }
+        for (t, px) in tiles.iter_mut().zip(band_or.chunks(TILE)) {
+            *t = any_set(px);
         }
     }
     // The tiles a source range of pixels `lo..=hi` (clamped) touches.
@@ -526,6 +543,27 @@ mod tests {
                 pixels: 100
             }]
         );
+    }
+
+    proptest! {
+        #[test]
+        fn movers_in_a_scratch_map_are_movers_of_the_mask(
+            bits in proptest::collection::vec(proptest::bool::weighted(0.3), 40 * 30),
+            dirty in any::<bool>(),
+        ) {
+            let (w, h) = (40usize, 30usize);
+            let mask: Vec<u8> = bits.iter().map(|&b| if b { 255 } else { 0 }).collect();
+            let image = GrayImage::from_raw(w as u32, h as u32, mask.clone()).unwrap();
+            let want = movers_of(&image);
+            // A 0/1 mask is the same mask; a scratch map of another size is
+            // made anew, one of this size is left all zeros.
+            let ones: Vec<u8> = mask.iter().map(|&v| u8::from(v != 0)).collect();
+            let mut labels = if dirty { vec![7; 3] } else { vec![0; w * h] };
+            prop_assert_eq!(movers_in(&ones, w, h, &mut labels), want.clone());
+            prop_assert!(labels.len() == w * h && labels.iter().all(|&l| l == 0));
+            prop_assert_eq!(movers_in(&mask, w, h, &mut labels), want);
+            prop_assert!(labels.iter().all(|&l| l == 0));
+        }
     }
 
     /// The nearest warp's value at (x, y): the source pixel nearest the

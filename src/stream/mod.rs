@@ -326,7 +326,10 @@ impl StreamRestorer {
         let pan = position_deg - partner.position_deg;
         if self.held.is_none() && self.models.ready_for(position_deg) {
             self.pipeline.correct_into(&this.image, &mut self.corrected);
-            match self.models.restore(&self.corrected, position_deg, index) {
+            match self
+                .models
+                .restore(&mut self.corrected, position_deg, index)
+            {
                 Ok(out) => {
                     outputs.push(self.stamp(out));
                     self.last = Some(this);

@@ -16,7 +16,7 @@ use super::fill;
 use super::glass;
 use super::masks::{
     Behind, drop_touched_regions, for_each_set, for_each_set_mut, fraction_set, grow_by_colour,
-    label_scratch, movers_of, region_any, region_for_each, trim_half_contrast_rim, warp_nearest,
+    label_scratch, movers_in, region_any, region_for_each, trim_half_contrast_rim, warp_nearest,
     warp_nearest_f32_where,
 };
 use super::scene::{self, MOVING_L1, SceneModel};
@@ -24,6 +24,7 @@ use super::{FrameOutput, FrameStatus, ResetReason, min_mover_pixels};
 use crate::pipeline::geometry::{PanMap, principal_point};
 use crate::pipeline::{FILL_DILATION_PX, FrameSide, RegionKind, Restoration, label, morphology};
 use image::{GrayImage, RgbImage};
+use multiversion::multiversion;
 
 /// Frames after a moving object was seen at a pixel during which that pixel
 /// is never replaced.
@@ -374,10 +375,13 @@ impl Models {
     }
 
     /// Restores `frame` (corrected RGB8) taken at `position_deg`, which
-    /// [`Self::ready_for`] accepted.
+    /// [`Self::ready_for`] accepted. A restored frame becomes its
+    /// position's last frame by buffer: `frame` then holds the one it
+    /// replaces (stale pixels, the frame's size, for the next correction);
+    /// on a break it is left as it was.
     pub fn restore(
         &mut self,
-        frame: &RgbImage,
+        frame: &mut RgbImage,
         position_deg: f64,
         index: u64,
     ) -> Result<FrameOutput, ModelBreak> {
@@ -427,15 +431,7 @@ impl Models {
             &mut self.tmp,
         );
         // `learn_as` holds the weak disagreement until step 4.
-        for ((d, weak), &v) in self
-            .disagree
-            .iter_mut()
-            .zip(self.learn_as.iter_mut())
-            .zip(&self.tmp)
-        {
-            *d = u8::from(v > MOVING_L1);
-            *weak = u8::from(v > MOVING_WEAK_L1);
-        }
+        strong_and_weak(&self.tmp, &mut self.disagree, &mut self.learn_as);
         let disagreeing = fraction_set(&self.disagree);
         let in_view = fraction_set(&self.valid).max(1e-9);
         if disagreeing > SCENE_JUMP_FRACTION * in_view {
@@ -448,14 +444,6 @@ impl Models {
         // glass-like in this pair (an object whose motion cancels the pan
         // arrives at new sensor pixels every other frame; a drop does not).
         // (The previous frame's disagreement is taken as its moving objects.)
-        for ((a, &d), &p) in self
-            .glass
-            .iter_mut()
-            .zip(&self.disagree)
-            .zip(&self.positions[j].foreground)
-        {
-            *a = u8::from(d != 0) & u8::from(p == 0);
-        }
         // So is a pixel whose scene point the previous frame saw as an
         // object: its registered difference is that object, which has left
         // (the sky behind it agrees at the same sensor pixel, as at glass).
@@ -469,9 +457,12 @@ impl Models {
             h,
             &mut last_objects,
         );
-        for (a, &o) in self.glass.iter_mut().zip(&last_objects) {
-            *a |= o;
-        }
+        arrived(
+            &mut self.glass,
+            &self.disagree,
+            &self.positions[j].foreground,
+            &last_objects,
+        );
         let prev = std::mem::take(&mut self.positions[j].last);
         // The frame's brightness, measured once for every test it scales.
         let level = glass::brightness_level(cur);
@@ -699,37 +690,37 @@ impl Models {
         // the margin stands (this frame may see the object there unfound).
         let mut hidable = last_objects;
         drop_objects_no_drop_hides(&mut hidable, &self.glass, &mut self.labels, (w, h));
-        let mut hidable_margin = hidable.clone();
-        morphology::dilate(&mut hidable_margin, w, h, PROTECT_MARGIN_PX);
-        for ((((p, &r), &d), &g), &m) in self
-            .protect
-            .iter_mut()
-            .zip(&self.recent_moving)
-            .zip(&doubtful)
-            .zip(&self.glass)
-            .zip(&hidable_margin)
-        {
-            *p = u8::from(protected(r, d != 0, g != 0, m != 0));
-        }
         let mut restored = frame.clone();
         let mut to_fill = fill_ring;
-        let mut near_glass = doubtful;
         // The objects of this frame and of the last one, at the scene points
         // they held, may go on under a drop beside them.
         // (The last frame's, only those a drop beside them could hide whole.)
-        for ((t, &o), &m) in near_glass.iter_mut().zip(&hidable).zip(&self.moving) {
+        // (`protect` is scratch until the fills.)
+        for ((t, &o), &m) in self.protect.iter_mut().zip(&hidable).zip(&self.moving) {
             *t = o | m;
         }
         keep_regions_objects_reach(
             &mut to_fill,
             &self.glass,
-            &mut near_glass,
+            &mut self.protect,
             &mut self.labels,
             (w, h),
         );
-        for (f, &p) in to_fill.iter_mut().zip(&self.protect) {
-            *f = u8::from(*f != 0) & u8::from(p == 0);
-        }
+        // The protected pixels are not filled (`protected`).
+        let hidable_margin = {
+            morphology::dilate(&mut hidable, w, h, PROTECT_MARGIN_PX);
+            hidable
+        };
+        keep_unprotected(
+            &mut to_fill,
+            Protection {
+                recent: &self.recent_moving,
+                doubtful: &doubtful,
+                glass: &self.glass,
+                near_hidable: &hidable_margin,
+            },
+        );
+        let mut near_glass = doubtful;
         // Fill sources: the other position's last frame, away from its glass
         // (which is at the same sensor pixels) by a margin for the drops'
         // soft rims; where it saw a moving object the pixel is kept
@@ -769,10 +760,9 @@ impl Models {
             &mut unknown,
         );
         // What no view covers beyond the inpainting's reach is left as the
-        // camera saw it.
-        for (u, &g) in unknown.iter_mut().zip(&inpaint_reach) {
-            *u &= g;
-        }
+        // camera saw it. (Only pixels to fill are set: rows of zeros are
+        // passed by.)
+        for_each_set_mut(&mut unknown, w, |i, u| *u &= inpaint_reach[i]);
         let inpainted = mask_image(&unknown, w, h);
         fill::inpaint_harmonic(restored.as_mut(), &mut unknown, w, h);
         // `ghost` keeps this frame's glass for the next frame's votes.
@@ -786,7 +776,11 @@ impl Models {
         model.foreground.copy_from_slice(&self.moving);
         model.angle_rad = angle;
         model.visits += 1;
-        model.last.copy_from_slice(cur);
+        let corrected = frame.clone();
+        // The frame is the position's last frame from now on: its buffer
+        // moves there (no copy), the old last's comes back in its place.
+        let old_last = std::mem::replace(&mut model.last, std::mem::take(frame).into_raw());
+        *frame = RgbImage::from_raw(w as u32, h as u32, old_last).expect("a frame's size");
         model.last_gain = gain;
         self.prev_angle_rad = angle;
         self.prev_gain = gain;
@@ -797,12 +791,12 @@ impl Models {
         Ok(FrameOutput {
             index,
             status: FrameStatus::Restored,
-            corrected: frame.clone(),
+            corrected,
             restored,
             fills_withheld: None,
             noise_fraction: fraction_set(&self.glass),
             noise,
-            movers: movers_of(&moving),
+            movers: movers_in(&self.moving, w, h, &mut self.labels),
             moving,
             inpainted,
             estimated_pan_deg: Some((angle - prev_angle).to_degrees()),
@@ -842,8 +836,26 @@ fn dilated(
 /// [`crate::pipeline::write_mask`] writes it, without zeroing a new image
 /// first.
 fn mask_image(mask: &[u8], w: usize, h: usize) -> GrayImage {
-    let px = mask.iter().map(|&v| if v != 0 { 255 } else { 0 }).collect();
-    GrayImage::from_raw(w as u32, h as u32, px).expect("a mask of the frame's size")
+    GrayImage::from_raw(w as u32, h as u32, mask_bytes(mask)).expect("a mask of the frame's size")
+}
+
+/// [`mask_image`]'s pixels (compiled for AVX2 too).
+#[multiversion(targets("x86_64+avx2+fma"))]
+fn mask_bytes(mask: &[u8]) -> Vec<u8> {
+    mask.iter().map(|&v| if v != 0 { 255 } else { 0 }).collect()
+}
+
+/// Where the disagreement `values` is beyond [`MOVING_L1`] (`strong`, 0/1)
+/// and beyond [`MOVING_WEAK_L1`] (`weak`, 0/1): one flat pass over the
+/// plane (compiled for AVX2 too).
+#[multiversion(targets("x86_64+avx2+fma"))]
+fn strong_and_weak(values: &[f32], strong: &mut [u8], weak: &mut [u8]) {
+    let n = values.len();
+    let (strong, weak) = (&mut strong[..n], &mut weak[..n]);
+    for i in 0..n {
+        strong[i] = u8::from(values[i] > MOVING_L1);
+        weak[i] = u8::from(values[i] > MOVING_WEAK_L1);
+    }
 }
 
 /// Clears the regions (8-connected) of `to_fill` (0/1) whose glass (`glass`,
@@ -879,6 +891,43 @@ fn protected(recent: u8, doubt: bool, on_glass: bool, near_hidable: bool) -> boo
     let earlier = (recent > 0) & (recent < RECENT_FRAMES);
     let lifted = earlier & on_glass & !near_hidable;
     ((recent > 0) & !lifted) | doubt
+}
+
+/// Step 6's masks of [`protected`]'s inputs, per pixel of the frame.
+struct Protection<'a> {
+    /// Frames left of each pixel's protection (`Models::recent_moving`).
+    recent: &'a [u8],
+    doubtful: &'a [u8],
+    glass: &'a [u8],
+    /// Within the margin of a last-frame object a drop could hide whole.
+    near_hidable: &'a [u8],
+}
+
+/// Clears the pixels of `to_fill` (0/1) that are [`protected`]: one flat
+/// pass (it vectorises, compiled for AVX2 too).
+#[multiversion(targets("x86_64+avx2+fma"))]
+fn keep_unprotected<'a>(to_fill: &mut [u8], p: Protection<'a>) {
+    let n = to_fill.len();
+    let (recent, doubtful) = (&p.recent[..n], &p.doubtful[..n]);
+    let (glass, near) = (&p.glass[..n], &p.near_hidable[..n]);
+    for i in 0..n {
+        let kept = protected(recent[i], doubtful[i] != 0, glass[i] != 0, near[i] != 0);
+        to_fill[i] = u8::from(to_fill[i] != 0) & u8::from(!kept);
+    }
+}
+
+/// Step 3's pixels where something arrived (into `glass`, 0/1): what
+/// disagrees with the model (`disagree`) where the previous frame saw no
+/// object at the same sensor pixel (`prev_objects`), and where the
+/// previous frame saw an object at the same scene point (`prev_at_scene`,
+/// 0/1). One flat pass.
+#[multiversion(targets("x86_64+avx2+fma"))]
+fn arrived(glass: &mut [u8], disagree: &[u8], prev_objects: &[u8], prev_at_scene: &[u8]) {
+    let n = glass.len();
+    let (d, p, o) = (&disagree[..n], &prev_objects[..n], &prev_at_scene[..n]);
+    for i in 0..n {
+        glass[i] = (u8::from(d[i] != 0) & u8::from(p[i] == 0)) | o[i];
+    }
 }
 
 /// Clears the regions (8-connected) of `objects` (0/1: the last frame's
@@ -1263,6 +1312,51 @@ mod tests {
         let mut want = GrayImage::new(1, 1);
         crate::pipeline::write_mask(&mut want, &mask, w as u32, h as u32);
         assert_eq!(mask_image(&mask, w, h), want);
+    }
+
+    proptest::proptest! {
+        /// The flat passes of `restore` are their per-pixel definitions.
+        #[test]
+        fn the_frames_flat_passes_are_their_definitions(
+            px in proptest::collection::vec(
+                (0u8..4, 0u8..3, 0u8..=RECENT_FRAMES + 1, 0u8..2, 0u8..2, -5.0f32..40.0),
+                0..300,
+            ),
+        ) {
+            let n = px.len();
+            let byte = |k: usize, v: u8| -> Vec<u8> {
+                px.iter()
+                    .map(|p| [p.0, p.1, p.2, p.3, p.4][k].min(v))
+                    .collect()
+            };
+            let (a, b, recent, c, d) = (byte(0, 9), byte(1, 9), byte(2, 9), byte(3, 1), byte(4, 1));
+            let values: Vec<f32> = px.iter().map(|p| p.5).collect();
+            // Strong and weak disagreement.
+            let (mut strong, mut weak) = (vec![7u8; n], vec![7u8; n]);
+            strong_and_weak(&values, &mut strong, &mut weak);
+            for i in 0..n {
+                proptest::prop_assert_eq!(strong[i], u8::from(values[i] > MOVING_L1));
+                proptest::prop_assert_eq!(weak[i], u8::from(values[i] > MOVING_WEAK_L1));
+            }
+            // Arrivals: disagreeing where no object was, or where one left.
+            let mut glass = vec![7u8; n];
+            arrived(&mut glass, &a, &b, &c);
+            for i in 0..n {
+                let want = (a[i] != 0 && b[i] == 0) || c[i] != 0;
+                proptest::prop_assert_eq!(glass[i], u8::from(want));
+            }
+            // The unprotected pixels to fill.
+            let mut to_fill = a.clone();
+            let p = Protection { recent: &recent, doubtful: &b, glass: &c, near_hidable: &d };
+            keep_unprotected(&mut to_fill, p);
+            for i in 0..n {
+                let kept = protected(recent[i], b[i] != 0, c[i] != 0, d[i] != 0);
+                proptest::prop_assert_eq!(to_fill[i], u8::from(a[i] != 0 && !kept));
+            }
+            // Mask images: 255 where set.
+            let want: Vec<u8> = a.iter().map(|&v| if v != 0 { 255 } else { 0 }).collect();
+            proptest::prop_assert_eq!(mask_bytes(&a), want);
+        }
     }
 
     /// The bitwise protection test is the logical one, at every input.
