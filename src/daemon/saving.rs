@@ -6,8 +6,11 @@
 //! after its mover was first seen (the tracker wants two sightings and
 //! some travel), so the frames not yet decided wait in a pre-roll of
 //! [`PRE_ROLL_FRAMES`]; when an event is followed, the waiting frames
-//! from its first sighting on are saved with it. Frames leave in the
-//! order they came, so `frames.jsonl` stays in capture order.
+//! from its first sighting on are saved with it (those still waiting: an
+//! event confirmed more than [`PRE_ROLL_FRAMES`] frames after its first
+//! sighting, a mover that stood still before it walked, keeps the last
+//! ones). Frames leave in the order they came, so `frames.jsonl` stays in
+//! capture order.
 
 use super::output::{SaveMode, Saved};
 use std::collections::VecDeque;

@@ -16,6 +16,7 @@ use wiperd::daemon::output::{
     FrameRecord, ImageFormat, LOG_NAME, MoverFrame, Role, SaveMode, Saved, Writer,
 };
 use wiperd::daemon::restorer::PairedStream;
+use wiperd::daemon::saving::PRE_ROLL_FRAMES;
 use wiperd::daemon::service::{self, Live, ServiceSettings, Summary};
 use wiperd::pipeline::Pipeline;
 use wiperd_hal::ptz::open_pan;
@@ -864,21 +865,24 @@ fn save_events_keeps_a_walkers_frames_from_its_first_sighting_and_keyframes() {
     for new in news {
         let start = new["after"]["start_time"].as_f64().unwrap();
         let confirmed = new["after"]["frame_time"].as_f64().unwrap();
-        // The frame the mover was first seen in is saved, as an event's.
-        let first = records
-            .iter()
-            .find(|r| (unix_of(&r.time) - start).abs() < 0.0015)
-            .expect("the first sighting's line");
-        assert_eq!(first.saved, Some(Saved::Event), "{first:?}");
-        // The frames between the first sighting and the confirmation were
-        // held in the pre-roll and saved with the event.
-        for r in records.iter().filter(|r| {
-            let t = unix_of(&r.time);
-            t >= start - 0.0015 && t <= confirmed + 0.0015
-        }) {
-            assert!(r.file.is_some(), "{r:?}");
-            pre_rolled += usize::from(unix_of(&r.time) < confirmed - 0.0015);
+        let at = |t: f64| {
+            records
+                .iter()
+                .position(|r| (unix_of(&r.time) - t).abs() < 0.0015)
+                .expect("a line at an event's time")
+        };
+        let (first, confirming) = (at(start), at(confirmed));
+        // The frames from the first sighting to the confirmation waited in
+        // the pre-roll and were saved with the event, as the event's: all
+        // of them when the confirmation came within the pre-roll (the
+        // walker's, in a few frames); a track confirmed later (a mover
+        // that stood still first) keeps only the pre-roll's last frames,
+        // the older ones decided before (memory stays bounded).
+        let held = first.max(confirming.saturating_sub(PRE_ROLL_FRAMES));
+        for r in &records[held..=confirming] {
+            assert_eq!(r.saved, Some(Saved::Event), "{r:?}");
         }
+        pre_rolled += confirming - held;
         // The frame an event names is saved.
         let named = new["after"]["frame_file"].as_str().unwrap();
         assert!(out.join(named).exists(), "{named}");
