@@ -222,6 +222,10 @@ pub struct FrameScore {
     pub true_deg: f64,
     pub noise_iou: Option<f64>,
     pub moving_recall: Option<f64>,
+    /// Of the pixels called moving, the fraction on this frame's people (a
+    /// ghost the model still holds, where a person stood, counts against
+    /// it); `None` when nothing is called moving.
+    pub moving_precision: Option<f64>,
     pub noise_called_moving: Option<f64>,
     pub noise_psnr_db: Option<f64>,
     pub common_psnr_db: Option<f64>,
@@ -267,6 +271,7 @@ pub fn score_frame(
         true_deg: truth.pan_deg,
         noise_iou: noise.iou(),
         moving_recall: moving.recall(),
+        moving_precision: moving.precision(),
         noise_called_moving,
         noise_psnr_db: SquaredError::over_mask(&r.restored, &truth.clean, &truth.noise).psnr(),
         common_psnr_db: metrics::psnr_masked(&r.restored, &truth.clean, &common),
@@ -282,6 +287,7 @@ pub struct SeqSummary {
     pub frames: usize,
     pub noise_iou: Option<f64>,
     pub moving_recall: Option<f64>,
+    pub moving_precision: Option<f64>,
     pub noise_called_moving: Option<f64>,
     pub noise_psnr_db: Option<f64>,
     pub common_psnr_db: Option<f64>,
@@ -311,6 +317,7 @@ impl SeqSummary {
             frames: scored().count(),
             noise_iou: med(|f| f.noise_iou),
             moving_recall: med(|f| f.moving_recall),
+            moving_precision: med(|f| f.moving_precision),
             noise_called_moving: med(|f| f.noise_called_moving),
             noise_psnr_db: med(|f| f.noise_psnr_db),
             common_psnr_db: med(|f| f.common_psnr_db),
@@ -539,11 +546,12 @@ pub fn table(
     seconds: f64,
 ) -> String {
     let mut s = format!(
-        "{:<18} {:<8} {:>5} {:>6} {:>6} {:>9} {:>8} {:>8} {:>7} {:>7} {:>6}\n",
+        "{:<18} {:<8} {:>5} {:>6} {:>6} {:>6} {:>9} {:>8} {:>8} {:>7} {:>7} {:>6}\n",
         "sequence",
         "restorer",
         "IoU",
         "mvRec",
+        "mvPrec",
         "n→mv",
         "noise dB",
         "view dB",
@@ -554,11 +562,12 @@ pub fn table(
     );
     let row = |name: &str, restorer: &str, r: &SeqSummary| {
         format!(
-            "{:<18} {:<8} {:>5} {:>6} {:>6} {:>9} {:>8} {:>8} {:>7} {:>7} {:>6}\n",
+            "{:<18} {:<8} {:>5} {:>6} {:>6} {:>6} {:>9} {:>8} {:>8} {:>7} {:>7} {:>6}\n",
             name,
             restorer,
             opt(r.noise_iou, 2),
             opt(r.moving_recall, 2),
+            opt(r.moving_precision, 2),
             opt(r.noise_called_moving, 3),
             opt(r.noise_psnr_db, 1),
             opt(r.common_psnr_db, 1),
@@ -650,6 +659,7 @@ mod tests {
         for s in score(&filmed, &results) {
             assert_eq!(s.noise_iou, Some(1.0));
             assert_eq!(s.moving_recall, Some(1.0));
+            assert_eq!(s.moving_precision, Some(1.0));
             assert_eq!(s.noise_called_moving, Some(0.0));
             assert_eq!(s.noise_psnr_db, Some(metrics::PSNR_IDENTICAL_DB));
             assert_eq!(s.common_psnr_db, Some(metrics::PSNR_IDENTICAL_DB));
@@ -703,6 +713,7 @@ mod tests {
             true_deg: 0.0,
             noise_iou: Some(iou),
             moving_recall: Some(1.0),
+            moving_precision: Some(1.0),
             noise_called_moving: Some(0.0),
             noise_psnr_db: Some(30.0),
             common_psnr_db: Some(40.0),
