@@ -53,6 +53,21 @@ pub const GHOST_AGREE_L1: f32 = 12.0;
 /// walker overlaps himself from frame to frame, but his leading and
 /// trailing edges, and the limbs that swing, do not.
 pub const GHOST_REGION_FRACTION: f64 = 0.85;
+/// A region is judged a ghost or an object on its witnessed pixels, those
+/// whose scene point the other position's last frame saw clear of its
+/// glass (the glass is on the sensor, so the other frame's drop or mud
+/// hides the same sensor pixels as this frame's): at least this fraction
+/// of it must be witnessed. (Counted against, a witness behind mud kept a
+/// slow walker's ghost there for dozens of frames.)
+pub const GHOST_WITNESSED_FRACTION: f64 = 0.5;
+/// [`mark_ghosts`]'s mark of a pixel whose witness is behind the glass.
+const UNWITNESSED: u8 = 2;
+/// Margin, pixels, of the boxes of [`SceneModel::start_held`] (the model's
+/// pixels drift from visit to visit by the pan's repeat error).
+pub const START_HELD_MARGIN_PX: u32 = 3;
+/// Visits of its position after which a start-held box is let go, resolved
+/// or not: an object standing there later is another's.
+pub const START_HELD_VISITS: u32 = 20;
 /// Disagreement with the model (as [`MOVING_L1`]) from which a pixel
 /// joins a moving region that holds a pixel beyond [`MOVING_L1`]: an
 /// object's parts that look like the scene behind them (clothes on a
@@ -276,6 +291,10 @@ impl Models {
                 w,
             );
         }
+        // The pair's objects: where one overlapped itself from one frame to
+        // the other, neither saw the scene, and each model holds it.
+        a.start_held = boxes_of(&a.foreground, &mut self.labels, (w, h));
+        b.start_held = boxes_of(&b.foreground, &mut self.labels, (w, h));
         self.positions = vec![a, b];
         self.ghost.fill(0);
         let level = glass::brightness_level(rotated);
@@ -551,6 +570,7 @@ impl Models {
                 gain,
                 other,
                 other_moving: &other.foreground,
+                glass: &self.protect,
                 to_other: &self.map(other.angle_rad - angle),
                 size: (w, h),
             },
@@ -776,6 +796,19 @@ impl Models {
         model.foreground.copy_from_slice(&self.moving);
         model.angle_rad = angle;
         model.visits += 1;
+        // A start-held object gone from here (a ghost learned away, the
+        // object walked off) is let go, and every one after a while.
+        let visits = model.visits;
+        let moving = &self.moving;
+        model.start_held.retain(|&[x0, y0, x1, y1]| {
+            visits <= START_HELD_VISITS
+                && (y0..=y1).any(|y| {
+                    let row = y as usize * w;
+                    moving[row + x0 as usize..=row + x1 as usize]
+                        .iter()
+                        .any(|&m| m != 0)
+                })
+        });
         let corrected = frame.clone();
         // The frame is the position's last frame from now on: its buffer
         // moves there (no copy), the old last's comes back in its place.
@@ -1113,6 +1146,26 @@ fn clipped_excess(
 
 /// Copies `source` (interleaved RGB, where `valid`) into `model` at the
 /// pixels of `mask` inside `bbox` (`[x, y, w, h]`).
+/// The boxes of `mask`'s regions (8-connected), grown by
+/// [`START_HELD_MARGIN_PX`] within the frame, as [`SceneModel::start_held`]
+/// keeps them. `labels` is scratch.
+fn boxes_of(mask: &[u8], labels: &mut Vec<u32>, (w, h): (usize, usize)) -> Vec<[u32; 4]> {
+    let blobs = label_scratch(mask, w, h, labels);
+    label::clear(labels, &blobs, w);
+    let m = START_HELD_MARGIN_PX;
+    blobs
+        .iter()
+        .map(|b| {
+            [
+                b.x0.saturating_sub(m),
+                b.y0.saturating_sub(m),
+                (b.x1 + m).min(w as u32 - 1),
+                (b.y1 + m).min(h as u32 - 1),
+            ]
+        })
+        .collect()
+}
+
 fn replace_in_box(
     model: &mut [f32],
     source: &[f32],
@@ -1143,6 +1196,8 @@ struct GhostInputs<'a> {
     other: &'a SceneModel,
     /// The other last frame's moving objects, with a margin (its pixels).
     other_moving: &'a [u8],
+    /// The glass with its rim, sensor pixels: the other frame's too.
+    glass: &'a [u8],
     /// The frame's pixels to the other model's pixels.
     to_other: &'a PanMap,
     size: (usize, usize),
@@ -1151,7 +1206,8 @@ struct GhostInputs<'a> {
 /// Marks (1) the pixels of `candidates` (those that disagree with their own
 /// model) that agree, within the 3×3 range, with the other position's last
 /// frame at the same scene point, where that frame saw no moving object:
-/// the model may be wrong there, not the frame.
+/// the model may be wrong there, not the frame; [`UNWITNESSED`] where that
+/// frame's view of the point was on the glass.
 fn mark_ghosts(g: GhostInputs<'_>, candidates: &[u8], ghost: &mut [u8]) {
     let (w, h) = g.size;
     let scale = g.gain / g.other.last_gain;
@@ -1166,6 +1222,10 @@ fn mark_ghosts(g: GhostInputs<'_>, candidates: &[u8], ghost: &mut [u8]) {
             return;
         }
         let s = sy as usize * w + sx as usize;
+        if g.glass[s] != 0 {
+            ghost[i] = UNWITNESSED;
+            return;
+        }
         let around = [
             s - w - 1,
             s - w,
@@ -1177,7 +1237,9 @@ fn mark_ghosts(g: GhostInputs<'_>, candidates: &[u8], ghost: &mut [u8]) {
             s + w,
             s + w + 1,
         ];
-        if g.other_moving[s] != 0 {
+        // An object the other frame saw is no witness of the scene, unless
+        // it is the ghost of one its model holds since the start.
+        if g.other_moving[s] != 0 && !g.other.held_since_start(sx as u32, sy as u32) {
             return;
         }
         let mut excess = 0.0;
@@ -1194,9 +1256,11 @@ fn mark_ghosts(g: GhostInputs<'_>, candidates: &[u8], ghost: &mut [u8]) {
 }
 
 /// Splits the regions (8-connected) of `moving` (0/1) into objects and
-/// ghosts, whole regions at a time: a region whose pixels are ghost-like
-/// ([`mark_ghosts`]) for at least [`GHOST_REGION_FRACTION`] of them is a
-/// ghost (cleared from `moving`, all of it set in `ghost`); any other region
+/// ghosts, whole regions at a time: a region witnessed for at least
+/// [`GHOST_WITNESSED_FRACTION`] of its pixels whose witnessed pixels are
+/// ghost-like ([`mark_ghosts`]) for at least [`GHOST_REGION_FRACTION`] of
+/// them is a ghost (cleared from `moving`, all of it set in `ghost`); any
+/// other region
 /// is an object, all of it (its ghost-like pixels are the inside of a slow
 /// object that overlaps itself from frame to frame). `labels` is scratch.
 fn ghost_regions(moving: &mut [u8], ghost: &mut [u8], labels: &mut Vec<u32>, w: usize, h: usize) {
@@ -1206,11 +1270,14 @@ fn ghost_regions(moving: &mut [u8], ghost: &mut [u8], labels: &mut Vec<u32>, w: 
         .iter()
         .enumerate()
         .map(|(k, b)| {
-            let mut ghostly = 0u32;
+            let (mut ghostly, mut unwitnessed) = (0u32, 0u32);
             region_for_each(labels, b, label::Regions::id(k), w, |i| {
-                ghostly += u32::from(ghost[i] != 0);
+                ghostly += u32::from(ghost[i] == 1);
+                unwitnessed += u32::from(ghost[i] == UNWITNESSED);
             });
-            ghostly as f64 >= GHOST_REGION_FRACTION * b.pixels as f64
+            let witnessed = f64::from(b.pixels - unwitnessed);
+            witnessed >= GHOST_WITNESSED_FRACTION * f64::from(b.pixels)
+                && f64::from(ghostly) >= GHOST_REGION_FRACTION * witnessed
         })
         .collect();
     ghost.fill(0);
@@ -1410,6 +1477,22 @@ mod tests {
     /// own model, the other position's last frame a smooth ramp seen from
     /// the same angle.
     fn ghosts_of(frame: &[u8], other_moving: &[u8]) -> Vec<u8> {
+        ghosts_seen(
+            frame,
+            other_moving,
+            &vec![0u8; other_moving.len()],
+            Vec::new(),
+        )
+    }
+
+    /// [`ghosts_of`] with the glass (`glass`, sensor pixels) and the boxes
+    /// the other model holds since the start.
+    fn ghosts_seen(
+        frame: &[u8],
+        other_moving: &[u8],
+        glass: &[u8],
+        start_held: Vec<[u32; 4]>,
+    ) -> Vec<u8> {
         let (w, h, f) = (40usize, 30usize, 50.0);
         let ramp: Vec<u8> = (0..w * h)
             .flat_map(|i| {
@@ -1419,6 +1502,7 @@ mod tests {
             .collect();
         let mut other = SceneModel::new(5.0, 0.0, &ramp, 1.0);
         other.last_gain = 1.0;
+        other.start_held = start_held;
         let (cx, cy) = principal_point(w as u32, h as u32);
         let to_other = PanMap::new(0.0, f, cx, cy);
         let mut ghost = vec![9u8; w * h];
@@ -1428,6 +1512,7 @@ mod tests {
                 gain: 1.0,
                 other: &other,
                 other_moving,
+                glass,
                 to_other: &to_other,
                 size: (w, h),
             },
@@ -1755,11 +1840,16 @@ mod tests {
         fn ghost_regions_are_their_definition(
             moving in proptest::collection::vec(0u8..=1, 16 * 12),
             ghostly in proptest::collection::vec(proptest::bool::weighted(0.8), 16 * 12),
+            blind in proptest::collection::vec(proptest::bool::weighted(0.3), 16 * 12),
         ) {
             let (w, h) = (16usize, 12usize);
             let (mut got_moving, mut got_ghost) = (moving.clone(), vec![0u8; w * h]);
-            for (g, (&m, &t)) in got_ghost.iter_mut().zip(moving.iter().zip(&ghostly)) {
-                *g = u8::from(m != 0 && t);
+            for (i, g) in got_ghost.iter_mut().enumerate() {
+                *g = match (moving[i] != 0, blind[i], ghostly[i]) {
+                    (false, _, _) => 0,
+                    (true, true, _) => UNWITNESSED,
+                    (true, false, t) => u8::from(t),
+                };
             }
             let ghost_in = got_ghost.clone();
             let mut labels = Vec::new();
@@ -1767,14 +1857,16 @@ mod tests {
             proptest::prop_assert!(labels.iter().all(|&l| l == 0));
             // Per region: a ghost when enough of its pixels are ghost-like.
             let blobs = label::label(&moving, w, h, &mut labels);
-            let mut count = vec![0u32; blobs.len() + 1];
+            let (mut count, mut seen) = (vec![0u32; blobs.len() + 1], vec![0u32; blobs.len() + 1]);
             for (&l, &g) in labels.iter().zip(&ghost_in) {
-                count[l as usize] += u32::from(g != 0);
+                count[l as usize] += u32::from(g == 1);
+                seen[l as usize] += u32::from(g != UNWITNESSED);
             }
             for i in 0..w * h {
                 let l = labels[i] as usize;
                 let whole = l != 0
-                    && count[l] as f64 >= GHOST_REGION_FRACTION * blobs[l - 1].pixels as f64;
+                    && seen[l] as f64 >= GHOST_WITNESSED_FRACTION * blobs[l - 1].pixels as f64
+                    && count[l] as f64 >= GHOST_REGION_FRACTION * seen[l] as f64;
                 proptest::prop_assert_eq!(got_ghost[i], u8::from(whole), "pixel {}", i);
                 proptest::prop_assert_eq!(got_moving[i], if whole { 0 } else { moving[i] });
             }
@@ -1805,6 +1897,19 @@ mod tests {
         person[3 * (15 * w + 20)..3 * (15 * w + 20) + 3].copy_from_slice(&[255, 0, 255]);
         let g = ghosts_of(&person, &clear);
         assert_eq!(g[15 * w + 20], 0);
+        assert_eq!(g[15 * w + 10], 1);
+        // The other view's object is the ghost of one its model holds since
+        // the start: the other view is a witness there.
+        let held = ghosts_seen(&frame, &near, &clear, vec![[18, 13, 22, 17]]);
+        assert_eq!(held[15 * w + 20], 1);
+        let elsewhere = ghosts_seen(&frame, &near, &clear, vec![[0, 0, 5, 5]]);
+        assert_eq!(elsewhere[15 * w + 20], 0);
+        // Where the other view saw the point through its glass (the same
+        // sensor pixels as this frame's): no witness.
+        let mut glass = clear.clone();
+        glass[15 * w + 20] = 1;
+        let g = ghosts_seen(&person, &clear, &glass, Vec::new());
+        assert_eq!(g[15 * w + 20], UNWITNESSED);
         assert_eq!(g[15 * w + 10], 1);
     }
 

@@ -44,6 +44,12 @@ pub struct SceneModel {
     /// glass as this position sees it, in sensor pixels.
     pub last: Vec<u8>,
     pub last_gain: f32,
+    /// Inclusive pixel boxes `[x0, y0, x1, y1]` of the objects the model
+    /// holds since the chain's first pair, which saw no scene behind them
+    /// (an object that overlapped itself from one frame of the pair to the
+    /// other): the other position's ghost test does not defer to this
+    /// model's objects there, which are those same ghosts.
+    pub start_held: Vec<[u32; 4]>,
 }
 
 impl SceneModel {
@@ -57,11 +63,22 @@ impl SceneModel {
             visits: 1,
             last: frame.to_vec(),
             last_gain: gain,
+            start_held: Vec::new(),
         }
     }
 
     pub fn bytes(&self) -> usize {
-        self.rgb.len() * 4 + self.foreground.len() + self.last.len()
+        self.rgb.len() * 4
+            + self.foreground.len()
+            + self.last.len()
+            + self.start_held.len() * std::mem::size_of::<[u32; 4]>()
+    }
+
+    /// Whether pixel `(x, y)` lies in one of [`Self::start_held`]'s boxes.
+    pub fn held_since_start(&self, x: u32, y: u32) -> bool {
+        self.start_held
+            .iter()
+            .any(|&[x0, y0, x1, y1]| x >= x0 && x <= x1 && y >= y0 && y <= y1)
     }
 }
 

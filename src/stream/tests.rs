@@ -473,3 +473,85 @@ fn no_glass_is_found_one_pan_away_from_a_drop() {
         );
     }
 }
+
+/// Per frame of a sequence whose slow walker overlaps himself from one
+/// frame of the first pair to the other (so that both models hold him where
+/// he started), with mud on the glass: the pixels called moving where he
+/// stood in the first pair and no longer is (farther than 3 px from him),
+/// and his size.
+fn ghost_pixels_per_frame(seed: u64) -> Vec<(usize, usize)> {
+    use wiperd_hal::sim::scene::WalkerPath;
+    use wiperd_hal::sim::sequence::SequenceSpec;
+    let scene = SceneConfig {
+        drops: 3,
+        mud: 3,
+        radius_px: (6.0, 12.0),
+        ..sequence_scene(seed)
+    };
+    let mut spec = SequenceSpec::new("ghost", scene, 14, 5.0);
+    spec.interval_s = 0.1;
+    spec.walkers = vec![WalkerPath {
+        x_px: 40.0,
+        feet_px: 60.0,
+        height_px: 70.0,
+        velocity_px_s: 40.0,
+    }];
+    let (w, h) = (W as usize, H as usize);
+    let set = |m: &image::GrayImage| -> Vec<u8> { m.iter().map(|&v| u8::from(v != 0)).collect() };
+    let frames = run_sequence(spec);
+    // Where he stood in the first pair, each frame's pixels of it (the
+    // pan moves the scene by f·tan 5° between the two positions).
+    let shift = (280.0 * 5f64.to_radians().tan()).round() as usize;
+    let mut stood = [set(&frames[0].1.moving), vec![0u8; w * h]];
+    let second = set(&frames[1].1.moving);
+    for y in 0..h {
+        for x in 0..w {
+            if x >= shift {
+                stood[0][y * w + x - shift] |= second[y * w + x];
+            }
+            if x + shift < w {
+                stood[1][y * w + x + shift] |= stood[0][y * w + x];
+            }
+        }
+    }
+    frames
+        .iter()
+        .enumerate()
+        .map(|(k, (out, truth))| {
+            let mut near = set(&truth.moving);
+            let size = near.iter().filter(|&&v| v != 0).count();
+            crate::pipeline::morphology::dilate(&mut near, w, h, 3);
+            let ghost = out
+                .moving
+                .iter()
+                .zip(&near)
+                .zip(&stood[k % 2])
+                .filter(|&((&m, &t), &s)| m != 0 && t == 0 && s != 0)
+                .count();
+            (ghost, size)
+        })
+        .collect()
+}
+
+#[test]
+fn a_walker_the_first_pair_saw_twice_leaves_no_ghost() {
+    // Each position's ghost test deferred to the other's objects, which
+    // were the same ghost, and counted the witness behind the mud against
+    // it: before, a ghost of 330-1060 pixels stood there to the end (the
+    // walker is 680-950). Now it goes once he has walked off it (a ghost
+    // joined to him is judged with him), by frame 9 to 12 in these scenes.
+    for seed in [61, 62, 63] {
+        let counts = ghost_pixels_per_frame(seed);
+        eprintln!("seed {seed}: (ghost, walker) pixels per frame {counts:?}");
+        for (k, &(ghost, walker)) in counts.iter().enumerate().skip(12) {
+            assert!(
+                walker > 500,
+                "seed {seed}, frame {k}: the walker is in view"
+            );
+            assert!(
+                ghost * 20 < walker,
+                "seed {seed}, frame {k}: {ghost} pixels called moving where he stood"
+            );
+        }
+    }
+}
