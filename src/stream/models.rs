@@ -568,6 +568,7 @@ impl Models {
             GhostInputs {
                 frame: cur,
                 gain,
+                own: &self.positions[k],
                 other,
                 other_moving: &other.foreground,
                 glass: &self.protect,
@@ -1192,6 +1193,9 @@ struct GhostInputs<'a> {
     /// The frame, corrected RGB8, and its exposure.
     frame: &'a [u8],
     gain: f32,
+    /// This position's model: where it holds the start's objects, its last
+    /// frame is a witness too.
+    own: &'a SceneModel,
     /// The other position's model, whose last frame is the witness.
     other: &'a SceneModel,
     /// The other last frame's moving objects, with a margin (its pixels).
@@ -1211,14 +1215,28 @@ struct GhostInputs<'a> {
 fn mark_ghosts(g: GhostInputs<'_>, candidates: &[u8], ghost: &mut [u8]) {
     let (w, h) = g.size;
     let scale = g.gain / g.other.last_gain;
+    let own_scale = g.gain / g.own.last_gain;
+    let inner = |x: f64, y: f64| x >= 1.0 && y >= 1.0 && x < (w - 1) as f64 && y < (h - 1) as f64;
     ghost.fill(0);
     // Only the candidates are visited (the mask is mostly empty).
     for_each_set(candidates, |i| {
-        let Some((sx, sy)) = g.to_other.apply((i % w) as f64, (i / w) as f64) else {
+        let (x, y) = ((i % w) as f64, (i / w) as f64);
+        // Where this model holds the start's objects, a pixel the frame
+        // shows as the last visit here did (the same sensor pixel) is scene
+        // the start got wrong: a false mover of the first pair, whose model
+        // pixels came from the other view, or a start object gone.
+        if inner(x, y)
+            && g.own.held_since_start(x as u32, y as u32)
+            && range_excess(g.frame, i, &g.own.last, i, own_scale, w) <= GHOST_AGREE_L1
+        {
+            ghost[i] = 1;
+            return;
+        }
+        let Some((sx, sy)) = g.to_other.apply(x, y) else {
             return;
         };
         let (sx, sy) = (sx.round(), sy.round());
-        if !(sx >= 1.0 && sy >= 1.0 && sx < (w - 1) as f64 && sy < (h - 1) as f64) {
+        if !inner(sx, sy) {
             return;
         }
         let s = sy as usize * w + sx as usize;
@@ -1226,33 +1244,40 @@ fn mark_ghosts(g: GhostInputs<'_>, candidates: &[u8], ghost: &mut [u8]) {
             ghost[i] = UNWITNESSED;
             return;
         }
-        let around = [
-            s - w - 1,
-            s - w,
-            s - w + 1,
-            s - 1,
-            s,
-            s + 1,
-            s + w - 1,
-            s + w,
-            s + w + 1,
-        ];
         // An object the other frame saw is no witness of the scene, unless
         // it is the ghost of one its model holds since the start.
         if g.other_moving[s] != 0 && !g.other.held_since_start(sx as u32, sy as u32) {
             return;
         }
-        let mut excess = 0.0;
-        for c in 0..3 {
-            let (lo, hi) = around.iter().fold((f32::MAX, f32::MIN), |(lo, hi), &t| {
-                let v = g.other.last[3 * t + c] as f32 * scale;
-                (lo.min(v), hi.max(v))
-            });
-            let v = g.frame[3 * i + c] as f32;
-            excess += (v - hi).max(lo - v).max(0.0);
-        }
-        ghost[i] = u8::from(excess <= GHOST_AGREE_L1);
+        ghost[i] = u8::from(range_excess(g.frame, i, &g.other.last, s, scale, w) <= GHOST_AGREE_L1);
     });
+}
+
+/// How far `frame`'s pixel `i` falls outside the 3×3 range about pixel `s`
+/// (not on the border) of `last` times `scale`, per channel, summed.
+#[inline]
+fn range_excess(frame: &[u8], i: usize, last: &[u8], s: usize, scale: f32, w: usize) -> f32 {
+    let around = [
+        s - w - 1,
+        s - w,
+        s - w + 1,
+        s - 1,
+        s,
+        s + 1,
+        s + w - 1,
+        s + w,
+        s + w + 1,
+    ];
+    let mut excess = 0.0;
+    for c in 0..3 {
+        let (lo, hi) = around.iter().fold((f32::MAX, f32::MIN), |(lo, hi), &t| {
+            let v = last[3 * t + c] as f32 * scale;
+            (lo.min(v), hi.max(v))
+        });
+        let v = frame[3 * i + c] as f32;
+        excess += (v - hi).max(lo - v).max(0.0);
+    }
+    excess
 }
 
 /// Splits the regions (8-connected) of `moving` (0/1) into objects and
@@ -1477,22 +1502,27 @@ mod tests {
     /// own model, the other position's last frame a smooth ramp seen from
     /// the same angle.
     fn ghosts_of(frame: &[u8], other_moving: &[u8]) -> Vec<u8> {
-        ghosts_seen(
-            frame,
-            other_moving,
-            &vec![0u8; other_moving.len()],
-            Vec::new(),
-        )
+        let none = Witnesses {
+            glass: vec![0u8; other_moving.len()],
+            other_held: Vec::new(),
+            own: None,
+        };
+        ghosts_seen(frame, other_moving, none)
     }
 
-    /// [`ghosts_of`] with the glass (`glass`, sensor pixels) and the boxes
-    /// the other model holds since the start.
-    fn ghosts_seen(
-        frame: &[u8],
-        other_moving: &[u8],
-        glass: &[u8],
-        start_held: Vec<[u32; 4]>,
-    ) -> Vec<u8> {
+    /// What [`ghosts_seen`] is told beyond the frame and the other view's
+    /// objects.
+    struct Witnesses {
+        /// The glass, sensor pixels.
+        glass: Vec<u8>,
+        /// The boxes the other model holds since the start.
+        other_held: Vec<[u32; 4]>,
+        /// This position's last frame and its start boxes.
+        own: Option<(Vec<u8>, Vec<[u32; 4]>)>,
+    }
+
+    /// [`ghosts_of`] with more witnesses.
+    fn ghosts_seen(frame: &[u8], other_moving: &[u8], witnesses: Witnesses) -> Vec<u8> {
         let (w, h, f) = (40usize, 30usize, 50.0);
         let ramp: Vec<u8> = (0..w * h)
             .flat_map(|i| {
@@ -1502,7 +1532,12 @@ mod tests {
             .collect();
         let mut other = SceneModel::new(5.0, 0.0, &ramp, 1.0);
         other.last_gain = 1.0;
-        other.start_held = start_held;
+        other.start_held = witnesses.other_held;
+        let mut own = SceneModel::new(0.0, 0.0, frame, 1.0);
+        if let Some((last, held)) = witnesses.own {
+            own.last = last;
+            own.start_held = held;
+        }
         let (cx, cy) = principal_point(w as u32, h as u32);
         let to_other = PanMap::new(0.0, f, cx, cy);
         let mut ghost = vec![9u8; w * h];
@@ -1510,9 +1545,10 @@ mod tests {
             GhostInputs {
                 frame,
                 gain: 1.0,
+                own: &own,
                 other: &other,
                 other_moving,
-                glass,
+                glass: &witnesses.glass,
                 to_other: &to_other,
                 size: (w, h),
             },
@@ -1900,17 +1936,39 @@ mod tests {
         assert_eq!(g[15 * w + 10], 1);
         // The other view's object is the ghost of one its model holds since
         // the start: the other view is a witness there.
-        let held = ghosts_seen(&frame, &near, &clear, vec![[18, 13, 22, 17]]);
+        let other_held = |held| Witnesses {
+            glass: clear.clone(),
+            other_held: vec![held],
+            own: None,
+        };
+        let held = ghosts_seen(&frame, &near, other_held([18, 13, 22, 17]));
         assert_eq!(held[15 * w + 20], 1);
-        let elsewhere = ghosts_seen(&frame, &near, &clear, vec![[0, 0, 5, 5]]);
+        let elsewhere = ghosts_seen(&frame, &near, other_held([0, 0, 5, 5]));
         assert_eq!(elsewhere[15 * w + 20], 0);
         // Where the other view saw the point through its glass (the same
         // sensor pixels as this frame's): no witness.
         let mut glass = clear.clone();
         glass[15 * w + 20] = 1;
-        let g = ghosts_seen(&person, &clear, &glass, Vec::new());
+        let behind_glass = |own| Witnesses {
+            glass: glass.clone(),
+            other_held: Vec::new(),
+            own,
+        };
+        let g = ghosts_seen(&person, &clear, behind_glass(None));
         assert_eq!(g[15 * w + 20], UNWITNESSED);
         assert_eq!(g[15 * w + 10], 1);
+        // Where this model holds a start object, this position's last frame
+        // is a witness: the same pixel then as now is scene...
+        let seen_before = Some((person.clone(), vec![[18, 13, 22, 17]]));
+        let g = ghosts_seen(&person, &clear, behind_glass(seen_before));
+        assert_eq!(g[15 * w + 20], 1);
+        // ...but not beyond the start's objects, nor where it changed.
+        let elsewhere = Some((person.clone(), vec![[0, 0, 5, 5]]));
+        let g = ghosts_seen(&person, &clear, behind_glass(elsewhere));
+        assert_eq!(g[15 * w + 20], UNWITNESSED);
+        let changed = Some((frame.clone(), vec![[18, 13, 22, 17]]));
+        let g = ghosts_seen(&person, &clear, behind_glass(changed));
+        assert_eq!(g[15 * w + 20], UNWITNESSED);
     }
 
     /// A first pair of a 40×30 ramp, a person (a magenta box) in the
