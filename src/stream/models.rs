@@ -292,7 +292,8 @@ impl Models {
             );
         }
         // The pair's objects: where one overlapped itself from one frame to
-        // the other, neither saw the scene, and each model holds it.
+        // the other, neither view saw the scene and each model holds the
+        // object; where the pair was wrong, the model holds the other view.
         a.start_held = boxes_of(&a.foreground, &mut self.labels, (w, h));
         b.start_held = boxes_of(&b.foreground, &mut self.labels, (w, h));
         self.positions = vec![a, b];
@@ -1145,8 +1146,6 @@ fn clipped_excess(
     Some(excess)
 }
 
-/// Copies `source` (interleaved RGB, where `valid`) into `model` at the
-/// pixels of `mask` inside `bbox` (`[x, y, w, h]`).
 /// The boxes of `mask`'s regions (8-connected), grown by
 /// [`START_HELD_MARGIN_PX`] within the frame, as [`SceneModel::start_held`]
 /// keeps them. `labels` is scratch.
@@ -1167,6 +1166,8 @@ fn boxes_of(mask: &[u8], labels: &mut Vec<u32>, (w, h): (usize, usize)) -> Vec<[
         .collect()
 }
 
+/// Copies `source` (interleaved RGB, where `valid`) into `model` at the
+/// pixels of `mask` inside `bbox` (`[x, y, w, h]`).
 fn replace_in_box(
     model: &mut [f32],
     source: &[f32],
@@ -1285,9 +1286,9 @@ fn range_excess(frame: &[u8], i: usize, last: &[u8], s: usize, scale: f32, w: us
 /// [`GHOST_WITNESSED_FRACTION`] of its pixels whose witnessed pixels are
 /// ghost-like ([`mark_ghosts`]) for at least [`GHOST_REGION_FRACTION`] of
 /// them is a ghost (cleared from `moving`, all of it set in `ghost`); any
-/// other region
-/// is an object, all of it (its ghost-like pixels are the inside of a slow
-/// object that overlaps itself from frame to frame). `labels` is scratch.
+/// other region is an object, all of it (its ghost-like pixels are the
+/// inside of a slow object that overlaps itself from frame to frame).
+/// `labels` is scratch.
 fn ghost_regions(moving: &mut [u8], ghost: &mut [u8], labels: &mut Vec<u32>, w: usize, h: usize) {
     let blobs = label_scratch(moving, w, h, labels);
     // Each region's pixels lie in its box: only the boxes are visited.

@@ -44,11 +44,12 @@ pub struct SceneModel {
     /// glass as this position sees it, in sensor pixels.
     pub last: Vec<u8>,
     pub last_gain: f32,
-    /// Inclusive pixel boxes `[x0, y0, x1, y1]` of the objects the model
-    /// holds since the chain's first pair, which saw no scene behind them
-    /// (an object that overlapped itself from one frame of the pair to the
-    /// other): the other position's ghost test does not defer to this
-    /// model's objects there, which are those same ghosts.
+    /// Inclusive pixel boxes `[x0, y0, x1, y1]` of the objects the chain's
+    /// first pair found, whose pixels the model took from the other view or,
+    /// where an object overlapped itself from one frame of the pair to the
+    /// other, holds as the object: the other position's ghost test does not
+    /// defer to this model's objects there (the same ghosts), and this
+    /// position's last frame is a witness there too.
     pub start_held: Vec<[u32; 4]>,
 }
 
