@@ -1040,6 +1040,29 @@ mod tests {
         v.iter().map(|f| f.to_bits()).collect()
     }
 
+    /// [`warp_rgb`] of `vals` against [`warp_rgb_reference`], bit for bit,
+    /// and of `vals` as bytes (read as the floats they convert to).
+    fn warps_match_reference(
+        vals: &[f32],
+        map: &PanMap,
+        scale: f32,
+        (w, h): (usize, usize),
+    ) -> Result<(), TestCaseError> {
+        let (mut got, mut want) = (vec![0.0; 3 * w * h], vec![1.0; 3 * w * h]);
+        let (mut got_valid, mut want_valid) = (vec![7; w * h], vec![7; w * h]);
+        warp_rgb(vals, map, scale, (w, h), &mut got, &mut got_valid);
+        warp_rgb_reference(vals, map, scale, (w, h), &mut want, &mut want_valid);
+        prop_assert_eq!(bits(&got), bits(&want));
+        prop_assert_eq!(&got_valid, &want_valid);
+        let bytes: Vec<u8> = vals.iter().map(|&v| v as u8).collect();
+        let floats: Vec<f32> = bytes.iter().map(|&v| v as f32).collect();
+        warp_rgb(&bytes, map, scale, (w, h), &mut got, &mut got_valid);
+        warp_rgb_reference(&floats, map, scale, (w, h), &mut want, &mut want_valid);
+        prop_assert_eq!(bits(&got), bits(&want));
+        prop_assert_eq!(&got_valid, &want_valid);
+        Ok(())
+    }
+
     proptest! {
         #[test]
         fn the_valid_plane_alone_is_the_warps(theta in -0.5f64..0.5) {
@@ -1213,19 +1236,7 @@ mod tests {
         ) {
             let (w, h) = (19, 11);
             let map = PanMap::new(theta, 25.0, 9.0, 5.0);
-            let (mut got, mut want) = (vec![0.0; 3 * w * h], vec![1.0; 3 * w * h]);
-            let (mut got_valid, mut want_valid) = (vec![7; w * h], vec![7; w * h]);
-            warp_rgb(&vals, &map, scale, (w, h), &mut got, &mut got_valid);
-            warp_rgb_reference(&vals, &map, scale, (w, h), &mut want, &mut want_valid);
-            prop_assert_eq!(bits(&got), bits(&want));
-            prop_assert_eq!(&got_valid, &want_valid);
-            // Bytes are read as the floats they convert to.
-            let bytes: Vec<u8> = vals.iter().map(|&v| v as u8).collect();
-            let floats: Vec<f32> = bytes.iter().map(|&v| v as f32).collect();
-            warp_rgb(&bytes, &map, scale, (w, h), &mut got, &mut got_valid);
-            warp_rgb_reference(&floats, &map, scale, (w, h), &mut want, &mut want_valid);
-            prop_assert_eq!(bits(&got), bits(&want));
-            prop_assert_eq!(got_valid, want_valid);
+            warps_match_reference(&vals, &map, scale, (w, h))?;
         }
 
         #[test]
@@ -1245,18 +1256,7 @@ mod tests {
             if tilt {
                 (map.h[1], map.h[7]) = (0.01 * theta, 1e-4 * theta + 1e-6);
             }
-            let (mut got, mut want) = (vec![0.0; 3 * w * h], vec![1.0; 3 * w * h]);
-            let (mut got_valid, mut want_valid) = (vec![7; w * h], vec![7; w * h]);
-            warp_rgb(vals, &map, scale, (w, h), &mut got, &mut got_valid);
-            warp_rgb_reference(vals, &map, scale, (w, h), &mut want, &mut want_valid);
-            prop_assert_eq!(bits(&got), bits(&want));
-            prop_assert_eq!(&got_valid, &want_valid);
-            let bytes: Vec<u8> = vals.iter().map(|&v| v as u8).collect();
-            let floats: Vec<f32> = bytes.iter().map(|&v| v as f32).collect();
-            warp_rgb(&bytes, &map, scale, (w, h), &mut got, &mut got_valid);
-            warp_rgb_reference(&floats, &map, scale, (w, h), &mut want, &mut want_valid);
-            prop_assert_eq!(bits(&got), bits(&want));
-            prop_assert_eq!(&got_valid, &want_valid);
+            warps_match_reference(vals, &map, scale, (w, h))?;
         }
 
         #[test]

@@ -5,7 +5,7 @@
 //! resampling, sharp (the model is blurred by every registration), and a
 //! cubic one ([`cubic`]): a bilinear sample blurs the texture it falls in.
 
-use super::buffers::{CHUNK, MapRows};
+use super::buffers::{CHUNK, MapRows, inside};
 use super::masks::{any_set, for_each_set};
 use crate::pipeline::geometry::PanMap;
 
@@ -56,7 +56,6 @@ pub fn fill_from_view(
     (w, h): (usize, usize),
     unknown: &mut [u8],
 ) -> FillCounts {
-    let (xmax, ymax) = ((w - 1) as f64, (h - 1) as f64);
     let mut counts = FillCounts::default();
     // The map's per-column terms once, its per-row ones once a row: the
     // same points as `apply`'s.
@@ -91,7 +90,7 @@ pub fn fill_from_view(
                 }
                 let (x, i) = (x0 + k, y * w + x0 + k);
                 let (sx, sy) = (sxs[k], sys[k]);
-                if !(sx >= 0.0 && sy >= 0.0 && sx <= xmax && sy <= ymax) {
+                if inside(sx, sy, (w, h)).is_none() {
                     unknown[i] = 1;
                     counts.unknown += 1;
                     continue;
